@@ -1,0 +1,81 @@
+//! Parallel frame accumulation per frame at the `paper` preset (K = 5):
+//! the incremental ring (filter only the newest cube) on 1 and 2 threads,
+//! against the naive reference that re-filters all K cubes every frame.
+//! CFAR is excluded (on the real sensor it runs on the radar's processor);
+//! each frame's detections are precomputed and passed in. See benches/README.md.
+
+use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
+use semradiff_benches::{flight_pose, synthetic_cube};
+use semradiff_runtime::radar::cfar::Cfar;
+use semradiff_runtime::radar::pfa::Pfa;
+use semradiff_runtime::radar::select::Bin;
+use semradiff_runtime::radar::PreprocessConfig;
+use semradiff_runtime::Arena;
+
+const FRAMES: usize = 8;
+
+fn bench_pfa(c: &mut Criterion) {
+    let cfg = PreprocessConfig::paper();
+    let cubes: Vec<Vec<f32>> = (0..FRAMES).map(|i| synthetic_cube(&cfg, i as u64 + 1)).collect();
+    let poses: Vec<_> = (0..FRAMES).map(flight_pose).collect();
+    let detections: Vec<Vec<u32>> = {
+        let mut buf = vec![0u8; Cfar::plan(&cfg).bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut cfar = Cfar::new(&cfg, &mut arena).expect("cfar");
+        let mut out = vec![Bin::default(); cfg.cfar.max_detections];
+        cubes
+            .iter()
+            .map(|cube| {
+                let s = cfar.detect(cube, &mut out, 1).expect("detect");
+                out[..s.kept].iter().map(|b| b.flat).collect()
+            })
+            .collect()
+    };
+    let plan = Pfa::plan(&cfg).expect("plan");
+    let mut buf = vec![0u8; plan.bytes_unaligned()];
+    let mut arena = Arena::new(&mut buf);
+    let mut pfa = Pfa::new(&cfg, &mut arena).expect("pfa");
+    println!("pfa arena: {} bytes ({:.1} MiB)", plan.bytes(), plan.bytes() as f64 / 1048576.0);
+
+    let mut group = c.benchmark_group("pfa");
+    group.sample_size(30);
+    for threads in [1usize, 2] {
+        pfa.set_threads(threads);
+        pfa.reset();
+        for i in 0..cfg.frames - 1 {
+            pfa.push_frame_with_detections(&cubes[i], &poses[i], &detections[i]).expect("push");
+        }
+        let mut i = 0usize;
+        group.bench_function(format!("incremental_{threads}thread"), |b| {
+            b.iter(|| {
+                let f = i % FRAMES;
+                i += 1;
+                pfa.push_frame_with_detections(&cubes[f], &poses[f], &detections[f]).expect("push");
+                pfa.accumulate().expect("accumulate").stats.voxels
+            })
+        });
+    }
+    pfa.set_threads(1);
+    let mut i = 0usize;
+    group.bench_function("naive_recompute_1thread", |b| {
+        b.iter_batched(
+            || {
+                i += 1;
+                i
+            },
+            |start| {
+                pfa.reset();
+                for j in 0..cfg.frames {
+                    let f = (start + j) % FRAMES;
+                    pfa.push_frame_with_detections(&cubes[f], &poses[f], &detections[f]).expect("push");
+                }
+                pfa.accumulate().expect("accumulate").stats.voxels
+            },
+            BatchSize::SmallInput,
+        )
+    });
+    group.finish();
+}
+
+criterion_group!(benches, bench_pfa);
+criterion_main!(benches);

@@ -1,0 +1,203 @@
+//! Static arenas: the caller owns the memory, the runtime carves it.
+//!
+//! A [`Plan`] adds up, before anything runs, exactly the bytes a configuration
+//! will carve; an [`Arena`] hands out zeroed, 64-byte-aligned sub-slices of a
+//! caller-provided `&mut [u8]` in the same order. Both round every carve up to
+//! [`ALIGN`] bytes, so `plan.bytes() == arena.high_water()` holds exactly (the
+//! tests prove it). A buffer whose start is not 64-byte aligned loses up to 63
+//! leading bytes: size such buffers with [`Plan::bytes_unaligned`], or use
+//! [`AlignedBuffer`] for a `static`.
+//!
+//! Nothing is ever freed individually: an arena lives as long as the pipeline
+//! that carved it (TensorFlow Lite Micro style). Scratch that is reused between
+//! calls is carved once and kept.
+
+use crate::error::{Error, Result};
+use bytemuck::Pod;
+
+/// Alignment (bytes) of every carved buffer: one cache line, enough for any SIMD.
+pub const ALIGN: usize = 64;
+
+const fn round_up(n: usize) -> usize {
+    n.div_ceil(ALIGN) * ALIGN
+}
+
+fn carve_bytes<T>(what: &'static str, len: usize) -> Result<usize> {
+    len.checked_mul(core::mem::size_of::<T>())
+        .and_then(|b| b.checked_add(ALIGN - 1))
+        .map(|b| b / ALIGN * ALIGN)
+        .ok_or(Error::CapacityExceeded { what, capacity: usize::MAX / core::mem::size_of::<T>().max(1) })
+}
+
+/// Byte count a sequence of carves needs, computed without any memory.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Plan {
+    bytes: usize,
+}
+
+impl Plan {
+    /// An empty plan (0 bytes).
+    pub const fn new() -> Self {
+        Plan { bytes: 0 }
+    }
+
+    /// Adds a carve of `len` elements of `T` (rounded up to [`ALIGN`] bytes).
+    /// Saturates instead of overflowing; an absurd plan then fails at carve time.
+    pub fn add<T>(&mut self, len: usize) -> &mut Self {
+        let b = carve_bytes::<T>("plan", len).unwrap_or(usize::MAX);
+        self.bytes = self.bytes.saturating_add(b);
+        self
+    }
+
+    /// Adds another plan's bytes (e.g. a sub-component's).
+    pub fn add_plan(&mut self, other: Plan) -> &mut Self {
+        self.bytes = self.bytes.saturating_add(other.bytes);
+        self
+    }
+
+    /// Exact bytes needed from a 64-byte-aligned buffer start.
+    pub const fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// Bytes needed when the buffer's start alignment is unknown (e.g. a `Vec<u8>`).
+    pub const fn bytes_unaligned(&self) -> usize {
+        self.bytes.saturating_add(ALIGN - 1)
+    }
+}
+
+/// A bump allocator over a caller-provided byte buffer.
+#[derive(Debug)]
+pub struct Arena<'a> {
+    rest: &'a mut [u8],
+    capacity: usize,
+    used: usize,
+}
+
+impl<'a> Arena<'a> {
+    /// Wraps `buffer`; leading bytes up to the first 64-byte boundary are skipped.
+    pub fn new(buffer: &'a mut [u8]) -> Self {
+        let skip = buffer.as_ptr().align_offset(ALIGN).min(buffer.len());
+        let (_, rest) = buffer.split_at_mut(skip);
+        let capacity = rest.len();
+        Arena { rest, capacity, used: 0 }
+    }
+
+    /// Carves `len` zeroed elements of `T`, 64-byte aligned.
+    /// Fails with [`Error::ArenaTooSmall`] naming `what` when the arena is exhausted.
+    pub fn alloc<T: Pod>(&mut self, what: &'static str, len: usize) -> Result<&'a mut [T]> {
+        let bytes = carve_bytes::<T>(what, len)?;
+        if bytes > self.rest.len() {
+            return Err(Error::ArenaTooSmall { what, needed: self.used.saturating_add(bytes), got: self.capacity });
+        }
+        let rest = core::mem::take(&mut self.rest);
+        let (head, tail) = rest.split_at_mut(bytes);
+        self.rest = tail;
+        self.used += bytes;
+        head.fill(0);
+        let exact = len * core::mem::size_of::<T>();
+        // The head starts 64-byte aligned and T's alignment divides 64 for every
+        // Pod type the runtime uses, so this cast cannot fail; report, never panic.
+        bytemuck::try_cast_slice_mut(&mut head[..exact])
+            .map_err(|_| Error::BadConfig { field: what, reason: "element alignment exceeds the arena alignment" })
+    }
+
+    /// Bytes carved so far (from the aligned start). Carves are never freed, so
+    /// this is also the high-water mark.
+    pub fn high_water(&self) -> usize {
+        self.used
+    }
+
+    /// Bytes still available.
+    pub fn remaining(&self) -> usize {
+        self.rest.len()
+    }
+
+    /// Usable bytes of the buffer (after start alignment).
+    pub fn capacity(&self) -> usize {
+        self.capacity
+    }
+}
+
+/// A 64-byte-aligned byte array for `static` arenas on boards:
+/// `static mut ARENA: AlignedBuffer<{ N }> = AlignedBuffer::new();`.
+#[repr(C, align(64))]
+pub struct AlignedBuffer<const N: usize>(pub [u8; N]);
+
+impl<const N: usize> AlignedBuffer<N> {
+    /// A zeroed buffer.
+    pub const fn new() -> Self {
+        AlignedBuffer([0; N])
+    }
+}
+
+impl<const N: usize> Default for AlignedBuffer<N> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+const _: () = assert!(round_up(1) == ALIGN && round_up(ALIGN) == ALIGN);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn plan_equals_high_water() {
+        let mut plan = Plan::new();
+        plan.add::<f32>(10).add::<u8>(1).add::<[u32; 3]>(100).add::<u64>(0);
+        let mut buf = AlignedBuffer::<4096>::new();
+        let mut arena = Arena::new(&mut buf.0);
+        let a = arena.alloc::<f32>("a", 10).unwrap();
+        let b = arena.alloc::<u8>("b", 1).unwrap();
+        let c = arena.alloc::<[u32; 3]>("c", 100).unwrap();
+        let d = arena.alloc::<u64>("d", 0).unwrap();
+        assert_eq!((a.len(), b.len(), c.len(), d.len()), (10, 1, 100, 0));
+        assert_eq!(plan.bytes(), arena.high_water());
+        assert_eq!(plan.bytes(), 64 + 64 + 1216);
+        assert_eq!(a.as_ptr() as usize % ALIGN, 0);
+        assert_eq!(c.as_ptr() as usize % ALIGN, 0);
+    }
+
+    #[test]
+    fn too_small_is_typed() {
+        let mut buf = AlignedBuffer::<128>::new();
+        let mut arena = Arena::new(&mut buf.0);
+        arena.alloc::<f32>("first", 16).unwrap();
+        let err = arena.alloc::<f32>("second", 17).unwrap_err();
+        assert_eq!(err, Error::ArenaTooSmall { what: "second", needed: 64 + 128, got: 128 });
+        // A failed carve leaves the arena usable.
+        assert_eq!(arena.alloc::<f32>("third", 16).unwrap().len(), 16);
+    }
+
+    #[test]
+    fn unaligned_buffer_skips_to_boundary() {
+        let mut buf = AlignedBuffer::<256>::new();
+        let mut arena = Arena::new(&mut buf.0[3..]);
+        assert_eq!(arena.capacity(), 256 - 64);
+        let x = arena.alloc::<u32>("x", 1).unwrap();
+        assert_eq!(x.as_ptr() as usize % ALIGN, 0);
+        let mut plan = Plan::new();
+        plan.add::<u32>(1);
+        assert!(plan.bytes_unaligned() >= plan.bytes() + 63);
+    }
+
+    #[test]
+    fn carved_memory_is_zeroed() {
+        let mut buf = AlignedBuffer::<128>::new();
+        buf.0.fill(0xAA);
+        let mut arena = Arena::new(&mut buf.0);
+        assert!(arena.alloc::<u32>("z", 8).unwrap().iter().all(|v| *v == 0));
+    }
+
+    #[test]
+    fn overflowing_sizes_are_errors() {
+        let mut buf = AlignedBuffer::<128>::new();
+        let mut arena = Arena::new(&mut buf.0);
+        assert!(matches!(arena.alloc::<u64>("huge", usize::MAX / 4), Err(Error::CapacityExceeded { .. })));
+        let mut plan = Plan::new();
+        plan.add::<u64>(usize::MAX / 4);
+        assert_eq!(plan.bytes(), usize::MAX);
+    }
+}

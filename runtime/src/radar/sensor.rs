@@ -1,0 +1,400 @@
+//! Spherical cube geometry (range / elevation / azimuth bins) and the Cartesian
+//! voxel grid (RCC). Radar frame axes: x forward, y left, z up;
+//! `x = r cos(el) cos(az)`, `y = r cos(el) sin(az)`, `z = r sin(el)`.
+
+use crate::error::{Error, Result};
+use crate::math;
+
+/// How angle bin centres are spaced between an axis' limits.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum BinSpacing {
+    /// Centres uniform in angle: `min + (i + 0.5) (max - min) / n`.
+    UniformAngle,
+    /// Centres uniform in sine (FFT beams):
+    /// `asin(sin(min) + (i + 0.5) (sin(max) - sin(min)) / n)`.
+    UniformSine,
+}
+
+/// Range axis: `bins` cells of equal width over `[min_m, max_m]` metres;
+/// centre of bin i is `min + (i + 0.5) (max - min) / bins`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct RangeAxis {
+    /// Number of range bins (R).
+    pub bins: usize,
+    /// Lower FOV limit, metres.
+    pub min_m: f32,
+    /// Upper FOV limit, metres.
+    pub max_m: f32,
+}
+
+/// An angle axis (elevation or azimuth): `bins` centres within `[min_deg, max_deg]`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct AngleAxis {
+    /// Number of bins (E or A).
+    pub bins: usize,
+    /// Lower FOV limit, degrees (> -90).
+    pub min_deg: f32,
+    /// Upper FOV limit, degrees (< 90).
+    pub max_deg: f32,
+    /// Centre spacing rule.
+    pub spacing: BinSpacing,
+}
+
+impl RangeAxis {
+    /// Centre of bin `i`, metres.
+    pub fn centre(&self, i: usize) -> f64 {
+        let (lo, hi) = (self.min_m as f64, self.max_m as f64);
+        lo + (i as f64 + 0.5) * (hi - lo) / self.bins as f64
+    }
+
+    fn validate(&self) -> Result<()> {
+        if self.bins == 0 {
+            return Err(bad("sensor.range.bins", "must be at least 1"));
+        }
+        if !(self.min_m.is_finite() && self.max_m.is_finite() && 0.0 <= self.min_m && self.min_m < self.max_m) {
+            return Err(bad("sensor.range", "limits must be finite with 0 <= min < max"));
+        }
+        Ok(())
+    }
+}
+
+impl AngleAxis {
+    /// Centre of bin `i`, radians.
+    pub fn centre_rad(&self, i: usize) -> f64 {
+        let (lo, hi) = (deg(self.min_deg), deg(self.max_deg));
+        let t = (i as f64 + 0.5) / self.bins as f64;
+        match self.spacing {
+            BinSpacing::UniformAngle => lo + t * (hi - lo),
+            BinSpacing::UniformSine => {
+                let (s0, s1) = (math::f64::sin(lo), math::f64::sin(hi));
+                math::f64::asin(s0 + t * (s1 - s0))
+            }
+        }
+    }
+
+    fn validate(&self, field: &'static str) -> Result<()> {
+        if self.bins == 0 {
+            return Err(bad(field, "bins must be at least 1"));
+        }
+        let ok = self.min_deg.is_finite()
+            && self.max_deg.is_finite()
+            && -90.0 < self.min_deg
+            && self.min_deg < self.max_deg
+            && self.max_deg < 90.0;
+        if !ok {
+            return Err(bad(field, "limits must satisfy -90 < min < max < 90 degrees"));
+        }
+        Ok(())
+    }
+}
+
+/// The spherical cube's geometry: R x E x A bins, index order
+/// `[range][elevation][azimuth]`, row-major (flat = (r E + e) A + a).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct SensorGeometry {
+    /// Range axis (R bins).
+    pub range: RangeAxis,
+    /// Elevation axis (E bins).
+    pub elevation: AngleAxis,
+    /// Azimuth axis (A bins).
+    pub azimuth: AngleAxis,
+}
+
+impl SensorGeometry {
+    /// The paper's cube: 166 x 94 x 177 over 4..40 m, +-45 deg el, +-25 deg az.
+    pub const fn paper() -> Self {
+        SensorGeometry {
+            range: RangeAxis { bins: 166, min_m: 4.0, max_m: 40.0 },
+            elevation: AngleAxis { bins: 94, min_deg: -45.0, max_deg: 45.0, spacing: BinSpacing::UniformAngle },
+            azimuth: AngleAxis { bins: 177, min_deg: -25.0, max_deg: 25.0, spacing: BinSpacing::UniformAngle },
+        }
+    }
+
+    /// The project's small cube for tests and microcontrollers: 48 x 32 x 64, same FOV.
+    pub const fn tiny() -> Self {
+        SensorGeometry {
+            range: RangeAxis { bins: 48, min_m: 4.0, max_m: 40.0 },
+            elevation: AngleAxis { bins: 32, min_deg: -45.0, max_deg: 45.0, spacing: BinSpacing::UniformAngle },
+            azimuth: AngleAxis { bins: 64, min_deg: -25.0, max_deg: 25.0, spacing: BinSpacing::UniformAngle },
+        }
+    }
+
+    /// `[R, E, A]`.
+    pub const fn shape(&self) -> [usize; 3] {
+        [self.range.bins, self.elevation.bins, self.azimuth.bins]
+    }
+
+    /// Number of bins R * E * A.
+    pub const fn bins(&self) -> usize {
+        self.range.bins * self.elevation.bins * self.azimuth.bins
+    }
+
+    /// Splits a flat cube index into `(r, e, a)`.
+    pub const fn unflatten(&self, flat: usize) -> (usize, usize, usize) {
+        let a = flat % self.azimuth.bins;
+        let re = flat / self.azimuth.bins;
+        (re / self.elevation.bins, re % self.elevation.bins, a)
+    }
+
+    /// Cartesian position (metres, radar frame) of bin `(r, e, a)`'s centre.
+    pub fn bin_centre_xyz(&self, r: usize, e: usize, a: usize) -> [f32; 3] {
+        let rr = self.range.centre(r);
+        let el = self.elevation.centre_rad(e);
+        let az = self.azimuth.centre_rad(a);
+        let (ce, se) = (math::f64::cos(el), math::f64::sin(el));
+        let (ca, sa) = (math::f64::cos(az), math::f64::sin(az));
+        [(rr * ce * ca) as f32, (rr * ce * sa) as f32, (rr * se) as f32]
+    }
+
+    /// Checks bin counts and limits.
+    pub fn validate(&self) -> Result<()> {
+        self.range.validate()?;
+        self.elevation.validate("sensor.elevation")?;
+        self.azimuth.validate("sensor.azimuth")?;
+        if self.bins() > u32::MAX as usize {
+            return Err(bad("sensor", "more than 2^32 bins"));
+        }
+        Ok(())
+    }
+
+    /// The field of view test of the current frame (pre-processing step 4).
+    pub fn fov(&self) -> Fov {
+        Fov::new(self)
+    }
+}
+
+/// Field-of-view test without trigonometry or square roots per point.
+/// A point p = (x, y, z) is inside when `r_min^2 <= |p|^2 <= r_max^2`,
+/// `x > 0`, `tan(az_min) x <= y <= tan(az_max) x` (atan2(y, x) within the
+/// azimuth limits) and `tan(el_min) rho <= z <= tan(el_max) rho` with
+/// `rho^2 = x^2 + y^2` (atan2(z, rho) within the elevation limits); the last
+/// pair is evaluated on squares, sign by sign, so no sqrt is needed. All in f32.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Fov {
+    r2_min: f32,
+    r2_max: f32,
+    tan_az_min: f32,
+    tan_az_max: f32,
+    tan_el_min: f32,
+    tan_el_max: f32,
+}
+
+impl Fov {
+    fn new(s: &SensorGeometry) -> Self {
+        let t = |d: f32| math::f64::tan(deg(d)) as f32;
+        Fov {
+            r2_min: s.range.min_m * s.range.min_m,
+            r2_max: s.range.max_m * s.range.max_m,
+            tan_az_min: t(s.azimuth.min_deg),
+            tan_az_max: t(s.azimuth.max_deg),
+            tan_el_min: t(s.elevation.min_deg),
+            tan_el_max: t(s.elevation.max_deg),
+        }
+    }
+
+    /// True when `p` (metres, radar frame) is inside the field of view.
+    /// Branch-free so that loops over many points vectorise.
+    #[inline(always)]
+    pub fn contains(&self, p: [f32; 3]) -> bool {
+        let [x, y, z] = p;
+        let rho2 = x * x + y * y;
+        let r2 = rho2 + z * z;
+        let z2 = z * z;
+        let range_ok = (r2 >= self.r2_min) & (r2 <= self.r2_max) & (x > 0.0);
+        let az_ok = (y >= self.tan_az_min * x) & (y <= self.tan_az_max * x);
+        // z >= t rho: for t < 0 true when z >= 0, else when z^2 <= t^2 rho^2;
+        // for t >= 0 it needs z >= 0 and z^2 >= t^2 rho^2.
+        let lo = self.tan_el_min;
+        let lo2 = lo * lo * rho2;
+        let lo_ok = if lo < 0.0 { (z >= 0.0) | (z2 <= lo2) } else { (z >= 0.0) & (z2 >= lo2) };
+        let hi = self.tan_el_max;
+        let hi2 = hi * hi * rho2;
+        let hi_ok = if hi > 0.0 { (z <= 0.0) | (z2 <= hi2) } else { (z <= 0.0) & (z2 >= hi2) };
+        range_ok & az_ok & lo_ok & hi_ok
+    }
+}
+
+/// The Cartesian voxel grid (RCC) in the current radar frame:
+/// `dims` voxels over `[min, max)` metres per axis (x, y, z).
+#[derive(Clone, Copy, Debug, PartialEq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct CartesianGrid {
+    /// Voxel counts `[X, Y, Z]`.
+    pub dims: [usize; 3],
+    /// Lower corner, metres.
+    pub min: [f32; 3],
+    /// Upper corner, metres.
+    pub max: [f32; 3],
+}
+
+impl CartesianGrid {
+    /// The paper's grid: 150 x 150 x 100 over x 4..40, y -20..20, z -20..10 m.
+    pub const fn paper() -> Self {
+        CartesianGrid { dims: [150, 150, 100], min: [4.0, -20.0, -20.0], max: [40.0, 20.0, 10.0] }
+    }
+
+    /// The project's small grid: 64 x 64 x 32 over the paper's extents.
+    pub const fn tiny() -> Self {
+        CartesianGrid { dims: [64, 64, 32], min: [4.0, -20.0, -20.0], max: [40.0, 20.0, 10.0] }
+    }
+
+    /// Number of voxels X * Y * Z.
+    pub const fn voxels(&self) -> usize {
+        self.dims[0] * self.dims[1] * self.dims[2]
+    }
+
+    /// Edge lengths of one voxel, metres.
+    pub fn voxel_size(&self) -> [f32; 3] {
+        core::array::from_fn(|i| (self.max[i] - self.min[i]) / self.dims[i] as f32)
+    }
+
+    /// Voxel index `floor((p - min) / voxel_size)` or `None` outside the grid.
+    #[inline]
+    pub fn voxel_of(&self, p: [f32; 3], voxel_size: &[f32; 3]) -> Option<[u32; 3]> {
+        let key = self.key_or(p, voxel_size, u32::MAX);
+        (key != u32::MAX).then(|| self.unflat(key))
+    }
+
+    /// Flat key of the voxel holding `p` (see [`CartesianGrid::voxel_of`]), or
+    /// `outside` when p is outside the grid (or NaN). Branch-free, so loops
+    /// over many points vectorise; `outside` must not be a valid key.
+    #[inline(always)]
+    pub fn key_or(&self, p: [f32; 3], voxel_size: &[f32; 3], outside: u32) -> u32 {
+        let mut ok = true;
+        let mut idx = [0u32; 3];
+        for i in 0..3 {
+            let v = (p[i] - self.min[i]) / voxel_size[i];
+            // Also false for NaN. For v >= 0 truncation is floor.
+            ok &= (v >= 0.0) & (v < self.dims[i] as f32);
+            idx[i] = v as u32;
+        }
+        let key = idx[0]
+            .wrapping_mul(self.dims[1] as u32)
+            .wrapping_add(idx[1])
+            .wrapping_mul(self.dims[2] as u32)
+            .wrapping_add(idx[2]);
+        if ok {
+            key
+        } else {
+            outside
+        }
+    }
+
+    /// Flat voxel key `(x Y + y) Z + z` (row-major over `[X][Y][Z]`).
+    #[inline]
+    pub fn flat(&self, idx: [u32; 3]) -> u32 {
+        (idx[0] * self.dims[1] as u32 + idx[1]) * self.dims[2] as u32 + idx[2]
+    }
+
+    /// Inverse of [`CartesianGrid::flat`].
+    #[inline]
+    pub fn unflat(&self, key: u32) -> [u32; 3] {
+        let z = key % self.dims[2] as u32;
+        let xy = key / self.dims[2] as u32;
+        [xy / self.dims[1] as u32, xy % self.dims[1] as u32, z]
+    }
+
+    /// Centre of voxel `idx`, metres: `min + (idx + 0.5) voxel_size`.
+    pub fn voxel_centre(&self, idx: [u32; 3]) -> [f32; 3] {
+        let s = self.voxel_size();
+        core::array::from_fn(|i| self.min[i] + (idx[i] as f32 + 0.5) * s[i])
+    }
+
+    /// Checks dims and extents.
+    pub fn validate(&self) -> Result<()> {
+        for i in 0..3 {
+            if self.dims[i] == 0 || self.dims[i] > u16::MAX as usize {
+                return Err(bad("grid.dims", "each axis needs 1..=65535 voxels"));
+            }
+            if !(self.min[i].is_finite() && self.max[i].is_finite() && self.min[i] < self.max[i]) {
+                return Err(bad("grid", "each axis needs finite min < max"));
+            }
+        }
+        if self.voxels() >= (u32::MAX - 1) as usize {
+            return Err(bad("grid.dims", "at most 2^32 - 2 voxels"));
+        }
+        Ok(())
+    }
+}
+
+fn deg(d: f32) -> f64 {
+    d as f64 * core::f64::consts::PI / 180.0
+}
+
+fn bad(field: &'static str, reason: &'static str) -> Error {
+    Error::BadConfig { field, reason }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid() {
+        SensorGeometry::paper().validate().unwrap();
+        SensorGeometry::tiny().validate().unwrap();
+        CartesianGrid::paper().validate().unwrap();
+        assert_eq!(SensorGeometry::paper().bins(), 166 * 94 * 177);
+        assert_eq!(CartesianGrid::paper().voxels(), 2_250_000);
+    }
+
+    #[test]
+    fn bin_centres() {
+        let s = SensorGeometry::paper();
+        assert!((s.range.centre(0) - (4.0 + 18.0 / 166.0)).abs() < 1e-12);
+        let az = s.azimuth;
+        // Odd bin count: the middle bin is at 0 degrees.
+        assert!(az.centre_rad(88).abs() < 1e-12);
+        let sine = AngleAxis { spacing: BinSpacing::UniformSine, ..az };
+        assert!(sine.centre_rad(88).abs() < 1e-12);
+        let (a0, a1) = (sine.centre_rad(0), sine.centre_rad(1));
+        let step = math::f64::sin(a1) - math::f64::sin(a0);
+        let expect = 2.0 * math::f64::sin(deg(25.0)) / 177.0;
+        assert!((step - expect).abs() < 1e-12);
+    }
+
+    #[test]
+    fn fov_matches_angles() {
+        let fov = SensorGeometry::paper().fov();
+        assert!(fov.contains([10.0, 0.0, 0.0]));
+        assert!(!fov.contains([3.9, 0.0, 0.0]));
+        assert!(!fov.contains([-10.0, 0.0, 0.0]));
+        let t = math::f64::tan(deg(25.0)) as f32;
+        assert!(fov.contains([10.0, 10.0 * t * 0.999, 0.0]));
+        assert!(!fov.contains([10.0, 10.0 * t * 1.001, 0.0]));
+        assert!(fov.contains([10.0, 0.0, 9.99]));
+        assert!(!fov.contains([10.0, 0.0, 10.01]));
+        assert!(!fov.contains([f32::NAN, 0.0, 0.0]));
+        assert!(!fov.contains([10.0, 0.0, f32::NAN]));
+        assert!(fov.contains([10.0, 0.0, -9.99]));
+        assert!(!fov.contains([10.0, 0.0, -10.01]));
+        // Limits of one sign: elevation 10..40 degrees.
+        let mut s = SensorGeometry::paper();
+        s.elevation.min_deg = 10.0;
+        s.elevation.max_deg = 40.0;
+        let fov = s.fov();
+        let tan = |d: f64| math::f64::tan(deg(d as f32)) as f32;
+        assert!(!fov.contains([10.0, 0.0, 0.0]));
+        assert!(fov.contains([10.0, 0.0, 10.0 * tan(10.0) * 1.001]));
+        assert!(!fov.contains([10.0, 0.0, 10.0 * tan(10.0) * 0.999]));
+        assert!(fov.contains([10.0, 0.0, 10.0 * tan(40.0) * 0.999]));
+        assert!(!fov.contains([10.0, 0.0, 10.0 * tan(40.0) * 1.001]));
+        assert!(!fov.contains([10.0, 0.0, -5.0]));
+    }
+
+    #[test]
+    fn voxel_index_and_key() {
+        let g = CartesianGrid::paper();
+        let s = g.voxel_size();
+        assert_eq!(g.voxel_of([4.0, -20.0, -20.0], &s), Some([0, 0, 0]));
+        assert_eq!(g.voxel_of([4.25, -19.7, -19.65], &s), Some([1, 1, 1]));
+        assert_eq!(g.voxel_of([40.0, 0.0, 0.0], &s), None);
+        assert_eq!(g.voxel_of([10.0, 0.0, 10.5], &s), None);
+        let idx = [149, 3, 99];
+        assert_eq!(g.unflat(g.flat(idx)), idx);
+    }
+}

@@ -1,0 +1,8 @@
+//! Library side of the `semradiff` command line: file formats and commands.
+//!
+//! The runtime (`semradiff-runtime`) is `no_std` and knows nothing of files;
+//! every file format lives here, in [`io`] (one small module per format), and
+//! the subcommands of the `semradiff` binary live in [`cmd`].
+
+pub mod cmd;
+pub mod io;
