@@ -215,23 +215,37 @@ fn collect_at_least(cube: &[f32], est: u32, candidates: &mut [Bin], threads: usi
 }
 
 /// One chunk of the streaming pass: `(Some(count) | None on overflow, saw a bad value)`.
+/// Blocks of 16 bins are first tested branch-free (vectorised); only blocks
+/// holding a candidate or a bad value take the scalar path.
 fn collect_chunk(chunk: &[f32], base: usize, est: u32, out: &mut [Bin]) -> (Option<usize>, bool) {
+    const BLOCK: usize = 16;
     let mut count = 0usize;
-    let mut worst = 0u32;
-    for (i, &p) in chunk.iter().enumerate() {
-        let r = rank(p);
-        worst = worst.max(r);
-        if r >= est {
-            if count == out.len() {
-                // Keep scanning for bad values so errors do not depend on the path.
-                let rest_bad = chunk[i..].iter().any(|&v| rank(v) >= BAD_RANK);
-                return (None, worst >= BAD_RANK || rest_bad);
+    let mut bad = false;
+    for (b, block) in chunk.chunks(BLOCK).enumerate() {
+        let mut flag = 0u32;
+        for &p in block {
+            let r = rank(p);
+            flag |= ((r >= est) as u32) | (((r >= BAD_RANK) as u32) << 1);
+        }
+        if flag == 0 {
+            continue;
+        }
+        bad |= flag & 2 != 0;
+        let start = base + b * BLOCK;
+        for (i, &p) in block.iter().enumerate() {
+            let r = rank(p);
+            if r >= est && r < BAD_RANK {
+                if count == out.len() {
+                    // Keep scanning for bad values so errors do not depend on the path.
+                    let rest = &chunk[((b + 1) * BLOCK).min(chunk.len())..];
+                    return (None, bad || rest.iter().any(|&v| rank(v) >= BAD_RANK));
+                }
+                out[count] = Bin { flat: (start + i) as u32, power: p };
+                count += 1;
             }
-            out[count] = Bin { flat: (base + i) as u32, power: p };
-            count += 1;
         }
     }
-    (Some(count), worst >= BAD_RANK)
+    (Some(count), bad)
 }
 
 #[cfg(feature = "std")]
@@ -268,22 +282,26 @@ fn collect_parallel(cube: &[f32], est: u32, candidates: &mut [Bin], threads: usi
 /// Stable LSD radix sort of bins by `.flat` (keys below `2^key_bits`), using
 /// `tmp` (at least as long) as scratch. The result is in `bins`.
 pub fn radix_sort_by_key(bins: &mut [Bin], tmp: &mut [Bin], key_bits: u32) {
+    const DIGIT: u32 = 11;
+    const BUCKETS: usize = 1 << DIGIT;
     let n = bins.len();
     let tmp = &mut tmp[..n];
-    let passes = key_bits.div_ceil(8).max(1);
+    let passes = key_bits.div_ceil(DIGIT).max(1);
     let mut in_bins = true;
+    let mut count = [0usize; BUCKETS];
     for pass in 0..passes {
-        let shift = pass * 8;
+        let shift = pass * DIGIT;
         let (src, dst): (&[Bin], &mut [Bin]) = if in_bins { (bins, tmp) } else { (tmp, bins) };
-        let mut count = [0usize; 257];
+        count.fill(0);
         for b in src.iter() {
-            count[((b.flat >> shift) & 0xff) as usize + 1] += 1;
+            count[((b.flat >> shift) as usize) & (BUCKETS - 1)] += 1;
         }
-        for i in 0..256 {
-            count[i + 1] += count[i];
+        let mut sum = 0;
+        for c in count.iter_mut() {
+            (*c, sum) = (sum, sum + *c);
         }
         for b in src.iter() {
-            let d = ((b.flat >> shift) & 0xff) as usize;
+            let d = ((b.flat >> shift) as usize) & (BUCKETS - 1);
             dst[count[d]] = *b;
             count[d] += 1;
         }

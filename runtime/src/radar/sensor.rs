@@ -135,9 +135,12 @@ impl SensorGeometry {
 
     /// Splits a flat cube index into `(r, e, a)`.
     pub const fn unflatten(&self, flat: usize) -> (usize, usize, usize) {
-        let a = flat % self.azimuth.bins;
-        let re = flat / self.azimuth.bins;
-        (re / self.elevation.bins, re % self.elevation.bins, a)
+        // u32 division is several times faster than u64 on common cores; the
+        // bin count is checked to fit u32 by `validate`.
+        let (f, a_bins, e_bins) = (flat as u32, self.azimuth.bins as u32, self.elevation.bins as u32);
+        let a = f % a_bins;
+        let re = f / a_bins;
+        ((re / e_bins) as usize, (re % e_bins) as usize, a as usize)
     }
 
     /// Cartesian position (metres, radar frame) of bin `(r, e, a)`'s centre.
@@ -270,7 +273,8 @@ impl CartesianGrid {
             let v = (p[i] - self.min[i]) / voxel_size[i];
             // Also false for NaN. For v >= 0 truncation is floor.
             ok &= (v >= 0.0) & (v < self.dims[i] as f32);
-            idx[i] = v as u32;
+            // i32 conversion vectorises on every SIMD level; in range it is exact.
+            idx[i] = v as i32 as u32;
         }
         let key = idx[0]
             .wrapping_mul(self.dims[1] as u32)
