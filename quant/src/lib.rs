@@ -1,11 +1,13 @@
 //! # semradiff-quant
 //!
-//! Quantization math and the versioned, zero-copy weight blob format.
-//! This crate is `no_std`; the blob writer needs feature `std`.
-//! (The blob format and int8 / f16 schemes land with the exporter issue;
-//! what is here now is the symmetric int8 math every scheme builds on.)
+//! Quantization math and the versioned, zero-copy weight blob format
+//! ([`blob`], specified in `docs/blob-format.md`). This crate is `no_std`;
+//! the blob writer needs feature `std`.
 #![cfg_attr(not(feature = "std"), no_std)]
 #![warn(missing_docs)]
+
+pub mod blob;
+pub mod crc32;
 
 /// Symmetric int8 scale for values whose largest magnitude is `max_abs`:
 /// `q = round(x / scale)` in [-127, 127]. A zero or non-finite range gives scale 1.

@@ -21,6 +21,7 @@ pub mod error;
 mod log;
 pub mod math;
 pub mod radar;
+pub mod semradiff;
 
 pub use arena::{Arena, Plan};
 pub use error::{Error, Result};

@@ -611,7 +611,7 @@ mod tests {
         // Byte for byte what numpy 1.x writes for np.arange(3, dtype='<i4').
         let dict = "{'descr': '<i4', 'fortran_order': False, 'shape': (3,), }";
         let mut padded = dict.to_string();
-        while (10 + padded.len() + 1) % 64 != 0 {
+        while !(10 + padded.len() + 1).is_multiple_of(64) {
             padded.push(' ');
         }
         padded.push('\n');

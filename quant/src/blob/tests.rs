@@ -1,0 +1,152 @@
+//! Blob round trips and every class of bad input.
+
+use super::*;
+use crate::crc32::crc32;
+use proptest::prelude::*;
+
+fn sample() -> std::vec::Vec<u8> {
+    let mut w = BlobWriter::new(r#"{"preset":"tiny"}"#);
+    w.add_f32("a.weight", &[2, 3], &[1.0, -2.0, 3.5, 0.0, 1e-3, 7.0]).unwrap();
+    w.add_f16_bits("b.weight", &[4], &[0x3c00, 0xc000, 0x0000, 0x7bff]).unwrap();
+    w.add_i8("c.weight", &[2, 2, 1], &[-127, 5, 0, 127], &[0.5, 0.25]).unwrap();
+    w.add_i32("d.index", &[3], &[-1, 0, 65536]).unwrap();
+    w.add_f32("scalar", &[], &[42.0]).unwrap();
+    w.finish()
+}
+
+fn recrc(bytes: &mut [u8]) {
+    bytes[CRC_OFFSET..CRC_OFFSET + 4].fill(0);
+    let c = crc32(bytes);
+    bytes[CRC_OFFSET..CRC_OFFSET + 4].copy_from_slice(&c.to_le_bytes());
+}
+
+#[test]
+fn round_trip_is_zero_copy_and_exact() {
+    let file = AlignedBytes::new(&sample());
+    let blob = Blob::parse(file.as_bytes()).unwrap();
+    assert_eq!(blob.config(), r#"{"preset":"tiny"}"#);
+    assert_eq!(blob.len(), 5);
+    let a = blob.tensor("a.weight").unwrap();
+    assert_eq!(a.shape(), &[2, 3]);
+    assert_eq!(a.as_f32().unwrap(), &[1.0, -2.0, 3.5, 0.0, 1e-3, 7.0]);
+    assert_eq!(a.data.as_ptr() as usize % 64, 0);
+    assert_eq!(blob.tensor("b.weight").unwrap().as_f16_bits().unwrap(), &[0x3c00, 0xc000, 0, 0x7bff]);
+    let c = blob.tensor("c.weight").unwrap();
+    assert_eq!((c.as_i8().unwrap(), c.scales().unwrap()), (&[-127i8, 5, 0, 127][..], &[0.5f32, 0.25][..]));
+    assert_eq!(blob.tensor("d.index").unwrap().as_i32().unwrap(), &[-1, 0, 65536]);
+    let s = blob.tensor("scalar").unwrap();
+    assert_eq!((s.shape().len(), s.numel(), s.as_f32().unwrap()), (0, 1, &[42.0f32][..]));
+    assert!(blob.tensor("missing").is_none());
+    let names: std::vec::Vec<&str> = blob.tensors().map(|t| t.name).collect();
+    assert_eq!(names, ["a.weight", "b.weight", "c.weight", "d.index", "scalar"]);
+    assert_eq!(blob.expect_config(r#"{"preset":"tiny"}"#), Ok(()));
+    assert_eq!(blob.expect_config(r#"{"preset":"ours-m"}"#), Err(BlobError::WrongConfig));
+}
+
+#[test]
+fn every_truncation_is_an_error() {
+    let bytes = sample();
+    for len in 0..bytes.len() {
+        let file = AlignedBytes::new(&bytes[..len]);
+        assert!(Blob::parse(file.as_bytes()).is_err(), "truncated to {len} bytes was accepted");
+    }
+}
+
+#[test]
+fn every_flipped_byte_is_detected() {
+    let bytes = sample();
+    for i in 0..bytes.len() {
+        let mut b = bytes.clone();
+        b[i] ^= 0x5a;
+        let file = AlignedBytes::new(&b);
+        assert!(Blob::parse(file.as_bytes()).is_err(), "corruption at byte {i} was accepted");
+    }
+    let mut b = bytes.clone();
+    let last = b.len() - 1;
+    b[last] ^= 1;
+    let file = AlignedBytes::new(&b);
+    assert!(matches!(Blob::parse(file.as_bytes()), Err(BlobError::Corrupt { .. })));
+}
+
+#[test]
+fn header_errors_are_typed() {
+    let bytes = sample();
+    let parse = |b: &[u8]| Blob::parse(AlignedBytes::new(b).as_bytes()).map(|_| ());
+    let mut b = bytes.clone();
+    b[0] = b'X';
+    assert_eq!(parse(&b), Err(BlobError::BadMagic));
+    let mut b = bytes.clone();
+    b[8..12].copy_from_slice(&2u32.to_le_bytes());
+    recrc(&mut b);
+    assert_eq!(parse(&b), Err(BlobError::UnsupportedVersion { found: 2 }));
+    let mut b = bytes.clone();
+    b[12..16].copy_from_slice(&ENDIAN_MARK.to_be_bytes());
+    recrc(&mut b);
+    assert_eq!(parse(&b), Err(BlobError::WrongEndianness));
+    assert!(matches!(parse(&bytes[..10]), Err(BlobError::Truncated { what: "header", .. })));
+    // A bad dtype code with a valid checksum is a field error naming the tensor.
+    let mut b = bytes.clone();
+    let table = 64 + r#"{"preset":"tiny"}"#.len().div_ceil(8) * 8;
+    b[table + 2] = 9;
+    recrc(&mut b);
+    assert_eq!(parse(&b), Err(BlobError::BadField { field: "dtype", tensor: Some(0) }));
+}
+
+#[test]
+fn duplicate_names_and_misalignment() {
+    let mut w = BlobWriter::new("{}");
+    w.add_f32("x", &[1], &[1.0]).unwrap();
+    assert_eq!(w.add_f32("x", &[1], &[2.0]), Err(BlobError::DuplicateName { tensor: 1 }));
+    w.add_f32("y", &[1], &[2.0]).unwrap();
+    let mut b = w.finish();
+    // Rename "y" to "x" behind the writer's back.
+    let pos = b.iter().rposition(|&c| c == b'y').unwrap();
+    b[pos] = b'x';
+    recrc(&mut b);
+    let file = AlignedBytes::new(&b);
+    assert_eq!(Blob::parse(file.as_bytes()).map(|_| ()), Err(BlobError::DuplicateName { tensor: 1 }));
+    // Misaligned in memory.
+    let good = w.finish();
+    let mut shifted = std::vec![0u8; good.len() + 1];
+    shifted[1..].copy_from_slice(&good);
+    let file = AlignedBytes::new(&shifted);
+    assert_eq!(Blob::parse(&file.as_bytes()[1..]).map(|_| ()), Err(BlobError::Misaligned));
+}
+
+#[test]
+fn writer_rejects_bad_tensors() {
+    let mut w = BlobWriter::new("{}");
+    assert!(w.add_f32("", &[1], &[1.0]).is_err());
+    assert!(w.add_f32("a", &[2], &[1.0]).is_err());
+    assert!(w.add_f32("a", &[1; 7], &[1.0]).is_err());
+    assert!(w.add_i8("q", &[2], &[1, 2], &[1.0]).is_err());
+    assert!(w.add_i8("q", &[2], &[1, 2], &[1.0, f32::NAN]).is_err());
+    assert!(w.add_i8("q", &[2], &[1, 2], &[1.0, 0.0]).is_err());
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(2000))]
+    #[test]
+    fn random_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..600)) {
+        let file = AlignedBytes::new(&bytes);
+        let _ = Blob::parse(file.as_bytes());
+    }
+
+    #[test]
+    fn mutated_blobs_never_panic(edits in proptest::collection::vec((0usize..4096, any::<u8>()), 1..8), fix_crc: bool) {
+        let mut b = sample();
+        for (at, v) in edits {
+            let n = b.len();
+            b[at % n] = v;
+        }
+        if fix_crc {
+            recrc(&mut b);
+        }
+        let file = AlignedBytes::new(&b);
+        if let Ok(blob) = Blob::parse(file.as_bytes()) {
+            for t in blob.tensors() {
+                let _ = (t.as_f32(), t.as_i8(), t.scales(), t.numel());
+            }
+        }
+    }
+}

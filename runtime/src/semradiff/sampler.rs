@@ -1,0 +1,351 @@
+//! Samplers for Stage II, all driving the same network through [`Denoiser`].
+//!
+//! * `Consistency` with one sigma (`cd`, the default): `x = smax z`,
+//!   output `f(x; smax)` — one network evaluation.
+//! * `Consistency` with several sigmas (`cd:2`, ...): after each `f`, re-noise
+//!   to the next sigma, `x = y + sqrt(s^2 - smin^2) z_k`, and apply `f` again;
+//!   `z_k` is fresh reproducible noise (seed derived from the run's seed and k).
+//! * `EdmHeun { steps: n }` (`edm:n`): deterministic Heun 2nd-order solver of
+//!   the probability-flow ODE on the spec's schedule `s_0 .. s_{n-1}, s_n = 0`,
+//!   with the EDM denoiser; `2 n - 1` network evaluations (no correction on
+//!   the last step to 0). The paper's 40-step EDM baseline is `edm:40`.
+//!
+//! Noise `z` comes from [`Noise`]: a pure function of (seed, voxel coordinate,
+//! channel), so outputs do not depend on voxel order or thread count.
+
+use super::noise::{splitmix64, Noise};
+use super::precond::{Scalings, SigmaConfig};
+use crate::arena::{Arena, Plan};
+use crate::error::{Error, Result};
+use crate::math;
+
+/// Largest number of sigmas a multi-step consistency sampler takes.
+pub const MAX_CONSISTENCY_STEPS: usize = 8;
+
+/// The network `F` of Stage II: `out = F(x_in; c_noise, C)` for L x S inputs
+/// (row-major), where `x_in = c_in x` is already scaled. The condition `C`
+/// belongs to the implementor.
+pub trait Denoiser {
+    /// Evaluates the network once.
+    fn network(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32]) -> Result<()>;
+}
+
+/// Which sampler to run.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SamplerKind {
+    /// Consistency sampling at the given sigmas (first one is usually sigma_max).
+    Consistency(heapless::Vec<f32, MAX_CONSISTENCY_STEPS>),
+    /// EDM Heun with `steps` schedule steps.
+    EdmHeun {
+        /// n in the spec's schedule.
+        steps: usize,
+    },
+}
+
+impl SamplerKind {
+    /// The default: one-step consistency sampling at `sigma_max`.
+    pub fn one_step(sigma: &SigmaConfig) -> Self {
+        let mut v = heapless::Vec::new();
+        let _ = v.push(sigma.sigma_max);
+        SamplerKind::Consistency(v)
+    }
+
+    /// Network evaluations this sampler makes.
+    pub fn evaluations(&self) -> usize {
+        match self {
+            SamplerKind::Consistency(s) => s.len(),
+            SamplerKind::EdmHeun { steps } => (2 * steps).saturating_sub(1),
+        }
+    }
+}
+
+/// Scratch buffers of one sampling run over at most `max_rows` voxels of `channels`.
+pub struct Sampler<'a> {
+    channels: usize,
+    x: &'a mut [f32],
+    x_in: &'a mut [f32],
+    f: &'a mut [f32],
+    d: &'a mut [f32],
+    y: &'a mut [f32],
+    schedule: &'a mut [f32],
+}
+
+impl<'a> Sampler<'a> {
+    /// Exact arena bytes for `max_rows` x `channels` with EDM schedules up to `max_steps`.
+    pub fn plan(max_rows: usize, channels: usize, max_steps: usize) -> Plan {
+        let n = max_rows * channels;
+        let mut p = Plan::new();
+        p.add::<f32>(n).add::<f32>(n).add::<f32>(n).add::<f32>(n).add::<f32>(n).add::<f32>(max_steps + 1);
+        p
+    }
+
+    /// Carves the scratch from `arena` (see [`Sampler::plan`]).
+    pub fn new(max_rows: usize, channels: usize, max_steps: usize, arena: &mut Arena<'a>) -> Result<Self> {
+        let n = max_rows * channels;
+        Ok(Sampler {
+            channels,
+            x: arena.alloc("sampler.x", n)?,
+            x_in: arena.alloc("sampler.x_in", n)?,
+            f: arena.alloc("sampler.f", n)?,
+            d: arena.alloc("sampler.d", n)?,
+            y: arena.alloc("sampler.y", n)?,
+            schedule: arena.alloc("sampler.schedule", max_steps + 1)?,
+        })
+    }
+
+    /// Samples `out` (L x S, L = `coords.len()`) for the voxels at `coords`.
+    /// Returns the number of network evaluations.
+    pub fn run(
+        &mut self,
+        net: &mut impl Denoiser,
+        kind: &SamplerKind,
+        sigma: &SigmaConfig,
+        seed: u64,
+        coords: &[[u32; 3]],
+        out: &mut [f32],
+    ) -> Result<usize> {
+        sigma.validate()?;
+        let n = coords.len() * self.channels;
+        if n > self.x.len() {
+            return Err(Error::CapacityExceeded { what: "sampler rows", capacity: self.x.len() / self.channels });
+        }
+        if out.len() != n {
+            return Err(Error::ShapeMismatch { what: "sampler output", expected: n, got: out.len() });
+        }
+        match kind {
+            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, sigma, seed, coords, out),
+            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, sigma, seed, coords, out),
+        }
+    }
+
+    fn consistency(
+        &mut self,
+        net: &mut impl Denoiser,
+        sigmas: &[f32],
+        cfg: &SigmaConfig,
+        seed: u64,
+        coords: &[[u32; 3]],
+        out: &mut [f32],
+    ) -> Result<usize> {
+        let n = out.len();
+        if sigmas.is_empty() || sigmas.iter().any(|s| !(s.is_finite() && *s > cfg.sigma_min)) {
+            return Err(Error::BadConfig {
+                field: "sampler",
+                reason: "consistency sigmas must be finite and > sigma_min",
+            });
+        }
+        for (k, &s) in sigmas.iter().enumerate() {
+            let noise = Noise::new(if k == 0 { seed } else { splitmix64(seed.wrapping_add(k as u64)) });
+            if k == 0 {
+                noise.fill(coords, self.channels, s, &mut self.x[..n]);
+            } else {
+                let scale = math::sqrt(s * s - cfg.sigma_min * cfg.sigma_min);
+                noise.fill(coords, self.channels, scale, &mut self.x[..n]);
+                for (x, y) in self.x[..n].iter_mut().zip(out.iter()) {
+                    *x += *y;
+                }
+            }
+            let c = cfg.consistency(s);
+            apply(net, &c, &self.x[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
+        }
+        Ok(sigmas.len())
+    }
+
+    fn edm_heun(
+        &mut self,
+        net: &mut impl Denoiser,
+        steps: usize,
+        cfg: &SigmaConfig,
+        seed: u64,
+        coords: &[[u32; 3]],
+        out: &mut [f32],
+    ) -> Result<usize> {
+        let n = out.len();
+        if steps == 0 || steps + 1 > self.schedule.len() {
+            return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.schedule.len().saturating_sub(1) });
+        }
+        let schedule = &mut self.schedule[..steps + 1];
+        cfg.edm_schedule(schedule);
+        Noise::new(seed).fill(coords, self.channels, schedule[0], &mut self.x[..n]);
+        let mut evaluations = 0;
+        for i in 0..steps {
+            let (s, s_next) = (schedule[i], schedule[i + 1]);
+            let h = s_next - s;
+            // d = (x - D(x; s)) / s; y = x + h d.
+            apply(net, &cfg.edm(s), &self.x[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
+            evaluations += 1;
+            for ((d, y), (x, o)) in
+                self.d[..n].iter_mut().zip(self.y[..n].iter_mut()).zip(self.x[..n].iter().zip(&*out))
+            {
+                *d = (x - o) / s;
+                *y = x + h * *d;
+            }
+            if s_next > 0.0 {
+                // Heun correction: average the slopes at both ends.
+                apply(net, &cfg.edm(s_next), &self.y[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
+                evaluations += 1;
+                for (((y, d), x), o) in self.y[..n].iter_mut().zip(&self.d[..n]).zip(&self.x[..n]).zip(&*out) {
+                    let d2 = (*y - o) / s_next;
+                    *y = x + h * 0.5 * (d + d2);
+                }
+            }
+            self.x[..n].copy_from_slice(&self.y[..n]);
+        }
+        out.copy_from_slice(&self.x[..n]);
+        Ok(evaluations)
+    }
+}
+
+/// `out = c_skip x + c_out F(c_in x)`.
+fn apply(
+    net: &mut impl Denoiser,
+    c: &Scalings,
+    x: &[f32],
+    x_in: &mut [f32],
+    f: &mut [f32],
+    out: &mut [f32],
+) -> Result<()> {
+    for (xi, v) in x_in.iter_mut().zip(x) {
+        *xi = c.c_in * v;
+    }
+    net.network(x_in, c.c_noise, f)?;
+    for ((o, v), fv) in out.iter_mut().zip(x).zip(f.iter()) {
+        *o = c.c_skip * v + c.c_out * fv;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    extern crate std;
+    use super::*;
+    use std::vec;
+    use std::vec::Vec;
+
+    /// The ideal network for Gaussian data N(mu, sd_data^2) per element:
+    /// D(x; s) = (sd^2 x + s^2 mu) / (s^2 + sd^2); F = (D - c_skip x) / c_out
+    /// (EDM scalings, or consistency scalings for the student).
+    struct Ideal {
+        mu: f32,
+        sd: f32,
+        cfg: SigmaConfig,
+        consistency: bool,
+        calls: usize,
+    }
+
+    impl Denoiser for Ideal {
+        fn network(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32]) -> Result<()> {
+            self.calls += 1;
+            let s = libm::expf(4.0 * c_noise);
+            let c = if self.consistency { self.cfg.consistency(s) } else { self.cfg.edm(s) };
+            for (o, xi) in out.iter_mut().zip(x_in) {
+                let x = xi / c.c_in;
+                let (s2, d2) = ((s as f64).powi(2), (self.sd as f64).powi(2));
+                let d = (d2 * x as f64 + s2 * self.mu as f64) / (s2 + d2);
+                // The probability-flow ODE's exact map from sigma_max to 0 for this data.
+                let target = if self.consistency {
+                    self.mu as f64 + (x as f64 - self.mu as f64) * self.sd as f64 / (s2 + d2).sqrt()
+                } else {
+                    d
+                };
+                *o = ((target - c.c_skip as f64 * x as f64) / c.c_out as f64) as f32;
+            }
+            Ok(())
+        }
+    }
+
+    /// The flow ODE for N(0.3, 0.5^2) data: x(0) = mu + (x_T - mu) sd / sqrt(smax^2 + sd^2), x_T = smax z.
+    fn exact_solution(cfg: &SigmaConfig) -> impl Fn(f32) -> f32 {
+        let smax = cfg.sigma_max as f64;
+        let k = 0.5 / (smax * smax + 0.25).sqrt();
+        move |z| (0.3 + (smax * z as f64 - 0.3) * k) as f32
+    }
+
+    fn coords(n: usize) -> Vec<[u32; 3]> {
+        (0..n as u32).map(|i| [i % 7, i / 7, 3]).collect()
+    }
+
+    fn run(kind: &SamplerKind, consistency: bool) -> (Vec<f32>, Vec<f32>, usize) {
+        let cfg = SigmaConfig::default();
+        let c = coords(50);
+        let plan = Sampler::plan(64, 5, 64);
+        let mut buf = vec![0u8; plan.bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut s = Sampler::new(64, 5, 64, &mut arena).unwrap();
+        assert_eq!(arena.high_water(), plan.bytes());
+        let mut net = Ideal { mu: 0.3, sd: 0.5, cfg, consistency, calls: 0 };
+        let mut out = vec![0.0f32; 250];
+        let evals = s.run(&mut net, kind, &cfg, 11, &c, &mut out).unwrap();
+        assert_eq!(evals, net.calls);
+        let mut z = vec![0.0f32; 250];
+        Noise::new(11).fill(&c, 5, 1.0, &mut z);
+        (out, z, evals)
+    }
+
+    #[test]
+    fn edm_heun_solves_the_flow_ode() {
+        let cfg = SigmaConfig::default();
+        let (out, z, evals) = run(&SamplerKind::EdmHeun { steps: 40 }, false);
+        assert_eq!(evals, 79);
+        let exact = exact_solution(&cfg);
+        let worst = out.iter().zip(&z).map(|(o, z)| (o - exact(*z)).abs()).fold(0.0f32, f32::max);
+        // Heun's truncation error on this schedule is 0.0146 at z = 3 (f64 reference below).
+        assert!(worst < 0.02, "Heun error {worst}");
+        // The same scheme in f64 gives the same numbers (up to f32 rounding).
+        let heun64 = |z: f64, n: usize| {
+            let (smax, smin, rho) = (80.0f64, 0.002f64, 7.0f64);
+            let (a, b) = (smax.powf(1.0 / rho), smin.powf(1.0 / rho));
+            let sig = |i: usize| if i >= n { 0.0 } else { (a + i as f64 / (n - 1) as f64 * (b - a)).powf(rho) };
+            let den = |x: f64, s: f64| (0.25 * x + s * s * 0.3) / (s * s + 0.25);
+            let mut x = smax * z;
+            for i in 0..n {
+                let (s0, s1) = (sig(i), sig(i + 1));
+                let d = (x - den(x, s0)) / s0;
+                let mut y = x + (s1 - s0) * d;
+                if s1 > 0.0 {
+                    y = x + (s1 - s0) * 0.5 * (d + (y - den(y, s1)) / s1);
+                }
+                x = y;
+            }
+            x
+        };
+        let off = out.iter().zip(&z).map(|(o, z)| (*o as f64 - heun64(*z as f64, 40)).abs()).fold(0.0, f64::max);
+        assert!(off < 2e-3, "f32 sampler vs f64 Heun: {off}");
+        // Fewer steps are less accurate.
+        let (coarse, _, _) = run(&SamplerKind::EdmHeun { steps: 4 }, false);
+        let worse = coarse.iter().zip(&z).map(|(o, z)| (o - exact(*z)).abs()).fold(0.0f32, f32::max);
+        assert!(worse > worst);
+    }
+
+    #[test]
+    fn one_step_consistency_lands_on_the_ode_solution() {
+        let cfg = SigmaConfig::default();
+        let (out, z, evals) = run(&SamplerKind::one_step(&cfg), true);
+        assert_eq!(evals, 1);
+        let exact = exact_solution(&cfg);
+        let worst = out.iter().zip(&z).map(|(o, z)| (o - exact(*z)).abs()).fold(0.0f32, f32::max);
+        assert!(worst < 1e-4, "{worst}");
+        let two = SamplerKind::Consistency(heapless::Vec::from_slice(&[80.0, 0.8]).unwrap());
+        let (out2, _, evals2) = run(&two, true);
+        assert_eq!(evals2, 2);
+        assert!(out2.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn bad_requests_are_errors() {
+        let cfg = SigmaConfig::default();
+        let mut buf = vec![0u8; Sampler::plan(4, 5, 4).bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut s = Sampler::new(4, 5, 4, &mut arena).unwrap();
+        let mut net = Ideal { mu: 0.0, sd: 0.5, cfg, consistency: true, calls: 0 };
+        let c = coords(5);
+        let mut out = vec![0.0f32; 25];
+        let k = SamplerKind::one_step(&cfg);
+        assert!(matches!(s.run(&mut net, &k, &cfg, 0, &c, &mut out), Err(Error::CapacityExceeded { .. })));
+        let c = coords(4);
+        assert!(matches!(s.run(&mut net, &k, &cfg, 0, &c, &mut out), Err(Error::ShapeMismatch { .. })));
+        let mut out = vec![0.0f32; 20];
+        let many = SamplerKind::EdmHeun { steps: 9 };
+        assert!(matches!(s.run(&mut net, &many, &cfg, 0, &c, &mut out), Err(Error::CapacityExceeded { .. })));
+    }
+}
