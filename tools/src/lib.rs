@@ -5,4 +5,8 @@
 //! the subcommands of the `semradiff` binary live in [`cmd`].
 
 pub mod cmd;
+pub mod dataset;
+pub mod eval;
 pub mod io;
+pub mod render;
+pub mod sim;

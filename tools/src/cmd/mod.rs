@@ -1,7 +1,10 @@
 //! Subcommands of the `semradiff` binary (one module each) and the top-level
 //! command line.
 
+pub mod dataset_check;
 pub mod preprocess;
+pub mod render;
+pub mod simulate;
 
 use clap::{Parser, Subcommand};
 
@@ -19,11 +22,20 @@ pub struct Cli {
 pub enum Command {
     /// Radar cubes + poses -> Stage I input (voxel index, [I_c, I_p]) per frame.
     Preprocess(preprocess::PreprocessArgs),
+    /// Synthetic agricultural radar sequence (cubes, CFAR, LiDAR-like ground truth).
+    Simulate(simulate::SimulateArgs),
+    /// Dataset tools (`dataset check DIR`).
+    Dataset(dataset_check::DatasetArgs),
+    /// PNG views of dataset frames (ground truth, cube, CFAR).
+    Render(render::RenderArgs),
 }
 
 /// Runs a parsed command line.
 pub fn run(cli: &Cli) -> anyhow::Result<()> {
     match &cli.command {
         Command::Preprocess(args) => preprocess::run(args),
+        Command::Simulate(args) => simulate::run(args),
+        Command::Dataset(args) => dataset_check::run(args),
+        Command::Render(args) => render::run(args),
     }
 }

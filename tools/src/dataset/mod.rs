@@ -1,0 +1,292 @@
+//! The simulated-sequence dataset format (documented in `docs/dataset.md`):
+//!
+//! ```text
+//! DIR/sequence.json        sensor + grid + CFAR, radar / LiDAR / flight models, seed, classes
+//! DIR/poses.tum            world_from_radar per frame (TUM text), as recorded (with pose noise if any)
+//! DIR/poses_true.tum       the exact poses (only when pose noise was added)
+//! DIR/NNNNNN.safetensors   per frame: cube (R x E x A, F32 or F16), lidar_xyz (N x 3 F32),
+//!                          lidar_label (N U8), cfar_flat (D U32), cfar_power (D F32)
+//! ```
+//!
+//! [`write_frame`] / [`Sequence`] are the writer and the reader; [`check`]
+//! validates a directory and gathers statistics.
+
+pub mod check;
+pub mod nn;
+
+use crate::io::sensor_json::PreprocessConfigJson;
+use crate::io::tum;
+use crate::sim::{lidar::LidarModel, radar::RadarModel, scene::SceneParams, trajectory::TrajectoryParams};
+use anyhow::{bail, ensure, Context, Result};
+use safetensors::tensor::{Dtype, TensorView};
+use safetensors::SafeTensors;
+use semradiff_runtime::radar::{Pose, PreprocessConfig};
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// `format` value of `sequence.json`.
+pub const FORMAT: &str = "semradiff-sequence";
+/// Current format version.
+pub const VERSION: u32 = 1;
+/// Largest finite f16; f16 cubes saturate here.
+pub const F16_MAX: f32 = 65504.0;
+/// Paper colours (RGB) of classes 0..=4: free (grey), ground blue, tree green, pole pink, wire red.
+pub const CLASS_COLOURS: [[u8; 3]; 5] = [[128, 128, 128], [0, 0, 255], [0, 255, 0], [255, 192, 203], [255, 0, 0]];
+
+/// Storage type of the cube tensor.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "lowercase")]
+pub enum CubeDtype {
+    /// IEEE binary32.
+    F32,
+    /// IEEE binary16 (values above 65504 saturate there).
+    F16,
+}
+
+/// The cube's description in `sequence.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CubeMeta {
+    /// `"f32"` or `"f16"`.
+    pub dtype: CubeDtype,
+    /// `[R, E, A]`.
+    pub shape: [usize; 3],
+    /// Always `"range,elevation,azimuth"` (row-major).
+    pub order: String,
+    /// Mean receiver-noise power in cube units (cube / noise_power = SNR).
+    pub noise_power: f64,
+    /// Free text.
+    pub units: String,
+}
+
+/// `sequence.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SequenceMeta {
+    /// [`FORMAT`].
+    pub format: String,
+    /// [`VERSION`].
+    pub version: u32,
+    /// Tool and version that wrote it.
+    pub generator: String,
+    /// Preset name.
+    pub preset: String,
+    /// Scene seed.
+    pub seed: u64,
+    /// Frames.
+    pub frames: usize,
+    /// Frame rate, Hz.
+    pub rate_hz: f64,
+    /// Sensor geometry, Cartesian grid, K, q and CFAR (the `--sensor` JSON of `semradiff preprocess`).
+    pub config: PreprocessConfigJson,
+    /// Cube tensor description.
+    pub cube: CubeMeta,
+    /// Class names, index order.
+    pub classes: Vec<String>,
+    /// Class colours (RGB), index order.
+    pub class_colours: Vec<[u8; 3]>,
+    /// Radar model.
+    pub radar: RadarModel,
+    /// Ground-truth scanner model.
+    pub lidar: LidarModel,
+    /// Flight model.
+    pub trajectory: TrajectoryParams,
+    /// Scene content parameters.
+    pub scene: SceneParams,
+    /// Pose file (recorded poses).
+    pub poses: String,
+    /// Exact poses, when pose noise was added.
+    #[serde(default)]
+    pub poses_true: Option<String>,
+    /// Frame files in order.
+    pub frame_files: Vec<String>,
+}
+
+impl SequenceMeta {
+    /// The runtime configuration (sensor, grid, CFAR).
+    pub fn preprocess(&self) -> PreprocessConfig {
+        PreprocessConfig::from(&self.config)
+    }
+}
+
+/// One frame's tensors.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct FrameData {
+    /// `[R, E, A]`.
+    pub shape: [usize; 3],
+    /// Cube power (widened to f32 when stored as f16).
+    pub cube: Vec<f32>,
+    /// Radar-frame points, metres.
+    pub lidar_xyz: Vec<[f32; 3]>,
+    /// Class per point.
+    pub lidar_label: Vec<u8>,
+    /// CFAR detections: flat cube index.
+    pub cfar_flat: Vec<u32>,
+    /// CFAR detections: power.
+    pub cfar_power: Vec<f32>,
+    /// Seconds.
+    pub timestamp: f64,
+}
+
+/// File name of frame `i`: `NNNNNN.safetensors`.
+pub fn frame_file(i: usize) -> String {
+    format!("{i:06}.safetensors")
+}
+
+fn le_bytes_f32(v: impl Iterator<Item = f32>) -> Vec<u8> {
+    v.flat_map(f32::to_le_bytes).collect()
+}
+
+/// Encodes a frame as safetensors bytes. Returns the bytes and the number of
+/// cube values that saturated at [`F16_MAX`] (f16 only).
+pub fn encode_frame(frame: &FrameData, index: usize, dtype: CubeDtype) -> Result<(Vec<u8>, usize)> {
+    let [r, e, a] = frame.shape;
+    ensure!(frame.cube.len() == r * e * a, "cube has {} values, shape {:?}", frame.cube.len(), frame.shape);
+    ensure!(frame.lidar_xyz.len() == frame.lidar_label.len(), "lidar_xyz and lidar_label lengths differ");
+    ensure!(frame.cfar_flat.len() == frame.cfar_power.len(), "cfar_flat and cfar_power lengths differ");
+    let mut clipped = 0;
+    let (cube_bytes, cube_dtype) = match dtype {
+        CubeDtype::F32 => (le_bytes_f32(frame.cube.iter().copied()), Dtype::F32),
+        CubeDtype::F16 => {
+            let mut out = Vec::with_capacity(frame.cube.len() * 2);
+            for &v in &frame.cube {
+                if v > F16_MAX {
+                    clipped += 1;
+                }
+                out.extend(half::f16::from_f32(v.min(F16_MAX)).to_le_bytes());
+            }
+            (out, Dtype::F16)
+        }
+    };
+    let xyz = le_bytes_f32(frame.lidar_xyz.iter().flatten().copied());
+    let flat: Vec<u8> = frame.cfar_flat.iter().flat_map(|v| v.to_le_bytes()).collect();
+    let power = le_bytes_f32(frame.cfar_power.iter().copied());
+    let (n, d) = (frame.lidar_label.len(), frame.cfar_flat.len());
+    fn view(dt: Dtype, shape: Vec<usize>, bytes: &[u8]) -> Result<TensorView<'_>> {
+        TensorView::new(dt, shape, bytes).map_err(anyhow::Error::from)
+    }
+    let tensors = vec![
+        ("cube", view(cube_dtype, vec![r, e, a], &cube_bytes)?),
+        ("lidar_xyz", view(Dtype::F32, vec![n, 3], &xyz)?),
+        ("lidar_label", view(Dtype::U8, vec![n], &frame.lidar_label)?),
+        ("cfar_flat", view(Dtype::U32, vec![d], &flat)?),
+        ("cfar_power", view(Dtype::F32, vec![d], &power)?),
+    ];
+    // One metadata key only: safetensors writes a HashMap, whose order would
+    // otherwise make the bytes non-deterministic.
+    let meta = serde_json::json!({"frame": index, "timestamp": frame.timestamp}).to_string();
+    let info = std::collections::HashMap::from([("semradiff".to_string(), meta)]);
+    let bytes = safetensors::serialize(tensors, Some(info))?;
+    Ok((bytes, clipped))
+}
+
+fn f32s(view: &TensorView, name: &str) -> Result<Vec<f32>> {
+    ensure!(view.dtype() == Dtype::F32, "{name}: dtype {:?}, expected F32", view.dtype());
+    Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
+}
+
+/// Decodes safetensors bytes of a frame (checks names, dtypes and shapes).
+pub fn decode_frame(bytes: &[u8]) -> Result<FrameData> {
+    let (_, meta) = SafeTensors::read_metadata(bytes)?;
+    let st = SafeTensors::deserialize(bytes)?;
+    let cube = st.tensor("cube").context("tensor `cube`")?;
+    let shape: [usize; 3] =
+        cube.shape().try_into().map_err(|_| anyhow::anyhow!("cube: shape {:?} is not 3-D", cube.shape()))?;
+    let cube_values = match cube.dtype() {
+        Dtype::F32 => f32s(&cube, "cube")?,
+        Dtype::F16 => cube.data().chunks_exact(2).map(|b| half::f16::from_le_bytes([b[0], b[1]]).to_f32()).collect(),
+        other => bail!("cube: dtype {other:?}, expected F32 or F16"),
+    };
+    let xyz = st.tensor("lidar_xyz").context("tensor `lidar_xyz`")?;
+    ensure!(xyz.shape().len() == 2 && xyz.shape()[1] == 3, "lidar_xyz: shape {:?}, expected [N, 3]", xyz.shape());
+    let xyz_values = f32s(&xyz, "lidar_xyz")?;
+    let label = st.tensor("lidar_label").context("tensor `lidar_label`")?;
+    ensure!(label.dtype() == Dtype::U8, "lidar_label: dtype {:?}, expected U8", label.dtype());
+    ensure!(label.shape() == [xyz.shape()[0]], "lidar_label: shape {:?}, expected [{}]", label.shape(), xyz.shape()[0]);
+    let (cfar_flat, cfar_power) = match (st.tensor("cfar_flat"), st.tensor("cfar_power")) {
+        (Ok(f), Ok(p)) => {
+            ensure!(f.dtype() == Dtype::U32, "cfar_flat: dtype {:?}, expected U32", f.dtype());
+            ensure!(f.shape().len() == 1 && p.shape() == f.shape(), "cfar_flat / cfar_power shapes differ");
+            let flat = f.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+            (flat, f32s(&p, "cfar_power")?)
+        }
+        _ => (Vec::new(), Vec::new()),
+    };
+    let timestamp = meta
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("semradiff"))
+        .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
+        .and_then(|v| v["timestamp"].as_f64())
+        .unwrap_or(f64::NAN);
+    Ok(FrameData {
+        shape,
+        cube: cube_values,
+        lidar_xyz: xyz_values.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect(),
+        lidar_label: label.data().to_vec(),
+        cfar_flat,
+        cfar_power,
+        timestamp,
+    })
+}
+
+/// An opened sequence directory.
+#[derive(Clone, Debug)]
+pub struct Sequence {
+    /// The directory.
+    pub dir: PathBuf,
+    /// `sequence.json`.
+    pub meta: SequenceMeta,
+    /// Recorded poses with timestamps.
+    pub poses: Vec<tum::Stamped>,
+}
+
+impl Sequence {
+    /// Reads `DIR/sequence.json` and the poses.
+    pub fn open(dir: &Path) -> Result<Sequence> {
+        let path = dir.join("sequence.json");
+        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let meta: SequenceMeta = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        ensure!(meta.format == FORMAT, "{}: format `{}`, expected `{FORMAT}`", path.display(), meta.format);
+        ensure!(meta.version == VERSION, "{}: version {}, this reader knows {VERSION}", path.display(), meta.version);
+        let poses = tum::read(&dir.join(&meta.poses))?;
+        Ok(Sequence { dir: dir.to_path_buf(), meta, poses })
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.meta.frame_files.len()
+    }
+
+    /// True for a sequence without frames.
+    pub fn is_empty(&self) -> bool {
+        self.meta.frame_files.is_empty()
+    }
+
+    /// Reads frame `i`.
+    pub fn frame(&self, i: usize) -> Result<FrameData> {
+        let name =
+            self.meta.frame_files.get(i).with_context(|| format!("frame {i} beyond the {} frames", self.len()))?;
+        let path = self.dir.join(name);
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        decode_frame(&bytes).with_context(|| format!("decoding {}", path.display()))
+    }
+
+    /// Recorded pose of frame `i`.
+    pub fn pose(&self, i: usize) -> Option<&Pose> {
+        self.poses.get(i).map(|(_, p)| p)
+    }
+}
+
+/// Writes `DIR/NNNNNN.safetensors`; returns the number of saturated f16 values.
+pub fn write_frame(dir: &Path, index: usize, frame: &FrameData, dtype: CubeDtype) -> Result<usize> {
+    let (bytes, clipped) = encode_frame(frame, index, dtype)?;
+    let path = dir.join(frame_file(index));
+    std::fs::write(&path, bytes).with_context(|| format!("writing {}", path.display()))?;
+    Ok(clipped)
+}
+
+/// Writes `DIR/sequence.json`.
+pub fn write_meta(dir: &Path, meta: &SequenceMeta) -> Result<()> {
+    let path = dir.join("sequence.json");
+    let text = serde_json::to_string_pretty(meta)?;
+    std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}

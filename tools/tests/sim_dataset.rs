@@ -1,0 +1,154 @@
+//! Simulated sequences end to end (issue 3): ground truth on the right
+//! surfaces, determinism, the dataset format, `dataset check`, `render` and
+//! the command line.
+
+use semradiff_runtime::radar::pose::Transform;
+use semradiff_tools::cmd::simulate::write_sequence;
+use semradiff_tools::dataset::{self, check, CubeDtype, FrameData, Sequence};
+use semradiff_tools::sim::{lidar, scene, SimConfig, Simulator};
+use std::path::Path;
+use std::process::Command;
+
+fn tiny(seed: u64, frames: usize) -> Simulator {
+    Simulator::new(SimConfig::preset("tiny", seed, frames).unwrap()).unwrap()
+}
+
+#[test]
+fn gt_points_lie_in_the_fov_and_on_their_class_surfaces() {
+    let mut cfg = SimConfig::preset("tiny", 1, 40).unwrap();
+    cfg.lidar.range_noise_m = 0.0;
+    let sim = Simulator::new(cfg).unwrap();
+    let sensor = sim.cfg.preprocess.sensor;
+    let fov = sensor.fov();
+    let mut per_class = [0usize; 5];
+    for i in (0..40).step_by(3) {
+        let pose = sim.poses_true[i];
+        let gt = lidar::scan(&sim.scene, &pose, &sensor, &sim.cfg.lidar, 7);
+        assert!(!gt.xyz.is_empty());
+        let to_world = Transform::from_pose(&pose);
+        for (p, &l) in gt.xyz.iter().zip(&gt.label) {
+            assert!(fov.contains(*p), "frame {i}: {p:?} outside the FOV");
+            let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+            assert!((4.0..=40.0).contains(&r));
+            assert!((1..=4).contains(&l));
+            let w = to_world.apply(*p);
+            let d = sim.scene.class_distance([w[0] as f64, w[1] as f64, w[2] as f64], l);
+            // Wires: the beam footprint (3 mrad at <= 40 m) counts as a hit.
+            let tol = if l == scene::WIRE { 0.08 } else { 0.03 };
+            assert!(d < tol, "frame {i}: class {l} point {w:?} is {d:.3} m from its class surface");
+            per_class[l as usize] += 1;
+        }
+    }
+    println!("GT points per class over the sampled frames: {per_class:?}");
+    for c in 1..=4 {
+        assert!(per_class[c] > 0, "class {c} never seen: {per_class:?}");
+    }
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut v: Vec<_> = std::fs::read_dir(dir)
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
+        .collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn same_seed_gives_identical_bytes_for_any_thread_count() {
+    let tmp = tempfile::tempdir().unwrap();
+    let (a, b, c) = (tmp.path().join("a"), tmp.path().join("b"), tmp.path().join("c"));
+    for d in [&a, &b, &c] {
+        std::fs::create_dir(d).unwrap();
+    }
+    write_sequence(&tiny(5, 3), &a, CubeDtype::F32, 1, false).unwrap();
+    write_sequence(&tiny(5, 3), &b, CubeDtype::F32, 2, false).unwrap();
+    write_sequence(&tiny(6, 3), &c, CubeDtype::F32, 2, false).unwrap();
+    let (fa, fb, fc) = (files(&a), files(&b), files(&c));
+    assert_eq!(fa.len(), 5, "{:?}", fa.iter().map(|f| &f.0).collect::<Vec<_>>());
+    assert!(fa == fb, "same seed, different bytes");
+    let cube = |f: &[(String, Vec<u8>)]| f.iter().find(|x| x.0 == "000001.safetensors").unwrap().1.clone();
+    assert_ne!(cube(&fa), cube(&fc), "different seeds gave the same frame");
+}
+
+#[test]
+fn frames_round_trip_in_f32_and_f16() {
+    let frame = FrameData {
+        shape: [2, 3, 4],
+        cube: (0..24).map(|i| i as f32 * 1.5 + 0.25).chain([]).collect(),
+        lidar_xyz: vec![[5.0, 0.5, -1.0], [10.0, -2.0, 3.0]],
+        lidar_label: vec![1, 4],
+        cfar_flat: vec![3, 17],
+        cfar_power: vec![4.75, 25.75],
+        timestamp: 0.4,
+    };
+    let (bytes, clipped) = dataset::encode_frame(&frame, 2, CubeDtype::F32).unwrap();
+    assert_eq!(clipped, 0);
+    assert_eq!(dataset::decode_frame(&bytes).unwrap(), frame);
+    let mut big = frame.clone();
+    big.cube[5] = 1e6;
+    let (bytes, clipped) = dataset::encode_frame(&big, 2, CubeDtype::F16).unwrap();
+    assert_eq!(clipped, 1);
+    let back = dataset::decode_frame(&bytes).unwrap();
+    assert_eq!(back.cube[5], dataset::F16_MAX);
+    assert_eq!(back.cube[3], frame.cube[3]);
+    // Empty point sets are valid.
+    let empty = FrameData { lidar_xyz: vec![], lidar_label: vec![], cfar_flat: vec![], cfar_power: vec![], ..frame };
+    let (bytes, _) = dataset::encode_frame(&empty, 0, CubeDtype::F32).unwrap();
+    assert_eq!(dataset::decode_frame(&bytes).unwrap(), empty);
+}
+
+fn semradiff(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
+}
+
+#[test]
+fn simulate_check_render_from_the_command_line() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    let d = dir.to_str().unwrap();
+    let out = semradiff(&["simulate", "--preset", "tiny", "--frames", "20", "--seed", "1", "--out", d]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = semradiff(&["dataset", "check", d]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{text}\n{}", String::from_utf8_lossy(&out.stderr));
+    assert!(text.contains("20 frames (20 ok)") && text.contains("OK"), "{text}");
+    // Refuses to overwrite without --force.
+    let again = semradiff(&["simulate", "--preset", "tiny", "--frames", "2", "--out", d]);
+    assert!(!again.status.success());
+    let out = semradiff(&["render", d, "--frame", "3"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let png_path = dir.join("render").join("000003.png");
+    let decoder = png::Decoder::new(std::io::BufReader::new(std::fs::File::open(&png_path).unwrap()));
+    let mut reader = decoder.read_info().unwrap();
+    let mut buf = vec![0; reader.output_buffer_size().unwrap()];
+    let info = reader.next_frame(&mut buf).unwrap();
+    assert!(info.width > 800 && info.height > 1200, "{} x {}", info.width, info.height);
+    // The class colours appear (ground blue, CFAR yellow).
+    let px: Vec<&[u8]> = buf[..info.buffer_size()].chunks_exact(3).collect();
+    assert!(px.iter().any(|p| *p == [0, 0, 255]));
+    assert!(px.iter().any(|p| *p == [255, 255, 0]));
+}
+
+#[test]
+fn check_reports_broken_directories() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    std::fs::create_dir(&dir).unwrap();
+    write_sequence(&tiny(2, 2), &dir, CubeDtype::F16, 2, false).unwrap();
+    let rep = check::check(&dir, true).unwrap();
+    assert!(rep.errors.is_empty(), "{:?}", rep.errors);
+    assert_eq!(rep.frames_ok, 2);
+    assert!(rep.points_per_class[1] > 0);
+    // A label out of range and a missing frame.
+    let seq = Sequence::open(&dir).unwrap();
+    let mut f = seq.frame(0).unwrap();
+    f.lidar_label[0] = 9;
+    dataset::write_frame(&dir, 0, &f, CubeDtype::F32).unwrap();
+    std::fs::remove_file(dir.join("000001.safetensors")).unwrap();
+    let rep = check::check(&dir, false).unwrap();
+    assert_eq!(rep.frames_ok, 0);
+    assert!(rep.errors.iter().any(|e| e.contains("lidar_label[0] = 9")), "{:?}", rep.errors);
+    assert!(rep.errors.iter().any(|e| e.contains("frame 1")), "{:?}", rep.errors);
+}
