@@ -105,6 +105,8 @@ pub enum Error {
         misshaped: usize,
         /// Conv weights whose shape fits both spconv layouts.
         ambiguous: usize,
+        /// Tensors holding NaN or infinity (when values were scanned).
+        non_finite: usize,
     },
     /// A weight source could not deliver a tensor it listed.
     WeightRead {
@@ -141,10 +143,11 @@ impl fmt::Display for Error {
                 write!(f, "`{what}` would exceed its planned capacity of {capacity}")
             }
             Error::EmptyInput { what } => write!(f, "`{what}` is empty"),
-            Error::WeightMismatch { missing, extra, misshaped, ambiguous } => write!(
+            Error::WeightMismatch { missing, extra, misshaped, ambiguous, non_finite } => write!(
                 f,
                 "weights do not match the configuration: {missing} missing, {extra} unexpected, \
-                 {misshaped} mis-shaped, {ambiguous} of ambiguous conv layout (see the weight report)"
+                 {misshaped} mis-shaped, {ambiguous} of ambiguous conv layout, {non_finite} non-finite \
+                 (see the weight report)"
             ),
             Error::WeightRead { reason } => write!(f, "weight source failed: {reason}"),
         }

@@ -18,10 +18,14 @@
 
 pub mod arena;
 pub mod error;
+pub mod kernels;
 mod log;
 pub mod math;
+pub mod nn;
+pub mod ptv3;
 pub mod radar;
 pub mod semradiff;
+pub mod sparse;
 
 pub use arena::{Arena, Plan};
 pub use error::{Error, Result};

@@ -1,1 +1,17 @@
 //! Shared helpers for the end-to-end tests in `tests/tests/`.
+//!
+//! PTv3: a [`safetensors_source::SafetensorsSource`] (checkpoint reader
+//! implementing the runtime's `WeightSource`), the deterministic
+//! [`generated::GeneratedWeights`] of tools/reference/GENERATED_WEIGHTS.md,
+//! a Pointcept-kwargs JSON reader ([`config_json`]) and the golden-file
+//! comparison ([`golden`]).
+
+pub mod config_json;
+pub mod generated;
+pub mod golden;
+pub mod safetensors_source;
+
+/// `tests/golden/<name>` of this repository.
+pub fn golden_path(name: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("golden").join(name)
+}

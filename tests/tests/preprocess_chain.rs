@@ -118,7 +118,7 @@ fn a_too_small_arena_names_the_buffer() {
     let mut arena = Arena::new(&mut buf);
     match Pfa::new(&cfg, &mut arena) {
         Err(Error::ArenaTooSmall { what, needed, got }) => {
-            assert!(what.starts_with("pfa."), "{what}");
+            assert!(what.starts_with("pfa.") || what.starts_with("cfar."), "{what}");
             assert!(needed > got && got <= plan.bytes() / 2);
         }
         Err(e) => panic!("unexpected error {e}"),

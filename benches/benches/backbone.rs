@@ -1,0 +1,325 @@
+//! PTv3 backbone forward (`ours-m`, f32) on radar-like voxel sets in the
+//! 150 x 150 x 100 RCC grid, N = 20 000 and 45 000, 1 and 2 threads; plus the
+//! f32 GEMM peak. Before each case it prints the arena bytes, the points per
+//! level and a per-op breakdown with effective GFLOP/s (dense FLOPs as
+//! PyTorch's counter sees them; sparse convs counted from their real pairs).
+//!
+//! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`).
+
+use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use semradiff_runtime::kernels::{gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, Executor, PackedMatrix};
+use semradiff_runtime::kernels::{Serial, ThreadPool};
+use semradiff_runtime::ptv3::timing::ALL_OPS;
+use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Op, Ptv3Config, Stage};
+use semradiff_runtime::{Arena, Error};
+use std::collections::{BTreeMap, HashSet};
+use std::sync::OnceLock;
+use std::time::Instant;
+
+const GRID: [u32; 3] = [150, 150, 100];
+
+/// xorshift64* in [0, 1).
+struct Rng(u64);
+impl Rng {
+    fn f(&mut self) -> f64 {
+        self.0 ^= self.0 >> 12;
+        self.0 ^= self.0 << 25;
+        self.0 ^= self.0 >> 27;
+        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
+    }
+    fn normal(&mut self) -> f64 {
+        let (u, v) = (self.f().max(1e-12), self.f());
+        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
+    }
+}
+
+/// A radar-like scene of exactly `n` distinct voxels: patchy ground returns
+/// (denser at short range, 1-2 voxels thick), poles with sagging wire pairs,
+/// tree blobs, clutter. Features: [normalised intensity, CFAR flag].
+fn radar_scene(n: usize, seed: u64) -> (Vec<[u32; 3]>, Vec<f32>) {
+    let mut r = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
+    let mut set = HashSet::new();
+    let mut pts: Vec<([u32; 3], f32, f32)> = Vec::new();
+    let ground = |x: f64, y: f64| (55.0 + 0.05 * x - 0.03 * y + 1.5 * (x / 23.0).sin() * (y / 31.0).cos()).round();
+    let mut add = |p: [f64; 3], power: f64, det: f64, pts: &mut Vec<([u32; 3], f32, f32)>, r: &mut Rng| {
+        let q = [p[0].round(), p[1].round(), p[2].round()];
+        if (0..3).all(|a| q[a] >= 0.0 && q[a] < GRID[a] as f64) {
+            let v = [q[0] as u32, q[1] as u32, q[2] as u32];
+            if set.insert(v) && pts.len() < n {
+                pts.push((v, power as f32, (r.f() < det) as u8 as f32));
+            }
+        }
+    };
+    let poles = (n / 1500).max(4);
+    let mut tops = Vec::new();
+    for k in 0..poles {
+        let (px, py) = (10.0 + (k as f64 * 137.0) % 130.0, 20.0 + (k as f64 * 53.0) % 110.0);
+        let gz = ground(px, py);
+        for dz in 1..24 {
+            if r.f() < 0.85 {
+                add([px, py, gz + dz as f64], 7.0 * r.f() + 3.0, 0.7, &mut pts, &mut r);
+            }
+        }
+        tops.push([px, py, gz + 23.0]);
+    }
+    for w in tops.windows(2) {
+        for dz in [0.0, -2.0] {
+            let len = ((w[1][0] - w[0][0]).abs().max((w[1][1] - w[0][1]).abs()) * 2.0 + 2.0) as usize;
+            for i in 0..len {
+                let t = i as f64 / (len - 1) as f64;
+                let sag = (4.0 + 0.05 * len as f64) * 4.0 * t * (1.0 - t);
+                if r.f() < 0.75 {
+                    let p = [
+                        w[0][0] + t * (w[1][0] - w[0][0]),
+                        w[0][1] + t * (w[1][1] - w[0][1]),
+                        w[0][2] + dz + t * (w[1][2] - w[0][2]) - sag,
+                    ];
+                    add(p, 3.0 * r.f() + 1.0, 0.5, &mut pts, &mut r);
+                }
+            }
+        }
+    }
+    for _ in 0..(n / 700).max(3) {
+        let (cx, cy) = (10.0 + r.f() * 135.0, 5.0 + r.f() * 140.0);
+        let gz = ground(cx, cy);
+        for dz in 1..8 {
+            add([cx, cy, gz + dz as f64], 2.0 * r.f() + 1.0, 0.4, &mut pts, &mut r);
+        }
+        for _ in 0..(120 + (r.f() * 100.0) as usize) {
+            let p = [cx + r.normal() * 3.5, cy + r.normal() * 3.5, gz + 12.0 + r.normal() * 3.0];
+            add(p, 2.0 * r.f() + 0.5, 0.3, &mut pts, &mut r);
+        }
+    }
+    for _ in 0..n / 50 {
+        let p = [r.f() * 150.0, r.f() * 150.0, r.f() * 100.0];
+        add(p, 0.5 * r.f(), 0.05, &mut pts, &mut r);
+    }
+    while pts.len() < n {
+        // Ground patches, more of them near the sensor, until n voxels.
+        let (cx, cy) = (148.0 * r.f().powf(1.5), 75.0 + (r.f() - 0.5) * 146.0);
+        let rad = 2.5 + 3.5 * r.f();
+        for ox in -6..=6 {
+            for oy in -6..=6 {
+                if ((ox * ox + oy * oy) as f64) <= rad * rad && r.f() < 0.85 {
+                    let (x, y) = (cx + ox as f64, cy + oy as f64);
+                    let z = ground(x, y) + if r.f() < 0.3 { 1.0 } else { 0.0 };
+                    add([x, y, z], (1.0 + r.normal().abs()) / (1.0 + x / 40.0), 0.08, &mut pts, &mut r);
+                }
+            }
+        }
+    }
+    let lmin = pts.iter().map(|p| p.1.max(1e-6).ln()).fold(f32::INFINITY, f32::min);
+    let lmax = pts.iter().map(|p| p.1.max(1e-6).ln()).fold(f32::NEG_INFINITY, f32::max);
+    // A fixed shuffle so input order is not spatial.
+    for i in (1..pts.len()).rev() {
+        pts.swap(i, (r.f() * (i + 1) as f64) as usize % (i + 1));
+    }
+    let coords = pts.iter().map(|p| p.0).collect();
+    let feat = pts.iter().flat_map(|p| [(p.1.max(1e-6).ln() - lmin) / (lmax - lmin).max(1e-6), p.2]).collect();
+    (coords, feat)
+}
+
+/// Random but well-scaled weights for any configuration (speed only).
+struct RandomWeights(BTreeMap<String, Vec<usize>>);
+
+impl RandomWeights {
+    fn new(cfg: &Ptv3Config) -> Self {
+        let mut m = BTreeMap::new();
+        let _ = visit_expected(cfg, &mut |n, d| {
+            m.insert(n.to_string(), d.as_slice().to_vec());
+        });
+        RandomWeights(m)
+    }
+}
+
+impl WeightSource for RandomWeights {
+    fn dims(&self, name: &str) -> Option<Dims> {
+        self.0.get(name).map(|s| Dims::new(s))
+    }
+    fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
+        let shape = self.0.get(name).ok_or(Error::WeightRead { reason: "absent" })?;
+        let fan_in = (out.len() / shape[0].max(1)).max(1) as f32;
+        let mut r =
+            Rng(name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ b as u64).wrapping_mul(0x100_0000_01b3)) | 1);
+        for v in out.iter_mut() {
+            let u = r.f() as f32 * 2.0 - 1.0;
+            *v = if name.ends_with("running_var") {
+                0.5 + u.abs()
+            } else if shape.len() == 1 && name.ends_with("weight") {
+                1.0 + 0.1 * u
+            } else if shape.len() == 1 {
+                0.1 * u
+            } else {
+                u / fan_in.sqrt()
+            };
+        }
+        Ok(())
+    }
+    fn visit_names(&self, f: &mut dyn FnMut(&str)) {
+        for n in self.0.keys() {
+            f(n);
+        }
+    }
+}
+
+fn now_ns() -> u64 {
+    static START: OnceLock<Instant> = OnceLock::new();
+    START.get_or_init(Instant::now).elapsed().as_nanos() as u64
+}
+
+/// Sparse neighbour pairs of a voxel set for a `k`-kernel (incl. the centre).
+fn pairs(coords: &[[u32; 3]], k: i64) -> u64 {
+    let set: HashSet<[i64; 3]> = coords.iter().map(|c| [c[0] as i64, c[1] as i64, c[2] as i64]).collect();
+    let h = k / 2;
+    let mut n = 0u64;
+    for c in &set {
+        for dx in -h..=h {
+            for dy in -h..=h {
+                for dz in -h..=h {
+                    n += set.contains(&[c[0] + dx, c[1] + dy, c[2] + dz]) as u64;
+                }
+            }
+        }
+    }
+    n
+}
+
+/// FLOPs per op class of one forward, from the points per level.
+fn flops(cfg: &Ptv3Config, level_coords: &[Vec<[u32; 3]>]) -> [f64; 8] {
+    let mut f = [0.0f64; 8];
+    let n: Vec<f64> = level_coords.iter().map(|c| c.len() as f64).collect();
+    let p3: Vec<f64> = level_coords.iter().map(|c| pairs(c, 3) as f64).collect();
+    f[Op::Embedding as usize] =
+        2.0 * pairs(&level_coords[0], 5) as f64 * (cfg.in_channels * cfg.enc_channels[0]) as f64;
+    let block = |f: &mut [f64; 8], s: usize, c: usize, p: usize, blocks: usize| {
+        let (c, nb) = (c as f64, blocks as f64);
+        let pe = (p as f64).min(n[s]);
+        f[Op::Conv as usize] += nb * 2.0 * p3[s] * c * c;
+        f[Op::CpeLinear as usize] += nb * 2.0 * n[s] * c * c;
+        f[Op::Attention as usize] += nb * (2.0 * n[s] * c * 4.0 * c + 4.0 * n[s] * pe * c);
+        f[Op::Mlp as usize] += nb * 2.0 * n[s] * 2.0 * c * cfg.hidden(c as usize) as f64;
+    };
+    for s in 0..cfg.stages() {
+        block(&mut f, s, cfg.enc_channels[s], cfg.enc_patch_size[s], cfg.enc_depths[s]);
+        if s > 0 {
+            f[Op::Pooling as usize] += 2.0 * n[s - 1] * (cfg.enc_channels[s - 1] * cfg.enc_channels[s]) as f64;
+        }
+    }
+    for s in 0..cfg.stages() - 1 {
+        let d = cfg.dec_channels[s];
+        block(&mut f, s, d, cfg.dec_patch_size[s], cfg.dec_depths[s]);
+        f[Op::Unpooling as usize] +=
+            2.0 * (n[s + 1] * (cfg.dec_in_channels(s) * d) as f64 + n[s] * (cfg.enc_channels[s] * d) as f64);
+    }
+    f
+}
+
+fn op_name(o: Op) -> &'static str {
+    match o {
+        Op::Structure => "structure (codes, sorts, tables, maps)",
+        Op::Embedding => "embedding (k5 conv, BN, GELU)",
+        Op::Conv => "cpe conv (k3)",
+        Op::CpeLinear => "cpe linear + LN",
+        Op::Attention => "attention (LN, qkv, softmax, proj)",
+        Op::Mlp => "MLP (LN, fc1, GELU, fc2)",
+        Op::Pooling => "pooling",
+        Op::Unpooling => "unpooling",
+    }
+}
+
+fn bench_backbone(c: &mut Criterion) {
+    let cfg = Ptv3Config::ours_m();
+    let weights = RandomWeights::new(&cfg);
+    let pool = ThreadPool::new(2).expect("thread pool");
+    let mut group = c.benchmark_group("backbone");
+    group.sample_size(10);
+    for n in [20_000usize, 45_000] {
+        let (coords, feat) = radar_scene(n, 2002);
+        let limits = Limits { max_points: n, grid: Some(GRID), threads: 2 };
+        let plan = Backbone::plan(&cfg, &limits).expect("plan");
+        let parts = Backbone::plan_breakdown(&cfg, &limits).expect("plan");
+        let mut buf = vec![0u8; plan.bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut bb = Backbone::new(&cfg, &limits, &weights, LoadOptions::default(), &mut arena).expect("backbone");
+        let mut out = vec![0.0f32; n * cfg.out_channels()];
+        let mut levels: Vec<Vec<[u32; 3]>> = vec![Vec::new(); cfg.stages()];
+        bb.forward_with_taps(&coords, &feat, &mut out, &Serial, &mut |t| {
+            if let Stage::Encoder(s) = t.stage {
+                levels[s] = t.grid_coord.to_vec();
+            }
+        })
+        .expect("forward");
+        let fl = flops(&cfg, &levels);
+        let mib = |b: usize| b as f64 / (1 << 20) as f64;
+        println!(
+            "\nours-m N = {n}: points per level {:?}; arena {} bytes ({:.1} MiB: weights {:.1}, structure {:.1}, features {:.1}, scratch {:.1} for 2 workers)",
+            levels.iter().map(|l| l.len()).collect::<Vec<_>>(),
+            plan.bytes(),
+            mib(plan.bytes()),
+            mib(parts.weights),
+            mib(parts.structure),
+            mib(parts.features),
+            mib(parts.scratch)
+        );
+        for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
+            let mut best: Option<semradiff_runtime::ptv3::OpTimes> = None;
+            for _ in 0..3 {
+                let t = bb.forward_timed(&coords, &feat, &mut out, exec, now_ns).expect("forward");
+                if best.is_none_or(|b| t.total() < b.total()) {
+                    best = Some(t);
+                }
+            }
+            let t = best.unwrap_or_default();
+            let total_flops: f64 = fl.iter().sum();
+            println!(
+                "  {threads} thread(s): {:.1} ms, {:.1} GFLOP -> {:.1} GFLOP/s effective",
+                t.total() as f64 / 1e6,
+                total_flops / 1e9,
+                total_flops / t.total() as f64
+            );
+            for op in ALL_OPS {
+                let ns = t.get(op) as f64;
+                let g = fl[op as usize];
+                let rate = if g > 0.0 { format!("{:6.1} GFLOP/s", g / ns) } else { String::new() };
+                println!("    {:40} {:8.1} ms  {:5.1} %  {rate}", op_name(op), ns / 1e6, 100.0 * ns / t.total() as f64);
+            }
+            group.bench_with_input(BenchmarkId::new(format!("ours-m/{threads}thread"), n), &n, |b, _| {
+                b.iter(|| bb.forward(&coords, &feat, &mut out, exec).expect("forward"))
+            });
+        }
+    }
+    group.finish();
+}
+
+fn bench_gemm(c: &mut Criterion) {
+    let (m, n, k) = (4096usize, 1024usize, 256usize);
+    let a: Vec<f32> = (0..m * k).map(|i| ((i * 7) % 113) as f32 / 113.0 - 0.5).collect();
+    let w: Vec<f32> = (0..n * k).map(|i| ((i * 11) % 97) as f32 / 97.0 - 0.5).collect();
+    let mut packed = vec![0.0; packed_len(n, k)];
+    pack_nk(&w, n, k, k, &mut packed);
+    let pm = PackedMatrix { data: &packed, n, k };
+    let mut cbuf = vec![0.0f32; m * n];
+    let pool = ThreadPool::new(2).expect("thread pool");
+    let rows = 256;
+    let mut group = c.benchmark_group("gemm");
+    group.throughput(Throughput::Elements((2 * m * n * k) as u64));
+    for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
+        let mut scratch = vec![0.0f32; gemm_scratch_len(k) * threads];
+        group.bench_function(format!("{m}x{n}x{k}/{threads}thread"), |b| {
+            b.iter(|| {
+                let out = semradiff_runtime::kernels::SharedMut::new(&mut cbuf);
+                let s = semradiff_runtime::kernels::PerWorker::new(&mut scratch, threads);
+                exec.run(m / rows, &|t, worker| {
+                    // SAFETY: task t alone writes rows t*rows .. (t+1)*rows; own scratch slot.
+                    let (cpart, sp) = unsafe { (out.part(t * rows * n, rows * n), s.slot(worker)) };
+                    let _ = gemm(rows, &a[t * rows * k..], k, &pm, cpart, n, Epilogue::default(), sp);
+                });
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_gemm, bench_backbone);
+criterion_main!(benches);

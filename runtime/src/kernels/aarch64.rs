@@ -1,0 +1,124 @@
+//! aarch64 Advanced SIMD (NEON) kernels: the GEMM tile and the softmax exponential.
+
+use super::gemm::Tile;
+use super::NR;
+use core::arch::aarch64::*;
+
+/// NEON tile: `MR` rows x one panel of 16 columns (four q registers per row).
+///
+/// # Safety
+/// NEON must be available; the pointers in `t` must cover a `[k][MR]` packed A
+/// block, one `k x 16` weight panel, `t.mr` rows by `t.nc` columns of C and,
+/// when non-null, `t.nc` bias values.
+#[target_feature(enable = "neon")]
+pub(crate) unsafe fn tile_neon<const MR: usize>(t: &Tile) {
+    let mut acc = [[vdupq_n_f32(0.0); 4]; MR];
+    let (mut ap, mut bp) = (t.ap, t.bp);
+    for _ in 0..t.k {
+        // SAFETY: one panel row (16 floats) and MR packed A values per k step.
+        let b = unsafe { [vld1q_f32(bp), vld1q_f32(bp.add(4)), vld1q_f32(bp.add(8)), vld1q_f32(bp.add(12))] };
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: as above.
+            let av = vdupq_n_f32(unsafe { *ap.add(i) });
+            for (s, bv) in row.iter_mut().zip(b.iter()) {
+                *s = vfmaq_f32(*s, av, *bv);
+            }
+        }
+        // SAFETY: advancing within (or one past) the packed blocks.
+        unsafe {
+            ap = ap.add(MR);
+            bp = bp.add(t.brow);
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        if i >= t.mr {
+            break;
+        }
+        let mut tmp = [0.0f32; NR];
+        for (q, v) in row.iter().enumerate() {
+            // SAFETY: tmp holds 16 floats.
+            unsafe { vst1q_f32(tmp.as_mut_ptr().add(4 * q), *v) };
+        }
+        // SAFETY: the row scale (if any) covers rows < mr.
+        let scale = if t.row_scale.is_null() { 1.0 } else { unsafe { *t.row_scale.add(i) } };
+        for (jj, &s) in tmp.iter().enumerate().take(t.nc) {
+            let mut v = if t.row_scale.is_null() { s } else { s * scale };
+            // SAFETY: column jj < nc lies inside the bias and row i of C.
+            unsafe {
+                if !t.bias.is_null() {
+                    v += *t.bias.add(jj);
+                }
+                let dst = t.c_row(i).add(jj);
+                *dst = if t.accumulate { *dst + v } else { v };
+            }
+        }
+    }
+}
+
+const EXP_LO: f32 = -87.336_54;
+const EXP_HI: f32 = 88.376_26;
+const LOG2E: f32 = core::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
+
+#[inline]
+#[target_feature(enable = "neon")]
+fn exp4(x: float32x4_t) -> float32x4_t {
+    let x = vminq_f32(vmaxq_f32(x, vdupq_n_f32(EXP_LO)), vdupq_n_f32(EXP_HI));
+    let fx = vrndnq_f32(vmulq_f32(x, vdupq_n_f32(LOG2E)));
+    let r = vfmsq_f32(x, fx, vdupq_n_f32(LN2_HI));
+    let r = vfmsq_f32(r, fx, vdupq_n_f32(LN2_LO));
+    let mut y = vdupq_n_f32(P[0]);
+    for &c in &P[1..] {
+        y = vfmaq_f32(vdupq_n_f32(c), y, r);
+    }
+    let r2 = vmulq_f32(r, r);
+    y = vaddq_f32(vfmaq_f32(r, y, r2), vdupq_n_f32(1.0));
+    let n = vcvtq_s32_f32(fx);
+    let pow2 = vreinterpretq_f32_s32(vshlq_n_s32::<23>(vaddq_s32(n, vdupq_n_s32(127))));
+    vmulq_f32(y, pow2)
+}
+
+/// Replaces `row` by `exp(row - max(row))` and returns the sum (NEON).
+///
+/// # Safety
+/// NEON must be available.
+#[target_feature(enable = "neon")]
+pub(crate) unsafe fn exp_shift_sum_neon(row: &mut [f32]) -> f32 {
+    let n = row.len();
+    let full = n / 4 * 4;
+    let mut vmax = vdupq_n_f32(f32::NEG_INFINITY);
+    for c in row[..full].chunks_exact(4) {
+        // SAFETY: c holds 4 floats.
+        vmax = vmaxq_f32(vmax, unsafe { vld1q_f32(c.as_ptr()) });
+    }
+    let mx = row[full..].iter().fold(vmaxvq_f32(vmax), |a, &b| a.max(b));
+    let m = vdupq_n_f32(mx);
+    let mut vsum = vdupq_n_f32(0.0);
+    for c in row[..full].chunks_exact_mut(4) {
+        // SAFETY: c holds 4 floats.
+        unsafe {
+            let e = exp4(vsubq_f32(vld1q_f32(c.as_ptr()), m));
+            vst1q_f32(c.as_mut_ptr(), e);
+            vsum = vaddq_f32(vsum, e);
+        }
+    }
+    let mut tail = [f32::NEG_INFINITY; 4];
+    let rest = n - full;
+    tail[..rest].copy_from_slice(&row[full..]);
+    // SAFETY: tail holds 4 floats.
+    unsafe {
+        let e = exp4(vsubq_f32(vld1q_f32(tail.as_ptr()), m));
+        vst1q_f32(tail.as_mut_ptr(), e);
+    }
+    row[full..].copy_from_slice(&tail[..rest]);
+    let mut lanes = [0.0f32; 4];
+    // SAFETY: lanes holds 4 floats.
+    unsafe { vst1q_f32(lanes.as_mut_ptr(), vsum) };
+    let mut sum = 0.0f32;
+    for v in lanes.iter().chain(&tail[..rest]) {
+        sum += v;
+    }
+    sum
+}

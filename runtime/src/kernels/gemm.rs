@@ -1,0 +1,635 @@
+//! The one f32 GEMM entry: `C [m x n] = A [m x k] W^T (+ bias) (+ C)`, with
+//! `W [n x k]` packed by [`super::pack_nk`] (PyTorch `[out, in]` weights).
+//!
+//! The driver packs `MR` rows of `A` at a time into `[k][MR]` (zero padded)
+//! and sweeps the weight panels with the selected tile. Single-threaded: the
+//! callers split rows into tasks.
+
+use super::{isa, Isa, PackedMatrix, NR};
+use crate::error::{Error, Result};
+
+/// What happens after the product: `C = (A W^T + bias) [+ C_old]`, and
+/// where its rows go.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Epilogue<'a> {
+    /// Per-output-column bias (`n` floats).
+    pub bias: Option<&'a [f32]>,
+    /// Add the product to the existing `C` instead of overwriting it.
+    pub accumulate: bool,
+    /// Scatter: result row `i` goes to row `c_rows[i]` of `C` (else row `i`).
+    pub c_rows: Option<&'a [u32]>,
+    /// Row scale: result row `i` is multiplied by `row_scale[i]` before the
+    /// bias (softmax normalisation).
+    pub row_scale: Option<&'a [f32]>,
+}
+
+/// The left operand `A [m x k]`: element `(i, p)` at `data[r(i) ld + p]`
+/// (row-major, `r(i) = rows[i]` when gathering, else `i`) or, when `trans`,
+/// at `data[p ld + i]` (stored transposed; no gather).
+#[derive(Clone, Copy, Debug)]
+pub struct MatA<'a> {
+    /// The elements.
+    pub data: &'a [f32],
+    /// Leading dimension (row stride of the storage).
+    pub ld: usize,
+    /// Storage holds `A^T` (`k` rows of `m`).
+    pub trans: bool,
+    /// Gather: row `i` of A is storage row `rows[i]` (row-major only).
+    pub rows: Option<&'a [u32]>,
+}
+
+/// The right operand as column panels of [`NR`] output columns: element
+/// `W[j][p]` (column `j` of the result, reduction index `p`) at
+/// `data[(j / 16) panel_stride + p row_stride + j % 16]`. A [`PackedMatrix`]
+/// has `row_stride = 16`, `panel_stride = 16 k`; a row-major `[k x n]` buffer
+/// with `n % 16 == 0` is a view with `row_stride = n`, `panel_stride = 16`.
+#[derive(Clone, Copy, Debug)]
+pub struct Panels<'a> {
+    /// The elements.
+    pub data: &'a [f32],
+    /// Output columns.
+    pub n: usize,
+    /// Reduction length.
+    pub k: usize,
+    /// Distance between reduction steps within a panel (>= 16).
+    pub row_stride: usize,
+    /// Distance between panels.
+    pub panel_stride: usize,
+}
+
+impl<'a> PackedMatrix<'a> {
+    /// The panel view of a packed matrix.
+    pub fn panels(&self) -> Panels<'a> {
+        Panels { data: self.data, n: self.n, k: self.k, row_stride: NR, panel_stride: NR * self.k }
+    }
+}
+
+/// Tile family: `Tall` for the usual many-rows products, `Short` for
+/// products with few rows (`m <= 16`) and many columns (attention's `V^T S^T`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Shape {
+    /// Default tiles.
+    Tall,
+    /// Few rows, wide output.
+    Short,
+}
+
+/// Largest row tile of any packing kernel (sizes the `A` packing scratch).
+pub const MR_MAX: usize = 8;
+
+/// Scratch floats [`gemm`] needs for reduction length `k`.
+pub const fn gemm_scratch_len(k: usize) -> usize {
+    MR_MAX * k
+}
+
+/// Raw arguments of one tile call: rows `[0, mr)` of the packed `A` block
+/// times `NP` panels starting at `bp`, writing `nc` columns of `C`.
+pub(crate) struct Tile {
+    pub k: usize,
+    /// A at the tile's first row; element `(i, p)` at `ap + i a_rs + p a_cs`
+    /// (a packed `[k][MR]` block has `a_rs = 1`, `a_cs = MR`).
+    pub ap: *const f32,
+    /// Distance between rows of A (read by the in-place tiles only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub a_rs: usize,
+    /// Distance between reduction steps of A.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub a_cs: usize,
+    /// Gathered A rows (`ap` is then the storage base), or null.
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub a_idx: *const u32,
+    /// First weight panel.
+    pub bp: *const f32,
+    /// Distance between reduction steps in a panel.
+    pub brow: usize,
+    /// Distance between panels (read by multi-panel tiles only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub bpanel: usize,
+    /// C at the tile's top-left element (the storage base when `c_idx` is set).
+    pub c: *mut f32,
+    pub ldc: usize,
+    /// Scattered C rows, or null.
+    pub c_idx: *const u32,
+    /// Valid rows (`<= MR`).
+    pub mr: usize,
+    /// Valid columns (`<= NP * NR`).
+    pub nc: usize,
+    /// Bias at the tile's first column, or null.
+    pub bias: *const f32,
+    /// Per-row scale of the tile's rows, or null.
+    pub row_scale: *const f32,
+    pub accumulate: bool,
+}
+
+/// A tile kernel. Safety: every pointer in `Tile` covers what it describes.
+pub(crate) type TileFn = unsafe fn(&Tile);
+
+impl Tile {
+    /// Start of output row `i < mr`.
+    ///
+    /// # Safety
+    /// `i < mr`; the tile's C description is valid.
+    #[inline(always)]
+    pub(crate) unsafe fn c_row(&self, i: usize) -> *mut f32 {
+        // SAFETY: the driver built c / c_idx for rows < mr.
+        unsafe {
+            let r = if self.c_idx.is_null() { i } else { *self.c_idx.add(i) as usize };
+            self.c.add(r * self.ldc)
+        }
+    }
+
+    /// Start of A row `i` (rows past `mr` repeat the last valid row).
+    ///
+    /// # Safety
+    /// `mr >= 1`; the tile's A description is valid.
+    #[inline(always)]
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    pub(crate) unsafe fn a_row(&self, i: usize) -> *const f32 {
+        let i = i.min(self.mr.max(1) - 1);
+        // SAFETY: the driver built ap / a_idx for rows < mr.
+        unsafe {
+            let r = if self.a_idx.is_null() { i } else { *self.a_idx.add(i) as usize };
+            self.ap.add(r * self.a_rs)
+        }
+    }
+}
+
+/// `C = A W^T (+ bias) (+ C)` for `m` rows with a packed weight matrix; `a`
+/// row `i` starts at `i lda`, `c` row `i` at `i ldc`. `scratch` holds
+/// [`gemm_scratch_len`]`(k)` floats. Errors (never panics) when a slice is
+/// too short for the stated shapes.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    w: &PackedMatrix<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: Epilogue<'_>,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let a = MatA { data: a, ld: lda, trans: false, rows: None };
+    gemm_ex(isa(), Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
+}
+
+/// [`gemm`] on a chosen instruction set (generic when `isa` is not available).
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_on(
+    isa: Isa,
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    w: &PackedMatrix<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: Epilogue<'_>,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let a = MatA { data: a, ld: lda, trans: false, rows: None };
+    gemm_ex(isa, Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
+}
+
+/// The general entry: any [`MatA`], any [`Panels`] view, a tile family.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_ex(
+    isa: Isa,
+    shape: Shape,
+    m: usize,
+    a: MatA<'_>,
+    w: Panels<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: Epilogue<'_>,
+    scratch: &mut [f32],
+) -> Result<()> {
+    // SAFETY: `c` is an exclusive borrow of `c.len()` floats.
+    unsafe { gemm_ex_raw(isa, shape, m, a, w, c.as_mut_ptr(), c.len(), ldc, epi, scratch) }
+}
+
+/// [`gemm_ex`] writing through a raw `C` of `c_len` floats, for tasks that
+/// share one output buffer.
+///
+/// # Safety
+/// `c .. c + c_len` must be valid for reads and writes, and no other thread
+/// may access the elements this call writes (rows `c_rows[i]` or `i`,
+/// columns `0 .. n` at stride `ldc`) while it runs.
+#[allow(clippy::too_many_arguments)]
+pub unsafe fn gemm_ex_raw(
+    isa: Isa,
+    shape: Shape,
+    m: usize,
+    a: MatA<'_>,
+    w: Panels<'_>,
+    c: *mut f32,
+    c_len: usize,
+    ldc: usize,
+    epi: Epilogue<'_>,
+    scratch: &mut [f32],
+) -> Result<()> {
+    let (n, k) = (w.n, w.k);
+    if m == 0 || n == 0 {
+        return Ok(());
+    }
+    let a_rows = index_span("gemm.a_rows", a.rows, m)?;
+    let c_rows = index_span("gemm.c_rows", epi.c_rows, m)?;
+    if a.trans && a.rows.is_some() {
+        return Err(Error::BadConfig { field: "gemm.a_rows", reason: "cannot gather a transposed A" });
+    }
+    if k > 0 {
+        let (need, ok) = if a.trans { ((k - 1) * a.ld + m, a.ld >= m) } else { ((a_rows - 1) * a.ld + k, a.ld >= k) };
+        check("gemm.a", a.data.len(), need, ok)?;
+        let panels = n.div_ceil(NR);
+        let last = (panels - 1) * w.panel_stride + (k - 1) * w.row_stride + NR;
+        check("gemm.w", w.data.len(), last, w.row_stride >= NR)?;
+    }
+    check("gemm.c", c_len, (c_rows - 1) * ldc + n, ldc >= n)?;
+    if let Some(r) = epi.row_scale {
+        check("gemm.row_scale", r.len(), m, true)?;
+    }
+    check("gemm.scratch", scratch.len(), gemm_scratch_len(k), true)?;
+    if let Some(b) = epi.bias {
+        check("gemm.bias", b.len(), n, true)?;
+    }
+    let t = select(usable(isa), shape, n, a.rows.is_some());
+    // SAFETY: the checks above bound every access; the caller guarantees
+    // exclusivity of the written elements.
+    unsafe { drive(m, a, &w, c, ldc, epi, scratch, t) };
+    Ok(())
+}
+
+/// Rows of storage an (optionally indexed) operand of `m` rows touches.
+fn index_span(what: &'static str, rows: Option<&[u32]>, m: usize) -> Result<usize> {
+    match rows {
+        None => Ok(m),
+        Some(r) if r.len() < m => Err(Error::ShapeMismatch { what, expected: m, got: r.len() }),
+        Some(r) => Ok(r[..m].iter().map(|&i| i as usize + 1).max().unwrap_or(1)),
+    }
+}
+
+fn check(what: &'static str, got: usize, expected: usize, stride_ok: bool) -> Result<()> {
+    if got < expected || !stride_ok {
+        return Err(Error::ShapeMismatch { what, expected, got });
+    }
+    Ok(())
+}
+
+/// `want` if this machine runs it, else the generic kernels.
+fn usable(want: Isa) -> Isa {
+    if want == Isa::Generic || want == isa() || (want == Isa::Avx2 && isa() == Isa::Avx512) {
+        want
+    } else {
+        Isa::Generic
+    }
+}
+
+/// A tile family on one ISA: row tile, panels per wide call, wide tile, one-panel tile.
+#[derive(Clone, Copy)]
+struct Tiles {
+    mr: usize,
+    np: usize,
+    wide: TileFn,
+    one: TileFn,
+    /// The tiles read A in place (any strides); otherwise A is packed first.
+    direct: bool,
+}
+
+fn select(isa: Isa, shape: Shape, n: usize, gather: bool) -> Tiles {
+    let _ = (shape, n, gather);
+    match isa {
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx512 => {
+            use super::x86_64::tile_avx512 as t;
+            // Measured on an AVX-512 Xeon (kernels bench): 12 x 32 for most
+            // products, 8 x 48 for the per-head qkv (n = 48), 6 x 64 for the
+            // few-row attention product; gathered rows (one pointer register
+            // each) use 8-row tiles.
+            if gather {
+                if n == 3 * NR {
+                    Tiles { mr: 8, np: 3, wide: t::<8, 3, true>, one: t::<8, 1, true>, direct: true }
+                } else {
+                    Tiles { mr: 8, np: 2, wide: t::<8, 2, true>, one: t::<8, 1, true>, direct: true }
+                }
+            } else if shape == Shape::Short && n > NR {
+                Tiles { mr: 6, np: 4, wide: t::<6, 4, false>, one: t::<6, 1, false>, direct: true }
+            } else if n <= NR {
+                Tiles { mr: 16, np: 1, wide: t::<16, 1, false>, one: t::<16, 1, false>, direct: true }
+            } else if n == 3 * NR {
+                Tiles { mr: 8, np: 3, wide: t::<8, 3, false>, one: t::<8, 1, false>, direct: true }
+            } else {
+                Tiles { mr: 12, np: 2, wide: t::<12, 2, false>, one: t::<12, 1, false>, direct: true }
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        Isa::Avx2 => {
+            use super::x86_64::tile_avx2 as t;
+            Tiles { mr: 6, np: 1, wide: t::<6>, one: t::<6>, direct: false }
+        }
+        #[cfg(target_arch = "aarch64")]
+        Isa::Neon => {
+            use super::aarch64::tile_neon as t;
+            Tiles { mr: 6, np: 1, wide: t::<6>, one: t::<6>, direct: false }
+        }
+        _ => Tiles { mr: 4, np: 1, wide: super::generic::tile::<4>, one: super::generic::tile::<4>, direct: false },
+    }
+}
+
+/// # Safety
+/// `c` covers every element the shapes address (checked by `gemm_ex_raw`)
+/// and is not written by anyone else meanwhile.
+#[allow(clippy::too_many_arguments)]
+unsafe fn drive(
+    m: usize,
+    a: MatA<'_>,
+    w: &Panels<'_>,
+    c: *mut f32,
+    ldc: usize,
+    epi: Epilogue<'_>,
+    scratch: &mut [f32],
+    t: Tiles,
+) {
+    let (n, k) = (w.n, w.k);
+    let panels = n.div_ceil(NR);
+    let ap = &mut scratch[..if t.direct { 0 } else { t.mr * k }];
+    let (a_rs, a_cs) = if !t.direct {
+        (1, t.mr)
+    } else if a.trans {
+        (1, a.ld)
+    } else {
+        (a.ld, 1)
+    };
+    let mut r0 = 0;
+    while r0 < m {
+        let mr = t.mr.min(m - r0);
+        let (a_ptr, a_idx) = if !t.direct {
+            pack_a(&a, r0, mr, k, t.mr, ap);
+            (ap.as_ptr(), core::ptr::null())
+        } else if let Some(rows) = a.rows {
+            (a.data.as_ptr(), rows[r0..].as_ptr())
+        } else {
+            // In bounds whenever k > 0 (checked by `gemm_ex`); never read when k == 0.
+            (a.data.as_ptr().wrapping_add(r0 * a_rs), core::ptr::null())
+        };
+        let (c_base, c_idx) = match epi.c_rows {
+            Some(rows) => (c, rows[r0..].as_ptr()),
+            None => (c.wrapping_add(r0 * ldc), core::ptr::null()),
+        };
+        let row_scale = epi.row_scale.map_or(core::ptr::null(), |r| r[r0..].as_ptr());
+        let mut jp = 0;
+        while jp < panels {
+            let np = if jp + t.np <= panels { t.np } else { 1 };
+            let f = if np == t.np { t.wide } else { t.one };
+            let col = jp * NR;
+            let nc = (np * NR).min(n - col);
+            let tile = Tile {
+                k,
+                ap: a_ptr,
+                a_rs,
+                a_cs,
+                a_idx,
+                bp: if k == 0 { w.data.as_ptr() } else { w.data[jp * w.panel_stride..].as_ptr() },
+                brow: w.row_stride,
+                bpanel: w.panel_stride,
+                c: c_base.wrapping_add(col),
+                ldc,
+                c_idx,
+                mr,
+                nc,
+                bias: epi.bias.map_or(core::ptr::null(), |b| b[col..].as_ptr()),
+                row_scale,
+                accumulate: epi.accumulate,
+            };
+            // SAFETY: `gemm_ex` checked that `a`, `c`, `w` and the bias cover
+            // the stated shapes: the tile reads `np <= panels - jp` panels of
+            // `k` steps from `bp`, rows `< mr` of A (packed or in place), and touches
+            // rows `< mr`, columns `< nc` of `c` (inside `(m-1) ldc + n`).
+            unsafe { f(&tile) };
+            jp += np;
+        }
+        r0 += t.mr;
+    }
+}
+
+/// `dst[p MR + i] = A(r0 + i, p)` for `i < mr`, zero for `mr <= i < MR`.
+fn pack_a(a: &MatA<'_>, r0: usize, mr: usize, k: usize, mr_tile: usize, dst: &mut [f32]) {
+    let row = |i: usize| a.rows.map_or(i, |r| r[i] as usize);
+    if a.trans {
+        for p in 0..k {
+            let src = &a.data[p * a.ld + r0..p * a.ld + r0 + mr];
+            let d = &mut dst[p * mr_tile..p * mr_tile + mr_tile];
+            d[..mr].copy_from_slice(src);
+            d[mr..].fill(0.0);
+        }
+        return;
+    }
+    for i in 0..mr_tile {
+        if i < mr {
+            let r = row(r0 + i);
+            let src = &a.data[r * a.ld..r * a.ld + k];
+            for (p, &v) in src.iter().enumerate() {
+                dst[p * mr_tile + i] = v;
+            }
+        } else {
+            for p in 0..k {
+                dst[p * mr_tile + i] = 0.0;
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::{pack_nk, packed_len};
+    use super::*;
+    use proptest::prelude::*;
+    use std::vec::Vec;
+
+    /// The oracle: plain sequential sums.
+    fn naive(m: usize, n: usize, k: usize, a: &[f32], w: &[f32], bias: Option<&[f32]>, c0: Option<&[f32]>) -> Vec<f32> {
+        let mut out = vec![0.0f32; m * n];
+        for i in 0..m {
+            for j in 0..n {
+                let mut s = 0.0f32;
+                for p in 0..k {
+                    s += a[i * k + p] * w[j * k + p];
+                }
+                if let Some(b) = bias {
+                    s += b[j];
+                }
+                if let Some(c) = c0 {
+                    s += c[i * n + j];
+                }
+                out[i * n + j] = s;
+            }
+        }
+        out
+    }
+
+    fn run(m: usize, n: usize, k: usize, seed: u32, with_bias: bool, acc: bool) -> (Vec<f32>, Vec<f32>) {
+        run_on(isa(), m, n, k, seed, with_bias, acc)
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_on(isa: Isa, m: usize, n: usize, k: usize, seed: u32, with_bias: bool, acc: bool) -> (Vec<f32>, Vec<f32>) {
+        let mut x = seed.wrapping_mul(2654435761) | 1;
+        let mut rnd = move || {
+            x ^= x << 13;
+            x ^= x >> 17;
+            x ^= x << 5;
+            (x % 2001) as f32 / 1000.0 - 1.0
+        };
+        let a: Vec<f32> = (0..m * k).map(|_| rnd()).collect();
+        let w: Vec<f32> = (0..n * k).map(|_| rnd()).collect();
+        let bias: Vec<f32> = (0..n).map(|_| rnd()).collect();
+        let c0: Vec<f32> = (0..m * n).map(|_| rnd()).collect();
+        let mut packed = vec![0.0; packed_len(n, k)];
+        pack_nk(&w, n, k, k, &mut packed);
+        let pm = PackedMatrix { data: &packed, n, k };
+        let mut c = c0.clone();
+        let mut scratch = vec![0.0; gemm_scratch_len(k)];
+        let epi = Epilogue { bias: with_bias.then_some(&bias[..]), accumulate: acc, c_rows: None, row_scale: None };
+        gemm_on(isa, m, &a, k, &pm, &mut c, n, epi, &mut scratch).unwrap();
+        let want = naive(m, n, k, &a, &w, with_bias.then_some(&bias[..]), acc.then_some(&c0[..]));
+        (c, want)
+    }
+
+    fn close(got: &[f32], want: &[f32], k: usize) -> bool {
+        let tol = 1e-6 * (k as f32 + 4.0) * 4.0;
+        got.iter().zip(want).all(|(g, w)| (g - w).abs() <= tol * w.abs().max(1.0))
+    }
+
+    #[test]
+    fn shapes_around_tile_edges() {
+        for &(m, n, k) in &[(1, 1, 1), (13, 17, 3), (29, 16, 40), (15, 33, 7), (28, 48, 16), (3, 100, 0), (57, 64, 130)]
+        {
+            for &(b, acc) in &[(false, false), (true, false), (true, true), (false, true)] {
+                let (got, want) = run(m, n, k, (m * 31 + n * 7 + k) as u32, b, acc);
+                assert!(close(&got, &want, k), "{m}x{n}x{k} bias {b} acc {acc}");
+            }
+        }
+    }
+
+    #[test]
+    fn rows_do_not_depend_on_their_tile() {
+        // Row i of a big product equals the same row computed alone.
+        let (m, n, k) = (45, 40, 33);
+        let a: Vec<f32> = (0..m * k).map(|i| ((i * 37 % 101) as f32 - 50.0) / 7.0).collect();
+        let w: Vec<f32> = (0..n * k).map(|i| ((i * 11 % 97) as f32 - 48.0) / 9.0).collect();
+        let mut packed = vec![0.0; packed_len(n, k)];
+        pack_nk(&w, n, k, k, &mut packed);
+        let pm = PackedMatrix { data: &packed, n, k };
+        let mut scratch = vec![0.0; gemm_scratch_len(k)];
+        let mut all = vec![0.0; m * n];
+        gemm(m, &a, k, &pm, &mut all, n, Epilogue::default(), &mut scratch).unwrap();
+        for i in 0..m {
+            let mut one = vec![0.0; n];
+            gemm(1, &a[i * k..], k, &pm, &mut one, n, Epilogue::default(), &mut scratch).unwrap();
+            assert_eq!(&all[i * n..i * n + n], &one[..]);
+        }
+    }
+
+    #[test]
+    fn transposed_a_and_row_major_views() {
+        // C [m x n] = A B with A stored transposed ([k x m]) and B row-major
+        // [k x n] used directly as a panel view; every ISA and shape.
+        for &(m, n, k) in &[(16usize, 64usize, 100usize), (5, 32, 17), (16, 48, 1), (9, 16, 33)] {
+            let at: Vec<f32> = (0..k * m).map(|i| ((i * 29 % 53) as f32 - 26.0) / 13.0).collect();
+            let b: Vec<f32> = (0..k * n).map(|i| ((i * 17 % 41) as f32 - 20.0) / 11.0).collect();
+            let mut want = vec![0.0f32; m * n];
+            for i in 0..m {
+                for j in 0..n {
+                    want[i * n + j] = (0..k).map(|p| at[p * m + i] * b[p * n + j]).fold(0.0, |s, x| s + x);
+                }
+            }
+            let w = Panels { data: &b, n, k, row_stride: n, panel_stride: NR };
+            for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+                for shape in [Shape::Tall, Shape::Short] {
+                    let mut c = vec![0.0; m * n];
+                    let mut s = vec![0.0; gemm_scratch_len(k)];
+                    let a = MatA { data: &at, ld: m, trans: true, rows: None };
+                    gemm_ex(isa, shape, m, a, w, &mut c, n, Epilogue::default(), &mut s).unwrap();
+                    assert!(close(&c, &want, k), "{isa:?} {shape:?} {m}x{n}x{k}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gathered_rows_and_scattered_outputs() {
+        let (rows_a, n, k, m) = (40usize, 37usize, 21usize, 29usize);
+        let a: Vec<f32> = (0..rows_a * k).map(|i| ((i * 31 % 47) as f32 - 23.0) / 11.0).collect();
+        let w: Vec<f32> = (0..n * k).map(|i| ((i * 7 % 29) as f32 - 14.0) / 9.0).collect();
+        let mut packed = vec![0.0; packed_len(n, k)];
+        pack_nk(&w, n, k, k, &mut packed);
+        let pm = PackedMatrix { data: &packed, n, k };
+        let a_rows: Vec<u32> = (0..m as u32).map(|i| (i * 13 + 5) % rows_a as u32).collect();
+        let c_rows: Vec<u32> = (0..m as u32).map(|i| (i * 17 + 3) % 31 * 2).collect(); // distinct, < 62
+        let c0: Vec<f32> = (0..62 * n).map(|i| (i % 5) as f32).collect();
+        for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+            let mut c = c0.clone();
+            let mut s = vec![0.0; gemm_scratch_len(k)];
+            let am = MatA { data: &a, ld: k, trans: false, rows: Some(&a_rows) };
+            let epi = Epilogue { bias: None, accumulate: true, c_rows: Some(&c_rows), row_scale: None };
+            gemm_ex(isa, Shape::Tall, m, am, pm.panels(), &mut c, n, epi, &mut s).unwrap();
+            let mut want = c0.clone();
+            for i in 0..m {
+                for j in 0..n {
+                    let dot = (0..k).fold(0.0f32, |acc, p| acc + a[a_rows[i] as usize * k + p] * w[j * k + p]);
+                    want[c_rows[i] as usize * n + j] += dot;
+                }
+            }
+            assert!(close(&c, &want, k), "{isa:?}");
+        }
+        // Row scale (softmax normalisation), with a transposed A and a 16-lane
+        // panel view whose rows are wider than n (attention's P V).
+        let (mq, len, d) = (23usize, 50usize, 8usize);
+        let st: Vec<f32> = (0..len * 32).map(|i| ((i * 13 % 17) as f32) / 17.0).collect();
+        let v: Vec<f32> = (0..len * 3 * d + NR).map(|i| ((i * 5 % 11) as f32 - 5.0) / 3.0).collect();
+        let scale: Vec<f32> = (0..mq).map(|i| 1.0 / (i as f32 + 1.5)).collect();
+        let rows: Vec<u32> = (0..mq as u32).map(|i| (i * 7) % 29).collect();
+        for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+            let mut out = vec![0.0f32; 29 * 24];
+            let a = MatA { data: &st, ld: 32, trans: true, rows: None };
+            let w = Panels { data: &v[2 * d..], n: d, k: len, row_stride: 3 * d, panel_stride: NR };
+            let epi = Epilogue { bias: None, accumulate: false, c_rows: Some(&rows), row_scale: Some(&scale) };
+            let mut s = vec![0.0; gemm_scratch_len(len)];
+            // SAFETY: `out` is exclusively borrowed for the call.
+            unsafe { gemm_ex_raw(isa, Shape::Tall, mq, a, w, out.as_mut_ptr().add(8), out.len() - 8, 24, epi, &mut s) }
+                .unwrap();
+            for q in 0..mq {
+                for j in 0..d {
+                    let dot = (0..len).fold(0.0f32, |acc, p| acc + st[p * 32 + q] * v[p * 3 * d + 2 * d + j]);
+                    let got = out[rows[q] as usize * 24 + 8 + j];
+                    assert!((got - dot * scale[q]).abs() < 1e-4, "{isa:?} q {q} j {j}");
+                }
+            }
+        }
+        // An index past the data is an error, not a read out of bounds.
+        let bad = [rows_a as u32];
+        let am = MatA { data: &a, ld: k, trans: false, rows: Some(&bad) };
+        let mut c = vec![0.0; n];
+        let mut s = vec![0.0; gemm_scratch_len(k)];
+        assert!(gemm_ex(isa(), Shape::Tall, 1, am, pm.panels(), &mut c, n, Epilogue::default(), &mut s).is_err());
+    }
+
+    #[test]
+    fn short_slices_are_errors() {
+        let pm = PackedMatrix { data: &[0.0; 16], n: 1, k: 1 };
+        let mut c = [0.0; 1];
+        let mut s = [0.0; MR_MAX];
+        assert!(gemm(2, &[1.0], 1, &pm, &mut c, 1, Epilogue::default(), &mut s).is_err());
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        #[test]
+        fn simd_matches_generic_oracle(m in 1usize..70, n in 1usize..70, k in 0usize..70, seed in 0u32..1000, b: bool, acc: bool) {
+            let (got, want) = run(m, n, k, seed, b, acc);
+            prop_assert!(close(&got, &want, k));
+            for other in [Isa::Generic, Isa::Avx2] {
+                let (g2, _) = run_on(other, m, n, k, seed, b, acc);
+                prop_assert!(close(&g2, &want, k));
+            }
+        }
+    }
+}

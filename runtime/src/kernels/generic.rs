@@ -1,0 +1,42 @@
+//! Portable kernels: the reference every SIMD kernel is tested against, and
+//! the path on targets without one (e.g. Cortex-M).
+
+use super::gemm::Tile;
+use super::NR;
+
+/// Generic GEMM tile: `MR` rows x one panel of [`NR`] columns.
+///
+/// # Safety
+/// The pointers in `t` must cover a `[k][MR]` packed A block, one `k x NR`
+/// weight panel (steps `t.brow` apart), `t.mr` rows by `t.nc` columns of C (row stride `t.ldc`) and,
+/// when non-null, `t.nc` bias values.
+pub(crate) unsafe fn tile<const MR: usize>(t: &Tile) {
+    let mut acc = [[0.0f32; NR]; MR];
+    // SAFETY: the caller guarantees the packed A block holds `k MR` floats.
+    let a = unsafe { core::slice::from_raw_parts(t.ap, t.k * MR) };
+    for (p, ap) in a.chunks_exact(MR).enumerate() {
+        // SAFETY: reduction step p of the panel holds NR floats at `p brow`.
+        let bp = unsafe { core::slice::from_raw_parts(t.bp.add(p * t.brow), NR) };
+        for (row, &av) in acc.iter_mut().zip(ap) {
+            for (s, &bv) in row.iter_mut().zip(bp) {
+                *s += av * bv;
+            }
+        }
+    }
+    for (i, row) in acc.iter().enumerate().take(t.mr) {
+        // SAFETY: the row scale (if any) covers rows < mr.
+        let scale = if t.row_scale.is_null() { 1.0 } else { unsafe { *t.row_scale.add(i) } };
+        for (jj, &s) in row.iter().enumerate().take(t.nc) {
+            let mut v = if t.row_scale.is_null() { s } else { s * scale };
+            if !t.bias.is_null() {
+                // SAFETY: the bias covers `nc` columns.
+                v += unsafe { *t.bias.add(jj) };
+            }
+            // SAFETY: row `i < mr`, column `jj < nc` lies inside C.
+            unsafe {
+                let dst = t.c_row(i).add(jj);
+                *dst = if t.accumulate { *dst + v } else { v };
+            }
+        }
+    }
+}

@@ -1,0 +1,207 @@
+//! Compute kernels: one f32 GEMM entry ([`gemm`]), the row-wise softmax
+//! exponential ([`softmax::exp_shift_sum`]), the executor ([`parallel`]).
+//!
+//! Kernel table (tract style): a portable generic tile is always there and is
+//! the oracle; per-architecture tiles (AVX2+FMA, AVX-512F on x86_64, NEON on
+//! aarch64) override it after a CPU probe (run time with `std`, compile-time
+//! target features without). [`force_generic`] switches the probe off, e.g. to
+//! compare paths. Every tile computes each output element as one sequential
+//! sum over `k` (plus bias, plus the old value when accumulating), so results
+//! do not depend on where a row sits in a tile, on the tiling of the caller or
+//! on the thread count.
+//!
+//! Weight layout: a matrix `W [n x k]` (PyTorch `[out, in]`) is packed once
+//! into column panels of [`NR`] = 16 rows of `W`: `packed[(jp k + p) 16 + jj] =
+//! W[jp 16 + jj][p]`, zero padded to a multiple of 16 rows ([`pack_nk`]).
+
+pub mod activation;
+pub mod gemm;
+pub mod generic;
+pub mod parallel;
+pub mod softmax;
+
+#[cfg(target_arch = "aarch64")]
+mod aarch64;
+#[cfg(target_arch = "x86_64")]
+mod x86_64;
+
+pub use gemm::{gemm, gemm_ex, gemm_ex_raw, gemm_on, gemm_scratch_len, Epilogue, MatA, Panels, Shape};
+#[cfg(feature = "std")]
+pub use parallel::ThreadPool;
+pub use parallel::{Executor, PerWorker, Serial, SharedMut};
+
+use core::sync::atomic::{AtomicU8, Ordering};
+
+/// Panel width of packed matrices (rows of `W` per panel).
+pub const NR: usize = 16;
+
+/// Instruction set a kernel runs on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Isa {
+    /// Portable Rust, no intrinsics (the reference).
+    Generic,
+    /// x86_64 AVX2 + FMA.
+    Avx2,
+    /// x86_64 AVX-512F.
+    Avx512,
+    /// aarch64 Advanced SIMD.
+    Neon,
+}
+
+static FORCED_GENERIC: AtomicU8 = AtomicU8::new(0);
+static DETECTED: AtomicU8 = AtomicU8::new(0);
+
+/// Forces (or stops forcing) the generic kernels for the whole process.
+pub fn force_generic(on: bool) {
+    FORCED_GENERIC.store(on as u8, Ordering::Relaxed);
+}
+
+/// The instruction set the kernels use now.
+pub fn isa() -> Isa {
+    if FORCED_GENERIC.load(Ordering::Relaxed) != 0 {
+        return Isa::Generic;
+    }
+    match DETECTED.load(Ordering::Relaxed) {
+        1 => Isa::Generic,
+        2 => Isa::Avx2,
+        3 => Isa::Avx512,
+        4 => Isa::Neon,
+        _ => {
+            let found = detect();
+            let code = match found {
+                Isa::Generic => 1,
+                Isa::Avx2 => 2,
+                Isa::Avx512 => 3,
+                Isa::Neon => 4,
+            };
+            DETECTED.store(code, Ordering::Relaxed);
+            found
+        }
+    }
+}
+
+#[cfg(all(target_arch = "x86_64", feature = "std"))]
+fn detect() -> Isa {
+    if std::is_x86_feature_detected!("avx512f") {
+        Isa::Avx512
+    } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        Isa::Avx2
+    } else {
+        Isa::Generic
+    }
+}
+
+#[cfg(all(target_arch = "x86_64", not(feature = "std")))]
+fn detect() -> Isa {
+    if cfg!(target_feature = "avx512f") {
+        Isa::Avx512
+    } else if cfg!(all(target_feature = "avx2", target_feature = "fma")) {
+        Isa::Avx2
+    } else {
+        Isa::Generic
+    }
+}
+
+#[cfg(all(target_arch = "aarch64", feature = "std"))]
+fn detect() -> Isa {
+    if std::arch::is_aarch64_feature_detected!("neon") {
+        Isa::Neon
+    } else {
+        Isa::Generic
+    }
+}
+
+#[cfg(all(target_arch = "aarch64", not(feature = "std")))]
+fn detect() -> Isa {
+    if cfg!(target_feature = "neon") {
+        Isa::Neon
+    } else {
+        Isa::Generic
+    }
+}
+
+#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
+fn detect() -> Isa {
+    Isa::Generic
+}
+
+/// A matrix `W [n x k]` packed into [`NR`]-row panels (see the module docs).
+#[derive(Clone, Copy, Debug)]
+pub struct PackedMatrix<'a> {
+    /// `packed_len(n, k)` floats.
+    pub data: &'a [f32],
+    /// Rows of `W` (output features).
+    pub n: usize,
+    /// Columns of `W` (input features, the reduction length).
+    pub k: usize,
+}
+
+/// Floats a packed `n x k` matrix occupies.
+pub const fn packed_len(n: usize, k: usize) -> usize {
+    n.div_ceil(NR) * NR * k
+}
+
+/// Packs `W [n x k]` (row `j` at `w[j ldw..]`) into panels; `out` must hold
+/// `packed_len(n, k)` floats. Pad rows are zero.
+pub fn pack_nk(w: &[f32], n: usize, k: usize, ldw: usize, out: &mut [f32]) {
+    if k == 0 {
+        return;
+    }
+    for (jp, panel) in out.chunks_exact_mut(NR * k).take(n.div_ceil(NR)).enumerate() {
+        for jj in 0..NR {
+            let j = jp * NR + jj;
+            if j < n {
+                let row = &w[j * ldw..j * ldw + k];
+                for (p, &v) in row.iter().enumerate() {
+                    panel[p * NR + jj] = v;
+                }
+            } else {
+                for p in 0..k {
+                    panel[p * NR + jj] = 0.0;
+                }
+            }
+        }
+    }
+}
+
+/// Packs the transpose of `B [k x n]` (row `p` at `b[p ldb..]`), i.e. the
+/// `W = B^T` of `C = A B`, into panels; `out` holds `packed_len(n, k)` floats.
+pub fn pack_kn(b: &[f32], k: usize, n: usize, ldb: usize, out: &mut [f32]) {
+    if k == 0 {
+        return;
+    }
+    for (jp, panel) in out.chunks_exact_mut(NR * k).take(n.div_ceil(NR)).enumerate() {
+        let j0 = jp * NR;
+        let w = NR.min(n - j0);
+        for p in 0..k {
+            let dst = &mut panel[p * NR..p * NR + NR];
+            dst[..w].copy_from_slice(&b[p * ldb + j0..p * ldb + j0 + w]);
+            dst[w..].fill(0.0);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn packing_layouts_agree() {
+        let (n, k) = (37, 5);
+        let w: std::vec::Vec<f32> = (0..n * k).map(|i| i as f32).collect();
+        let mut a = vec![1.0; packed_len(n, k)];
+        pack_nk(&w, n, k, k, &mut a);
+        // The transpose, packed with pack_kn, gives the same panels.
+        let mut t = vec![0.0; n * k];
+        for j in 0..n {
+            for p in 0..k {
+                t[p * n + j] = w[j * k + p];
+            }
+        }
+        let mut b = vec![1.0; packed_len(n, k)];
+        pack_kn(&t, k, n, n, &mut b);
+        assert_eq!(a, b);
+        assert_eq!(a[(2 * k + 3) * NR + 4], w[(2 * NR + 4) * k + 3]);
+        assert_eq!(a[(2 * k + 3) * NR + 15], 0.0);
+    }
+}

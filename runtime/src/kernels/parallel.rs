@@ -1,0 +1,370 @@
+//! Task execution: a serial executor (always) and a persistent thread pool
+//! (feature `std`), plus [`SharedMut`] for tasks that write disjoint parts of
+//! one buffer.
+//!
+//! Determinism rule: callers split work into tasks whose boundaries depend
+//! only on the problem size, never on the worker count, and every output
+//! element is computed by exactly one task. Results are then bit-identical
+//! for any number of threads. The worker id a task receives only selects a
+//! per-worker scratch buffer.
+
+use core::marker::PhantomData;
+
+/// Runs independent tasks, possibly in parallel.
+pub trait Executor: Sync {
+    /// Number of workers; worker ids passed to tasks are `< workers()`.
+    fn workers(&self) -> usize;
+    /// Runs `task(i, worker)` once for every `i in 0..tasks` and returns when
+    /// all have finished. A worker runs its tasks one after another.
+    fn run(&self, tasks: usize, task: &(dyn Fn(usize, usize) + Sync));
+}
+
+/// Runs every task on the calling thread (worker 0). Never allocates.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Serial;
+
+impl Executor for Serial {
+    fn workers(&self) -> usize {
+        1
+    }
+    fn run(&self, tasks: usize, task: &(dyn Fn(usize, usize) + Sync)) {
+        for i in 0..tasks {
+            task(i, 0);
+        }
+    }
+}
+
+/// A mutable slice that several tasks may write through at the same time,
+/// each to a part no other task touches.
+pub struct SharedMut<'a, T> {
+    ptr: *mut T,
+    len: usize,
+    _life: PhantomData<&'a mut [T]>,
+}
+
+// SAFETY: a SharedMut only hands out sub-slices through `unsafe fn part`, whose
+// contract makes concurrent parts disjoint; sending `T` between threads is
+// then as safe as sending `&mut [T]`, which requires `T: Send`.
+unsafe impl<T: Send> Sync for SharedMut<'_, T> {}
+// SAFETY: as above; the wrapper is a `&mut [T]` in disguise.
+unsafe impl<T: Send> Send for SharedMut<'_, T> {}
+
+impl<'a, T> SharedMut<'a, T> {
+    /// Wraps `slice` for the duration of its borrow.
+    pub fn new(slice: &'a mut [T]) -> Self {
+        SharedMut { ptr: slice.as_mut_ptr(), len: slice.len(), _life: PhantomData }
+    }
+
+    /// Total length in elements.
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    /// True when empty.
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// The raw base pointer (for kernels that write disjoint elements).
+    pub fn as_ptr(&self) -> *mut T {
+        self.ptr
+    }
+
+    /// The elements `start..start + len`, clamped to the slice's end.
+    ///
+    /// # Safety
+    /// While the returned slice lives, no other call may return a slice
+    /// overlapping it (tasks must write disjoint ranges).
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn part(&self, start: usize, len: usize) -> &mut [T] {
+        let start = start.min(self.len);
+        let len = len.min(self.len - start);
+        // SAFETY: the range lies inside the wrapped slice (clamped above), the
+        // borrow `'a` keeps it alive, and the caller guarantees exclusivity.
+        unsafe { core::slice::from_raw_parts_mut(self.ptr.add(start), len) }
+    }
+}
+
+/// Per-worker scratch: slot `w` is `data[w stride .. (w + 1) stride]`.
+pub struct PerWorker<'a, T> {
+    shared: SharedMut<'a, T>,
+    stride: usize,
+}
+
+impl<'a, T> PerWorker<'a, T> {
+    /// Splits `data` into `workers` equal slots (a remainder is unused).
+    pub fn new(data: &'a mut [T], workers: usize) -> Self {
+        let stride = data.len() / workers.max(1);
+        PerWorker { shared: SharedMut::new(data), stride }
+    }
+
+    /// Elements per slot.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// Slot `w` (empty if `w` is out of range).
+    ///
+    /// # Safety
+    /// At most one slice of slot `w` may be alive at a time; executors give a
+    /// worker id to one thread at a time, so a task may take its worker's slot.
+    #[allow(clippy::mut_from_ref)]
+    pub unsafe fn slot(&self, w: usize) -> &mut [T] {
+        // SAFETY: distinct workers get disjoint ranges; the caller upholds
+        // exclusivity within a worker.
+        unsafe { self.shared.part(w * self.stride, self.stride) }
+    }
+}
+
+#[cfg(feature = "std")]
+pub use pool::ThreadPool;
+
+#[cfg(feature = "std")]
+mod pool {
+    use super::Executor;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+    use std::thread::JoinHandle;
+
+    /// The task of the current run with its lifetime erased. It is only
+    /// dereferenced between the start of `run` and the moment `run` has seen
+    /// every worker finish, while the real borrow is alive.
+    #[derive(Clone, Copy)]
+    struct Job(*const (dyn Fn(usize, usize) + Sync + 'static));
+    // SAFETY: the pointee is `Sync` (shared calls from several threads are
+    // allowed) and `run` keeps it alive while any worker may use it.
+    unsafe impl Send for Job {}
+
+    struct State {
+        generation: u64,
+        job: Option<Job>,
+        tasks: usize,
+        busy: usize,
+        shutdown: bool,
+        /// A task of the current run panicked on a worker thread.
+        panicked: bool,
+    }
+
+    struct Shared {
+        state: Mutex<State>,
+        start: Condvar,
+        done: Condvar,
+        next: AtomicUsize,
+    }
+
+    impl Shared {
+        fn lock(&self) -> MutexGuard<'_, State> {
+            // A poisoned lock only means a task panicked; the state stays valid.
+            self.state.lock().unwrap_or_else(|e| e.into_inner())
+        }
+        /// Claims and runs tasks until none is left.
+        fn work(&self, job: Job, tasks: usize, worker: usize) {
+            loop {
+                let i = self.next.fetch_add(1, Ordering::Relaxed);
+                if i >= tasks {
+                    break;
+                }
+                // SAFETY: see `Job`; `run` waits for this worker before returning.
+                unsafe { (*job.0)(i, worker) };
+            }
+        }
+    }
+
+    /// Marks a worker finished even if its task panicked, so `run` never waits forever.
+    struct Finish<'a>(&'a Shared);
+    impl Drop for Finish<'_> {
+        fn drop(&mut self) {
+            let mut st = self.0.lock();
+            st.busy -= 1;
+            if st.busy == 0 {
+                self.0.done.notify_all();
+            }
+        }
+    }
+
+    /// A fixed set of worker threads, created once. [`Executor::run`] hands
+    /// them a task without allocating (futex-based `Mutex`/`Condvar`), so a
+    /// forward pass on a pool performs no heap allocation.
+    pub struct ThreadPool {
+        shared: Arc<Shared>,
+        handles: Vec<JoinHandle<()>>,
+        workers: usize,
+    }
+
+    impl core::fmt::Debug for ThreadPool {
+        fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+            write!(f, "ThreadPool({} workers)", self.workers)
+        }
+    }
+
+    impl ThreadPool {
+        /// A pool of `threads` workers in total (the calling thread is one of
+        /// them, so `threads - 1` are spawned; 0 is treated as 1).
+        pub fn new(threads: usize) -> std::io::Result<Self> {
+            let workers = threads.max(1);
+            let shared = Arc::new(Shared {
+                state: Mutex::new(State {
+                    generation: 0,
+                    job: None,
+                    tasks: 0,
+                    busy: 0,
+                    shutdown: false,
+                    panicked: false,
+                }),
+                start: Condvar::new(),
+                done: Condvar::new(),
+                next: AtomicUsize::new(0),
+            });
+            let mut handles = Vec::with_capacity(workers - 1);
+            for id in 1..workers {
+                let sh = Arc::clone(&shared);
+                let h =
+                    std::thread::Builder::new().name(format!("semradiff-{id}")).spawn(move || worker_loop(&sh, id))?;
+                handles.push(h);
+            }
+            Ok(ThreadPool { shared, handles, workers })
+        }
+    }
+
+    fn worker_loop(sh: &Shared, id: usize) {
+        let mut seen = 0u64;
+        loop {
+            let (job, tasks) = {
+                let mut st = sh.lock();
+                while st.generation == seen && !st.shutdown {
+                    st = sh.start.wait(st).unwrap_or_else(|e| e.into_inner());
+                }
+                if st.shutdown {
+                    return;
+                }
+                seen = st.generation;
+                match st.job {
+                    Some(j) => (j, st.tasks),
+                    None => continue,
+                }
+            };
+            let _finish = Finish(sh);
+            // A panicking task must not take the worker down (the pool would
+            // wait for it forever); the caller re-raises it instead.
+            let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| sh.work(job, tasks, id)));
+            if r.is_err() {
+                sh.lock().panicked = true;
+            }
+        }
+    }
+
+    impl Executor for ThreadPool {
+        fn workers(&self) -> usize {
+            self.workers
+        }
+
+        fn run(&self, tasks: usize, task: &(dyn Fn(usize, usize) + Sync)) {
+            if self.workers == 1 || tasks <= 1 {
+                for i in 0..tasks {
+                    task(i, 0);
+                }
+                return;
+            }
+            // SAFETY: only the lifetime is erased (same fat pointer layout); the
+            // wait below keeps `task` borrowed until no worker can touch it.
+            let job = Job(unsafe {
+                core::mem::transmute::<
+                    *const (dyn Fn(usize, usize) + Sync + '_),
+                    *const (dyn Fn(usize, usize) + Sync + 'static),
+                >(task as *const _)
+            });
+            {
+                let mut st = self.shared.lock();
+                self.shared.next.store(0, core::sync::atomic::Ordering::Relaxed);
+                st.job = Some(job);
+                st.tasks = tasks;
+                st.busy = self.workers - 1;
+                st.generation += 1;
+                self.shared.start.notify_all();
+            }
+            /// Waits for the workers even when the caller's own share panics.
+            struct Wait<'a>(&'a Shared);
+            impl Drop for Wait<'_> {
+                fn drop(&mut self) {
+                    let mut st = self.0.lock();
+                    while st.busy > 0 {
+                        st = self.0.done.wait(st).unwrap_or_else(|e| e.into_inner());
+                    }
+                    st.job = None;
+                }
+            }
+            {
+                let _wait = Wait(&self.shared);
+                self.shared.work(job, tasks, 0);
+            }
+            let mut st = self.shared.lock();
+            if core::mem::take(&mut st.panicked) {
+                drop(st);
+                // Tasks never panic by design; re-raise a bug on the caller.
+                std::panic::resume_unwind(Box::new("a task panicked on a worker thread"));
+            }
+        }
+    }
+
+    impl Drop for ThreadPool {
+        fn drop(&mut self) {
+            self.shared.lock().shutdown = true;
+            self.shared.start.notify_all();
+            for h in self.handles.drain(..) {
+                let _ = h.join();
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use core::sync::atomic::{AtomicUsize, Ordering};
+
+    #[test]
+    fn serial_runs_every_task_once() {
+        let hits = AtomicUsize::new(0);
+        Serial.run(17, &|i, w| {
+            assert_eq!(w, 0);
+            hits.fetch_add(i + 1, Ordering::Relaxed);
+        });
+        assert_eq!(hits.load(Ordering::Relaxed), 17 * 18 / 2);
+    }
+
+    #[test]
+    fn a_panicking_task_reaches_the_caller_and_the_pool_survives() {
+        let pool = ThreadPool::new(2).unwrap();
+        let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            pool.run(64, &|i, _| {
+                if i == 40 {
+                    panic!("boom");
+                }
+            })
+        }));
+        assert!(r.is_err());
+        let hits = AtomicUsize::new(0);
+        pool.run(10, &|_, _| {
+            hits.fetch_add(1, Ordering::Relaxed);
+        });
+        assert_eq!(hits.load(Ordering::Relaxed), 10);
+    }
+
+    #[test]
+    fn pool_runs_every_task_once_and_disjoint_writes_land() {
+        let pool = ThreadPool::new(3).unwrap();
+        for round in 0..50 {
+            let mut out = vec![0usize; 1000];
+            let shared = SharedMut::new(&mut out);
+            pool.run(100, &|i, w| {
+                assert!(w < 3);
+                // SAFETY: task i owns elements 10 i .. 10 i + 10.
+                let part = unsafe { shared.part(i * 10, 10) };
+                for (j, v) in part.iter_mut().enumerate() {
+                    *v = i * 10 + j + round;
+                }
+            });
+            assert!(out.iter().enumerate().all(|(j, &v)| v == j + round));
+        }
+    }
+}

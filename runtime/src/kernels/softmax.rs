@@ -1,0 +1,142 @@
+//! The softmax exponential: `row <- exp(row - max(row))`, returning the sum.
+//!
+//! The generic path uses [`crate::math::exp`] (libm). The SIMD paths use a
+//! Cephes-style polynomial (pure IEEE arithmetic with FMA, relative error
+//! below 2e-7 against libm, tested below); inputs below -87.34 give 1.2e-38
+//! instead of a subnormal, which cannot change a softmax whose sum is >= 1.
+
+use super::{isa, Isa};
+
+/// `row <- exp(row - max(row))`; returns the sum of the new values
+/// (lane-parallel, in a fixed order). An empty row returns 0.
+pub fn exp_shift_sum(row: &mut [f32]) -> f32 {
+    exp_shift_sum_on(isa(), row)
+}
+
+/// [`exp_shift_sum`] on a chosen instruction set (generic when unavailable).
+pub fn exp_shift_sum_on(want: Isa, row: &mut [f32]) -> f32 {
+    if row.is_empty() {
+        return 0.0;
+    }
+    match (want, isa()) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the probe found AVX-512F.
+        (Isa::Avx512, Isa::Avx512) => unsafe { super::x86_64::exp_shift_sum_avx512(row) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512 machines have AVX2+FMA as well; the probe found one of them.
+        (Isa::Avx2, Isa::Avx2 | Isa::Avx512) => unsafe { super::x86_64::exp_shift_sum_avx2(row) },
+        #[cfg(target_arch = "aarch64")]
+        // SAFETY: the probe found NEON.
+        (Isa::Neon, Isa::Neon) => unsafe { super::aarch64::exp_shift_sum_neon(row) },
+        _ => generic(row),
+    }
+}
+
+/// Column softmax numerators of a row-major `[rows x cols]` block `st`
+/// (attention scores transposed: one column per query): every column is
+/// replaced by `exp(x - max(column))` and `sums[j]` receives column `j`'s sum
+/// (summed over rows in order). `cols` must be a multiple of 16 and
+/// `sums.len() == cols`; otherwise nothing happens and `false` is returned.
+pub fn exp_shift_sum_cols(st: &mut [f32], rows: usize, cols: usize, sums: &mut [f32]) -> bool {
+    exp_shift_sum_cols_on(isa(), st, rows, cols, sums)
+}
+
+/// [`exp_shift_sum_cols`] on a chosen instruction set (generic when unavailable).
+pub fn exp_shift_sum_cols_on(want: Isa, st: &mut [f32], rows: usize, cols: usize, sums: &mut [f32]) -> bool {
+    if !cols.is_multiple_of(16) || sums.len() != cols || st.len() < rows * cols {
+        return false;
+    }
+    let st = &mut st[..rows * cols];
+    match (want, isa()) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the probe found AVX-512F; shapes checked above.
+        (Isa::Avx512, Isa::Avx512) => unsafe { super::x86_64::exp_cols_avx512(st, cols, sums) },
+        _ => generic_cols(st, cols, sums),
+    }
+    true
+}
+
+fn generic_cols(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+    let mut maxes = [f32::NEG_INFINITY; 16];
+    for j0 in (0..cols).step_by(16) {
+        maxes.fill(f32::NEG_INFINITY);
+        for row in st.chunks_exact(cols) {
+            for (m, &v) in maxes.iter_mut().zip(&row[j0..j0 + 16]) {
+                if v > *m {
+                    *m = v;
+                }
+            }
+        }
+        let s = &mut sums[j0..j0 + 16];
+        s.fill(0.0);
+        for row in st.chunks_exact_mut(cols) {
+            for ((v, m), acc) in row[j0..j0 + 16].iter_mut().zip(&maxes).zip(s.iter_mut()) {
+                *v = crate::math::exp(*v - *m);
+                *acc += *v;
+            }
+        }
+    }
+}
+
+fn generic(row: &mut [f32]) -> f32 {
+    let m = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let mut sum = 0.0f32;
+    for v in row.iter_mut() {
+        *v = crate::math::exp(*v - m);
+        sum += *v;
+    }
+    sum
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_path_matches_libm() {
+        // -90 .. 0 in fine steps, shifted by a max of 0.
+        let base: std::vec::Vec<f32> = (0..=90_000).map(|i| -(i as f32) / 1000.0).collect();
+        for want in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+            for len in [1usize, 7, 16, 33, base.len()] {
+                let mut row = base[..len].to_vec();
+                let sum = exp_shift_sum_on(want, &mut row);
+                let mut ref_sum = 0.0f64;
+                for (x, y) in base[..len].iter().zip(&row) {
+                    let r = libm::exp(*x as f64);
+                    ref_sum += r;
+                    let err = (*y as f64 - r).abs() / r.max(1e-30);
+                    assert!(err < 2e-7 || (r < 1.3e-38 && (*y as f64) < 1.3e-38), "{want:?} exp({x}) = {y}, want {r}");
+                }
+                assert!(((sum as f64) - ref_sum).abs() <= 2e-7 * len as f64 * ref_sum, "{want:?} sum");
+            }
+        }
+    }
+
+    #[test]
+    fn column_softmax_matches_rows() {
+        let (rows, cols) = (37, 48);
+        let st: std::vec::Vec<f32> = (0..rows * cols).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 60.0).collect();
+        for want in [Isa::Generic, Isa::Avx512] {
+            let mut got = st.clone();
+            let mut sums = vec![0.0; cols];
+            assert!(exp_shift_sum_cols_on(want, &mut got, rows, cols, &mut sums));
+            for j in 0..cols {
+                let mut col: std::vec::Vec<f32> = (0..rows).map(|p| st[p * cols + j]).collect();
+                let s = exp_shift_sum_on(Isa::Generic, &mut col);
+                assert!((s - sums[j]).abs() <= 1e-5 * s, "{want:?} col {j}");
+                for p in 0..rows {
+                    assert!((col[p] - got[p * cols + j]).abs() <= 2e-7 * col[p].max(1e-30), "{want:?}");
+                }
+            }
+        }
+        assert!(!exp_shift_sum_cols(&mut [0.0; 10], 1, 10, &mut [0.0; 10]));
+    }
+
+    #[test]
+    fn shift_uses_the_row_max() {
+        let mut row = [1.0f32, 3.0, 2.0];
+        let s = exp_shift_sum(&mut row);
+        assert_eq!(row[1], 1.0);
+        assert!((s - (1.0 + (-1.0f64).exp() + (-2.0f64).exp()) as f32).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,410 @@
+//! x86_64 kernels: AVX-512F and AVX2+FMA GEMM tiles and the softmax exponential.
+//!
+//! Selected by [`super::isa`] after a CPU probe; tested against the generic
+//! kernels (`gemm.rs`, `softmax.rs` tests).
+
+use super::gemm::Tile;
+use super::NR;
+use core::arch::x86_64::*;
+
+/// AVX-512 tile: `MR` rows x `NP` panels of 16 columns, one zmm per panel row.
+///
+/// # Safety
+/// AVX-512F must be available; the pointers in `t` must cover rows `< t.mr`
+/// of A (strides `a_rs`, `a_cs`), `NP` panels of `k` steps of 16 floats (`t.brow` apart, panels `t.bpanel` apart), `t.mr` rows
+/// by `t.nc` columns of C and, when non-null, `t.nc` bias values.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn tile_avx512<const MR: usize, const NP: usize, const GATHER: bool>(t: &Tile) {
+    let mut acc = [[_mm512_setzero_ps(); NP]; MR];
+    let kstride = t.bpanel;
+    let mut bp = t.bp;
+    // Rows past `mr` re-read the last valid row; their results are not stored.
+    // Contiguous rows are written as base + i a_rs so the compiler can use
+    // scaled addressing instead of one register per row.
+    let last = t.mr.max(1) - 1;
+    // SAFETY: rows < mr of A lie inside the caller's A.
+    let mut rows: [*const f32; MR] = if GATHER {
+        core::array::from_fn(|i| unsafe { t.a_row(i) })
+    } else {
+        core::array::from_fn(|i| unsafe { t.ap.add(i.min(last) * t.a_rs) })
+    };
+    for _ in 0..t.k {
+        let mut bv = [_mm512_setzero_ps(); NP];
+        for (q, b) in bv.iter_mut().enumerate() {
+            // SAFETY: panel q row p lies inside the packed weights.
+            *b = unsafe { _mm512_loadu_ps(bp.add(q * kstride)) };
+        }
+        for (row, a) in acc.iter_mut().zip(rows.iter()) {
+            // SAFETY: step p of a valid row of A.
+            let av = _mm512_set1_ps(unsafe { **a });
+            for (s, b) in row.iter_mut().zip(bv.iter()) {
+                *s = _mm512_fmadd_ps(av, *b, *s);
+            }
+        }
+        // SAFETY: advancing within (or one past) A and the packed weights.
+        unsafe {
+            for a in rows.iter_mut() {
+                *a = a.add(t.a_cs);
+            }
+            bp = bp.add(t.brow);
+        }
+    }
+    // Const-bounded loops with guards (no data-dependent `break`) keep the
+    // accumulators in registers.
+    #[allow(clippy::needless_range_loop)]
+    for i in 0..MR {
+        if i < t.mr {
+            // SAFETY: row i < mr of C; the row scale (if any) covers rows < mr.
+            let (crow, scale) = unsafe { (t.c_row(i), if t.row_scale.is_null() { 1.0 } else { *t.row_scale.add(i) }) };
+            for q in 0..NP {
+                let col = q * NR;
+                if col < t.nc {
+                    let nv = t.nc - col;
+                    let mask: __mmask16 = if nv >= 16 { 0xffff } else { (1u16 << nv) - 1 };
+                    let mut v = acc[i][q];
+                    if !t.row_scale.is_null() {
+                        v = _mm512_mul_ps(v, _mm512_set1_ps(scale));
+                    }
+                    // SAFETY: masked lanes are never touched; unmasked ones lie
+                    // inside the bias (nc values) and inside row i of C.
+                    unsafe {
+                        if !t.bias.is_null() {
+                            v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mask, t.bias.add(col)));
+                        }
+                        let dst = crow.add(col);
+                        if t.accumulate {
+                            v = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, dst), v);
+                        }
+                        _mm512_mask_storeu_ps(dst, mask, v);
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// AVX2 tile: `MR` rows x one panel of 16 columns (two ymm per row).
+///
+/// # Safety
+/// AVX2 and FMA must be available; pointer contract as [`tile_avx512`] with one panel.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn tile_avx2<const MR: usize>(t: &Tile) {
+    let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+    let (mut ap, mut bp) = (t.ap, t.bp);
+    for _ in 0..t.k {
+        // SAFETY: one panel row (16 floats) and MR packed A values per k step.
+        let (b0, b1) = unsafe { (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8))) };
+        for (i, row) in acc.iter_mut().enumerate() {
+            // SAFETY: as above.
+            let av = _mm256_set1_ps(unsafe { *ap.add(i) });
+            row[0] = _mm256_fmadd_ps(av, b0, row[0]);
+            row[1] = _mm256_fmadd_ps(av, b1, row[1]);
+        }
+        // SAFETY: advancing within (or one past) the packed blocks.
+        unsafe {
+            ap = ap.add(MR);
+            bp = bp.add(t.brow);
+        }
+    }
+    for (i, row) in acc.iter().enumerate() {
+        if i >= t.mr {
+            break;
+        }
+        let mut tmp = [0.0f32; NR];
+        // SAFETY: tmp holds 16 floats.
+        unsafe {
+            _mm256_storeu_ps(tmp.as_mut_ptr(), row[0]);
+            _mm256_storeu_ps(tmp.as_mut_ptr().add(8), row[1]);
+        }
+        // SAFETY: the row scale (if any) covers rows < mr.
+        let scale = if t.row_scale.is_null() { 1.0 } else { unsafe { *t.row_scale.add(i) } };
+        for (jj, &s) in tmp.iter().enumerate().take(t.nc) {
+            let mut v = if t.row_scale.is_null() { s } else { s * scale };
+            // SAFETY: column jj < nc lies inside the bias and row i of C.
+            unsafe {
+                if !t.bias.is_null() {
+                    v += *t.bias.add(jj);
+                }
+                let dst = t.c_row(i).add(jj);
+                *dst = if t.accumulate { *dst + v } else { v };
+            }
+        }
+    }
+}
+
+// Cephes single-precision exp: range reduction by ln 2 in two parts, degree-7
+// polynomial; relative error below 2e-7 on [-87.3, 88.3] (tested in softmax.rs).
+const EXP_LO: f32 = -87.336_54;
+const EXP_HI: f32 = 88.376_26;
+const LOG2E: f32 = core::f32::consts::LOG2_E;
+const LN2_HI: f32 = 0.693_359_4;
+const LN2_LO: f32 = -2.121_944_4e-4;
+const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
+
+/// `exp(x)` for `x <= 88.3`: `n = round(x log2 e)`, `r = x - n ln 2` in two
+/// FMA steps, degree-7 polynomial for `e^r`, then `scalef` (`* 2^n`, which
+/// also flushes very negative inputs to 0 instead of wrapping).
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn exp512(x: __m512) -> __m512 {
+    let x = _mm512_min_ps(x, _mm512_set1_ps(EXP_HI));
+    let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
+        x,
+        _mm512_set1_ps(LOG2E),
+    ));
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_HI), x);
+    let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(LN2_LO), r);
+    let mut y = _mm512_set1_ps(P[0]);
+    for &c in &P[1..] {
+        y = _mm512_fmadd_ps(y, r, _mm512_set1_ps(c));
+    }
+    let r2 = _mm512_mul_ps(r, r);
+    y = _mm512_add_ps(_mm512_fmadd_ps(y, r2, r), _mm512_set1_ps(1.0));
+    _mm512_scalef_ps(y, n)
+}
+
+/// Replaces `row` by `exp(row - max(row))` and returns the sum (AVX-512).
+///
+/// # Safety
+/// AVX-512F must be available.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn exp_shift_sum_avx512(row: &mut [f32]) -> f32 {
+    let n = row.len();
+    let ptr = row.as_mut_ptr();
+    let full = n / 16 * 16;
+    let tail: __mmask16 = ((1u32 << (n - full)) - 1) as u16;
+    let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
+    let mut i = 0;
+    // SAFETY (all loads and stores below): offsets < full are whole vectors
+    // inside `row`; the tail is masked to the `n - full` remaining elements.
+    while i < full {
+        vmax = _mm512_max_ps(vmax, unsafe { _mm512_loadu_ps(ptr.add(i)) });
+        i += 16;
+    }
+    let t = unsafe { _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), tail, ptr.add(full)) };
+    vmax = _mm512_max_ps(vmax, t);
+    let m = _mm512_set1_ps(_mm512_reduce_max_ps(vmax));
+    let mut vsum = _mm512_setzero_ps();
+    i = 0;
+    while i < full {
+        let e = exp512(_mm512_sub_ps(unsafe { _mm512_loadu_ps(ptr.add(i)) }, m));
+        unsafe { _mm512_storeu_ps(ptr.add(i), e) };
+        vsum = _mm512_add_ps(vsum, e);
+        i += 16;
+    }
+    if tail != 0 {
+        let e = exp512(_mm512_sub_ps(unsafe { _mm512_maskz_loadu_ps(tail, ptr.add(full)) }, m));
+        unsafe { _mm512_mask_storeu_ps(ptr.add(full), tail, e) };
+        vsum = _mm512_add_ps(vsum, _mm512_maskz_mov_ps(tail, e));
+    }
+    _mm512_reduce_add_ps(vsum)
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn exp256(x: __m256) -> __m256 {
+    let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(EXP_LO)), _mm256_set1_ps(EXP_HI));
+    let fx =
+        _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(LOG2E)));
+    let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_HI), x);
+    let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_LO), r);
+    let mut y = _mm256_set1_ps(P[0]);
+    for &c in &P[1..] {
+        y = _mm256_fmadd_ps(y, r, _mm256_set1_ps(c));
+    }
+    let r2 = _mm256_mul_ps(r, r);
+    y = _mm256_add_ps(_mm256_fmadd_ps(y, r2, r), _mm256_set1_ps(1.0));
+    let n = _mm256_cvtps_epi32(fx);
+    let pow2 = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(n, _mm256_set1_epi32(127))));
+    _mm256_mul_ps(y, pow2)
+}
+
+/// Replaces `row` by `exp(row - max(row))` and returns the sum (AVX2).
+///
+/// # Safety
+/// AVX2 and FMA must be available.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn exp_shift_sum_avx2(row: &mut [f32]) -> f32 {
+    let n = row.len();
+    let full = n / 8 * 8;
+    let mut vmax = _mm256_set1_ps(f32::NEG_INFINITY);
+    for c in row[..full].chunks_exact(8) {
+        // SAFETY: c holds 8 floats.
+        vmax = _mm256_max_ps(vmax, unsafe { _mm256_loadu_ps(c.as_ptr()) });
+    }
+    let mut lanes = [0.0f32; 8];
+    // SAFETY: lanes holds 8 floats.
+    unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), vmax) };
+    let mx = lanes.iter().chain(&row[full..]).fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+    let m = _mm256_set1_ps(mx);
+    let mut vsum = _mm256_setzero_ps();
+    for c in row[..full].chunks_exact_mut(8) {
+        // SAFETY: c holds 8 floats.
+        unsafe {
+            let e = exp256(_mm256_sub_ps(_mm256_loadu_ps(c.as_ptr()), m));
+            _mm256_storeu_ps(c.as_mut_ptr(), e);
+            vsum = _mm256_add_ps(vsum, e);
+        }
+    }
+    let mut tail = [f32::NEG_INFINITY; 8];
+    let rest = n - full;
+    tail[..rest].copy_from_slice(&row[full..]);
+    // SAFETY: tail holds 8 floats; lanes past `rest` give exp(-inf - m) -> clamped tiny
+    // values, which are masked out of the sum below.
+    unsafe {
+        let e = exp256(_mm256_sub_ps(_mm256_loadu_ps(tail.as_ptr()), m));
+        _mm256_storeu_ps(tail.as_mut_ptr(), e);
+        _mm256_storeu_ps(lanes.as_mut_ptr(), vsum);
+    }
+    row[full..].copy_from_slice(&tail[..rest]);
+    let mut sum = 0.0f32;
+    for v in lanes.iter().chain(&tail[..rest]) {
+        sum += v;
+    }
+    sum
+}
+
+/// Column softmax numerators (see `softmax::exp_shift_sum_cols`): rows are
+/// swept once per pass, `V` vectors (16 columns each) at a time, rows summed
+/// in order.
+///
+/// # Safety
+/// AVX-512F must be available; `cols % 16 == 0`, `sums.len() == cols`,
+/// `st.len()` a multiple of `cols`.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn exp_cols_avx512(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+    let mut j0 = 0;
+    while j0 < cols {
+        // SAFETY: the caller's contract; each call covers columns j0.. of every row.
+        unsafe {
+            match (cols - j0) / 16 {
+                1 => exp_cols_v::<1>(st, cols, j0, sums),
+                2 => exp_cols_v::<2>(st, cols, j0, sums),
+                3 => exp_cols_v::<3>(st, cols, j0, sums),
+                _ => exp_cols_v::<4>(st, cols, j0, sums),
+            }
+        }
+        j0 += 64.min(cols - j0);
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx512f")]
+unsafe fn exp_cols_v<const V: usize>(st: &mut [f32], cols: usize, j0: usize, sums: &mut [f32]) {
+    let rows = st.len() / cols;
+    let base = st.as_mut_ptr();
+    let mut m = [_mm512_set1_ps(f32::NEG_INFINITY); V];
+    // SAFETY (loads/stores below): row p, columns j0 .. j0 + 16 V lie inside st.
+    for p in 0..rows {
+        for (v, mv) in m.iter_mut().enumerate() {
+            *mv = _mm512_max_ps(*mv, unsafe { _mm512_loadu_ps(base.add(p * cols + j0 + 16 * v)) });
+        }
+    }
+    let mut s = [_mm512_setzero_ps(); V];
+    for p in 0..rows {
+        for v in 0..V {
+            unsafe {
+                let ptr = base.add(p * cols + j0 + 16 * v);
+                let e = exp512(_mm512_sub_ps(_mm512_loadu_ps(ptr), m[v]));
+                _mm512_storeu_ps(ptr, e);
+                s[v] = _mm512_add_ps(s[v], e);
+            }
+        }
+    }
+    for (v, sv) in s.iter().enumerate() {
+        // SAFETY: sums holds cols floats.
+        unsafe { _mm512_storeu_ps(sums.as_mut_ptr().add(j0 + 16 * v), *sv) };
+    }
+}
+
+// GELU(x) = x Phi(x) with Phi from erfc: for z = |x| / sqrt 2,
+// erfc(z) = t exp(-z^2 + P(t)), t = 1 / (1 + z / 2), P a degree-9 Chebyshev
+// fit (fractional error < 1.2e-7 for every z >= 0; Numerical Recipes'
+// `erfcc`), Phi = 1 - erfc / 2 for x >= 0 and erfc / 2 below.
+const ERFC_P: [f32; 10] = [
+    0.170_872_77,
+    -0.822_152_23,
+    1.488_515_9,
+    -1.135_204,
+    0.278_868_07,
+    -0.186_288_06,
+    0.096_784_18,
+    0.374_091_96,
+    1.000_023_7,
+    -1.265_512_2,
+];
+
+#[inline]
+#[target_feature(enable = "avx512f")]
+fn gelu512(x: __m512) -> __m512 {
+    let z = _mm512_mul_ps(_mm512_abs_ps(x), _mm512_set1_ps(core::f32::consts::FRAC_1_SQRT_2));
+    let t = _mm512_div_ps(_mm512_set1_ps(1.0), _mm512_fmadd_ps(z, _mm512_set1_ps(0.5), _mm512_set1_ps(1.0)));
+    let mut p = _mm512_set1_ps(ERFC_P[0]);
+    for &c in &ERFC_P[1..] {
+        p = _mm512_fmadd_ps(p, t, _mm512_set1_ps(c));
+    }
+    let half_erfc = _mm512_mul_ps(_mm512_mul_ps(t, _mm512_set1_ps(0.5)), exp512(_mm512_fnmadd_ps(z, z, p)));
+    let neg = _mm512_cmp_ps_mask::<_CMP_LT_OQ>(x, _mm512_setzero_ps());
+    let phi = _mm512_mask_blend_ps(neg, _mm512_sub_ps(_mm512_set1_ps(1.0), half_erfc), half_erfc);
+    _mm512_mul_ps(x, phi)
+}
+
+/// Exact-erf GELU in place (AVX-512).
+///
+/// # Safety
+/// AVX-512F must be available.
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn gelu_avx512(x: &mut [f32]) {
+    let n = x.len();
+    let full = n / 16 * 16;
+    let p = x.as_mut_ptr();
+    let mut i = 0;
+    // SAFETY: whole vectors below `full`, then a masked tail, all inside x.
+    unsafe {
+        while i < full {
+            _mm512_storeu_ps(p.add(i), gelu512(_mm512_loadu_ps(p.add(i))));
+            i += 16;
+        }
+        let tail: __mmask16 = ((1u32 << (n - full)) - 1) as u16;
+        if tail != 0 {
+            let v = gelu512(_mm512_maskz_loadu_ps(tail, p.add(full)));
+            _mm512_mask_storeu_ps(p.add(full), tail, v);
+        }
+    }
+}
+
+#[inline]
+#[target_feature(enable = "avx2,fma")]
+fn gelu256(x: __m256) -> __m256 {
+    let abs = _mm256_andnot_ps(_mm256_set1_ps(-0.0), x);
+    let z = _mm256_mul_ps(abs, _mm256_set1_ps(core::f32::consts::FRAC_1_SQRT_2));
+    let t = _mm256_div_ps(_mm256_set1_ps(1.0), _mm256_fmadd_ps(z, _mm256_set1_ps(0.5), _mm256_set1_ps(1.0)));
+    let mut p = _mm256_set1_ps(ERFC_P[0]);
+    for &c in &ERFC_P[1..] {
+        p = _mm256_fmadd_ps(p, t, _mm256_set1_ps(c));
+    }
+    let half_erfc = _mm256_mul_ps(_mm256_mul_ps(t, _mm256_set1_ps(0.5)), exp256(_mm256_fnmadd_ps(z, z, p)));
+    let neg = _mm256_cmp_ps::<_CMP_LT_OQ>(x, _mm256_setzero_ps());
+    let phi = _mm256_blendv_ps(_mm256_sub_ps(_mm256_set1_ps(1.0), half_erfc), half_erfc, neg);
+    _mm256_mul_ps(x, phi)
+}
+
+/// Exact-erf GELU in place (AVX2 + FMA).
+///
+/// # Safety
+/// AVX2 and FMA must be available.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn gelu_avx2(x: &mut [f32]) {
+    let mut chunks = x.chunks_exact_mut(8);
+    for c in &mut chunks {
+        // SAFETY: c holds 8 floats.
+        unsafe { _mm256_storeu_ps(c.as_mut_ptr(), gelu256(_mm256_loadu_ps(c.as_ptr()))) };
+    }
+    let rest = chunks.into_remainder();
+    let mut tmp = [0.0f32; 8];
+    tmp[..rest.len()].copy_from_slice(rest);
+    // SAFETY: tmp holds 8 floats.
+    unsafe { _mm256_storeu_ps(tmp.as_mut_ptr(), gelu256(_mm256_loadu_ps(tmp.as_ptr()))) };
+    let k = rest.len();
+    rest.copy_from_slice(&tmp[..k]);
+}

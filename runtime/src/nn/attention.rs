@@ -1,0 +1,378 @@
+//! Serialized patch attention (ptv3.md, "Serialized attention").
+//!
+//! Points are taken in the serialized order of one curve and cut into patches
+//! of `P` ([`patch_span`]: one patch if `N <= P`, else full patches plus an
+//! overlapping last patch of the final `P` points of which only the last
+//! `N mod P` give their output). Inside a patch, per head `h`:
+//! `softmax((q * scale) k^T) v`, written to channels `h D .. h D + D` of the
+//! output row of each point (input order). The projection `attn.proj` is not
+//! applied here.
+//!
+//! One task per (patch, head). A task gathers the patch's rows (optionally
+//! LayerNorm-ing them), computes that head's q, k, v with one GEMM, then for
+//! query blocks of [`QUERY_BLOCK`]: `S^T = K (q scale)^T` (`[P x 64]`, the
+//! only scores ever stored), column softmax numerators and sums, then
+//! `O = S V / sum` written straight into the output rows (the GEMM reads
+//! `S^T` in place, scatters rows by the order, scales rows by `1 / sum`).
+//! Scratch per worker is [`scratch_len`]; nothing is sized by `N`.
+
+use crate::error::{Error, Result};
+use crate::kernels::{
+    self, gemm_ex, gemm_scratch_len, Epilogue, Executor, MatA, Panels, PerWorker, Shape, SharedMut, NR,
+};
+
+/// Queries per score block.
+pub const QUERY_BLOCK: usize = 64;
+
+/// Per-head packed `qkv` weights of one attention layer.
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionWeights<'a> {
+    /// `heads` packed `[3 D x C]` matrices (rows q_h, k_h, v_h), [`qkv_packed_len`] floats.
+    pub qkv: &'a [f32],
+    /// `heads x 3 D` biases in the same row order, or none.
+    pub qkv_bias: Option<&'a [f32]>,
+    /// Channels `C`.
+    pub channels: usize,
+    /// Heads `H` (`C % H == 0`).
+    pub heads: usize,
+    /// Multiplier of q (`qk_scale` or `D^-0.5`, rounded to f32).
+    pub scale: f32,
+}
+
+/// Floats of the per-head packed qkv weights.
+pub const fn qkv_packed_len(c: usize, heads: usize) -> usize {
+    heads * kernels::packed_len(3 * (c / heads), c)
+}
+
+/// Reorders a PyTorch `qkv.weight [3C x C]` (output channel `t C + h D + j`)
+/// into per-head packed blocks, and the bias likewise.
+pub fn pack_qkv(w: &[f32], bias: Option<&[f32]>, c: usize, heads: usize, out_w: &mut [f32], out_b: Option<&mut [f32]>) {
+    let d = c / heads;
+    let per = kernels::packed_len(3 * d, c);
+    for (h, dst) in out_w.chunks_exact_mut(per).take(heads).enumerate() {
+        // Pack one 16-row group at a time from the three t-blocks.
+        for (jp, panel) in dst.chunks_exact_mut(NR * c).enumerate() {
+            for jj in 0..NR {
+                let r = jp * NR + jj;
+                if r < 3 * d {
+                    let (t, j) = (r / d, r % d);
+                    let src = &w[(t * c + h * d + j) * c..(t * c + h * d + j + 1) * c];
+                    for (p, &v) in src.iter().enumerate() {
+                        panel[p * NR + jj] = v;
+                    }
+                } else {
+                    for p in 0..c {
+                        panel[p * NR + jj] = 0.0;
+                    }
+                }
+            }
+        }
+    }
+    if let (Some(b), Some(ob)) = (bias, out_b) {
+        for h in 0..heads {
+            for t in 0..3 {
+                for j in 0..d {
+                    ob[h * 3 * d + t * d + j] = b[t * c + h * d + j];
+                }
+            }
+        }
+    }
+}
+
+/// Number of patches of `n` points with patch size `p`.
+pub const fn patch_count(n: usize, p: usize) -> usize {
+    if n == 0 {
+        0
+    } else if n <= p {
+        1
+    } else {
+        n.div_ceil(p)
+    }
+}
+
+/// Patch `t` of `n` points: `(start, len, take_lo, take_hi)` in sorted
+/// positions; the patch holds `start .. start + len` and writes the output of
+/// positions `start + take_lo .. start + take_hi`.
+pub const fn patch_span(n: usize, p: usize, t: usize) -> (usize, usize, usize, usize) {
+    if n <= p {
+        (0, n, 0, n)
+    } else if (t + 1) * p <= n {
+        (t * p, p, 0, p)
+    } else {
+        let r = n % p;
+        (n - p, p, p - r, p)
+    }
+}
+
+/// Per-worker scratch floats for channels `c`, `heads`, patch size `p`
+/// (points per patch `min(N, p)`, so `p` bounds it).
+pub const fn scratch_len(c: usize, heads: usize, p: usize) -> usize {
+    let d = c / heads;
+    let mq = QUERY_BLOCK;
+    let k_max = if c > p { c } else { p };
+    p * c + p * 3 * d + NR + mq * d + p * mq + 2 * mq + gemm_scratch_len(if k_max > d { k_max } else { d })
+}
+
+/// Optional LayerNorm applied to each gathered row (pre-norm blocks).
+pub type RowNorm<'a> = Option<(&'a [f32], &'a [f32])>;
+
+/// Attention of `x` (`n x C`, input order) along `order` (sorted position ->
+/// point) with patch size `patch`; writes `out` (`n x C`, input order).
+#[allow(clippy::too_many_arguments)]
+pub fn attention(
+    exec: &dyn Executor,
+    x: &[f32],
+    n: usize,
+    norm: RowNorm<'_>,
+    order: &[u32],
+    patch: usize,
+    w: &AttentionWeights<'_>,
+    out: &mut [f32],
+    scratch: &PerWorker<'_, f32>,
+) -> Result<()> {
+    let (c, heads) = (w.channels, w.heads);
+    if heads == 0 || !c.is_multiple_of(heads) || patch == 0 {
+        return Err(Error::BadConfig { field: "attention", reason: "channels must be a positive multiple of heads" });
+    }
+    let need = scratch_len(c, heads, patch.min(n.max(1)));
+    for (what, got, want) in [
+        ("attention.x", x.len(), n * c),
+        ("attention.out", out.len(), n * c),
+        ("attention.order", order.len(), n),
+        ("attention.qkv", w.qkv.len(), qkv_packed_len(c, heads)),
+        ("attention.scratch", scratch.stride(), need),
+    ] {
+        if got < want {
+            return Err(Error::ShapeMismatch { what, expected: want, got });
+        }
+    }
+    if order[..n].iter().any(|&i| i as usize >= n) {
+        return Err(Error::BadConfig { field: "attention.order", reason: "not a permutation of the points" });
+    }
+    let shared = SharedMut::new(&mut out[..n * c]);
+    let failed = core::sync::atomic::AtomicBool::new(false);
+    let patches = patch_count(n, patch);
+    exec.run(patches * heads, &|task, worker| {
+        let (t, h) = (task / heads, task % heads);
+        // SAFETY: the worker's scratch slot is used by this task only.
+        let s = unsafe { scratch.slot(worker) };
+        if patch_head(x, n, norm, order, patch, w, t, h, &shared, s).is_err() {
+            failed.store(true, core::sync::atomic::Ordering::Relaxed);
+        }
+    });
+    if failed.into_inner() {
+        return Err(Error::ShapeMismatch { what: "attention.task", expected: 0, got: 0 });
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn patch_head(
+    x: &[f32],
+    n: usize,
+    norm: RowNorm<'_>,
+    order: &[u32],
+    patch: usize,
+    w: &AttentionWeights<'_>,
+    t: usize,
+    h: usize,
+    out: &SharedMut<'_, f32>,
+    s: &mut [f32],
+) -> Result<()> {
+    let (c, heads) = (w.channels, w.heads);
+    let d = c / heads;
+    let (start, len, lo, hi) = patch_span(n, patch, t);
+    let mq = QUERY_BLOCK;
+    let (xs, s) = s.split_at_mut(if norm.is_some() { len * c } else { 0 });
+    // qkv has NR floats of padding: the V panel view reads 16 lanes per row.
+    let (qkv, s) = s.split_at_mut(len * 3 * d + NR);
+    let (qp, s) = s.split_at_mut(mq * d);
+    let (st, s) = s.split_at_mut(len * mq);
+    let (inv, s) = s.split_at_mut(mq);
+    let (sums, gs) = s.split_at_mut(mq);
+    let per = kernels::packed_len(3 * d, c);
+    let wh = kernels::PackedMatrix { data: &w.qkv[h * per..(h + 1) * per], n: 3 * d, k: c };
+    let bias = w.qkv_bias.map(|b| &b[h * 3 * d..(h + 1) * 3 * d]);
+    let isa = kernels::isa();
+    let epi = Epilogue { bias, accumulate: false, c_rows: None, row_scale: None };
+    if let Some((g, b)) = norm {
+        for (i, row) in xs.chunks_exact_mut(c).enumerate() {
+            let p = order[start + i] as usize;
+            row.copy_from_slice(&x[p * c..(p + 1) * c]);
+        }
+        super::norm::layer_norm_inplace(xs, c, g, b);
+        kernels::gemm(len, xs, c, &wh, &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
+    } else {
+        // Gather the patch's rows inside the GEMM.
+        let a = MatA { data: x, ld: c, trans: false, rows: Some(&order[start..start + len]) };
+        gemm_ex(isa, Shape::Tall, len, a, wh.panels(), &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
+    }
+    let mut q0 = lo;
+    while q0 < hi {
+        let m = mq.min(hi - q0);
+        let mp = m.div_ceil(NR) * NR;
+        kernels::pack_nk(&qkv[q0 * 3 * d..], m, d, 3 * d, &mut qp[..mp * d]);
+        for v in qp[..mp * d].iter_mut() {
+            *v *= w.scale;
+        }
+        let q_panels = Panels { data: &qp[..mp * d], n: mp, k: d, row_stride: NR, panel_stride: NR * d };
+        let keys = MatA { data: &qkv[d..], ld: 3 * d, trans: false, rows: None };
+        gemm_ex(isa, Shape::Tall, len, keys, q_panels, &mut st[..len * mp], mp, Epilogue::default(), gs)?;
+        if !kernels::softmax::exp_shift_sum_cols(&mut st[..len * mp], len, mp, &mut sums[..mp]) {
+            return Err(Error::ShapeMismatch { what: "attention.softmax", expected: mp, got: sums.len() });
+        }
+        for (r, &z) in inv[..m].iter_mut().zip(&sums[..m]) {
+            *r = 1.0 / z;
+        }
+        // O [m x D] = P [m x len] V [len x D]: P(q, p) = st[p mp + q] read in
+        // place, V rows as one 16-lane panel, rows scattered to the points.
+        let p_t = MatA { data: &st[..len * mp], ld: mp, trans: true, rows: None };
+        let v = Panels { data: &qkv[2 * d..], n: d, k: len, row_stride: 3 * d, panel_stride: NR };
+        let rows = &order[start + q0..start + q0 + m];
+        let epi = Epilogue { bias: None, accumulate: false, c_rows: Some(rows), row_scale: Some(&inv[..m]) };
+        // SAFETY: the view starts at column h D of `out`; this task alone
+        // writes rows `rows` (its patch's output positions) at columns
+        // h D .. h D + D (its head), so concurrent tasks touch disjoint floats.
+        unsafe {
+            let base = out.as_ptr().add(h * d);
+            kernels::gemm_ex_raw(isa, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
+        }
+        q0 += m;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::kernels::{Serial, ThreadPool};
+    use std::vec::Vec;
+
+    /// Naive reference: for each sorted position, its owning patch per the
+    /// rule, then per head a full softmax over that patch (f64).
+    #[allow(clippy::too_many_arguments)]
+    fn naive(
+        x: &[f32],
+        n: usize,
+        c: usize,
+        heads: usize,
+        order: &[u32],
+        p: usize,
+        w: &[f32],
+        b: &[f32],
+        scale: f32,
+    ) -> Vec<f32> {
+        let d = c / heads;
+        let qkv: Vec<f64> = (0..n)
+            .flat_map(|i| {
+                (0..3 * c)
+                    .map(move |o| (0..c).map(|k| x[i * c + k] as f64 * w[o * c + k] as f64).sum::<f64>() + b[o] as f64)
+            })
+            .collect();
+        let mut out = vec![0.0f32; n * c];
+        for pos in 0..n {
+            let (start, len) = if n <= p {
+                (0, n)
+            } else if pos < n / p * p {
+                (pos / p * p, p)
+            } else {
+                (n - p, p)
+            };
+            let qi = order[pos] as usize;
+            for h in 0..heads {
+                let q: Vec<f64> = (0..d).map(|j| ((qkv[qi * 3 * c + h * d + j] as f32) * scale) as f64).collect();
+                let scores: Vec<f64> = (start..start + len)
+                    .map(|kp| {
+                        let ki = order[kp] as usize;
+                        (0..d).map(|j| q[j] * qkv[ki * 3 * c + c + h * d + j]).sum::<f64>()
+                    })
+                    .collect();
+                let m = scores.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = scores.iter().map(|s| (s - m).exp()).collect();
+                let z: f64 = e.iter().sum();
+                for j in 0..d {
+                    let v: f64 = (start..start + len)
+                        .zip(&e)
+                        .map(|(kp, ev)| ev * qkv[order[kp] as usize * 3 * c + 2 * c + h * d + j])
+                        .sum();
+                    out[qi * c + h * d + j] = (v / z) as f32;
+                }
+            }
+        }
+        out
+    }
+
+    fn case(n: usize, c: usize, heads: usize, p: usize, threads: usize) -> (Vec<f32>, Vec<f32>) {
+        let mut seed = (n * 131 + c * 7 + p) as u64 | 1;
+        let mut rnd = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            ((seed >> 40) % 2001) as f32 / 1000.0 - 1.0
+        };
+        let x: Vec<f32> = (0..n * c).map(|_| rnd()).collect();
+        let w: Vec<f32> = (0..3 * c * c).map(|_| rnd() * 0.5).collect();
+        let b: Vec<f32> = (0..3 * c).map(|_| rnd() * 0.1).collect();
+        // A permutation: i -> (i * a + 3) mod n with gcd(a, n) = 1.
+        let a = (1..n.max(2)).rev().find(|a| gcd(*a, n) == 1).unwrap_or(1);
+        let order: Vec<u32> = (0..n).map(|i| ((i * a + 3) % n) as u32).collect();
+        let scale = (1.0 / ((c / heads) as f64).sqrt()) as f32;
+        let mut pw = vec![0.0; qkv_packed_len(c, heads)];
+        let mut pb = vec![0.0; 3 * c];
+        pack_qkv(&w, Some(&b), c, heads, &mut pw, Some(&mut pb));
+        let aw = AttentionWeights { qkv: &pw, qkv_bias: Some(&pb), channels: c, heads, scale };
+        let len = scratch_len(c, heads, p.min(n));
+        let mut sbuf = vec![0.0; len * threads];
+        let scratch = PerWorker::new(&mut sbuf, threads);
+        let mut out = vec![f32::NAN; n * c];
+        if threads == 1 {
+            attention(&Serial, &x, n, None, &order, p, &aw, &mut out, &scratch).unwrap();
+        } else {
+            let pool = ThreadPool::new(threads).unwrap();
+            attention(&pool, &x, n, None, &order, p, &aw, &mut out, &scratch).unwrap();
+        }
+        (out, naive(&x, n, c, heads, &order, p, &w, &b, scale))
+    }
+
+    fn gcd(a: usize, b: usize) -> usize {
+        if b == 0 {
+            a
+        } else {
+            gcd(b, a % b)
+        }
+    }
+
+    #[test]
+    fn patch_rule() {
+        assert_eq!(patch_count(5, 8), 1);
+        assert_eq!(patch_span(5, 8, 0), (0, 5, 0, 5));
+        assert_eq!(patch_count(16, 8), 2);
+        assert_eq!(patch_span(16, 8, 1), (8, 8, 0, 8));
+        assert_eq!(patch_count(19, 8), 3);
+        assert_eq!(patch_span(19, 8, 2), (11, 8, 5, 8));
+    }
+
+    #[test]
+    fn matches_naive_per_patch() {
+        for &(n, c, heads, p) in &[
+            (30, 16, 2, 64),
+            (64, 32, 2, 64),
+            (128, 32, 2, 64),
+            (200, 16, 1, 64),
+            (203, 48, 3, 64),
+            (150, 64, 4, 20),
+            (77, 8, 1, 7),
+        ] {
+            let (got, want) = case(n, c, heads, p, 1);
+            let err = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0.0, f32::max);
+            assert!(err < 2e-5, "n {n} c {c} h {heads} p {p}: err {err}");
+        }
+    }
+
+    #[test]
+    fn thread_count_does_not_change_bits() {
+        let (a, _) = case(203, 32, 2, 48, 1);
+        let (b, _) = case(203, 32, 2, 48, 3);
+        assert_eq!(a, b);
+    }
+}

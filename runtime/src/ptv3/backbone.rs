@@ -1,0 +1,631 @@
+//! The PTv3 backbone: exact arena plan, checkpoint loading, forward pass.
+//!
+//! Everything is carved in [`Backbone::new`] from the caller's arena in the
+//! order [`Backbone::plan`] counts it, so `plan(cfg, limits).bytes()` equals
+//! the arena's high-water mark exactly; [`Backbone::forward`] never carves
+//! and never allocates. Per level `s` the plan holds `caps[s]` points
+//! ([`Limits::level_capacities`]).
+//!
+//! Forward (ptv3.md, "Network"): serialization of the input voxels ->
+//! embedding (SubMConv k5 -> BN -> GELU) -> encoder stages (pooling, blocks)
+//! -> decoder stages (unpooling, blocks) -> `N x out_channels` in input
+//! order. A tap callback sees every stage's features and coordinates.
+
+use super::block::{self, Ctx};
+use super::config::{DecoderCpe, Limits, Ptv3Config, MAX_STAGES};
+use super::layout::{self, Layout, ModelW};
+use super::timing::{Op, OpTimes, Timer};
+use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
+use crate::arena::{Arena, Plan};
+use crate::error::{check_finite, BadValue, Error, Result};
+use crate::kernels::PackedMatrix;
+use crate::kernels::{Executor, PerWorker, SharedMut};
+use crate::nn::activation::gelu_inplace;
+use crate::nn::linear::{par_rows, Linear, ROWS};
+use crate::nn::norm::batch_norm_inplace;
+use crate::nn::pooling::{self, Bn, LevelCodes, PooledLevel, Unpool};
+use crate::sparse::coord_table::CoordTable;
+use crate::sparse::kernel_map::{lex_sort, KernelMap, LexNeighbors};
+use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
+use crate::sparse::subm_conv::{self, ConvWeights};
+use heapless::Vec;
+
+/// A voxel coordinate the backbone accepts (`[u32; 3]`, or `[i32; 3]` with
+/// negative values rejected).
+pub trait GridCoord: Copy + Sync {
+    /// The coordinate, or the axis of a negative component.
+    fn get(self) -> core::result::Result<[u32; 3], usize>;
+}
+
+impl GridCoord for [u32; 3] {
+    #[inline]
+    fn get(self) -> core::result::Result<[u32; 3], usize> {
+        Ok(self)
+    }
+}
+
+impl GridCoord for [i32; 3] {
+    #[inline]
+    fn get(self) -> core::result::Result<[u32; 3], usize> {
+        match self.iter().position(|&v| v < 0) {
+            Some(a) => Err(a),
+            None => Ok([self[0] as u32, self[1] as u32, self[2] as u32]),
+        }
+    }
+}
+
+/// Which stage a [`Tap`] shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Stage {
+    /// After the embedding (level 0).
+    Embedding,
+    /// After encoder stage `s` (its last block).
+    Encoder(usize),
+    /// After decoder stage `s`.
+    Decoder(usize),
+}
+
+/// A stage output: `grid_coord.len()` rows of `channels` features, rows in
+/// the level's order (input order at level 0, ascending shifted order-0
+/// code for pooled levels).
+#[derive(Clone, Copy, Debug)]
+pub struct Tap<'t> {
+    /// The stage.
+    pub stage: Stage,
+    /// Voxel coordinates of the level (pooled: `coord >> shift`).
+    pub grid_coord: &'t [[u32; 3]],
+    /// `grid_coord.len() x channels` features.
+    pub feat: &'t [f32],
+    /// Feature width.
+    pub channels: usize,
+}
+
+/// Everything the plan and the constructor size from `(cfg, limits)`.
+struct Sizes {
+    caps: Vec<usize, MAX_STAGES>,
+    orders: usize,
+    threads: usize,
+    layout: Layout,
+    work: usize,
+    y: usize,
+    fs: usize,
+    us: usize,
+}
+
+fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
+    cfg.validate()?;
+    if limits.max_points == 0 {
+        return Err(Error::BadConfig { field: "max_points", reason: "must be at least 1" });
+    }
+    if limits.threads == 0 {
+        return Err(Error::BadConfig { field: "threads", reason: "must be at least 1" });
+    }
+    let mut layout = Layout::default();
+    layout::walk(cfg, &mut layout)?;
+    if layout.cursor > u32::MAX as usize {
+        return Err(Error::CapacityExceeded { what: "weights", capacity: u32::MAX as usize });
+    }
+    let caps = limits.level_capacities(cfg);
+    let s_count = cfg.stages();
+    let last = s_count - 1;
+    let mut work = 0;
+    let mut y = layout.staging;
+    let mut fs = subm_conv::scratch_f32(5, cfg.in_channels, cfg.enc_channels[0]);
+    let blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
+        *y = (*y).max(cap * c);
+        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap)));
+    };
+    for s in 0..s_count {
+        work = work.max(caps[s] * cfg.enc_channels[s]);
+        blocks(&mut fs, &mut y, caps[s], cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s]);
+        if s > 0 {
+            fs = fs.max(pooling::pool_scratch_len(cfg.enc_channels[s - 1], cfg.enc_channels[s]));
+        }
+    }
+    for s in 0..last {
+        let d = cfg.dec_channels[s];
+        work = work.max(caps[s] * d);
+        y = y.max(caps[s + 1] * d);
+        blocks(&mut fs, &mut y, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
+        fs = fs.max(pooling::unpool_scratch_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
+    }
+    let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
+    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us })
+}
+
+/// One resolution level's buffers.
+struct Level<'a> {
+    coords: &'a mut [[u32; 3]],
+    /// Argsort of order `k` at `orders[k cap ..]`.
+    orders: &'a mut [u32],
+    kmap: KernelMap<'a>,
+    /// Cluster (in the next level) of each point; empty for the last level.
+    cluster_of: &'a mut [u32],
+    cap: usize,
+    n: usize,
+}
+
+/// The PTv3 backbone with its weights and buffers in a caller arena.
+pub struct Backbone<'a> {
+    cfg: Ptv3Config,
+    limits: Limits,
+    model: ModelW,
+    weights: &'a [f32],
+    levels: Vec<Level<'a>, MAX_STAGES>,
+    skip: Vec<&'a mut [f32], MAX_STAGES>,
+    work_a: &'a mut [f32],
+    work_b: &'a mut [f32],
+    y: &'a mut [f32],
+    codes: [&'a mut [u64]; 2],
+    keys: &'a mut [Keyed],
+    keys_tmp: &'a mut [Keyed],
+    starts: &'a mut [u32],
+    table: CoordTable<'a>,
+    lex_keys: &'a mut [u64],
+    lex: &'a mut [u32],
+    fscratch: &'a mut [f32],
+    uscratch: &'a mut [u32],
+}
+
+impl core::fmt::Debug for Backbone<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "Backbone({} stages, {} weight floats)", self.cfg.stages(), self.weights.len())
+    }
+}
+
+/// Arena bytes by purpose (the parts add up to [`Backbone::plan`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PlanBreakdown {
+    /// Packed weights.
+    pub weights: usize,
+    /// Level structure: coordinates, orders, kernel maps, clusters, codes, table.
+    pub structure: usize,
+    /// Feature buffers (skips, work buffers, `y`).
+    pub features: usize,
+    /// Per-worker scratch.
+    pub scratch: usize,
+}
+
+impl PlanBreakdown {
+    /// Sum of the parts.
+    pub fn total(&self) -> usize {
+        self.weights + self.structure + self.features + self.scratch
+    }
+}
+
+impl<'a> Backbone<'a> {
+    /// Arena bytes of a backbone for `cfg` and `limits`, by purpose.
+    pub fn plan_breakdown(cfg: &Ptv3Config, limits: &Limits) -> Result<PlanBreakdown> {
+        let z = sizes(cfg, limits)?;
+        let s_count = cfg.stages();
+        let mc = z.caps[0];
+        let k = z.orders;
+        let mut w = Plan::new();
+        w.add::<f32>(z.layout.cursor);
+        let mut st = Plan::new();
+        for (s, &cap) in z.caps.iter().enumerate() {
+            st.add::<[u32; 3]>(cap).add::<u32>(k * cap).add_plan(KernelMap::plan(cap, 3));
+            st.add::<u32>(if s + 1 < s_count { cap } else { 0 });
+        }
+        st.add::<u64>(k * mc).add::<u64>(k * mc).add::<Keyed>(mc).add::<Keyed>(mc).add::<u32>(mc + 1);
+        st.add_plan(CoordTable::plan(mc));
+        st.add::<u64>(mc).add::<u32>(mc);
+        let mut fe = Plan::new();
+        for s in 0..s_count - 1 {
+            fe.add::<f32>(z.caps[s] * cfg.enc_channels[s]);
+        }
+        fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y);
+        let mut sc = Plan::new();
+        sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads);
+        Ok(PlanBreakdown { weights: w.bytes(), structure: st.bytes(), features: fe.bytes(), scratch: sc.bytes() })
+    }
+
+    /// The exact arena plan (from a 64-byte aligned start).
+    pub fn plan(cfg: &Ptv3Config, limits: &Limits) -> Result<Plan> {
+        let b = Self::plan_breakdown(cfg, limits)?;
+        let mut p = Plan::new();
+        // Each part is a sum of 64-byte rounded carves, so the sum is exact.
+        p.add::<u8>(b.weights).add::<u8>(b.structure).add::<u8>(b.features).add::<u8>(b.scratch);
+        Ok(p)
+    }
+
+    /// `plan(cfg, limits).bytes()`.
+    pub fn arena_bytes(cfg: &Ptv3Config, limits: &Limits) -> Result<usize> {
+        Ok(Self::plan(cfg, limits)?.bytes())
+    }
+
+    /// Checks `src` against `cfg` (every problem counted; see
+    /// [`super::weights::WeightReport`] for the names), then carves all
+    /// buffers and loads the packed weights.
+    pub fn new(
+        cfg: &Ptv3Config,
+        limits: &Limits,
+        src: &dyn WeightSource,
+        opts: LoadOptions<'_>,
+        arena: &mut Arena<'a>,
+    ) -> Result<Self> {
+        let z = sizes(cfg, limits)?;
+        let counts = check_weights(cfg, src, opts, None, &mut |_| {})?;
+        if !counts.is_clean() {
+            return Err(counts.error());
+        }
+        let s_count = cfg.stages();
+        let mc = z.caps[0];
+        let k = z.orders;
+        let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
+        let mut levels: Vec<Level<'a>, MAX_STAGES> = Vec::new();
+        for (s, &cap) in z.caps.iter().enumerate() {
+            let coords = arena.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
+            let orders = arena.alloc::<u32>("ptv3.level.orders", k * cap)?;
+            let kmap = KernelMap::new(cap, 3, arena)?;
+            let cluster_of = arena.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
+            let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
+        }
+        let codes = [arena.alloc::<u64>("ptv3.codes", k * mc)?, arena.alloc::<u64>("ptv3.codes", k * mc)?];
+        let keys = arena.alloc::<Keyed>("ptv3.sort", mc)?;
+        let keys_tmp = arena.alloc::<Keyed>("ptv3.sort", mc)?;
+        let starts = arena.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
+        let table = CoordTable::new(mc, arena)?;
+        let lex_keys = arena.alloc::<u64>("ptv3.lex_keys", mc)?;
+        let lex = arena.alloc::<u32>("ptv3.lex", mc)?;
+        let mut skip: Vec<&'a mut [f32], MAX_STAGES> = Vec::new();
+        for s in 0..s_count - 1 {
+            let _ = skip.push(arena.alloc::<f32>("ptv3.skip", z.caps[s] * cfg.enc_channels[s])?);
+        }
+        let work_a = arena.alloc::<f32>("ptv3.work", z.work)?;
+        let work_b = arena.alloc::<f32>("ptv3.work", z.work)?;
+        let y = arena.alloc::<f32>("ptv3.y", z.y)?;
+        let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
+        let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
+        // Load: the `y` buffer doubles as the staging area of raw tensors.
+        let mut sink =
+            LoadSink { src, opts, weights: &mut weights[..], staging: &mut y[..], layout: Layout::default() };
+        let model = layout::walk(cfg, &mut sink)?;
+        let weights: &'a [f32] = weights;
+        Ok(Backbone {
+            cfg: cfg.clone(),
+            limits: *limits,
+            model,
+            weights,
+            levels,
+            skip,
+            work_a,
+            work_b,
+            y,
+            codes,
+            keys,
+            keys_tmp,
+            starts,
+            table,
+            lex_keys,
+            lex,
+            fscratch,
+            uscratch,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &Ptv3Config {
+        &self.cfg
+    }
+
+    /// The limits the arena was planned for.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// Runs the backbone: `grid_coord` (`N` distinct voxels), `feat`
+    /// (`N x in_channels`) -> `out` (`N x out_channels`, input order).
+    pub fn forward<C: GridCoord>(
+        &mut self,
+        grid_coord: &[C],
+        feat: &[f32],
+        out: &mut [f32],
+        exec: &dyn Executor,
+    ) -> Result<()> {
+        self.forward_with_taps(grid_coord, feat, out, exec, &mut |_| {})
+    }
+
+    /// [`Backbone::forward`], calling `tap` after the embedding and after
+    /// every encoder and decoder stage.
+    pub fn forward_with_taps<C: GridCoord>(
+        &mut self,
+        grid_coord: &[C],
+        feat: &[f32],
+        out: &mut [f32],
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&Tap<'_>),
+    ) -> Result<()> {
+        self.forward_full(grid_coord, feat, out, exec, tap, None).map(|_| ())
+    }
+
+    /// [`Backbone::forward`] with per-operation timing read from `clock`
+    /// (any monotonic tick counter); returns the ticks per [`Op`].
+    pub fn forward_timed<C: GridCoord>(
+        &mut self,
+        grid_coord: &[C],
+        feat: &[f32],
+        out: &mut [f32],
+        exec: &dyn Executor,
+        clock: fn() -> u64,
+    ) -> Result<OpTimes> {
+        self.forward_full(grid_coord, feat, out, exec, &mut |_| {}, Some(clock))
+    }
+
+    fn forward_full<C: GridCoord>(
+        &mut self,
+        grid_coord: &[C],
+        feat: &[f32],
+        out: &mut [f32],
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&Tap<'_>),
+        clock: Option<fn() -> u64>,
+    ) -> Result<OpTimes> {
+        let n = grid_coord.len();
+        let cfg = &self.cfg;
+        let (cin, cout) = (cfg.in_channels, cfg.out_channels());
+        if n == 0 {
+            return Err(Error::EmptyInput { what: "grid_coord" });
+        }
+        if n > self.limits.max_points {
+            return Err(Error::CapacityExceeded { what: "grid_coord", capacity: self.limits.max_points });
+        }
+        if feat.len() != n * cin {
+            return Err(Error::ShapeMismatch { what: "feat", expected: n * cin, got: feat.len() });
+        }
+        if out.len() != n * cout {
+            return Err(Error::ShapeMismatch { what: "out", expected: n * cout, got: out.len() });
+        }
+        if exec.workers() > self.limits.threads {
+            return Err(Error::BadConfig {
+                field: "threads",
+                reason: "the executor has more workers than Limits::threads",
+            });
+        }
+        check_finite("feat", feat)?;
+        let l0 = &mut self.levels[0];
+        for (i, (dst, c)) in l0.coords.iter_mut().zip(grid_coord).enumerate() {
+            *dst = c.get().map_err(|a| Error::BadValue {
+                what: "grid_coord",
+                index: 3 * i + a,
+                kind: BadValue::Negative,
+            })?;
+            if let Some(g) = self.limits.grid {
+                for a in 0..3 {
+                    if dst[a] >= g[a] {
+                        return Err(Error::OutOfRange {
+                            what: "grid_coord",
+                            index: 3 * i + a,
+                            value: dst[a] as usize,
+                            limit: g[a] as usize,
+                        });
+                    }
+                }
+            }
+        }
+        l0.n = n;
+        let mut timer = Timer::new(clock);
+        run(self, feat, out, exec, tap, &mut timer)?;
+        Ok(timer.times)
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+/// Sorts `k` orders of `n` codes (`codes[k mc ..]`) into `orders[k cap ..]`.
+fn sort_orders(
+    codes: &[u64],
+    mc: usize,
+    k: usize,
+    n: usize,
+    bits: u32,
+    lv: &mut Level<'_>,
+    keys: &mut [Keyed],
+    tmp: &mut [Keyed],
+) -> Result<()> {
+    for o in 0..k {
+        sort_by_code(&codes[o * mc..o * mc + n], bits, keys, tmp, &mut lv.orders[o * lv.cap..o * lv.cap + n])?;
+    }
+    Ok(())
+}
+
+fn bn<'w>(w: &'w [f32], n: &layout::NormW) -> Bn<'w> {
+    Bn { scale: n.a.of(w), shift: n.b.of(w) }
+}
+
+fn linear<'w>(w: &'w [f32], l: &layout::LinW) -> Linear<'w> {
+    Linear { w: PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }, bias: l.b.map(|b| b.of(w)) }
+}
+
+/// Rows of `x` (`c` wide): BN then GELU, in parallel.
+fn bn_gelu(exec: &dyn Executor, x: &mut [f32], rows: usize, c: usize, b: &Bn<'_>) -> Result<()> {
+    let xs = SharedMut::new(&mut x[..rows * c]);
+    par_rows(exec, rows, ROWS, &|r0, m, _| {
+        // SAFETY: rows r0..r0+m belong to this task.
+        let xr = unsafe { xs.part(r0 * c, m * c) };
+        batch_norm_inplace(xr, c, b.scale, b.shift);
+        gelu_inplace(xr);
+        Ok(())
+    })
+}
+
+/// The forward pass proper (inputs validated, level-0 coordinates stored).
+fn run(
+    bb: &mut Backbone<'_>,
+    feat: &[f32],
+    out: &mut [f32],
+    exec: &dyn Executor,
+    tap: &mut dyn FnMut(&Tap<'_>),
+    timer: &mut Timer,
+) -> Result<()> {
+    let Backbone {
+        cfg,
+        limits,
+        model,
+        weights,
+        levels,
+        skip,
+        work_a,
+        work_b,
+        y,
+        codes,
+        keys,
+        keys_tmp,
+        starts,
+        table,
+        lex_keys,
+        lex,
+        fscratch,
+        uscratch,
+    } = bb;
+    let w: &[f32] = weights;
+    let s_count = cfg.stages();
+    let k = cfg.order.len();
+    let mc = levels[0].cap;
+    let fs = PerWorker::new(&mut fscratch[..], limits.threads);
+    let us = PerWorker::new(&mut uscratch[..], limits.threads);
+    let ctx = Ctx { exec, w, fs: &fs, us: &us, pre_norm: cfg.pre_norm };
+    let mut work_a: &mut [f32] = work_a;
+    let mut work_b: &mut [f32] = work_b;
+
+    // Serialization of level 0.
+    let n0 = levels[0].n;
+    let mut depth = depth_of(&levels[0].coords[..n0])?;
+    table.build("grid_coord", &levels[0].coords[..n0])?;
+    let mut cur = 0usize;
+    {
+        let coords = &levels[0].coords[..n0];
+        let dst = SharedMut::new(&mut codes[0][..]);
+        let orders = &cfg.order;
+        exec.run(k, &|o, _| {
+            // SAFETY: order o alone writes codes[o mc .. o mc + n0].
+            let d = unsafe { dst.part(o * mc, n0) };
+            for (v, &c) in d.iter_mut().zip(coords) {
+                *v = orders[o].code(c, depth);
+            }
+        });
+    }
+    sort_orders(codes[0], mc, k, n0, 3 * depth, &mut levels[0], keys, keys_tmp)?;
+    timer.lap(Op::Structure);
+
+    // Embedding.
+    let c0 = cfg.enc_channels[0];
+    {
+        let x0: &mut [f32] = if s_count > 1 { &mut skip[0][..] } else { &mut work_a[..] };
+        lex_sort(&levels[0].coords[..n0], lex_keys, lex, keys, keys_tmp)?;
+        let nb = LexNeighbors::new(&levels[0].coords[..n0], &lex[..n0], &lex_keys[..n0], 5)?;
+        let stem = ConvWeights { packed: model.stem.w.of(w), bias: None, k: 5, cin: cfg.in_channels, cout: c0 };
+        subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], exec, &fs, &us)?;
+        bn_gelu(exec, x0, n0, c0, &bn(w, &model.stem_bn))?;
+        timer.lap(Op::Embedding);
+        tap(&Tap { stage: Stage::Embedding, grid_coord: &levels[0].coords[..n0], feat: &x0[..n0 * c0], channels: c0 });
+    }
+
+    // Encoder.
+    for s in 0..s_count {
+        let c = cfg.enc_channels[s];
+        if s > 0 {
+            let p = cfg.pool_shift(s);
+            let p = if p > depth { 0 } else { p };
+            let (fine_lv, rest) = levels.split_at_mut(s);
+            let fine_lv = &mut fine_lv[s - 1];
+            let lv = &mut rest[0];
+            let nf = fine_lv.n;
+            let (ca, cb) = codes.split_at_mut(1);
+            let (src_codes, dst_codes) = if cur == 0 { (&*ca[0], &mut *cb[0]) } else { (&*cb[0], &mut *ca[0]) };
+            let fine = LevelCodes {
+                codes: src_codes,
+                stride: mc,
+                orders: k,
+                n: nf,
+                order0: &fine_lv.orders[..nf],
+                coords: &fine_lv.coords[..nf],
+            };
+            let mut pooled = PooledLevel {
+                cluster_of: &mut fine_lv.cluster_of[..],
+                starts: &mut starts[..],
+                coords: &mut lv.coords[..],
+                codes: dst_codes,
+                stride: mc,
+            };
+            let m = pooling::pool_structure(&fine, p, &mut pooled)?;
+            depth -= p;
+            lv.n = m;
+            sort_orders(dst_codes, mc, k, m, 3 * depth, lv, keys, keys_tmp)?;
+            timer.lap(Op::Structure);
+            let down = model.down[s].ok_or(Error::BadConfig { field: "stride", reason: "missing pooling" })?;
+            let (xs_prev, xs_rest) = skip.split_at_mut(s);
+            let x_prev: &[f32] = &xs_prev[s - 1][..];
+            let x: &mut [f32] = if s + 1 < s_count { &mut xs_rest[0][..] } else { &mut work_a[..] };
+            pooling::pool_features(
+                exec,
+                x_prev,
+                &fine,
+                starts,
+                m,
+                &linear(w, &down.proj),
+                &bn(w, &down.bn),
+                &mut x[..m * c],
+                &fs,
+            )?;
+            timer.lap(Op::Pooling);
+            cur = 1 - cur;
+        }
+        let lv = &mut levels[s];
+        let n = lv.n;
+        if s > 0 {
+            lex_sort(&lv.coords[..n], lex_keys, lex, keys, keys_tmp)?;
+        }
+        let nb3 = LexNeighbors::new(&lv.coords[..n], &lex[..n], &lex_keys[..n], 3)?;
+        lv.kmap.build_from(&nb3, exec)?;
+        timer.lap(Op::Structure);
+        let x: &mut [f32] = if s + 1 < s_count { &mut skip[s][..] } else { &mut work_a[..] };
+        let (b0, b1) = model.enc_blocks[s];
+        for b in &model.blocks[b0..b1] {
+            let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
+            block::run(&ctx, b, x, y, work_b, false, n, &lv.kmap, order, timer)?;
+        }
+        tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
+    }
+
+    // Decoder: work_a holds the coarser level's features.
+    for s in (0..s_count - 1).rev() {
+        let d = cfg.dec_channels[s];
+        let up = model.up[s];
+        let layer = Unpool {
+            proj: linear(w, &up.proj),
+            bn: bn(w, &up.bn),
+            proj_skip: linear(w, &up.skip),
+            bn_skip: bn(w, &up.skip_bn),
+        };
+        let m = levels[s + 1].n;
+        let lv = &levels[s];
+        let n = lv.n;
+        pooling::unpool_coarse(exec, &work_a[..], m, &layer, &mut y[..], &fs)?;
+        let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
+        let keep_a = if keep { Some(&mut work_a[..n * d]) } else { None };
+        pooling::unpool_parent(
+            exec,
+            &skip[s][..],
+            n,
+            &lv.cluster_of[..n],
+            &layer,
+            &y[..m * d],
+            m,
+            &mut work_b[..n * d],
+            keep_a,
+            &fs,
+        )?;
+        timer.lap(Op::Unpooling);
+        let (b0, b1) = model.dec_blocks[s];
+        for (i, b) in model.blocks[b0..b1].iter().enumerate() {
+            let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
+            block::run(&ctx, b, work_b, y, work_a, keep && i == 0, n, &lv.kmap, order, timer)?;
+        }
+        tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &work_b[..n * d], channels: d });
+        core::mem::swap(&mut work_a, &mut work_b);
+    }
+    let cout = cfg.out_channels();
+    out.copy_from_slice(&work_a[..n0 * cout]);
+    Ok(())
+}

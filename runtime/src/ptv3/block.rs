@@ -1,0 +1,171 @@
+//! One PTv3 transformer block (ptv3.md, "Block"), pre- or post-norm:
+//!
+//! ```text
+//! x = x + LN_cpe(Linear_cpe(SubMConv3x3x3_cpe(x)))
+//! x = x + Proj(Attention(LN1(x)))        (post-norm: x = LN1(x + Proj(Attention(x))))
+//! x = x + FC2(GELU(FC1(LN2(x))))         (post-norm: x = LN2(x + FC2(GELU(FC1(x)))))
+//! ```
+//!
+//! `x` is updated in place; `y` (`n x C`) holds the conv and attention
+//! outputs, `h` (`n x C`) the LayerNorm-ed attention input (and, on entry,
+//! the conv input when `conv_from_h`); everything else is per-worker scratch
+//! ([`scratch_len`]).
+
+use super::layout::BlockW;
+use super::timing::{Op, Timer};
+use crate::error::Result;
+use crate::kernels::{gemm, gemm_scratch_len, Epilogue, Executor, PackedMatrix, PerWorker, SharedMut};
+use crate::nn::activation::gelu_inplace;
+use crate::nn::attention::{self, AttentionWeights};
+use crate::nn::linear::{par_rows, ROWS};
+use crate::nn::norm::layer_norm_inplace;
+use crate::sparse::kernel_map::Neighbors;
+use crate::sparse::subm_conv::{self, ConvWeights};
+
+/// What every block of a forward pass shares.
+pub(crate) struct Ctx<'r> {
+    pub exec: &'r dyn Executor,
+    pub w: &'r [f32],
+    pub fs: &'r PerWorker<'r, f32>,
+    pub us: &'r PerWorker<'r, u32>,
+    pub pre_norm: bool,
+}
+
+/// Per-worker f32 scratch of a block with `c` channels, `heads`, MLP width
+/// `hidden` and at most `p` points per patch.
+pub(crate) const fn scratch_len(c: usize, heads: usize, hidden: usize, p: usize) -> usize {
+    let conv = subm_conv::scratch_f32(3, c, c);
+    let cpe = ROWS * c + gemm_scratch_len(c);
+    let attn = attention::scratch_len(c, heads, p);
+    let mlp = ROWS * c + ROWS * hidden + gemm_scratch_len(if hidden > c { hidden } else { c });
+    max(max(conv, cpe), max(attn, mlp))
+}
+
+const fn max(a: usize, b: usize) -> usize {
+    if a > b {
+        a
+    } else {
+        b
+    }
+}
+
+fn lin<'w>(w: &'w [f32], l: &super::layout::LinW) -> (PackedMatrix<'w>, Option<&'w [f32]>) {
+    (PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }, l.b.map(|b| b.of(w)))
+}
+
+/// Runs block `b` on `x` (`n x C`). With `conv_from_h` the cpe convolution
+/// reads `h` instead of `x` (Pointcept's first decoder block); `order` is the
+/// argsort of the block's serialization order.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run(
+    ctx: &Ctx<'_>,
+    b: &BlockW,
+    x: &mut [f32],
+    y: &mut [f32],
+    h: &mut [f32],
+    conv_from_h: bool,
+    n: usize,
+    nb: &dyn Neighbors,
+    order: &[u32],
+    timer: &mut Timer,
+) -> Result<()> {
+    let w = ctx.w;
+    let c = b.channels;
+    let (x, y, h) = (&mut x[..n * c], &mut y[..n * c], &mut h[..n * c]);
+    // 1. Conditional positional encoding.
+    let conv = ConvWeights { packed: b.cpe_conv.w.of(w), bias: b.cpe_conv.b.map(|s| s.of(w)), k: 3, cin: c, cout: c };
+    let conv_in: &[f32] = if conv_from_h { h } else { x };
+    subm_conv::subm_conv(conv_in, nb, &conv, y, ctx.exec, ctx.fs, ctx.us)?;
+    timer.lap(Op::Conv);
+    let (lw, lb) = lin(w, &b.cpe_lin);
+    let (lnw, lnb) = (b.cpe_ln.a.of(w), b.cpe_ln.b.of(w));
+    {
+        let xs = SharedMut::new(x);
+        let y: &[f32] = y;
+        par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
+            // SAFETY: rows r0..r0+m belong to this task; own scratch slot.
+            let (xr, s) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker)) };
+            let (t, gs) = s.split_at_mut(ROWS * c);
+            let t = &mut t[..m * c];
+            gemm(
+                m,
+                &y[r0 * c..(r0 + m) * c],
+                c,
+                &lw,
+                t,
+                c,
+                Epilogue { bias: lb, accumulate: false, c_rows: None, row_scale: None },
+                gs,
+            )?;
+            layer_norm_inplace(t, c, lnw, lnb);
+            for (d, v) in xr.iter_mut().zip(t.iter()) {
+                *d += *v;
+            }
+            Ok(())
+        })?;
+    }
+    timer.lap(Op::CpeLinear);
+    // 2. Serialized attention.
+    let (n1w, n1b) = (b.norm1.a.of(w), b.norm1.b.of(w));
+    let aw = AttentionWeights {
+        qkv: b.qkv.w.of(w),
+        qkv_bias: b.qkv.b.map(|s| s.of(w)),
+        channels: c,
+        heads: b.heads,
+        scale: b.scale,
+    };
+    let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };
+    attention::attention(ctx.exec, x, n, norm, order, b.patch, &aw, y, ctx.fs)?;
+    let (pw, pb) = lin(w, &b.proj);
+    {
+        let xs = SharedMut::new(&mut *x);
+        let y: &[f32] = y;
+        let pre = ctx.pre_norm;
+        par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
+            // SAFETY: rows r0..r0+m belong to this task; own scratch slot.
+            let (xr, s) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker)) };
+            gemm(
+                m,
+                &y[r0 * c..(r0 + m) * c],
+                c,
+                &pw,
+                xr,
+                c,
+                Epilogue { bias: pb, accumulate: true, c_rows: None, row_scale: None },
+                s,
+            )?;
+            if !pre {
+                layer_norm_inplace(xr, c, n1w, n1b);
+            }
+            Ok(())
+        })?;
+    }
+    timer.lap(Op::Attention);
+    // 3. MLP.
+    let (n2w, n2b) = (b.norm2.a.of(w), b.norm2.b.of(w));
+    let (f1w, f1b) = lin(w, &b.fc1);
+    let (f2w, f2b) = lin(w, &b.fc2);
+    let hidden = b.fc1.out;
+    let xs = SharedMut::new(x);
+    let pre = ctx.pre_norm;
+    let r = par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
+        // SAFETY: rows r0..r0+m belong to this task; own scratch slot.
+        let (xr, s) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker)) };
+        let (h, s) = s.split_at_mut(ROWS * c);
+        let (hid, gs) = s.split_at_mut(ROWS * hidden);
+        let (h, hid) = (&mut h[..m * c], &mut hid[..m * hidden]);
+        h.copy_from_slice(xr);
+        if pre {
+            layer_norm_inplace(h, c, n2w, n2b);
+        }
+        gemm(m, h, c, &f1w, hid, hidden, Epilogue { bias: f1b, accumulate: false, c_rows: None, row_scale: None }, gs)?;
+        gelu_inplace(hid);
+        gemm(m, hid, hidden, &f2w, xr, c, Epilogue { bias: f2b, accumulate: true, c_rows: None, row_scale: None }, gs)?;
+        if !pre {
+            layer_norm_inplace(xr, c, n2w, n2b);
+        }
+        Ok(())
+    });
+    timer.lap(Op::Mlp);
+    r
+}

@@ -1,0 +1,14 @@
+//! Point Transformer V3 backbone (ptv3.md): configuration, checkpoint
+//! names and layouts, and the arena-backed forward pass.
+
+pub mod backbone;
+mod block;
+pub mod config;
+pub mod layout;
+pub mod timing;
+pub mod weights;
+
+pub use backbone::{Backbone, GridCoord, PlanBreakdown, Stage, Tap};
+pub use config::{DecoderCpe, Limits, Ptv3Config};
+pub use timing::{Op, OpTimes};
+pub use weights::{check_weights, LoadOptions, WeightReport, WeightSource};

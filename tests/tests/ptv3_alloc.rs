@@ -1,0 +1,66 @@
+//! Zero heap allocations during a PTv3 forward pass, on one thread and on a
+//! two-worker pool (a counting global allocator; one test per binary so no
+//! other test allocates meanwhile).
+
+use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Ptv3Config};
+use semradiff_runtime::Arena;
+use semradiff_tests::golden_path;
+use semradiff_tests::safetensors_source::SafetensorsSource;
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+struct Counting;
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCS: AtomicUsize = AtomicUsize::new(0);
+
+// SAFETY: forwards every call to the system allocator unchanged.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
+        if COUNTING.load(Ordering::SeqCst) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.alloc(l) }
+    }
+    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
+        // SAFETY: same contract as the caller's.
+        unsafe { System.dealloc(p, l) }
+    }
+    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
+        if COUNTING.load(Ordering::SeqCst) {
+            ALLOCS.fetch_add(1, Ordering::SeqCst);
+        }
+        // SAFETY: same contract as the caller's.
+        unsafe { System.realloc(p, l, n) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+#[test]
+fn forward_never_allocates() {
+    let io = SafetensorsSource::open(&golden_path("ptv3_tiny_io.safetensors")).unwrap();
+    let weights = SafetensorsSource::open(&golden_path("ptv3_tiny_weights.safetensors")).unwrap();
+    let coords = io.i32_rows3("grid_coord").unwrap();
+    let (feat, _) = io.f32s("feat").unwrap();
+    let cfg = Ptv3Config::tiny();
+    let limits = Limits { max_points: coords.len(), grid: None, threads: 2 };
+    let mut buf = vec![0u8; Backbone::plan(&cfg, &limits).unwrap().bytes_unaligned()];
+    let mut arena = Arena::new(&mut buf);
+    let opts = LoadOptions { prefix: "backbone.", conv_layout: None };
+    let mut bb = Backbone::new(&cfg, &limits, &weights, opts, &mut arena).unwrap();
+    let mut out = vec![0.0; coords.len() * 16];
+    let pool = ThreadPool::new(2).unwrap();
+    let execs: [&dyn Executor; 2] = [&Serial, &pool];
+    for exec in execs {
+        bb.forward(&coords, &feat, &mut out, exec).unwrap(); // warm-up
+        ALLOCS.store(0, Ordering::SeqCst);
+        COUNTING.store(true, Ordering::SeqCst);
+        let r = bb.forward(&coords, &feat, &mut out, exec);
+        COUNTING.store(false, Ordering::SeqCst);
+        r.unwrap();
+        assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "{} worker(s)", exec.workers());
+    }
+}
