@@ -4,7 +4,7 @@
 //! `|rust - ref| <= 1e-4 * max(1, |ref|)`; identical bits for 1 and 2 threads.
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Ptv3Config, WeightSource};
+use semradiff_runtime::ptv3::{Backbone, DecoderCpe, Limits, LoadOptions, Ptv3Config, WeightSource};
 use semradiff_runtime::Arena;
 use semradiff_tests::generated::GeneratedWeights;
 use semradiff_tests::golden::{compare, Taps};
@@ -62,8 +62,13 @@ fn check_all(io: &SafetensorsSource, cfg: &Ptv3Config, r: &Run, coords: &[[i32; 
 
 fn load_io(name: &str) -> (SafetensorsSource, Ptv3Config, Vec<[i32; 3]>, Vec<f32>) {
     let io = SafetensorsSource::open(&golden_path(name)).unwrap();
-    let cfg = config_json::parse(io.meta("config").unwrap()).unwrap();
-    assert_eq!(io.meta("cpe_after_unpool").unwrap_or("sum"), "sum");
+    let mut cfg = config_json::parse(io.meta("config").unwrap()).unwrap();
+    // The goldens record which decoder cpe input the reference used.
+    cfg.decoder_cpe = match io.meta("cpe_after_unpool").unwrap() {
+        "skip" => DecoderCpe::SkipBranch,
+        "sum" => DecoderCpe::Sum,
+        other => panic!("unknown cpe_after_unpool {other}"),
+    };
     let coords = io.i32_rows3("grid_coord").unwrap();
     let (feat, _) = io.f32s("feat").unwrap();
     (io, cfg, coords, feat)
@@ -79,6 +84,18 @@ fn tiny_matches_golden_with_stored_weights() {
     let pool = ThreadPool::new(2).unwrap();
     let r2 = run(&cfg, &weights, "backbone.", &coords, &feat, &pool);
     assert!(r.out.iter().zip(&r2.out).all(|(a, b)| a.to_bits() == b.to_bits()), "1 vs 2 threads differ");
+}
+
+/// The spec-literal variant (`decoder_cpe = Sum`) against a golden made with
+/// `make_goldens.py --cpe-after-unpool sum`; the default follows Pointcept.
+#[test]
+fn tiny_sum_variant_matches_its_golden() {
+    let (io, cfg, coords, feat) = load_io("ptv3_tiny_sum_io.safetensors");
+    assert_eq!(cfg.decoder_cpe, DecoderCpe::Sum);
+    assert_eq!(Ptv3Config::tiny().decoder_cpe, DecoderCpe::SkipBranch);
+    let weights = SafetensorsSource::open(&golden_path("ptv3_tiny_weights.safetensors")).unwrap();
+    let r = run(&cfg, &weights, "backbone.", &coords, &feat, &Serial);
+    check_all(&io, &cfg, &r, &coords);
 }
 
 #[test]

@@ -25,10 +25,13 @@ pub const MAX_BLOCKS: usize = 64;
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
 pub enum DecoderCpe {
-    /// Convolve the unpooled sum (ptv3.md; the committed goldens).
-    #[default]
+    /// Convolve the unpooled sum (ptv3.md read literally).
     Sum,
-    /// Convolve the skip branch only (Pointcept's behaviour).
+    /// Convolve the skip branch only: what Pointcept's code computes (its
+    /// unpooling updates `feat` but leaves spconv's copy at the skip branch),
+    /// so a Pointcept checkpoint reproduces its PyTorch numbers. The default;
+    /// see docs/decisions.md.
+    #[default]
     SkipBranch,
 }
 
@@ -108,7 +111,7 @@ impl Ptv3Config {
             qkv_bias: true,
             qk_scale: None,
             pre_norm: true,
-            decoder_cpe: DecoderCpe::Sum,
+            decoder_cpe: DecoderCpe::SkipBranch,
         }
     }
 
