@@ -6,10 +6,10 @@
 //! a Pointcept-kwargs JSON reader ([`config_json`]) and the golden-file
 //! comparison ([`golden`]).
 
-pub mod config_json;
 pub mod generated;
 pub mod golden;
-pub mod safetensors_source;
+
+pub use semradiff_tools::ptv3_io::{config_json, safetensors_source};
 
 /// `tests/golden/<name>` of this repository.
 pub fn golden_path(name: &str) -> std::path::PathBuf {

@@ -8,5 +8,6 @@ pub mod cmd;
 pub mod dataset;
 pub mod eval;
 pub mod io;
+pub mod ptv3_io;
 pub mod render;
 pub mod sim;

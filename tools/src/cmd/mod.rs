@@ -1,6 +1,7 @@
 //! Subcommands of the `semradiff` binary (one module each) and the top-level
 //! command line.
 
+pub mod backbone_run;
 pub mod dataset_check;
 pub mod preprocess;
 pub mod render;
@@ -28,6 +29,8 @@ pub enum Command {
     Dataset(dataset_check::DatasetArgs),
     /// PNG views of dataset frames (ground truth, cube, CFAR).
     Render(render::RenderArgs),
+    /// Run a PTv3 checkpoint on one point cloud and write every stage's output.
+    BackboneRun(backbone_run::BackboneRunArgs),
 }
 
 /// Runs a parsed command line.
@@ -37,5 +40,6 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Simulate(args) => simulate::run(args),
         Command::Dataset(args) => dataset_check::run(args),
         Command::Render(args) => render::run(args),
+        Command::BackboneRun(args) => backbone_run::run(args),
     }
 }

@@ -1,5 +1,6 @@
-//! A safetensors file as a `WeightSource` (F32 tensors), plus typed reads of
-//! the golden files' I32 / F32 tensors and string metadata.
+//! A safetensors file as the runtime's `WeightSource` (F32, F16 and BF16
+//! tensors, converted to f32), plus typed reads of I32 / F32 tensors and
+//! string metadata (PyTorch checkpoints, golden files, backbone-run inputs).
 
 use safetensors::{Dtype, SafeTensors};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
@@ -94,15 +95,31 @@ impl WeightSource for SafetensorsSource {
 
     fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
         let e = self.entries.get(name).ok_or(Error::WeightRead { reason: "no such tensor" })?;
-        if e.dtype != Dtype::F32 {
-            return Err(Error::WeightRead { reason: "only F32 tensors are supported" });
-        }
         let data = &self.bytes[e.bytes.clone()];
-        if data.len() != out.len() * 4 {
+        let width = match e.dtype {
+            Dtype::F32 => 4,
+            Dtype::F16 | Dtype::BF16 => 2,
+            _ => return Err(Error::WeightRead { reason: "only F32, F16 and BF16 tensors are supported" }),
+        };
+        if data.len() != out.len() * width {
             return Err(Error::WeightRead { reason: "element count differs from the request" });
         }
-        for (o, b) in out.iter_mut().zip(data.chunks_exact(4)) {
-            *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+        match e.dtype {
+            Dtype::F32 => {
+                for (o, b) in out.iter_mut().zip(data.chunks_exact(4)) {
+                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
+            Dtype::F16 => {
+                for (o, b) in out.iter_mut().zip(data.chunks_exact(2)) {
+                    *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
+                }
+            }
+            _ => {
+                for (o, b) in out.iter_mut().zip(data.chunks_exact(2)) {
+                    *o = half::bf16::from_le_bytes([b[0], b[1]]).to_f32();
+                }
+            }
         }
         Ok(())
     }

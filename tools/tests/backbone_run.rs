@@ -1,0 +1,108 @@
+//! `semradiff backbone-run` end to end on the tiny golden (tests/golden).
+
+use semradiff_tools::ptv3_io::safetensors_source::SafetensorsSource;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn golden(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/golden").join(name)
+}
+
+fn semradiff(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
+}
+
+fn config_file(dir: &Path, extra: &str) -> PathBuf {
+    let io = SafetensorsSource::open(&golden("ptv3_tiny_io.safetensors")).unwrap();
+    let cfg = io.meta("config").unwrap().trim_end_matches('}').to_string() + extra + "}";
+    let p = dir.join("PTV3.json");
+    std::fs::write(&p, cfg).unwrap();
+    p
+}
+
+#[test]
+fn reproduces_the_reference_stage_by_stage() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_file(dir.path(), r#", "drop_path": 0.3, "enable_flash": true"#);
+    let out = dir.path().join("out.safetensors");
+    let w = golden("ptv3_tiny_weights.safetensors");
+    let input = golden("ptv3_tiny_io.safetensors");
+    let r = semradiff(&[
+        "backbone-run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+        "--prefix",
+        "backbone.",
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--threads",
+        "2",
+    ]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    let got = SafetensorsSource::open(&out).unwrap();
+    let want = SafetensorsSource::open(&input).unwrap();
+    let (a, shape) = got.f32s("feat").unwrap();
+    let (b, _) = want.f32s("out.feat").unwrap();
+    assert_eq!(shape, vec![b.len() / 16, 16]);
+    let err = a.iter().zip(&b).map(|(x, y)| (x - y).abs() / y.abs().max(1.0)).fold(0.0f32, f32::max);
+    assert!(err <= 1e-4, "final output error {err}");
+    for key in ["embedding.feat", "enc0.feat", "enc1.feat", "enc2.feat", "dec0.feat", "dec1.feat"] {
+        assert!(got.entry(key).is_some(), "{key} missing from the output");
+    }
+    // Level 0 keeps input row order: the encoder's level-0 grid_coord is the input.
+    assert_eq!(got.i32_rows3("enc0.grid_coord").unwrap(), want.i32_rows3("grid_coord").unwrap());
+    let (e2, _) = got.f32s("enc2.feat").unwrap();
+    let (r2, _) = want.f32s("out.enc2.feat").unwrap();
+    assert_eq!(e2.len(), r2.len());
+}
+
+#[test]
+fn wrong_prefix_lists_every_offending_tensor() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_file(dir.path(), "");
+    let out = dir.path().join("out.safetensors");
+    let w = golden("ptv3_tiny_weights.safetensors");
+    let input = golden("ptv3_tiny_io.safetensors");
+    let r = semradiff(&[
+        "backbone-run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!r.status.success());
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(err.contains("Missing embedding.stem.conv.weight"), "{err}");
+    assert!(err.contains("Extra backbone.embedding.stem.conv.weight"), "{err}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn unsupported_keys_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_file(dir.path(), r#", "enable_rpe": true"#);
+    let w = golden("ptv3_tiny_weights.safetensors");
+    let input = golden("ptv3_tiny_io.safetensors");
+    let out = dir.path().join("o.safetensors");
+    let r = semradiff(&[
+        "backbone-run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!r.status.success());
+    assert!(String::from_utf8_lossy(&r.stderr).contains("enable_rpe"));
+}
