@@ -36,7 +36,7 @@ impl Rng {
 
 /// A radar-like scene of exactly `n` distinct voxels: patchy ground returns
 /// (denser at short range, 1-2 voxels thick), poles with sagging wire pairs,
-/// tree blobs, clutter. Features: [normalised intensity, CFAR flag].
+/// tree blobs, 30 % isolated clutter. Features: [normalised intensity, CFAR flag].
 fn radar_scene(n: usize, seed: u64) -> (Vec<[u32; 3]>, Vec<f32>) {
     let mut r = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
     let mut set = HashSet::new();
@@ -91,7 +91,10 @@ fn radar_scene(n: usize, seed: u64) -> (Vec<[u32; 3]>, Vec<f32>) {
             add(p, 2.0 * r.f() + 0.5, 0.3, &mut pts, &mut r);
         }
     }
-    for _ in 0..n / 50 {
+    // 30 % isolated returns spread through the volume (noise, sidelobes):
+    // this reproduces the points per level of baselines.md (50 000 ->
+    // 29 352 -> 15 135 -> 4 477 -> 699 here, 29 262 -> 13 240 -> 4 257 -> 699 there).
+    for _ in 0..n / 100 * 30 {
         let p = [r.f() * 150.0, r.f() * 150.0, r.f() * 100.0];
         add(p, 0.5 * r.f(), 0.05, &mut pts, &mut r);
     }

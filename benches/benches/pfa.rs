@@ -1,8 +1,10 @@
 //! Parallel frame accumulation per frame at the `paper` preset (K = 5):
 //! the incremental ring (filter only the newest cube) on 1 and 2 threads,
-//! against the naive reference that re-filters all K cubes every frame.
-//! CFAR is excluded (on the real sensor it runs on the radar's processor);
-//! each frame's detections are precomputed and passed in. See benches/README.md.
+//! against the naive reference that re-filters all K cubes every frame, and
+//! the memory floor of the one pass over the cold cube (a plain vectorised
+//! sum of the same cycled cubes). CFAR is excluded (on the real sensor it runs
+//! on the radar's processor); each frame's detections are precomputed and
+//! passed in. See benches/README.md.
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use semradiff_benches::{flight_pose, synthetic_cube};
@@ -55,6 +57,21 @@ fn bench_pfa(c: &mut Criterion) {
             })
         });
     }
+    let mut i = 0usize;
+    group.bench_function("cube_read_floor", |b| {
+        b.iter(|| {
+            let cube = &cubes[i % FRAMES];
+            i += 1;
+            // 16 independent lanes so the sum vectorises; memory-bound.
+            let mut lanes = [0.0f32; 16];
+            for c in cube.chunks_exact(16) {
+                for (l, &v) in lanes.iter_mut().zip(c) {
+                    *l += v;
+                }
+            }
+            lanes.iter().sum::<f32>()
+        })
+    });
     pfa.set_threads(1);
     let mut i = 0usize;
     group.bench_function("naive_recompute_1thread", |b| {

@@ -1,9 +1,17 @@
 //! The one f32 GEMM entry: `C [m x n] = A [m x k] W^T (+ bias) (+ C)`, with
 //! `W [n x k]` packed by [`super::pack_nk`] (PyTorch `[out, in]` weights).
 //!
-//! The driver packs `MR` rows of `A` at a time into `[k][MR]` (zero padded)
-//! and sweeps the weight panels with the selected tile. Single-threaded: the
-//! callers split rows into tasks.
+//! [`gemm_ex`] generalises the operands: `A` row-major, transposed or
+//! gathered through a row index list; `W` any [`Panels`] view (e.g. a
+//! row-major `[k x n]` buffer read in place); `C` rows optionally scattered
+//! through an index list and scaled per row. The sparse convolution (gather
+//! -> GEMM -> scatter-add) and the attention (`S^T = K Q^T`, `O = P V / sum`)
+//! are single calls without copies.
+//!
+//! The AVX-512 tiles read `A` in place; the other tiles pack `MR` rows of `A`
+//! into `[k][MR]` (zero padded) first. Single-threaded: callers split rows
+//! into tasks. Tile choice depends only on the shapes, never on the thread
+//! count.
 
 use super::{isa, Isa, PackedMatrix, NR};
 use crate::error::{Error, Result};
@@ -251,7 +259,7 @@ pub unsafe fn gemm_ex_raw(
     if let Some(b) = epi.bias {
         check("gemm.bias", b.len(), n, true)?;
     }
-    let t = select(usable(isa), shape, n, a.rows.is_some());
+    let t = select(usable(isa), shape, n, a.rows.is_some(), a.trans);
     // SAFETY: the checks above bound every access; the caller guarantees
     // exclusivity of the written elements.
     unsafe { drive(m, a, &w, c, ldc, epi, scratch, t) };
@@ -294,8 +302,8 @@ struct Tiles {
     direct: bool,
 }
 
-fn select(isa: Isa, shape: Shape, n: usize, gather: bool) -> Tiles {
-    let _ = (shape, n, gather);
+fn select(isa: Isa, shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles {
+    let _ = (shape, n, gather, trans);
     match isa {
         #[cfg(target_arch = "x86_64")]
         Isa::Avx512 => {
@@ -306,18 +314,24 @@ fn select(isa: Isa, shape: Shape, n: usize, gather: bool) -> Tiles {
             // each) use 8-row tiles.
             if gather {
                 if n == 3 * NR {
-                    Tiles { mr: 8, np: 3, wide: t::<8, 3, true>, one: t::<8, 1, true>, direct: true }
+                    Tiles { mr: 8, np: 3, wide: t::<8, 3, true, false>, one: t::<8, 1, true, false>, direct: true }
                 } else {
-                    Tiles { mr: 8, np: 2, wide: t::<8, 2, true>, one: t::<8, 1, true>, direct: true }
+                    Tiles { mr: 8, np: 2, wide: t::<8, 2, true, false>, one: t::<8, 1, true, false>, direct: true }
+                }
+            } else if trans {
+                if n <= NR {
+                    Tiles { mr: 16, np: 1, wide: t::<16, 1, false, true>, one: t::<16, 1, false, true>, direct: true }
+                } else {
+                    Tiles { mr: 6, np: 4, wide: t::<6, 4, false, true>, one: t::<6, 1, false, true>, direct: true }
                 }
             } else if shape == Shape::Short && n > NR {
-                Tiles { mr: 6, np: 4, wide: t::<6, 4, false>, one: t::<6, 1, false>, direct: true }
+                Tiles { mr: 6, np: 4, wide: t::<6, 4, false, false>, one: t::<6, 1, false, false>, direct: true }
             } else if n <= NR {
-                Tiles { mr: 16, np: 1, wide: t::<16, 1, false>, one: t::<16, 1, false>, direct: true }
+                Tiles { mr: 12, np: 1, wide: t::<12, 1, false, false>, one: t::<12, 1, false, false>, direct: true }
             } else if n == 3 * NR {
-                Tiles { mr: 8, np: 3, wide: t::<8, 3, false>, one: t::<8, 1, false>, direct: true }
+                Tiles { mr: 8, np: 3, wide: t::<8, 3, false, false>, one: t::<8, 1, false, false>, direct: true }
             } else {
-                Tiles { mr: 12, np: 2, wide: t::<12, 2, false>, one: t::<12, 1, false>, direct: true }
+                Tiles { mr: 12, np: 2, wide: t::<12, 2, false, false>, one: t::<12, 1, false, false>, direct: true }
             }
         }
         #[cfg(target_arch = "x86_64")]

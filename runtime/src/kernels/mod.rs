@@ -1,5 +1,6 @@
-//! Compute kernels: one f32 GEMM entry ([`gemm`]), the row-wise softmax
-//! exponential ([`softmax::exp_shift_sum`]), the executor ([`parallel`]).
+//! Compute kernels: one f32 GEMM entry ([`gemm()`] / [`gemm_ex`]), the softmax
+//! exponentials ([`softmax`]), exact-erf GELU ([`activation`]) and the
+//! executor ([`parallel`]).
 //!
 //! Kernel table (tract style): a portable generic tile is always there and is
 //! the oracle; per-architecture tiles (AVX2+FMA, AVX-512F on x86_64, NEON on

@@ -14,70 +14,155 @@ use core::arch::x86_64::*;
 /// of A (strides `a_rs`, `a_cs`), `NP` panels of `k` steps of 16 floats (`t.brow` apart, panels `t.bpanel` apart), `t.mr` rows
 /// by `t.nc` columns of C and, when non-null, `t.nc` bias values.
 #[target_feature(enable = "avx512f")]
-pub(crate) unsafe fn tile_avx512<const MR: usize, const NP: usize, const GATHER: bool>(t: &Tile) {
-    let mut acc = [[_mm512_setzero_ps(); NP]; MR];
-    let kstride = t.bpanel;
-    let mut bp = t.bp;
+#[allow(clippy::needless_range_loop)] // const-bounded index loops keep `acc` in registers
+pub(crate) unsafe fn tile_avx512<const MR: usize, const NP: usize, const GATHER: bool, const TRANS: bool>(t: &Tile) {
     // Rows past `mr` re-read the last valid row; their results are not stored.
     // Contiguous rows are written as base + i a_rs so the compiler can use
-    // scaled addressing instead of one register per row.
+    // scaled addressing instead of one register per row; a full transposed
+    // tile gets constant offsets (its own copy of the loop).
     let last = t.mr.max(1) - 1;
-    // SAFETY: rows < mr of A lie inside the caller's A.
-    let mut rows: [*const f32; MR] = if GATHER {
-        core::array::from_fn(|i| unsafe { t.a_row(i) })
+    // SAFETY (all row pointers): rows < mr of A lie inside the caller's A.
+    let acc = if TRANS && t.mr == MR {
+        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.ap.add(i))) }
+    } else if GATHER {
+        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.a_row(i))) }
+    } else if TRANS {
+        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.ap.add(i.min(last)))) }
     } else {
-        core::array::from_fn(|i| unsafe { t.ap.add(i.min(last) * t.a_rs) })
+        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.ap.add(i.min(last) * t.a_rs))) }
     };
-    for _ in 0..t.k {
-        let mut bv = [_mm512_setzero_ps(); NP];
-        for (q, b) in bv.iter_mut().enumerate() {
-            // SAFETY: panel q row p lies inside the packed weights.
-            *b = unsafe { _mm512_loadu_ps(bp.add(q * kstride)) };
+    // Only tiny, fully unrolled loops touch `acc`, so it stays in registers.
+    let full = t.mr == MR && t.nc == NP * NR && t.c_idx.is_null() && t.row_scale.is_null();
+    if full {
+        // SAFETY: a full contiguous tile: rows < MR, columns < NP 16 of C.
+        unsafe { store_full::<MR, NP>(t, &acc) };
+        return;
+    }
+    let mut tile = [[[0.0f32; NR]; NP]; MR];
+    for i in 0..MR {
+        for q in 0..NP {
+            // SAFETY: tile[i][q] holds 16 floats.
+            unsafe { _mm512_storeu_ps(tile[i][q].as_mut_ptr(), acc[i][q]) };
         }
-        for (row, a) in acc.iter_mut().zip(rows.iter()) {
-            // SAFETY: step p of a valid row of A.
-            let av = _mm512_set1_ps(unsafe { **a });
-            for (s, b) in row.iter_mut().zip(bv.iter()) {
-                *s = _mm512_fmadd_ps(av, *b, *s);
+    }
+    // SAFETY: the tile's C description covers rows < mr, columns < nc.
+    unsafe { store_partial(t, &tile) };
+}
+
+/// The reduction loop of a tile: `acc[i][q] = sum_p A(i, p) W(p, panel q)`.
+///
+/// # Safety
+/// AVX-512F; `rows[i]` start valid A rows (stepping `t.a_cs`), `t.bp` valid
+/// panels (see [`tile_avx512`]).
+#[inline(always)]
+unsafe fn kloop<const MR: usize, const NP: usize>(t: &Tile, mut rows: [*const f32; MR]) -> [[__m512; NP]; MR] {
+    // SAFETY (whole function): the caller's contract.
+    unsafe {
+        let mut acc = [[_mm512_setzero_ps(); NP]; MR];
+        let mut bp = t.bp;
+        for _ in 0..t.k {
+            let mut bv = [_mm512_setzero_ps(); NP];
+            for (q, b) in bv.iter_mut().enumerate() {
+                *b = _mm512_loadu_ps(bp.add(q * t.bpanel));
             }
-        }
-        // SAFETY: advancing within (or one past) A and the packed weights.
-        unsafe {
+            for (row, a) in acc.iter_mut().zip(rows.iter()) {
+                let av = _mm512_set1_ps(**a);
+                for (s, b) in row.iter_mut().zip(bv.iter()) {
+                    *s = _mm512_fmadd_ps(av, *b, *s);
+                }
+            }
             for a in rows.iter_mut() {
                 *a = a.add(t.a_cs);
             }
             bp = bp.add(t.brow);
         }
+        acc
     }
-    // Const-bounded loops with guards (no data-dependent `break`) keep the
-    // accumulators in registers.
-    #[allow(clippy::needless_range_loop)]
-    for i in 0..MR {
-        if i < t.mr {
-            // SAFETY: row i < mr of C; the row scale (if any) covers rows < mr.
-            let (crow, scale) = unsafe { (t.c_row(i), if t.row_scale.is_null() { 1.0 } else { *t.row_scale.add(i) }) };
-            for q in 0..NP {
-                let col = q * NR;
-                if col < t.nc {
-                    let nv = t.nc - col;
-                    let mask: __mmask16 = if nv >= 16 { 0xffff } else { (1u16 << nv) - 1 };
-                    let mut v = acc[i][q];
-                    if !t.row_scale.is_null() {
-                        v = _mm512_mul_ps(v, _mm512_set1_ps(scale));
-                    }
-                    // SAFETY: masked lanes are never touched; unmasked ones lie
-                    // inside the bias (nc values) and inside row i of C.
-                    unsafe {
-                        if !t.bias.is_null() {
-                            v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mask, t.bias.add(col)));
-                        }
-                        let dst = crow.add(col);
-                        if t.accumulate {
-                            v = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, dst), v);
-                        }
-                        _mm512_mask_storeu_ps(dst, mask, v);
+}
+
+/// Epilogue of a full, contiguous tile without row scale, from registers.
+///
+/// # Safety
+/// AVX-512F; `t` describes `MR` rows by `NP 16` columns of C (and bias).
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // const-bounded index loops: fully unrolled, `acc` stays in registers
+unsafe fn store_full<const MR: usize, const NP: usize>(t: &Tile, acc: &[[__m512; NP]; MR]) {
+    // SAFETY (whole function): the caller's contract.
+    unsafe {
+        let mut bias = [_mm512_setzero_ps(); NP];
+        if !t.bias.is_null() {
+            for (q, b) in bias.iter_mut().enumerate() {
+                *b = _mm512_loadu_ps(t.bias.add(q * NR));
+            }
+        }
+        match (t.bias.is_null(), t.accumulate) {
+            (true, false) => {
+                for i in 0..MR {
+                    for q in 0..NP {
+                        _mm512_storeu_ps(t.c.add(i * t.ldc + q * NR), acc[i][q]);
                     }
                 }
+            }
+            (false, false) => {
+                for i in 0..MR {
+                    for q in 0..NP {
+                        _mm512_storeu_ps(t.c.add(i * t.ldc + q * NR), _mm512_add_ps(acc[i][q], bias[q]));
+                    }
+                }
+            }
+            (true, true) => {
+                for i in 0..MR {
+                    for q in 0..NP {
+                        let d = t.c.add(i * t.ldc + q * NR);
+                        _mm512_storeu_ps(d, _mm512_add_ps(_mm512_loadu_ps(d), acc[i][q]));
+                    }
+                }
+            }
+            (false, true) => {
+                for i in 0..MR {
+                    for q in 0..NP {
+                        let d = t.c.add(i * t.ldc + q * NR);
+                        _mm512_storeu_ps(d, _mm512_add_ps(_mm512_loadu_ps(d), _mm512_add_ps(acc[i][q], bias[q])));
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// General epilogue (partial rows or columns, scattered rows, row scale)
+/// from a stack copy of the accumulators; same operations as `store_full`.
+///
+/// # Safety
+/// AVX-512F; `t` describes rows `< t.mr`, columns `< t.nc` of C (and bias,
+/// row scale).
+#[target_feature(enable = "avx512f")]
+unsafe fn store_partial<const MR: usize, const NP: usize>(t: &Tile, tile: &[[[f32; NR]; NP]; MR]) {
+    for (i, row) in tile.iter().enumerate().take(t.mr) {
+        // SAFETY: row i < mr of C; the row scale (if any) covers rows < mr.
+        let (crow, scale) = unsafe { (t.c_row(i), if t.row_scale.is_null() { 1.0 } else { *t.row_scale.add(i) }) };
+        for (q, part) in row.iter().enumerate() {
+            let col = q * NR;
+            if col >= t.nc {
+                break;
+            }
+            let nv = t.nc - col;
+            let mask: __mmask16 = if nv >= 16 { 0xffff } else { (1u16 << nv) - 1 };
+            // SAFETY: part holds 16 floats; masked lanes are never touched,
+            // unmasked ones lie inside the bias (nc values) and row i of C.
+            unsafe {
+                let mut v = _mm512_loadu_ps(part.as_ptr());
+                if !t.row_scale.is_null() {
+                    v = _mm512_mul_ps(v, _mm512_set1_ps(scale));
+                }
+                if !t.bias.is_null() {
+                    v = _mm512_add_ps(v, _mm512_maskz_loadu_ps(mask, t.bias.add(col)));
+                }
+                let dst = crow.add(col);
+                if t.accumulate {
+                    v = _mm512_add_ps(_mm512_maskz_loadu_ps(mask, dst), v);
+                }
+                _mm512_mask_storeu_ps(dst, mask, v);
             }
         }
     }

@@ -216,7 +216,7 @@ impl CheckSink<'_> {
         (self.visit)(&WeightIssue { kind, name, expected, found });
     }
 
-    fn expect(&mut self, module: &str, leaf: &str, shape: &[usize]) -> Result<()> {
+    fn want(&mut self, module: &str, leaf: &str, shape: &[usize]) -> Result<()> {
         let n = full_name(self.opts.prefix, module, leaf)?;
         let want = Dims::new(shape);
         match self.src.dims(&n) {
@@ -243,9 +243,9 @@ impl CheckSink<'_> {
 
 impl Sink for CheckSink<'_> {
     fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
-        self.expect(module, "weight", &[out, inp])?;
+        self.want(module, "weight", &[out, inp])?;
         if bias {
-            self.expect(module, "bias", &[out])?;
+            self.want(module, "bias", &[out])?;
         }
         Ok(self.layout.linear(out, inp, bias))
     }
@@ -260,25 +260,25 @@ impl Sink for CheckSink<'_> {
             },
         }
         if bias {
-            self.expect(module, "bias", &[cout])?;
+            self.want(module, "bias", &[cout])?;
         }
         Ok(self.layout.conv(k, cin, cout, bias))
     }
     fn layer_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
-        self.expect(module, "weight", &[c])?;
-        self.expect(module, "bias", &[c])?;
+        self.want(module, "weight", &[c])?;
+        self.want(module, "bias", &[c])?;
         Ok(self.layout.norm(c))
     }
     fn batch_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
         for leaf in ["weight", "bias", "running_mean", "running_var"] {
-            self.expect(module, leaf, &[c])?;
+            self.want(module, leaf, &[c])?;
         }
         Ok(self.layout.norm(c))
     }
     fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
-        self.expect(module, "weight", &[3 * c, c])?;
+        self.want(module, "weight", &[3 * c, c])?;
         if bias {
-            self.expect(module, "bias", &[3 * c])?;
+            self.want(module, "bias", &[3 * c])?;
         }
         Ok(self.layout.qkv(c, heads, bias))
     }

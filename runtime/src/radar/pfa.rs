@@ -9,10 +9,9 @@
 //!    `T_K^-1 T_i` (the newest frame's points are used as they are);
 //! 2. points outside the current FOV ([`super::sensor::Fov`]) or the grid are
 //!    dropped and counted;
-//! 3. voxel keys are sorted (stable radix sort) and powers of equal keys are
-//!    summed (non-coherent accumulation) — the summation order is fixed:
-//!    oldest frame first, then ascending bin index, so the result has the same
-//!    bits on every thread count and platform;
+//! 3. powers of equal voxel keys are summed (non-coherent accumulation) — the
+//!    summation order is fixed: oldest frame first, then ascending bin index,
+//!    so the result has the same bits on every thread count and platform;
 //! 4. the top M = floor(X Y Z q / 100) voxels by summed power are kept, ties
 //!    by lower flat voxel key, output in ascending key `(x Y + y) Z + z`;
 //! 5. `I_c = (ln P - ln P_min) / (ln P_max - ln P_min)` (1.0 when equal);
@@ -21,11 +20,20 @@
 //!
 //! Bins with zero power are never kept (no echo), so an all-zero cube yields
 //! no points. Sums that would overflow f32 saturate at `f32::MAX`.
+//!
+//! How step 3 is computed (same bits as a stable sort by key followed by
+//! run-length sums): the aligned points, in ring order, are cut into
+//! contiguous *streams* (`LANES` per thread); each stream is scattered stably
+//! into buckets of the key's high bits ([`select::KeySplit`]); then every
+//! bucket is summed in a dense block indexed by the key's low bits, visiting
+//! the streams in order ([`select::sum_bucket`]). Within a voxel this is
+//! exactly ring order, whatever the number of threads or streams.
 
 use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
 use super::pose::{Pose, Transform};
-use super::select::{self, Bin, Threshold, TopKScratch};
+use super::select::{self, Bin, DenseBlock, KeySplit, Threshold, TopKScratch, TOP_BUCKETS};
+use super::sensor::{CartesianGrid, DivU32, Fov};
 use crate::arena::{Arena, Plan};
 use crate::error::{Error, Result};
 use crate::math;
@@ -34,6 +42,15 @@ use heapless::{Deque, Vec};
 /// Key pass markers (never valid voxel keys: grids have < 2^32 - 2 voxels).
 const OUTSIDE_FOV: u32 = u32::MAX;
 const OUTSIDE_GRID: u32 = u32::MAX - 1;
+
+/// Threads [`Pfa::accumulate`] uses at most (its per-thread scratch is
+/// planned for this many); 1 without `std`.
+const ACC_THREADS: usize = if cfg!(feature = "std") { 8 } else { 1 };
+/// Interleaved streams per thread in the bucket scatter: independent offset
+/// chains, so consecutive points of one bucket do not serialise on one counter.
+const LANES: usize = 2;
+/// Below this many ring points per thread, extra threads cost more than they save.
+const MIN_POINTS_PER_THREAD: usize = 16_384;
 
 /// Per-frame bookkeeping of the ring.
 #[derive(Clone, Copy, Debug)]
@@ -95,13 +112,56 @@ pub struct StageInput<'b> {
     pub stats: PfaStats,
 }
 
-/// Per-axis bin-centre tables for spherical-to-Cartesian conversion.
+/// Bin-centre tables for spherical-to-Cartesian conversion:
+/// `x = (r cos el) cos az`, `y = (r cos el) sin az`, `z = r sin el`, with the
+/// f32 products `r cos el` and `r sin el` tabulated per (range, elevation) row
+/// (the same products, computed once).
 struct Tables<'a> {
-    range_m: &'a mut [f32],
-    cos_el: &'a mut [f32],
-    sin_el: &'a mut [f32],
+    /// `range_m[r] * cos_el[e]` at `r E + e`.
+    r_cos_el: &'a mut [f32],
+    /// `range_m[r] * sin_el[e]` at `r E + e`.
+    r_sin_el: &'a mut [f32],
     cos_az: &'a mut [f32],
     sin_az: &'a mut [f32],
+    /// Dividers by A (flat bin -> (row, a)) and by Z and Y (key -> voxel).
+    div_a: DivU32,
+    div_z: DivU32,
+    div_y: DivU32,
+}
+
+/// Sizes derived from a configuration (shared by [`Pfa::plan`] and [`Pfa::new`]).
+struct Layout {
+    k: usize,
+    p: usize,
+    d: usize,
+    m: usize,
+    scratch: TopKScratch,
+    split: KeySplit,
+    /// Words of the kept-voxel bitmap (one spare).
+    bitmap_words: usize,
+}
+
+impl Layout {
+    /// Validates `cfg` too.
+    fn of(cfg: &PreprocessConfig) -> Result<Layout> {
+        cfg.validate()?;
+        let s = &cfg.sensor;
+        let (k, p, d, m) = (cfg.frames, cfg.points_per_frame(), cfg.cfar.max_detections, cfg.voxels_kept());
+        if k.saturating_mul(p) >= u32::MAX as usize {
+            // Ring positions are u32 in the accumulation (32 GiB of points).
+            return Err(Error::BadConfig { field: "q_percent", reason: "K x points per frame must be below 2^32" });
+        }
+        let voxels = cfg.grid.voxels();
+        Ok(Layout {
+            k,
+            p,
+            d,
+            m,
+            scratch: TopKScratch::for_sizes(s.bins(), p),
+            split: KeySplit::new(voxels),
+            bitmap_words: voxels.div_ceil(64) + 1,
+        })
+    }
 }
 
 /// The parallel frame accumulator; all memory comes from one arena.
@@ -116,16 +176,31 @@ pub struct Pfa<'a> {
     ys: &'a mut [f32],
     zs: &'a mut [f32],
     ps: &'a mut [f32],
-    /// Voxel key per ring point in the current frame (scratch of `accumulate`).
-    point_keys: &'a mut [u32],
-    detections: &'a mut [[f32; 3]],
+    /// Detections of the ring (x, y, z metres), K regions of D.
+    det_x: &'a mut [f32],
+    det_y: &'a mut [f32],
+    det_z: &'a mut [f32],
+    /// Voxel key per ring detection in the current frame (scratch of `accumulate`).
+    det_keys: &'a mut [u32],
     samples: &'a mut [u32],
     candidates: &'a mut [Bin],
     kept: &'a mut [Bin],
     detected: &'a mut [Bin],
     cfar: Cfar<'a>,
+    /// Aligned (key, power) in ring order, then the per-voxel sums.
     pairs: &'a mut [Bin],
+    /// `pairs` scattered by key bucket.
     tmp: &'a mut [Bin],
+    split: KeySplit,
+    /// Bucket offsets, `split.buckets + 1` per stream.
+    offsets: &'a mut [u32],
+    /// Dense summation blocks, one per thread.
+    dense: &'a mut [f32],
+    marks: &'a mut [u64],
+    summary: &'a mut [u64],
+    /// Kept-voxel bitmap (zero between calls) and its per-word prefix counts.
+    kept_bits: &'a mut [u64],
+    kept_rank: &'a mut [u32],
     keys: &'a mut [u32],
     voxel_index: &'a mut [[u32; 3]],
     power: &'a mut [f32],
@@ -136,29 +211,36 @@ pub struct Pfa<'a> {
 impl<'a> Pfa<'a> {
     /// Exact arena bytes [`Pfa::new`] carves for `cfg` (validates it first).
     pub fn plan(cfg: &PreprocessConfig) -> Result<Plan> {
-        cfg.validate()?;
         let s = &cfg.sensor;
-        let (k, p, d, m) = sizes(cfg);
-        let scratch = TopKScratch::for_sizes(s.bins(), p);
+        let l = Layout::of(cfg)?;
+        let (k, p, d, m) = (l.k, l.p, l.d, l.m);
+        let streams = ACC_THREADS * LANES;
         let mut plan = Plan::new();
-        plan.add::<f32>(s.range.bins)
-            .add::<f32>(s.elevation.bins)
-            .add::<f32>(s.elevation.bins)
+        plan.add::<f32>(s.range.bins * s.elevation.bins)
+            .add::<f32>(s.range.bins * s.elevation.bins)
             .add::<f32>(s.azimuth.bins)
             .add::<f32>(s.azimuth.bins)
             .add::<f32>(k * p)
             .add::<f32>(k * p)
             .add::<f32>(k * p)
             .add::<f32>(k * p)
-            .add::<u32>(k * p)
-            .add::<[f32; 3]>(k * d)
-            .add::<u32>(scratch.samples)
-            .add::<Bin>(scratch.candidates)
+            .add::<f32>(k * d)
+            .add::<f32>(k * d)
+            .add::<f32>(k * d)
+            .add::<u32>(k * d)
+            .add::<u32>(l.scratch.samples)
+            .add::<Bin>(l.scratch.candidates)
             .add::<Bin>(p)
             .add::<Bin>(d)
             .add_plan(Cfar::plan(cfg))
             .add::<Bin>(k * p)
             .add::<Bin>(k * p)
+            .add::<u32>(streams * (l.split.buckets + 1))
+            .add::<f32>(ACC_THREADS * l.split.block())
+            .add::<u64>(ACC_THREADS * l.split.mark_words())
+            .add::<u64>(ACC_THREADS * l.split.summary_words())
+            .add::<u64>(l.bitmap_words)
+            .add::<u32>(l.bitmap_words)
             .add::<u32>(m)
             .add::<[u32; 3]>(m)
             .add::<f32>(m)
@@ -169,31 +251,37 @@ impl<'a> Pfa<'a> {
 
     /// Carves every buffer from `arena` (see [`Pfa::plan`]) and fills the tables.
     pub fn new(cfg: &PreprocessConfig, arena: &mut Arena<'a>) -> Result<Self> {
-        cfg.validate()?;
         let s = &cfg.sensor;
-        let (k, p, d, m) = sizes(cfg);
-        let scratch = TopKScratch::for_sizes(s.bins(), p);
+        let l = Layout::of(cfg)?;
+        let (k, p, d, m) = (l.k, l.p, l.d, l.m);
+        let streams = ACC_THREADS * LANES;
+        let g = &cfg.grid;
+        // Bin and voxel counts fit u32 (checked by `validate`).
+        let rows = s.range.bins * s.elevation.bins;
         let tables = Tables {
-            range_m: arena.alloc("pfa.range_table", s.range.bins)?,
-            cos_el: arena.alloc("pfa.elevation_table", s.elevation.bins)?,
-            sin_el: arena.alloc("pfa.elevation_table", s.elevation.bins)?,
+            r_cos_el: arena.alloc("pfa.range_elevation_table", rows)?,
+            r_sin_el: arena.alloc("pfa.range_elevation_table", rows)?,
             cos_az: arena.alloc("pfa.azimuth_table", s.azimuth.bins)?,
             sin_az: arena.alloc("pfa.azimuth_table", s.azimuth.bins)?,
+            div_a: DivU32::new(s.azimuth.bins as u32),
+            div_z: DivU32::new(g.dims[2] as u32),
+            div_y: DivU32::new(g.dims[1] as u32),
         };
-        for (i, v) in tables.range_m.iter_mut().enumerate() {
-            *v = s.range.centre(i) as f32;
-        }
         for e in 0..s.elevation.bins {
             let el = s.elevation.centre_rad(e);
-            tables.cos_el[e] = math::f64::cos(el) as f32;
-            tables.sin_el[e] = math::f64::sin(el) as f32;
+            let (cos_el, sin_el) = (math::f64::cos(el) as f32, math::f64::sin(el) as f32);
+            for r in 0..s.range.bins {
+                let range = s.range.centre(r) as f32;
+                tables.r_cos_el[r * s.elevation.bins + e] = range * cos_el;
+                tables.r_sin_el[r * s.elevation.bins + e] = range * sin_el;
+            }
         }
         for a in 0..s.azimuth.bins {
             let az = s.azimuth.centre_rad(a);
             tables.cos_az[a] = math::f64::cos(az) as f32;
             tables.sin_az[a] = math::f64::sin(az) as f32;
         }
-        Ok(Pfa {
+        let pfa = Pfa {
             cfg: *cfg,
             threads: 1,
             tables,
@@ -202,21 +290,33 @@ impl<'a> Pfa<'a> {
             ys: arena.alloc("pfa.ring_points", k * p)?,
             zs: arena.alloc("pfa.ring_points", k * p)?,
             ps: arena.alloc("pfa.ring_points", k * p)?,
-            point_keys: arena.alloc("pfa.point_keys", k * p)?,
-            detections: arena.alloc("pfa.ring_detections", k * d)?,
-            samples: arena.alloc("pfa.filter_samples", scratch.samples)?,
-            candidates: arena.alloc("pfa.filter_candidates", scratch.candidates)?,
+            det_x: arena.alloc("pfa.ring_detections", k * d)?,
+            det_y: arena.alloc("pfa.ring_detections", k * d)?,
+            det_z: arena.alloc("pfa.ring_detections", k * d)?,
+            det_keys: arena.alloc("pfa.detection_keys", k * d)?,
+            samples: arena.alloc("pfa.filter_samples", l.scratch.samples)?,
+            candidates: arena.alloc("pfa.filter_candidates", l.scratch.candidates)?,
             kept: arena.alloc("pfa.filter_kept", p)?,
             detected: arena.alloc("pfa.cfar_detections", d)?,
             cfar: Cfar::new(cfg, arena)?,
             pairs: arena.alloc("pfa.voxel_pairs", k * p)?,
             tmp: arena.alloc("pfa.sort_scratch", k * p)?,
+            split: l.split,
+            offsets: arena.alloc("pfa.bucket_offsets", streams * (l.split.buckets + 1))?,
+            dense: arena.alloc("pfa.dense_sums", ACC_THREADS * l.split.block())?,
+            marks: arena.alloc("pfa.dense_marks", ACC_THREADS * l.split.mark_words())?,
+            summary: arena.alloc("pfa.dense_marks", ACC_THREADS * l.split.summary_words())?,
+            kept_bits: arena.alloc("pfa.voxel_lookup", l.bitmap_words)?,
+            kept_rank: arena.alloc("pfa.voxel_lookup", l.bitmap_words)?,
             keys: arena.alloc("pfa.voxel_keys", m)?,
             voxel_index: arena.alloc("pfa.voxel_index", m)?,
             power: arena.alloc("pfa.power", m)?,
             intensity: arena.alloc("pfa.intensity", m)?,
             rpc: arena.alloc("pfa.rpc", m)?,
-        })
+        };
+        // Dense blocks start (and are always left) at -0.0: see `select::sum_bucket`.
+        pfa.dense.fill(-0.0);
+        Ok(pfa)
     }
 
     /// The configuration this accumulator was built for.
@@ -224,8 +324,8 @@ impl<'a> Pfa<'a> {
         &self.cfg
     }
 
-    /// Worker threads for the per-cube passes (std only; 1 = no threads).
-    /// Results are bit-identical for every value.
+    /// Worker threads for the per-cube passes and the accumulation (std
+    /// only; 1 = no threads). Results are bit-identical for every value.
     pub fn set_threads(&mut self, threads: usize) {
         self.threads = threads.clamp(1, 16);
     }
@@ -303,19 +403,28 @@ impl<'a> Pfa<'a> {
         let p = self.kept.len();
         let d = self.detected.len();
         let t = &self.tables;
-        let s = &self.cfg.sensor;
-        let to_xyz = |flat: u32| {
-            let (r, e, a) = s.unflatten(flat as usize);
-            let rc = t.range_m[r] * t.cos_el[e];
-            [rc * t.cos_az[a], rc * t.sin_az[a], t.range_m[r] * t.sin_el[e]]
-        };
-        let base = region * p;
-        for (i, b) in self.kept[..kept].iter().enumerate() {
-            let [x, y, z] = to_xyz(b.flat);
-            (self.xs[base + i], self.ys[base + i], self.zs[base + i], self.ps[base + i]) = (x, y, z, b.power);
+        #[inline(always)]
+        fn to_xyz(t: &Tables<'_>, flat: u32) -> [f32; 3] {
+            let (re, a) = t.div_a.div_rem(flat);
+            let (re, a) = (re as usize, a as usize);
+            let rc = t.r_cos_el[re];
+            [rc * t.cos_az[a], rc * t.sin_az[a], t.r_sin_el[re]]
         }
-        for (dst, b) in self.detections[region * d..].iter_mut().zip(&self.detected[..detections]) {
-            *dst = to_xyz(b.flat);
+        let range = region * p..region * p + kept;
+        let (xs, ys, zs, ps) = (
+            &mut self.xs[range.clone()],
+            &mut self.ys[range.clone()],
+            &mut self.zs[range.clone()],
+            &mut self.ps[range],
+        );
+        for (i, b) in self.kept[..kept].iter().enumerate() {
+            [xs[i], ys[i], zs[i]] = to_xyz(t, b.flat);
+            ps[i] = b.power;
+        }
+        let range = region * d..region * d + detections;
+        let (xs, ys, zs) = (&mut self.det_x[range.clone()], &mut self.det_y[range.clone()], &mut self.det_z[range]);
+        for (i, b) in self.detected[..detections].iter().enumerate() {
+            [xs[i], ys[i], zs[i]] = to_xyz(t, b.flat);
         }
         let slot = Slot { region, pose: *pose, points: kept, detections };
         // The ring holds at most K <= MAX_FRAMES slots and one was freed above if full.
@@ -330,90 +439,148 @@ impl<'a> Pfa<'a> {
         let fov = self.cfg.sensor.fov();
         let (p, d) = (self.kept.len(), self.detected.len());
         let mut stats = PfaStats { frames: self.ring.len(), ..PfaStats::default() };
-
-        // Align, FOV/grid filter, voxelise: a branch-free key per point, then compaction.
+        let mut frames: Vec<Frame, MAX_FRAMES> = Vec::new();
+        let mut total = 0usize;
         for slot in self.ring.iter() {
             let _ = stats.points_per_frame.push(slot.points as u32);
-            let range = slot.region * p..slot.region * p + slot.points;
-            let transform = transform_to(&newest, slot).unwrap_or(Transform::IDENTITY);
-            let (xs, ys, zs) = (&self.xs[range.clone()], &self.ys[range.clone()], &self.zs[range.clone()]);
-            let keys = &mut self.point_keys[range];
-            for i in 0..keys.len() {
-                let q = transform.apply([xs[i], ys[i], zs[i]]);
-                let key = grid.key_or(q, &vsize, OUTSIDE_GRID);
-                keys[i] = if fov.contains(q) { key } else { OUTSIDE_FOV };
-            }
+            let t = transform_to(&newest, slot).unwrap_or(Transform::IDENTITY);
+            let align = Aligner { m: t.m, fov, grid, vsize };
+            // At most K <= MAX_FRAMES slots.
+            let _ = frames.push(Frame { src: slot.region * p, len: slot.points, at: total, align });
+            total += slot.points;
         }
-        let mut n = 0usize;
-        for slot in self.ring.iter() {
-            let range = slot.region * p..slot.region * p + slot.points;
-            for (&key, &power) in self.point_keys[range.clone()].iter().zip(&self.ps[range]) {
-                match key {
-                    OUTSIDE_FOV => stats.dropped_fov += 1,
-                    OUTSIDE_GRID => stats.dropped_grid += 1,
-                    _ => {
-                        self.pairs[n] = Bin { flat: key, power };
-                        n += 1;
-                    }
-                }
-            }
-        }
+        let threads = self.threads.min(ACC_THREADS).min(total / MIN_POINTS_PER_THREAD).max(1);
+        let split = self.split;
+        let nb = split.buckets + 1;
 
-        // Non-coherent accumulation: sort by key (stable), sum runs in order.
-        let key_bits = u32::BITS - (grid.voxels() as u32 - 1).leading_zeros();
-        select::radix_sort_by_key(&mut self.pairs[..n], self.tmp, key_bits);
-        let mut unique = 0usize;
-        for i in 0..n {
-            let b = self.pairs[i];
-            if unique > 0 && self.pairs[unique - 1].flat == b.flat {
-                let sum = &mut self.pairs[unique - 1].power;
-                *sum = (*sum + b.power).min(f32::MAX);
-            } else {
-                self.pairs[unique] = b;
-                unique += 1;
+        // Align, FOV/grid filter, voxelise, scatter by bucket: each thread
+        // takes a contiguous piece of the ring order.
+        let per = total.div_ceil(threads).max(1);
+        let src = Sources { xs: self.xs, ys: self.ys, zs: self.zs, ps: self.ps, frames: &frames };
+        let mut items: Vec<_, ACC_THREADS> = Vec::new();
+        let pieces = self.pairs[..total].chunks_mut(per).zip(self.tmp[..total].chunks_mut(per));
+        for (t, ((staged, tmp), offsets)) in pieces.zip(self.offsets.chunks_mut(LANES * nb)).enumerate() {
+            let _ = items.push((t * per, staged, tmp, offsets));
+        }
+        let mut streamed = [Streamed::default(); ACC_THREADS];
+        fork_join(items, &mut streamed, |(lo, staged, tmp, offsets), out| {
+            *out = align_and_scatter(&src, &split, lo, staged, tmp, offsets);
+        });
+        let used = total.div_ceil(per);
+        // Stream q's start, bucket b's end in stream q is offsets[q * nb + b].
+        let streams = used * LANES;
+        let mut stream_start = [0u32; ACC_THREADS * LANES];
+        for (t, st) in streamed[..used].iter().enumerate() {
+            stats.dropped_fov += st.dropped[0];
+            stats.dropped_grid += st.dropped[1];
+            stream_start[t * LANES..(t + 1) * LANES].copy_from_slice(&st.starts);
+        }
+        let valid = total - stats.dropped_fov - stats.dropped_grid;
+        let offsets = &*self.offsets;
+        let bucket_start = |q: usize, b: usize| if b == 0 { stream_start[q] } else { offsets[q * nb + b - 1] };
+        let bucket_len =
+            |b: usize| (0..streams).map(|q| (offsets[q * nb + b] - bucket_start(q, b)) as usize).sum::<usize>();
+
+        // Sum every bucket; thread t takes buckets [cut[t], cut[t + 1]) with
+        // about valid / threads points, writing its sums from out_at[t].
+        let mut cut = [split.buckets; ACC_THREADS + 1];
+        let mut out_at = [0usize; ACC_THREADS + 1];
+        cut[0] = 0;
+        let mut seen = 0usize;
+        let mut t = 1;
+        for b in 0..split.buckets {
+            while t < threads && seen >= valid * t / threads {
+                (cut[t], out_at[t]) = (b, seen);
+                t += 1;
+            }
+            seen += bucket_len(b);
+        }
+        while t <= threads {
+            (cut[t], out_at[t]) = (split.buckets, seen);
+            t += 1;
+        }
+        let tmp = &*self.tmp;
+        let mut items: Vec<_, ACC_THREADS> = Vec::new();
+        let mut rest = &mut self.pairs[..valid];
+        let mut dense = self.dense.chunks_mut(split.block());
+        let mut marks = self.marks.chunks_mut(split.mark_words());
+        let mut summary = self.summary.chunks_mut(split.summary_words());
+        for t in 0..threads {
+            let (out, tail) = core::mem::take(&mut rest).split_at_mut(out_at[t + 1] - out_at[t]);
+            rest = tail;
+            let block = DenseBlock {
+                sums: dense.next().unwrap_or_default(),
+                marks: marks.next().unwrap_or_default(),
+                summary: summary.next().unwrap_or_default(),
+            };
+            let _ = items.push((cut[t]..cut[t + 1], out, block));
+        }
+        // Per thread: sums written, first-pass rank histogram of the sums.
+        let mut sums = [(0usize, [0u32; TOP_BUCKETS]); ACC_THREADS];
+        fork_join(items, &mut sums, |(buckets, out, mut block), (count, top)| {
+            for b in buckets {
+                let parts = (0..streams).map(|q| &tmp[bucket_start(q, b) as usize..offsets[q * nb + b] as usize]);
+                *count += select::sum_bucket(&split, b, parts, &mut block, &mut out[*count..], top);
+            }
+        });
+        let (first, others) = sums.split_at_mut(1);
+        let (mut unique, top) = (first[0].0, &mut first[0].1);
+        for (t, (count, part)) in others[..threads - 1].iter().enumerate() {
+            self.pairs.copy_within(out_at[t + 1]..out_at[t + 1] + count, unique);
+            unique += count;
+            for (a, b) in top.iter_mut().zip(part.iter()) {
+                *a += b;
             }
         }
+        let top = &*top;
         stats.nonempty_voxels = unique;
 
-        // Top M, in key order; remember P_min / P_max for the normalisation.
-        let sums = &self.pairs[..unique];
-        let t = Threshold::of(self.keys.len(), unique, |i| select::rank(sums[i].power));
-        let mut taken = 0;
-        let mut m = 0;
-        let (mut lo, mut hi) = (f32::MAX, 0.0f32);
-        for b in sums {
-            if t.keeps(select::rank(b.power), &mut taken) {
-                self.keys[m] = b.flat;
-                self.power[m] = b.power;
-                lo = lo.min(b.power);
-                hi = hi.max(b.power);
-                m += 1;
-            }
+        // Detection keys (a helper thread when there is one) meanwhile the top M.
+        let mut n = 0usize;
+        let mut m = 0usize;
+        {
+            let (ring, det_keys) = (&self.ring, &mut *self.det_keys);
+            let (det_x, det_y, det_z) = (&*self.det_x, &*self.det_y, &*self.det_z);
+            let frames = &frames;
+            let n = &mut n;
+            let detection_keys = move || {
+                for (slot, f) in ring.iter().zip(frames) {
+                    let r = slot.region * d..slot.region * d + slot.detections;
+                    let keys = &mut det_keys[*n..*n + slot.detections];
+                    align_keys(&f.align, &det_x[r.clone()], &det_y[r.clone()], &det_z[r], keys);
+                    *n += slot.detections;
+                }
+            };
+            let (pairs, tmp, keys, power) =
+                (&mut self.pairs[..unique], &mut *self.tmp, &mut *self.keys, &mut *self.power);
+            let m = &mut m;
+            join2(threads > 1, detection_keys, || *m = top_m(pairs, tmp, keys, power, top));
         }
         stats.voxels = m;
-        crate::log::debug!("pfa: {} points -> {} voxels, M = {}", n, unique, m);
-        let (ln_lo, ln_hi) = (math::ln(lo), math::ln(hi));
-        for i in 0..m {
-            self.voxel_index[i] = grid.unflat(self.keys[i]);
-            self.intensity[i] = if hi > lo { (math::ln(self.power[i]) - ln_lo) / (ln_hi - ln_lo) } else { 1.0 };
-            self.rpc[i] = 0.0;
-        }
+        stats.detections = n;
+        let (lo, hi) = min_max(&self.power[..m]);
+        crate::log::debug!("pfa: {} points -> {} voxels, M = {}", valid, unique, m);
 
-        // Radar point cloud: detections aligned the same way mark their voxel.
-        let keys = &self.keys[..m];
-        for slot in self.ring.iter() {
-            let transform = transform_to(&newest, slot);
-            for q in &self.detections[slot.region * d..slot.region * d + slot.detections] {
-                stats.detections += 1;
-                let xyz = transform.map_or(*q, |t| t.apply(*q));
-                let hit = if fov.contains(xyz) { grid.voxel_of(xyz, &vsize) } else { None }
-                    .and_then(|idx| keys.binary_search(&grid.flat(idx)).ok());
-                match hit {
-                    Some(i) => self.rpc[i] = 1.0,
-                    None => stats.detections_dropped += 1,
-                }
-            }
-        }
+        // Normalisation and voxel coordinates (a helper thread when there is
+        // one) meanwhile I_p: detections aligned the same way mark their voxel.
+        let (ln_lo, ln_hi) = (math::ln(lo), math::ln(hi));
+        let tb = &self.tables;
+        let norm = Norm { grid_z: tb.div_z, grid_y: tb.div_y, ln_lo, ln_hi, spread: hi > lo };
+        let (keys, power) = (&self.keys[..m], &self.power[..m]);
+        let (vi, ic) = (&mut self.voxel_index[..m], &mut self.intensity[..m]);
+        let (rpc, det_keys) = (&mut self.rpc[..m], &self.det_keys[..n]);
+        let (bits, rank) = (&mut *self.kept_bits, &mut *self.kept_rank);
+        let mut hits = 0usize;
+        let h = &mut hits;
+        join2(
+            threads > 1,
+            || norm.run(keys, power, vi, ic),
+            || {
+                rpc.fill(0.0);
+                *h = mark_detections(keys, det_keys, bits, rank, rpc);
+            },
+        );
+        stats.detections_dropped = n - hits;
         Ok(StageInput {
             voxel_index: &self.voxel_index[..m],
             power: &self.power[..m],
@@ -445,9 +612,584 @@ fn transform_to(newest: &Slot, slot: &Slot) -> Option<Transform> {
     (slot.region != newest.region).then(|| Pose::relative(&newest.pose, &slot.pose))
 }
 
-/// `(K, points per frame, detections per frame, M)`.
-fn sizes(cfg: &PreprocessConfig) -> (usize, usize, usize, usize) {
-    (cfg.frames, cfg.points_per_frame(), cfg.cfar.max_detections, cfg.voxels_kept())
+/// Runs `work` on every item with its result slot: item 0 on the calling
+/// thread, the others on helper threads when they are free in time (std;
+/// in order without). See `select::pool`.
+fn fork_join<I: Send, R: Send>(items: Vec<I, ACC_THREADS>, results: &mut [R], work: impl Fn(I, &mut R) + Sync) {
+    #[cfg(feature = "std")]
+    if items.len() > 1 {
+        let jobs: Vec<_, ACC_THREADS> =
+            items.into_iter().zip(results.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
+        select::pool::run(jobs.len(), |i| {
+            let job = jobs[i].lock().unwrap_or_else(|e| e.into_inner()).take();
+            if let Some((item, slot)) = job {
+                work(item, slot);
+            }
+        });
+        return;
+    }
+    for (item, slot) in items.into_iter().zip(results.iter_mut()) {
+        work(item, slot);
+    }
+}
+
+/// One ring frame in the concatenated ring order.
+#[derive(Clone, Copy)]
+struct Frame {
+    /// First point in the ring arrays.
+    src: usize,
+    len: usize,
+    /// Position in the ring order.
+    at: usize,
+    align: Aligner,
+}
+
+/// The ring's points and frames, shared by the alignment threads.
+struct Sources<'s> {
+    xs: &'s [f32],
+    ys: &'s [f32],
+    zs: &'s [f32],
+    ps: &'s [f32],
+    frames: &'s [Frame],
+}
+
+/// What one thread's [`align_and_scatter`] produced.
+#[derive(Clone, Copy, Default)]
+struct Streamed {
+    /// Points dropped by the FOV and by the grid.
+    dropped: [usize; 2],
+    /// Ring-order position where each of its streams starts in `tmp`.
+    starts: [u32; LANES],
+}
+
+/// One thread's share of the first accumulation phase: points `lo..` (ring
+/// order, `staged.len()` of them) are cut into `LANES` streams; each is
+/// aligned into `staged` as (key, power), keeping only the points inside the
+/// FOV and the grid, in order, while its buckets are counted; then the
+/// streams are scattered stably by bucket into `tmp` (interleaved, so their
+/// offset chains run in parallel). Afterwards `offsets[l * nb + b]` is the
+/// end (ring-order position in `tmp`) of bucket b of stream l.
+fn align_and_scatter(
+    src: &Sources<'_>,
+    split: &KeySplit,
+    lo: usize,
+    staged: &mut [Bin],
+    tmp: &mut [Bin],
+    offsets: &mut [u32],
+) -> Streamed {
+    let nb = split.buckets + 1;
+    let n = staged.len();
+    let lane = n.div_ceil(LANES);
+    let mut out = Streamed::default();
+    let mut ends = [0usize; LANES];
+    let mut w = 0usize;
+    for (l, counts) in offsets.chunks_mut(nb).take(LANES).enumerate() {
+        counts.fill(0);
+        out.starts[l] = w as u32;
+        let (a_in, b_in) = (lo + (l * lane).min(n), lo + ((l + 1) * lane).min(n));
+        for f in src.frames {
+            let (a, b) = (f.at.max(a_in), (f.at + f.len).min(b_in));
+            if a >= b {
+                continue;
+            }
+            let r = f.src + (a - f.at)..f.src + (b - f.at);
+            let dst = &mut staged[w..w + (b - a)];
+            let (kept, dropped) = align_points(
+                &f.align,
+                &src.xs[r.clone()],
+                &src.ys[r.clone()],
+                &src.zs[r.clone()],
+                &src.ps[r],
+                dst,
+                split,
+                counts,
+            );
+            w += kept;
+            out.dropped[0] += dropped[0];
+            out.dropped[1] += dropped[1];
+        }
+        ends[l] = w;
+    }
+    let mut lanes: [&[Bin]; LANES] = [&[]; LANES];
+    let mut offs: [&mut [u32]; LANES] = Default::default();
+    for (l, (off, slot)) in offsets.chunks_mut(nb).zip(offs.iter_mut()).enumerate() {
+        select::exclusive_offsets(off, out.starts[l]);
+        lanes[l] = &staged[out.starts[l] as usize..ends[l]];
+        *slot = off;
+    }
+    // Interleave the streams so their offset chains run in parallel.
+    let common = lanes.iter().map(|l| l.len()).min().unwrap_or(0);
+    #[allow(clippy::needless_range_loop)] // i walks all streams at once
+    for i in 0..common {
+        for l in 0..LANES {
+            let b = lanes[l][i];
+            let o = &mut offs[l][split.bucket(b.flat)];
+            tmp[*o as usize] = b;
+            *o += 1;
+        }
+    }
+    for l in 0..LANES {
+        select::scatter_by_bucket(split, &lanes[l][common..], offs[l], tmp);
+    }
+    // Local positions -> ring-order positions.
+    for o in offsets.iter_mut() {
+        *o += lo as u32;
+    }
+    for s in out.starts.iter_mut() {
+        *s += lo as u32;
+    }
+    out
+}
+
+/// Normalisation of the kept voxels (shared by the threads).
+struct Norm {
+    grid_z: DivU32,
+    grid_y: DivU32,
+    ln_lo: f32,
+    ln_hi: f32,
+    /// `P_max > P_min` (else every intensity is 1.0).
+    spread: bool,
+}
+
+impl Norm {
+    fn run(&self, keys: &[u32], power: &[f32], vi: &mut [[u32; 3]], ic: &mut [f32]) {
+        for ((&key, &p), (v, c)) in keys.iter().zip(power).zip(vi.iter_mut().zip(ic.iter_mut())) {
+            let (xy, z) = self.grid_z.div_rem(key);
+            let (x, y) = self.grid_y.div_rem(xy);
+            *v = [x, y, z];
+            *c = if self.spread { (math::ln(p) - self.ln_lo) / (self.ln_hi - self.ln_lo) } else { 1.0 };
+        }
+    }
+}
+
+/// The top M of the per-voxel `sums` (ascending key; `top` their first-pass
+/// rank histogram) into `keys` / `power` (capacity M), in key order; returns
+/// how many. Sums whose first radix digit is above the M-th largest's are
+/// kept for sure, below it never: one pass copies the candidates (digit >= d)
+/// to `tmp` in key order and the ranks with digit == d to the front of `sums`
+/// (read ahead of where it is written); the exact threshold only needs those
+/// (the same result as over all sums).
+fn top_m(sums: &mut [Bin], tmp: &mut [Bin], keys: &mut [u32], power: &mut [f32], top: &[u32; TOP_BUCKETS]) -> usize {
+    let (m_cap, unique) = (keys.len(), sums.len());
+    let d = select::top_digit(m_cap, top);
+    let words: &mut [u32] = bytemuck::cast_slice_mut(sums);
+    let (mut above, mut tie) = (0usize, 0usize);
+    for i in 0..unique {
+        let (flat, bits) = (words[2 * i], words[2 * i + 1]);
+        let r = select::rank(f32::from_bits(bits));
+        let digit = r >> select::TOP_SHIFT;
+        tmp[above] = Bin { flat, power: f32::from_bits(bits) };
+        above += (digit >= d) as usize;
+        words[tie] = r;
+        tie += (digit == d) as usize;
+    }
+    let t = Threshold::from_top_histogram(m_cap, tie, top, |i| words[i]);
+    let (mut taken, mut m) = (0, 0);
+    let (keys, power) = (&mut keys[..t.kept], &mut power[..t.kept]);
+    for b in &tmp[..above] {
+        if m == t.kept {
+            break;
+        }
+        let keep = t.keeps_branchless(select::rank(b.power), &mut taken);
+        keys[m] = b.flat;
+        power[m] = b.power;
+        m += keep as usize;
+    }
+    m
+}
+
+/// Runs `a` on a helper thread (std, when `parallel` and a helper is free
+/// in time) while the caller runs `b`; in sequence otherwise.
+fn join2(parallel: bool, a: impl FnOnce() + Send, b: impl FnOnce() + Send) {
+    #[cfg(feature = "std")]
+    if parallel {
+        let (a, b) = (std::sync::Mutex::new(Some(a)), std::sync::Mutex::new(Some(b)));
+        select::pool::run(2, |i| {
+            if i == 0 {
+                if let Some(b) = b.lock().unwrap_or_else(|e| e.into_inner()).take() {
+                    b();
+                }
+            } else if let Some(a) = a.lock().unwrap_or_else(|e| e.into_inner()).take() {
+                a();
+            }
+        });
+        return;
+    }
+    let _ = parallel;
+    a();
+    b();
+}
+
+/// `(min, max)` of positive powers (`(f32::MAX, 0.0)` when empty); eight
+/// independent lanes, so no long dependency chain (min and max of a set do
+/// not depend on the visiting order).
+fn min_max(power: &[f32]) -> (f32, f32) {
+    let (mut lo, mut hi) = ([f32::MAX; 8], [0.0f32; 8]);
+    let (chunks, rest) = power.as_chunks::<8>();
+    for c in chunks {
+        for i in 0..8 {
+            lo[i] = lo[i].min(c[i]);
+            hi[i] = hi[i].max(c[i]);
+        }
+    }
+    for (i, &p) in rest.iter().enumerate() {
+        lo[i] = lo[i].min(p);
+        hi[i] = hi[i].max(p);
+    }
+    (lo.iter().fold(f32::MAX, |a, &b| a.min(b)), hi.iter().fold(0.0, |a, &b| a.max(b)))
+}
+
+/// Sets `rpc[i] = 1.0` for every kept voxel `keys[i]` (ascending) that holds
+/// one of `detections` (voxel keys or outside markers); returns how many
+/// detections hit a kept voxel. A bitmap over all voxels (`bits`, one spare
+/// zero word at the end, left all zero) with per-word prefix counts (`rank`)
+/// turns each lookup into one load and a popcount, without branches.
+fn mark_detections(keys: &[u32], detections: &[u32], bits: &mut [u64], rank: &mut [u32], rpc: &mut [f32]) -> usize {
+    let words = bits.len();
+    if keys.is_empty() || words == 0 {
+        return 0;
+    }
+    for &k in keys {
+        bits[(k >> 6) as usize] |= 1 << (k & 63);
+    }
+    let mut sum = 0u32;
+    for (r, &w) in rank.iter_mut().zip(bits.iter()) {
+        *r = sum;
+        sum += w.count_ones();
+    }
+    // Keys beyond the grid (outside markers) read the spare zero word.
+    let spare = ((words - 1) * 64) as u32;
+    let last = rpc.len() - 1;
+    let mut hits = 0usize;
+    for &d in detections {
+        let d = d.min(spare);
+        let (w, b) = ((d >> 6) as usize, d & 63);
+        let word = bits[w];
+        let hit = (word >> b) & 1 == 1;
+        let i = (rank[w] + (word & ((1u64 << b) - 1)).count_ones()) as usize;
+        let slot = &mut rpc[i.min(last)];
+        *slot = if hit { 1.0 } else { *slot };
+        hits += hit as usize;
+    }
+    for &k in keys {
+        bits[(k >> 6) as usize] = 0;
+    }
+    hits
+}
+
+/// A frame's alignment into the newest frame plus the FOV and grid tests.
+#[derive(Clone, Copy)]
+struct Aligner {
+    m: [[f32; 4]; 3],
+    fov: Fov,
+    grid: CartesianGrid,
+    vsize: [f32; 3],
+}
+
+impl Aligner {
+    /// Voxel key of a point in its own frame, or an outside marker.
+    #[inline(always)]
+    fn key(&self, x: f32, y: f32, z: f32) -> u32 {
+        let q = Transform { m: self.m }.apply([x, y, z]);
+        let key = self.grid.key_or(q, &self.vsize, OUTSIDE_GRID);
+        if self.fov.contains(q) {
+            key
+        } else {
+            OUTSIDE_FOV
+        }
+    }
+}
+
+/// Aligns points into `(key, power)` bins, keeping only those inside the FOV
+/// and the grid (in order) and counting them per bucket into `counts`;
+/// returns `(kept, [dropped_fov, dropped_grid])`. `out` must be at least as
+/// long as the inputs. Dispatches to AVX2 code when the CPU has it (the same
+/// IEEE operations in the same order, so the same bits).
+#[allow(clippy::too_many_arguments)]
+fn align_points(
+    a: &Aligner,
+    x: &[f32],
+    y: &[f32],
+    z: &[f32],
+    p: &[f32],
+    out: &mut [Bin],
+    split: &KeySplit,
+    counts: &mut [u32],
+) -> (usize, [usize; 2]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above), the only
+        // requirement of this `#[target_feature]` function.
+        return unsafe { align_points_avx2(a, x, y, z, p, out, split, counts) };
+    }
+    align_points_scalar(a, x, y, z, p, out, split, counts)
+}
+
+#[allow(clippy::too_many_arguments)]
+fn align_points_scalar(
+    a: &Aligner,
+    x: &[f32],
+    y: &[f32],
+    z: &[f32],
+    p: &[f32],
+    out: &mut [Bin],
+    split: &KeySplit,
+    counts: &mut [u32],
+) -> (usize, [usize; 2]) {
+    let mut w = 0;
+    let mut dropped = [0usize; 2];
+    for (((&x, &y), &z), &p) in x.iter().zip(y).zip(z).zip(p).take(out.len()) {
+        let k = a.key(x, y, z);
+        dropped[0] += (k == OUTSIDE_FOV) as usize;
+        dropped[1] += (k == OUTSIDE_GRID) as usize;
+        if k < OUTSIDE_GRID {
+            out[w] = Bin { flat: k, power: p };
+            counts[split.bucket(k)] += 1;
+            w += 1;
+        }
+    }
+    (w, dropped)
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+#[allow(clippy::too_many_arguments)]
+fn align_points_avx2(
+    a: &Aligner,
+    x: &[f32],
+    y: &[f32],
+    z: &[f32],
+    p: &[f32],
+    out: &mut [Bin],
+    split: &KeySplit,
+    counts: &mut [u32],
+) -> (usize, [usize; 2]) {
+    use core::arch::x86_64::*;
+    let n = out.len().min(x.len()).min(y.len()).min(z.len()).min(p.len());
+    let (x, y, z, p) = (&x[..n], &y[..n], &z[..n], &p[..n]);
+    let c = avx2::Consts::new(a);
+    let (xc, xr) = x.as_chunks::<8>();
+    let (yc, _) = y.as_chunks::<8>();
+    let (zc, _) = z.as_chunks::<8>();
+    let (pc, _) = p.as_chunks::<8>();
+    let (mut fov_out, mut grid_out) = (_mm256_setzero_si256(), _mm256_setzero_si256());
+    let mut w = 0usize;
+    for (((xv, yv), zv), pv) in xc.iter().zip(yc).zip(zc).zip(pc) {
+        // SAFETY: each input chunk is 8 contiguous f32 (unaligned 32-byte loads).
+        let (xv, yv, zv, pw) = unsafe {
+            (
+                _mm256_loadu_ps(xv.as_ptr()),
+                _mm256_loadu_ps(yv.as_ptr()),
+                _mm256_loadu_ps(zv.as_ptr()),
+                _mm256_loadu_si256(pv.as_ptr().cast()),
+            )
+        };
+        let k = c.key(xv, yv, zv);
+        let (is_fov, is_grid) = (_mm256_cmpeq_epi32(k, c.outside_fov), _mm256_cmpeq_epi32(k, c.outside_grid));
+        fov_out = _mm256_sub_epi32(fov_out, is_fov);
+        grid_out = _mm256_sub_epi32(grid_out, is_grid);
+        let outside = _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_or_si256(is_fov, is_grid))) as usize;
+        let inside = !outside & 0xff;
+        // Left-pack the inside lanes, interleave (key, power), store 8 bins.
+        let perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(select::PACK[inside] as i64));
+        let (kp, pp) = (_mm256_permutevar8x32_epi32(k, perm), _mm256_permutevar8x32_epi32(pw, perm));
+        let (lo, hi) = (_mm256_unpacklo_epi32(kp, pp), _mm256_unpackhi_epi32(kp, pp));
+        // SAFETY: w never exceeds the number of points before this chunk and
+        // the chunk ends at or before n <= out.len(), so out[w..w + 8] is in
+        // bounds (64 bytes, unaligned stores). Lanes past the popcount are
+        // overwritten later or lie beyond the returned count.
+        unsafe {
+            let dst = out.as_mut_ptr().add(w).cast::<__m256i>();
+            _mm256_storeu_si256(dst, _mm256_permute2x128_si256::<0x20>(lo, hi));
+            _mm256_storeu_si256(dst.add(1), _mm256_permute2x128_si256::<0x31>(lo, hi));
+        }
+        w += inside.count_ones() as usize;
+    }
+    let mut dropped = [avx2::sum_lanes(fov_out), avx2::sum_lanes(grid_out)];
+    let done = n - xr.len();
+    // Bucket counts of the kept points (the tail counts its own).
+    select::count_buckets(split, &out[..w], counts);
+    let (kept, d) =
+        align_points_scalar(a, &x[done..], &y[done..], &z[done..], &p[done..], &mut out[w..], split, counts);
+    dropped[0] += d[0];
+    dropped[1] += d[1];
+    (w + kept, dropped)
+}
+
+/// Aligns points into voxel keys (outside markers included).
+fn align_keys(a: &Aligner, x: &[f32], y: &[f32], z: &[f32], out: &mut [u32]) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above), the only
+        // requirement of this `#[target_feature]` function.
+        return unsafe { align_keys_avx2(a, x, y, z, out) };
+    }
+    align_keys_scalar(a, x, y, z, out)
+}
+
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn align_keys_avx2(a: &Aligner, x: &[f32], y: &[f32], z: &[f32], out: &mut [u32]) {
+    use core::arch::x86_64::*;
+    let n = out.len().min(x.len()).min(y.len()).min(z.len());
+    let (x, y, z, out) = (&x[..n], &y[..n], &z[..n], &mut out[..n]);
+    let c = avx2::Consts::new(a);
+    let (xc, xr) = x.as_chunks::<8>();
+    let (yc, _) = y.as_chunks::<8>();
+    let (zc, _) = z.as_chunks::<8>();
+    let (oc, orest) = out.as_chunks_mut::<8>();
+    for (((xv, yv), zv), ov) in xc.iter().zip(yc).zip(zc).zip(oc.iter_mut()) {
+        // SAFETY: each chunk is 8 contiguous 4-byte lanes (unaligned 32-byte load / store).
+        unsafe {
+            let k = c.key(_mm256_loadu_ps(xv.as_ptr()), _mm256_loadu_ps(yv.as_ptr()), _mm256_loadu_ps(zv.as_ptr()));
+            _mm256_storeu_si256(ov.as_mut_ptr().cast::<__m256i>(), k);
+        }
+    }
+    let done = n - xr.len();
+    for (i, o) in orest.iter_mut().enumerate() {
+        let j = done + i;
+        *o = a.key(x[j], y[j], z[j]);
+    }
+}
+
+/// The alignment kernel on 8 points at a time: the operations of
+/// [`Aligner::key`] (`Transform::apply`, `CartesianGrid::key_or`,
+/// `Fov::contains`) one for one, in the same order, so the same bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod avx2 {
+    use super::{Aligner, OUTSIDE_FOV, OUTSIDE_GRID};
+    use core::arch::x86_64::*;
+
+    pub(super) struct Consts {
+        m: [[__m256; 4]; 3],
+        min: [__m256; 3],
+        size: [__m256; 3],
+        dims: [__m256; 3],
+        dim_y: __m256i,
+        dim_z: __m256i,
+        r2_min: __m256,
+        r2_max: __m256,
+        tan_az_min: __m256,
+        tan_az_max: __m256,
+        tan_el_min: __m256,
+        tan_el_max: __m256,
+        el_min_below: bool,
+        el_max_above: bool,
+        pub(super) outside_fov: __m256i,
+        pub(super) outside_grid: __m256i,
+    }
+
+    impl Consts {
+        #[target_feature(enable = "avx2")]
+        pub(super) fn new(a: &Aligner) -> Consts {
+            let s = |v: f32| _mm256_set1_ps(v);
+            let (g, f) = (&a.grid, &a.fov);
+            Consts {
+                m: a.m.map(|row| row.map(s)),
+                min: g.min.map(s),
+                size: a.vsize.map(s),
+                dims: g.dims.map(|d| s(d as f32)),
+                dim_y: _mm256_set1_epi32(g.dims[1] as i32),
+                dim_z: _mm256_set1_epi32(g.dims[2] as i32),
+                r2_min: s(f.r2_min),
+                r2_max: s(f.r2_max),
+                tan_az_min: s(f.tan_az_min),
+                tan_az_max: s(f.tan_az_max),
+                tan_el_min: s(f.tan_el_min),
+                tan_el_max: s(f.tan_el_max),
+                el_min_below: f.el_min_below,
+                el_max_above: f.el_max_above,
+                outside_fov: _mm256_set1_epi32(OUTSIDE_FOV as i32),
+                outside_grid: _mm256_set1_epi32(OUTSIDE_GRID as i32),
+            }
+        }
+
+        /// Keys of 8 points (same results as `Aligner::key` lane by lane).
+        #[inline]
+        #[target_feature(enable = "avx2")]
+        pub(super) fn key(&self, x: __m256, y: __m256, z: __m256) -> __m256i {
+            let (add, mul) = (_mm256_add_ps, _mm256_mul_ps);
+            // Transform::apply: ((m0 x + m1 y) + m2 z) + m3.
+            let q: [__m256; 3] = core::array::from_fn(|i| {
+                let m = &self.m[i];
+                add(add(add(mul(m[0], x), mul(m[1], y)), mul(m[2], z)), m[3])
+            });
+            // CartesianGrid::key_or: v = (q - min) / size; ok = v >= 0 & v < dims.
+            let mut ok = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+            let mut idx = [_mm256_setzero_si256(); 3];
+            for i in 0..3 {
+                let v = _mm256_div_ps(_mm256_sub_ps(q[i], self.min[i]), self.size[i]);
+                let inside = _mm256_and_ps(
+                    _mm256_cmp_ps::<_CMP_GE_OQ>(v, _mm256_setzero_ps()),
+                    _mm256_cmp_ps::<_CMP_LT_OQ>(v, self.dims[i]),
+                );
+                ok = _mm256_and_ps(ok, inside);
+                // In range (the only lanes kept) truncation equals `v as i32`.
+                idx[i] = _mm256_cvttps_epi32(v);
+            }
+            let key = _mm256_add_epi32(
+                _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(idx[0], self.dim_y), idx[1]), self.dim_z),
+                idx[2],
+            );
+            let key = _mm256_castps_si256(_mm256_blendv_ps(
+                _mm256_castsi256_ps(self.outside_grid),
+                _mm256_castsi256_ps(key),
+                ok,
+            ));
+            // Fov::contains.
+            let [x, y, z] = q;
+            let rho2 = add(mul(x, x), mul(y, y));
+            let r2 = add(rho2, mul(z, z));
+            let z2 = mul(z, z);
+            let zero = _mm256_setzero_ps();
+            let and = _mm256_and_ps;
+            let or = _mm256_or_ps;
+            let range_ok = and(
+                and(_mm256_cmp_ps::<_CMP_GE_OQ>(r2, self.r2_min), _mm256_cmp_ps::<_CMP_LE_OQ>(r2, self.r2_max)),
+                _mm256_cmp_ps::<_CMP_GT_OQ>(x, zero),
+            );
+            let az_ok = and(
+                _mm256_cmp_ps::<_CMP_GE_OQ>(y, mul(self.tan_az_min, x)),
+                _mm256_cmp_ps::<_CMP_LE_OQ>(y, mul(self.tan_az_max, x)),
+            );
+            let lo2 = mul(mul(self.tan_el_min, self.tan_el_min), rho2);
+            let z_up = _mm256_cmp_ps::<_CMP_GE_OQ>(z, zero);
+            let lo_ok = if self.el_min_below {
+                or(z_up, _mm256_cmp_ps::<_CMP_LE_OQ>(z2, lo2))
+            } else {
+                and(z_up, _mm256_cmp_ps::<_CMP_GE_OQ>(z2, lo2))
+            };
+            let hi2 = mul(mul(self.tan_el_max, self.tan_el_max), rho2);
+            let z_down = _mm256_cmp_ps::<_CMP_LE_OQ>(z, zero);
+            let hi_ok = if self.el_max_above {
+                or(z_down, _mm256_cmp_ps::<_CMP_LE_OQ>(z2, hi2))
+            } else {
+                and(z_down, _mm256_cmp_ps::<_CMP_GE_OQ>(z2, hi2))
+            };
+            let inside = and(and(range_ok, az_ok), and(lo_ok, hi_ok));
+            _mm256_castps_si256(_mm256_blendv_ps(
+                _mm256_castsi256_ps(self.outside_fov),
+                _mm256_castsi256_ps(key),
+                inside,
+            ))
+        }
+    }
+
+    /// Sum of the 8 lanes (counts).
+    #[target_feature(enable = "avx2")]
+    pub(super) fn sum_lanes(v: __m256i) -> usize {
+        let s = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b01_00_11_10>(s));
+        let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
+        _mm_cvtsi128_si32(s) as u32 as usize
+    }
+}
+
+#[inline(always)]
+fn align_keys_scalar(a: &Aligner, x: &[f32], y: &[f32], z: &[f32], out: &mut [u32]) {
+    for (((&x, &y), &z), o) in x.iter().zip(y).zip(z).zip(out.iter_mut()) {
+        *o = a.key(x, y, z);
+    }
 }
 
 #[cfg(test)]
@@ -596,6 +1338,22 @@ mod tests {
     }
 
     #[test]
+    fn all_zero_cubes_give_an_empty_input() {
+        let cfg = small();
+        let cube = vec![0.0f32; cfg.sensor.bins()];
+        with_pfa(&cfg, |pfa| {
+            for threads in [1, 2] {
+                pfa.set_threads(threads);
+                pfa.push_frame_with_detections(&cube, &Pose::IDENTITY, &[3, 7]).unwrap();
+                let out = pfa.accumulate().unwrap();
+                assert!(out.voxel_index.is_empty() && out.intensity.is_empty() && out.rpc.is_empty());
+                assert_eq!((out.stats.voxels, out.stats.nonempty_voxels), (0, 0));
+                assert_eq!(out.stats.detections, out.stats.detections_dropped);
+            }
+        });
+    }
+
+    #[test]
     fn bad_input_is_typed_and_leaves_the_ring_alone() {
         let cfg = small();
         let good = vec![1.0f32; cfg.sensor.bins()];
@@ -628,7 +1386,9 @@ mod tests {
         }
     }
 
-    fn snapshot(out: &StageInput<'_>) -> (StdVec<[u32; 3]>, StdVec<u32>, StdVec<u32>, StdVec<u32>) {
+    type Snapshot = (StdVec<[u32; 3]>, StdVec<u32>, StdVec<u32>, StdVec<u32>);
+
+    fn snapshot(out: &StageInput<'_>) -> Snapshot {
         (
             out.voxel_index.to_vec(),
             out.power.iter().map(|v| v.to_bits()).collect(),
@@ -669,6 +1429,230 @@ mod tests {
             let b = snapshot(&fresh.recompute(&refs, &poses).unwrap());
             prop_assert!(!a.0.is_empty());
             prop_assert_eq!(a, b);
+        }
+    }
+
+    /// The straightforward algorithm (the contract of docs/preprocessing.md):
+    /// per-point transform, FOV and grid tests, a stable sort by key, run-length
+    /// sums, top M by sorting, log min-max, binary-searched detections.
+    fn reference(pfa: &Pfa<'_>) -> (Snapshot, [usize; 6]) {
+        let newest = *pfa.ring.back().unwrap();
+        let (grid, fov) = (pfa.cfg.grid, pfa.cfg.sensor.fov());
+        let vsize = grid.voxel_size();
+        let (p, d) = (pfa.kept.len(), pfa.detected.len());
+        let (mut pairs, mut dropped_fov, mut dropped_grid) = (StdVec::new(), 0, 0);
+        let transform = |slot: &Slot| (slot.region != newest.region).then(|| Pose::relative(&newest.pose, &slot.pose));
+        for slot in pfa.ring.iter() {
+            let t = transform(slot).unwrap_or(Transform::IDENTITY);
+            for i in slot.region * p..slot.region * p + slot.points {
+                let q = t.apply([pfa.xs[i], pfa.ys[i], pfa.zs[i]]);
+                if !fov.contains_reference(q) {
+                    dropped_fov += 1;
+                } else if let Some(v) = grid.voxel_of(q, &vsize) {
+                    pairs.push(Bin { flat: grid.flat(v), power: pfa.ps[i] });
+                } else {
+                    dropped_grid += 1;
+                }
+            }
+        }
+        pairs.sort_by_key(|b| b.flat);
+        let mut sums: StdVec<Bin> = StdVec::new();
+        for b in pairs {
+            match sums.last_mut() {
+                Some(last) if last.flat == b.flat => last.power = (last.power + b.power).min(f32::MAX),
+                _ => sums.push(b),
+            }
+        }
+        let unique = sums.len();
+        let mut order = sums.clone();
+        order.sort_by(|a, b| b.power.total_cmp(&a.power).then(a.flat.cmp(&b.flat)));
+        let mut kept: StdVec<Bin> = order.into_iter().take(pfa.keys.len()).filter(|b| b.power > 0.0).collect();
+        kept.sort_by_key(|b| b.flat);
+        let lo = kept.iter().fold(f32::MAX, |a, b| a.min(b.power));
+        let hi = kept.iter().fold(0.0f32, |a, b| a.max(b.power));
+        let (ln_lo, ln_hi) = (math::ln(lo), math::ln(hi));
+        let intensity: StdVec<u32> = kept
+            .iter()
+            .map(|b| if hi > lo { (math::ln(b.power) - ln_lo) / (ln_hi - ln_lo) } else { 1.0 }.to_bits())
+            .collect();
+        let keys: StdVec<u32> = kept.iter().map(|b| b.flat).collect();
+        let mut rpc = vec![0.0f32; kept.len()];
+        let (mut detections, mut det_dropped) = (0, 0);
+        for slot in pfa.ring.iter() {
+            let t = transform(slot);
+            for i in slot.region * d..slot.region * d + slot.detections {
+                detections += 1;
+                let q = [pfa.det_x[i], pfa.det_y[i], pfa.det_z[i]];
+                let xyz = t.map_or(q, |t| t.apply(q));
+                let hit = if fov.contains_reference(xyz) { grid.voxel_of(xyz, &vsize) } else { None }
+                    .and_then(|v| keys.binary_search(&grid.flat(v)).ok());
+                match hit {
+                    Some(j) => rpc[j] = 1.0,
+                    None => det_dropped += 1,
+                }
+            }
+        }
+        let snap = (
+            keys.iter().map(|&k| grid.unflat(k)).collect(),
+            kept.iter().map(|b| b.power.to_bits()).collect(),
+            intensity,
+            rpc.iter().map(|v| v.to_bits()).collect(),
+        );
+        (snap, [dropped_fov, dropped_grid, unique, kept.len(), detections, det_dropped])
+    }
+
+    fn counts(s: &PfaStats) -> [usize; 6] {
+        [s.dropped_fov, s.dropped_grid, s.nonempty_voxels, s.voxels, s.detections, s.detections_dropped]
+    }
+
+    /// Spherical-to-Cartesian from the geometry directly (f32 products in the
+    /// documented order), for the ring points stored by `commit`.
+    #[test]
+    fn ring_points_are_the_documented_bin_centres() {
+        let cfg = PreprocessConfig::tiny();
+        let s = cfg.sensor;
+        let cube: StdVec<f32> = (0..s.bins()).map(|i| ((i * 7919) % 1009) as f32 + 1.0).collect();
+        with_pfa(&cfg, |pfa| {
+            pfa.push_frame_with_detections(&cube, &Pose::IDENTITY, &[0, 5, s.bins() as u32 - 1]).unwrap();
+            let (p, slot) = (pfa.kept.len(), *pfa.ring.back().unwrap());
+            let centre = |flat: usize| {
+                let (r, e, a) = s.unflatten(flat);
+                let range = s.range.centre(r) as f32;
+                let (el, az) = (s.elevation.centre_rad(e), s.azimuth.centre_rad(a));
+                let rc = range * math::f64::cos(el) as f32;
+                [rc * math::f64::cos(az) as f32, rc * math::f64::sin(az) as f32, range * math::f64::sin(el) as f32]
+            };
+            for (i, b) in pfa.kept[..slot.points].iter().enumerate() {
+                let j = slot.region * p + i;
+                let got = [pfa.xs[j], pfa.ys[j], pfa.zs[j]].map(f32::to_bits);
+                assert_eq!(got, centre(b.flat as usize).map(f32::to_bits), "bin {}", b.flat);
+            }
+            let d = pfa.detected.len();
+            for (i, flat) in [0usize, 5, s.bins() - 1].into_iter().enumerate() {
+                let j = slot.region * d + i;
+                let got = [pfa.det_x[j], pfa.det_y[j], pfa.det_z[j]].map(f32::to_bits);
+                assert_eq!(got, centre(flat).map(f32::to_bits));
+            }
+        });
+    }
+
+    /// The vectorised alignment kernels give the scalar kernel's keys, drops and
+    /// counts, on random points around (and exactly on) the FOV and grid edges.
+    #[test]
+    fn alignment_kernels_agree() {
+        let mut x = 7u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..40 {
+            let mut cfg = PreprocessConfig::paper();
+            if case % 2 == 1 {
+                cfg.sensor.elevation.min_deg = 5.0 + 10.0 * next() as f32;
+                cfg.sensor.elevation.max_deg = 40.0;
+            }
+            if case % 4 == 2 {
+                cfg.sensor.elevation.min_deg = -60.0;
+                cfg.sensor.elevation.max_deg = -10.0;
+            }
+            let (grid, fov) = (cfg.grid, cfg.sensor.fov());
+            let pose = yaw(next() * 40.0 - 20.0, [next() * 4.0 - 2.0, next() - 0.5, next() - 0.5]);
+            let align = Aligner { m: Pose::relative(&Pose::IDENTITY, &pose).m, fov, grid, vsize: grid.voxel_size() };
+            let n = 1 + (next() * 3000.0) as usize;
+            let mut pts: StdVec<[f32; 3]> = (0..n)
+                .map(|_| [(next() * 48.0 - 4.0) as f32, (next() * 50.0 - 25.0) as f32, (next() * 40.0 - 25.0) as f32])
+                .collect();
+            // Exact edges: grid corners and voxel boundaries.
+            for (i, p) in pts.iter_mut().enumerate().take(n / 10) {
+                *p = [grid.min[0] + (i % 3) as f32 * 0.24, grid.max[1], grid.min[2] + 0.3 * (i % 2) as f32];
+            }
+            let (xs, ys, zs): (StdVec<f32>, StdVec<f32>, StdVec<f32>) = (
+                pts.iter().map(|p| p[0]).collect(),
+                pts.iter().map(|p| p[1]).collect(),
+                pts.iter().map(|p| p[2]).collect(),
+            );
+            let ps: StdVec<f32> = (0..n).map(|i| i as f32 + 0.5).collect();
+            let split = KeySplit::new(grid.voxels());
+            type Kernel<'k> = &'k dyn Fn(&mut [Bin], &mut [u32]) -> (usize, [usize; 2]);
+            let run = |f: Kernel<'_>| {
+                let (mut out, mut counts) = (vec![Bin::default(); n], vec![0u32; split.buckets + 1]);
+                let (kept, dropped) = f(&mut out, &mut counts);
+                out.truncate(kept);
+                (out, counts, dropped)
+            };
+            let scalar = run(&|o, c| align_points_scalar(&align, &xs, &ys, &zs, &ps, o, &split, c));
+            // The scalar kernel is the documented per-point computation.
+            let want: StdVec<Bin> = (0..n)
+                .filter_map(|i| {
+                    let q = Transform { m: align.m }.apply(pts[i]);
+                    fov.contains_reference(q)
+                        .then(|| grid.voxel_of(q, &align.vsize))
+                        .flatten()
+                        .map(|v| Bin { flat: grid.flat(v), power: ps[i] })
+                })
+                .collect();
+            assert_eq!(scalar.0, want, "case {case}");
+            let mut keys = vec![0u32; n];
+            align_keys(&align, &xs, &ys, &zs, &mut keys);
+            let valid: StdVec<u32> = keys.iter().copied().filter(|&k| k < OUTSIDE_GRID).collect();
+            assert_eq!(valid, want.iter().map(|b| b.flat).collect::<StdVec<_>>());
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("avx2") {
+                let avx2 = run(&|o, c| unsafe { align_points_avx2(&align, &xs, &ys, &zs, &ps, o, &split, c) });
+                assert_eq!(avx2, scalar, "case {case}");
+                let mut k2 = vec![0u32; n];
+                unsafe { align_keys_avx2(&align, &xs, &ys, &zs, &mut k2) };
+                assert_eq!(k2, keys);
+            }
+        }
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(40))]
+        /// The accumulator equals the straightforward reference bit for bit, on
+        /// random sensors, grids, FOVs, cubes (with ties and zeros), poses,
+        /// detections and thread counts.
+        #[test]
+        fn accumulate_equals_reference(seed in 0u64..100_000, frames in 1usize..9, k in 1usize..6,
+                                       threads in 1usize..4, levels in 2u32..400, q in 1u32..8,
+                                       grid_scale in 1usize..4, el_case in 0usize..3, cfar in proptest::bool::ANY) {
+            let mut cfg = PreprocessConfig::tiny();
+            cfg.frames = k;
+            cfg.q_percent = q as f32;
+            cfg.grid.dims = [20 * grid_scale + 3, 17 * grid_scale, 9 * grid_scale + 1];
+            match el_case {
+                1 => (cfg.sensor.elevation.min_deg, cfg.sensor.elevation.max_deg) = (5.0, 40.0),
+                2 => (cfg.sensor.elevation.min_deg, cfg.sensor.elevation.max_deg) = (-50.0, -5.0),
+                _ => {}
+            }
+            let n = cfg.sensor.bins();
+            let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+            let mut next = move || { x ^= x << 13; x ^= x >> 7; x ^= x << 17; x };
+            let plan = Pfa::plan(&cfg).unwrap();
+            let mut buf = vec![0u8; plan.bytes_unaligned()];
+            let mut arena = Arena::new(&mut buf);
+            let mut pfa = Pfa::new(&cfg, &mut arena).unwrap();
+            pfa.set_threads(threads);
+            for i in 0..frames {
+                let cube: StdVec<f32> = (0..n).map(|_| {
+                    let v = next() % levels as u64;
+                    if v < levels as u64 / 4 { 0.0 } else { v as f32 * 0.5 }
+                }).collect();
+                let u = |v: u64| (v % 10_000) as f64 / 10_000.0;
+                let pose = yaw(u(next()) * 10.0 - 5.0, [i as f64 * 0.9 + u(next()), u(next()) - 0.5, u(next()) * 0.3]);
+                if cfar {
+                    pfa.push_frame(&cube, &pose).unwrap();
+                } else {
+                    let dets: StdVec<u32> = (0..(next() % 300)).map(|_| (next() % n as u64) as u32).collect();
+                    pfa.push_frame_with_detections(&cube, &pose, &dets).unwrap();
+                }
+            }
+            let (want, want_counts) = reference(&pfa);
+            let out = pfa.accumulate().unwrap();
+            prop_assert_eq!(counts(&out.stats), want_counts);
+            prop_assert_eq!(snapshot(&out), want);
         }
     }
 }

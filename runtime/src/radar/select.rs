@@ -2,13 +2,21 @@
 //!
 //! * [`rank`]: non-negative f32 power -> u32 whose order is the power's order.
 //! * [`Threshold::of`]: exact k-th largest rank by a three-pass radix select
-//!   (11 + 11 + 10 bits, an 8 KiB histogram on the stack).
+//!   (11 + 11 + 10 bits, an 8 KiB histogram on the stack);
+//!   [`Threshold::from_top_histogram`] starts from a first-pass histogram
+//!   that was built while the values were produced.
 //! * [`top_k_bins`]: the top-q filter of a whole cube (step 1 of the spec):
 //!   a strided sample estimates the threshold, one streaming pass collects
 //!   candidates, and the exact selection runs on the candidates only; if the
 //!   estimate misses, the exact radix select runs on the whole cube. Either
 //!   way the kept set is exact: the k largest powers, ties broken by lower
 //!   flat index, zero-power bins never kept, output in ascending flat index.
+//! * [`KeySplit`], [`scatter_by_bucket`], [`sum_bucket`]: stable summation of
+//!   powers by key without a full sort. Keys are scattered (stably) into
+//!   buckets of their high bits; each bucket is then summed in a dense block
+//!   indexed by the low bits, in input order, and emitted in ascending key
+//!   order. The result has the same bits as a stable sort by key followed by
+//!   run-length sums in sorted order (the contract of the accumulation).
 //! * [`radix_sort_by_key`]: stable LSD radix sort of [`Bin`]s by key.
 
 use crate::error::{check_non_negative, Result};
@@ -27,6 +35,11 @@ pub fn rank(power: f32) -> u32 {
 /// Ranks at or above this are NaN, infinite or negative.
 const BAD_RANK: u32 = 0x7f80_0000;
 
+/// The first radix-select pass buckets ranks by `rank >> TOP_SHIFT`.
+pub const TOP_SHIFT: u32 = 21;
+/// Buckets of the first radix-select pass (see [`Threshold::from_top_histogram`]).
+pub const TOP_BUCKETS: usize = 1 << (32 - TOP_SHIFT);
+
 /// Where the k largest of a multiset of ranks end: keep every rank
 /// `> value`, plus the first `take_equal` (in visiting order) equal to `value`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -43,44 +56,50 @@ impl Threshold {
     /// Exact threshold of the `k` largest among `len` ranks `rank_at(i)`;
     /// rank 0 (zero power) is never kept.
     pub fn of(k: usize, len: usize, rank_at: impl Fn(usize) -> u32) -> Threshold {
-        const PASSES: [(u32, u32); 3] = [(21, 11), (10, 11), (0, 10)];
-        let mut prefix: u32 = 0;
-        let mut prefix_mask: u32 = 0;
+        let mut top = [0u32; TOP_BUCKETS];
+        if k > 0 {
+            for i in 0..len {
+                top[(rank_at(i) >> TOP_SHIFT) as usize] += 1;
+            }
+        }
+        Self::from_top_histogram(k, len, &top, rank_at)
+    }
+
+    /// Like [`Threshold::of`] with the first pass done by the caller:
+    /// `top[d]` must count the ranks with `rank >> TOP_SHIFT == d`.
+    pub fn from_top_histogram(
+        k: usize,
+        len: usize,
+        top: &[u32; TOP_BUCKETS],
+        rank_at: impl Fn(usize) -> u32,
+    ) -> Threshold {
+        if k == 0 {
+            return Threshold { value: u32::MAX, take_equal: 0, kept: 0 };
+        }
         let mut need = k;
         let mut above = 0usize;
-        for (shift, bits) in PASSES {
-            let mut hist = [0u32; 2048];
+        let mut digit = walk_down(top, &mut need, &mut above);
+        let mut prefix = digit << TOP_SHIFT;
+        let mut prefix_mask = !0u32 << TOP_SHIFT;
+        let mut hist = [0u32; 2048];
+        for (shift, bits) in [(10u32, 11u32), (0, 10)] {
+            let hist = &mut hist[..1 << bits];
+            hist.fill(0);
+            let low = (1u32 << bits) - 1;
             for i in 0..len {
+                // Branch-free: the bucket is only counted when the prefix matches.
                 let r = rank_at(i);
-                if r & prefix_mask == prefix {
-                    hist[((r >> shift) & ((1 << bits) - 1)) as usize] += 1;
-                }
+                hist[((r >> shift) & low) as usize] += (r & prefix_mask == prefix) as u32;
             }
-            // Walk buckets from the top until `need` is covered.
-            let mut digit = (1u32 << bits) - 1;
-            loop {
-                let c = hist[digit as usize] as usize;
-                if c >= need || digit == 0 {
-                    break;
-                }
-                need -= c;
-                above += c;
-                digit -= 1;
-            }
+            digit = walk_down(hist, &mut need, &mut above);
             prefix |= digit << shift;
-            prefix_mask |= ((1u32 << bits) - 1) << shift;
+            prefix_mask |= low << shift;
         }
-        // `prefix` is now the exact k-th largest value (or 0 if fewer than k).
-        let equal = (0..len).filter(|&i| rank_at(i) == prefix).count();
-        let mut t = Threshold { value: prefix, take_equal: need.min(equal), kept: 0 };
-        if t.value == 0 {
-            t.take_equal = 0;
-        }
-        t.kept = above + t.take_equal;
-        if k == 0 {
-            t = Threshold { value: u32::MAX, take_equal: 0, kept: 0 };
-        }
-        t
+        // `prefix` is now the exact k-th largest value (or 0 if fewer than k);
+        // the last histogram's bucket counts the elements equal to it.
+        let equal = hist[digit as usize] as usize;
+        let take_equal = if prefix == 0 { 0 } else { need.min(equal) };
+        Threshold { value: prefix, take_equal, kept: above + take_equal }
     }
 
     /// Visits ranks in order and reports which are kept.
@@ -95,6 +114,38 @@ impl Threshold {
             false
         }
     }
+
+    /// Branch-free [`Threshold::keeps`] for hot loops (same results).
+    #[inline(always)]
+    pub fn keeps_branchless(&self, r: u32, equal_taken: &mut usize) -> bool {
+        let equal = (r == self.value) & (*equal_taken < self.take_equal);
+        *equal_taken += equal as usize;
+        (r > self.value) | equal
+    }
+}
+
+/// The first-pass digit (`rank >> TOP_SHIFT`) of the k-th largest rank given
+/// the first-pass histogram (`k >= 1`; 0 when fewer than k ranks). Ranks with
+/// a higher digit are all among the k largest, ranks with a lower one never;
+/// [`Threshold::from_top_histogram`] only looks further at this digit's ranks.
+pub fn top_digit(k: usize, top: &[u32; TOP_BUCKETS]) -> u32 {
+    let (mut need, mut above) = (k.max(1), 0);
+    walk_down(top, &mut need, &mut above)
+}
+
+/// Walks buckets from the top until `need` is covered; returns the digit.
+fn walk_down(hist: &[u32], need: &mut usize, above: &mut usize) -> u32 {
+    let mut digit = hist.len() - 1;
+    loop {
+        let c = hist[digit] as usize;
+        if c >= *need || digit == 0 {
+            break;
+        }
+        *need -= c;
+        *above += c;
+        digit -= 1;
+    }
+    digit as u32
 }
 
 /// A kept cube bin: flat index and power.
@@ -181,90 +232,441 @@ fn sampled_top_k(
     let expected = (k as u64 * s as u64 / n as u64) as usize;
     let j = (expected + expected * 3 / 10 + 8).min(s);
     let est = Threshold::of(j, s, |i| samples[i]).value.max(1);
-    let Some(count) = collect_at_least(cube, est, candidates, threads)? else {
+    if est >= BAD_RANK {
+        // The sample holds a bad value: the exact path reports it.
+        return Ok(None);
+    }
+    // Candidates as structure of arrays: flat indices, then power bits.
+    let cap = candidates.len();
+    let (flats, powers) = bytemuck::cast_slice_mut::<Bin, u32>(candidates).split_at_mut(cap);
+    let Some(count) = collect_at_least(cube, est, flats, powers, threads)? else {
         return Ok(None);
     };
     if count < k {
         return Ok(None);
     }
-    let cand = &candidates[..count];
-    let t = Threshold::of(k, count, |i| rank(cand[i].power));
+    // Every candidate is a positive finite power: its bits are its rank.
+    let (flats, powers) = (&flats[..count], &powers[..count]);
+    let t = Threshold::of(k, count, |i| powers[i]);
     let mut taken = 0;
     let mut kept = 0;
-    for b in cand {
-        if t.keeps(rank(b.power), &mut taken) {
-            out[kept] = *b;
-            kept += 1;
+    for (&flat, &r) in flats.iter().zip(powers) {
+        if kept == t.kept {
+            break;
         }
+        let keep = t.keeps_branchless(r, &mut taken);
+        out[kept] = Bin { flat, power: f32::from_bits(r) };
+        kept += keep as usize;
     }
     Ok(Some(kept))
 }
 
-/// Collects every bin with rank >= `est` in flat order; `None` on overflow.
-fn collect_at_least(cube: &[f32], est: u32, candidates: &mut [Bin], threads: usize) -> Result<Option<usize>> {
+/// Collects every bin with rank >= `est` (`1 <= est < BAD_RANK`) in flat
+/// order into `flats` / `powers` (bits); `None` on overflow. A bad value
+/// anywhere is reported as the error.
+fn collect_at_least(
+    cube: &[f32],
+    est: u32,
+    flats: &mut [u32],
+    powers: &mut [u32],
+    threads: usize,
+) -> Result<Option<usize>> {
     #[cfg(feature = "std")]
     if threads > 1 && cube.len() >= 65_536 {
-        return collect_parallel(cube, est, candidates, threads);
+        return collect_parallel(cube, est, flats, powers, threads);
     }
     let _ = threads;
-    let (count, bad) = collect_chunk(cube, 0, est, candidates);
+    let (count, bad) = collect_chunk(cube, 0, est, flats, powers);
     if bad {
         check_non_negative("cube", cube)?;
     }
     Ok(count)
 }
 
-/// One chunk of the streaming pass: `(Some(count) | None on overflow, saw a bad value)`.
-/// Blocks of 16 bins are first tested branch-free (vectorised); only blocks
-/// holding a candidate or a bad value take the scalar path.
-fn collect_chunk(chunk: &[f32], base: usize, est: u32, out: &mut [Bin]) -> (Option<usize>, bool) {
+/// One chunk of the streaming pass: `(Some(count) | None on overflow, saw a
+/// bad value)`. When a bad value was seen the candidates are meaningless (the
+/// caller reports the error). Dispatches to AVX2 code when the CPU has it;
+/// both paths collect the same candidates.
+fn collect_chunk(chunk: &[f32], base: usize, est: u32, flats: &mut [u32], powers: &mut [u32]) -> (Option<usize>, bool) {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU supports AVX2 (checked just above), the only
+        // requirement of this `#[target_feature]` function.
+        return unsafe { collect_chunk_avx2(chunk, base, est, flats, powers) };
+    }
+    collect_chunk_portable(chunk, base, est, flats, powers)
+}
+
+/// Portable streaming pass. Signed comparison of the raw bits against `est`
+/// is the rank comparison for every valid power (negative values and `-0.0`
+/// compare below). Bad values are found by two running maxima: signed
+/// (NaN / +inf have bits >= 0x7f80_0000) and unsigned (any negative value
+/// other than `-0.0` has bits > 0x8000_0000).
+fn collect_chunk_portable(
+    chunk: &[f32],
+    base: usize,
+    est: u32,
+    flats: &mut [u32],
+    powers: &mut [u32],
+) -> (Option<usize>, bool) {
     const BLOCK: usize = 16;
+    let cap = flats.len().min(powers.len());
+    let thr = est as i32;
+    let (mut smax, mut umax) = ([i32::MIN; BLOCK], [0u32; BLOCK]);
     let mut count = 0usize;
-    let mut bad = false;
-    for (b, block) in chunk.chunks(BLOCK).enumerate() {
-        let mut flag = 0u32;
-        for &p in block {
-            let r = rank(p);
-            flag |= ((r >= est) as u32) | (((r >= BAD_RANK) as u32) << 1);
+    let (blocks, tail) = chunk.as_chunks::<BLOCK>();
+    for (b, block) in blocks.iter().enumerate() {
+        let mut any = false;
+        for (i, &p) in block.iter().enumerate() {
+            let v = p.to_bits();
+            any |= v as i32 >= thr;
+            smax[i] = smax[i].max(v as i32);
+            umax[i] = umax[i].max(v);
         }
-        if flag == 0 {
+        if !any {
             continue;
         }
-        bad |= flag & 2 != 0;
         let start = base + b * BLOCK;
         for (i, &p) in block.iter().enumerate() {
-            let r = rank(p);
-            if r >= est && r < BAD_RANK {
-                if count == out.len() {
-                    // Keep scanning for bad values so errors do not depend on the path.
-                    let rest = &chunk[((b + 1) * BLOCK).min(chunk.len())..];
-                    return (None, bad || rest.iter().any(|&v| rank(v) >= BAD_RANK));
+            let v = p.to_bits();
+            if v as i32 >= thr {
+                if count == cap {
+                    return (None, false);
                 }
-                out[count] = Bin { flat: (start + i) as u32, power: p };
+                (flats[count], powers[count]) = ((start + i) as u32, v);
                 count += 1;
             }
         }
     }
+    let start = base + chunk.len() - tail.len();
+    for (i, &p) in tail.iter().enumerate() {
+        let v = p.to_bits();
+        smax[0] = smax[0].max(v as i32);
+        umax[0] = umax[0].max(v);
+        if v as i32 >= thr {
+            if count == cap {
+                return (None, false);
+            }
+            (flats[count], powers[count]) = ((start + i) as u32, v);
+            count += 1;
+        }
+    }
+    let bad = smax.iter().any(|&m| m >= BAD_RANK as i32) | umax.iter().any(|&m| m > 0x8000_0000);
     (Some(count), bad)
 }
 
+/// Byte lists of the set bits of every 8-bit mask, ascending (left-pack
+/// permutations for [`collect_chunk_avx2`]).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub(crate) static PACK: [u64; 256] = {
+    let mut t = [0u64; 256];
+    let mut m = 0;
+    while m < 256 {
+        let (mut v, mut k, mut i) = (0u64, 0, 0);
+        while i < 8 {
+            if m & (1 << i) != 0 {
+                v |= (i as u64) << (8 * k);
+                k += 1;
+            }
+            i += 1;
+        }
+        t[m] = v;
+        m += 1;
+    }
+    t
+};
+
+/// Prefetch distance of the streaming pass, bytes (measured: 2-4 KiB best).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+const PREFETCH: usize = 3072;
+
+/// [`collect_chunk_portable`] with AVX2: blocks of 32 bins are compared as
+/// integers; every 8-lane group of a block with a candidate is left-packed
+/// with a table permutation and stored whole, advancing by its popcount, so
+/// there is no branch per candidate; the cube is prefetched ahead.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx2")]
+fn collect_chunk_avx2(
+    chunk: &[f32],
+    base: usize,
+    est: u32,
+    flats: &mut [u32],
+    powers: &mut [u32],
+) -> (Option<usize>, bool) {
+    use core::arch::x86_64::*;
+    const BLOCK: usize = 32;
+    let cap = flats.len().min(powers.len());
+    // v >= est  <=>  v > est - 1 (1 <= est < BAD_RANK, so no overflow).
+    let thr = _mm256_set1_epi32(est as i32 - 1);
+    let mut smax = _mm256_set1_epi32(i32::MIN);
+    let mut umax = _mm256_setzero_si256();
+    let mut count = 0usize;
+    let (blocks, tail) = chunk.as_chunks::<BLOCK>();
+    for (b, block) in blocks.iter().enumerate() {
+        let p = block.as_ptr().cast::<__m256i>();
+        // Prefetch hint only (never faults, even past the end of the slice).
+        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH));
+        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH + 64));
+        // SAFETY: `block` is 32 contiguous f32 = four 32-byte vectors, read
+        // with unaligned loads; every bit pattern is a valid integer lane.
+        let v = unsafe {
+            [
+                _mm256_loadu_si256(p),
+                _mm256_loadu_si256(p.add(1)),
+                _mm256_loadu_si256(p.add(2)),
+                _mm256_loadu_si256(p.add(3)),
+            ]
+        };
+        smax = _mm256_max_epi32(smax, _mm256_max_epi32(_mm256_max_epi32(v[0], v[1]), _mm256_max_epi32(v[2], v[3])));
+        umax = _mm256_max_epu32(umax, _mm256_max_epu32(_mm256_max_epu32(v[0], v[1]), _mm256_max_epu32(v[2], v[3])));
+        let m = v.map(|x| _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(x, thr))) as usize);
+        if count + BLOCK > cap {
+            // Too close to the end for whole-vector stores: the exact path runs.
+            return (None, false);
+        }
+        // Flat indices fit u32 (bins < 2^32); lanes hold them as wrapping i32.
+        let start = (base + b * BLOCK) as u32;
+        for g in 0..4 {
+            let perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(PACK[m[g]] as i64));
+            let vals = _mm256_permutevar8x32_epi32(v[g], perm);
+            let idx = _mm256_add_epi32(_mm256_set1_epi32(start.wrapping_add(8 * g as u32) as i32), perm);
+            // SAFETY: count + 8 <= count + 32 <= cap, the length of both
+            // slices; unaligned 32-byte stores. Lanes past the popcount are
+            // overwritten by the next group or lie beyond the final count.
+            unsafe {
+                _mm256_storeu_si256(powers.as_mut_ptr().add(count).cast::<__m256i>(), vals);
+                _mm256_storeu_si256(flats.as_mut_ptr().add(count).cast::<__m256i>(), idx);
+            }
+            count += m[g].count_ones() as usize;
+        }
+    }
+    // NaN / +inf: signed max >= 0x7f80_0000; negative non-zero: unsigned max > 0x8000_0000.
+    let pos_bad = _mm256_cmpgt_epi32(smax, _mm256_set1_epi32(BAD_RANK as i32 - 1));
+    let neg_bad = _mm256_cmpgt_epi32(_mm256_xor_si256(umax, _mm256_set1_epi32(i32::MIN)), _mm256_setzero_si256());
+    let bad = _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_or_si256(pos_bad, neg_bad))) != 0;
+    let start = base + chunk.len() - tail.len();
+    let (rest, tail_bad) = collect_chunk_portable(tail, start, est, &mut flats[count..], &mut powers[count..]);
+    (rest.map(|r| count + r), bad | tail_bad)
+}
+
+/// A few persistent helper threads (std) for the parallel passes, with
+/// work-stealing joins: the caller posts jobs to idle helpers, runs its own
+/// share, then takes back every job no helper has started and runs it itself.
+/// So a loaded machine (no free core for a helper) never makes the caller
+/// wait for a thread to be scheduled, and no thread is spawned per frame.
+/// Results never depend on who ran a job.
 #[cfg(feature = "std")]
-fn collect_parallel(cube: &[f32], est: u32, candidates: &mut [Bin], threads: usize) -> Result<Option<usize>> {
+pub(crate) mod pool {
+    use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
+    use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
+    use std::sync::{Condvar, Mutex, MutexGuard, OnceLock};
+
+    /// Helpers at most (threads - 1 of `set_threads`' limit).
+    const HELPERS: usize = 15;
+    /// Polls of a helper waiting for its next job (and of a caller waiting
+    /// for a helper) before it sleeps, about 10-20 microseconds.
+    const SPIN: u32 = 2_000;
+
+    /// A job: `call(data, index)`; `data` points to the caller's closure.
+    #[derive(Clone, Copy)]
+    struct Job {
+        data: *const (),
+        call: unsafe fn(*const (), usize),
+        index: usize,
+    }
+
+    // SAFETY: a Job is only handed from `run` to one helper, and `run` does
+    // not return while that helper may still use it (see `run`); the closure
+    // behind `data` is `Sync`.
+    unsafe impl Send for Job {}
+
+    type Payload = Box<dyn std::any::Any + Send>;
+
+    enum State {
+        Idle,
+        Posted(Job),
+        Running,
+        Done(Option<Payload>),
+    }
+
+    const IDLE: u8 = 0;
+    const POSTED: u8 = 1;
+    const DONE: u8 = 2;
+
+    struct Helper {
+        /// Reserved by one caller at a time.
+        busy: AtomicBool,
+        /// The thread is running (spawned lazily; false if spawning failed).
+        alive: AtomicBool,
+        started: std::sync::Once,
+        state: Mutex<State>,
+        /// Lock-free hint of `state` for spinning.
+        flag: AtomicU8,
+        wake: Condvar,
+        done: Condvar,
+    }
+
+    fn lock(m: &Mutex<State>) -> MutexGuard<'_, State> {
+        // A job panicking cannot poison the state (it runs unlocked).
+        m.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    fn helpers() -> &'static [Helper; HELPERS] {
+        static POOL: OnceLock<[Helper; HELPERS]> = OnceLock::new();
+        POOL.get_or_init(|| {
+            core::array::from_fn(|_| Helper {
+                busy: AtomicBool::new(false),
+                alive: AtomicBool::new(false),
+                started: std::sync::Once::new(),
+                state: Mutex::new(State::Idle),
+                flag: AtomicU8::new(IDLE),
+                wake: Condvar::new(),
+                done: Condvar::new(),
+            })
+        })
+    }
+
+    fn helper_loop(h: &'static Helper) {
+        loop {
+            let mut spins = 0;
+            while h.flag.load(Ordering::Acquire) != POSTED && spins < SPIN {
+                std::hint::spin_loop();
+                spins += 1;
+            }
+            let job = {
+                let mut st = lock(&h.state);
+                loop {
+                    if let State::Posted(job) = *st {
+                        *st = State::Running;
+                        h.flag.store(IDLE, Ordering::Release);
+                        break job;
+                    }
+                    st = h.wake.wait(st).unwrap_or_else(|e| e.into_inner());
+                }
+            };
+            // SAFETY: `run` keeps the closure alive until this job is Done.
+            let result = catch_unwind(AssertUnwindSafe(|| unsafe { (job.call)(job.data, job.index) }));
+            *lock(&h.state) = State::Done(result.err());
+            h.flag.store(DONE, Ordering::Release);
+            h.done.notify_one();
+        }
+    }
+
+    /// A free helper, reserved (its thread started on first use).
+    fn reserve() -> Option<&'static Helper> {
+        for h in helpers().iter() {
+            if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
+                h.started.call_once(|| {
+                    let spawned =
+                        std::thread::Builder::new().name("semradiff-pfa".into()).spawn(move || helper_loop(h));
+                    h.alive.store(spawned.is_ok(), Ordering::Release);
+                });
+                if h.alive.load(Ordering::Acquire) {
+                    return Some(h);
+                }
+                h.busy.store(false, Ordering::Release);
+                return None;
+            }
+        }
+        None
+    }
+
+    unsafe fn call<F: Fn(usize) + Sync>(data: *const (), index: usize) {
+        // SAFETY: `data` is the `&F` that `run` posted and keeps alive.
+        let f = unsafe { &*data.cast::<F>() };
+        f(index);
+    }
+
+    /// Runs `f(0)`, ..., `f(n - 1)`: 0 on the caller, the others on helpers
+    /// when they pick them up in time, else on the caller too. Returns when
+    /// all are done; a panic in any of them is resumed here.
+    pub(crate) fn run<F: Fn(usize) + Sync>(n: usize, f: F) {
+        let mut posted: heapless::Vec<(usize, &'static Helper), HELPERS> = heapless::Vec::new();
+        let mut inline: heapless::Vec<usize, HELPERS> = heapless::Vec::new();
+        for index in 1..n.min(HELPERS + 1) {
+            match reserve() {
+                Some(h) => {
+                    let job = Job { data: (&f as *const F).cast(), call: call::<F>, index };
+                    *lock(&h.state) = State::Posted(job);
+                    h.flag.store(POSTED, Ordering::Release);
+                    h.wake.notify_one();
+                    // Capacity HELPERS >= n - 1.
+                    let _ = posted.push((index, h));
+                }
+                None => {
+                    let _ = inline.push(index);
+                }
+            }
+        }
+        let mut panic: Option<Payload> = None;
+        let guarded = |index: usize| catch_unwind(AssertUnwindSafe(|| f(index))).err();
+        for index in core::iter::once(0).chain(inline.iter().copied()) {
+            if let Some(p) = guarded(index) {
+                panic.get_or_insert(p);
+            }
+        }
+        for &(index, h) in &posted {
+            let mut st = lock(&h.state);
+            if matches!(*st, State::Posted(_)) {
+                // Not started: take it back and run it here.
+                *st = State::Idle;
+                h.flag.store(IDLE, Ordering::Release);
+                drop(st);
+                if let Some(p) = guarded(index) {
+                    panic.get_or_insert(p);
+                }
+            } else {
+                drop(st);
+                let mut spins = 0;
+                while h.flag.load(Ordering::Acquire) != DONE && spins < SPIN {
+                    std::hint::spin_loop();
+                    spins += 1;
+                }
+                let mut st = lock(&h.state);
+                while !matches!(*st, State::Done(_)) {
+                    st = h.done.wait(st).unwrap_or_else(|e| e.into_inner());
+                }
+                if let State::Done(Some(p)) = core::mem::replace(&mut *st, State::Idle) {
+                    panic.get_or_insert(p);
+                }
+                h.flag.store(IDLE, Ordering::Release);
+            }
+            h.busy.store(false, Ordering::Release);
+        }
+        for index in HELPERS + 1..n {
+            if let Some(p) = guarded(index) {
+                panic.get_or_insert(p);
+            }
+        }
+        if let Some(p) = panic {
+            resume_unwind(p);
+        }
+    }
+}
+
+#[cfg(feature = "std")]
+fn collect_parallel(
+    cube: &[f32],
+    est: u32,
+    flats: &mut [u32],
+    powers: &mut [u32],
+    threads: usize,
+) -> Result<Option<usize>> {
     let threads = threads.min(16);
     let chunk_len = cube.len().div_ceil(threads);
-    let cap = candidates.len() / threads;
+    let cap = flats.len().min(powers.len()) / threads;
     let mut results = [(Some(0usize), false); 16];
-    std::thread::scope(|scope| {
-        let mut handles: heapless::Vec<_, 16> = heapless::Vec::new();
-        for (t, (chunk, out)) in cube.chunks(chunk_len).zip(candidates.chunks_mut(cap)).enumerate() {
-            let h = scope.spawn(move || collect_chunk(chunk, t * chunk_len, est, out));
-            // Capacity 16 >= threads.
-            let _ = handles.push(h);
-        }
-        for (slot, h) in results.iter_mut().zip(handles) {
-            *slot = h.join().unwrap_or((None, true));
-        }
-    });
+    {
+        let parts = cube.chunks(chunk_len).zip(flats.chunks_mut(cap).zip(powers.chunks_mut(cap)));
+        let jobs: heapless::Vec<_, 16> =
+            parts.zip(results.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
+        pool::run(jobs.len(), |t| {
+            let job = jobs[t].lock().unwrap_or_else(|e| e.into_inner()).take();
+            if let Some(((chunk, (f, p)), slot)) = job {
+                *slot = collect_chunk(chunk, t * chunk_len, est, f, p);
+            }
+        });
+    }
     let used = cube.len().div_ceil(chunk_len);
     if results[..used].iter().any(|r| r.1) {
         check_non_negative("cube", cube)?;
@@ -273,10 +675,173 @@ fn collect_parallel(cube: &[f32], est: u32, candidates: &mut [Bin], threads: usi
     let mut total = 0usize;
     for (t, r) in results[..used].iter().enumerate() {
         let Some(c) = r.0 else { return Ok(None) };
-        candidates.copy_within(t * cap..t * cap + c, total);
+        flats.copy_within(t * cap..t * cap + c, total);
+        powers.copy_within(t * cap..t * cap + c, total);
         total += c;
     }
     Ok(Some(total))
+}
+
+/// How keys `0..keys` are split for [`scatter_by_bucket`] / [`sum_bucket`]:
+/// bucket `key >> low_bits` (ascending buckets hold ascending keys), and the
+/// low bits index a dense block of `2^low_bits` sums (2^11 when the key range
+/// allows, so a block's sums stay in L1; at most 2^14 buckets).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct KeySplit {
+    /// Bits of a key below its bucket.
+    pub low_bits: u32,
+    /// Buckets of valid keys. [`KeySplit::bucket`] maps every larger key
+    /// (e.g. an "outside" marker) to this value, one extra bucket.
+    pub buckets: usize,
+    /// Valid keys are `0..keys`.
+    pub keys: usize,
+}
+
+impl KeySplit {
+    /// The split for keys `0..keys`.
+    pub fn new(keys: usize) -> Self {
+        let max = keys.saturating_sub(1).min(u32::MAX as usize) as u32;
+        let key_bits = u32::BITS - max.leading_zeros();
+        let low_bits = key_bits.min(11).max(key_bits.saturating_sub(14));
+        KeySplit { low_bits, buckets: (max >> low_bits) as usize + 1, keys: keys.max(1) }
+    }
+
+    /// Sums in one dense block (`2^low_bits`).
+    pub const fn block(&self) -> usize {
+        1 << self.low_bits
+    }
+
+    /// `u64` mark words per block.
+    pub const fn mark_words(&self) -> usize {
+        self.block().div_ceil(64)
+    }
+
+    /// `u64` summary words per block (one bit per mark word).
+    pub const fn summary_words(&self) -> usize {
+        self.mark_words().div_ceil(64)
+    }
+
+    /// Bucket of `key`; `buckets` for keys beyond the valid range.
+    #[inline(always)]
+    pub fn bucket(&self, key: u32) -> usize {
+        if (key as usize) < self.keys {
+            (key >> self.low_bits) as usize
+        } else {
+            self.buckets
+        }
+    }
+}
+
+/// Turns bucket counts into exclusive offsets starting at `start` (in place);
+/// returns the end.
+pub fn exclusive_offsets(counts: &mut [u32], start: u32) -> u32 {
+    let mut sum = start;
+    for c in counts.iter_mut() {
+        (*c, sum) = (sum, sum + *c);
+    }
+    sum
+}
+
+/// Counts `bins` per bucket into `counts` (`split.buckets + 1` long, added to).
+pub fn count_buckets(split: &KeySplit, bins: &[Bin], counts: &mut [u32]) {
+    for b in bins {
+        counts[split.bucket(b.flat)] += 1;
+    }
+}
+
+/// Stable scatter: every bin goes to `out[offsets[bucket]]`, which then
+/// advances. `offsets` (`split.buckets + 1` long) come from
+/// [`exclusive_offsets`]; afterwards `offsets[b]` is the end of bucket b.
+/// Keys beyond the valid range go to the extra bucket like any other.
+pub fn scatter_by_bucket(split: &KeySplit, bins: &[Bin], offsets: &mut [u32], out: &mut [Bin]) {
+    for &b in bins {
+        let o = &mut offsets[split.bucket(b.flat)];
+        out[*o as usize] = b;
+        *o += 1;
+    }
+}
+
+/// Scratch of [`sum_bucket`] for one thread: a dense block of sums (all
+/// `-0.0` between calls) and its two-level occupancy bitmap (all 0).
+pub struct DenseBlock<'s> {
+    /// `split.block()` sums, `-0.0` when unused.
+    pub sums: &'s mut [f32],
+    /// `split.mark_words()` bits, one per sum.
+    pub marks: &'s mut [u64],
+    /// `split.summary_words()` bits, one per mark word.
+    pub summary: &'s mut [u64],
+}
+
+impl DenseBlock<'_> {
+    /// Puts the scratch into its between-calls state.
+    pub fn clear(&mut self) {
+        self.sums.fill(-0.0);
+        self.marks.fill(0);
+        self.summary.fill(0);
+    }
+}
+
+/// Sums the powers of equal keys of bucket `bucket`, visiting `parts` in
+/// order and each part in order, and writes one bin per distinct key, in
+/// ascending key order, to `out`; returns how many. `top` counts the emitted
+/// sums by `rank >> TOP_SHIFT`. Sums saturate at `f32::MAX`.
+///
+/// For finite powers the sums have the same bits as a stable sort by key
+/// followed by `sum = first; sum = (sum + next).min(f32::MAX)` along each run:
+/// a block sum starts at `-0.0`, and `-0.0 + p == p` for every p.
+pub fn sum_bucket<'p>(
+    split: &KeySplit,
+    bucket: usize,
+    parts: impl Iterator<Item = &'p [Bin]>,
+    dense: &mut DenseBlock<'_>,
+    out: &mut [Bin],
+    top: &mut [u32; TOP_BUCKETS],
+) -> usize {
+    let low = (split.block() - 1) as u32;
+    let sums = &mut *dense.sums;
+    let marks = &mut *dense.marks;
+    let summary = &mut *dense.summary;
+    if let [word] = summary {
+        // One summary word (blocks of at most 4096): keep it in a register.
+        let mut acc = *word;
+        for part in parts {
+            for b in part {
+                let j = (b.flat & low) as usize;
+                sums[j] = (sums[j] + b.power).min(f32::MAX);
+                marks[j >> 6] |= 1 << (j & 63);
+                acc |= 1 << ((j >> 6) & 63);
+            }
+        }
+        *word = acc;
+    } else {
+        for part in parts {
+            for b in part {
+                let j = (b.flat & low) as usize;
+                sums[j] = (sums[j] + b.power).min(f32::MAX);
+                marks[j >> 6] |= 1 << (j & 63);
+                summary[j >> 12] |= 1 << ((j >> 6) & 63);
+            }
+        }
+    }
+    let base = (bucket as u32) << split.low_bits;
+    let mut count = 0usize;
+    for (s, word) in summary.iter_mut().enumerate() {
+        let mut words = core::mem::take(word);
+        while words != 0 {
+            let w = s * 64 + words.trailing_zeros() as usize;
+            words &= words - 1;
+            let mut bits = core::mem::take(&mut marks[w]);
+            while bits != 0 {
+                let j = w * 64 + bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                let sum = core::mem::replace(&mut sums[j], -0.0);
+                out[count] = Bin { flat: base | j as u32, power: sum };
+                top[(rank(sum) >> TOP_SHIFT) as usize] += 1;
+                count += 1;
+            }
+        }
+    }
+    count
 }
 
 /// Stable LSD radix sort of bins by `.flat` (keys below `2^key_bits`), using
@@ -405,6 +970,254 @@ mod tests {
         fn top_k_matches_brute(values in proptest::collection::vec(0u8..20, 1..3000), k in 0usize..400) {
             let cube: std::vec::Vec<f32> = values.iter().map(|&v| v as f32).collect();
             prop_assert_eq!(run(&cube, k, 1), brute(&cube, k));
+        }
+    }
+
+    /// The original four-pass threshold (before the equal-count pass was folded
+    /// into the last histogram), as the reference.
+    fn threshold_reference(k: usize, ranks: &[u32]) -> Threshold {
+        const PASSES: [(u32, u32); 3] = [(21, 11), (10, 11), (0, 10)];
+        let (mut prefix, mut prefix_mask, mut need, mut above) = (0u32, 0u32, k, 0usize);
+        for (shift, bits) in PASSES {
+            let mut hist = [0u32; 2048];
+            for &r in ranks {
+                if r & prefix_mask == prefix {
+                    hist[((r >> shift) & ((1 << bits) - 1)) as usize] += 1;
+                }
+            }
+            let mut digit = (1u32 << bits) - 1;
+            loop {
+                let c = hist[digit as usize] as usize;
+                if c >= need || digit == 0 {
+                    break;
+                }
+                need -= c;
+                above += c;
+                digit -= 1;
+            }
+            prefix |= digit << shift;
+            prefix_mask |= ((1u32 << bits) - 1) << shift;
+        }
+        let equal = ranks.iter().filter(|&&r| r == prefix).count();
+        let mut t = Threshold { value: prefix, take_equal: need.min(equal), kept: 0 };
+        if t.value == 0 {
+            t.take_equal = 0;
+        }
+        t.kept = above + t.take_equal;
+        if k == 0 {
+            t = Threshold { value: u32::MAX, take_equal: 0, kept: 0 };
+        }
+        t
+    }
+
+    /// Stable sort by key, then `sum = first; sum = (sum + next).min(MAX)` per run.
+    fn sums_reference(bins: &[Bin]) -> std::vec::Vec<Bin> {
+        let mut sorted = bins.to_vec();
+        sorted.sort_by_key(|b| b.flat);
+        let mut out: std::vec::Vec<Bin> = std::vec::Vec::new();
+        for b in sorted {
+            match out.last_mut() {
+                Some(last) if last.flat == b.flat => last.power = (last.power + b.power).min(f32::MAX),
+                _ => out.push(b),
+            }
+        }
+        out
+    }
+
+    /// Splits `bins` into `streams` contiguous streams, scatters each by
+    /// bucket and sums every bucket over the streams in order.
+    fn sums_bucketed(bins: &[Bin], keys: usize, streams: usize) -> (std::vec::Vec<Bin>, [u32; TOP_BUCKETS]) {
+        let split = KeySplit::new(keys);
+        let nb = split.buckets + 1;
+        let n = bins.len();
+        let per = n.div_ceil(streams).max(1);
+        let mut offsets = vec![0u32; streams * nb];
+        let mut tmp = vec![Bin::default(); n];
+        let mut starts = vec![0u32; streams];
+        for (q, part) in bins.chunks(per).enumerate() {
+            let off = &mut offsets[q * nb..(q + 1) * nb];
+            count_buckets(&split, part, off);
+            starts[q] = (q * per) as u32;
+            exclusive_offsets(off, starts[q]);
+            scatter_by_bucket(&split, part, off, &mut tmp);
+        }
+        let used = n.div_ceil(per);
+        let (mut sums, mut marks, mut summary) =
+            (vec![-0.0f32; split.block()], vec![0u64; split.mark_words()], vec![0u64; split.summary_words()]);
+        let mut dense = DenseBlock { sums: &mut sums, marks: &mut marks, summary: &mut summary };
+        let mut out = vec![Bin::default(); n];
+        let mut top = [0u32; TOP_BUCKETS];
+        let mut count = 0;
+        for b in 0..split.buckets {
+            let start = |q: usize| if b == 0 { starts[q] } else { offsets[q * nb + b - 1] } as usize;
+            let parts = (0..used).map(|q| &tmp[start(q)..offsets[q * nb + b] as usize]);
+            count += sum_bucket(&split, b, parts, &mut dense, &mut out[count..], &mut top);
+        }
+        assert!(sums.iter().all(|v| v.to_bits() == (-0.0f32).to_bits()), "dense block left clean");
+        assert!(marks.iter().chain(summary.iter()).all(|&w| w == 0), "marks left clean");
+        out.truncate(count);
+        (out, top)
+    }
+
+    #[test]
+    fn key_split_covers_every_key() {
+        for keys in [1usize, 2, 7, 2048, 2049, 131_072, 2_250_000, 1 << 26, (1 << 32) - 3] {
+            let s = KeySplit::new(keys);
+            assert!(s.buckets << s.low_bits >= keys, "{keys}");
+            assert!(s.buckets <= 1 << 14 && s.block() <= 1 << 18, "{keys}");
+            assert_eq!(s.bucket((keys - 1) as u32), s.buckets - 1);
+            assert_eq!(s.bucket(u32::MAX), s.buckets);
+            assert_eq!(s.bucket(u32::MAX - 1), s.buckets);
+        }
+        assert_eq!(KeySplit::new(2_250_000), KeySplit { low_bits: 11, buckets: 1099, keys: 2_250_000 });
+    }
+
+    #[test]
+    fn bucketed_sums_saturate_like_the_reference() {
+        let big = f32::MAX / 2.0;
+        let bins = [
+            Bin { flat: 5, power: big },
+            Bin { flat: 5, power: big },
+            Bin { flat: 5, power: big },
+            Bin { flat: 3, power: 1.0 },
+            Bin { flat: 5000, power: 0.0 },
+        ];
+        let (got, _) = sums_bucketed(&bins, 8192, 2);
+        assert_eq!(got, sums_reference(&bins));
+        assert_eq!(got[1], Bin { flat: 5, power: f32::MAX });
+    }
+
+    #[test]
+    fn collect_paths_agree() {
+        let mut x = 99u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            x
+        };
+        for case in 0..60 {
+            let n = 1 + (next() % 5000) as usize;
+            let mut cube: std::vec::Vec<f32> = (0..n).map(|_| (next() % 1000) as f32 * 0.25).collect();
+            // Specials: -0.0, zeros, and (in some cases) one bad value anywhere.
+            for _ in 0..5 {
+                let i = (next() % n as u64) as usize;
+                cube[i] = -0.0;
+            }
+            if case % 3 == 0 {
+                let i = (next() % n as u64) as usize;
+                cube[i] = [f32::NAN, -1.0, f32::INFINITY, f32::NEG_INFINITY, -f32::NAN][case % 5];
+            }
+            let est = 1 + (next() % 0x4480_0000) as u32;
+            let base = (next() % 1000) as usize;
+            let cap = n + 64;
+            type Collect = fn(&[f32], usize, u32, &mut [u32], &mut [u32]) -> (Option<usize>, bool);
+            let run = |f: Collect| {
+                let (mut flats, mut powers) = (vec![0u32; cap], vec![0u32; cap]);
+                let (count, bad) = f(&cube, base, est, &mut flats, &mut powers);
+                let count = count.unwrap();
+                flats.truncate(count);
+                powers.truncate(count);
+                (flats, powers, bad)
+            };
+            let portable = run(collect_chunk_portable);
+            let want_bad = cube.iter().any(|v| !(*v >= 0.0 && v.is_finite()));
+            assert_eq!(portable.2, want_bad, "case {case}");
+            if !want_bad {
+                let thr = est as i32;
+                let want: std::vec::Vec<u32> =
+                    (0..n).filter(|&i| cube[i].to_bits() as i32 >= thr).map(|i| (base + i) as u32).collect();
+                assert_eq!(portable.0, want, "case {case}");
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("avx2") {
+                let avx2 = run(|c, b, e, f, p| unsafe { collect_chunk_avx2(c, b, e, f, p) });
+                assert_eq!(avx2.2, portable.2, "case {case}");
+                if !want_bad {
+                    assert_eq!((avx2.0, avx2.1), (portable.0.clone(), portable.1.clone()), "case {case}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn negative_zero_and_tail_values() {
+        // -0.0 is valid and never kept; bad values are found in the tail too.
+        let mut cube = vec![-0.0f32; 70_001];
+        for i in (0..cube.len()).step_by(7) {
+            cube[i] = (i % 13) as f32;
+        }
+        let want = brute(&cube, 3000);
+        assert_eq!(run(&cube, 3000, 1), want);
+        assert_eq!(run(&cube, 3000, 2), want);
+        let last = cube.len() - 1;
+        cube[last] = -2.0;
+        let s = TopKScratch::for_sizes(cube.len(), 3000);
+        let (mut a, mut b, mut c) =
+            (vec![0; s.samples], vec![Bin::default(); s.candidates], vec![Bin::default(); 3000]);
+        for threads in [1, 2, 3] {
+            let e = top_k_bins(&cube, 3000, &mut a, &mut b, &mut c, threads).unwrap_err();
+            assert!(matches!(e, crate::Error::BadValue { index, .. } if index == last), "{e:?}");
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn threshold_matches_reference(ranks in proptest::collection::vec(0u32..4096, 0..3000),
+                                       scale in 0u32..20, k in 0usize..3500) {
+            // Spread the ranks over several first-pass digits, with many ties.
+            let ranks: std::vec::Vec<u32> = ranks.iter().map(|&r| r << scale).collect();
+            let want = threshold_reference(k, &ranks);
+            prop_assert_eq!(Threshold::of(k, ranks.len(), |i| ranks[i]), want);
+            // Only the ranks of the k-th largest's first digit matter after the first pass.
+            let mut top = [0u32; TOP_BUCKETS];
+            for &r in &ranks {
+                top[(r >> TOP_SHIFT) as usize] += 1;
+            }
+            let d = top_digit(k, &top);
+            let tie: std::vec::Vec<u32> = ranks.iter().copied().filter(|&r| r >> TOP_SHIFT == d).collect();
+            if k > 0 {
+                prop_assert_eq!(Threshold::from_top_histogram(k, tie.len(), &top, |i| tie[i]), want);
+            }
+            let (mut a, mut b) = (0, 0);
+            for &r in &ranks {
+                prop_assert_eq!(want.keeps(r, &mut a), want.keeps_branchless(r, &mut b));
+            }
+        }
+
+        /// Bucketed summation (any number of streams) == stable sort + run-length, bit for bit.
+        #[test]
+        fn bucketed_sums_match_sort(raw in proptest::collection::vec((0u32..1 << 20, 0u32..1 << 24), 0..2500),
+                                    keys_log in 0u32..23, streams in 1usize..6, heavy in 0u32..2) {
+            let keys = 1usize << keys_log;
+            // Many repeated keys (few distinct) when `heavy`; powers with wide exponents.
+            let bins: std::vec::Vec<Bin> = raw.iter().map(|&(k, p)| Bin {
+                flat: if heavy == 1 { k % 37 } else { k } % keys as u32,
+                power: f32::from_bits(0x3000_0000 + (p << 4)) ,
+            }).collect();
+            let (got, top) = sums_bucketed(&bins, keys, streams);
+            let want = sums_reference(&bins);
+            let bits = |v: &[Bin]| v.iter().map(|b| (b.flat, b.power.to_bits())).collect::<std::vec::Vec<_>>();
+            prop_assert_eq!(bits(&got), bits(&want));
+            let mut want_top = [0u32; TOP_BUCKETS];
+            for b in &want {
+                want_top[(rank(b.power) >> TOP_SHIFT) as usize] += 1;
+            }
+            prop_assert!(top == want_top);
+        }
+
+        /// The streaming pass gives the exact top k on every path, thread count and tie pattern.
+        #[test]
+        fn top_k_matches_brute_on_big_cubes(seed in 0u64..1000, levels in 2u32..2000, k_per_mille in 1usize..60,
+                                            threads in 1usize..4) {
+            let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+            let n = 70_000 + (seed as usize % 5000);
+            let cube: std::vec::Vec<f32> = (0..n).map(|_| {
+                x ^= x << 13; x ^= x >> 7; x ^= x << 17;
+                (x % levels as u64) as f32 * 0.125
+            }).collect();
+            let k = n * k_per_mille / 1000;
+            prop_assert_eq!(run(&cube, k, threads), brute(&cube, k));
         }
     }
 }

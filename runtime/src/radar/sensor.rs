@@ -178,24 +178,30 @@ impl SensorGeometry {
 /// pair is evaluated on squares, sign by sign, so no sqrt is needed. All in f32.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Fov {
-    r2_min: f32,
-    r2_max: f32,
-    tan_az_min: f32,
-    tan_az_max: f32,
-    tan_el_min: f32,
-    tan_el_max: f32,
+    pub(crate) r2_min: f32,
+    pub(crate) r2_max: f32,
+    pub(crate) tan_az_min: f32,
+    pub(crate) tan_az_max: f32,
+    pub(crate) tan_el_min: f32,
+    pub(crate) tan_el_max: f32,
+    /// `tan_el_min < 0` and `tan_el_max > 0`, decided once (see [`Fov::contains`]).
+    pub(crate) el_min_below: bool,
+    pub(crate) el_max_above: bool,
 }
 
 impl Fov {
     fn new(s: &SensorGeometry) -> Self {
         let t = |d: f32| math::f64::tan(deg(d)) as f32;
+        let (tan_el_min, tan_el_max) = (t(s.elevation.min_deg), t(s.elevation.max_deg));
         Fov {
             r2_min: s.range.min_m * s.range.min_m,
             r2_max: s.range.max_m * s.range.max_m,
             tan_az_min: t(s.azimuth.min_deg),
             tan_az_max: t(s.azimuth.max_deg),
-            tan_el_min: t(s.elevation.min_deg),
-            tan_el_max: t(s.elevation.max_deg),
+            tan_el_min,
+            tan_el_max,
+            el_min_below: tan_el_min < 0.0,
+            el_max_above: tan_el_max > 0.0,
         }
     }
 
@@ -210,7 +216,32 @@ impl Fov {
         let range_ok = (r2 >= self.r2_min) & (r2 <= self.r2_max) & (x > 0.0);
         let az_ok = (y >= self.tan_az_min * x) & (y <= self.tan_az_max * x);
         // z >= t rho: for t < 0 true when z >= 0, else when z^2 <= t^2 rho^2;
-        // for t >= 0 it needs z >= 0 and z^2 >= t^2 rho^2.
+        // for t >= 0 it needs z >= 0 and z^2 >= t^2 rho^2. The sign of t is a
+        // constant of the FOV, so both cases are evaluated and selected with
+        // bit operations (no branch inside vectorised loops).
+        let lo = self.tan_el_min;
+        let lo2 = lo * lo * rho2;
+        let (lo_below, z_up) = (self.el_min_below, z >= 0.0);
+        let lo_ok = (lo_below & (z_up | (z2 <= lo2))) | (!lo_below & z_up & (z2 >= lo2));
+        let hi = self.tan_el_max;
+        let hi2 = hi * hi * rho2;
+        let (hi_above, z_down) = (self.el_max_above, z <= 0.0);
+        let hi_ok = (hi_above & (z_down | (z2 <= hi2))) | (!hi_above & z_down & (z2 >= hi2));
+        range_ok & az_ok & lo_ok & hi_ok
+    }
+}
+
+#[cfg(test)]
+impl Fov {
+    /// The per-sign formulation of [`Fov::contains`] (with branches), the
+    /// reference the branch-free and vectorised versions are tested against.
+    pub(crate) fn contains_reference(&self, p: [f32; 3]) -> bool {
+        let [x, y, z] = p;
+        let rho2 = x * x + y * y;
+        let r2 = rho2 + z * z;
+        let z2 = z * z;
+        let range_ok = (r2 >= self.r2_min) & (r2 <= self.r2_max) & (x > 0.0);
+        let az_ok = (y >= self.tan_az_min * x) & (y <= self.tan_az_max * x);
         let lo = self.tan_el_min;
         let lo2 = lo * lo * rho2;
         let lo_ok = if lo < 0.0 { (z >= 0.0) | (z2 <= lo2) } else { (z >= 0.0) & (z2 >= lo2) };
@@ -325,6 +356,47 @@ impl CartesianGrid {
     }
 }
 
+/// Exact `u32` division by a divisor fixed in advance: one 64 x 64 -> 128-bit
+/// multiply instead of a hardware divide on 64-bit targets (Lemire, Kaser and
+/// Kurz, "Faster remainder by direct computation", 2019: with
+/// `M = floor((2^64 - 1) / d) + 1`, `floor(n / d) = (M n) >> 64` for every
+/// 32-bit `n` and `1 < d < 2^32`). Other targets divide in hardware.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DivU32 {
+    d: u32,
+    m: u64,
+}
+
+impl DivU32 {
+    /// Divider by `d`; `d = 0` divides as if by 1 (no panic; callers validate).
+    pub const fn new(d: u32) -> Self {
+        let d = if d == 0 { 1 } else { d };
+        let m = if d == 1 { 0 } else { u64::MAX / d as u64 + 1 };
+        DivU32 { d, m }
+    }
+
+    /// `floor(n / d)`.
+    #[inline(always)]
+    pub fn div(&self, n: u32) -> u32 {
+        if cfg!(target_pointer_width = "64") {
+            if self.d == 1 {
+                n
+            } else {
+                ((self.m as u128 * n as u128) >> 64) as u32
+            }
+        } else {
+            n / self.d
+        }
+    }
+
+    /// `(n / d, n % d)`.
+    #[inline(always)]
+    pub fn div_rem(&self, n: u32) -> (u32, u32) {
+        let q = self.div(n);
+        (q, n - q * self.d)
+    }
+}
+
 fn deg(d: f32) -> f64 {
     d as f64 * core::f64::consts::PI / 180.0
 }
@@ -388,6 +460,46 @@ mod tests {
         assert!(fov.contains([10.0, 0.0, 10.0 * tan(40.0) * 0.999]));
         assert!(!fov.contains([10.0, 0.0, 10.0 * tan(40.0) * 1.001]));
         assert!(!fov.contains([10.0, 0.0, -5.0]));
+    }
+
+    #[test]
+    fn div_u32_is_exact() {
+        let ds = [1u32, 2, 3, 7, 94, 100, 150, 177, 15_604, 65_535, 65_536, 1 << 31, u32::MAX - 1, u32::MAX];
+        let mut x = 0x1234_5678_9abc_def1u64;
+        for &d in &ds {
+            let f = DivU32::new(d);
+            for n in [0u32, 1, d - 1, d, d.wrapping_add(1), u32::MAX, u32::MAX - 1, d.wrapping_mul(3)] {
+                assert_eq!(f.div_rem(n), (n / d, n % d), "{n} / {d}");
+            }
+            for _ in 0..20_000 {
+                x ^= x << 13;
+                x ^= x >> 7;
+                x ^= x << 17;
+                let n = (x >> 32) as u32;
+                assert_eq!(f.div_rem(n), (n / d, n % d), "{n} / {d}");
+            }
+        }
+        assert_eq!(DivU32::new(0).div(17), 17);
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn div_u32_matches_hardware(n in proptest::prelude::any::<u32>(), d in 1u32..) {
+            proptest::prop_assert_eq!(DivU32::new(d).div_rem(n), (n / d, n % d));
+        }
+
+        /// The branch-free FOV equals the reference per-sign formulation.
+        #[test]
+        fn fov_matches_reference(x in -50.0f32..50.0, y in -50.0f32..50.0, z in -50.0f32..50.0,
+                                 el_lo in -89.0f32..89.0, span in 0.5f32..80.0) {
+            let mut s = SensorGeometry::paper();
+            s.elevation.min_deg = el_lo;
+            s.elevation.max_deg = (el_lo + span).min(89.5);
+            let fov = s.fov();
+            for p in [[x, y, z], [x, y, 0.0], [x, 0.0, z], [f32::NAN, y, z], [x, y, f32::NAN]] {
+                proptest::prop_assert_eq!(fov.contains(p), fov.contains_reference(p));
+            }
+        }
     }
 
     #[test]
