@@ -1,5 +1,7 @@
-//! Blob round trips and every class of bad input.
+//! Blob round trips and every class of bad input (compiled only for tests:
+//! `mod tests` is declared under `#[cfg(test)]` in blob/mod.rs).
 
+#[cfg(test)]
 use super::*;
 use crate::crc32::crc32;
 use proptest::prelude::*;
