@@ -226,13 +226,12 @@ const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
 const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
 
-/// `exp(x)` for `x <= 88.3`: `n = round(x log2 e)`, `r = x - n ln 2` in two
-/// FMA steps, degree-7 polynomial for `e^r`, then `scalef` (`* 2^n`, which
-/// also flushes very negative inputs to 0 instead of wrapping).
+/// `exp(x)`: `n = round(x log2 e)`, `r = x - n ln 2` in two FMA steps,
+/// degree-7 polynomial for `e^r`, then `scalef` (`* 2^n`), which saturates
+/// to infinity / zero on its own (no clamp needed) and propagates NaN.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn exp512(x: __m512) -> __m512 {
-    let x = _mm512_min_ps(x, _mm512_set1_ps(EXP_HI));
     let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
         x,
         _mm512_set1_ps(LOG2E),

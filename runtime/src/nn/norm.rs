@@ -19,6 +19,7 @@ pub const BN_EPS: f32 = 1e-3;
 /// are the same (no FMA contraction; the lane sums have a fixed order).
 macro_rules! multiversion {
     ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),*) => $body:ident) => {
+        #[allow(clippy::too_many_arguments)]
         $(#[$m])*
         $vis fn $name($($a: $t),*) {
             #[cfg(target_arch = "x86_64")]
@@ -37,16 +38,104 @@ macro_rules! multiversion {
     };
 }
 
-multiversion! {
-    /// LayerNorm of every row of `x` (`c` channels each), in place.
-    pub fn layer_norm_inplace(x: &mut [f32], c: usize, w: &[f32], b: &[f32]) => layer_norm_body
-}
+/// Rows per LayerNorm batch (statistics, then `1/sqrt`, then normalisation).
+const LN_BATCH: usize = 16;
 
-#[inline(always)]
-fn layer_norm_body(x: &mut [f32], c: usize, w: &[f32], b: &[f32]) {
+/// LayerNorm of every row of `x` (`c` channels each), in place.
+///
+/// The vector passes (row statistics, normalisation) are multiversioned;
+/// the per-row `1 / sqrt(var + eps)` runs in baseline code between them, as
+/// libm's `sqrtf` is a legacy-SSE instruction that would stall inside AVX
+/// code.
+pub fn layer_norm_inplace(x: &mut [f32], c: usize, w: &[f32], b: &[f32]) {
     if c == 0 {
         return;
     }
+    let mut mean = [0.0f32; LN_BATCH];
+    let mut scale = [0.0f32; LN_BATCH];
+    for rows in x.chunks_mut(LN_BATCH * c) {
+        let n = rows.len() / c;
+        row_stats(rows, c, &mut mean, &mut scale);
+        for v in scale[..n].iter_mut() {
+            *v = 1.0 / math::sqrt(*v + LN_EPS);
+        }
+        normalize_rows(rows, c, &mean, &scale, w, b);
+    }
+}
+
+multiversion! {
+    /// Mean and biased variance of each row of `rows` (at most [`LN_BATCH`]).
+    fn row_stats(rows: &[f32], c: usize, mean: &mut [f32; LN_BATCH], var: &mut [f32; LN_BATCH]) => row_stats_body
+}
+
+#[inline(always)]
+fn row_stats_body(rows: &[f32], c: usize, mean: &mut [f32; LN_BATCH], var: &mut [f32; LN_BATCH]) {
+    let n = rows.len() / c;
+    let mut r = 0;
+    // Four rows at a time: four independent chains, each in the order of
+    // `lane_sum`, so the bits equal the one-row code.
+    while r + 4 <= n {
+        let quad = &rows[r * c..(r + 4) * c];
+        let mu = lane_sum4(quad, c, &[0.0; 4], |x, _| x);
+        let mu = [mu[0] / c as f32, mu[1] / c as f32, mu[2] / c as f32, mu[3] / c as f32];
+        let va = lane_sum4(quad, c, &mu, |x, m| (x - m) * (x - m));
+        for q in 0..4 {
+            mean[r + q] = mu[q];
+            var[r + q] = va[q] / c as f32;
+        }
+        r += 4;
+    }
+    for ((row, m), v) in rows[r * c..].chunks_exact(c).zip(mean[r..].iter_mut()).zip(var[r..].iter_mut()) {
+        let mu = lane_sum(row, |x| x) / c as f32;
+        *m = mu;
+        *v = lane_sum(row, |x| (x - mu) * (x - mu)) / c as f32;
+    }
+}
+
+/// [`lane_sum`] of four consecutive rows of `c` values at once (`f(x, p[q])`).
+#[inline(always)]
+fn lane_sum4(quad: &[f32], c: usize, p: &[f32; 4], f: impl Fn(f32, f32) -> f32) -> [f32; 4] {
+    let mut acc = [[0.0f32; 16]; 4];
+    let full = c / 16 * 16;
+    for j in (0..full).step_by(16) {
+        for (q, a) in acc.iter_mut().enumerate() {
+            let row = &quad[q * c + j..q * c + j + 16];
+            for (l, &x) in a.iter_mut().zip(row) {
+                *l += f(x, p[q]);
+            }
+        }
+    }
+    for (q, a) in acc.iter_mut().enumerate() {
+        for (l, &x) in a.iter_mut().zip(&quad[q * c + full..q * c + c]) {
+            *l += f(x, p[q]);
+        }
+    }
+    let mut out = [0.0f32; 4];
+    for (o, a) in out.iter_mut().zip(&acc) {
+        for &v in a {
+            *o += v;
+        }
+    }
+    out
+}
+
+multiversion! {
+    /// `row = (row - mean) * scale * w + b` for each row of `rows`.
+    fn normalize_rows(rows: &mut [f32], c: usize, mean: &[f32; LN_BATCH], scale: &[f32; LN_BATCH], w: &[f32], b: &[f32]) => normalize_body
+}
+
+#[inline(always)]
+fn normalize_body(rows: &mut [f32], c: usize, mean: &[f32; LN_BATCH], scale: &[f32; LN_BATCH], w: &[f32], b: &[f32]) {
+    for ((row, &m), &r) in rows.chunks_exact_mut(c).zip(mean).zip(scale) {
+        for ((v, &g), &bb) in row.iter_mut().zip(w).zip(b) {
+            *v = (*v - m) * r * g + bb;
+        }
+    }
+}
+
+/// The plain (single-version) LayerNorm, the reference for the tests.
+#[cfg(test)]
+fn layer_norm_body(x: &mut [f32], c: usize, w: &[f32], b: &[f32]) {
     for row in x.chunks_exact_mut(c) {
         let mean = lane_sum(row, |v| v) / c as f32;
         let var = lane_sum(row, |v| (v - mean) * (v - mean)) / c as f32;

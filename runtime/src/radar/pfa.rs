@@ -21,13 +21,28 @@
 //! Bins with zero power are never kept (no echo), so an all-zero cube yields
 //! no points. Sums that would overflow f32 saturate at `f32::MAX`.
 //!
-//! How step 3 is computed (same bits as a stable sort by key followed by
-//! run-length sums): the aligned points, in ring order, are cut into
-//! contiguous *streams* (`LANES` per thread); each stream is scattered stably
-//! into buckets of the key's high bits ([`select::KeySplit`]); then every
-//! bucket is summed in a dense block indexed by the key's low bits, visiting
-//! the streams in order ([`select::sum_bucket`]). Within a voxel this is
-//! exactly ring order, whatever the number of threads or streams.
+//! How it is computed (the same bits as the straightforward algorithm of
+//! docs/preprocessing.md, which the tests keep as the reference):
+//!
+//! * Alignment, FOV and grid tests and the voxel key are one branch-free
+//!   kernel per point (AVX2 when the CPU has it, the same IEEE operations in
+//!   the same order otherwise); points outside are dropped as they are found.
+//! * Step 3 needs no full sort: the aligned points, in ring order, are cut
+//!   into contiguous *streams* (`LANES` per thread); each stream is scattered
+//!   stably into buckets of the key's high bits ([`select::KeySplit`]); then
+//!   every bucket is summed in a dense block indexed by the key's low bits,
+//!   visiting the streams in order ([`select::sum_bucket`]). Within a voxel
+//!   this is exactly ring order, whatever the number of threads or streams.
+//! * Step 4 selects by radix digits of the sums' ranks: the first digit's
+//!   histogram is built while summing, and only sums at or above a guessed
+//!   first digit (last frame's, minus one) are written out; if the M-th
+//!   largest turns out lower, the buckets are summed again writing all.
+//! * I_p: a bitmap of the kept voxels with per-word prefix counts turns each
+//!   detection into one lookup.
+//! * With [`Pfa::set_threads`] > 1 (std), the cube pass, the alignment,
+//!   the summation and the tail are split over persistent helper threads with
+//!   work-stealing joins (`select::pool`): a helper that is not scheduled in
+//!   time costs nothing, its share runs on the caller.
 
 use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
@@ -194,6 +209,9 @@ pub struct Pfa<'a> {
     split: KeySplit,
     /// Bucket offsets, `split.buckets + 1` per stream.
     offsets: &'a mut [u32],
+    /// Rank of 80 % of the M-th largest voxel sum last time (0: none): the
+    /// summation writes out only sums at or above it (see `accumulate`).
+    top_guess: u32,
     /// Dense summation blocks, one per thread.
     dense: &'a mut [f32],
     marks: &'a mut [u64],
@@ -245,7 +263,7 @@ impl<'a> Pfa<'a> {
             .add::<[u32; 3]>(m)
             .add::<f32>(m)
             .add::<f32>(m)
-            .add::<f32>(m);
+            .add::<f32>(m + 1);
         Ok(plan)
     }
 
@@ -303,6 +321,7 @@ impl<'a> Pfa<'a> {
             tmp: arena.alloc("pfa.sort_scratch", k * p)?,
             split: l.split,
             offsets: arena.alloc("pfa.bucket_offsets", streams * (l.split.buckets + 1))?,
+            top_guess: 0,
             dense: arena.alloc("pfa.dense_sums", ACC_THREADS * l.split.block())?,
             marks: arena.alloc("pfa.dense_marks", ACC_THREADS * l.split.mark_words())?,
             summary: arena.alloc("pfa.dense_marks", ACC_THREADS * l.split.summary_words())?,
@@ -312,7 +331,8 @@ impl<'a> Pfa<'a> {
             voxel_index: arena.alloc("pfa.voxel_index", m)?,
             power: arena.alloc("pfa.power", m)?,
             intensity: arena.alloc("pfa.intensity", m)?,
-            rpc: arena.alloc("pfa.rpc", m)?,
+            // One spare slot: the target of detections that miss (see `mark_detections`).
+            rpc: arena.alloc("pfa.rpc", m + 1)?,
         };
         // Dense blocks start (and are always left) at -0.0: see `select::sum_bucket`.
         pfa.dense.fill(-0.0);
@@ -347,7 +367,9 @@ impl<'a> Pfa<'a> {
         self.check_frame(cube, pose)?;
         let kept = self.filter(cube)?;
         let cfar = self.cfar.detect(cube, self.detected, self.threads)?;
-        self.commit(pose, kept, cfar.kept);
+        let detected = core::mem::take(&mut self.detected);
+        self.commit(pose, kept, detected[..cfar.kept].iter().map(|b| b.flat));
+        self.detected = detected;
         Ok(FrameStats { points: kept, detections_found: cfar.detections, detections_kept: cfar.kept })
     }
 
@@ -370,10 +392,7 @@ impl<'a> Pfa<'a> {
             });
         }
         let kept = self.filter(cube)?;
-        for (slot, &flat) in self.detected.iter_mut().zip(detections) {
-            *slot = Bin { flat, power: cube[flat as usize] };
-        }
-        self.commit(pose, kept, detections.len());
+        self.commit(pose, kept, detections.iter().copied());
         Ok(FrameStats { points: kept, detections_found: detections.len(), detections_kept: detections.len() })
     }
 
@@ -391,8 +410,11 @@ impl<'a> Pfa<'a> {
         select::top_k_bins(cube, p, self.samples, self.candidates, self.kept, self.threads)
     }
 
-    /// Stores `self.kept[..kept]` and `self.detected[..detections]` as the newest frame.
-    fn commit(&mut self, pose: &Pose, kept: usize, detections: usize) {
+    /// Stores `self.kept[..kept]` and the `detections` (flat bins, at most
+    /// `cfar.max_detections`) as the newest frame.
+    fn commit(&mut self, pose: &Pose, kept: usize, detections: impl ExactSizeIterator<Item = u32>) {
+        let detections_iter = detections;
+        let detections = detections_iter.len();
         let k = self.cfg.frames;
         let region = if self.ring.len() == k {
             // Full: the oldest frame's region is reused.
@@ -401,7 +423,8 @@ impl<'a> Pfa<'a> {
             self.ring.back().map_or(0, |s| (s.region + 1) % k)
         };
         let p = self.kept.len();
-        let d = self.detected.len();
+        // Detections per ring region (`self.detected` may be lent out here).
+        let d = self.cfg.cfar.max_detections;
         let t = &self.tables;
         #[inline(always)]
         fn to_xyz(t: &Tables<'_>, flat: u32) -> [f32; 3] {
@@ -421,10 +444,11 @@ impl<'a> Pfa<'a> {
             [xs[i], ys[i], zs[i]] = to_xyz(t, b.flat);
             ps[i] = b.power;
         }
+        let detections = detections.min(d);
         let range = region * d..region * d + detections;
         let (xs, ys, zs) = (&mut self.det_x[range.clone()], &mut self.det_y[range.clone()], &mut self.det_z[range]);
-        for (i, b) in self.detected[..detections].iter().enumerate() {
-            [xs[i], ys[i], zs[i]] = to_xyz(t, b.flat);
+        for (i, flat) in detections_iter.take(detections).enumerate() {
+            [xs[i], ys[i], zs[i]] = to_xyz(t, flat);
         }
         let slot = Slot { region, pose: *pose, points: kept, detections };
         // The ring holds at most K <= MAX_FRAMES slots and one was freed above if full.
@@ -437,7 +461,7 @@ impl<'a> Pfa<'a> {
         let grid = self.cfg.grid;
         let vsize = grid.voxel_size();
         let fov = self.cfg.sensor.fov();
-        let (p, d) = (self.kept.len(), self.detected.len());
+        let (p, d_cap) = (self.kept.len(), self.detected.len());
         let mut stats = PfaStats { frames: self.ring.len(), ..PfaStats::default() };
         let mut frames: Vec<Frame, MAX_FRAMES> = Vec::new();
         let mut total = 0usize;
@@ -499,40 +523,55 @@ impl<'a> Pfa<'a> {
             (cut[t], out_at[t]) = (split.buckets, seen);
             t += 1;
         }
-        let tmp = &*self.tmp;
-        let mut items: Vec<_, ACC_THREADS> = Vec::new();
-        let mut rest = &mut self.pairs[..valid];
-        let mut dense = self.dense.chunks_mut(split.block());
-        let mut marks = self.marks.chunks_mut(split.mark_words());
-        let mut summary = self.summary.chunks_mut(split.summary_words());
-        for t in 0..threads {
-            let (out, tail) = core::mem::take(&mut rest).split_at_mut(out_at[t + 1] - out_at[t]);
-            rest = tail;
-            let block = DenseBlock {
-                sums: dense.next().unwrap_or_default(),
-                marks: marks.next().unwrap_or_default(),
-                summary: summary.next().unwrap_or_default(),
-            };
-            let _ = items.push((cut[t]..cut[t + 1], out, block));
-        }
-        // Per thread: sums written, first-pass rank histogram of the sums.
-        let mut sums = [(0usize, [0u32; TOP_BUCKETS]); ACC_THREADS];
-        fork_join(items, &mut sums, |(buckets, out, mut block), (count, top)| {
-            for b in buckets {
-                let parts = (0..streams).map(|q| &tmp[bucket_start(q, b) as usize..offsets[q * nb + b] as usize]);
-                *count += select::sum_bucket(&split, b, parts, &mut block, &mut out[*count..], top);
+        // Only sums at or above the guess are written out (and histogrammed);
+        // the top M of them is the top M of all sums when at least M were
+        // written (or all were), else the buckets are summed again writing
+        // everything. The output never depends on the guess.
+        let m_cap = self.keys.len();
+        let mut min_rank = self.top_guess;
+        let (written, unique, top) = loop {
+            let tmp = &*self.tmp;
+            let mut items: Vec<_, ACC_THREADS> = Vec::new();
+            let mut rest = &mut self.pairs[..valid];
+            let mut dense = self.dense.chunks_mut(split.block());
+            let mut marks = self.marks.chunks_mut(split.mark_words());
+            let mut summary = self.summary.chunks_mut(split.summary_words());
+            for t in 0..threads {
+                let (out, tail) = core::mem::take(&mut rest).split_at_mut(out_at[t + 1] - out_at[t]);
+                rest = tail;
+                let block = DenseBlock {
+                    sums: dense.next().unwrap_or_default(),
+                    marks: marks.next().unwrap_or_default(),
+                    summary: summary.next().unwrap_or_default(),
+                };
+                let _ = items.push((cut[t]..cut[t + 1], out, block));
             }
-        });
-        let (first, others) = sums.split_at_mut(1);
-        let (mut unique, top) = (first[0].0, &mut first[0].1);
-        for (t, (count, part)) in others[..threads - 1].iter().enumerate() {
-            self.pairs.copy_within(out_at[t + 1]..out_at[t + 1] + count, unique);
-            unique += count;
-            for (a, b) in top.iter_mut().zip(part.iter()) {
-                *a += b;
+            // Per thread: sums written, distinct voxels, first-pass rank histogram.
+            let mut sums = [(0usize, 0usize, [0u32; TOP_BUCKETS]); ACC_THREADS];
+            fork_join(items, &mut sums, |(buckets, out, mut block), (count, distinct, top)| {
+                for b in buckets {
+                    let parts = (0..streams).map(|q| &tmp[bucket_start(q, b) as usize..offsets[q * nb + b] as usize]);
+                    let (w, u) = select::sum_bucket(&split, b, parts, &mut block, min_rank, &mut out[*count..], top);
+                    *count += w;
+                    *distinct += u;
+                }
+            });
+            let (first, others) = sums.split_at_mut(1);
+            let (mut written, mut unique, top) = (first[0].0, first[0].1, first[0].2);
+            let mut top = top;
+            for (t, (count, distinct, part)) in others[..threads - 1].iter().enumerate() {
+                self.pairs.copy_within(out_at[t + 1]..out_at[t + 1] + count, written);
+                written += count;
+                unique += distinct;
+                for (a, b) in top.iter_mut().zip(part.iter()) {
+                    *a += b;
+                }
             }
-        }
-        let top = &*top;
+            if written >= m_cap || written == unique {
+                break (written, unique, top);
+            }
+            min_rank = 0;
+        };
         stats.nonempty_voxels = unique;
 
         // Detection keys (a helper thread when there is one) meanwhile the top M.
@@ -545,16 +584,22 @@ impl<'a> Pfa<'a> {
             let n = &mut n;
             let detection_keys = move || {
                 for (slot, f) in ring.iter().zip(frames) {
-                    let r = slot.region * d..slot.region * d + slot.detections;
+                    let r = slot.region * d_cap..slot.region * d_cap + slot.detections;
                     let keys = &mut det_keys[*n..*n + slot.detections];
                     align_keys(&f.align, &det_x[r.clone()], &det_y[r.clone()], &det_z[r], keys);
                     *n += slot.detections;
                 }
             };
-            let (pairs, tmp, keys, power) =
-                (&mut self.pairs[..unique], &mut *self.tmp, &mut *self.keys, &mut *self.power);
+            let (candidates, ties) = (&self.pairs[..written], bytemuck::cast_slice_mut::<Bin, u32>(self.tmp));
+            let (keys, power) = (&mut *self.keys, &mut *self.power);
             let m = &mut m;
-            join2(threads > 1, detection_keys, || *m = top_m(pairs, tmp, keys, power, top));
+            let guess = &mut self.top_guess;
+            join2(threads > 1, detection_keys, || {
+                let value;
+                (*m, value) = top_m(candidates, ties, keys, power, &top);
+                // 80 % of the M-th largest sum (0 when fewer than M are positive).
+                *guess = select::rank(f32::from_bits(value) * 0.8);
+            });
         }
         stats.voxels = m;
         stats.detections = n;
@@ -568,7 +613,7 @@ impl<'a> Pfa<'a> {
         let norm = Norm { grid_z: tb.div_z, grid_y: tb.div_y, ln_lo, ln_hi, spread: hi > lo };
         let (keys, power) = (&self.keys[..m], &self.power[..m]);
         let (vi, ic) = (&mut self.voxel_index[..m], &mut self.intensity[..m]);
-        let (rpc, det_keys) = (&mut self.rpc[..m], &self.det_keys[..n]);
+        let (rpc, det_keys) = (&mut self.rpc[..m + 1], &self.det_keys[..n]);
         let (bits, rank) = (&mut *self.kept_bits, &mut *self.kept_rank);
         let mut hits = 0usize;
         let h = &mut hits;
@@ -762,31 +807,33 @@ impl Norm {
     }
 }
 
-/// The top M of the per-voxel `sums` (ascending key; `top` their first-pass
-/// rank histogram) into `keys` / `power` (capacity M), in key order; returns
-/// how many. Sums whose first radix digit is above the M-th largest's are
-/// kept for sure, below it never: one pass copies the candidates (digit >= d)
-/// to `tmp` in key order and the ranks with digit == d to the front of `sums`
-/// (read ahead of where it is written); the exact threshold only needs those
-/// (the same result as over all sums).
-fn top_m(sums: &mut [Bin], tmp: &mut [Bin], keys: &mut [u32], power: &mut [f32], top: &[u32; TOP_BUCKETS]) -> usize {
-    let (m_cap, unique) = (keys.len(), sums.len());
+/// The top M voxels into `keys` / `power` (capacity M), in key order;
+/// returns how many and the M-th largest rank. `candidates` (ascending key)
+/// are every voxel sum at or above some rank, at least M of them (or all
+/// sums); `top` is their first-pass rank histogram. The top M of all sums are
+/// among them, so their exact threshold is that of all sums. Ranks whose
+/// first digit is above the M-th largest's digit d are kept for sure, below
+/// it never: the remaining radix passes only need the ranks with digit d
+/// (gathered in `ties`).
+fn top_m(
+    candidates: &[Bin],
+    ties: &mut [u32],
+    keys: &mut [u32],
+    power: &mut [f32],
+    top: &[u32; TOP_BUCKETS],
+) -> (usize, u32) {
+    let m_cap = keys.len();
     let d = select::top_digit(m_cap, top);
-    let words: &mut [u32] = bytemuck::cast_slice_mut(sums);
-    let (mut above, mut tie) = (0usize, 0usize);
-    for i in 0..unique {
-        let (flat, bits) = (words[2 * i], words[2 * i + 1]);
-        let r = select::rank(f32::from_bits(bits));
-        let digit = r >> select::TOP_SHIFT;
-        tmp[above] = Bin { flat, power: f32::from_bits(bits) };
-        above += (digit >= d) as usize;
-        words[tie] = r;
-        tie += (digit == d) as usize;
+    let mut tie = 0usize;
+    for b in candidates {
+        let r = select::rank(b.power);
+        ties[tie] = r;
+        tie += (r >> select::TOP_SHIFT == d) as usize;
     }
-    let t = Threshold::from_top_histogram(m_cap, tie, top, |i| words[i]);
+    let t = Threshold::from_top_histogram(m_cap, tie, top, |i| ties[i]);
     let (mut taken, mut m) = (0, 0);
     let (keys, power) = (&mut keys[..t.kept], &mut power[..t.kept]);
-    for b in &tmp[..above] {
+    for b in candidates {
         if m == t.kept {
             break;
         }
@@ -795,7 +842,7 @@ fn top_m(sums: &mut [Bin], tmp: &mut [Bin], keys: &mut [u32], power: &mut [f32],
         power[m] = b.power;
         m += keep as usize;
     }
-    m
+    (m, t.value)
 }
 
 /// Runs `a` on a helper thread (std, when `parallel` and a helper is free
@@ -841,9 +888,10 @@ fn min_max(power: &[f32]) -> (f32, f32) {
 
 /// Sets `rpc[i] = 1.0` for every kept voxel `keys[i]` (ascending) that holds
 /// one of `detections` (voxel keys or outside markers); returns how many
-/// detections hit a kept voxel. A bitmap over all voxels (`bits`, one spare
-/// zero word at the end, left all zero) with per-word prefix counts (`rank`)
-/// turns each lookup into one load and a popcount, without branches.
+/// detections hit a kept voxel. `rpc` has one spare slot at the end, which
+/// the misses write. A bitmap over all voxels (`bits`, one spare zero word at
+/// the end, left all zero) with per-word prefix counts (`rank`) turns each
+/// lookup into one load, a popcount and one store, without branches.
 fn mark_detections(keys: &[u32], detections: &[u32], bits: &mut [u64], rank: &mut [u32], rpc: &mut [f32]) -> usize {
     let words = bits.len();
     if keys.is_empty() || words == 0 {
@@ -859,7 +907,7 @@ fn mark_detections(keys: &[u32], detections: &[u32], bits: &mut [u64], rank: &mu
     }
     // Keys beyond the grid (outside markers) read the spare zero word.
     let spare = ((words - 1) * 64) as u32;
-    let last = rpc.len() - 1;
+    let miss = keys.len().min(rpc.len() - 1);
     let mut hits = 0usize;
     for &d in detections {
         let d = d.min(spare);
@@ -867,8 +915,7 @@ fn mark_detections(keys: &[u32], detections: &[u32], bits: &mut [u64], rank: &mu
         let word = bits[w];
         let hit = (word >> b) & 1 == 1;
         let i = (rank[w] + (word & ((1u64 << b) - 1)).count_ones()) as usize;
-        let slot = &mut rpc[i.min(last)];
-        *slot = if hit { 1.0 } else { *slot };
+        rpc[if hit { i } else { miss }] = 1.0;
         hits += hit as usize;
     }
     for &k in keys {
@@ -1635,24 +1682,34 @@ mod tests {
             let mut arena = Arena::new(&mut buf);
             let mut pfa = Pfa::new(&cfg, &mut arena).unwrap();
             pfa.set_threads(threads);
+            // Detections kept per pushed frame, to check what the ring stored.
+            let mut kept_dets: StdVec<usize> = StdVec::new();
             for i in 0..frames {
+                // Power scale jumps between frames, so the summation's digit
+                // guess (from the previous accumulation) is sometimes too high.
+                let scale = [1.0f32, 1e-3, 1e3][(next() % 3) as usize];
                 let cube: StdVec<f32> = (0..n).map(|_| {
                     let v = next() % levels as u64;
-                    if v < levels as u64 / 4 { 0.0 } else { v as f32 * 0.5 }
+                    if v < levels as u64 / 4 { 0.0 } else { v as f32 * 0.5 * scale }
                 }).collect();
                 let u = |v: u64| (v % 10_000) as f64 / 10_000.0;
                 let pose = yaw(u(next()) * 10.0 - 5.0, [i as f64 * 0.9 + u(next()), u(next()) - 0.5, u(next()) * 0.3]);
-                if cfar {
-                    pfa.push_frame(&cube, &pose).unwrap();
+                let fs = if cfar {
+                    pfa.push_frame(&cube, &pose).unwrap()
                 } else {
                     let dets: StdVec<u32> = (0..(next() % 300)).map(|_| (next() % n as u64) as u32).collect();
-                    pfa.push_frame_with_detections(&cube, &pose, &dets).unwrap();
+                    pfa.push_frame_with_detections(&cube, &pose, &dets).unwrap()
+                };
+                kept_dets.push(fs.detections_kept);
+                if i + 1 == frames || next() % 2 == 0 {
+                    let (want, want_counts) = reference(&pfa);
+                    let out = pfa.accumulate().unwrap();
+                    let ring_dets: usize = kept_dets.iter().rev().take(k).sum();
+                    prop_assert_eq!(out.stats.detections, ring_dets);
+                    prop_assert_eq!(counts(&out.stats), want_counts);
+                    prop_assert_eq!(snapshot(&out), want);
                 }
             }
-            let (want, want_counts) = reference(&pfa);
-            let out = pfa.accumulate().unwrap();
-            prop_assert_eq!(counts(&out.stats), want_counts);
-            prop_assert_eq!(snapshot(&out), want);
         }
     }
 }

@@ -11,6 +11,9 @@
 //!   estimate misses, the exact radix select runs on the whole cube. Either
 //!   way the kept set is exact: the k largest powers, ties broken by lower
 //!   flat index, zero-power bins never kept, output in ascending flat index.
+//!   The streaming pass (the one read of the cold cube) compares 32 bins at a
+//!   time as integers and, with AVX2, left-packs the candidates with a table
+//!   permutation without any data-dependent branch, prefetching ahead.
 //! * [`KeySplit`], [`scatter_by_bucket`], [`sum_bucket`]: stable summation of
 //!   powers by key without a full sort. Keys are scattered (stably) into
 //!   buckets of their high bits; each bucket is then summed in a dense block
@@ -376,9 +379,12 @@ pub(crate) static PACK: [u64; 256] = {
     t
 };
 
-/// Prefetch distance of the streaming pass, bytes (measured: 2-4 KiB best).
+/// Prefetch distances of the streaming pass into L1 and L2, bytes
+/// (measured on the bench machine: 2 KiB and 16 KiB beat one distance).
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-const PREFETCH: usize = 3072;
+const PREFETCH_L1: usize = 2048;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+const PREFETCH_L2: usize = 16384;
 
 /// [`collect_chunk_portable`] with AVX2: blocks of 32 bins are compared as
 /// integers; every 8-lane group of a block with a candidate is left-packed
@@ -405,8 +411,10 @@ fn collect_chunk_avx2(
     for (b, block) in blocks.iter().enumerate() {
         let p = block.as_ptr().cast::<__m256i>();
         // Prefetch hint only (never faults, even past the end of the slice).
-        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH));
-        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH + 64));
+        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH_L1));
+        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH_L1 + 64));
+        _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>().wrapping_add(PREFETCH_L2));
+        _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>().wrapping_add(PREFETCH_L2 + 64));
         // SAFETY: `block` is 32 contiguous f32 = four 32-byte vectors, read
         // with unaligned loads; every bit pattern is a valid integer lane.
         let v = unsafe {
@@ -465,7 +473,7 @@ pub(crate) mod pool {
     const HELPERS: usize = 15;
     /// Polls of a helper waiting for its next job (and of a caller waiting
     /// for a helper) before it sleeps, about 10-20 microseconds.
-    const SPIN: u32 = 2_000;
+    const SPIN: u32 = 200;
 
     /// A job: `call(data, index)`; `data` points to the caller's closure.
     #[derive(Clone, Copy)]
@@ -782,9 +790,10 @@ impl DenseBlock<'_> {
 }
 
 /// Sums the powers of equal keys of bucket `bucket`, visiting `parts` in
-/// order and each part in order, and writes one bin per distinct key, in
-/// ascending key order, to `out`; returns how many. `top` counts the emitted
-/// sums by `rank >> TOP_SHIFT`. Sums saturate at `f32::MAX`.
+/// order and each part in order, and writes one bin per distinct key whose
+/// sum has `rank >= min_rank`, in ascending key order, to `out`; returns
+/// `(written, distinct keys)`. `top` counts the written sums by
+/// `rank >> TOP_SHIFT`. Sums saturate at `f32::MAX`.
 ///
 /// For finite powers the sums have the same bits as a stable sort by key
 /// followed by `sum = first; sum = (sum + next).min(f32::MAX)` along each run:
@@ -794,9 +803,10 @@ pub fn sum_bucket<'p>(
     bucket: usize,
     parts: impl Iterator<Item = &'p [Bin]>,
     dense: &mut DenseBlock<'_>,
+    min_rank: u32,
     out: &mut [Bin],
     top: &mut [u32; TOP_BUCKETS],
-) -> usize {
+) -> (usize, usize) {
     let low = (split.block() - 1) as u32;
     let sums = &mut *dense.sums;
     let marks = &mut *dense.marks;
@@ -824,7 +834,7 @@ pub fn sum_bucket<'p>(
         }
     }
     let base = (bucket as u32) << split.low_bits;
-    let mut count = 0usize;
+    let (mut count, mut distinct) = (0usize, 0usize);
     for (s, word) in summary.iter_mut().enumerate() {
         let mut words = core::mem::take(word);
         while words != 0 {
@@ -835,13 +845,17 @@ pub fn sum_bucket<'p>(
                 let j = w * 64 + bits.trailing_zeros() as usize;
                 bits &= bits - 1;
                 let sum = core::mem::replace(&mut sums[j], -0.0);
+                let r = rank(sum);
+                let wanted = (r >= min_rank) as usize;
+                // Written always (out has room for every distinct key), kept if wanted.
                 out[count] = Bin { flat: base | j as u32, power: sum };
-                top[(rank(sum) >> TOP_SHIFT) as usize] += 1;
-                count += 1;
+                count += wanted;
+                top[(r >> TOP_SHIFT) as usize] += wanted as u32;
+                distinct += 1;
             }
         }
     }
-    count
+    (count, distinct)
 }
 
 /// Stable LSD radix sort of bins by `.flat` (keys below `2^key_bits`), using
@@ -1051,7 +1065,9 @@ mod tests {
         for b in 0..split.buckets {
             let start = |q: usize| if b == 0 { starts[q] } else { offsets[q * nb + b - 1] } as usize;
             let parts = (0..used).map(|q| &tmp[start(q)..offsets[q * nb + b] as usize]);
-            count += sum_bucket(&split, b, parts, &mut dense, &mut out[count..], &mut top);
+            let (written, distinct) = sum_bucket(&split, b, parts, &mut dense, 0, &mut out[count..], &mut top);
+            assert_eq!(written, distinct);
+            count += written;
         }
         assert!(sums.iter().all(|v| v.to_bits() == (-0.0f32).to_bits()), "dense block left clean");
         assert!(marks.iter().chain(summary.iter()).all(|&w| w == 0), "marks left clean");
@@ -1070,6 +1086,27 @@ mod tests {
             assert_eq!(s.bucket(u32::MAX - 1), s.buckets);
         }
         assert_eq!(KeySplit::new(2_250_000), KeySplit { low_bits: 11, buckets: 1099, keys: 2_250_000 });
+    }
+
+    #[test]
+    fn bucketed_sums_keep_only_high_ranks_when_asked() {
+        let split = KeySplit::new(2048);
+        let bins: std::vec::Vec<Bin> =
+            (0..3000u32).map(|i| Bin { flat: (i * 7) % 2048, power: (i % 50) as f32 + 0.5 }).collect();
+        let want = sums_reference(&bins);
+        for min_rank in [0u32, 1, 0x4000_0000, 0x4100_0000, 0x4180_0001, u32::MAX] {
+            let (mut sums, mut marks, mut summary) =
+                (vec![-0.0f32; split.block()], vec![0u64; split.mark_words()], vec![0u64; split.summary_words()]);
+            let mut dense = DenseBlock { sums: &mut sums, marks: &mut marks, summary: &mut summary };
+            let mut out = vec![Bin::default(); bins.len()];
+            let mut top = [0u32; TOP_BUCKETS];
+            let (written, distinct) =
+                sum_bucket(&split, 0, core::iter::once(&bins[..]), &mut dense, min_rank, &mut out, &mut top);
+            assert_eq!(distinct, want.len());
+            let kept: std::vec::Vec<Bin> = want.iter().copied().filter(|b| rank(b.power) >= min_rank).collect();
+            assert_eq!(&out[..written], &kept[..], "min_rank {min_rank:#x}");
+            assert_eq!(top.iter().sum::<u32>() as usize, kept.len());
+        }
     }
 
     #[test]

@@ -82,12 +82,18 @@ pub struct ConvWeights<'a> {
     pub cout: usize,
 }
 
-/// Per-worker f32 scratch of a conv (`cout` kept for call-site symmetry).
+/// Output width from which the per-offset path copies the gathered rows
+/// into one block (so the widest GEMM tiles run) instead of gathering in the
+/// GEMM.
+pub const COPY_GATHER_FROM: usize = 64;
+
+/// Per-worker f32 scratch of a conv.
 pub const fn scratch_f32(k: usize, cin: usize, cout: usize) -> usize {
-    let _ = cout;
     let k3 = k * k * k;
     if uses_im2col(k, cin) {
         ROWS * k3 * cin + gemm_scratch_len(k3 * cin)
+    } else if cout >= COPY_GATHER_FROM {
+        ROWS * cin + gemm_scratch_len(cin)
     } else {
         gemm_scratch_len(cin)
     }
@@ -254,9 +260,18 @@ fn chunk_offsets(
         if cnt == 0 {
             continue;
         }
-        let a = MatA { data: x, ld: cin, trans: false, rows: Some(&src[..cnt]) };
         let epi = Epilogue { bias: None, accumulate: o != center, c_rows: Some(&dst[..cnt]), row_scale: None };
-        gemm_into(cnt, a, pm, out, cout, epi, gs)?;
+        if cout >= COPY_GATHER_FROM {
+            let (g, gs) = gs.split_at_mut(ROWS * cin);
+            for (q, &j) in src[..cnt].iter().enumerate() {
+                g[q * cin..(q + 1) * cin].copy_from_slice(&x[j as usize * cin..(j as usize + 1) * cin]);
+            }
+            let a = MatA { data: &g[..cnt * cin], ld: cin, trans: false, rows: None };
+            gemm_into(cnt, a, pm, out, cout, epi, gs)?;
+        } else {
+            let a = MatA { data: x, ld: cin, trans: false, rows: Some(&src[..cnt]) };
+            gemm_into(cnt, a, pm, out, cout, epi, gs)?;
+        }
     }
     if let Some(b) = w.bias {
         for &p in pts {
@@ -415,9 +430,14 @@ mod tests {
             let j = ((rnd(&mut seed) + 1.0) * 0.5 * i as f32) as usize % (i + 1);
             coords.swap(i, j);
         }
-        for &(k, cin, cout, with_bias) in
-            &[(3usize, 3usize, 5usize, true), (3, 24, 17, true), (5, 2, 16, false), (5, 7, 9, true), (1, 20, 33, true)]
-        {
+        for &(k, cin, cout, with_bias) in &[
+            (3usize, 3usize, 5usize, true),
+            (3, 24, 17, true),
+            (3, 20, 70, true),
+            (5, 2, 16, false),
+            (5, 7, 9, true),
+            (1, 20, 33, true),
+        ] {
             let x: Vec<f32> = (0..coords.len() * cin).map(|_| rnd(&mut seed)).collect();
             let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
             let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
