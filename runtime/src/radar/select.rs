@@ -472,7 +472,8 @@ pub(crate) mod pool {
     /// Helpers at most (threads - 1 of `set_threads`' limit).
     const HELPERS: usize = 15;
     /// Polls of a helper waiting for its next job (and of a caller waiting
-    /// for a helper) before it sleeps, about 10-20 microseconds.
+    /// for a helper) before it sleeps: a few microseconds, so a helper that
+    /// shares a core with its caller does not steal much of its time.
     const SPIN: u32 = 200;
 
     /// A job: `call(data, index)`; `data` points to the caller's closure.
