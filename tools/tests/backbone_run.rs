@@ -12,6 +12,25 @@ fn semradiff(args: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
 }
 
+/// `backbone-run` on the tiny golden with `cfg`, writing `out`, plus `extra` arguments.
+fn backbone_run(cfg: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let w = golden("ptv3_tiny_weights.safetensors");
+    let input = golden("ptv3_tiny_io.safetensors");
+    let mut args = vec![
+        "backbone-run",
+        "--config",
+        cfg.to_str().unwrap(),
+        "--weights",
+        w.to_str().unwrap(),
+        "--input",
+        input.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    args.extend_from_slice(extra);
+    semradiff(&args)
+}
+
 fn config_file(dir: &Path, extra: &str) -> PathBuf {
     let io = SafetensorsSource::open(&golden("ptv3_tiny_io.safetensors")).unwrap();
     let cfg = io.meta("config").unwrap().trim_end_matches('}').to_string() + extra + "}";
@@ -25,23 +44,8 @@ fn reproduces_the_reference_stage_by_stage() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config_file(dir.path(), r#", "drop_path": 0.3, "enable_flash": true"#);
     let out = dir.path().join("out.safetensors");
-    let w = golden("ptv3_tiny_weights.safetensors");
     let input = golden("ptv3_tiny_io.safetensors");
-    let r = semradiff(&[
-        "backbone-run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--weights",
-        w.to_str().unwrap(),
-        "--prefix",
-        "backbone.",
-        "--input",
-        input.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-        "--threads",
-        "2",
-    ]);
+    let r = backbone_run(&cfg, &out, &["--prefix", "backbone.", "--threads", "2"]);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
     let got = SafetensorsSource::open(&out).unwrap();
     let want = SafetensorsSource::open(&input).unwrap();
@@ -65,19 +69,7 @@ fn wrong_prefix_lists_every_offending_tensor() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config_file(dir.path(), "");
     let out = dir.path().join("out.safetensors");
-    let w = golden("ptv3_tiny_weights.safetensors");
-    let input = golden("ptv3_tiny_io.safetensors");
-    let r = semradiff(&[
-        "backbone-run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--weights",
-        w.to_str().unwrap(),
-        "--input",
-        input.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let r = backbone_run(&cfg, &out, &[]);
     assert!(!r.status.success());
     let err = String::from_utf8_lossy(&r.stderr);
     assert!(err.contains("Missing embedding.stem.conv.weight"), "{err}");
@@ -89,20 +81,8 @@ fn wrong_prefix_lists_every_offending_tensor() {
 fn unsupported_keys_are_refused() {
     let dir = tempfile::tempdir().unwrap();
     let cfg = config_file(dir.path(), r#", "enable_rpe": true"#);
-    let w = golden("ptv3_tiny_weights.safetensors");
-    let input = golden("ptv3_tiny_io.safetensors");
     let out = dir.path().join("o.safetensors");
-    let r = semradiff(&[
-        "backbone-run",
-        "--config",
-        cfg.to_str().unwrap(),
-        "--weights",
-        w.to_str().unwrap(),
-        "--input",
-        input.to_str().unwrap(),
-        "--out",
-        out.to_str().unwrap(),
-    ]);
+    let r = backbone_run(&cfg, &out, &[]);
     assert!(!r.status.success());
     assert!(String::from_utf8_lossy(&r.stderr).contains("enable_rpe"));
 }
