@@ -6,9 +6,9 @@
 //! a Pointcept-kwargs JSON reader ([`config_json`]) and the golden-file
 //! comparison ([`golden`]).
 
-pub mod generated;
 pub mod golden;
 
+pub use semradiff_tools::model_io::generated;
 pub use semradiff_tools::ptv3_io::{config_json, safetensors_source};
 
 /// `tests/golden/<name>` of this repository.

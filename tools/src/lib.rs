@@ -8,6 +8,7 @@ pub mod cmd;
 pub mod dataset;
 pub mod eval;
 pub mod io;
+pub mod model_io;
 pub mod ptv3_io;
 pub mod render;
 pub mod sim;

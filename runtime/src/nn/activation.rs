@@ -15,6 +15,25 @@ pub fn gelu_inplace(x: &mut [f32]) {
     crate::kernels::activation::gelu_inplace(x)
 }
 
+/// SiLU (swish) of one value, `x / (1 + exp(-x))` (PyTorch's CPU formula).
+#[inline]
+pub fn silu(x: f32) -> f32 {
+    x / (1.0 + math::exp(-x))
+}
+
+/// SiLU applied in place to every element.
+pub fn silu_inplace(x: &mut [f32]) {
+    for v in x.iter_mut() {
+        *v = silu(*v);
+    }
+}
+
+/// Logistic sigmoid of one value, `1 / (1 + exp(-x))`.
+#[inline]
+pub fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + math::exp(-x))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -32,5 +51,18 @@ mod tests {
         assert_eq!(gelu(0.0), 0.0);
         assert!(gelu(-20.0).abs() < 1e-30);
         assert_eq!(gelu(20.0), 20.0);
+    }
+
+    #[test]
+    fn silu_and_sigmoid_match_f64() {
+        for i in -2000..=2000 {
+            let x = i as f32 / 100.0;
+            let s = 1.0 / (1.0 + libm::exp(-(x as f64)));
+            assert!((sigmoid(x) as f64 - s).abs() < 1e-6, "sigmoid({x})");
+            assert!((silu(x) as f64 - x as f64 * s).abs() < 1e-5 * (1.0 + x.abs() as f64), "silu({x})");
+        }
+        assert_eq!(silu(0.0), 0.0);
+        assert_eq!(sigmoid(-200.0), 0.0);
+        assert_eq!(sigmoid(200.0), 1.0);
     }
 }

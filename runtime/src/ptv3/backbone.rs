@@ -12,13 +12,13 @@
 //! order. A tap callback sees every stage's features and coordinates.
 
 use super::block::{self, Ctx};
-use super::config::{DecoderCpe, Limits, Ptv3Config, MAX_STAGES};
+use super::config::{DecoderCpe, HeadKind, Limits, Ptv3Config, MAX_STAGES};
 use super::layout::{self, Layout, ModelW};
 use super::timing::{Op, OpTimes, Timer};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
 use crate::arena::{Arena, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
-use crate::kernels::PackedMatrix;
+use crate::kernels::{gemm, gemm_scratch_len, Epilogue, PackedMatrix};
 use crate::kernels::{Executor, PerWorker, SharedMut};
 use crate::nn::activation::gelu_inplace;
 use crate::nn::linear::{par_rows, Linear, ROWS};
@@ -91,6 +91,9 @@ struct Sizes {
     y: usize,
     fs: usize,
     us: usize,
+    /// Sigma-embedding floats: sinusoid (E), hidden (T), emb (T), SiLU(emb)
+    /// (T), one block's projection (max C).
+    emb: usize,
 }
 
 fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
@@ -130,8 +133,19 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
         blocks(&mut fs, &mut y, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
         fs = fs.max(pooling::unpool_scratch_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
     }
+    let c0 = cfg.out_channels();
+    for h in &cfg.heads {
+        fs = fs.max(subm_conv::scratch_f32(3, c0, h.channels));
+    }
+    let mut emb = 0;
+    if cfg.emb_channels > 0 {
+        let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
+        let cmax = cfg.enc_channels.iter().chain(cfg.dec_channels.iter()).copied().max().unwrap_or(0);
+        emb = e + 3 * t + cmax;
+        fs = fs.max(gemm_scratch_len(e.max(t)));
+    }
     let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
-    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us })
+    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, emb })
 }
 
 /// One resolution level's buffers.
@@ -166,6 +180,9 @@ pub struct Backbone<'a> {
     lex: &'a mut [u32],
     fscratch: &'a mut [f32],
     uscratch: &'a mut [u32],
+    emb: &'a mut [f32],
+    /// Points of the last successful forward (0: none; heads need one).
+    ready: usize,
 }
 
 impl core::fmt::Debug for Backbone<'_> {
@@ -181,7 +198,7 @@ pub struct PlanBreakdown {
     pub weights: usize,
     /// Level structure: coordinates, orders, kernel maps, clusters, codes, table.
     pub structure: usize,
-    /// Feature buffers (skips, work buffers, `y`).
+    /// Feature buffers (skips, work buffers, `y`, sigma embedding).
     pub features: usize,
     /// Per-worker scratch.
     pub scratch: usize,
@@ -215,7 +232,7 @@ impl<'a> Backbone<'a> {
         for s in 0..s_count - 1 {
             fe.add::<f32>(z.caps[s] * cfg.enc_channels[s]);
         }
-        fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y);
+        fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y).add::<f32>(z.emb);
         let mut sc = Plan::new();
         sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads);
         Ok(PlanBreakdown { weights: w.bytes(), structure: st.bytes(), features: fe.bytes(), scratch: sc.bytes() })
@@ -276,6 +293,7 @@ impl<'a> Backbone<'a> {
         let work_a = arena.alloc::<f32>("ptv3.work", z.work)?;
         let work_b = arena.alloc::<f32>("ptv3.work", z.work)?;
         let y = arena.alloc::<f32>("ptv3.y", z.y)?;
+        let emb = arena.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
         let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         // Load: the `y` buffer doubles as the staging area of raw tensors.
@@ -302,6 +320,8 @@ impl<'a> Backbone<'a> {
             lex,
             fscratch,
             uscratch,
+            emb,
+            ready: 0,
         })
     }
 
@@ -337,7 +357,53 @@ impl<'a> Backbone<'a> {
         exec: &dyn Executor,
         tap: &mut dyn FnMut(&Tap<'_>),
     ) -> Result<()> {
-        self.forward_full(grid_coord, feat, out, exec, tap, None).map(|_| ())
+        self.forward_full(grid_coord, feat, None, out, exec, tap, None).map(|_| ())
+    }
+
+    /// [`Backbone::forward`] of a Stage II module: every block adds the
+    /// embedding of `c_noise = ln(sigma) / 4` (docs/model-format.md).
+    /// `c_noise` must be `Some` exactly when the configuration has a sigma
+    /// embedding.
+    pub fn forward_noise<C: GridCoord>(
+        &mut self,
+        grid_coord: &[C],
+        feat: &[f32],
+        c_noise: Option<f32>,
+        out: &mut [f32],
+        exec: &dyn Executor,
+    ) -> Result<()> {
+        self.forward_full(grid_coord, feat, c_noise, out, exec, &mut |_| {}, None).map(|_| ())
+    }
+
+    /// Applies head `kind` (a SubMConv3d k3 on the voxels of the last
+    /// forward) to `feat` (`n x out_channels`, that forward's output, input
+    /// order) -> `out` (`n x channels`).
+    pub fn head(&mut self, kind: HeadKind, feat: &[f32], out: &mut [f32], exec: &dyn Executor) -> Result<()> {
+        let (i, cout) =
+            self.cfg.head(kind).ok_or(Error::BadConfig { field: "heads", reason: "the model has no such head" })?;
+        let n = self.ready;
+        if n == 0 {
+            return Err(Error::BadConfig { field: "heads", reason: "run forward before a head" });
+        }
+        let c0 = self.cfg.out_channels();
+        if feat.len() != n * c0 {
+            return Err(Error::ShapeMismatch { what: "head input", expected: n * c0, got: feat.len() });
+        }
+        if out.len() != n * cout {
+            return Err(Error::ShapeMismatch { what: "head output", expected: n * cout, got: out.len() });
+        }
+        if exec.workers() > self.limits.threads {
+            return Err(Error::BadConfig {
+                field: "threads",
+                reason: "the executor has more workers than Limits::threads",
+            });
+        }
+        let h = self.model.heads[i];
+        let w: &[f32] = self.weights;
+        let conv = ConvWeights { packed: h.w.of(w), bias: h.b.map(|b| b.of(w)), k: 3, cin: c0, cout };
+        let fs = PerWorker::new(&mut self.fscratch[..], self.limits.threads);
+        let us = PerWorker::new(&mut self.uscratch[..], self.limits.threads);
+        subm_conv::subm_conv(feat, &self.levels[0].kmap, &conv, out, exec, &fs, &us)
     }
 
     /// [`Backbone::forward`] with per-operation timing read from `clock`
@@ -350,13 +416,15 @@ impl<'a> Backbone<'a> {
         exec: &dyn Executor,
         clock: fn() -> u64,
     ) -> Result<OpTimes> {
-        self.forward_full(grid_coord, feat, out, exec, &mut |_| {}, Some(clock))
+        self.forward_full(grid_coord, feat, None, out, exec, &mut |_| {}, Some(clock))
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn forward_full<C: GridCoord>(
         &mut self,
         grid_coord: &[C],
         feat: &[f32],
+        c_noise: Option<f32>,
         out: &mut [f32],
         exec: &dyn Executor,
         tap: &mut dyn FnMut(&Tap<'_>),
@@ -384,6 +452,17 @@ impl<'a> Backbone<'a> {
             });
         }
         check_finite("feat", feat)?;
+        match (cfg.emb_channels > 0, c_noise) {
+            (true, None) => {
+                return Err(Error::BadConfig { field: "c_noise", reason: "this stage needs a noise level" })
+            }
+            (false, Some(_)) => {
+                return Err(Error::BadConfig { field: "c_noise", reason: "this stage has no sigma embedding" })
+            }
+            (_, Some(c)) => check_finite("c_noise", &[c])?,
+            _ => {}
+        }
+        self.ready = 0;
         let l0 = &mut self.levels[0];
         for (i, (dst, c)) in l0.coords.iter_mut().zip(grid_coord).enumerate() {
             *dst = c.get().map_err(|a| Error::BadValue {
@@ -406,7 +485,11 @@ impl<'a> Backbone<'a> {
         }
         l0.n = n;
         let mut timer = Timer::new(clock);
+        if let Some(c) = c_noise {
+            sigma_embedding(self, c)?;
+        }
         run(self, feat, out, exec, tap, &mut timer)?;
+        self.ready = n;
         Ok(timer.times)
     }
 }
@@ -449,6 +532,55 @@ fn bn_gelu(exec: &dyn Executor, x: &mut [f32], rows: usize, c: usize, b: &Bn<'_>
     })
 }
 
+/// Fills `bb.emb[E + 2T .. E + 3T]` with `SiLU(mlp.2(SiLU(mlp.0(sinusoid(c_noise)))))`.
+fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
+    let (e, t) = (bb.cfg.sigma_embed_dim, bb.cfg.emb_channels);
+    let (l0, l2) = bb.model.sigma_mlp.ok_or(Error::BadConfig { field: "sigma_embed", reason: "missing" })?;
+    let w: &[f32] = bb.weights;
+    let scratch = &mut bb.fscratch[..];
+    let (sin, rest) = bb.emb.split_at_mut(e);
+    let (hidden, rest) = rest.split_at_mut(t);
+    let (emb, rest) = rest.split_at_mut(t);
+    crate::semradiff::sigma_embed::sinusoidal(c_noise, sin)?;
+    let none = Epilogue { bias: None, accumulate: false, c_rows: None, row_scale: None };
+    let m0 = linear(w, &l0);
+    gemm(1, sin, e, &m0.w, hidden, t, Epilogue { bias: m0.bias, ..none }, scratch)?;
+    crate::nn::activation::silu_inplace(hidden);
+    let m2 = linear(w, &l2);
+    gemm(1, hidden, t, &m2.w, emb, t, Epilogue { bias: m2.bias, ..none }, scratch)?;
+    let silu = &mut rest[..t];
+    silu.copy_from_slice(emb);
+    crate::nn::activation::silu_inplace(silu);
+    Ok(())
+}
+
+/// `emb_proj(SiLU(emb))` of block `b` into the tail of `emb` (None without one).
+fn block_embedding<'e>(
+    cfg: &Ptv3Config,
+    w: &[f32],
+    b: &layout::BlockW,
+    emb: &'e mut [f32],
+    scratch: &mut [f32],
+) -> Result<Option<&'e [f32]>> {
+    let Some(p) = b.emb_proj else { return Ok(None) };
+    let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
+    let (head, tail) = emb.split_at_mut(e + 3 * t);
+    let silu = &head[e + 2 * t..];
+    let l = linear(w, &p);
+    let out = &mut tail[..p.out];
+    gemm(
+        1,
+        silu,
+        t,
+        &l.w,
+        out,
+        p.out,
+        Epilogue { bias: l.bias, accumulate: false, c_rows: None, row_scale: None },
+        scratch,
+    )?;
+    Ok(Some(&*out))
+}
+
 /// The forward pass proper (inputs validated, level-0 coordinates stored).
 fn run(
     bb: &mut Backbone<'_>,
@@ -477,6 +609,8 @@ fn run(
         lex,
         fscratch,
         uscratch,
+        emb,
+        ready: _,
     } = bb;
     let w: &[f32] = weights;
     let s_count = cfg.stages();
@@ -583,7 +717,9 @@ fn run(
         let (b0, b1) = model.enc_blocks[s];
         for b in &model.blocks[b0..b1] {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
-            block::run(&ctx, b, x, y, work_b, false, n, &lv.kmap, order, timer)?;
+            // SAFETY: no parallel task runs between blocks; slot 0 is ours.
+            let e = block_embedding(cfg, w, b, emb, unsafe { fs.slot(0) })?;
+            block::run(&ctx, b, x, y, work_b, false, e, n, &lv.kmap, order, timer)?;
         }
         tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
     }
@@ -620,7 +756,9 @@ fn run(
         let (b0, b1) = model.dec_blocks[s];
         for (i, b) in model.blocks[b0..b1].iter().enumerate() {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
-            block::run(&ctx, b, work_b, y, work_a, keep && i == 0, n, &lv.kmap, order, timer)?;
+            // SAFETY: no parallel task runs between blocks; slot 0 is ours.
+            let e = block_embedding(cfg, w, b, emb, unsafe { fs.slot(0) })?;
+            block::run(&ctx, b, work_b, y, work_a, keep && i == 0, e, n, &lv.kmap, order, timer)?;
         }
         tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &work_b[..n * d], channels: d });
         core::mem::swap(&mut work_a, &mut work_b);

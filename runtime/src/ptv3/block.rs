@@ -49,13 +49,24 @@ const fn max(a: usize, b: usize) -> usize {
     }
 }
 
+/// `rows[i] += e` for every `e.len()`-wide row.
+fn add_to_rows(rows: &mut [f32], e: &[f32]) {
+    for row in rows.chunks_exact_mut(e.len()) {
+        for (v, d) in row.iter_mut().zip(e) {
+            *v += *d;
+        }
+    }
+}
+
 fn lin<'w>(w: &'w [f32], l: &super::layout::LinW) -> (PackedMatrix<'w>, Option<&'w [f32]>) {
     (PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }, l.b.map(|b| b.of(w)))
 }
 
 /// Runs block `b` on `x` (`n x C`). With `conv_from_h` the cpe convolution
 /// reads `h` instead of `x` (Pointcept's first decoder block); `order` is the
-/// argsort of the block's serialization order.
+/// argsort of the block's serialization order. `emb` (C values, Stage II's
+/// `emb_proj(SiLU(emb))`) is first added to every row of `x` and of the
+/// convolution's input (docs/model-format.md).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn run(
     ctx: &Ctx<'_>,
@@ -64,6 +75,7 @@ pub(crate) fn run(
     y: &mut [f32],
     h: &mut [f32],
     conv_from_h: bool,
+    emb: Option<&[f32]>,
     n: usize,
     nb: &dyn Neighbors,
     order: &[u32],
@@ -72,6 +84,12 @@ pub(crate) fn run(
     let w = ctx.w;
     let c = b.channels;
     let (x, y, h) = (&mut x[..n * c], &mut y[..n * c], &mut h[..n * c]);
+    if let Some(e) = emb {
+        add_to_rows(x, &e[..c]);
+        if conv_from_h {
+            add_to_rows(h, &e[..c]);
+        }
+    }
     // 1. Conditional positional encoding.
     let conv = ConvWeights { packed: b.cpe_conv.w.of(w), bias: b.cpe_conv.b.map(|s| s.of(w)), k: 3, cin: c, cout: c };
     let conv_in: &[f32] = if conv_from_h { h } else { x };

@@ -16,6 +16,42 @@ pub const MAX_STAGES: usize = 8;
 pub const MAX_ORDERS: usize = 8;
 /// Most transformer blocks over the whole network (encoder + decoder).
 pub const MAX_BLOCKS: usize = 64;
+/// Most output heads of a stage module.
+pub const MAX_HEADS: usize = 4;
+
+/// An output head of a Sem-RaDiff stage: a SubMConv3d (k = 3, bias) from
+/// `out_channels()` to `channels` on the input voxels (docs/model-format.md).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct Head {
+    /// Which head (fixes its tensor name).
+    pub kind: HeadKind,
+    /// Output channels.
+    pub channels: usize,
+}
+
+/// The heads Sem-RaDiff defines.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum HeadKind {
+    /// Stage I `struct_head` (1 channel, sigmoid -> structural mask).
+    Struct,
+    /// Stage I `sem_head` (S logits).
+    Sem,
+    /// Stage II `out_head` (S values, the network output F).
+    Out,
+}
+
+impl HeadKind {
+    /// The module name (`struct_head`, `sem_head`, `out_head`).
+    pub const fn module(self) -> &'static str {
+        match self {
+            HeadKind::Struct => "struct_head",
+            HeadKind::Sem => "sem_head",
+            HeadKind::Out => "out_head",
+        }
+    }
+}
 
 /// What the cpe convolution of the first decoder block after an unpooling
 /// reads. ptv3.md as written convolves the block input (the unpooled sum);
@@ -70,6 +106,15 @@ pub struct Ptv3Config {
     pub pre_norm: bool,
     /// Decoder cpe input after unpooling (not a Pointcept keyword).
     pub decoder_cpe: DecoderCpe,
+    /// Sem-RaDiff stage module (not Pointcept keywords; all zero / empty
+    /// for a plain backbone): output heads on the input voxels.
+    pub heads: Vec<Head, MAX_HEADS>,
+    /// Width E of the sinusoidal sigma embedding (`sigma_embed.mlp.0`
+    /// input); 0 = no sigma embedding (Stage I, plain backbone).
+    pub sigma_embed_dim: usize,
+    /// Width T of the sigma embedding that every block adds through its
+    /// `emb_proj` Linear(T -> C); 0 = none.
+    pub emb_channels: usize,
 }
 
 fn list<T: Copy, const N: usize>(v: &[T]) -> Vec<T, N> {
@@ -112,7 +157,44 @@ impl Ptv3Config {
             qk_scale: None,
             pre_norm: true,
             decoder_cpe: DecoderCpe::SkipBranch,
+            heads: Vec::new(),
+            sigma_embed_dim: 0,
+            emb_channels: 0,
         }
+    }
+
+    /// The Stage I module on this backbone: `in_channels = 2`, `struct_head`
+    /// (1) and `sem_head` (`classes`).
+    pub fn stage1(mut self, classes: usize) -> Self {
+        self.in_channels = 2;
+        self.heads.clear();
+        let _ = self.heads.push(Head { kind: HeadKind::Struct, channels: 1 });
+        let _ = self.heads.push(Head { kind: HeadKind::Sem, channels: classes });
+        self.sigma_embed_dim = 0;
+        self.emb_channels = 0;
+        self
+    }
+
+    /// The Stage II module on this backbone: `in_channels = classes + 2`,
+    /// sigma embedding E -> T, `emb_proj` in every block, `out_head` (`classes`).
+    pub fn stage2(mut self, classes: usize, sigma_embed_dim: usize, emb_channels: usize) -> Self {
+        self.in_channels = classes + 2;
+        self.heads.clear();
+        let _ = self.heads.push(Head { kind: HeadKind::Out, channels: classes });
+        self.sigma_embed_dim = sigma_embed_dim;
+        self.emb_channels = emb_channels;
+        self
+    }
+
+    /// Whether this is a stage module (heads or a sigma embedding): its
+    /// backbone tensors then live under `backbone.` (docs/model-format.md).
+    pub fn is_stage_module(&self) -> bool {
+        !self.heads.is_empty() || self.emb_channels > 0 || self.sigma_embed_dim > 0
+    }
+
+    /// The head of `kind`, if the module has one (index, channels).
+    pub fn head(&self, kind: HeadKind) -> Option<(usize, usize)> {
+        self.heads.iter().position(|h| h.kind == kind).map(|i| (i, self.heads[i].channels))
     }
 
     /// `ours-m` (Stage I input, 2 channels).
@@ -285,6 +367,20 @@ impl Ptv3Config {
         }
         if self.blocks() > MAX_BLOCKS {
             return bad("enc_depths", "more blocks than MAX_BLOCKS");
+        }
+        if (self.emb_channels == 0) != (self.sigma_embed_dim == 0) {
+            return bad("sigma_embed", "dim and hidden must both be set or both be 0");
+        }
+        if self.sigma_embed_dim > 0 && (self.sigma_embed_dim < 4 || !self.sigma_embed_dim.is_multiple_of(2)) {
+            return bad("sigma_embed.dim", "must be even and at least 4");
+        }
+        for (i, h) in self.heads.iter().enumerate() {
+            if h.channels == 0 {
+                return bad("heads", "a head needs at least one channel");
+            }
+            if self.heads[..i].iter().any(|o| o.kind == h.kind) {
+                return bad("heads", "a head kind appears twice");
+            }
         }
         Ok(())
     }

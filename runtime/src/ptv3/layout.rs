@@ -4,7 +4,7 @@
 //! the checkpoint checker and the loader are three sinks over the same walk,
 //! so they cannot disagree about names, shapes or the packed layout.
 
-use super::config::{Ptv3Config, MAX_BLOCKS, MAX_STAGES};
+use super::config::{Ptv3Config, MAX_BLOCKS, MAX_HEADS, MAX_STAGES};
 use crate::error::{Error, Result};
 use core::fmt::Write;
 use heapless::{String, Vec};
@@ -100,6 +100,8 @@ pub struct BlockW {
     pub fc1: LinW,
     /// `mlp.0.fc2`.
     pub fc2: LinW,
+    /// `emb_proj` Linear(T -> C) (stage II only).
+    pub emb_proj: Option<LinW>,
     /// Channels.
     pub channels: usize,
     /// Heads.
@@ -151,6 +153,10 @@ pub struct ModelW {
     pub dec_blocks: Vec<(usize, usize), MAX_STAGES>,
     /// Every block.
     pub blocks: Vec<BlockW, MAX_BLOCKS>,
+    /// The stage module's heads, in `Ptv3Config::heads` order.
+    pub heads: Vec<ConvW, MAX_HEADS>,
+    /// `sigma_embed.mlp.0` and `sigma_embed.mlp.2` (stage II only).
+    pub sigma_mlp: Option<(LinW, LinW)>,
 }
 
 /// What the walk asks for at each module (`module` = path without prefix,
@@ -196,6 +202,11 @@ fn block(
         norm2: sink.layer_norm(&m("norm2.0")?, c)?,
         fc1: sink.linear(&m("mlp.0.fc1")?, hidden, c, true)?,
         fc2: sink.linear(&m("mlp.0.fc2")?, c, hidden, true)?,
+        emb_proj: if cfg.emb_channels > 0 {
+            Some(sink.linear(&m("emb_proj")?, c, cfg.emb_channels, true)?)
+        } else {
+            None
+        },
         channels: c,
         heads,
         patch,
@@ -208,19 +219,28 @@ fn push<T, const N: usize>(v: &mut Vec<T, N>, x: T, what: &'static str) -> Resul
     v.push(x).map_err(|_| Error::CapacityExceeded { what, capacity: N })
 }
 
-/// Visits every module of `cfg` (validated first) in state_dict order.
+/// Visits every module of `cfg` (validated first) in state_dict order. A
+/// stage module ([`Ptv3Config::is_stage_module`]) has its backbone under
+/// `backbone.`, then its heads, then `sigma_embed.mlp.{0,2}`.
 pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
     cfg.validate()?;
     let s_count = cfg.stages();
+    let bb = if cfg.is_stage_module() { "backbone." } else { "" };
     let mut m = ModelW {
-        stem: sink.conv("embedding.stem.conv", 5, cfg.in_channels, cfg.enc_channels[0], false)?,
-        stem_bn: sink.batch_norm("embedding.stem.norm", cfg.enc_channels[0])?,
+        stem: sink.conv(
+            &name(format_args!("{bb}embedding.stem.conv"))?,
+            5,
+            cfg.in_channels,
+            cfg.enc_channels[0],
+            false,
+        )?,
+        stem_bn: sink.batch_norm(&name(format_args!("{bb}embedding.stem.norm"))?, cfg.enc_channels[0])?,
         ..ModelW::default()
     };
     for s in 0..s_count {
         let c = cfg.enc_channels[s];
         let down = if s > 0 {
-            let base = name(format_args!("enc.enc{s}.down."))?;
+            let base = name(format_args!("{bb}enc.enc{s}.down."))?;
             let proj = sink.linear(&name(format_args!("{base}proj"))?, c, cfg.enc_channels[s - 1], true)?;
             let bn = sink.batch_norm(&name(format_args!("{base}norm.0"))?, c)?;
             Some(DownW { proj, bn })
@@ -228,7 +248,7 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
             None
         };
         push(&mut m.down, down, "stages")?;
-        let base = name(format_args!("enc.enc{s}."))?;
+        let base = name(format_args!("{bb}enc.enc{s}."))?;
         let start = m.blocks.len();
         for i in 0..cfg.enc_depths[s] {
             let b = block(sink, cfg, &base, c, cfg.enc_num_head[s], cfg.enc_patch_size[s], i)?;
@@ -242,7 +262,7 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
     }
     for s in (0..s_count.saturating_sub(1)).rev() {
         let c = cfg.dec_channels[s];
-        let base = name(format_args!("dec.dec{s}.up."))?;
+        let base = name(format_args!("{bb}dec.dec{s}.up."))?;
         let up = UpW {
             proj: sink.linear(&name(format_args!("{base}proj.0"))?, c, cfg.dec_in_channels(s), true)?,
             bn: sink.batch_norm(&name(format_args!("{base}proj.1"))?, c)?,
@@ -250,13 +270,23 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
             skip_bn: sink.batch_norm(&name(format_args!("{base}proj_skip.1"))?, c)?,
         };
         m.up[s] = up;
-        let base = name(format_args!("dec.dec{s}."))?;
+        let base = name(format_args!("{bb}dec.dec{s}."))?;
         let start = m.blocks.len();
         for i in 0..cfg.dec_depths[s] {
             let b = block(sink, cfg, &base, c, cfg.dec_num_head[s], cfg.dec_patch_size[s], i)?;
             push(&mut m.blocks, b, "blocks")?;
         }
         m.dec_blocks[s] = (start, m.blocks.len());
+    }
+    let c0 = cfg.out_channels();
+    for h in &cfg.heads {
+        let conv = sink.conv(h.kind.module(), 3, c0, h.channels, true)?;
+        push(&mut m.heads, conv, "heads")?;
+    }
+    if cfg.sigma_embed_dim > 0 {
+        let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
+        m.sigma_mlp =
+            Some((sink.linear("sigma_embed.mlp.0", t, e, true)?, sink.linear("sigma_embed.mlp.2", t, t, true)?));
     }
     Ok(m)
 }

@@ -50,11 +50,76 @@ impl SamplerKind {
         SamplerKind::Consistency(v)
     }
 
+    /// Parses the command-line form: `cd` (one step), `cd:N` (N sigmas:
+    /// the first N of the EDM schedule with N + 1 steps, e.g. `cd:2` = 80,
+    /// 2.52), `cd:S1,S2,...` (explicit sigmas, decreasing) or `edm:N`.
+    pub fn parse(text: &str, sigma: &SigmaConfig) -> Result<Self> {
+        let bad = |reason| Err(Error::BadConfig { field: "sampler", reason });
+        let (name, arg) = match text.split_once(':') {
+            Some((n, a)) => (n, Some(a)),
+            None => (text, None),
+        };
+        match (name, arg) {
+            ("cd", None) => Ok(Self::one_step(sigma)),
+            ("cd", Some(a)) if a.contains(',') || a.contains('.') => {
+                let mut v = heapless::Vec::new();
+                for part in a.split(',') {
+                    let Ok(x) = part.trim().parse::<f32>() else { return bad("cd:S1,S2,... needs numbers") };
+                    if v.push(x).is_err() {
+                        return bad("too many consistency sigmas (at most 8)");
+                    }
+                }
+                if v.windows(2).any(|w| w[1] >= w[0]) || v.iter().any(|s| !(s.is_finite() && *s > sigma.sigma_min)) {
+                    return bad("consistency sigmas must decrease and stay above sigma_min");
+                }
+                Ok(SamplerKind::Consistency(v))
+            }
+            ("cd", Some(a)) => {
+                let Ok(n) = a.parse::<usize>() else { return bad("cd:N needs a step count") };
+                if n == 0 || n > MAX_CONSISTENCY_STEPS {
+                    return bad("cd:N needs 1 <= N <= 8");
+                }
+                let mut schedule = [0.0f32; MAX_CONSISTENCY_STEPS + 2];
+                sigma.edm_schedule(&mut schedule[..n + 2]);
+                let mut v = heapless::Vec::new();
+                for &x in &schedule[..n] {
+                    let _ = v.push(x);
+                }
+                Ok(SamplerKind::Consistency(v))
+            }
+            ("edm", Some(a)) => match a.parse::<usize>() {
+                Ok(steps) if steps >= 1 => Ok(SamplerKind::EdmHeun { steps }),
+                _ => bad("edm:N needs a step count >= 1"),
+            },
+            _ => bad("expected cd, cd:N, cd:S1,S2,... or edm:N"),
+        }
+    }
+
     /// Network evaluations this sampler makes.
     pub fn evaluations(&self) -> usize {
         match self {
             SamplerKind::Consistency(s) => s.len(),
             SamplerKind::EdmHeun { steps } => (2 * steps).saturating_sub(1),
+        }
+    }
+}
+
+impl core::fmt::Display for SamplerKind {
+    /// The form [`SamplerKind::parse`] reads (`cd`, `cd:80,2.52`, `edm:40`).
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        match self {
+            SamplerKind::Consistency(s) if s.len() == 1 && s[0] == 80.0 => f.write_str("cd"),
+            SamplerKind::Consistency(s) => {
+                f.write_str("cd:")?;
+                for (i, x) in s.iter().enumerate() {
+                    if i > 0 {
+                        f.write_str(",")?;
+                    }
+                    write!(f, "{x:?}")?;
+                }
+                Ok(())
+            }
+            SamplerKind::EdmHeun { steps } => write!(f, "edm:{steps}"),
         }
     }
 }
@@ -104,6 +169,36 @@ impl<'a> Sampler<'a> {
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
+        self.run_init(net, kind, sigma, Init::Seed(seed), coords, out)
+    }
+
+    /// [`Sampler::run`] starting from a given standard-normal `z` (L x S)
+    /// instead of the seeded noise (reference tests). Later consistency
+    /// steps re-noise with seed 0's streams.
+    pub fn run_from_noise(
+        &mut self,
+        net: &mut impl Denoiser,
+        kind: &SamplerKind,
+        sigma: &SigmaConfig,
+        z: &[f32],
+        coords: &[[u32; 3]],
+        out: &mut [f32],
+    ) -> Result<usize> {
+        if z.len() != coords.len() * self.channels {
+            return Err(Error::ShapeMismatch { what: "noise", expected: coords.len() * self.channels, got: z.len() });
+        }
+        self.run_init(net, kind, sigma, Init::Given(z), coords, out)
+    }
+
+    fn run_init(
+        &mut self,
+        net: &mut impl Denoiser,
+        kind: &SamplerKind,
+        sigma: &SigmaConfig,
+        init: Init<'_>,
+        coords: &[[u32; 3]],
+        out: &mut [f32],
+    ) -> Result<usize> {
         sigma.validate()?;
         let n = coords.len() * self.channels;
         if n > self.x.len() {
@@ -113,8 +208,20 @@ impl<'a> Sampler<'a> {
             return Err(Error::ShapeMismatch { what: "sampler output", expected: n, got: out.len() });
         }
         match kind {
-            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, sigma, seed, coords, out),
-            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, sigma, seed, coords, out),
+            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, sigma, init, coords, out),
+            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, sigma, init, coords, out),
+        }
+    }
+
+    /// `x[..n] = scale z` from the initial noise.
+    fn initial(&mut self, init: Init<'_>, coords: &[[u32; 3]], scale: f32, n: usize) {
+        match init {
+            Init::Seed(seed) => Noise::new(seed).fill(coords, self.channels, scale, &mut self.x[..n]),
+            Init::Given(z) => {
+                for (x, v) in self.x[..n].iter_mut().zip(z) {
+                    *x = scale * v;
+                }
+            }
         }
     }
 
@@ -123,10 +230,14 @@ impl<'a> Sampler<'a> {
         net: &mut impl Denoiser,
         sigmas: &[f32],
         cfg: &SigmaConfig,
-        seed: u64,
+        init: Init<'_>,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
+        let seed = match init {
+            Init::Seed(s) => s,
+            Init::Given(_) => 0,
+        };
         let n = out.len();
         if sigmas.is_empty() || sigmas.iter().any(|s| !(s.is_finite() && *s > cfg.sigma_min)) {
             return Err(Error::BadConfig {
@@ -135,9 +246,9 @@ impl<'a> Sampler<'a> {
             });
         }
         for (k, &s) in sigmas.iter().enumerate() {
-            let noise = Noise::new(if k == 0 { seed } else { splitmix64(seed.wrapping_add(k as u64)) });
+            let noise = Noise::new(splitmix64(seed.wrapping_add(k as u64)));
             if k == 0 {
-                noise.fill(coords, self.channels, s, &mut self.x[..n]);
+                self.initial(init, coords, s, n);
             } else {
                 let scale = math::sqrt(s * s - cfg.sigma_min * cfg.sigma_min);
                 noise.fill(coords, self.channels, scale, &mut self.x[..n]);
@@ -156,7 +267,7 @@ impl<'a> Sampler<'a> {
         net: &mut impl Denoiser,
         steps: usize,
         cfg: &SigmaConfig,
-        seed: u64,
+        init: Init<'_>,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
@@ -164,12 +275,12 @@ impl<'a> Sampler<'a> {
         if steps == 0 || steps + 1 > self.schedule.len() {
             return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.schedule.len().saturating_sub(1) });
         }
-        let schedule = &mut self.schedule[..steps + 1];
-        cfg.edm_schedule(schedule);
-        Noise::new(seed).fill(coords, self.channels, schedule[0], &mut self.x[..n]);
+        cfg.edm_schedule(&mut self.schedule[..steps + 1]);
+        let s0 = self.schedule[0];
+        self.initial(init, coords, s0, n);
         let mut evaluations = 0;
         for i in 0..steps {
-            let (s, s_next) = (schedule[i], schedule[i + 1]);
+            let (s, s_next) = (self.schedule[i], self.schedule[i + 1]);
             let h = s_next - s;
             // d = (x - D(x; s)) / s; y = x + h d.
             apply(net, &cfg.edm(s), &self.x[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
@@ -194,6 +305,15 @@ impl<'a> Sampler<'a> {
         out.copy_from_slice(&self.x[..n]);
         Ok(evaluations)
     }
+}
+
+/// Where the initial noise comes from.
+#[derive(Clone, Copy)]
+enum Init<'z> {
+    /// [`Noise`] of this seed.
+    Seed(u64),
+    /// A given standard-normal tensor.
+    Given(&'z [f32]),
 }
 
 /// `out = c_skip x + c_out F(c_in x)`.

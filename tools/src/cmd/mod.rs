@@ -3,8 +3,11 @@
 
 pub mod backbone_run;
 pub mod dataset_check;
+pub mod init_model;
+pub mod mem;
 pub mod preprocess;
 pub mod render;
+pub mod run;
 pub mod simulate;
 
 use clap::{Parser, Subcommand};
@@ -31,6 +34,12 @@ pub enum Command {
     Render(render::RenderArgs),
     /// Run a PTv3 checkpoint on one point cloud and write every stage's output.
     BackboneRun(backbone_run::BackboneRunArgs),
+    /// A complete random model (both stages) with its configuration, before training.
+    InitModel(init_model::InitModelArgs),
+    /// Run a model on a sequence: per-frame semantic point clouds (PLY, PCD) and timings.
+    Run(run::RunArgs),
+    /// Memory footprint of a model on a sensor (arena plan by phase; --measure).
+    Mem(mem::MemArgs),
 }
 
 /// Runs a parsed command line.
@@ -41,5 +50,8 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Dataset(args) => dataset_check::run(args),
         Command::Render(args) => render::run(args),
         Command::BackboneRun(args) => backbone_run::run(args),
+        Command::InitModel(args) => init_model::run(args),
+        Command::Run(args) => run::run(args),
+        Command::Mem(args) => mem::run(args),
     }
 }

@@ -8,11 +8,13 @@
 //! | [`tum`] | TUM trajectory text (`t tx ty tz qx qy qz qw`) |
 //! | [`ply`] | PLY point clouds (ASCII and binary little endian), column based |
 //! | [`sensor_json`] | JSON mirror of the runtime's `PreprocessConfig` |
+//! | [`out_dir`] | output directories written atomically (staging + rename) |
 //!
 //! Every error type names the file it is about.
 
 pub mod cube;
 pub mod npy;
+pub mod out_dir;
 pub mod ply;
 pub mod raw;
 pub mod sensor_json;

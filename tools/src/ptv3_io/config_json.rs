@@ -116,6 +116,31 @@ pub fn parse(text: &str) -> Result<Ptv3Config, String> {
     Ok(c)
 }
 
+/// The kwargs JSON object of a configuration (what [`parse`] reads back;
+/// stage-module fields such as heads are not Pointcept keywords and are
+/// left out).
+pub fn to_value(c: &Ptv3Config) -> Value {
+    let list = |v: &[usize]| Value::from(v.to_vec());
+    serde_json::json!({
+        "in_channels": c.in_channels,
+        "order": c.order.iter().map(|o| o.name()).collect::<Vec<_>>(),
+        "stride": c.stride.iter().copied().collect::<Vec<u32>>(),
+        "enc_depths": list(&c.enc_depths),
+        "enc_channels": list(&c.enc_channels),
+        "enc_num_head": list(&c.enc_num_head),
+        "enc_patch_size": list(&c.enc_patch_size),
+        "dec_depths": list(&c.dec_depths),
+        "dec_channels": list(&c.dec_channels),
+        "dec_num_head": list(&c.dec_num_head),
+        "dec_patch_size": list(&c.dec_patch_size),
+        "mlp_ratio": c.mlp_ratio,
+        "qkv_bias": c.qkv_bias,
+        "qk_scale": c.qk_scale,
+        "pre_norm": c.pre_norm,
+        "decoder_cpe": match c.decoder_cpe { DecoderCpe::SkipBranch => "skip", DecoderCpe::Sum => "sum" },
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -125,6 +150,13 @@ mod tests {
         "enc_patch_size": [128, 128, 128], "dec_depths": [1, 1], "dec_channels": [16, 32],
         "dec_num_head": [1, 2], "dec_patch_size": [128, 128], "mlp_ratio": 4, "qkv_bias": true,
         "qk_scale": null, "pre_norm": true"#;
+
+    #[test]
+    fn to_value_round_trips() {
+        for c in [Ptv3Config::tiny(), Ptv3Config::ours_m(), Ptv3Config::ours_l().with_in_channels(7)] {
+            assert_eq!(parse(&to_value(&c).to_string()).unwrap(), c);
+        }
+    }
 
     fn with(extra: &str) -> String {
         format!("{TINY}{extra}}}")

@@ -3,6 +3,7 @@
 
 use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
 use semradiff_runtime::ptv3::Ptv3Config;
+use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
 use semradiff_runtime::Error;
 use std::collections::BTreeMap;
 
@@ -94,6 +95,23 @@ impl GeneratedWeights {
             shapes.insert(n.to_string(), d.as_slice().to_vec());
         })?;
         Ok(GeneratedWeights { seed, shapes })
+    }
+
+    /// Every tensor of both stages of a model (full names, `stage1.` /
+    /// `stage2.` prefixes; docs/model-format.md "Generated models").
+    pub fn for_model(cfg: &ModelConfig, seed: u64) -> Result<Self, Error> {
+        let mut shapes = BTreeMap::new();
+        for (prefix, stage) in [(STAGE1_PREFIX, &cfg.stage1), (STAGE2_PREFIX, &cfg.stage2)] {
+            visit_expected(stage, &mut |n, d| {
+                shapes.insert(format!("{prefix}{n}"), d.as_slice().to_vec());
+            })?;
+        }
+        Ok(GeneratedWeights { seed, shapes })
+    }
+
+    /// Tensor names and shapes, sorted by name.
+    pub fn shapes(&self) -> impl Iterator<Item = (&str, &[usize])> {
+        self.shapes.iter().map(|(n, s)| (n.as_str(), s.as_slice()))
     }
 
     /// Values of one tensor.

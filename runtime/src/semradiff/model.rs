@@ -1,0 +1,603 @@
+//! The two Sem-RaDiff stages on one arena (spec "Stage I", "Stage II";
+//! tensor names and decisions in docs/model-format.md):
+//!
+//! ```text
+//! V_c, [I_c, I_p] (M) -> Stage I backbone -> struct_head / sem_head
+//!   -> y_st = sigmoid, label = argmax, keep label != free  (L voxels)
+//!   -> C = [y_st, label / (S - 1)]
+//!   -> sampler (one-step consistency by default) over the Stage II network
+//!      F(x_in; sigma, C) = out_head(backbone2([x_in, C]; emb(sigma)))
+//!   -> argmax, drop free -> N semantic points (voxel centres + label)
+//! ```
+//!
+//! [`Model::plan`] is the exact arena size for `(config, limits)`;
+//! [`Model::new`] carves everything and loads both stages' weights;
+//! [`Model::infer`] allocates nothing.
+
+use super::precond::SigmaConfig;
+use super::sampler::{Denoiser, Sampler, SamplerKind};
+use crate::arena::{Arena, Plan};
+use crate::error::{check_finite, Error, Result};
+use crate::kernels::Executor;
+use crate::nn::activation::sigmoid;
+use crate::ptv3::backbone::PlanBreakdown;
+use crate::ptv3::weights::{LoadOptions, WeightSource};
+use crate::ptv3::{Backbone, HeadKind, Limits, Ptv3Config};
+use crate::radar::{CartesianGrid, PreprocessConfig};
+
+/// Tensor-name prefix of Stage I.
+pub const STAGE1_PREFIX: &str = "stage1.";
+/// Tensor-name prefix of Stage II.
+pub const STAGE2_PREFIX: &str = "stage2.";
+
+/// Everything a model file's configuration holds (docs/model-format.md).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelConfig {
+    /// S: classes including `free` (index 0).
+    pub classes: usize,
+    /// Stage I module (`Ptv3Config::stage1`).
+    pub stage1: Ptv3Config,
+    /// Stage II module (`Ptv3Config::stage2`).
+    pub stage2: Ptv3Config,
+    /// Noise levels and preconditioning constants.
+    pub sigma: SigmaConfig,
+    /// The default sampler.
+    pub sampler: SamplerKind,
+    /// Sensor, grid, K, q and CFAR the model was trained for.
+    pub preprocess: PreprocessConfig,
+}
+
+/// Sigma-embedding widths (E, T) of the presets.
+pub const fn preset_sigma_embed(backbone: &str) -> (usize, usize) {
+    if matches!(backbone.as_bytes(), b"tiny") {
+        (16, 32)
+    } else {
+        (64, 128)
+    }
+}
+
+impl ModelConfig {
+    /// A preset: `tiny` (tiny sensor), `ours-m`, `ours-l` (paper sensor),
+    /// 5 classes, spec sigmas, one-step consistency sampling.
+    pub fn preset(name: &str) -> Option<Self> {
+        let backbone = Ptv3Config::by_name(name)?;
+        let preprocess = if name == "tiny" { PreprocessConfig::tiny() } else { PreprocessConfig::paper() };
+        Some(Self::new(backbone, 5, preset_sigma_embed(name), preprocess))
+    }
+
+    /// Both stages on one backbone shape with `classes` and sigma embedding
+    /// widths `(E, T)`.
+    pub fn new(
+        backbone: Ptv3Config,
+        classes: usize,
+        sigma_embed: (usize, usize),
+        preprocess: PreprocessConfig,
+    ) -> Self {
+        let sigma = SigmaConfig::default();
+        ModelConfig {
+            classes,
+            stage1: backbone.clone().stage1(classes),
+            stage2: backbone.stage2(classes, sigma_embed.0, sigma_embed.1),
+            sampler: SamplerKind::one_step(&sigma),
+            sigma,
+            preprocess,
+        }
+    }
+
+    /// Checks every part and that the stages fit together.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |field, reason| Err(Error::BadConfig { field, reason });
+        if self.classes < 2 || self.classes > 255 {
+            return bad("classes", "must be between 2 and 255 (free + at least one class)");
+        }
+        self.stage1.validate()?;
+        self.stage2.validate()?;
+        self.sigma.validate()?;
+        self.preprocess.validate()?;
+        let s = self.classes;
+        if self.stage1.in_channels != 2 {
+            return bad("stage1.in_channels", "must be 2 ([I_c, I_p])");
+        }
+        if self.stage1.head(HeadKind::Struct).map(|h| h.1) != Some(1) {
+            return bad("stage1.heads", "needs struct_head with 1 channel");
+        }
+        if self.stage1.head(HeadKind::Sem).map(|h| h.1) != Some(s) {
+            return bad("stage1.heads", "needs sem_head with `classes` channels");
+        }
+        if self.stage1.emb_channels != 0 {
+            return bad("stage1.sigma_embed", "Stage I has no sigma embedding");
+        }
+        if self.stage2.in_channels != s + 2 {
+            return bad("stage2.in_channels", "must be classes + 2 ([x, C])");
+        }
+        if self.stage2.head(HeadKind::Out).map(|h| h.1) != Some(s) {
+            return bad("stage2.heads", "needs out_head with `classes` channels");
+        }
+        if self.stage2.emb_channels == 0 {
+            return bad("stage2.sigma_embed", "Stage II needs a sigma embedding");
+        }
+        Ok(())
+    }
+
+    /// M: the most voxels pre-processing hands to Stage I.
+    pub fn max_voxels(&self) -> usize {
+        self.preprocess.voxels_kept()
+    }
+}
+
+/// What the arena is planned for besides the configuration.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ModelLimits {
+    /// Most Stage I voxels (M); [`ModelConfig::max_voxels`] for a pipeline.
+    pub max_voxels: usize,
+    /// Workers of the executor passed to [`Model::infer`].
+    pub threads: usize,
+    /// Longest EDM schedule (`edm:N`) a run may ask for.
+    pub max_edm_steps: usize,
+}
+
+impl ModelLimits {
+    /// The limits of a pipeline on `cfg`: M voxels, `threads` workers, EDM up to 40 steps.
+    pub fn for_config(cfg: &ModelConfig, threads: usize) -> Self {
+        ModelLimits { max_voxels: cfg.max_voxels(), threads, max_edm_steps: 40 }
+    }
+
+    fn backbone(&self, grid: &CartesianGrid) -> Limits {
+        let g = grid.dims;
+        Limits {
+            max_points: self.max_voxels,
+            grid: Some([g[0] as u32, g[1] as u32, g[2] as u32]),
+            threads: self.threads,
+        }
+    }
+}
+
+/// Arena bytes of a [`Model`] by part (they add up to [`Model::plan`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ModelPlan {
+    /// Stage I backbone and heads.
+    pub stage1: PlanBreakdown,
+    /// Stage II backbone, sigma embedding and head.
+    pub stage2: PlanBreakdown,
+    /// Stage I outputs, the condition and Stage II's input rows.
+    pub stage_buffers: usize,
+    /// Sampler state (x, scratch, schedule).
+    pub sampler: usize,
+    /// The semantic point output (M points).
+    pub output: usize,
+}
+
+impl ModelPlan {
+    /// Sum of the parts.
+    pub fn total(&self) -> usize {
+        self.stage1.total() + self.stage2.total() + self.stage_buffers + self.sampler + self.output
+    }
+
+    /// Weight bytes of both stages.
+    pub fn weights(&self) -> usize {
+        self.stage1.weights + self.stage2.weights
+    }
+}
+
+/// One output point: the centre of a voxel and its class.
+#[repr(C)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
+pub struct SemanticPoint {
+    /// Voxel centre in the current radar frame, metres (x forward, y left, z up).
+    pub position: [f32; 3],
+    /// Class index (1 ground, 2 tree, 3 pole, 4 wire; never 0 = free).
+    pub label: u32,
+    /// Grid coordinate of the voxel.
+    pub voxel: [u32; 3],
+}
+
+/// Counts and timings of one [`Model::infer`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct InferStats {
+    /// Stage I voxels.
+    pub m: usize,
+    /// Voxels Stage I kept (not free).
+    pub l: usize,
+    /// Output points (Stage II labels not free).
+    pub n: usize,
+    /// Stage II network evaluations.
+    pub evaluations: usize,
+    /// Clock ticks of Stage I (0 without a clock).
+    pub stage1_ticks: u64,
+    /// Clock ticks of Stage II (sampling).
+    pub stage2_ticks: u64,
+    /// Clock ticks of the output step.
+    pub output_ticks: u64,
+}
+
+/// Options of one inference (default: seed 0, the model's sampler, no clock).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct InferOptions<'s> {
+    /// Noise seed.
+    pub seed: u64,
+    /// Sampler; `None` uses the model's default.
+    pub sampler: Option<&'s SamplerKind>,
+    /// Monotonic tick counter for the stage timings.
+    pub clock: Option<fn() -> u64>,
+}
+
+/// Stage I results of the last inference (input order, M rows).
+#[derive(Clone, Copy, Debug)]
+pub struct Stage1View<'m> {
+    /// Structural mask `y_st` (M).
+    pub struct_mask: &'m [f32],
+    /// Semantic logits (M x S).
+    pub sem_logits: &'m [f32],
+    /// Argmax labels (M).
+    pub labels: &'m [u8],
+    /// Indices (into M) of the kept voxels (L).
+    pub keep: &'m [u32],
+    /// Their grid coordinates (L).
+    pub coords: &'m [[u32; 3]],
+    /// Condition C (L x 2).
+    pub condition: &'m [f32],
+}
+
+/// Both stages with all their buffers.
+pub struct Model<'a> {
+    cfg: ModelConfig,
+    limits: ModelLimits,
+    stage1: Backbone<'a>,
+    stage2: Backbone<'a>,
+    sampler: Sampler<'a>,
+    feat1: &'a mut [f32],
+    hidden: &'a mut [f32],
+    struct_mask: &'a mut [f32],
+    logits: &'a mut [f32],
+    labels: &'a mut [u8],
+    keep: &'a mut [u32],
+    coords: &'a mut [[u32; 3]],
+    condition: &'a mut [f32],
+    feat2: &'a mut [f32],
+    x0: &'a mut [f32],
+    points: &'a mut [SemanticPoint],
+    m: usize,
+    l: usize,
+    n: usize,
+}
+
+impl core::fmt::Debug for Model<'_> {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(f, "Model({} classes, M <= {})", self.cfg.classes, self.limits.max_voxels)
+    }
+}
+
+/// Buffer lengths (elements) of the stage buffers, in carve order.
+fn stage_lengths(cfg: &ModelConfig, lim: &ModelLimits) -> [usize; 9] {
+    let (m, s) = (lim.max_voxels, cfg.classes);
+    let c0 = cfg.stage1.out_channels().max(cfg.stage2.out_channels());
+    // feat1, hidden, struct_mask, logits, keep, condition, feat2, x0 (f32 / u32);
+    // labels (u8) is planned separately.
+    [2 * m, m * c0, m, m * s, m, 2 * m, m * (s + 2), m * s, m]
+}
+
+impl<'a> Model<'a> {
+    /// Exact arena bytes by part.
+    pub fn plan_breakdown(cfg: &ModelConfig, limits: &ModelLimits) -> Result<ModelPlan> {
+        cfg.validate()?;
+        check_limits(limits)?;
+        let bl = limits.backbone(&cfg.preprocess.grid);
+        let [feat1, hidden, sm, logits, keep, cond, feat2, x0, labels] = stage_lengths(cfg, limits);
+        let mut b = Plan::new();
+        b.add::<f32>(feat1).add::<f32>(hidden).add::<f32>(sm).add::<f32>(logits).add::<u8>(labels);
+        b.add::<u32>(keep).add::<[u32; 3]>(limits.max_voxels).add::<f32>(cond).add::<f32>(feat2).add::<f32>(x0);
+        let mut out = Plan::new();
+        out.add::<SemanticPoint>(limits.max_voxels);
+        Ok(ModelPlan {
+            stage1: Backbone::plan_breakdown(&cfg.stage1, &bl)?,
+            stage2: Backbone::plan_breakdown(&cfg.stage2, &bl)?,
+            stage_buffers: b.bytes(),
+            sampler: Sampler::plan(limits.max_voxels, cfg.classes, limits.max_edm_steps).bytes(),
+            output: out.bytes(),
+        })
+    }
+
+    /// The exact arena plan (from a 64-byte aligned start).
+    pub fn plan(cfg: &ModelConfig, limits: &ModelLimits) -> Result<Plan> {
+        let b = Self::plan_breakdown(cfg, limits)?;
+        let mut p = Plan::new();
+        p.add::<u8>(b.total());
+        Ok(p)
+    }
+
+    /// Checks both stages' tensors in `src` (names `stage1.*`, `stage2.*`),
+    /// carves every buffer and loads the weights.
+    pub fn new(cfg: &ModelConfig, limits: &ModelLimits, src: &dyn WeightSource, arena: &mut Arena<'a>) -> Result<Self> {
+        cfg.validate()?;
+        check_limits(limits)?;
+        let bl = limits.backbone(&cfg.preprocess.grid);
+        let opts = |prefix| LoadOptions { prefix, conv_layout: None };
+        let stage1 = Backbone::new(&cfg.stage1, &bl, src, opts(STAGE1_PREFIX), arena)?;
+        let stage2 = Backbone::new(&cfg.stage2, &bl, src, opts(STAGE2_PREFIX), arena)?;
+        let [feat1, hidden, sm, logits, keep, cond, feat2, x0, labels] = stage_lengths(cfg, limits);
+        let m = limits.max_voxels;
+        let feat1 = arena.alloc::<f32>("model.feat1", feat1)?;
+        let hidden = arena.alloc::<f32>("model.hidden", hidden)?;
+        let struct_mask = arena.alloc::<f32>("model.struct_mask", sm)?;
+        let logits = arena.alloc::<f32>("model.sem_logits", logits)?;
+        let labels = arena.alloc::<u8>("model.labels", labels)?;
+        let keep = arena.alloc::<u32>("model.keep", keep)?;
+        let coords = arena.alloc::<[u32; 3]>("model.coords", m)?;
+        let condition = arena.alloc::<f32>("model.condition", cond)?;
+        let feat2 = arena.alloc::<f32>("model.feat2", feat2)?;
+        let x0 = arena.alloc::<f32>("model.x0", x0)?;
+        let sampler = Sampler::new(m, cfg.classes, limits.max_edm_steps, arena)?;
+        let points = arena.alloc::<SemanticPoint>("model.points", m)?;
+        Ok(Model {
+            cfg: cfg.clone(),
+            limits: *limits,
+            stage1,
+            stage2,
+            sampler,
+            feat1,
+            hidden,
+            struct_mask,
+            logits,
+            labels,
+            keep,
+            coords,
+            condition,
+            feat2,
+            x0,
+            points,
+            m: 0,
+            l: 0,
+            n: 0,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.cfg
+    }
+
+    /// The limits the arena was planned for.
+    pub fn limits(&self) -> &ModelLimits {
+        &self.limits
+    }
+
+    /// Runs both stages on a Stage I input: `voxel_index` (M unique grid
+    /// coordinates inside the model's grid), `intensity` I_c (M) and `rpc`
+    /// I_p (M). Returns the counts; the points are [`Model::points`].
+    pub fn infer(
+        &mut self,
+        voxel_index: &[[u32; 3]],
+        intensity: &[f32],
+        rpc: &[f32],
+        opts: &InferOptions<'_>,
+        exec: &dyn Executor,
+    ) -> Result<InferStats> {
+        let m = voxel_index.len();
+        self.m = 0;
+        self.l = 0;
+        self.n = 0;
+        if m > self.limits.max_voxels {
+            return Err(Error::CapacityExceeded { what: "voxel_index", capacity: self.limits.max_voxels });
+        }
+        if intensity.len() != m {
+            return Err(Error::ShapeMismatch { what: "intensity", expected: m, got: intensity.len() });
+        }
+        if rpc.len() != m {
+            return Err(Error::ShapeMismatch { what: "rpc", expected: m, got: rpc.len() });
+        }
+        check_finite("intensity", intensity)?;
+        check_finite("rpc", rpc)?;
+        let tick = || opts.clock.map_or(0, |c| c());
+        let mut stats = InferStats { m, ..InferStats::default() };
+        if m == 0 {
+            // An empty scene (nothing above the thresholds) has no points.
+            return Ok(stats);
+        }
+        let t0 = tick();
+        self.stage1_forward(voxel_index, intensity, rpc, exec)?;
+        stats.l = self.l;
+        let t1 = tick();
+        stats.stage1_ticks = t1.wrapping_sub(t0);
+        if self.l > 0 {
+            let kind = opts.sampler.unwrap_or(&self.cfg.sampler).clone();
+            stats.evaluations = self.stage2_sample(&kind, opts.seed, exec)?;
+        }
+        let t2 = tick();
+        stats.stage2_ticks = t2.wrapping_sub(t1);
+        self.output();
+        stats.n = self.n;
+        stats.output_ticks = tick().wrapping_sub(t2);
+        Ok(stats)
+    }
+
+    /// Stage II alone with a given initial noise `z` (L x S, the kept
+    /// voxels of the last [`Model::infer`]): the sampler starts from
+    /// `sigma_0 z`. For tests against reference data; returns evaluations.
+    pub fn resample_with_noise(&mut self, kind: &SamplerKind, z: &[f32], exec: &dyn Executor) -> Result<usize> {
+        let n = self.l * self.cfg.classes;
+        if z.len() != n {
+            return Err(Error::ShapeMismatch { what: "noise", expected: n, got: z.len() });
+        }
+        check_finite("noise", z)?;
+        let evals = self.run_sampler(kind, 0, Some(z), exec)?;
+        self.output();
+        Ok(evals)
+    }
+
+    /// The semantic points of the last inference (N).
+    pub fn points(&self) -> &[SemanticPoint] {
+        &self.points[..self.n]
+    }
+
+    /// Stage II's final `x` of the last inference (L x S).
+    pub fn stage2_output(&self) -> &[f32] {
+        &self.x0[..self.l * self.cfg.classes]
+    }
+
+    /// Stage I results of the last inference.
+    pub fn stage1(&self) -> Stage1View<'_> {
+        let (m, l, s) = (self.m, self.l, self.cfg.classes);
+        Stage1View {
+            struct_mask: &self.struct_mask[..m],
+            sem_logits: &self.logits[..m * s],
+            labels: &self.labels[..m],
+            keep: &self.keep[..l],
+            coords: &self.coords[..l],
+            condition: &self.condition[..2 * l],
+        }
+    }
+
+    /// Evaluates the Stage II network `F(x_in; c_noise, C)` once on the kept
+    /// voxels of the last inference (`x_in`, `out`: L x S).
+    pub fn stage2_network(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32], exec: &dyn Executor) -> Result<()> {
+        let mut net = self.stage2_net(exec);
+        net.network(x_in, c_noise, out)
+    }
+
+    fn stage2_net<'s>(&'s mut self, exec: &'s dyn Executor) -> Stage2Net<'s, 'a> {
+        let l = self.l;
+        Stage2Net {
+            backbone: &mut self.stage2,
+            coords: &self.coords[..l],
+            condition: &self.condition[..2 * l],
+            feat: &mut self.feat2[..],
+            hidden: &mut self.hidden[..],
+            classes: self.cfg.classes,
+            exec,
+        }
+    }
+
+    fn stage1_forward(
+        &mut self,
+        voxel_index: &[[u32; 3]],
+        intensity: &[f32],
+        rpc: &[f32],
+        exec: &dyn Executor,
+    ) -> Result<()> {
+        let m = voxel_index.len();
+        let s = self.cfg.classes;
+        let c0 = self.cfg.stage1.out_channels();
+        let feat = &mut self.feat1[..2 * m];
+        for ((f, &i), &p) in feat.chunks_exact_mut(2).zip(intensity).zip(rpc) {
+            f[0] = i;
+            f[1] = p;
+        }
+        let hidden = &mut self.hidden[..m * c0];
+        self.stage1.forward(voxel_index, feat, hidden, exec)?;
+        self.stage1.head(HeadKind::Struct, hidden, &mut self.struct_mask[..m], exec)?;
+        self.stage1.head(HeadKind::Sem, hidden, &mut self.logits[..m * s], exec)?;
+        self.m = m;
+        let mut l = 0;
+        let denom = (s - 1) as f32;
+        for (i, &coord) in voxel_index.iter().enumerate() {
+            let y = sigmoid(self.struct_mask[i]);
+            self.struct_mask[i] = y;
+            let label = argmax(&self.logits[i * s..(i + 1) * s]);
+            self.labels[i] = label as u8;
+            if label != 0 {
+                self.keep[l] = i as u32;
+                self.coords[l] = coord;
+                self.condition[2 * l] = y;
+                self.condition[2 * l + 1] = label as f32 / denom;
+                l += 1;
+            }
+        }
+        self.l = l;
+        Ok(())
+    }
+
+    fn stage2_sample(&mut self, kind: &SamplerKind, seed: u64, exec: &dyn Executor) -> Result<usize> {
+        self.run_sampler(kind, seed, None, exec)
+    }
+
+    fn run_sampler(&mut self, kind: &SamplerKind, seed: u64, z: Option<&[f32]>, exec: &dyn Executor) -> Result<usize> {
+        if let SamplerKind::EdmHeun { steps } = kind {
+            if *steps > self.limits.max_edm_steps {
+                return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.limits.max_edm_steps });
+            }
+        }
+        let (l, s) = (self.l, self.cfg.classes);
+        let sigma = self.cfg.sigma;
+        // Split borrows: the sampler and the network use disjoint fields.
+        let Model { stage2, sampler, coords, condition, feat2, hidden, x0, .. } = self;
+        let mut net = Stage2Net {
+            backbone: stage2,
+            coords: &coords[..l],
+            condition: &condition[..2 * l],
+            feat: &mut feat2[..],
+            hidden: &mut hidden[..],
+            classes: s,
+            exec,
+        };
+        let out = &mut x0[..l * s];
+        match z {
+            None => sampler.run(&mut net, kind, &sigma, seed, &coords[..l], out),
+            Some(z) => sampler.run_from_noise(&mut net, kind, &sigma, z, &coords[..l], out),
+        }
+    }
+
+    fn output(&mut self) {
+        let s = self.cfg.classes;
+        let grid = self.cfg.preprocess.grid;
+        let mut n = 0;
+        for (row, &c) in self.x0[..self.l * s].chunks_exact(s).zip(self.coords[..self.l].iter()) {
+            let label = argmax(row);
+            if label != 0 {
+                self.points[n] = SemanticPoint { position: grid.voxel_centre(c), label: label as u32, voxel: c };
+                n += 1;
+            }
+        }
+        self.n = n;
+    }
+}
+
+fn check_limits(l: &ModelLimits) -> Result<()> {
+    if l.max_voxels == 0 {
+        return Err(Error::BadConfig { field: "max_voxels", reason: "must be at least 1" });
+    }
+    if l.threads == 0 {
+        return Err(Error::BadConfig { field: "threads", reason: "must be at least 1" });
+    }
+    Ok(())
+}
+
+/// Index of the largest value (ties: the lower index; NaN never wins).
+pub fn argmax(row: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &v) in row.iter().enumerate().skip(1) {
+        if v > row[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+/// The Stage II network over the kept voxels, for the samplers.
+struct Stage2Net<'s, 'a> {
+    backbone: &'s mut Backbone<'a>,
+    coords: &'s [[u32; 3]],
+    condition: &'s [f32],
+    feat: &'s mut [f32],
+    hidden: &'s mut [f32],
+    classes: usize,
+    exec: &'s dyn Executor,
+}
+
+impl Denoiser for Stage2Net<'_, '_> {
+    fn network(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32]) -> Result<()> {
+        let (l, s) = (self.coords.len(), self.classes);
+        let w = s + 2;
+        if x_in.len() != l * s {
+            return Err(Error::ShapeMismatch { what: "stage II input", expected: l * s, got: x_in.len() });
+        }
+        let feat = &mut self.feat[..l * w];
+        for ((f, x), c) in feat.chunks_exact_mut(w).zip(x_in.chunks_exact(s)).zip(self.condition.chunks_exact(2)) {
+            f[..s].copy_from_slice(x);
+            f[s..].copy_from_slice(c);
+        }
+        let c0 = self.backbone.config().out_channels();
+        let hidden = &mut self.hidden[..l * c0];
+        self.backbone.forward_noise(self.coords, feat, Some(c_noise), hidden, self.exec)?;
+        self.backbone.head(HeadKind::Out, hidden, out, self.exec)
+    }
+}

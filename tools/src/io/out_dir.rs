@@ -1,0 +1,131 @@
+//! Output directories that are never half-written: outputs go to a hidden
+//! staging directory next to `--out`, renamed to `--out` only when the
+//! whole command succeeded (and removed otherwise).
+
+use anyhow::{anyhow, bail, Context, Result};
+use std::path::{Path, PathBuf};
+
+/// The checked `--out` target.
+#[derive(Debug)]
+pub struct OutDir {
+    /// The target directory.
+    pub path: PathBuf,
+    parent: PathBuf,
+    name: String,
+    /// It exists (as an empty directory, or replaceable with --force).
+    exists: bool,
+}
+
+impl OutDir {
+    /// Checks `--out`: its parent exists; it does not exist, is empty, or
+    /// (with `force`) may be replaced, unless it holds one of `inputs`.
+    pub fn check(out: &Path, force: bool, inputs: &[&Path]) -> Result<OutDir> {
+        let name = out
+            .file_name()
+            .ok_or_else(|| anyhow!("--out {}: must name a directory", out.display()))?
+            .to_string_lossy()
+            .into_owned();
+        let parent = match out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        if !parent.is_dir() {
+            bail!("--out {}: the parent directory {} does not exist", out.display(), parent.display());
+        }
+        let exists = match std::fs::symlink_metadata(out) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => false,
+            Err(e) => return Err(e).with_context(|| format!("--out {}", out.display())),
+            Ok(m) if !m.is_dir() => bail!("--out {}: exists and is not a directory", out.display()),
+            Ok(_) => {
+                let empty =
+                    std::fs::read_dir(out).with_context(|| format!("--out {}", out.display()))?.next().is_none();
+                if !empty && !force {
+                    bail!("--out {}: exists and is not empty (use --force to replace it)", out.display());
+                }
+                if !empty {
+                    let canonical = out.canonicalize().with_context(|| format!("--out {}", out.display()))?;
+                    for input in inputs {
+                        if input.canonicalize().is_ok_and(|p| p.starts_with(&canonical)) {
+                            bail!(
+                                "--out {}: refusing to replace a directory that holds the input {}",
+                                out.display(),
+                                input.display()
+                            );
+                        }
+                    }
+                }
+                true
+            }
+        };
+        Ok(OutDir { path: out.to_path_buf(), parent, name, exists })
+    }
+
+    /// A new sibling path `.NAME.TAG-PID-N` that does not exist yet.
+    fn sibling(&self, tag: &str, create: bool) -> Result<PathBuf> {
+        for n in 0..1000 {
+            let p = self.parent.join(format!(".{}.{tag}-{}-{n}", self.name, std::process::id()));
+            if create {
+                match std::fs::create_dir(&p) {
+                    Ok(()) => return Ok(p),
+                    Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                    Err(e) => return Err(e).with_context(|| format!("creating the staging directory {}", p.display())),
+                }
+            } else if std::fs::symlink_metadata(&p).is_err() {
+                return Ok(p);
+            }
+        }
+        bail!("cannot find a free name for a {tag} directory in {}", self.parent.display())
+    }
+}
+
+/// The hidden directory the outputs are written to; removed on drop unless
+/// committed.
+pub struct Staging {
+    /// Where to write.
+    pub path: PathBuf,
+    committed: bool,
+}
+
+impl Staging {
+    /// A fresh hidden sibling of `out`.
+    pub fn create(out: &OutDir) -> Result<Staging> {
+        Ok(Staging { path: out.sibling("partial", true)?, committed: false })
+    }
+
+    /// Renames the staging directory to `out` (replacing what is there).
+    pub fn commit(mut self, out: &OutDir) -> Result<()> {
+        let target = &out.path;
+        let mut old = None;
+        if out.exists {
+            let empty = std::fs::read_dir(target).map(|mut d| d.next().is_none()).unwrap_or(false);
+            if empty {
+                std::fs::remove_dir(target).with_context(|| format!("replacing the empty {}", target.display()))?;
+            } else {
+                let aside = out.sibling("old", false)?;
+                std::fs::rename(target, &aside).with_context(|| format!("moving {} aside", target.display()))?;
+                old = Some(aside);
+            }
+        }
+        if let Err(e) = std::fs::rename(&self.path, target) {
+            if let Some(aside) = &old {
+                let _ = std::fs::rename(aside, target);
+            }
+            return Err(e).with_context(|| format!("renaming {} to {}", self.path.display(), target.display()));
+        }
+        self.committed = true;
+        if let Some(aside) = old {
+            if let Err(e) = std::fs::remove_dir_all(&aside) {
+                eprintln!("warning: could not remove the replaced output {}: {e}", aside.display());
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}

@@ -1,0 +1,182 @@
+//! The model configuration JSON (`__metadata__["semradiff.model"]` of a
+//! model safetensors file, and the blob header's config): see
+//! docs/model-format.md "Configuration JSON".
+
+use crate::io::sensor_json;
+use crate::ptv3_io::config_json;
+use semradiff_runtime::semradiff::model::ModelConfig;
+use semradiff_runtime::semradiff::precond::SigmaConfig;
+use semradiff_runtime::semradiff::sampler::SamplerKind;
+use serde_json::{json, Map, Value};
+
+/// The metadata key holding the configuration.
+pub const METADATA_KEY: &str = "semradiff.model";
+/// `format` of a model configuration.
+pub const FORMAT: &str = "semradiff-model";
+/// The configuration version this build reads and writes.
+pub const VERSION: u64 = 1;
+
+const KEYS: [&str; 10] =
+    ["format", "version", "preset", "classes", "stage1", "stage2", "sigma_embed", "sigma", "sampler", "preprocess"];
+
+/// The JSON of `cfg` (with a `preset` name, informative).
+pub fn to_value(cfg: &ModelConfig, preset: &str) -> Value {
+    let s = &cfg.sigma;
+    json!({
+        "format": FORMAT,
+        "version": VERSION,
+        "preset": preset,
+        "classes": cfg.classes,
+        "stage1": config_json::to_value(&cfg.stage1),
+        "stage2": config_json::to_value(&cfg.stage2),
+        "sigma_embed": {"dim": cfg.stage2.sigma_embed_dim, "hidden": cfg.stage2.emb_channels},
+        "sigma": {"sigma_data": s.sigma_data, "sigma_min": s.sigma_min, "sigma_max": s.sigma_max, "rho": s.rho},
+        "sampler": cfg.sampler.to_string(),
+        "preprocess": sensor_json::to_value(&cfg.preprocess),
+    })
+}
+
+/// Pretty JSON text of `cfg`.
+pub fn to_json(cfg: &ModelConfig, preset: &str) -> String {
+    serde_json::to_string_pretty(&to_value(cfg, preset)).unwrap_or_default()
+}
+
+/// A parsed configuration and its informative preset name.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ParsedConfig {
+    /// The configuration (validated).
+    pub config: ModelConfig,
+    /// `preset` of the JSON.
+    pub preset: String,
+}
+
+fn obj<'v>(m: &'v Map<String, Value>, key: &str) -> Result<&'v Map<String, Value>, String> {
+    m.get(key).and_then(Value::as_object).ok_or_else(|| format!("`{key}` must be an object"))
+}
+
+fn num(m: &Map<String, Value>, section: &str, key: &str) -> Result<f64, String> {
+    m.get(key).and_then(Value::as_f64).ok_or_else(|| format!("`{section}.{key}` must be a number"))
+}
+
+fn uint(m: &Map<String, Value>, section: &str, key: &str) -> Result<usize, String> {
+    m.get(key)
+        .and_then(Value::as_u64)
+        .map(|v| v as usize)
+        .ok_or_else(|| format!("`{section}.{key}` must be a non-negative integer"))
+}
+
+fn only(m: &Map<String, Value>, section: &str, keys: &[&str]) -> Result<(), String> {
+    match m.keys().find(|k| !keys.contains(&k.as_str())) {
+        Some(k) => Err(format!("unknown key `{section}.{k}`")),
+        None => Ok(()),
+    }
+}
+
+/// Parses and validates the configuration JSON text.
+pub fn parse(text: &str) -> Result<ParsedConfig, String> {
+    let v: Value = serde_json::from_str(text).map_err(|e| format!("not valid JSON: {e}"))?;
+    from_value(&v)
+}
+
+/// Parses and validates a configuration JSON value.
+pub fn from_value(v: &Value) -> Result<ParsedConfig, String> {
+    let m = v.as_object().ok_or("the model configuration must be a JSON object")?;
+    only(m, "", &KEYS).map_err(|e| e.replace("`.", "`"))?;
+    match m.get("format").and_then(Value::as_str) {
+        Some(FORMAT) => {}
+        other => return Err(format!("`format` must be \"{FORMAT}\", got {other:?}")),
+    }
+    match m.get("version").and_then(Value::as_u64) {
+        Some(VERSION) => {}
+        Some(v) => return Err(format!("configuration version {v} is not supported (this build reads {VERSION})")),
+        None => return Err("`version` must be an integer".into()),
+    }
+    let preset = m.get("preset").and_then(Value::as_str).unwrap_or("custom").to_string();
+    let classes = uint(m, "", "classes").map_err(|e| e.replace("`.", "`"))?;
+    let stage = |key: &str| -> Result<_, String> {
+        let v = m.get(key).ok_or_else(|| format!("`{key}` is missing"))?;
+        config_json::parse(&v.to_string()).map_err(|e| format!("`{key}`: {e}"))
+    };
+    let (s1, s2) = (stage("stage1")?, stage("stage2")?);
+    let se = obj(m, "sigma_embed")?;
+    only(se, "sigma_embed", &["dim", "hidden"])?;
+    let (dim, hidden) = (uint(se, "sigma_embed", "dim")?, uint(se, "sigma_embed", "hidden")?);
+    let sg = obj(m, "sigma")?;
+    only(sg, "sigma", &["sigma_data", "sigma_min", "sigma_max", "rho"])?;
+    let sigma = SigmaConfig {
+        sigma_data: num(sg, "sigma", "sigma_data")? as f32,
+        sigma_min: num(sg, "sigma", "sigma_min")? as f32,
+        sigma_max: num(sg, "sigma", "sigma_max")? as f32,
+        rho: num(sg, "sigma", "rho")? as f32,
+    };
+    sigma.validate().map_err(|e| format!("`sigma`: {e}"))?;
+    let sampler_text = m.get("sampler").and_then(Value::as_str).unwrap_or("cd");
+    let sampler = SamplerKind::parse(sampler_text, &sigma).map_err(|e| format!("`sampler`: {e}"))?;
+    let pre = m.get("preprocess").ok_or("`preprocess` is missing")?;
+    let preprocess = sensor_json::from_json_str(&pre.to_string()).map_err(|e| format!("`preprocess`: {e}"))?;
+    if s1.in_channels != 2 {
+        return Err(format!("`stage1.in_channels` must be 2, got {}", s1.in_channels));
+    }
+    if s2.in_channels != classes + 2 {
+        return Err(format!("`stage2.in_channels` must be classes + 2 = {}, got {}", classes + 2, s2.in_channels));
+    }
+    let config = ModelConfig {
+        classes,
+        stage1: s1.stage1(classes),
+        stage2: s2.stage2(classes, dim, hidden),
+        sigma,
+        sampler,
+        preprocess,
+    };
+    config.validate().map_err(|e| e.to_string())?;
+    Ok(ParsedConfig { config, preset })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_round_trip() {
+        for p in ["tiny", "ours-m", "ours-l"] {
+            let cfg = ModelConfig::preset(p).unwrap();
+            let back = parse(&to_json(&cfg, p)).unwrap();
+            assert_eq!(back.config, cfg);
+            assert_eq!(back.preset, p);
+        }
+    }
+
+    #[test]
+    fn errors_name_the_field() {
+        let cfg = ModelConfig::preset("tiny").unwrap();
+        let mut v = to_value(&cfg, "tiny");
+        v["version"] = json!(2);
+        assert!(from_value(&v).unwrap_err().contains("version 2"));
+        let mut v = to_value(&cfg, "tiny");
+        v["surprise"] = json!(1);
+        assert!(from_value(&v).unwrap_err().contains("unknown key `surprise`"));
+        let mut v = to_value(&cfg, "tiny");
+        v["stage2"]["in_channels"] = json!(6);
+        assert!(from_value(&v).unwrap_err().contains("stage2.in_channels"));
+        let mut v = to_value(&cfg, "tiny");
+        v["sigma_embed"]["dim"] = json!(5);
+        assert!(from_value(&v).unwrap_err().contains("sigma_embed.dim"));
+        let mut v = to_value(&cfg, "tiny");
+        v["sampler"] = json!("ddim");
+        assert!(from_value(&v).unwrap_err().contains("sampler"));
+        let mut v = to_value(&cfg, "tiny");
+        v["sigma"]["rho"] = json!("seven");
+        assert!(from_value(&v).unwrap_err().contains("sigma.rho"));
+    }
+
+    #[test]
+    fn samplers_round_trip() {
+        let cfg = ModelConfig::preset("tiny").unwrap();
+        for s in ["cd", "cd:2", "cd:80.0,0.661", "edm:40"] {
+            let k = SamplerKind::parse(s, &cfg.sigma).unwrap();
+            assert_eq!(SamplerKind::parse(&k.to_string(), &cfg.sigma).unwrap(), k, "{s}");
+        }
+        assert_eq!(SamplerKind::parse("cd:2", &cfg.sigma).unwrap().evaluations(), 2);
+        assert_eq!(SamplerKind::parse("edm:40", &cfg.sigma).unwrap().evaluations(), 79);
+    }
+}

@@ -1,0 +1,254 @@
+//! Model files: an f32 safetensors file (init-model, the trainer) or a blob
+//! (the exporter), told apart by their first bytes; both give the
+//! configuration and a `WeightSource` (docs/model-format.md).
+
+use super::config::{self, ParsedConfig, METADATA_KEY};
+use crate::ptv3_io::safetensors_source::SafetensorsSource;
+use anyhow::{anyhow, bail, Context, Result};
+use semradiff_quant::blob::{AlignedBytes, Blob, DType};
+use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
+use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
+use semradiff_runtime::Error;
+use std::collections::BTreeMap;
+use std::path::Path;
+
+/// The blob magic (docs/blob-format.md).
+pub const BLOB_MAGIC: &[u8; 8] = b"SRDBLOB\0";
+
+/// Which container a model file is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ModelKind {
+    /// safetensors with the configuration in `__metadata__`.
+    Safetensors,
+    /// `.srb` blob.
+    Blob,
+}
+
+/// An opened model: configuration and weights.
+pub struct ModelFile {
+    /// Container kind.
+    pub kind: ModelKind,
+    /// Configuration (validated) and preset name.
+    pub parsed: ParsedConfig,
+    source: Source,
+}
+
+enum Source {
+    Safetensors(SafetensorsSource),
+    Blob(BlobSource),
+}
+
+impl std::fmt::Debug for ModelFile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "ModelFile({:?}, preset {})", self.kind, self.parsed.preset)
+    }
+}
+
+impl ModelFile {
+    /// Opens `path`, detecting the container, and checks the configuration
+    /// and that every tensor belongs to `stage1.` or `stage2.`.
+    pub fn open(path: &Path) -> Result<Self> {
+        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        Self::from_bytes(bytes).with_context(|| format!("model {}", path.display()))
+    }
+
+    /// [`ModelFile::open`] on a file image.
+    pub fn from_bytes(bytes: Vec<u8>) -> Result<Self> {
+        let file = if bytes.starts_with(BLOB_MAGIC) {
+            let source = BlobSource::new(&bytes)?;
+            let parsed = config::parse(source.config()).map_err(|e| anyhow!("blob configuration: {e}"))?;
+            ModelFile { kind: ModelKind::Blob, parsed, source: Source::Blob(source) }
+        } else {
+            let st =
+                SafetensorsSource::from_bytes(bytes).map_err(|e| anyhow!("not a safetensors file or blob: {e}"))?;
+            let text = st.meta(METADATA_KEY).ok_or_else(|| {
+                anyhow!("no `{METADATA_KEY}` configuration in the safetensors metadata (write one with init-model)")
+            })?;
+            let parsed = config::parse(text).map_err(|e| anyhow!("configuration: {e}"))?;
+            ModelFile { kind: ModelKind::Safetensors, parsed, source: Source::Safetensors(st) }
+        };
+        let mut stray = Vec::new();
+        file.visit_names(&mut |n| {
+            if !(n.starts_with(STAGE1_PREFIX) || n.starts_with(STAGE2_PREFIX)) {
+                stray.push(n.to_string());
+            }
+        });
+        if !stray.is_empty() {
+            bail!("{} unknown tensor(s) outside `stage1.` / `stage2.`: {}", stray.len(), stray.join(", "));
+        }
+        Ok(file)
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.parsed.config
+    }
+
+    /// The blob's dtypes count (f32, f16, i8 tensors), or `None` for safetensors.
+    pub fn blob_dtypes(&self) -> Option<[usize; 3]> {
+        match &self.source {
+            Source::Blob(b) => Some(b.dtype_counts()),
+            Source::Safetensors(_) => None,
+        }
+    }
+}
+
+impl WeightSource for ModelFile {
+    fn dims(&self, name: &str) -> Option<Dims> {
+        match &self.source {
+            Source::Safetensors(s) => s.dims(name),
+            Source::Blob(b) => b.dims(name),
+        }
+    }
+
+    fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
+        match &self.source {
+            Source::Safetensors(s) => s.read(name, out),
+            Source::Blob(b) => b.read(name, out),
+        }
+    }
+
+    fn visit_names(&self, f: &mut dyn FnMut(&str)) {
+        match &self.source {
+            Source::Safetensors(s) => s.visit_names(f),
+            Source::Blob(b) => b.visit_names(f),
+        }
+    }
+}
+
+/// One tensor of a validated blob, located in the aligned copy.
+#[derive(Clone, Debug)]
+struct BlobEntry {
+    dtype: DType,
+    shape: Vec<usize>,
+    data: std::ops::Range<usize>,
+    scales: Vec<f32>,
+}
+
+/// A blob as a `WeightSource`: validated once (CRC, table) on open; f16
+/// values are widened and int8 values dequantized (`q * scale[row]`) on read.
+pub struct BlobSource {
+    bytes: AlignedBytes,
+    config: String,
+    entries: BTreeMap<String, BlobEntry>,
+}
+
+impl BlobSource {
+    /// Copies `bytes` into aligned memory and validates it.
+    pub fn new(bytes: &[u8]) -> Result<Self> {
+        let aligned = AlignedBytes::new(bytes);
+        let blob = Blob::parse(aligned.as_bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
+        let base = aligned.as_bytes().as_ptr() as usize;
+        let mut entries = BTreeMap::new();
+        for t in blob.tensors() {
+            let start = t.data.as_ptr() as usize - base;
+            let scales = t.scales().map(|s| s.to_vec()).unwrap_or_default();
+            let shape = t.shape().iter().map(|&d| d as usize).collect();
+            entries.insert(
+                t.name.to_string(),
+                BlobEntry { dtype: t.dtype, shape, data: start..start + t.data.len(), scales },
+            );
+        }
+        let config = blob.config().to_string();
+        Ok(BlobSource { bytes: aligned, config, entries })
+    }
+
+    /// The configuration JSON text.
+    pub fn config(&self) -> &str {
+        &self.config
+    }
+
+    fn dtype_counts(&self) -> [usize; 3] {
+        let mut c = [0; 3];
+        for e in self.entries.values() {
+            match e.dtype {
+                DType::F32 => c[0] += 1,
+                DType::F16 => c[1] += 1,
+                DType::I8 => c[2] += 1,
+                _ => {}
+            }
+        }
+        c
+    }
+}
+
+impl WeightSource for BlobSource {
+    fn dims(&self, name: &str) -> Option<Dims> {
+        self.entries.get(name).map(|e| Dims::new(&e.shape))
+    }
+
+    fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
+        let e = self.entries.get(name).ok_or(Error::WeightRead { reason: "no such tensor" })?;
+        let numel: usize = e.shape.iter().product();
+        if out.len() != numel {
+            return Err(Error::WeightRead { reason: "element count differs from the request" });
+        }
+        let data = &self.bytes.as_bytes()[e.data.clone()];
+        match e.dtype {
+            DType::F32 => {
+                for (o, b) in out.iter_mut().zip(data.chunks_exact(4)) {
+                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
+                }
+            }
+            DType::F16 => {
+                for (o, b) in out.iter_mut().zip(data.chunks_exact(2)) {
+                    *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
+                }
+            }
+            DType::I8 => {
+                let rows = e.shape.first().copied().unwrap_or(1).max(1);
+                let per_row = numel / rows;
+                if e.scales.len() != rows || per_row * rows != numel {
+                    return Err(Error::WeightRead { reason: "int8 tensor without one scale per row" });
+                }
+                for (r, (o, q)) in out.chunks_mut(per_row.max(1)).zip(data.chunks(per_row.max(1))).enumerate() {
+                    let s = e.scales[r];
+                    for (o, &q) in o.iter_mut().zip(q) {
+                        *o = (q as i8) as f32 * s;
+                    }
+                }
+            }
+            _ => return Err(Error::WeightRead { reason: "only f32, f16 and int8 weight tensors are supported" }),
+        }
+        Ok(())
+    }
+
+    fn visit_names(&self, f: &mut dyn FnMut(&str)) {
+        for n in self.entries.keys() {
+            f(n);
+        }
+    }
+}
+
+/// Writes an f32 safetensors model file: `tensors` (name, shape, values)
+/// and the configuration in `__metadata__`. Written to a temporary file
+/// next to `path` and renamed, so a failure leaves nothing half-written.
+pub fn write_safetensors(
+    path: &Path,
+    cfg: &ModelConfig,
+    preset: &str,
+    extra_metadata: &[(&str, String)],
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+) -> Result<u64> {
+    use safetensors::tensor::{Dtype, TensorView};
+    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
+        tensors.iter().map(|(n, s, v)| (n.clone(), s.clone(), bytemuck_f32(v))).collect();
+    let mut views = Vec::with_capacity(bytes.len());
+    for (n, s, b) in &bytes {
+        views.push((n.as_str(), TensorView::new(Dtype::F32, s.clone(), b).map_err(|e| anyhow!("tensor {n}: {e}"))?));
+    }
+    let mut meta = std::collections::HashMap::new();
+    meta.insert(METADATA_KEY.to_string(), config::to_json(cfg, preset));
+    for (k, v) in extra_metadata {
+        meta.insert(k.to_string(), v.clone());
+    }
+    let data = safetensors::serialize(views, Some(meta)).map_err(|e| anyhow!("serializing: {e}"))?;
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, &data).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(data.len() as u64)
+}
+
+fn bytemuck_f32(v: &[f32]) -> Vec<u8> {
+    v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
