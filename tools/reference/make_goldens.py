@@ -1,8 +1,12 @@
 #!/usr/bin/env python3
-"""Regenerate tests/golden/ptv3_* from the PyTorch reference.
+"""Regenerate tests/golden/ptv3_* and semradiff_tiny_io from the PyTorch reference.
 
     python3 tools/reference/make_goldens.py            # writes into tests/golden/
     python3 tools/reference/make_goldens.py --out DIR  # elsewhere (e.g. to diff)
+    python3 tools/reference/make_goldens.py --only semradiff --semradiff BIN
+        # only semradiff_tiny_io, its Stage I input recomputed with the
+        # `semradiff` binary BIN (simulate + preprocess); without --semradiff
+        # (or $SEMRADIFF_BIN) the input is taken from the existing golden
 
 Deterministic: same files (byte for byte) on every run with the pinned
 versions of tools/reference/requirements.txt.
@@ -11,7 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +28,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from semradiff_ref import generated_weights as gw  # noqa: E402
+from semradiff_ref import model as srd  # noqa: E402
 from semradiff_ref import ptv3  # noqa: E402
 from semradiff_ref.st_io import save as save_file  # noqa: E402
 
@@ -48,6 +56,17 @@ ORDERS_CONFIG = dict(
     dec_depths=[4, 1], dec_channels=[16, 32], dec_num_head=[2, 2], dec_patch_size=[48, 48],
     mlp_ratio=4, qkv_bias=True, qk_scale=None, pre_norm=True)
 ORDERS_WINDOW = ((0, 64), (43, 107), (40, 72))  # crop of the RCC scene: a 64 x 64 x 32 grid
+
+# semradiff_tiny_io: the whole model (both stages) on a simulated, pre-processed frame
+SRD_FILE = "semradiff_tiny_io.safetensors"
+SRD_PRESET = "tiny"
+SRD_WEIGHT_SEED = 7        # GENERATED_WEIGHTS.md seed, hashed names = full keys
+SRD_SIM = {"preset": "tiny", "frames": 5, "seed": 1}  # `semradiff simulate`
+SRD_FRAME = 4              # the last frame: K = 5 frames accumulated
+SRD_Z_SEED = 1234          # numpy default_rng seed of the fixed stage2.z
+SRD_PIPELINE_SEED = 1      # Noise::new(seed) of the pipeline.* tensors
+SRD_EDM_STEPS = 3          # stage2.edm3: schedule steps (5 evaluations)
+SRD_TOL = 1e-4
 
 
 # ----------------------------------------------------------------------------
@@ -195,6 +214,185 @@ def patch_notes(cfg: dict, counts: dict) -> list:
     return notes
 
 
+# ----------------------------------------------------------------------------
+# semradiff_tiny_io
+# ----------------------------------------------------------------------------
+
+
+def srd_input_recipe() -> dict:
+    """How the Stage I input is made (recorded in the golden's metadata)."""
+    sim = SRD_SIM
+    f = f"{SRD_FRAME:06d}"
+    return {
+        "simulate": f"semradiff simulate --preset {sim['preset']} --frames {sim['frames']} --seed {sim['seed']} --out SEQ",
+        "simulate_defaults": "dtype f32, no --pose-noise, receiver noise and multipath on, array 16x24, "
+                             "snr-ref 45 dB (output identical for any --threads)",
+        "cubes": "each SEQ/NNNNNN.safetensors tensor `cube` (F32 [48, 32, 64]) written unchanged as "
+                 "CUBES/NNNNNN.npy (<f4, C order)",
+        "preprocess": "semradiff preprocess --sensor tiny --cubes CUBES --poses SEQ/poses.tum --out PRE",
+        "frame": SRD_FRAME,
+        "frames_accumulated": 5,
+        "input": [f"PRE/{f}_voxel_index.npy", f"PRE/{f}_features.npy"],
+        "rows": "preprocess output order: ascending flat voxel key (x Y + y) Z + z",
+    }
+
+
+def _run(cmd, cwd):
+    r = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"{' '.join(map(str, cmd))} failed:\n{r.stdout}\n{r.stderr}")
+    return r.stdout
+
+
+def srd_simulate_input(binary: str):
+    """Runs simulate + preprocess (srd_input_recipe) with `binary` in a
+    temporary directory. Returns (grid_coord int32 [M,3], feat f32 [M,2], preprocess cfg)."""
+    from safetensors.numpy import load_file as load_np
+    binary = str(Path(binary).resolve())
+    sim = SRD_SIM
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Path(tmp)
+        _run([binary, "simulate", "--preset", sim["preset"], "--frames", str(sim["frames"]),
+              "--seed", str(sim["seed"]), "--out", "SEQ"], t)
+        (t / "CUBES").mkdir()
+        names = json.loads((t / "SEQ" / "sequence.json").read_text())["frame_files"]
+        for name in names:
+            cube = load_np(str(t / "SEQ" / name))["cube"]
+            assert cube.dtype == np.float32 and cube.shape == (48, 32, 64), (cube.dtype, cube.shape)
+            np.save(t / "CUBES" / name.replace(".safetensors", ".npy"), np.ascontiguousarray(cube, dtype="<f4"))
+        _run([binary, "preprocess", "--sensor", "tiny", "--cubes", "CUBES", "--poses", "SEQ/poses.tum",
+              "--out", "PRE"], t)
+        f = f"{SRD_FRAME:06d}"
+        grid = np.load(t / "PRE" / f"{f}_voxel_index.npy")
+        feat = np.load(t / "PRE" / f"{f}_features.npy")
+        pre = json.loads((t / "PRE" / "preprocess.json").read_text())
+        seq_cfg = json.loads((t / "SEQ" / "sequence.json").read_text())["config"]
+    assert pre["config"] == srd.TINY_PREPROCESS == seq_cfg, "tiny sensor config changed"
+    assert pre["frames"][SRD_FRAME]["accumulated_frames"] == 5
+    assert grid.dtype == np.int32 and feat.dtype == np.float32
+    return grid, feat, pre["config"]
+
+
+def srd_input_from_golden(path: Path):
+    from safetensors.numpy import load_file as load_np
+    t = load_np(str(path))
+    return t["input.grid_coord"], t["input.feat"]
+
+
+def _i32(a):
+    return torch.from_numpy(np.ascontiguousarray(np.asarray(a), dtype=np.int32))
+
+
+def _f32(a):
+    return torch.from_numpy(np.ascontiguousarray(np.asarray(a), dtype=np.float32))
+
+
+def _min_gap(x):
+    s = np.sort(np.asarray(x, dtype=np.float64), axis=1)
+    return float((s[:, -1] - s[:, -2]).min())
+
+
+def srd_golden(grid: np.ndarray, feat: np.ndarray):
+    """All tensors and metadata of semradiff_tiny_io from its Stage I input."""
+    cfg = srd.model_config(SRD_PRESET, srd.TINY_PREPROCESS, sampler="cd", decoder_cpe="skip")
+    model = srd.build(cfg, srd.generated_state_dict(cfg, SRD_WEIGHT_SEED))
+    S = model.classes
+    sig = model.sigma
+    smax = np.float32(sig.sigma_max)
+    s1 = srd.run_stage1(model, grid, feat)
+    g2 = s1["grid_coord"]
+    L = g2.shape[0]
+    net = model.network(g2, s1["condition"])
+    c = sig.consistency(smax)
+    emb = model.stage2.sigma_embed(c.c_noise).numpy()
+    z = np.random.default_rng(SRD_Z_SEED).standard_normal((L, S), dtype=np.float32)
+    x = smax * z
+    F_out = net(c.c_in * x, c.c_noise)
+    cd1 = srd.consistency_sample(net, sig, [smax], [z])
+    cd1_ref, _ = srd.apply(net, c, x)
+    assert np.array_equal(cd1, cd1_ref) and np.array_equal(cd1, c.c_skip * x + c.c_out * F_out)
+    cd1_labels, cd1_rows, cd1_pts = srd.output_points(cd1, g2, cfg["preprocess"])
+    edm, evals = srd.edm_heun_sample(net, sig, SRD_EDM_STEPS, z)
+    assert evals == 2 * SRD_EDM_STEPS - 1
+    edm_labels = srd.argmax_lower(edm)
+    pipe = srd.run_pipeline(model, grid, feat, SRD_PIPELINE_SEED, "cd")
+    assert np.array_equal(pipe["stage1"]["keep"], s1["keep"])
+    tensors = {
+        "input.grid_coord": _i32(grid),
+        "input.feat": _f32(feat),
+        "stage1.backbone_out": _f32(s1["backbone_out"]),
+        "stage1.struct_mask": _f32(s1["struct_mask"]),
+        "stage1.sem_logits": _f32(s1["sem_logits"]),
+        "stage1.labels": _i32(s1["labels"]),
+        "stage1.keep": _i32(s1["keep"]),
+        "stage1.condition": _f32(s1["condition"]),
+        "stage2.sigma_emb": _f32(emb),
+        "stage2.z": _f32(z),
+        "stage2.F": _f32(F_out),
+        "stage2.cd1.x0": _f32(cd1),
+        "stage2.cd1.labels": _i32(cd1_labels),
+        "output.cd1.points": _f32(cd1_pts),
+        "stage2.edm3.x0": _f32(edm),
+        "stage2.edm3.labels": _i32(edm_labels),
+        "pipeline.z": _f32(pipe["z"]),
+        "pipeline.cd1.x0": _f32(pipe["x0"]),
+        "pipeline.cd1.labels": _i32(pipe["labels"]),
+        "pipeline.cd1.points": _f32(pipe["points"]),
+    }
+    ties = {
+        "stage1.labels": srd.near_ties(s1["sem_logits"], SRD_TOL).tolist(),
+        "stage2.cd1.labels": srd.near_ties(cd1, SRD_TOL).tolist(),
+        "stage2.edm3.labels": srd.near_ties(edm, SRD_TOL).tolist(),
+        "pipeline.cd1.labels": srd.near_ties(pipe["x0"], SRD_TOL).tolist(),
+    }
+    gaps = {
+        "stage1.labels": _min_gap(s1["sem_logits"]),
+        "stage2.cd1.labels": _min_gap(cd1),
+        "stage2.edm3.labels": _min_gap(edm),
+        "pipeline.cd1.labels": _min_gap(pipe["x0"]),
+    }
+    sched = sig.edm_schedule(SRD_EDM_STEPS)
+    counts = {"M": int(grid.shape[0]), "L": int(L), "N_cd1": int(cd1_pts.shape[0]),
+              "N_pipeline_cd1": int(pipe["points"].shape[0])}
+    meta = {
+        "config": srd.config_json(cfg),
+        "seed": str(SRD_WEIGHT_SEED),
+        "weights": "generated",
+        "weights_note": "GENERATED_WEIGHTS.md, name = the full key (stage1.backbone.embedding.stem.conv.weight, ...)",
+        "stage1_input": json.dumps(srd_input_recipe(), sort_keys=True),
+        "z": json.dumps({"generator": "numpy.random.default_rng(seed).standard_normal((L, S), dtype=float32)",
+                         "seed": SRD_Z_SEED}, sort_keys=True),
+        "pipeline.seed": str(SRD_PIPELINE_SEED),
+        "pipeline.sampler": "cd",
+        "edm_steps": str(SRD_EDM_STEPS),
+        "edm_schedule": json.dumps([float(v) for v in sched]),
+        "edm_schedule_bits": json.dumps([gw.f32_hex(v) for v in sched]),
+        "counts": json.dumps(counts, sort_keys=True),
+        "near_ties": json.dumps(ties, sort_keys=True),
+        "near_tie_rule": "rows whose top-2 values differ by <= 2e-4 max(1, |top|)",
+        "min_top2_gap": json.dumps({k: float(np.float32(v)) for k, v in gaps.items()}, sort_keys=True),
+        "tolerance": "|rust - ref| <= 1e-4 * max(1, |ref|); integers exact (labels: except near_ties rows)",
+    }
+    return tensors, meta
+
+
+def write_semradiff(out: Path, binary: str | None, meta_w: dict):
+    golden = REPO / "tests" / "golden" / SRD_FILE
+    if binary:
+        grid, feat, _ = srd_simulate_input(binary)
+        src = f"recomputed with {Path(binary).name}"
+    elif (out / SRD_FILE).exists() or golden.exists():
+        path = out / SRD_FILE if (out / SRD_FILE).exists() else golden
+        grid, feat = srd_input_from_golden(path)
+        src = f"input taken from {path.name}"
+    else:
+        raise SystemExit(f"{SRD_FILE}: no existing golden to take the Stage I input from; pass "
+                         "--semradiff PATH/TO/semradiff (cargo build --release -p semradiff-tools)")
+    tensors, meta = srd_golden(grid, feat)
+    save_file(tensors, str(out / SRD_FILE), metadata={**meta, **meta_w})
+    print(f"semradiff tiny ({src}):", meta["counts"], "near ties", meta["near_ties"])
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default=str(REPO / "tests" / "golden"))
@@ -202,10 +400,23 @@ def main(argv=None):
                     help="sum: ptv3.md as written (default); skip: Pointcept's actual behaviour (see README)")
     ap.add_argument("--print-keys", metavar="PRESET", choices=["tiny", "ours-m", "ours-l"],
                     help="print the state_dict keys and shapes of a preset and exit")
+    ap.add_argument("--print-model-keys", metavar="PRESET", choices=list(srd.PRESETS),
+                    help="print the full Sem-RaDiff model's keys and shapes (both stages) of a preset and exit")
+    ap.add_argument("--only", choices=["all", "ptv3", "semradiff"], default="all",
+                    help="which goldens to write (default all)")
+    ap.add_argument("--semradiff", metavar="BIN", default=os.environ.get("SEMRADIFF_BIN"),
+                    help="the `semradiff` binary: recompute the Stage I input of semradiff_tiny_io "
+                         "(simulate + preprocess); default $SEMRADIFF_BIN, else reuse the existing golden's input")
     args = ap.parse_args(argv)
     if args.print_keys:
         for k, shp in ptv3.state_shapes(ptv3.preset(args.print_keys)).items():
             print(f"{k} {list(shp)}")
+        return
+    if args.print_model_keys:
+        cfg = srd.model_config(args.print_model_keys)
+        for k, shp in srd.state_shapes(cfg).items():
+            print(f"{k} {list(shp)}")
+        print("#", json.dumps(srd.param_count(cfg), sort_keys=True))
         return
     mode = args.cpe_after_unpool
     out = Path(args.out)
@@ -213,6 +424,10 @@ def main(argv=None):
     meta_w = {"generator": "tools/reference/make_goldens.py",
               "torch": torch.__version__, "numpy": np.__version__}
     meta_common = dict(meta_w, cpe_after_unpool=mode)
+    if args.only in ("all", "semradiff"):
+        write_semradiff(out, args.semradiff, meta_w)
+    if args.only == "semradiff":
+        return
 
     # --- tiny: weights stored + io --------------------------------------
     cfg = ptv3.preset("tiny", in_channels=2)

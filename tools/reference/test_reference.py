@@ -26,6 +26,8 @@ REPO = HERE.parents[1]
 sys.path.insert(0, str(HERE))
 
 from semradiff_ref import generated_weights as gw  # noqa: E402
+from semradiff_ref import libm32  # noqa: E402
+from semradiff_ref import model as srd  # noqa: E402
 from semradiff_ref import ptv3  # noqa: E402
 from semradiff_ref import serialization as ser  # noqa: E402
 
@@ -529,6 +531,462 @@ def test_goldens_reproduce():
         for k, v in outs.items():
             ref = t["out." + k]
             assert torch.equal(v.to(ref.dtype), ref), (fname, k)
+
+
+# ----------------------------------------------------------------------------
+# Sem-RaDiff full model (semradiff_ref/model.py, docs/model-format.md)
+# ----------------------------------------------------------------------------
+
+
+def _doc_table_keys(preset: str):
+    """Expands the tensor table of docs/model-format.md for a preset:
+    {full key: shape}. None if the doc is absent."""
+    import re
+    path = REPO / "docs" / "model-format.md"
+    if not path.exists():
+        return None
+    cfg = srd.model_config(preset)
+    S = cfg["classes"]
+    E, T = cfg["sigma_embed"]["dim"], cfg["sigma_embed"]["hidden"]
+    out = {}
+    rows = [ln for ln in path.read_text().split("## Tensor names")[1].split("\n## ")[0].splitlines()
+            if ln.startswith("| `stage")]
+    assert len(rows) == 8, rows
+    for ln in rows:
+        cols = [c.strip() for c in ln.strip("|").split("|")]
+        keys = re.findall(r"`([^`]+)`", cols[0])
+        shapes = re.findall(r"`\[([^\]]*)\]`", cols[1])
+        stage = keys[0].split(".", 1)[0]
+        bcfg = dict(cfg[stage])
+        bcfg.pop("decoder_cpe")
+        c0 = bcfg["dec_channels"][0]
+        if keys[0].endswith("<ptv3 key>"):
+            for k, shp in ptv3.state_shapes(bcfg).items():
+                out[f"{stage}.backbone.{k}"] = tuple(shp)
+            continue
+        base = keys[0].rsplit(".", 1)[0]
+        full = [keys[0]] + [base + k for k in keys[1:]]
+        if "<block>" in keys[0]:
+            blocks = sorted({re.match(r"((?:enc\.enc|dec\.dec)\d+\.block\d+)\.", k).group(1)
+                             for k in ptv3.state_shapes(bcfg) if ".block" in k})
+            assert len(blocks) == sum(bcfg["enc_depths"]) + sum(bcfg["dec_depths"])
+            for b in blocks:
+                C = ptv3.state_shapes(bcfg)[f"{b}.norm1.0.weight"][0]
+                env = {"S": S, "C0": c0, "E": E, "T": T, "C": C}
+                for k, shp in zip(full, shapes):
+                    out[k.replace("<block>", b)] = tuple(eval(f"[{shp}]", {}, env))  # noqa: S307 (our own doc)
+            continue
+        env = {"S": S, "C0": c0, "E": E, "T": T}
+        for k, shp in zip(full, shapes):
+            out[k] = tuple(eval(f"[{shp}]", {}, env))  # noqa: S307
+    return out
+
+
+def test_model_state_dict_keys_match_doc():
+    for preset in srd.PRESETS:
+        cfg = srd.model_config(preset)
+        shapes = srd.state_shapes(cfg)
+        assert not any("num_batches_tracked" in k for k in shapes)
+        # structure independent of the doc
+        s1 = {k[len("stage1.backbone."):]: v for k, v in shapes.items() if k.startswith("stage1.backbone.")}
+        assert s1 == ptv3.state_shapes(ptv3.preset(preset, 2))
+        s2 = {k[len("stage2.backbone."):]: v for k, v in shapes.items()
+              if k.startswith("stage2.backbone.") and ".emb_proj." not in k}
+        assert s2 == ptv3.state_shapes(ptv3.preset(preset, 7))
+        nblocks = sum(cfg["stage2"]["enc_depths"]) + sum(cfg["stage2"]["dec_depths"])
+        assert sum(1 for k in shapes if k.endswith(".emb_proj.weight")) == nblocks
+        assert shapes["stage2.sigma_embed.mlp.0.weight"] == (srd.EMBED[preset][1], srd.EMBED[preset][0])
+        doc = _doc_table_keys(preset)
+        if doc is None:
+            print("  (docs/model-format.md absent, doc comparison skipped)")
+            continue
+        assert list(doc) and set(doc) == set(shapes), (set(doc) ^ set(shapes))
+        for k in shapes:
+            assert doc[k] == shapes[k], (preset, k, doc[k], shapes[k])
+    # emb_proj only in Stage II, after the MLP (existing key order unchanged)
+    keys = list(srd.state_shapes(srd.model_config("tiny")))
+    assert not any(k.startswith("stage1.") and "emb_proj" in k for k in keys)
+    i = keys.index("stage2.backbone.enc.enc0.block0.emb_proj.weight")
+    assert keys[i - 1] == "stage2.backbone.enc.enc0.block0.mlp.0.fc2.bias"
+
+
+# Full-model parameter counts (tensor values incl. BatchNorm running stats; also in README).
+PARAM_COUNTS = {
+    "tiny": {"stage1": 282_982, "stage2": 299_429, "total": 582_411},
+    "ours-m": {"stage1": 30_294_982, "stage2": 30_792_165, "total": 61_087_147},
+    "ours-l": {"stage1": 69_013_670, "stage2": 69_836_965, "total": 138_850_635},
+}
+
+
+def test_model_param_counts():
+    for preset, want in PARAM_COUNTS.items():
+        got = srd.param_count(srd.model_config(preset))
+        assert {k: got[k] for k in want} == want, (preset, got)
+
+
+# (full key, index, f32 bits), seed 7, tiny -- also in tools/reference/README.md
+MODEL_CHECKED = [
+    ("stage1.backbone.embedding.stem.conv.weight", (3, 1, 4, 1, 0), 0xBC3C9894),
+    ("stage1.struct_head.bias", (0,), 0xBB4AE71A),
+    ("stage1.sem_head.weight", (2, 0, 1, 2, 7), 0x3CA157AD),
+    ("stage2.backbone.embedding.stem.conv.weight", (0, 0, 0, 0, 6), 0x3D045C13),
+    ("stage2.backbone.enc.enc0.block0.emb_proj.weight", (3, 5), 0xBDA4BFBD),
+    ("stage2.backbone.dec.dec0.block0.emb_proj.bias", (9,), 0xBD11FD4A),
+    ("stage2.sigma_embed.mlp.0.weight", (31, 15), 0xBE6E7B0C),
+    ("stage2.sigma_embed.mlp.2.bias", (0,), 0x3BA683A7),
+    ("stage2.out_head.weight", (4, 2, 2, 2, 15), 0x3C812E0F),
+    ("stage2.backbone.dec.dec1.up.proj.1.running_var", (1,), 0x3FB222AE),
+]
+
+
+def test_model_generated_weights():
+    cfg = srd.model_config("tiny")
+    shapes = srd.state_shapes(cfg)
+    sd = srd.generated_state_dict(cfg, 7)
+    assert sd.keys() == shapes.keys()
+    for name, idx, want in MODEL_CHECKED:
+        assert _bits(sd[name][idx].item()) == want, (name, hex(_bits(sd[name][idx].item())))
+        if not name.endswith(".bias"):
+            assert _bits(_scalar_element(name, shapes[name], idx, 7)) == want, name
+    # the hashed name is the full key: Stage I's backbone differs from a standalone one
+    plain = gw.generate_state_dict(ptv3.state_shapes(ptv3.preset("tiny")), 7)
+    assert not torch.equal(plain["embedding.stem.conv.weight"], sd["stage1.backbone.embedding.stem.conv.weight"])
+    head_b = sd["stage1.sem_head.bias"]
+    assert float(head_b.abs().max()) <= 0.05  # conv-bias rule, not the norm-bias rule
+    m = srd.build(cfg, sd)
+    assert all(torch.equal(v, sd[k]) for k, v in m.state_dict().items())
+
+
+# libm::logf / cosf / sinf (Rust libm 0.2.16): (x bits, result bits); these
+# are arguments where the correctly rounded value differs from libm's.
+LIBM_CHECKED = [
+    ("logf", 0x36660000, 0xC1495708), ("logf", 0x3EBDACE7, 0xBF7E35EE),
+    ("logf", 0x3F1D6386, 0xBEF91116), ("logf", 0x3F7FC152, 0xBA7AD6B6),
+    ("cosf", 0x3CFDE660, 0x3F7FE087), ("cosf", 0x40243E23, 0xBF56CA9C),
+    ("cosf", 0x40709F19, 0xBF50A1EA), ("cosf", 0x40C7F7CE, 0x3F7FD9B6),
+    ("sinf", 0x3C85C22F, 0x3C85C0AA), ("sinf", 0x3FF2D751, 0x3F727BE4),
+    ("sinf", 0x408CCE04, 0xBF739F2F), ("sinf", 0x40C77858, 0xBD4BABCF),
+]
+
+
+def _f32_of_bits(b):
+    return np.array([b], dtype=np.uint32).view(np.float32)
+
+
+def test_libm_ports():
+    for fn, x, want in LIBM_CHECKED:
+        got = int(getattr(libm32, fn)(_f32_of_bits(x)).view(np.uint32)[0])
+        assert got == want, (fn, hex(x), hex(got), hex(want))
+    # accuracy against float64 over the domain the runtime uses
+    x = np.linspace(-7.0, 7.0, 200_001, dtype=np.float32)
+    for fn, ref in [(libm32.cosf, np.cos), (libm32.sinf, np.sin)]:
+        err = np.abs(fn(x).astype(np.float64) - ref(x.astype(np.float64)))
+        assert err.max() < 1.2e-7, err.max()
+    u = np.linspace(1e-7, 1.0, 200_001, dtype=np.float32)
+    rel = np.abs(libm32.logf(u).astype(np.float64) - np.log(u.astype(np.float64)))
+    assert np.all(rel <= 1.2e-7 * np.maximum(1.0, np.abs(np.log(u.astype(np.float64)))))
+    assert libm32.logf(np.float32(1.0)) == 0.0
+    assert _raises(lambda: libm32.logf(np.float32(0.0)), ValueError)
+    assert _raises(lambda: libm32.cosf(np.float32(8.0)), ValueError)
+
+
+# Noise::new(0).normal(coord, c) for c < 5, computed by runtime/src/semradiff/noise.rs
+NOISE_CHECKED = (0, [[0, 0, 0], [3, 4, 5], [2097151, 2097151, 63]],
+                 "bdd34f8d 3ffe1378 3ed81ed2 bf76c3b0 3e85ba84 3e002782 3fa57c92 400c3090 "
+                 "bfaa85e7 3ea758c0 3d9c3e06 be297c60 3e766f35 bf5bb320 bfe5b0e4")
+
+
+def test_noise():
+    seed, coords, bits = NOISE_CHECKED
+    got = srd.noise_normal(seed, np.array(coords), 5).view(np.uint32).ravel()
+    assert [f"{v:08x}" for v in got] == bits.split()
+    assert int(gw.splitmix64(np.array([0], dtype=np.uint64))[0]) == 0xE220A8397B1DCDAF
+    # statistics (as noise.rs's own tests): 200 000 samples over coords and channels
+    i = np.arange(200_000)
+    c = np.stack([i % 97, (i // 97) % 89, i // (97 * 89)], 1)
+    z = srd.noise_normal(2024, c, 5)
+    x = z[i, i % 5].astype(np.float64)
+    assert abs(x.mean()) < 0.01 and abs(x.var() - 1.0) < 0.015, (x.mean(), x.var())
+    allz = z.astype(np.float64).ravel()
+    assert abs(allz.mean()) < 0.01 and abs(allz.var() - 1.0) < 0.01
+    xs = np.sort(x[:50_000])
+    n = xs.size
+    cdf = 0.5 * (1.0 + np.array([math.erf(v / math.sqrt(2.0)) for v in xs]))
+    d = max(np.max(cdf - np.arange(n) / n), np.max(np.arange(1, n + 1) / n - cdf))
+    assert d < 1.628 / math.sqrt(n), d
+    # channel pairs share u1 (same radius): z0^2 + z1^2 == z2^2 + z3^2 only by chance
+    r01 = z[:, 0].astype(np.float64) ** 2 + z[:, 1].astype(np.float64) ** 2
+    assert np.corrcoef(r01, z[:, 2].astype(np.float64) ** 2 + z[:, 3].astype(np.float64) ** 2)[0, 1] < 0.05
+    # pure function of (seed, coordinate, channel): permuting rows permutes the output
+    perm = np.random.default_rng(3).permutation(len(c))[:1000]
+    assert np.array_equal(srd.noise_normal(2024, c[perm], 5), z[perm])
+    assert not np.array_equal(srd.noise_normal(2025, c[:100], 5), z[:100])
+    # the +0.5 of open_unit rounds to even for k >= 2^23 (as Rust does): u can be 1.0
+    assert srd._open_unit(np.array([(1 << 24) - 1], dtype=np.uint64) << np.uint64(40))[0] == 1.0
+
+
+# precond.rs / sigma_embed.rs values computed by the Rust code: sigma ->
+# (edm c_skip, c_out, c_in, c_noise, consistency c_skip, c_out, c_in, c_noise)
+PRECOND_CHECKED = {
+    0x42A00000: "3823d567 3efffeb8 3c4ccbc6 3f8c3990 3823d77f 3efffd15 3c4ccbc6 3f8c3990",
+    0x3B03126F: "3f7ffef4 3b03122a 3fffff7a bfc6de12 3f800000 00000000 3fffff7a bfc6de12",
+    0x3F000000: "3f000000 3eb504f3 3fb504f3 be317218 3f008356 3eb44b96 3fb504f3 be317218",
+    0x415B3333: "3aae5a81 3effd466 3d9563bd 3f27836a 3aae6784 3effcad6 3d9563bd 3f27836a",
+}
+EMB16_AT_SIGMA_MAX = ("3eea4a07 3f750613 3f7f346b 3f7ff157 3f7ffef2 3f7fffed 3f7fffff 3f800000 "
+                      "3f63a001 3e9450c3 3da14d21 3cad4165 3bb9edf5 3ac78497 39d61933 38e5be91")
+
+
+def test_preconditioning_and_schedule():
+    sig = srd.SigmaConfig()
+    for sbits, want in PRECOND_CHECKED.items():
+        s = _f32_of_bits(sbits)[0]
+        e, c = sig.edm(s), sig.consistency(s)
+        got = [e.c_skip, e.c_out, e.c_in, e.c_noise, c.c_skip, c.c_out, c.c_in, c.c_noise]
+        assert [gw.f32_hex(v)[2:] for v in got] == want.split(), (hex(sbits), [gw.f32_hex(v) for v in got])
+    # EDM by hand at sigma = sd = 0.5, and c_skip + c_out^2 / sd^2 = 1
+    e = sig.edm(0.5)
+    assert abs(e.c_skip - 0.5) < 1e-7 and abs(e.c_out - 0.3535534) < 1e-6 and abs(e.c_in - math.sqrt(2)) < 1e-6
+    for s in [0.002, 0.1, 0.5, 1.0, 7.3, 80.0]:
+        e = sig.edm(s)
+        assert abs(float(e.c_skip) + float(e.c_out) ** 2 / 0.25 - 1.0) < 1e-6
+        assert abs(float(e.c_in) - 1.0 / math.sqrt(s * s + 0.25)) < 1e-6 / math.sqrt(s * s + 0.25)
+        assert abs(float(e.c_noise) - math.log(np.float32(s)) / 4) < 1e-6
+    # consistency boundary condition
+    c = sig.consistency(sig.sigma_min)
+    assert (c.c_skip, c.c_out) == (1.0, 0.0)
+    big = sig.consistency(80.0)
+    assert big.c_skip < 1e-4 and abs(big.c_out - 0.5) < 1e-3
+    # schedule (bits from precond.rs) and evaluation count
+    assert [gw.f32_hex(v) for v in sig.edm_schedule(3)] == ["0x42a00000", "0x4020f959", "0x3b03126f", "0x00000000"]
+    s40 = sig.edm_schedule(40)
+    assert abs(s40[0] - 80) < 1e-4 and abs(s40[39] - 0.002) < 1e-7 and s40[40] == 0 and np.all(np.diff(s40) < 0)
+    assert list(sig.edm_schedule(1)) == [80.0, 0.0]
+    # sinusoidal embedding
+    e = srd.sinusoidal(2.0, 8)
+    assert abs(e[0] - math.cos(2)) < 1e-7 and abs(e[4] - math.sin(2)) < 1e-7
+    assert abs(e[3] - 1) < 1e-7 and abs(e[7] - 2e-4) < 1e-8
+    got = srd.sinusoidal(sig.consistency(80.0).c_noise, 16)
+    assert " ".join(gw.f32_hex(v)[2:] for v in got) == EMB16_AT_SIGMA_MAX
+    assert _raises(lambda: srd.sinusoidal(1.0, 5), ValueError)
+
+
+class _Ideal:
+    """Ideal network for N(mu, sd^2) data (sampler.rs's test): returns F such
+    that the preconditioned output is the exact denoiser (EDM) or the exact
+    probability-flow map to sigma 0 (consistency)."""
+
+    def __init__(self, sig, consistency, mu=0.3, sd=0.5):
+        self.sig, self.cons, self.mu, self.sd, self.calls = sig, consistency, mu, sd, 0
+
+    def __call__(self, x_in, c_noise):
+        self.calls += 1
+        s = float(np.exp(4.0 * np.float64(c_noise)))
+        c = self.sig.consistency(s) if self.cons else self.sig.edm(s)
+        x = x_in.astype(np.float64) / float(c.c_in)
+        s2, d2 = s * s, self.sd ** 2
+        if self.cons:
+            target = self.mu + (x - self.mu) * self.sd / math.sqrt(s2 + d2)
+        else:
+            target = (d2 * x + s2 * self.mu) / (s2 + d2)
+        return ((target - float(c.c_skip) * x) / float(c.c_out)).astype(np.float32)
+
+
+def test_samplers_solve_the_flow_ode():
+    sig = srd.SigmaConfig()
+    z = srd.noise_normal(11, np.stack([np.arange(50) % 7, np.arange(50) // 7, np.full(50, 3)], 1), 5)
+    k = 0.5 / math.sqrt(80.0 ** 2 + 0.25)
+    exact = 0.3 + (80.0 * z.astype(np.float64) - 0.3) * k
+    net = _Ideal(sig, False)
+    x40, ev = srd.edm_heun_sample(net, sig, 40, z)
+    assert ev == 79 == net.calls
+    worst = np.abs(x40 - exact).max()
+    assert worst < 0.02, worst
+    x4, ev4 = srd.edm_heun_sample(_Ideal(sig, False), sig, 4, z)
+    assert ev4 == 7 and np.abs(x4 - exact).max() > worst
+    x3, ev3 = srd.edm_heun_sample(_Ideal(sig, False), sig, 3, z)
+    assert ev3 == 5
+    net = _Ideal(sig, True)
+    x1 = srd.consistency_sample(net, sig, [np.float32(80.0)], [z])
+    assert net.calls == 1 and np.abs(x1 - exact).max() < 1e-4
+    z2 = srd.noise_normal(srd.derived_seed(11, 1), np.zeros((50, 3), dtype=np.int64) + np.arange(50)[:, None], 5)
+    x2 = srd.consistency_sample(_Ideal(sig, True), sig, [np.float32(80.0), np.float32(0.8)], [z, z2])
+    assert np.all(np.isfinite(x2))
+
+
+def _tiny_model(seed=7, mode="skip"):
+    cfg = srd.model_config("tiny", decoder_cpe=mode)
+    return cfg, srd.build(cfg, srd.generated_state_dict(cfg, seed))
+
+
+def _stage2_inputs(n=300, seed=4):
+    g = _random_coords(n, (40, 36, 20), seed)
+    gen = torch.Generator().manual_seed(seed)
+    cond = torch.stack([torch.rand(g.shape[0], generator=gen),
+                        torch.randint(1, 5, (g.shape[0],), generator=gen).float() / 4], 1)
+    z = torch.randn(g.shape[0], 5, generator=gen)
+    return g, cond, z
+
+
+def test_consistency_at_sigma_min_returns_x():
+    cfg, m = _tiny_model()
+    g, cond, z = _stage2_inputs()
+    net = m.network(g, cond.numpy())
+    sig = m.sigma
+    x = (np.float32(3.0) * z.numpy()).astype(np.float32)
+    out, fv = srd.apply(net, sig.consistency(sig.sigma_min), x)
+    assert np.all(np.isfinite(fv)) and np.abs(fv).max() > 1e-3  # the network is not trivially 0
+    assert np.array_equal(out, x)
+    y = srd.consistency_sample(net, sig, [np.float32(sig.sigma_min)], [z.numpy()])
+    assert np.array_equal(y, np.float32(sig.sigma_min) * z.numpy())
+
+
+def test_stage2_zero_emb_proj_is_the_plain_backbone():
+    for mode in ("skip", "sum"):
+        cfg, m = _tiny_model(mode=mode)
+        g, cond, z = _stage2_inputs()
+        sd = {k: v.clone() for k, v in m.state_dict().items()}
+        for k in sd:
+            if ".emb_proj." in k:
+                sd[k].zero_()
+        m.load_state_dict(sd)
+        bcfg = dict(cfg["stage2"])
+        bcfg.pop("decoder_cpe")
+        plain = ptv3.build(bcfg, {k[len("stage2.backbone."):]: v for k, v in sd.items()
+                                  if k.startswith("stage2.backbone.") and ".emb_proj." not in k}, mode)
+        feat = torch.cat([z, cond], 1)
+        y_plain, outs_plain = plain(g, feat)
+        o = m.stage2(g, z, cond, np.float32(1.0))
+        assert torch.equal(o["backbone_out"], y_plain), mode
+        for k, v in outs_plain.items():
+            assert torch.equal(o["stages"][k], v), (mode, k)
+        assert _raises(lambda: plain(g, feat, o["emb"]), ValueError)  # no emb_proj -> no emb
+        assert _raises(lambda: m.stage2.backbone(g, feat), ValueError)  # emb_proj -> emb required
+
+
+def test_stage2_blocks_compose_with_emb():
+    """Stage II backbone recomposed from plain blocks: every block sees x + e,
+    and in skip mode the first decoder block's cpe convolves skip + e."""
+    for mode in ("skip", "sum"):
+        cfg, m = _tiny_model(mode=mode)
+        g, cond, z = _stage2_inputs()
+        c_noise = np.float32(0.7)
+        o = m.stage2(g, z, cond, c_noise)
+        bb = m.stage2.backbone
+        emb = m.stage2.sigma_embed(c_noise)
+        mlp = m.stage2.sigma_embed.mlp
+        names = [n for n, b in bb.named_modules() if isinstance(b, ptv3.Block)]
+        projs = {n: bb.get_submodule(n).emb_proj for n in names}
+        with torch.no_grad():
+            assert torch.equal(o["emb"], emb)
+            assert torch.equal(emb, mlp[2](F.silu(mlp[0](torch.from_numpy(srd.sinusoidal(c_noise, 16))))))
+            try:
+                for n in names:  # plain blocks: the embedding is added by hand below
+                    bb.get_submodule(n).emb_proj = None
+
+                def run(name, x, level, conv_in=None):
+                    e = projs[name](F.silu(emb))
+                    return bb.get_submodule(name)(x + e, level, None if conv_in is None else conv_in + e)
+                l0 = ptv3.make_level(g, bb.orders)
+                x = bb.embedding(torch.cat([z, cond], 1), l0)
+                a0 = run("enc.enc0.block0", x, l0)
+                x1, l1, c1 = bb.enc.enc1.down(a0, l0)
+                a1 = run("enc.enc1.block0", x1, l1)
+                x2, l2, c2 = bb.enc.enc2.down(a1, l1)
+                a2 = run("enc.enc2.block0", x2, l2)
+                u1, s1 = bb.dec.dec1.up(a2, a1, c2, return_skip_branch=True)
+                d1 = run("dec.dec1.block0", u1, l1, s1 if mode == "skip" else None)
+                u0, s0 = bb.dec.dec0.up(d1, a0, c1, return_skip_branch=True)
+                d0 = run("dec.dec0.block0", u0, l0, s0 if mode == "skip" else None)
+                fo = m.stage2.out_head(d0, l0)
+            finally:
+                for n in names:
+                    bb.get_submodule(n).emb_proj = projs[n]
+        assert torch.equal(d0, o["backbone_out"]), mode
+        assert torch.equal(fo, o["F"]), mode
+    # the two modes really differ, and the embedding matters
+    _, ms = _tiny_model(mode="skip")
+    _, mu = _tiny_model(mode="sum")
+    a = ms.stage2(g, z, cond, c_noise)["F"]
+    assert (a - mu.stage2(g, z, cond, c_noise)["F"]).abs().max() > 1e-3
+    assert (a - ms.stage2(g, z, cond, np.float32(-1.0))["F"]).abs().max() > 1e-3
+
+
+def test_stage1_post_processing():
+    logits = np.array([[1.0, 1.0, 0.0, 0.0, 0.0],     # tie 0/1 -> 0 (free, dropped)
+                       [0.0, 2.0, 2.0, 1.0, 0.0],     # tie 1/2 -> 1
+                       [0.0, 0.0, 0.0, 0.0, 3.0],
+                       [5.0, 5.0, 5.0, 5.0, 5.0],     # all equal -> 0
+                       [0.0, 0.0, 1.0, 1.0, 1.0]], dtype=np.float32)
+    ys = np.array([0.1, 0.2, 0.3, 0.4, 0.5], dtype=np.float32)
+    labels, keep, cond = srd.stage1_post(ys, logits)
+    assert labels.tolist() == [0, 1, 4, 0, 2]
+    assert keep.tolist() == [1, 2, 4]
+    assert cond.dtype == np.float32 and cond.tolist() == [[np.float32(0.2), 0.25], [np.float32(0.3), 1.0],
+                                                          [np.float32(0.5), 0.5]]
+    assert srd.near_ties(logits).tolist() == [0, 1, 3, 4]
+    # output points: voxel centres of the tiny grid, labels as floats
+    x0 = np.array([[0, 1, 0, 0, 0], [1, 0, 0, 0, 0], [0, 0, 0, 0, 9]], dtype=np.float32)
+    lab, rows, pts = srd.output_points(x0, np.array([[0, 0, 0], [5, 5, 5], [63, 63, 31]]), srd.TINY_PREPROCESS)
+    assert lab.tolist() == [1, 0, 4] and rows.tolist() == [0, 2]
+    assert pts.tolist() == [[4.28125, -19.6875, -19.53125, 1.0], [39.71875, 19.6875, 9.53125, 4.0]]
+
+
+def test_semradiff_permutation_equivariant():
+    cfg, m = _tiny_model()
+    g = _random_coords(420, (40, 36, 20), 21)
+    gen = torch.Generator().manual_seed(21)
+    f = torch.rand(g.shape[0], 2, generator=gen)
+    f[:, 1] = (f[:, 1] > 0.7).float()
+    a = srd.run_pipeline(m, g.numpy(), f.numpy(), seed=5)
+    perm = torch.randperm(g.shape[0], generator=torch.Generator().manual_seed(2)).numpy()
+    b = srd.run_pipeline(m, g.numpy()[perm], f.numpy()[perm], seed=5)
+    s1a, s1b = a["stage1"], b["stage1"]
+    for k in ("backbone_out", "struct_mask", "sem_logits"):
+        assert np.abs(s1b[k] - s1a[k][perm]).max() < 1e-5, k
+    assert np.array_equal(s1b["labels"], s1a["labels"][perm])
+    assert 0 < len(s1a["keep"]) < g.shape[0]
+    # Stage II rows are in (permuted) input order; match them by voxel
+    key = lambda c: [tuple(r) for r in np.asarray(c).tolist()]  # noqa: E731
+    ia = {v: i for i, v in enumerate(key(s1a["grid_coord"]))}
+    order = np.array([ia[v] for v in key(s1b["grid_coord"])])
+    assert np.array_equal(b["z"], a["z"][order])  # noise follows the voxel, not the row
+    assert np.abs(b["x0"] - a["x0"][order]).max() < 1e-5
+    assert np.array_equal(b["labels"], a["labels"][order])
+    assert sorted(key(b["points"])) == sorted(key(a["points"]))
+
+
+def test_semradiff_golden_reproduces():
+    """semradiff_tiny_io is what the reference computes now (bit for bit); with
+    $SEMRADIFF_BIN also its Stage I input (simulate + preprocess)."""
+    from safetensors import safe_open
+    from safetensors.torch import load_file
+    import make_goldens as mg
+    path = REPO / "tests" / "golden" / mg.SRD_FILE
+    if not path.exists():
+        print("  (no semradiff golden yet, skipped)")
+        return
+    t = load_file(str(path))
+    with safe_open(str(path), "pt") as fh:
+        meta = fh.metadata()
+    grid, feat = t["input.grid_coord"].numpy(), t["input.feat"].numpy()
+    tensors, want_meta = mg.srd_golden(grid, feat)
+    assert sorted(tensors) == sorted(t), set(tensors) ^ set(t)
+    for k, v in tensors.items():
+        assert v.dtype == t[k].dtype and torch.equal(v, t[k]), k
+    for k, v in want_meta.items():
+        assert meta[k] == v, k
+    cfg = json.loads(meta["config"])
+    assert cfg == srd.model_config("tiny") and cfg["preprocess"] == srd.TINY_PREPROCESS
+    counts = json.loads(meta["counts"])
+    assert counts["M"] == grid.shape[0] and counts["L"] == t["stage1.keep"].shape[0]
+    assert counts["N_cd1"] == t["output.cd1.points"].shape[0]
+    binary = os.environ.get("SEMRADIFF_BIN")
+    if binary:
+        g2, f2, _ = mg.srd_simulate_input(binary)
+        assert np.array_equal(g2, grid) and np.array_equal(f2, feat), "Stage I input not reproduced"
+    else:
+        print("  (SEMRADIFF_BIN unset: Stage I input not recomputed)")
 
 
 def _main():

@@ -375,6 +375,19 @@ impl<'a> Backbone<'a> {
         self.forward_full(grid_coord, feat, c_noise, out, exec, &mut |_| {}, None).map(|_| ())
     }
 
+    /// [`Backbone::forward_noise`] calling `tap` after every stage.
+    pub fn forward_noise_with_taps<C: GridCoord>(
+        &mut self,
+        grid_coord: &[C],
+        feat: &[f32],
+        c_noise: Option<f32>,
+        out: &mut [f32],
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&Tap<'_>),
+    ) -> Result<()> {
+        self.forward_full(grid_coord, feat, c_noise, out, exec, tap, None).map(|_| ())
+    }
+
     /// Applies head `kind` (a SubMConv3d k3 on the voxels of the last
     /// forward) to `feat` (`n x out_channels`, that forward's output, input
     /// order) -> `out` (`n x channels`).

@@ -200,6 +200,16 @@ fn conv_layout_of(
     }
 }
 
+/// The leaves of a BatchNorm already folded to `y = scale x + shift` (what
+/// `semradiff export` writes; docs/blob-format.md), accepted instead of
+/// PyTorch's `weight, bias, running_mean, running_var`.
+pub const FOLDED_BN: [&str; 2] = ["folded_scale", "folded_shift"];
+
+/// Whether `module` of `src` is stored in the folded form.
+fn has_folded(src: &dyn WeightSource, prefix: &str, module: &str) -> Result<bool> {
+    Ok(src.dims(&full_name(prefix, module, FOLDED_BN[0])?).is_some())
+}
+
 /// Checks expected tensors' presence and shape.
 struct CheckSink<'a> {
     src: &'a dyn WeightSource,
@@ -270,7 +280,12 @@ impl Sink for CheckSink<'_> {
         Ok(self.layout.norm(c))
     }
     fn batch_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
-        for leaf in ["weight", "bias", "running_mean", "running_var"] {
+        let leaves: &[&str] = if has_folded(self.src, self.opts.prefix, module)? {
+            &FOLDED_BN
+        } else {
+            &["weight", "bias", "running_mean", "running_var"]
+        };
+        for leaf in leaves {
             self.want(module, leaf, &[c])?;
         }
         Ok(self.layout.norm(c))
@@ -316,6 +331,7 @@ impl Sink for NameSink<'_> {
     }
     fn batch_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
         self.test(module, &["weight", "bias", "running_mean", "running_var", "num_batches_tracked"]);
+        self.test(module, &FOLDED_BN);
         Ok(self.layout.norm(c))
     }
     fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
@@ -522,6 +538,11 @@ impl Sink for LoadSink<'_> {
     }
     fn batch_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
         let w = self.layout.norm(c);
+        if has_folded(self.src, self.opts.prefix, module)? {
+            self.read_into(module, FOLDED_BN[0], w.a)?;
+            self.read_into(module, FOLDED_BN[1], w.b)?;
+            return Ok(w);
+        }
         self.read_into(module, "weight", w.a)?;
         self.read_into(module, "bias", w.b)?;
         self.read(module, "running_mean", c, Some(0))?;

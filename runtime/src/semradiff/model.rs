@@ -20,7 +20,7 @@ use crate::arena::{Arena, Plan};
 use crate::error::{check_finite, Error, Result};
 use crate::kernels::Executor;
 use crate::nn::activation::sigmoid;
-use crate::ptv3::backbone::PlanBreakdown;
+use crate::ptv3::backbone::{PlanBreakdown, Tap};
 use crate::ptv3::weights::{LoadOptions, WeightSource};
 use crate::ptv3::{Backbone, HeadKind, Limits, Ptv3Config};
 use crate::radar::{CartesianGrid, PreprocessConfig};
@@ -221,6 +221,24 @@ pub struct InferOptions<'s> {
     pub clock: Option<fn() -> u64>,
 }
 
+/// Which network a [`ModelTap`] comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Network {
+    /// The Stage I backbone.
+    Stage1,
+    /// The Stage II backbone, at network evaluation `n` (0-based) of the sampler.
+    Stage2(usize),
+}
+
+/// A backbone stage output seen during [`Model::infer_with_taps`].
+#[derive(Clone, Copy, Debug)]
+pub struct ModelTap<'t> {
+    /// Which network.
+    pub network: Network,
+    /// The backbone tap (stage, coordinates, features).
+    pub tap: Tap<'t>,
+}
+
 /// Stage I results of the last inference (input order, M rows).
 #[derive(Clone, Copy, Debug)]
 pub struct Stage1View<'m> {
@@ -372,6 +390,20 @@ impl<'a> Model<'a> {
         opts: &InferOptions<'_>,
         exec: &dyn Executor,
     ) -> Result<InferStats> {
+        self.infer_with_taps(voxel_index, intensity, rpc, opts, exec, &mut |_| {})
+    }
+
+    /// [`Model::infer`] calling `tap` after every backbone stage of both
+    /// networks (for accuracy checks of quantized models).
+    pub fn infer_with_taps(
+        &mut self,
+        voxel_index: &[[u32; 3]],
+        intensity: &[f32],
+        rpc: &[f32],
+        opts: &InferOptions<'_>,
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&ModelTap<'_>),
+    ) -> Result<InferStats> {
         let m = voxel_index.len();
         self.m = 0;
         self.l = 0;
@@ -394,13 +426,13 @@ impl<'a> Model<'a> {
             return Ok(stats);
         }
         let t0 = tick();
-        self.stage1_forward(voxel_index, intensity, rpc, exec)?;
+        self.stage1_forward(voxel_index, intensity, rpc, exec, tap)?;
         stats.l = self.l;
         let t1 = tick();
         stats.stage1_ticks = t1.wrapping_sub(t0);
         if self.l > 0 {
             let kind = opts.sampler.unwrap_or(&self.cfg.sampler).clone();
-            stats.evaluations = self.stage2_sample(&kind, opts.seed, exec)?;
+            stats.evaluations = self.run_sampler(&kind, opts.seed, None, exec, tap)?;
         }
         let t2 = tick();
         stats.stage2_ticks = t2.wrapping_sub(t1);
@@ -419,7 +451,7 @@ impl<'a> Model<'a> {
             return Err(Error::ShapeMismatch { what: "noise", expected: n, got: z.len() });
         }
         check_finite("noise", z)?;
-        let evals = self.run_sampler(kind, 0, Some(z), exec)?;
+        let evals = self.run_sampler(kind, 0, Some(z), exec, &mut |_| {})?;
         self.output();
         Ok(evals)
     }
@@ -450,13 +482,8 @@ impl<'a> Model<'a> {
     /// Evaluates the Stage II network `F(x_in; c_noise, C)` once on the kept
     /// voxels of the last inference (`x_in`, `out`: L x S).
     pub fn stage2_network(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32], exec: &dyn Executor) -> Result<()> {
-        let mut net = self.stage2_net(exec);
-        net.network(x_in, c_noise, out)
-    }
-
-    fn stage2_net<'s>(&'s mut self, exec: &'s dyn Executor) -> Stage2Net<'s, 'a> {
         let l = self.l;
-        Stage2Net {
+        let mut net = Stage2Net {
             backbone: &mut self.stage2,
             coords: &self.coords[..l],
             condition: &self.condition[..2 * l],
@@ -464,7 +491,10 @@ impl<'a> Model<'a> {
             hidden: &mut self.hidden[..],
             classes: self.cfg.classes,
             exec,
-        }
+            tap: &mut |_| {},
+            evaluation: 0,
+        };
+        net.network(x_in, c_noise, out)
     }
 
     fn stage1_forward(
@@ -473,6 +503,7 @@ impl<'a> Model<'a> {
         intensity: &[f32],
         rpc: &[f32],
         exec: &dyn Executor,
+        tap: &mut dyn FnMut(&ModelTap<'_>),
     ) -> Result<()> {
         let m = voxel_index.len();
         let s = self.cfg.classes;
@@ -483,7 +514,9 @@ impl<'a> Model<'a> {
             f[1] = p;
         }
         let hidden = &mut self.hidden[..m * c0];
-        self.stage1.forward(voxel_index, feat, hidden, exec)?;
+        self.stage1.forward_with_taps(voxel_index, feat, hidden, exec, &mut |t| {
+            tap(&ModelTap { network: Network::Stage1, tap: *t })
+        })?;
         self.stage1.head(HeadKind::Struct, hidden, &mut self.struct_mask[..m], exec)?;
         self.stage1.head(HeadKind::Sem, hidden, &mut self.logits[..m * s], exec)?;
         self.m = m;
@@ -506,11 +539,14 @@ impl<'a> Model<'a> {
         Ok(())
     }
 
-    fn stage2_sample(&mut self, kind: &SamplerKind, seed: u64, exec: &dyn Executor) -> Result<usize> {
-        self.run_sampler(kind, seed, None, exec)
-    }
-
-    fn run_sampler(&mut self, kind: &SamplerKind, seed: u64, z: Option<&[f32]>, exec: &dyn Executor) -> Result<usize> {
+    fn run_sampler(
+        &mut self,
+        kind: &SamplerKind,
+        seed: u64,
+        z: Option<&[f32]>,
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&ModelTap<'_>),
+    ) -> Result<usize> {
         if let SamplerKind::EdmHeun { steps } = kind {
             if *steps > self.limits.max_edm_steps {
                 return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.limits.max_edm_steps });
@@ -528,6 +564,8 @@ impl<'a> Model<'a> {
             hidden: &mut hidden[..],
             classes: s,
             exec,
+            tap,
+            evaluation: 0,
         };
         let out = &mut x0[..l * s];
         match z {
@@ -581,6 +619,8 @@ struct Stage2Net<'s, 'a> {
     hidden: &'s mut [f32],
     classes: usize,
     exec: &'s dyn Executor,
+    tap: &'s mut dyn FnMut(&ModelTap<'_>),
+    evaluation: usize,
 }
 
 impl Denoiser for Stage2Net<'_, '_> {
@@ -597,7 +637,11 @@ impl Denoiser for Stage2Net<'_, '_> {
         }
         let c0 = self.backbone.config().out_channels();
         let hidden = &mut self.hidden[..l * c0];
-        self.backbone.forward_noise(self.coords, feat, Some(c_noise), hidden, self.exec)?;
+        let (tap, evaluation) = (&mut *self.tap, self.evaluation);
+        self.backbone.forward_noise_with_taps(self.coords, feat, Some(c_noise), hidden, self.exec, &mut |t| {
+            tap(&ModelTap { network: Network::Stage2(evaluation), tap: *t })
+        })?;
+        self.evaluation += 1;
         self.backbone.head(HeadKind::Out, hidden, out, self.exec)
     }
 }

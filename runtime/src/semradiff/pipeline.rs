@@ -16,7 +16,7 @@ use crate::arena::{Arena, Plan};
 use crate::error::Result;
 use crate::kernels::Executor;
 use crate::ptv3::weights::WeightSource;
-use crate::radar::pfa::{FrameStats, Pfa, PfaStats};
+use crate::radar::pfa::{FrameStats, Pfa, PfaStats, StageInput};
 use crate::radar::Pose;
 
 /// Arena bytes of a [`Pipeline`] by phase (they add up to [`Pipeline::plan`]).
@@ -119,6 +119,12 @@ impl<'a> Pipeline<'a> {
         let preprocess = input.stats.clone();
         let model = self.model.infer(input.voxel_index, input.intensity, input.rpc, opts, exec)?;
         Ok(PipelineStats { preprocess, preprocess_ticks, model })
+    }
+
+    /// The Stage I input of the ring as it stands (what [`Pipeline::infer`]
+    /// runs on), e.g. to drive [`Model::infer`] directly.
+    pub fn accumulate(&mut self) -> Result<StageInput<'_>> {
+        self.pfa.accumulate()
     }
 
     /// The semantic points of the last inference (N, Stage II row order).

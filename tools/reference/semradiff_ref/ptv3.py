@@ -254,7 +254,8 @@ class SerializedAttention(nn.Module):
 
 
 class Block(nn.Module):
-    def __init__(self, c, heads, patch, order_index, mlp_ratio=4, qkv_bias=True, qk_scale=None):
+    def __init__(self, c, heads, patch, order_index, mlp_ratio=4, qkv_bias=True, qk_scale=None,
+                 emb_dim: int | None = None):
         super().__init__()
         self.cpe = nn.ModuleList([SubMConv3d(c, c, 3, bias=True), nn.Linear(c, c),
                                   nn.LayerNorm(c, eps=LN_EPS)])
@@ -262,10 +263,29 @@ class Block(nn.Module):
         self.attn = SerializedAttention(c, heads, patch, order_index, qkv_bias, qk_scale)
         self.norm2 = nn.ModuleList([nn.LayerNorm(c, eps=LN_EPS)])
         self.mlp = nn.ModuleList([MLP(c, int(c * mlp_ratio))])
+        if emb_dim is not None:
+            # Sem-RaDiff Stage II (docs/model-format.md): Linear(T -> C) of SiLU(emb).
+            self.emb_proj = nn.Linear(emb_dim, c)
+        else:
+            self.emb_proj = None
 
-    def forward(self, x, level: Level, conv_in: torch.Tensor | None = None):
+    def forward(self, x, level: Level, conv_in: torch.Tensor | None = None,
+                emb: torch.Tensor | None = None):
         """conv_in: what the cpe convolution reads, if not x (see
-        PointTransformerV3.cpe_after_unpool)."""
+        PointTransformerV3.cpe_after_unpool).
+
+        emb (Stage II only, [T]): e = emb_proj(SiLU(emb)) ([C], the same for
+        every row) is added to the block input x -- and to conv_in when the
+        cpe reads the skip branch -- before the cpe step."""
+        if emb is not None:
+            if self.emb_proj is None:
+                raise ValueError("this block has no emb_proj (built without emb_dim)")
+            e = self.emb_proj(F.silu(emb))
+            x = x + e
+            if conv_in is not None:
+                conv_in = conv_in + e
+        elif self.emb_proj is not None:
+            raise ValueError("this block needs the sigma embedding (emb)")
         c = self.cpe[0](x if conv_in is None else conv_in, level)
         x = x + self.cpe[2](self.cpe[1](c))
         x = x + self.attn(self.norm1[0](x), level)
@@ -354,8 +374,12 @@ class PointTransformerV3(nn.Module):
       blocks re-sync at their end, so only that one convolution is affected.
     """
 
-    def __init__(self, cfg: dict, cpe_after_unpool: str = "sum"):
+    def __init__(self, cfg: dict, cpe_after_unpool: str = "sum", emb_dim: int | None = None):
+        """emb_dim: width T of the Sem-RaDiff sigma embedding; when given, every
+        block (encoder and decoder) gets an `emb_proj` Linear(T -> C) and
+        forward() needs `emb` (Stage II). None (default): the plain backbone."""
         super().__init__()
+        self.emb_dim = emb_dim
         _check_config(cfg)
         if cpe_after_unpool not in CPE_AFTER_UNPOOL:
             raise ValueError(cpe_after_unpool)
@@ -375,7 +399,7 @@ class PointTransformerV3(nn.Module):
                 st.add_module("down", SerializedPooling(ec[s - 1], ec[s], cfg["stride"][s - 1]))
             for i in range(cfg["enc_depths"][s]):
                 st.add_module(f"block{i}", Block(ec[s], cfg["enc_num_head"][s], cfg["enc_patch_size"][s],
-                                                 i % K, mr, qb, qs))
+                                                 i % K, mr, qb, qs, emb_dim))
             self.enc.add_module(f"enc{s}", st)
         self.dec = nn.Module()
         dcx = list(dc) + [ec[-1]]
@@ -384,15 +408,16 @@ class PointTransformerV3(nn.Module):
             st.add_module("up", SerializedUnpooling(dcx[s + 1], ec[s], dc[s]))
             for i in range(cfg["dec_depths"][s]):
                 st.add_module(f"block{i}", Block(dc[s], cfg["dec_num_head"][s], cfg["dec_patch_size"][s],
-                                                 i % K, mr, qb, qs))
+                                                 i % K, mr, qb, qs, emb_dim))
             self.dec.add_module(f"dec{s}", st)
 
     @torch.no_grad()
-    def forward(self, grid_coord: torch.Tensor, feat: torch.Tensor):
+    def forward(self, grid_coord: torch.Tensor, feat: torch.Tensor, emb: torch.Tensor | None = None):
         """Returns (final feat [N, dec_channels[0]] in input order, stages dict).
 
         Stage rows: level 0 in input order; a pooled level in cluster order
-        (ascending shifted order-0 code)."""
+        (ascending shifted order-0 code). emb: the [T] sigma embedding
+        (after sigma_embed.mlp.2), required iff built with emb_dim."""
         cfg = self.cfg
         S = self.num_stages
         x = feat.to(torch.float32)
@@ -410,7 +435,7 @@ class PointTransformerV3(nn.Module):
                 skips.append((x, level, cluster))
                 x, level = nx, nlevel
             for i in range(cfg["enc_depths"][s]):
-                x = getattr(st, f"block{i}")(x, level)
+                x = getattr(st, f"block{i}")(x, level, None, emb)
             outs[f"enc{s}.feat"] = x
             outs[f"enc{s}.grid_coord"] = level.grid_coord
         for s in reversed(range(S - 1)):
@@ -420,21 +445,22 @@ class PointTransformerV3(nn.Module):
             level = skip_level
             for i in range(cfg["dec_depths"][s]):
                 conv_in = skip_branch if (i == 0 and self.cpe_after_unpool == "skip") else None
-                x = getattr(st, f"block{i}")(x, level, conv_in)
+                x = getattr(st, f"block{i}")(x, level, conv_in, emb)
             outs[f"dec{s}.feat"] = x
             outs[f"dec{s}.grid_coord"] = level.grid_coord
         return x, outs
 
 
-def build(cfg: dict, state_dict: dict | None = None, cpe_after_unpool: str = "sum") -> PointTransformerV3:
-    m = PointTransformerV3(cfg, cpe_after_unpool).eval()
+def build(cfg: dict, state_dict: dict | None = None, cpe_after_unpool: str = "sum",
+          emb_dim: int | None = None) -> PointTransformerV3:
+    m = PointTransformerV3(cfg, cpe_after_unpool, emb_dim).eval()
     if state_dict is not None:
         sd = {k: v for k, v in state_dict.items() if not k.endswith(".num_batches_tracked")}
         m.load_state_dict(sd, strict=True)
     return m
 
 
-def state_shapes(cfg: dict) -> dict:
+def state_shapes(cfg: dict, emb_dim: int | None = None) -> dict:
     """Ordered {key: shape} of the model's state_dict (module registration order)."""
-    m = PointTransformerV3(cfg)
+    m = PointTransformerV3(cfg, emb_dim=emb_dim)
     return {k: tuple(v.shape) for k, v in m.state_dict().items()}

@@ -3,9 +3,11 @@
 
 pub mod backbone_run;
 pub mod dataset_check;
+pub mod export;
 pub mod init_model;
 pub mod mem;
 pub mod preprocess;
+pub mod quant_check;
 pub mod render;
 pub mod run;
 pub mod simulate;
@@ -40,6 +42,10 @@ pub enum Command {
     Run(run::RunArgs),
     /// Memory footprint of a model on a sensor (arena plan by phase; --measure).
     Mem(mem::MemArgs),
+    /// Model safetensors -> weight blob (f32, f16 or int8; BatchNorm folded).
+    Export(export::ExportArgs),
+    /// Accuracy of an exported (f16 / int8) model against f32 on a sequence.
+    QuantCheck(quant_check::QuantCheckArgs),
 }
 
 /// Runs a parsed command line.
@@ -53,5 +59,7 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::InitModel(args) => init_model::run(args),
         Command::Run(args) => run::run(args),
         Command::Mem(args) => mem::run(args),
+        Command::Export(args) => export::run(args),
+        Command::QuantCheck(args) => quant_check::run(args),
     }
 }

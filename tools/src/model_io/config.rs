@@ -16,8 +16,19 @@ pub const FORMAT: &str = "semradiff-model";
 /// The configuration version this build reads and writes.
 pub const VERSION: u64 = 1;
 
-const KEYS: [&str; 10] =
-    ["format", "version", "preset", "classes", "stage1", "stage2", "sigma_embed", "sigma", "sampler", "preprocess"];
+const KEYS: [&str; 11] = [
+    "format",
+    "version",
+    "preset",
+    "classes",
+    "stage1",
+    "stage2",
+    "sigma_embed",
+    "sigma",
+    "sampler",
+    "preprocess",
+    "export",
+];
 
 /// The JSON of `cfg` (with a `preset` name, informative).
 pub fn to_value(cfg: &ModelConfig, preset: &str) -> Value {
@@ -92,6 +103,10 @@ pub fn from_value(v: &Value) -> Result<ParsedConfig, String> {
         None => return Err("`version` must be an integer".into()),
     }
     let preset = m.get("preset").and_then(Value::as_str).unwrap_or("custom").to_string();
+    // `export` (written by `semradiff export`) is informative.
+    if m.get("export").is_some_and(|e| !e.is_object()) {
+        return Err("`export` must be an object".into());
+    }
     let classes = uint(m, "", "classes").map_err(|e| e.replace("`.", "`"))?;
     let stage = |key: &str| -> Result<_, String> {
         let v = m.get(key).ok_or_else(|| format!("`{key}` is missing"))?;

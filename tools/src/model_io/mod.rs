@@ -3,6 +3,7 @@
 //! generated weights of `init-model`.
 
 pub mod config;
+pub mod export;
 pub mod file;
 pub mod generated;
 

@@ -1,0 +1,161 @@
+//! `semradiff export` and `semradiff quant-check` end to end on the `tiny`
+//! preset: f32 round trip, f16 / int8 agreement bounds, corrupt blobs,
+//! release gating.
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+fn semradiff(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
+}
+
+fn ok(o: &Output) -> String {
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(o.status.success(), "failed:\nstdout: {out}\nstderr: {}", String::from_utf8_lossy(&o.stderr));
+    out
+}
+
+fn err(o: &Output) -> String {
+    assert!(!o.status.success(), "unexpectedly succeeded: {}", String::from_utf8_lossy(&o.stdout));
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+fn report(path: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+#[test]
+fn exports_round_trip_and_stay_within_their_bounds() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    let model = d("tiny.safetensors");
+    ok(&semradiff(&["init-model", "--preset", "tiny", "--seed", "7", "--out", p(&model)]));
+    let seq = d("seq");
+    ok(&semradiff(&["simulate", "--preset", "tiny", "--frames", "6", "--seed", "3", "--out", p(&seq)]));
+    let run = |m: &Path, out: &str| {
+        ok(&semradiff(&["run", "--model", p(m), "--data", p(&seq), "--out", p(&d(out)), "--seed", "4", "--quiet"]));
+    };
+    run(&model, "r_st");
+
+    // f32 without folding: the same output bytes as the safetensors file.
+    let f32_blob = d("tiny_f32.srb");
+    let table =
+        ok(&semradiff(&["export", "--weights", p(&model), "--dtype", "f32", "--no-fold-bn", "--out", p(&f32_blob)]));
+    assert!(table.contains("stage2.backbone.enc.enc0.block0.emb_proj.weight"), "{table}");
+    assert!(table.contains("254 tensors"), "{table}");
+    run(&f32_blob, "r_f32");
+    for i in 0..6 {
+        let f = format!("{i:06}.ply");
+        assert_eq!(std::fs::read(d("r_st").join(&f)).unwrap(), std::fs::read(d("r_f32").join(&f)).unwrap(), "{f}");
+    }
+
+    // Folded f32, f16, int8: agreement with f32 measured by quant-check.
+    let mut agreement = Vec::new();
+    for (dtype, min_agree, min_sqnr) in [("f32", 99.9, 60.0), ("f16", 99.0, 35.0), ("int8", 97.0, 20.0)] {
+        let blob = d(&format!("tiny_{dtype}_fold.srb"));
+        let out = ok(&semradiff(&["export", "--weights", p(&model), "--dtype", dtype, "--out", p(&blob), "--quiet"]));
+        assert!(out.contains("BatchNorm folded: 14 fully"), "{out}");
+        let json = d(&format!("qc_{dtype}.json"));
+        ok(&semradiff(&[
+            "quant-check",
+            "--weights",
+            p(&model),
+            "--blob",
+            p(&blob),
+            "--data",
+            p(&seq),
+            "--json",
+            p(&json),
+            "--min-label-agreement",
+            &min_agree.to_string(),
+            "--max-miou-drop",
+            "0.5",
+        ]));
+        let r = report(&json);
+        let a = r["final_label_agreement"].as_f64().unwrap();
+        assert!(a >= min_agree, "{dtype}: {a}");
+        assert!(r["stage1_label_agreement"].as_f64().unwrap() >= min_agree, "{dtype}: {r}");
+        for l in r["layers"].as_array().unwrap() {
+            let sq = l["sqnr_db"].as_f64().unwrap_or(f64::INFINITY);
+            assert!(sq >= min_sqnr, "{dtype}: {l}");
+            assert!(l["unmatched_rows"].as_u64() == Some(0) || l["name"].as_str().unwrap().starts_with("stage2"));
+        }
+        assert_eq!(r["layers"].as_array().unwrap().len(), 12, "6 stages per network");
+        agreement.push(a);
+        let size = std::fs::metadata(&blob).unwrap().len();
+        match dtype {
+            "f16" => assert!(size < 1_300_000, "{size}"),
+            "int8" => assert!(size < 800_000, "{size}"),
+            _ => {}
+        }
+    }
+    assert!(agreement[1] >= agreement[2]);
+
+    // The gate fails loudly.
+    let blob = d("tiny_int8_fold.srb");
+    let e = err(&semradiff(&[
+        "quant-check",
+        "--weights",
+        p(&model),
+        "--blob",
+        p(&blob),
+        "--data",
+        p(&seq),
+        "--min-label-agreement",
+        "100.5",
+    ]));
+    assert!(e.contains("quant-check failed") && e.contains("below 100.5"), "{e}");
+
+    // Corrupt and truncated blobs are refused with the reason.
+    let mut bytes = std::fs::read(&blob).unwrap();
+    let n = bytes.len();
+    bytes[n - 100] ^= 0x40;
+    std::fs::write(d("corrupt.srb"), &bytes).unwrap();
+    let e = err(&semradiff(&["run", "--model", p(&d("corrupt.srb")), "--data", p(&seq), "--out", p(&d("x"))]));
+    assert!(e.contains("corrupt") || e.contains("CRC"), "{e}");
+    std::fs::write(d("short.srb"), &bytes[..n / 3]).unwrap();
+    let e = err(&semradiff(&["run", "--model", p(&d("short.srb")), "--data", p(&seq), "--out", p(&d("x"))]));
+    assert!(e.contains("invalid blob"), "{e}");
+    assert!(!d("x").exists());
+}
+
+#[test]
+fn export_reports_every_bad_tensor_and_honours_prefixes() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = semradiff_runtime::semradiff::model::ModelConfig::preset("tiny").unwrap();
+    let gen = semradiff_tools::model_io::generated::GeneratedWeights::for_model(&cfg, 1).unwrap();
+    // A checkpoint whose stages live under `model.s1.` / `model.s2.`, with one tensor missing.
+    let tensors: Vec<_> = gen
+        .shapes()
+        .filter(|(n, _)| *n != "stage1.sem_head.bias")
+        .map(|(n, s)| {
+            let renamed = n.replacen("stage1.", "model.s1.", 1).replacen("stage2.", "model.s2.", 1);
+            (renamed, s.to_vec(), gen.values(n).unwrap())
+        })
+        .collect();
+    let w = dir.path().join("w.safetensors");
+    semradiff_tools::model_io::file::write_safetensors(&w, &cfg, "tiny", &[], &tensors).unwrap();
+    let out = dir.path().join("m.srb");
+    let e = err(&semradiff(&[
+        "export",
+        "--weights",
+        p(&w),
+        "--dtype",
+        "int8",
+        "--stage1-prefix",
+        "model.s1.",
+        "--stage2-prefix",
+        "model.s2.",
+        "--out",
+        p(&out),
+    ]));
+    assert!(e.contains("Missing model.s1.sem_head.bias"), "{e}");
+    assert!(!out.exists());
+    // With the default prefixes nothing matches: every tensor is listed as missing.
+    let e = err(&semradiff(&["export", "--weights", p(&w), "--dtype", "f32", "--out", p(&out)]));
+    assert!(e.contains("Missing stage1.backbone.embedding.stem.conv.weight"), "{e}");
+}
