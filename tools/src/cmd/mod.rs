@@ -3,6 +3,7 @@
 
 pub mod backbone_run;
 pub mod dataset_check;
+pub mod eval;
 pub mod export;
 pub mod init_model;
 pub mod mem;
@@ -46,6 +47,8 @@ pub enum Command {
     Export(export::ExportArgs),
     /// Accuracy of an exported (f16 / int8) model against f32 on a sequence.
     QuantCheck(quant_check::QuantCheckArgs),
+    /// The paper's metric table (CFAR, Stage I, Sem-RaDiff one-step / int8 / EDM) on a sequence.
+    Eval(eval::EvalArgs),
 }
 
 /// Runs a parsed command line.
@@ -61,5 +64,6 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Mem(args) => mem::run(args),
         Command::Export(args) => export::run(args),
         Command::QuantCheck(args) => quant_check::run(args),
+        Command::Eval(args) => eval::run(args),
     }
 }

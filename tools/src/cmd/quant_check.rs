@@ -8,6 +8,7 @@
 
 use crate::dataset::Sequence;
 use crate::eval::metrics::{evaluate, Metrics};
+use crate::eval::table::summarize;
 use crate::model_io::ModelFile;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -148,20 +149,9 @@ fn pct(x: usize, n: usize) -> f64 {
     }
 }
 
-fn mean(v: &[Option<f64>]) -> Option<f64> {
-    let xs: Vec<f64> = v.iter().flatten().copied().collect();
-    (!xs.is_empty()).then(|| xs.iter().sum::<f64>() / xs.len() as f64)
-}
-
 fn row(ms: &[Metrics]) -> MetricRow {
-    let p = |f: &dyn Fn(&Metrics) -> Option<f64>| mean(&ms.iter().map(f).collect::<Vec<_>>()).map(|x| 100.0 * x);
-    MetricRow {
-        cd: mean(&ms.iter().map(|m| m.all.cd).collect::<Vec<_>>()),
-        iou: p(&|m| m.all.iou),
-        precision: p(&|m| m.all.precision),
-        recall: p(&|m| m.all.recall),
-        miou: p(&|m| m.miou),
-    }
+    let s = summarize(ms, true);
+    MetricRow { cd: s.cd, iou: s.iou, precision: s.precision, recall: s.recall, miou: s.miou }
 }
 
 fn diff(a: Option<f64>, b: Option<f64>) -> Option<f64> {

@@ -2,3 +2,4 @@
 //! (spec "Evaluation metrics"), see [`metrics`].
 
 pub mod metrics;
+pub mod table;

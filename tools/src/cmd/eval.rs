@@ -1,0 +1,180 @@
+//! `semradiff eval`: the paper's metric table on a sequence with LiDAR
+//! ground truth. Rows: CFAR (the frame's detections at their bin centres),
+//! Stage I only (the coarse voxels Stage I keeps, with their labels),
+//! Sem-RaDiff one-step (f32 model, and an int8 blob if given) and
+//! Sem-RaDiff EDM (Heun, `--edm-steps`, 40 by default). Frames are pushed
+//! in order; the first K - 1 (ring not yet full) are not scored unless
+//! `--score-warmup`. Prints a Markdown table like the paper's, writes JSON.
+
+use crate::dataset::check::detection_points;
+use crate::dataset::Sequence;
+use crate::eval::metrics::{evaluate, geometric, Metrics, CLASSES};
+use crate::eval::table::{markdown, summarize, Row, TAUS};
+use crate::model_io::ModelFile;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::semradiff::model::{InferOptions, ModelLimits};
+use semradiff_runtime::semradiff::pipeline::Pipeline;
+use semradiff_runtime::semradiff::sampler::SamplerKind;
+use semradiff_runtime::Arena;
+use std::path::PathBuf;
+
+/// Arguments of `semradiff eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// The model (f32 safetensors or a blob).
+    #[arg(long, value_name = "MODEL")]
+    pub model: PathBuf,
+    /// Also score this exported (int8) blob, one-step.
+    #[arg(long, value_name = "MODEL.srb")]
+    pub int8: Option<PathBuf>,
+    /// Sequence directory with LiDAR ground truth.
+    #[arg(long, value_name = "SEQDIR")]
+    pub data: PathBuf,
+    /// EDM Heun steps of the EDM row (0: no EDM row).
+    #[arg(long, default_value_t = 40)]
+    pub edm_steps: usize,
+    /// Only the first N frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Also score the first K - 1 frames (fewer than K accumulated).
+    #[arg(long)]
+    pub score_warmup: bool,
+    /// Noise seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Worker threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Write the rows as JSON.
+    #[arg(long, value_name = "REPORT.json")]
+    pub json: Option<PathBuf>,
+    /// Write the Markdown table.
+    #[arg(long, value_name = "REPORT.md")]
+    pub markdown: Option<PathBuf>,
+}
+
+/// Per-frame metrics of one method at both thresholds.
+#[derive(Default)]
+struct Scores {
+    at: [Vec<Metrics>; 2],
+}
+
+impl Scores {
+    fn add(&mut self, xyz: &[[f32; 3]], labels: Option<&[u8]>, gt: &[[f32; 3]], gt_label: &[u8]) {
+        for (t, &tau) in TAUS.iter().enumerate() {
+            let m = match labels {
+                Some(l) => evaluate(xyz, l, gt, gt_label, tau),
+                None => Metrics { tau, all: geometric(xyz, gt, tau), per_class_iou: [None; CLASSES], miou: None },
+            };
+            self.at[t].push(m);
+        }
+    }
+
+    fn row(&self, method: &str, semantic: bool) -> Row {
+        Row { method: method.into(), at: [summarize(&self.at[0], semantic), summarize(&self.at[1], semantic)] }
+    }
+}
+
+/// The rows of `semradiff eval` for `a` (also used by `semradiff demo`).
+pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
+    if a.threads == 0 {
+        bail!("--threads must be at least 1");
+    }
+    let model = ModelFile::open(&a.model)?;
+    let cfg = model.config().clone();
+    let seq = Sequence::open(&a.data)?;
+    let sc = seq.meta.preprocess();
+    if sc.grid != cfg.preprocess.grid || sc.sensor != cfg.preprocess.sensor {
+        bail!("the model was configured for another sensor or grid than {}", a.data.display());
+    }
+    let int8 = a.int8.as_ref().map(|p| ModelFile::open(p)).transpose()?;
+    let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: a.edm_steps.max(1) };
+    let bytes = Pipeline::plan(&cfg, &limits)?.bytes_unaligned();
+    let mut buf = vec![0u8; bytes];
+    let mut arena = Arena::new(&mut buf);
+    let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena).context("loading --model")?;
+    let mut buf8 = vec![0u8; if int8.is_some() { bytes } else { 0 }];
+    let mut arena8 = Arena::new(&mut buf8);
+    let mut pipe8 = match &int8 {
+        Some(m) => Some(Pipeline::new(&cfg, &limits, m, &mut arena8).context("loading --int8")?),
+        None => None,
+    };
+    let pool;
+    let exec: &dyn Executor = if a.threads > 1 {
+        pool = ThreadPool::new(a.threads)?;
+        &pool
+    } else {
+        &Serial
+    };
+    let edm = SamplerKind::EdmHeun { steps: a.edm_steps.max(1) };
+    let cd = SamplerKind::one_step(&cfg.sigma);
+    let frames = a.frames.unwrap_or(seq.len()).min(seq.len());
+    let (mut cfar, mut stage1, mut ours, mut ours8, mut ours_edm) =
+        (Scores::default(), Scores::default(), Scores::default(), Scores::default(), Scores::default());
+    let sensor = cfg.preprocess.sensor;
+    let mut scored = 0;
+    for i in 0..frames {
+        let f = seq.frame(i).with_context(|| format!("frame {i}"))?;
+        let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
+        pipe.push_frame(&f.cube, pose).with_context(|| format!("frame {i}"))?;
+        if let Some(p) = pipe8.as_mut() {
+            p.push_frame(&f.cube, pose).with_context(|| format!("frame {i}"))?;
+        }
+        if pipe.frames() < cfg.preprocess.frames && !a.score_warmup {
+            continue;
+        }
+        scored += 1;
+        let (gt, gl) = (&f.lidar_xyz, &f.lidar_label);
+        cfar.add(&detection_points(&sensor, &f.cfar_flat), None, gt, gl);
+        pipe.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None }, exec)?;
+        {
+            let v = pipe.model().stage1();
+            let xyz: Vec<[f32; 3]> = v.coords.iter().map(|&c| cfg.preprocess.grid.voxel_centre(c)).collect();
+            let lab: Vec<u8> = v.keep.iter().map(|&k| v.labels[k as usize]).collect();
+            stage1.add(&xyz, Some(&lab), gt, gl);
+        }
+        let pts = pipe.points();
+        let (xyz, lab): (Vec<_>, Vec<_>) = pts.iter().map(|p| (p.position, p.label as u8)).unzip();
+        ours.add(&xyz, Some(&lab), gt, gl);
+        if let Some(p) = pipe8.as_mut() {
+            p.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None }, exec)?;
+            let (xyz, lab): (Vec<_>, Vec<_>) = p.points().iter().map(|p| (p.position, p.label as u8)).unzip();
+            ours8.add(&xyz, Some(&lab), gt, gl);
+        }
+        if a.edm_steps > 0 {
+            pipe.infer(&InferOptions { seed: a.seed, sampler: Some(&edm), clock: None }, exec)?;
+            let (xyz, lab): (Vec<_>, Vec<_>) = pipe.points().iter().map(|p| (p.position, p.label as u8)).unzip();
+            ours_edm.add(&xyz, Some(&lab), gt, gl);
+        }
+    }
+    if scored == 0 {
+        bail!("no frame scored: the sequence has fewer than K = {} frames (use --score-warmup)", cfg.preprocess.frames);
+    }
+    let mut rows = vec![cfar.row("CFAR", false), stage1.row("Stage I only (coarse voxels)", true)];
+    rows.push(ours.row("Sem-RaDiff one-step (f32)", true));
+    if pipe8.is_some() {
+        rows.push(ours8.row("Sem-RaDiff one-step (int8 blob)", true));
+    }
+    if a.edm_steps > 0 {
+        rows.push(ours_edm.row(&format!("Sem-RaDiff EDM-{} (f32)", a.edm_steps), true));
+    }
+    Ok(rows)
+}
+
+/// Runs the command.
+pub fn run(a: &EvalArgs) -> Result<()> {
+    let rows = evaluate_rows(a)?;
+    let md = markdown(&rows);
+    println!("{} scored frame(s) of {}\n", rows[0].at[0].frames, a.data.display());
+    print!("{md}");
+    if let Some(p) = &a.markdown {
+        std::fs::write(p, &md).with_context(|| format!("writing {}", p.display()))?;
+    }
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&rows)? + "\n")
+            .with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,48 @@
+//! `semradiff eval` end to end: the paper's table rows on a simulated
+//! sequence with a generated model.
+
+use std::process::Command;
+
+#[test]
+fn eval_prints_the_paper_table_and_writes_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).to_str().unwrap().to_string();
+    let run = |args: &[&str]| {
+        let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap();
+        assert!(o.status.success(), "{args:?}: {}", String::from_utf8_lossy(&o.stderr));
+        String::from_utf8_lossy(&o.stdout).into_owned()
+    };
+    run(&["init-model", "--preset", "tiny", "--out", &p("m.safetensors")]);
+    run(&["export", "--weights", &p("m.safetensors"), "--dtype", "int8", "--out", &p("m.srb"), "--quiet"]);
+    run(&["simulate", "--preset", "tiny", "--frames", "7", "--seed", "9", "--out", &p("seq")]);
+    let out = run(&[
+        "eval",
+        "--model",
+        &p("m.safetensors"),
+        "--int8",
+        &p("m.srb"),
+        "--data",
+        &p("seq"),
+        "--edm-steps",
+        "3",
+        "--json",
+        &p("e.json"),
+        "--markdown",
+        &p("e.md"),
+    ]);
+    assert!(out.contains("3 scored frame(s)"), "{out}");
+    for row in ["| CFAR |", "| Stage I only", "one-step (f32)", "one-step (int8 blob)", "EDM-3 (f32)"] {
+        assert!(out.contains(row), "{row}: {out}");
+    }
+    let rows: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("e.json")).unwrap()).unwrap();
+    let rows = rows.as_array().unwrap();
+    assert_eq!(rows.len(), 5);
+    // CFAR has no labels: no mIoU; the geometric columns are defined.
+    assert!(rows[0]["at"][1]["miou"].is_null());
+    assert!(rows[0]["at"][1]["precision"].as_f64().unwrap() > 0.0);
+    assert_eq!(rows[0]["at"][0]["tau"].as_f64().unwrap(), 0.25);
+    for r in rows {
+        assert_eq!(r["at"][1]["frames"], 3);
+    }
+    assert_eq!(std::fs::read_to_string(p("e.md")).unwrap().lines().count(), 7);
+}
