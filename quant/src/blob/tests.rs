@@ -152,3 +152,28 @@ proptest! {
         }
     }
 }
+
+/// `quant/fuzz/seeds/small.srb` was written by `quant/fuzz/make_seed.py`
+/// from docs/blob-format.md alone: the page is enough for a second
+/// implementation, and this reader accepts what it wrote.
+#[test]
+fn a_blob_written_from_the_format_page_in_python_parses() {
+    let file = AlignedBytes::new(include_bytes!("../../fuzz/seeds/small.srb"));
+    let b = Blob::parse(file.as_bytes()).unwrap();
+    assert_eq!(b.config(), r#"{"seed": true}"#);
+    assert_eq!(b.len(), 3);
+    let a = b.tensor("a.weight").unwrap();
+    assert_eq!(a.shape(), &[2, 3]);
+    assert_eq!(a.as_f32().unwrap(), &[1.0, -2.0, 0.5, 3.25, -0.125, 8.0]);
+    let h = b.tensor("b.weight").unwrap().as_f16_bits().unwrap().to_vec();
+    assert_eq!(h, [0x3C00, 0xBE00, 0x3400, 0x7BFF]);
+    let c = b.tensor("c.weight").unwrap();
+    assert_eq!(c.as_i8().unwrap(), &[1, -127, 127, 0, 5, -5]);
+    assert_eq!(c.scales().unwrap(), &[0.5, 0.25]);
+    // And the Rust writer produces the same bytes for the same content.
+    let mut w = BlobWriter::new(r#"{"seed": true}"#);
+    w.add_f32("a.weight", &[2, 3], &[1.0, -2.0, 0.5, 3.25, -0.125, 8.0]).unwrap();
+    w.add_f16_bits("b.weight", &[4], &h).unwrap();
+    w.add_i8("c.weight", &[2, 3], &[1, -127, 127, 0, 5, -5], &[0.5, 0.25]).unwrap();
+    assert_eq!(w.finish(), include_bytes!("../../fuzz/seeds/small.srb").to_vec());
+}

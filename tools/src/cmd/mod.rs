@@ -3,6 +3,7 @@
 
 pub mod backbone_run;
 pub mod dataset_check;
+pub mod demo;
 pub mod eval;
 pub mod export;
 pub mod init_model;
@@ -49,6 +50,8 @@ pub enum Command {
     QuantCheck(quant_check::QuantCheckArgs),
     /// The paper's metric table (CFAR, Stage I, Sem-RaDiff one-step / int8 / EDM) on a sequence.
     Eval(eval::EvalArgs),
+    /// Quick start: simulate a held-out sequence, run the bundled model, print CFAR vs Sem-RaDiff, write renders.
+    Demo(demo::DemoArgs),
 }
 
 /// Runs a parsed command line.
@@ -65,5 +68,6 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Export(args) => export::run(args),
         Command::QuantCheck(args) => quant_check::run(args),
         Command::Eval(args) => eval::run(args),
+        Command::Demo(args) => demo::run(args),
     }
 }

@@ -431,3 +431,62 @@ pub fn render_frame(frame: &FrameData, info: &RenderInfo) -> Canvas {
     }
     img
 }
+
+/// The demo's composite: ground truth, CFAR and a prediction side by side
+/// (bird's-eye row, side-view row), class colours, counts in the titles.
+pub fn render_comparison(
+    frame: &FrameData,
+    prediction: (&[[f32; 3]], &[u8]),
+    sensor: &SensorGeometry,
+    title: &str,
+    prediction_name: &str,
+) -> Canvas {
+    let ext = Extent::paper();
+    let (bw, bh) = ext.bev_size();
+    let (sw, sh) = ext.side_size();
+    let (margin, title_h, header) = (10usize, 18usize, 40usize);
+    let mut columns: Vec<(String, Canvas, Canvas)> = Vec::new();
+    let panel = || {
+        let (mut b, mut s) = (Canvas::new(bw, bh, BG), Canvas::new(sw, sh, BG));
+        fov_outline(&mut b, &mut s, &ext, sensor);
+        (b, s)
+    };
+    let (mut gb, mut gs) = panel();
+    draw_points(&mut gb, &mut gs, &ext, &frame.lidar_xyz, &frame.lidar_label, 1.0);
+    columns.push((format!("LIDAR GT N={}", frame.lidar_xyz.len()), gb, gs));
+    let (mut fb, mut fs) = panel();
+    draw_points(&mut fb, &mut fs, &ext, &frame.lidar_xyz, &frame.lidar_label, 0.25);
+    let det = detection_points(sensor, &frame.cfar_flat);
+    for p in &det {
+        let (x, y) = ext.bev(*p);
+        fb.dot(x, y, 3, CFAR);
+        let (x, z) = ext.side(*p);
+        fs.dot(x, z, 3, CFAR);
+    }
+    columns.push((format!("CFAR N={} (OVER DIMMED GT)", det.len()), fb, fs));
+    let (mut pb, mut ps) = panel();
+    draw_points(&mut pb, &mut ps, &ext, prediction.0, prediction.1, 1.0);
+    columns.push((format!("{} N={}", prediction_name.to_uppercase(), prediction.0.len()), pb, ps));
+    let col_w = bw.max(sw);
+    let width = margin + columns.len() * (col_w + margin);
+    let height = header + 2 * (title_h + margin) + bh + sh + margin;
+    let mut img = Canvas::new(width, height, [0, 0, 0]);
+    img.text(margin as i64, 8, title, TEXT, 2);
+    let mut lx = margin as i64;
+    for (c, name) in [(1usize, "GROUND"), (2, "TREE"), (3, "POLE"), (4, "WIRE")] {
+        img.dot(lx + 3, 31, 7, CLASS_COLOURS[c]);
+        lx += 12;
+        lx += img.text(lx, 28, name, TEXT, 1) + 12;
+    }
+    img.dot(lx + 3, 31, 7, CFAR);
+    img.text(lx + 12, 28, "CFAR", TEXT, 1);
+    for (i, (name, b, s)) in columns.iter().enumerate() {
+        let x = margin + i * (col_w + margin);
+        img.text(x as i64, header as i64 + 4, &format!("{name} BIRD'S-EYE"), TEXT, 1);
+        img.blit(b, x, header + title_h);
+        let y = header + title_h + bh + margin;
+        img.text(x as i64, y as i64 + 4, "SIDE (X RIGHT, Z UP)", TEXT, 1);
+        img.blit(s, x, y + title_h);
+    }
+    img
+}

@@ -1,0 +1,183 @@
+//! `semradiff demo`: the quick start. With no arguments it simulates a short
+//! held-out `tiny` sequence (a seed no training run used), runs the bundled
+//! int8 model (`models/tiny-int8.srb`) and, when present, its f32 original
+//! (`models/tiny.safetensors`), prints the paper's metric table (CFAR vs
+//! Sem-RaDiff), and writes the sequence, per-frame PLY / PCD point clouds,
+//! PNG renders (LiDAR GT / CFAR / Sem-RaDiff side by side) and the tables
+//! to `--out`.
+
+use super::eval::{evaluate_rows, EvalArgs};
+use super::run::RunArgs;
+use super::simulate::SimulateArgs;
+use crate::dataset::Sequence;
+use crate::eval::table::markdown;
+use crate::model_io::ModelFile;
+use crate::render::render_comparison;
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use std::path::{Path, PathBuf};
+
+/// The bundled models, relative to the repository root.
+pub const BUNDLED_INT8: &str = "models/tiny-int8.srb";
+/// The f32 model the int8 blob was exported from.
+pub const BUNDLED_F32: &str = "models/tiny.safetensors";
+/// The demo's held-out scene seed (never used for training; models/README.md).
+pub const HELD_OUT_SEED: u64 = 4242;
+
+/// Arguments of `semradiff demo`.
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Output folder (replaced if it exists and was written by a previous demo).
+    #[arg(long, default_value = "semradiff-demo")]
+    pub out: PathBuf,
+    /// Model to run (default: the bundled int8 model).
+    #[arg(long, value_name = "MODEL")]
+    pub model: Option<PathBuf>,
+    /// f32 reference model for the comparison rows (default: the bundled one, if present).
+    #[arg(long, value_name = "MODEL.safetensors")]
+    pub reference: Option<PathBuf>,
+    /// Frames of the simulated sequence.
+    #[arg(long, default_value_t = 12)]
+    pub frames: usize,
+    /// Scene seed of the simulated sequence.
+    #[arg(long, default_value_t = HELD_OUT_SEED)]
+    pub seed: u64,
+    /// EDM steps of the EDM row (0: none).
+    #[arg(long, default_value_t = 0)]
+    pub edm_steps: usize,
+    /// Worker threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+}
+
+/// The repository's `models/` files, looked up next to this crate.
+fn bundled(rel: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+}
+
+/// Runs the command.
+pub fn run(a: &DemoArgs) -> Result<()> {
+    let model = a.model.clone().unwrap_or_else(|| bundled(BUNDLED_INT8));
+    if !model.is_file() {
+        bail!(
+            "no model at {} (the bundled model lives in models/; train one with tools/reference/train.py, \
+             or try `semradiff init-model --preset tiny --out m.safetensors` and `--model m.safetensors`)",
+            model.display()
+        );
+    }
+    let reference = match &a.reference {
+        Some(p) => Some(p.clone()),
+        None if a.model.is_none() => Some(bundled(BUNDLED_F32)).filter(|p| p.is_file()),
+        None => None,
+    };
+    let m = ModelFile::open(&model)?;
+    let preset = m.parsed.preset.clone();
+    if m.config().preprocess != semradiff_runtime::radar::PreprocessConfig::tiny() {
+        bail!("the demo simulates the `tiny` sensor; {} is configured for another one", model.display());
+    }
+    if a.out.exists() && !a.out.join("demo.json").is_file() {
+        bail!("{} exists and was not written by `semradiff demo`; choose another --out", a.out.display());
+    }
+    if a.out.exists() {
+        std::fs::remove_dir_all(&a.out).with_context(|| format!("replacing {}", a.out.display()))?;
+    }
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let seq_dir = a.out.join("sequence");
+    println!("1/4 simulating a held-out tiny sequence: {} frames, seed {} -> {}", a.frames, a.seed, seq_dir.display());
+    let sim = SimulateArgs {
+        preset: "tiny".into(),
+        frames: a.frames,
+        seed: a.seed,
+        out: seq_dir.clone(),
+        dtype: crate::dataset::CubeDtype::F32,
+        pose_noise: false,
+        threads: Some(a.threads),
+        force: false,
+        snr_ref_db: None,
+        no_noise: false,
+        no_multipath: false,
+        array: None,
+    };
+    super::simulate::run(&sim).context("simulating")?;
+
+    println!("2/4 scoring CFAR and Sem-RaDiff ({preset}) against the LiDAR ground truth");
+    let (eval_model, int8) = match &reference {
+        Some(r) => (r.clone(), Some(model.clone())),
+        None => (model.clone(), None),
+    };
+    let rows = evaluate_rows(&EvalArgs {
+        model: eval_model,
+        int8,
+        data: seq_dir.clone(),
+        edm_steps: a.edm_steps,
+        frames: None,
+        score_warmup: false,
+        seed: 0,
+        threads: a.threads,
+        json: None,
+        markdown: None,
+    })?;
+    let md = markdown(&rows);
+    std::fs::write(a.out.join("metrics.md"), &md)?;
+    std::fs::write(a.out.join("metrics.json"), serde_json::to_string_pretty(&rows)? + "\n")?;
+
+    println!("3/4 running {} on every frame -> {}", model.display(), a.out.join("points").display());
+    super::run::run(&RunArgs {
+        model: model.clone(),
+        data: seq_dir.clone(),
+        sampler: None,
+        seed: 0,
+        out: a.out.join("points"),
+        threads: a.threads,
+        frames: None,
+        force: false,
+        quiet: true,
+    })?;
+
+    println!("4/4 rendering GT / CFAR / Sem-RaDiff -> {}", a.out.join("render").display());
+    std::fs::create_dir_all(a.out.join("render"))?;
+    let seq = Sequence::open(&seq_dir)?;
+    let first = seq.len().saturating_sub(3).max(m.config().preprocess.frames.min(seq.len()) - 1);
+    for i in first..seq.len() {
+        let frame = seq.frame(i)?;
+        let (_, ply) = crate::io::ply::read(&a.out.join("points").join(format!("{i:06}.ply")))
+            .with_context(|| format!("reading the points of frame {i}"))?;
+        let (xyz, labels) = ply_points(&ply)?;
+        let title = format!("SEM-RADIFF DEMO, FRAME {i}, SEED {}", a.seed);
+        let img = render_comparison(&frame, (&xyz, &labels), &m.config().preprocess.sensor, &title, "sem-radiff");
+        img.save(&a.out.join("render").join(format!("{i:06}.png")))?;
+    }
+    let summary = serde_json::json!({
+        "tool": "semradiff demo",
+        "model": model.display().to_string(),
+        "reference": reference.as_ref().map(|p| p.display().to_string()),
+        "seed": a.seed,
+        "frames": a.frames,
+        "rows": rows,
+    });
+    std::fs::write(a.out.join("demo.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
+    println!("\n{md}");
+    let (cfar, ours) = (&rows[0].at[1], &rows[if reference.is_some() { 3 } else { 2 }].at[1]);
+    let show = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1} %"));
+    println!(
+        "at 0.5 m: CFAR IoU {} / precision {}, Sem-RaDiff ({}) IoU {} / precision {}",
+        show(cfar.iou),
+        show(cfar.precision),
+        if reference.is_some() { "int8" } else { "model" },
+        show(ours.iou),
+        show(ours.precision)
+    );
+    println!("wrote {}: metrics.md, metrics.json, sequence/, points/ (PLY, PCD), render/ (PNG)", a.out.display());
+    Ok(())
+}
+
+fn ply_points(ply: &crate::io::ply::PlyWriter) -> Result<(Vec<[f32; 3]>, Vec<u8>)> {
+    use crate::io::ply::Column;
+    let col = |name: &str| ply.columns().iter().find(|(n, _)| n == name).map(|(_, c)| c);
+    let (Some(Column::F32(x)), Some(Column::F32(y)), Some(Column::F32(z)), Some(Column::U8(l))) =
+        (col("x"), col("y"), col("z"), col("label"))
+    else {
+        bail!("unexpected PLY columns");
+    };
+    Ok((x.iter().zip(y).zip(z).map(|((&x, &y), &z)| [x, y, z]).collect(), l.clone()))
+}

@@ -1,0 +1,47 @@
+//! `semradiff demo` in a reduced form (6 frames): the bundled model when
+//! `models/` holds it, else a generated one; every promised output exists.
+
+use std::path::Path;
+use std::process::Command;
+
+#[test]
+fn the_demo_writes_tables_points_and_renders() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("demo");
+    let bundled = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/tiny-int8.srb");
+    let mut args: Vec<String> =
+        vec!["demo".into(), "--frames".into(), "6".into(), "--out".into(), out.display().to_string()];
+    if !bundled.is_file() {
+        let m = dir.path().join("m.safetensors");
+        let o = Command::new(env!("CARGO_BIN_EXE_semradiff"))
+            .args(["init-model", "--preset", "tiny", "--out", m.to_str().unwrap()])
+            .output()
+            .unwrap();
+        assert!(o.status.success());
+        args.extend(["--model".into(), m.display().to_string()]);
+    }
+    let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&args).output().unwrap();
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+    assert!(stdout.contains("| CFAR |") && stdout.contains("at 0.5 m: CFAR IoU"), "{stdout}");
+    for f in ["metrics.md", "metrics.json", "demo.json", "sequence/sequence.json", "points/run.json"] {
+        assert!(out.join(f).is_file(), "{f}");
+    }
+    for i in 0..6 {
+        assert!(out.join(format!("points/{i:06}.ply")).is_file());
+    }
+    let pngs = std::fs::read_dir(out.join("render")).unwrap().count();
+    assert_eq!(pngs, 2, "frames 4 and 5 (K = 5 needs 4 warm-up frames)");
+    // A second run replaces its own output; a foreign folder is refused.
+    let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&args).output().unwrap();
+    assert!(o.status.success());
+    let foreign = dir.path().join("foreign");
+    std::fs::create_dir(&foreign).unwrap();
+    std::fs::write(foreign.join("keep.txt"), "x").unwrap();
+    let mut a2 = args.clone();
+    let pos = a2.iter().position(|a| a == "--out").unwrap();
+    a2[pos + 1] = foreign.display().to_string();
+    let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&a2).output().unwrap();
+    assert!(!o.status.success());
+    assert!(foreign.join("keep.txt").is_file());
+}
