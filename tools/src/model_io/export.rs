@@ -21,7 +21,7 @@ use super::config::{self};
 use crate::ptv3_io::safetensors_source::SafetensorsSource;
 use anyhow::{anyhow, bail, Result};
 use semradiff_quant::blob::BlobWriter;
-use semradiff_quant::{quantize, symmetric_scale};
+use semradiff_quant::quantize_row_symmetric;
 use semradiff_runtime::ptv3::weights::{check_weights, visit_expected, WeightSource};
 use semradiff_runtime::ptv3::{LoadOptions, Ptv3Config};
 use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
@@ -281,12 +281,10 @@ pub fn export(src: &SafetensorsSource, cfg: &ModelConfig, opts: &ExportOptions) 
                 let mut scales = vec![0.0f32; rows];
                 let mut err = 0.0f32;
                 for r in 0..rows {
-                    let row = &v[r * per..(r + 1) * per];
-                    let s = symmetric_scale(row.iter().fold(0.0f32, |m, x| m.max(x.abs())));
-                    scales[r] = s;
-                    for (o, &x) in q[r * per..(r + 1) * per].iter_mut().zip(row) {
-                        *o = quantize(x, s);
-                        err = err.max((*o as f32 * s - x).abs());
+                    let (row, qr) = (&v[r * per..(r + 1) * per], &mut q[r * per..(r + 1) * per]);
+                    scales[r] = quantize_row_symmetric(row, qr);
+                    for (&o, &x) in qr.iter().zip(row) {
+                        err = err.max((o as f32 * scales[r] - x).abs());
                     }
                 }
                 w.add_i8(name, shape, &q, &scales).map_err(|e| anyhow!("{name}: {e}"))?;
