@@ -3,7 +3,8 @@
 //! cube's noise floor, SNR at the ground-truth points per class, and the CFAR
 //! detections' precision / recall against the ground truth at 0.25 m and
 //! 0.5 m (the paper's metric definitions, plus the conventional recall).
-//! Exits with an error when any check fails.
+//! Exits with an error when any check fails. `semradiff dataset build` writes
+//! the training samples (`crate::dataset::build`).
 
 use crate::dataset::check;
 use anyhow::{bail, Context, Result};
@@ -22,6 +23,8 @@ pub struct DatasetArgs {
 pub enum DatasetCommand {
     /// Validate a sequence directory and print its statistics.
     Check(CheckArgs),
+    /// Training samples: Stage I input and training targets per frame (docs/dataset.md).
+    Build(BuildArgs),
 }
 
 /// Arguments of `semradiff dataset check`.
@@ -37,10 +40,44 @@ pub struct CheckArgs {
     pub json: Option<PathBuf>,
 }
 
+/// Arguments of `semradiff dataset build`.
+#[derive(Debug, clap::Args)]
+pub struct BuildArgs {
+    /// Sequence directory (`semradiff simulate` format).
+    pub dir: PathBuf,
+    /// Output directory: `NNNNNN.safetensors` per frame and `build.json`.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Pre-processing configuration (`paper`, `tiny` or a `--sensor FILE.json`
+    /// of `semradiff preprocess`, e.g. a model's `preprocess` section); its
+    /// sensor and grid must be the sequence's. Default: the sequence's `config`.
+    #[arg(long, value_name = "CONFIG")]
+    pub config: Option<String>,
+    /// Kernel edge (odd) of the structural blur and the semantic dilation.
+    #[arg(long, default_value_t = 3)]
+    pub kernel: usize,
+    /// Standard deviation of the structural blur, voxels.
+    #[arg(long, default_value_t = 1.0)]
+    pub sigma: f32,
+    /// Do not copy the LiDAR points into the samples.
+    #[arg(long)]
+    pub no_lidar: bool,
+    /// Pre-processing worker threads (results are identical for any value).
+    #[arg(long, default_value_t = 1)]
+    pub threads: usize,
+    /// Replace a non-empty --out.
+    #[arg(long)]
+    pub force: bool,
+    /// Print one line per frame.
+    #[arg(long)]
+    pub verbose: bool,
+}
+
 /// Runs `semradiff dataset ...`.
 pub fn run(args: &DatasetArgs) -> Result<()> {
     match &args.command {
         DatasetCommand::Check(a) => run_check(a),
+        DatasetCommand::Build(a) => run_build(a),
     }
 }
 
@@ -54,5 +91,32 @@ fn run_check(args: &CheckArgs) -> Result<()> {
     if !rep.errors.is_empty() {
         bail!("{}: {} problem(s)", args.dir.display(), rep.errors.len());
     }
+    Ok(())
+}
+
+fn run_build(a: &BuildArgs) -> Result<()> {
+    let params = crate::dataset::build::TargetParams { kernel: a.kernel, sigma: a.sigma };
+    let config = match &a.config {
+        Some(c) => Some(crate::io::sensor_json::load_preprocess_config(c).context("--config")?),
+        None => None,
+    };
+    let s = crate::dataset::build::build(
+        &a.dir,
+        &a.out,
+        config.as_ref(),
+        &params,
+        !a.no_lidar,
+        a.threads,
+        a.force,
+        a.verbose,
+    )?;
+    let m: usize = s.frames.iter().map(|f| f.m).sum();
+    let occ: usize = s.frames.iter().map(|f| f.m_occupied).sum();
+    println!(
+        "{} frames, {m} voxels ({occ} with LiDAR), semantic targets per class {:?}; wrote {}",
+        s.frames.len(),
+        s.semantic_per_class,
+        a.out.display()
+    );
     Ok(())
 }

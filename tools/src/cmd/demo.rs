@@ -72,8 +72,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     };
     let m = ModelFile::open(&model)?;
     let preset = m.parsed.preset.clone();
-    if m.config().preprocess != semradiff_runtime::radar::PreprocessConfig::tiny() {
-        bail!("the demo simulates the `tiny` sensor; {} is configured for another one", model.display());
+    // The demo simulates the `tiny` sensor and grid; K, q and CFAR are the
+    // model's own (the bundled model pre-processes with q = 10 %).
+    let tiny = semradiff_runtime::radar::PreprocessConfig::tiny();
+    if m.config().preprocess.sensor != tiny.sensor || m.config().preprocess.grid != tiny.grid {
+        bail!("the demo simulates the `tiny` sensor and grid; {} is configured for another one", model.display());
     }
     if a.out.exists() && !a.out.join("demo.json").is_file() {
         bail!("{} exists and was not written by `semradiff demo`; choose another --out", a.out.display());

@@ -11,6 +11,7 @@
 //! [`write_frame`] / [`Sequence`] are the writer and the reader; [`check`]
 //! validates a directory and gathers statistics.
 
+pub mod build;
 pub mod check;
 pub mod nn;
 
