@@ -1,17 +1,22 @@
-//! PTv3 backbone forward (`ours-m`, f32) on radar-like voxel sets in the
-//! 150 x 150 x 100 RCC grid, N = 20 000 and 45 000, 1 and 2 threads; plus the
-//! f32 GEMM peak. Before each case it prints the arena bytes, the points per
-//! level and a per-op breakdown with effective GFLOP/s (dense FLOPs as
-//! PyTorch's counter sees them; sparse convs counted from their real pairs).
+//! PTv3 backbone forward (`ours-m`, f32 and int8) on radar-like voxel sets in
+//! the 150 x 150 x 100 RCC grid, N = 20 000 and 45 000, 1 and 2 threads; plus
+//! the f32 GEMM peak. Before each case it prints the arena bytes (with the
+//! weight bytes), the points per level and a per-op breakdown with effective
+//! GFLOP/s (dense FLOPs as PyTorch's counter sees them; sparse convs counted
+//! from their real pairs; int8 cases count the same operations).
 //!
-//! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`).
+//! Cases: `backbone/ours-m/{1,2}thread/N` (f32, as before) and
+//! `backbone/ours-m_N_int8_{1,2}thread` (`Precision::Int8`, the same weights
+//! quantized at load), in the same run.
+//!
+//! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`, `int8`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use semradiff_runtime::kernels::{gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, Executor, PackedMatrix};
 use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::timing::ALL_OPS;
 use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Op, Ptv3Config, Stage};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Op, Precision, Ptv3Config, Stage};
 use semradiff_runtime::{Arena, Error};
 use std::collections::{BTreeMap, HashSet};
 use std::sync::OnceLock;
@@ -231,65 +236,97 @@ fn op_name(o: Op) -> &'static str {
     }
 }
 
+fn print_times(label: &str, t: &semradiff_runtime::ptv3::OpTimes, fl: &[f64; 8]) {
+    let total_flops: f64 = fl.iter().sum();
+    println!(
+        "  {label}: {:.1} ms, {:.1} GFLOP -> {:.1} GFLOP/s effective",
+        t.total() as f64 / 1e6,
+        total_flops / 1e9,
+        total_flops / t.total() as f64
+    );
+    for op in ALL_OPS {
+        let ns = t.get(op) as f64;
+        let g = fl[op as usize];
+        let rate = if g > 0.0 { format!("{:6.1} GFLOP/s", g / ns) } else { String::new() };
+        println!("    {:40} {:8.1} ms  {:5.1} %  {rate}", op_name(op), ns / 1e6, 100.0 * ns / t.total() as f64);
+    }
+}
+
 fn bench_backbone(c: &mut Criterion) {
     let cfg = Ptv3Config::ours_m();
     let weights = RandomWeights::new(&cfg);
     let pool = ThreadPool::new(2).expect("thread pool");
     let mut group = c.benchmark_group("backbone");
     group.sample_size(10);
+    let mib = |b: usize| b as f64 / (1 << 20) as f64;
     for n in [20_000usize, 45_000] {
         let (coords, feat) = radar_scene(n, 2002);
-        let limits = Limits { max_points: n, grid: Some(GRID), threads: 2 };
-        let plan = Backbone::plan(&cfg, &limits).expect("plan");
-        let parts = Backbone::plan_breakdown(&cfg, &limits).expect("plan");
-        let mut buf = vec![0u8; plan.bytes_unaligned()];
-        let mut arena = Arena::new(&mut buf);
-        let mut bb = Backbone::new(&cfg, &limits, &weights, LoadOptions::default(), &mut arena).expect("backbone");
+        // Both precisions side by side, the same weights (int8: quantized at load).
+        let lim = |precision| Limits { max_points: n, grid: Some(GRID), threads: 2, precision };
+        let precisions = [Precision::F32, Precision::Int8];
+        let plans = precisions.map(|p| Backbone::plan(&cfg, &lim(p)).expect("plan"));
+        let parts = precisions.map(|p| Backbone::plan_breakdown(&cfg, &lim(p)).expect("plan"));
+        let (mut buf_f, mut buf_q) = (vec![0u8; plans[0].bytes_unaligned()], vec![0u8; plans[1].bytes_unaligned()]);
+        let (mut arena_f, mut arena_q) = (Arena::new(&mut buf_f), Arena::new(&mut buf_q));
+        let opts = LoadOptions::default();
+        let mut bbs = [
+            Backbone::new(&cfg, &lim(Precision::F32), &weights, opts, &mut arena_f).expect("backbone"),
+            Backbone::new(&cfg, &lim(Precision::Int8), &weights, opts, &mut arena_q).expect("backbone"),
+        ];
         let mut out = vec![0.0f32; n * cfg.out_channels()];
         let mut levels: Vec<Vec<[u32; 3]>> = vec![Vec::new(); cfg.stages()];
-        bb.forward_with_taps(&coords, &feat, &mut out, &Serial, &mut |t| {
-            if let Stage::Encoder(s) = t.stage {
-                levels[s] = t.grid_coord.to_vec();
-            }
-        })
-        .expect("forward");
+        bbs[0]
+            .forward_with_taps(&coords, &feat, &mut out, &Serial, &mut |t| {
+                if let Stage::Encoder(s) = t.stage {
+                    levels[s] = t.grid_coord.to_vec();
+                }
+            })
+            .expect("forward");
         let fl = flops(&cfg, &levels);
-        let mib = |b: usize| b as f64 / (1 << 20) as f64;
-        println!(
-            "\nours-m N = {n}: points per level {:?}; arena {} bytes ({:.1} MiB: weights {:.1}, structure {:.1}, features {:.1}, scratch {:.1} for 2 workers)",
-            levels.iter().map(|l| l.len()).collect::<Vec<_>>(),
-            plan.bytes(),
-            mib(plan.bytes()),
-            mib(parts.weights),
-            mib(parts.structure),
-            mib(parts.features),
-            mib(parts.scratch)
-        );
+        println!("\nours-m N = {n}: points per level {:?}", levels.iter().map(|l| l.len()).collect::<Vec<_>>());
+        for (name, (plan, p)) in ["f32", "int8"].iter().zip(plans.iter().zip(&parts)) {
+            println!(
+                "  {name:4}: arena {} bytes ({:.1} MiB: weights {:.1} ({} bytes), structure {:.1}, features {:.1}, scratch {:.1} for 2 workers)",
+                plan.bytes(),
+                mib(plan.bytes()),
+                mib(p.weights),
+                p.weights,
+                mib(p.structure),
+                mib(p.features),
+                mib(p.scratch)
+            );
+        }
         for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-            let mut best: Option<semradiff_runtime::ptv3::OpTimes> = None;
-            for _ in 0..3 {
-                let t = bb.forward_timed(&coords, &feat, &mut out, exec, now_ns).expect("forward");
-                if best.is_none_or(|b| t.total() < b.total()) {
-                    best = Some(t);
+            // Interleaved f32 / int8 passes (the load of a shared machine hits
+            // both alike); best of 4 each.
+            let mut best: [Option<semradiff_runtime::ptv3::OpTimes>; 2] = [None, None];
+            for _ in 0..4 {
+                for (b, bb) in best.iter_mut().zip(bbs.iter_mut()) {
+                    let t = bb.forward_timed(&coords, &feat, &mut out, exec, now_ns).expect("forward");
+                    if b.is_none_or(|b| t.total() < b.total()) {
+                        *b = Some(t);
+                    }
                 }
             }
-            let t = best.unwrap_or_default();
-            let total_flops: f64 = fl.iter().sum();
+            let [tf, tq] = best.map(|b| b.unwrap_or_default());
+            print_times(&format!("f32, {threads} thread(s)"), &tf, &fl);
+            print_times(&format!("int8, {threads} thread(s)"), &tq, &fl);
             println!(
-                "  {threads} thread(s): {:.1} ms, {:.1} GFLOP -> {:.1} GFLOP/s effective",
-                t.total() as f64 / 1e6,
-                total_flops / 1e9,
-                total_flops / t.total() as f64
+                "  int8 speed-up, {threads} thread(s): {:.2}x (best of 4 interleaved passes: {:.1} ms -> {:.1} ms)",
+                tf.total() as f64 / tq.total().max(1) as f64,
+                tf.total() as f64 / 1e6,
+                tq.total() as f64 / 1e6
             );
-            for op in ALL_OPS {
-                let ns = t.get(op) as f64;
-                let g = fl[op as usize];
-                let rate = if g > 0.0 { format!("{:6.1} GFLOP/s", g / ns) } else { String::new() };
-                println!("    {:40} {:8.1} ms  {:5.1} %  {rate}", op_name(op), ns / 1e6, 100.0 * ns / t.total() as f64);
+            for (bb, int8) in bbs.iter_mut().zip([false, true]) {
+                let id = if int8 {
+                    BenchmarkId::from_parameter(format!("ours-m_{n}_int8_{threads}thread"))
+                } else {
+                    BenchmarkId::new(format!("ours-m/{threads}thread"), n)
+                };
+                group.bench_with_input(id, &n, |b, _| {
+                    b.iter(|| bb.forward(&coords, &feat, &mut out, exec).expect("forward"))
+                });
             }
-            group.bench_with_input(BenchmarkId::new(format!("ours-m/{threads}thread"), n), &n, |b, _| {
-                b.iter(|| bb.forward(&coords, &feat, &mut out, exec).expect("forward"))
-            });
         }
     }
     group.finish();

@@ -11,6 +11,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, ModelConfig, ModelLimits};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
@@ -39,7 +40,8 @@ fn bench_pipeline(c: &mut Criterion) {
     let mut group = c.benchmark_group("pipeline");
     group.sample_size(10);
     for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-        let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads, max_edm_steps: 40 };
+        let limits =
+            ModelLimits { max_voxels: cfg.max_voxels(), threads, max_edm_steps: 40, precision: Precision::F32 };
         let parts = Pipeline::plan_breakdown(&cfg, &limits).expect("plan");
         let mut buf = vec![0u8; Pipeline::plan(&cfg, &limits).expect("plan").bytes_unaligned()];
         let mut arena = Arena::new(&mut buf);

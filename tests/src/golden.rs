@@ -4,6 +4,8 @@
 
 use crate::safetensors_source::SafetensorsSource;
 use semradiff_runtime::ptv3::{Stage, Tap};
+use semradiff_runtime::semradiff::model::ModelConfig;
+use semradiff_tools::model_io::config;
 use std::collections::HashMap;
 
 /// A captured stage output.
@@ -84,4 +86,37 @@ pub fn compare(
         }
     }
     Ok(StageError { key: key.to_string(), max_rel, rows: ref_coords.len() })
+}
+
+/// The Stage I input of tests/golden/semradiff_tiny_io.safetensors.
+pub struct ModelGolden {
+    /// The io file (reference tensors and metadata).
+    pub io: SafetensorsSource,
+    /// The model configuration stored in it (the `tiny` preset).
+    pub cfg: ModelConfig,
+    /// Seed of the generated weights (`seed`).
+    pub weight_seed: u64,
+    /// Noise seed of the pipeline run (`pipeline.seed`).
+    pub pipeline_seed: u64,
+    /// Voxel index, M rows.
+    pub coords: Vec<[u32; 3]>,
+    /// Normalised intensity I_c, M values.
+    pub intensity: Vec<f32>,
+    /// CFAR occupancy I_p, M values.
+    pub rpc: Vec<f32>,
+}
+
+/// Loads [`ModelGolden`] (panics on a malformed golden: test helper).
+pub fn model_golden() -> ModelGolden {
+    let io = SafetensorsSource::open(&crate::golden_path("semradiff_tiny_io.safetensors")).unwrap();
+    let cfg = config::parse(io.meta("config").unwrap()).unwrap().config;
+    let seed = |key: &str| io.meta(key).unwrap().parse::<u64>().unwrap();
+    let (weight_seed, pipeline_seed) = (seed("seed"), seed("pipeline.seed"));
+    let coords: Vec<[u32; 3]> =
+        io.i32_rows3("input.grid_coord").unwrap().iter().map(|c| [c[0] as u32, c[1] as u32, c[2] as u32]).collect();
+    let (feat, shape) = io.f32s("input.feat").unwrap();
+    assert_eq!(shape, [coords.len(), 2]);
+    let intensity = feat.iter().step_by(2).copied().collect();
+    let rpc = feat.iter().skip(1).step_by(2).copied().collect();
+    ModelGolden { io, cfg, weight_seed, pipeline_seed, coords, intensity, rpc }
 }

@@ -1,9 +1,10 @@
-//! Zero heap allocations during a PTv3 forward pass, on one thread and on a
+//! Zero heap allocations during a PTv3 forward pass, in f32 and in
+//! `Precision::Int8` (int8 weights and scratch), on one thread and on a
 //! two-worker pool (a counting global allocator; one test per binary so no
 //! other test allocates meanwhile).
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Ptv3Config};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision, Ptv3Config};
 use semradiff_runtime::Arena;
 use semradiff_tests::golden_path;
 use semradiff_tests::safetensors_source::SafetensorsSource;
@@ -46,21 +47,27 @@ fn forward_never_allocates() {
     let coords = io.i32_rows3("grid_coord").unwrap();
     let (feat, _) = io.f32s("feat").unwrap();
     let cfg = Ptv3Config::tiny();
-    let limits = Limits { max_points: coords.len(), grid: None, threads: 2 };
-    let mut buf = vec![0u8; Backbone::plan(&cfg, &limits).unwrap().bytes_unaligned()];
-    let mut arena = Arena::new(&mut buf);
-    let opts = LoadOptions { prefix: "backbone.", conv_layout: None };
-    let mut bb = Backbone::new(&cfg, &limits, &weights, opts, &mut arena).unwrap();
-    let mut out = vec![0.0; coords.len() * 16];
     let pool = ThreadPool::new(2).unwrap();
     let execs: [&dyn Executor; 2] = [&Serial, &pool];
-    for exec in execs {
-        bb.forward(&coords, &feat, &mut out, exec).unwrap(); // warm-up
-        ALLOCS.store(0, Ordering::SeqCst);
-        COUNTING.store(true, Ordering::SeqCst);
-        let r = bb.forward(&coords, &feat, &mut out, exec);
-        COUNTING.store(false, Ordering::SeqCst);
-        r.unwrap();
-        assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "{} worker(s)", exec.workers());
+    for precision in [Precision::F32, Precision::Int8] {
+        let limits = Limits { max_points: coords.len(), grid: None, threads: 2, precision };
+        let mut buf = vec![0u8; Backbone::plan(&cfg, &limits).unwrap().bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let opts = LoadOptions { prefix: "backbone.", conv_layout: None };
+        let mut bb = Backbone::new(&cfg, &limits, &weights, opts, &mut arena).unwrap();
+        if precision == Precision::Int8 {
+            let dbg = format!("{bb:?}");
+            assert!(dbg.contains("int8 weight bytes") && !dbg.contains(" 0 int8"), "{dbg}");
+        }
+        let mut out = vec![0.0; coords.len() * 16];
+        for exec in execs {
+            bb.forward(&coords, &feat, &mut out, exec).unwrap(); // warm-up
+            ALLOCS.store(0, Ordering::SeqCst);
+            COUNTING.store(true, Ordering::SeqCst);
+            let r = bb.forward(&coords, &feat, &mut out, exec);
+            COUNTING.store(false, Ordering::SeqCst);
+            r.unwrap();
+            assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "{precision:?}, {} worker(s)", exec.workers());
+        }
     }
 }

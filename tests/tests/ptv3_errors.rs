@@ -6,7 +6,7 @@ use semradiff_runtime::arena::AlignedBuffer;
 use semradiff_runtime::error::BadValue;
 use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::weights::{Dims, IssueKind, WeightReport, WeightSource};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Ptv3Config};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision, Ptv3Config};
 use semradiff_runtime::{Arena, Error};
 use semradiff_tests::generated::GeneratedWeights;
 use semradiff_tests::golden_path;
@@ -35,7 +35,7 @@ fn with_backbone(limits: Limits, f: impl FnOnce(&mut Backbone<'_>)) {
 
 #[test]
 fn bad_inputs_are_typed_errors() {
-    let limits = Limits { max_points: 300, grid: Some([64, 64, 64]), threads: 1 };
+    let limits = Limits { max_points: 300, grid: Some([64, 64, 64]), threads: 1, precision: Precision::F32 };
     with_backbone(limits, |bb| {
         let (mut coords, mut feat) = scene(200);
         let mut out = vec![0.0; 200 * 16];
@@ -226,7 +226,7 @@ fn spconv1_layout_gives_the_same_bits() {
 #[test]
 fn plan_is_exact_and_a_smaller_arena_fails_cleanly() {
     let cfg = Ptv3Config::ours_m();
-    let limits = Limits { max_points: 20_000, grid: Some([150, 150, 100]), threads: 2 };
+    let limits = Limits { max_points: 20_000, grid: Some([150, 150, 100]), threads: 2, precision: Precision::F32 };
     let gen = GeneratedWeights::new(&cfg, 7).unwrap();
     let plan = Backbone::plan(&cfg, &limits).unwrap();
     let parts = Backbone::plan_breakdown(&cfg, &limits).unwrap();

@@ -4,7 +4,7 @@
 //! `|rust - ref| <= 1e-4 * max(1, |ref|)`; identical bits for 1 and 2 threads.
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
-use semradiff_runtime::ptv3::{Backbone, DecoderCpe, Limits, LoadOptions, Ptv3Config, WeightSource};
+use semradiff_runtime::ptv3::{Backbone, DecoderCpe, Limits, LoadOptions, Precision, Ptv3Config, WeightSource};
 use semradiff_runtime::Arena;
 use semradiff_tests::generated::GeneratedWeights;
 use semradiff_tests::golden::{compare, Taps};
@@ -26,7 +26,12 @@ fn run(
     feat: &[f32],
     exec: &dyn Executor,
 ) -> Run {
-    let limits = Limits { max_points: coords.len(), grid: Some([150, 150, 100]), threads: exec.workers() };
+    let limits = Limits {
+        max_points: coords.len(),
+        grid: Some([150, 150, 100]),
+        threads: exec.workers(),
+        precision: Precision::F32,
+    };
     let plan = Backbone::plan(cfg, &limits).unwrap();
     let mut buf = vec![0u8; plan.bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);
@@ -138,7 +143,7 @@ fn reused_backbone_gives_the_same_bits() {
     let (_, cfg, coords, feat) = load_io("ptv3_tiny_io.safetensors");
     let weights = SafetensorsSource::open(&golden_path("ptv3_tiny_weights.safetensors")).unwrap();
     let fresh = run(&cfg, &weights, "backbone.", &coords, &feat, &Serial).out;
-    let limits = Limits { max_points: coords.len(), grid: None, threads: 2 };
+    let limits = Limits { max_points: coords.len(), grid: None, threads: 2, precision: Precision::F32 };
     let mut buf = vec![0u8; Backbone::plan(&cfg, &limits).unwrap().bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);
     let opts = LoadOptions { prefix: "backbone.", conv_layout: None };

@@ -6,16 +6,16 @@
 //! indices exact (the golden records no near-ties).
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision};
 use semradiff_runtime::radar::pfa::Pfa;
 use semradiff_runtime::semradiff::model::{InferOptions, Model, ModelConfig, ModelLimits, STAGE1_PREFIX};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
 use semradiff_runtime::semradiff::sampler::SamplerKind;
 use semradiff_runtime::Arena;
 use semradiff_tests::generated::GeneratedWeights;
+use semradiff_tests::golden::model_golden;
 use semradiff_tests::golden_path;
 use semradiff_tests::safetensors_source::SafetensorsSource;
-use semradiff_tools::model_io::config;
 use semradiff_tools::sim::{SimConfig, Simulator};
 
 struct Golden {
@@ -28,18 +28,10 @@ struct Golden {
 }
 
 fn golden() -> Golden {
-    let io = SafetensorsSource::open(&golden_path("semradiff_tiny_io.safetensors")).unwrap();
-    let cfg = config::parse(io.meta("config").unwrap()).unwrap().config;
-    assert_eq!(cfg, ModelConfig::preset("tiny").unwrap(), "the golden is the tiny preset");
-    let seed: u64 = io.meta("seed").unwrap().parse().unwrap();
-    let weights = GeneratedWeights::for_model(&cfg, seed).unwrap();
-    let coords: Vec<[u32; 3]> =
-        io.i32_rows3("input.grid_coord").unwrap().iter().map(|c| [c[0] as u32, c[1] as u32, c[2] as u32]).collect();
-    let (feat, shape) = io.f32s("input.feat").unwrap();
-    assert_eq!(shape, [coords.len(), 2]);
-    let intensity = feat.iter().step_by(2).copied().collect();
-    let rpc = feat.iter().skip(1).step_by(2).copied().collect();
-    Golden { io, cfg, weights, coords, intensity, rpc }
+    let g = model_golden();
+    assert_eq!(g.cfg, ModelConfig::preset("tiny").unwrap(), "the golden is the tiny preset");
+    let weights = GeneratedWeights::for_model(&g.cfg, g.weight_seed).unwrap();
+    Golden { io: g.io, cfg: g.cfg, weights, coords: g.coords, intensity: g.intensity, rpc: g.rpc }
 }
 
 /// Max of `|a - b| / max(1, |b|)`; panics (naming the tensor) above 1e-4.
@@ -66,7 +58,7 @@ fn f32s(io: &SafetensorsSource, name: &str) -> Vec<f32> {
 }
 
 fn new_model<'a>(g: &Golden, threads: usize, arena: &mut Arena<'a>) -> Model<'a> {
-    let limits = ModelLimits { max_voxels: g.coords.len(), threads, max_edm_steps: 3 };
+    let limits = ModelLimits { max_voxels: g.coords.len(), threads, max_edm_steps: 3, precision: Precision::F32 };
     Model::new(&g.cfg, &limits, &g.weights, arena).unwrap()
 }
 
@@ -97,7 +89,7 @@ fn stage1_input_is_recomputed_from_the_simulated_sequence() {
 #[test]
 fn stage1_backbone_matches_the_reference() {
     let g = golden();
-    let limits = Limits { max_points: g.coords.len(), grid: Some([64, 64, 32]), threads: 1 };
+    let limits = Limits { max_points: g.coords.len(), grid: Some([64, 64, 32]), threads: 1, precision: Precision::F32 };
     let mut buf = vec![0u8; Backbone::plan(&g.cfg.stage1, &limits).unwrap().bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);
     let opts = LoadOptions { prefix: STAGE1_PREFIX, conv_layout: None };
@@ -137,7 +129,7 @@ fn both_stages_match_the_reference_for_a_fixed_noise_tensor() {
     let g = golden();
     let pool = ThreadPool::new(2).unwrap();
     for (threads, exec) in [(1, &Serial as &dyn Executor), (2, &pool)] {
-        let limits = ModelLimits { max_voxels: g.coords.len(), threads, max_edm_steps: 3 };
+        let limits = ModelLimits { max_voxels: g.coords.len(), threads, max_edm_steps: 3, precision: Precision::F32 };
         let mut buf = vec![0u8; Model::plan(&g.cfg, &limits).unwrap().bytes_unaligned()];
         let mut arena = Arena::new(&mut buf);
         let mut model = new_model(&g, threads, &mut arena);

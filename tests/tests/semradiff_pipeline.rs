@@ -3,6 +3,7 @@
 //! plan, determinism over thread counts and voxel order, typed errors.
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, Model, ModelConfig, ModelLimits, SemanticPoint};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
@@ -105,7 +106,7 @@ type Rows = Vec<([u32; 3], Vec<u32>)>;
 
 fn model_run(coords: &[[u32; 3]], ic: &[f32], ip: &[f32]) -> (Vec<SemanticPoint>, Rows) {
     let cfg = ModelConfig::preset("tiny").unwrap();
-    let limits = ModelLimits { max_voxels: coords.len(), threads: 1, max_edm_steps: 2 };
+    let limits = ModelLimits { max_voxels: coords.len(), threads: 1, max_edm_steps: 2, precision: Precision::F32 };
     let plan = Model::plan(&cfg, &limits).unwrap();
     let mut buf = vec![0u8; plan.bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);

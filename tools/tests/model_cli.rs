@@ -44,6 +44,13 @@ fn init_model_mem_and_run_work_together() {
     assert_eq!(v["total"], w["total"]);
     let text = ok(&semradiff(&["mem", "--preset", "ours-m", "--threads", "2"]));
     assert!(text.contains("M = 45000 voxels") && text.contains("Stage II"), "{text}");
+    // int8: planned == used as well, weights about a third (tiny keeps f32 stems / heads).
+    let mem8 = ok(&semradiff(&["mem", "--model", p(&model), "--precision", "int8", "--measure", "--json"]));
+    let v8: serde_json::Value = serde_json::from_str(&mem8).unwrap();
+    assert_eq!(v8["total"], v8["measured_high_water"], "{mem8}");
+    assert!(v8["weights"].as_u64().unwrap() * 2 < v["weights"].as_u64().unwrap(), "{mem8}");
+    let text = ok(&semradiff(&["mem", "--preset", "ours-m", "--precision", "int8"]));
+    assert!(text.contains(", int8") && text.contains("weights (packed int8 + f32)"), "{text}");
 
     // run on a simulated sequence.
     let seq = dir.path().join("seq");

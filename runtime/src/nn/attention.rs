@@ -15,20 +15,42 @@
 //! `O = S V / sum` written straight into the output rows (the GEMM reads
 //! `S^T` in place, scatters rows by the order, scales rows by `1 / sum`).
 //! Scratch per worker is [`scratch_len`]; nothing is sized by `N`.
+//!
+//! With int8 qkv weights ([`QkvData::I8`]) the patch rows are always
+//! gathered (and LayerNorm-ed) into the f32 scratch, then the head's q, k, v
+//! come from the int8 GEMM (rows quantized per row, [`scratch_i8_len`] bytes
+//! of i8 scratch); the scores, softmax and `P V` stay f32.
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    self, gemm_ex, gemm_scratch_len, Epilogue, Executor, MatA, Panels, PerWorker, Shape, SharedMut, NR,
+    self, gemm_ex, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA, PackedI8,
+    Panels, PerWorker, Shape, SharedMut, NR,
 };
 
 /// Queries per score block.
 pub const QUERY_BLOCK: usize = 64;
 
+/// Per-head packed `qkv` matrices `[3 D x C]` (rows q_h, k_h, v_h) in
+/// either precision.
+#[derive(Clone, Copy, Debug)]
+pub enum QkvData<'a> {
+    /// [`qkv_packed_len`] floats from [`pack_qkv`].
+    F32(&'a [f32]),
+    /// [`qkv_packed_i8_len`] bytes and `3 C` scales (head-major row order)
+    /// from [`pack_qkv_i8`].
+    I8 {
+        /// Packed int8 matrices, one per head.
+        q: &'a [i8],
+        /// Per-row scales, reordered like the rows.
+        scales: &'a [f32],
+    },
+}
+
 /// Per-head packed `qkv` weights of one attention layer.
 #[derive(Clone, Copy, Debug)]
 pub struct AttentionWeights<'a> {
-    /// `heads` packed `[3 D x C]` matrices (rows q_h, k_h, v_h), [`qkv_packed_len`] floats.
-    pub qkv: &'a [f32],
+    /// `heads` packed `[3 D x C]` matrices (rows q_h, k_h, v_h).
+    pub qkv: QkvData<'a>,
     /// `heads x 3 D` biases in the same row order, or none.
     pub qkv_bias: Option<&'a [f32]>,
     /// Channels `C`.
@@ -42,6 +64,49 @@ pub struct AttentionWeights<'a> {
 /// Floats of the per-head packed qkv weights.
 pub const fn qkv_packed_len(c: usize, heads: usize) -> usize {
     heads * kernels::packed_len(3 * (c / heads), c)
+}
+
+/// Bytes of the per-head packed int8 qkv weights.
+pub const fn qkv_packed_i8_len(c: usize, heads: usize) -> usize {
+    heads * kernels::packed_i8_len(3 * (c / heads), c)
+}
+
+/// The int8 [`pack_qkv`]: `q [3C x C]` (PyTorch row order, values in
+/// `[-127, 127]`) and its row scales -> per-head packed matrices in `out_q`
+/// ([`qkv_packed_i8_len`] bytes) and the scales in the same head-major row
+/// order in `out_scales` (`3 C`). `tmp` holds `3 C C / heads` bytes.
+pub fn pack_qkv_i8(
+    q: &[i8],
+    scales: &[f32],
+    c: usize,
+    heads: usize,
+    out_q: &mut [i8],
+    out_scales: &mut [f32],
+    tmp: &mut [i8],
+) -> Result<()> {
+    let d = c / heads.max(1);
+    let per = kernels::packed_i8_len(3 * d, c);
+    for (what, got, need) in [
+        ("qkv.q", q.len(), 3 * c * c),
+        ("qkv.scales", scales.len(), 3 * c),
+        ("qkv.out_q", out_q.len(), heads * per),
+        ("qkv.out_scales", out_scales.len(), 3 * c),
+        ("qkv.tmp", tmp.len(), 3 * d * c),
+    ] {
+        if got < need {
+            return Err(Error::ShapeMismatch { what, expected: need, got });
+        }
+    }
+    for (h, dst) in out_q.chunks_exact_mut(per).take(heads).enumerate() {
+        for t in 0..3 {
+            let src = (t * c + h * d) * c;
+            tmp[t * d * c..(t + 1) * d * c].copy_from_slice(&q[src..src + d * c]);
+            out_scales[h * 3 * d + t * d..h * 3 * d + (t + 1) * d]
+                .copy_from_slice(&scales[t * c + h * d..t * c + h * d + d]);
+        }
+        kernels::pack_weights_i8(&tmp[..3 * d * c], 3 * d, c, c, dst)?;
+    }
+    Ok(())
 }
 
 /// Reorders a PyTorch `qkv.weight [3C x C]` (output channel `t C + h D + j`)
@@ -113,6 +178,11 @@ pub const fn scratch_len(c: usize, heads: usize, p: usize) -> usize {
     p * c + p * 3 * d + NR + mq * d + p * mq + 2 * mq + gemm_scratch_len(if k_max > d { k_max } else { d })
 }
 
+/// Per-worker i8 scratch bytes with int8 qkv weights for `c` channels.
+pub const fn scratch_i8_len(c: usize) -> usize {
+    gemm_i8_scratch_len(c)
+}
+
 /// Optional LayerNorm applied to each gathered row (pre-norm blocks).
 pub type RowNorm<'a> = Option<(&'a [f32], &'a [f32])>;
 
@@ -129,18 +199,29 @@ pub fn attention(
     w: &AttentionWeights<'_>,
     out: &mut [f32],
     scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
     let (c, heads) = (w.channels, w.heads);
     if heads == 0 || !c.is_multiple_of(heads) || patch == 0 {
         return Err(Error::BadConfig { field: "attention", reason: "channels must be a positive multiple of heads" });
     }
     let need = scratch_len(c, heads, patch.min(n.max(1)));
+    let (w_got, w_need, i_need) = match w.qkv {
+        QkvData::F32(p) => (p.len(), qkv_packed_len(c, heads), 0),
+        QkvData::I8 { q, scales } => {
+            if scales.len() < 3 * c {
+                return Err(Error::ShapeMismatch { what: "attention.qkv_scales", expected: 3 * c, got: scales.len() });
+            }
+            (q.len(), qkv_packed_i8_len(c, heads), scratch_i8_len(c))
+        }
+    };
     for (what, got, want) in [
         ("attention.x", x.len(), n * c),
         ("attention.out", out.len(), n * c),
         ("attention.order", order.len(), n),
-        ("attention.qkv", w.qkv.len(), qkv_packed_len(c, heads)),
+        ("attention.qkv", w_got, w_need),
         ("attention.scratch", scratch.stride(), need),
+        ("attention.scratch_i8", iscratch.stride(), i_need),
     ] {
         if got < want {
             return Err(Error::ShapeMismatch { what, expected: want, got });
@@ -154,9 +235,9 @@ pub fn attention(
     let patches = patch_count(n, patch);
     exec.run(patches * heads, &|task, worker| {
         let (t, h) = (task / heads, task % heads);
-        // SAFETY: the worker's scratch slot is used by this task only.
-        let s = unsafe { scratch.slot(worker) };
-        if patch_head(x, n, norm, order, patch, w, t, h, &shared, s).is_err() {
+        // SAFETY: the worker's scratch slots are used by this task only.
+        let (s, is) = unsafe { (scratch.slot(worker), iscratch.slot(worker)) };
+        if patch_head(x, n, norm, order, patch, w, t, h, &shared, s, is).is_err() {
             failed.store(true, core::sync::atomic::Ordering::Relaxed);
         }
     });
@@ -178,34 +259,55 @@ fn patch_head(
     h: usize,
     out: &SharedMut<'_, f32>,
     s: &mut [f32],
+    is: &mut [i8],
 ) -> Result<()> {
     let (c, heads) = (w.channels, w.heads);
     let d = c / heads;
     let (start, len, lo, hi) = patch_span(n, patch, t);
     let mq = QUERY_BLOCK;
-    let (xs, s) = s.split_at_mut(if norm.is_some() { len * c } else { 0 });
+    let int8 = matches!(w.qkv, QkvData::I8 { .. });
+    let (xs, s) = s.split_at_mut(if norm.is_some() || int8 { len * c } else { 0 });
     // qkv has NR floats of padding: the V panel view reads 16 lanes per row.
     let (qkv, s) = s.split_at_mut(len * 3 * d + NR);
     let (qp, s) = s.split_at_mut(mq * d);
     let (st, s) = s.split_at_mut(len * mq);
     let (inv, s) = s.split_at_mut(mq);
     let (sums, gs) = s.split_at_mut(mq);
-    let per = kernels::packed_len(3 * d, c);
-    let wh = kernels::PackedMatrix { data: &w.qkv[h * per..(h + 1) * per], n: 3 * d, k: c };
     let bias = w.qkv_bias.map(|b| &b[h * 3 * d..(h + 1) * 3 * d]);
     let isa = kernels::isa();
     let epi = Epilogue { bias, accumulate: false, c_rows: None, row_scale: None };
-    if let Some((g, b)) = norm {
-        for (i, row) in xs.chunks_exact_mut(c).enumerate() {
-            let p = order[start + i] as usize;
-            row.copy_from_slice(&x[p * c..(p + 1) * c]);
+    match (w.qkv, norm) {
+        (QkvData::I8 { q, scales }, _) => {
+            let per = kernels::packed_i8_len(3 * d, c);
+            let sc = &scales[h * 3 * d..(h + 1) * 3 * d];
+            let wh = PackedI8 { data: &q[h * per..(h + 1) * per], scales: sc, n: 3 * d, k: c };
+            for (i, row) in xs.chunks_exact_mut(c).enumerate() {
+                let p = order[start + i] as usize;
+                row.copy_from_slice(&x[p * c..(p + 1) * c]);
+            }
+            if let Some((g, b)) = norm {
+                super::norm::layer_norm_inplace(xs, c, g, b);
+            }
+            let epi = EpilogueI8 { bias, accumulate: false };
+            gemm_i8(len, xs, c, &wh, &mut qkv[..len * 3 * d], 3 * d, epi, is)?;
         }
-        super::norm::layer_norm_inplace(xs, c, g, b);
-        kernels::gemm(len, xs, c, &wh, &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
-    } else {
-        // Gather the patch's rows inside the GEMM.
-        let a = MatA { data: x, ld: c, trans: false, rows: Some(&order[start..start + len]) };
-        gemm_ex(isa, Shape::Tall, len, a, wh.panels(), &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
+        (QkvData::F32(packed), Some((g, b))) => {
+            let per = kernels::packed_len(3 * d, c);
+            let wh = kernels::PackedMatrix { data: &packed[h * per..(h + 1) * per], n: 3 * d, k: c };
+            for (i, row) in xs.chunks_exact_mut(c).enumerate() {
+                let p = order[start + i] as usize;
+                row.copy_from_slice(&x[p * c..(p + 1) * c]);
+            }
+            super::norm::layer_norm_inplace(xs, c, g, b);
+            kernels::gemm(len, xs, c, &wh, &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
+        }
+        (QkvData::F32(packed), None) => {
+            let per = kernels::packed_len(3 * d, c);
+            let wh = kernels::PackedMatrix { data: &packed[h * per..(h + 1) * per], n: 3 * d, k: c };
+            // Gather the patch's rows inside the GEMM.
+            let a = MatA { data: x, ld: c, trans: false, rows: Some(&order[start..start + len]) };
+            gemm_ex(isa, Shape::Tall, len, a, wh.panels(), &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
+        }
     }
     let mut q0 = lo;
     while q0 < hi {
@@ -303,6 +405,11 @@ mod tests {
     }
 
     fn case(n: usize, c: usize, heads: usize, p: usize, threads: usize) -> (Vec<f32>, Vec<f32>) {
+        case_p(n, c, heads, p, threads, false)
+    }
+
+    /// One attention run (int8 qkv weights when `int8`) and the f64 reference.
+    fn case_p(n: usize, c: usize, heads: usize, p: usize, threads: usize, int8: bool) -> (Vec<f32>, Vec<f32>) {
         let mut seed = (n * 131 + c * 7 + p) as u64 | 1;
         let mut rnd = || {
             seed ^= seed << 13;
@@ -320,16 +427,24 @@ mod tests {
         let mut pw = vec![0.0; qkv_packed_len(c, heads)];
         let mut pb = vec![0.0; 3 * c];
         pack_qkv(&w, Some(&b), c, heads, &mut pw, Some(&mut pb));
-        let aw = AttentionWeights { qkv: &pw, qkv_bias: Some(&pb), channels: c, heads, scale };
+        let (mut q, mut qs) = (vec![0i8; 3 * c * c], vec![0.0f32; 3 * c]);
+        kernels::quantize_rows(3 * c, &w, c, c, &mut q, c, &mut qs).unwrap();
+        let (mut pq, mut pqs) = (vec![0i8; qkv_packed_i8_len(c, heads)], vec![0.0f32; 3 * c]);
+        let mut tmp = vec![0i8; 3 * c * c / heads];
+        pack_qkv_i8(&q, &qs, c, heads, &mut pq, &mut pqs, &mut tmp).unwrap();
+        let data = if int8 { QkvData::I8 { q: &pq, scales: &pqs } } else { QkvData::F32(&pw) };
+        let aw = AttentionWeights { qkv: data, qkv_bias: Some(&pb), channels: c, heads, scale };
         let len = scratch_len(c, heads, p.min(n));
         let mut sbuf = vec![0.0; len * threads];
         let scratch = PerWorker::new(&mut sbuf, threads);
+        let mut ibuf = vec![0i8; scratch_i8_len(c) * threads];
+        let iscratch = PerWorker::new(&mut ibuf, threads);
         let mut out = vec![f32::NAN; n * c];
         if threads == 1 {
-            attention(&Serial, &x, n, None, &order, p, &aw, &mut out, &scratch).unwrap();
+            attention(&Serial, &x, n, None, &order, p, &aw, &mut out, &scratch, &iscratch).unwrap();
         } else {
             let pool = ThreadPool::new(threads).unwrap();
-            attention(&pool, &x, n, None, &order, p, &aw, &mut out, &scratch).unwrap();
+            attention(&pool, &x, n, None, &order, p, &aw, &mut out, &scratch, &iscratch).unwrap();
         }
         (out, naive(&x, n, c, heads, &order, p, &w, &b, scale))
     }
@@ -374,5 +489,22 @@ mod tests {
         let (a, _) = case(203, 32, 2, 48, 1);
         let (b, _) = case(203, 32, 2, 48, 3);
         assert_eq!(a, b);
+        let (a, _) = case_p(203, 32, 2, 48, 1, true);
+        let (b, _) = case_p(203, 32, 2, 48, 3, true);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn int8_qkv_approximates_the_reference() {
+        for &(n, c, heads, p) in &[(64, 32, 2, 64), (203, 48, 3, 64), (150, 64, 4, 20), (77, 8, 1, 7)] {
+            let (got, want) = case_p(n, c, heads, p, 1, true);
+            let (mut e2, mut s2) = (0.0f64, 0.0f64);
+            for (g, w) in got.iter().zip(&want) {
+                e2 += ((g - w) as f64).powi(2);
+                s2 += (*w as f64).powi(2);
+            }
+            let sqnr = 10.0 * (s2 / e2.max(1e-30)).log10();
+            assert!(sqnr > 25.0, "n {n} c {c} h {heads} p {p}: SQNR {sqnr:.1} dB");
+        }
     }
 }

@@ -1,17 +1,80 @@
 //! Linear layers `y = x W^T + b` (W `[out, in]`, PyTorch layout) over many
 //! rows, split into fixed row chunks (one task each) on an executor.
+//!
+//! A layer's weights are packed f32 or packed int8 with per-output-channel
+//! scales ([`Weights`]); [`gemm_any`] runs the matching GEMM. The int8 GEMM
+//! quantizes every row of `A` on the fly (per row, into the caller's i8
+//! scratch), sums in i32 and dequantizes in an f32 epilogue
+//! (`kernels::int8`); its rows depend only on themselves, so chunking and
+//! thread count never change the bits in either precision.
 
 use crate::error::{Error, Result};
-use crate::kernels::{gemm, gemm_scratch_len, Epilogue, Executor, PackedMatrix, PerWorker, SharedMut};
+use crate::kernels::{
+    gemm, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, PackedI8, PackedMatrix,
+    PerWorker, SharedMut,
+};
 
 /// Rows per task of the row-parallel helpers.
 pub const ROWS: usize = 96;
+
+/// A packed weight matrix `W [n x k]` in either precision.
+#[derive(Clone, Copy, Debug)]
+pub enum Weights<'a> {
+    /// Packed f32 (`kernels::pack_nk`).
+    F32(PackedMatrix<'a>),
+    /// Packed int8 with one f32 scale per output column (`kernels::pack_weights_i8`).
+    I8(PackedI8<'a>),
+}
+
+impl Weights<'_> {
+    /// Output columns (rows of `W`).
+    pub fn n(&self) -> usize {
+        match self {
+            Weights::F32(w) => w.n,
+            Weights::I8(w) => w.n,
+        }
+    }
+    /// Reduction length (columns of `W`).
+    pub fn k(&self) -> usize {
+        match self {
+            Weights::F32(w) => w.k,
+            Weights::I8(w) => w.k,
+        }
+    }
+    /// Whether this is the int8 form.
+    pub fn is_i8(&self) -> bool {
+        matches!(self, Weights::I8(_))
+    }
+}
+
+/// `C [m x n] (=|+=) A [m x k] W^T + bias` on the GEMM of `w`'s precision
+/// (`a` row `i` at `i lda`, `c` row `i` at `i ldc`). Scratch: f32 weights
+/// use `fs` ([`gemm_scratch_len`]`(k)` floats), int8 weights `is`
+/// ([`gemm_i8_scratch_len`]`(k)` bytes); the other may be empty.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_any(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    w: &Weights<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    bias: Option<&[f32]>,
+    accumulate: bool,
+    fs: &mut [f32],
+    is: &mut [i8],
+) -> Result<()> {
+    match w {
+        Weights::F32(p) => gemm(m, a, lda, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
+        Weights::I8(p) => gemm_i8(m, a, lda, p, c, ldc, EpilogueI8 { bias, accumulate }, is),
+    }
+}
 
 /// A packed linear layer.
 #[derive(Clone, Copy, Debug)]
 pub struct Linear<'a> {
     /// Packed `W [out x in]`.
-    pub w: PackedMatrix<'a>,
+    pub w: Weights<'a>,
     /// `out` floats, or none.
     pub bias: Option<&'a [f32]>,
 }
@@ -19,11 +82,11 @@ pub struct Linear<'a> {
 impl Linear<'_> {
     /// Input features.
     pub fn inputs(&self) -> usize {
-        self.w.k
+        self.w.k()
     }
     /// Output features.
     pub fn outputs(&self) -> usize {
-        self.w.n
+        self.w.n()
     }
 }
 
@@ -54,7 +117,14 @@ pub const fn scratch_len(inputs: usize) -> usize {
     gemm_scratch_len(inputs)
 }
 
+/// Per-worker scratch bytes of [`linear_rows`] with int8 weights.
+pub const fn scratch_i8_len(inputs: usize) -> usize {
+    gemm_i8_scratch_len(inputs)
+}
+
 /// `y[rows x out] (=|+=) x[rows x in] W^T + b` over all `rows`, in parallel.
+/// `iscratch` is used (and checked) only for int8 weights.
+#[allow(clippy::too_many_arguments)]
 pub fn linear_rows(
     exec: &dyn Executor,
     x: &[f32],
@@ -63,17 +133,18 @@ pub fn linear_rows(
     y: &mut [f32],
     accumulate: bool,
     scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
     let (k, n) = (layer.inputs(), layer.outputs());
-    if x.len() < rows * k || y.len() < rows * n || scratch.stride() < scratch_len(k) {
+    let i8_short = layer.w.is_i8() && iscratch.stride() < scratch_i8_len(k);
+    if x.len() < rows * k || y.len() < rows * n || scratch.stride() < scratch_len(k) || i8_short {
         return Err(Error::ShapeMismatch { what: "linear", expected: rows * k, got: x.len() });
     }
     let out = SharedMut::new(&mut y[..rows * n]);
     par_rows(exec, rows, ROWS, &|r0, m, worker| {
         // SAFETY: this task alone writes rows r0..r0+m; the worker's scratch
-        // slot is used by this task only.
-        let (c, s) = unsafe { (out.part(r0 * n, m * n), scratch.slot(worker)) };
-        let epi = Epilogue { bias: layer.bias, accumulate, c_rows: None, row_scale: None };
-        gemm(m, &x[r0 * k..(r0 + m) * k], k, &layer.w, c, n, epi, s)
+        // slots are used by this task only.
+        let (c, s, is) = unsafe { (out.part(r0 * n, m * n), scratch.slot(worker), iscratch.slot(worker)) };
+        gemm_any(m, &x[r0 * k..(r0 + m) * k], k, &layer.w, c, n, layer.bias, accumulate, s, is)
     })
 }

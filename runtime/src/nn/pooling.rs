@@ -11,10 +11,10 @@
 //! Unpooling: `parent = GELU(BN_skip(Linear_skip(skip))) + GELU(BN(Linear(x)))[cluster]`.
 
 use super::activation::gelu_inplace;
-use super::linear::{par_rows, Linear, ROWS};
+use super::linear::{gemm_any, par_rows, Linear, ROWS};
 use super::norm::batch_norm_inplace;
 use crate::error::{Error, Result};
-use crate::kernels::{gemm, gemm_scratch_len, Epilogue, Executor, PerWorker, SharedMut};
+use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
 
 /// Folded BatchNorm parameters (`y = x scale + shift`).
 #[derive(Clone, Copy, Debug)]
@@ -94,6 +94,11 @@ pub const fn pool_scratch_len(cin: usize, cout: usize) -> usize {
     ROWS * cin + ROWS * cout + gemm_scratch_len(cin)
 }
 
+/// Per-worker i8 scratch bytes of [`pool_features`] with int8 weights.
+pub const fn pool_scratch_i8_len(cin: usize) -> usize {
+    gemm_i8_scratch_len(cin)
+}
+
 /// Clusters per pooling task.
 const CLUSTERS: usize = 64;
 
@@ -109,16 +114,18 @@ pub fn pool_features(
     bn: &Bn<'_>,
     out: &mut [f32],
     scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
     let (cin, cout) = (proj.inputs(), proj.outputs());
-    if x.len() < fine.n * cin || out.len() < m * cout || scratch.stride() < pool_scratch_len(cin, cout) {
+    let i8_short = proj.w.is_i8() && iscratch.stride() < pool_scratch_i8_len(cin);
+    if x.len() < fine.n * cin || out.len() < m * cout || scratch.stride() < pool_scratch_len(cin, cout) || i8_short {
         return Err(Error::ShapeMismatch { what: "pooling", expected: m * cout, got: out.len() });
     }
     let shared = SharedMut::new(&mut out[..m * cout]);
     par_rows(exec, m, CLUSTERS, &|j0, mc, worker| {
         // SAFETY: this task alone writes clusters j0..j0+mc; the worker's
-        // scratch slot is used by this task only.
-        let (o, s) = unsafe { (shared.part(j0 * cout, mc * cout), scratch.slot(worker)) };
+        // scratch slots are used by this task only.
+        let (o, s, is) = unsafe { (shared.part(j0 * cout, mc * cout), scratch.slot(worker), iscratch.slot(worker)) };
         o.fill(f32::NEG_INFINITY);
         let (g, s) = s.split_at_mut(ROWS * cin);
         let (t, gs) = s.split_at_mut(ROWS * cout);
@@ -131,16 +138,7 @@ pub fn pool_features(
                 let i = fine.order0[r + q] as usize;
                 g[q * cin..(q + 1) * cin].copy_from_slice(&x[i * cin..(i + 1) * cin]);
             }
-            gemm(
-                rows,
-                g,
-                cin,
-                &proj.w,
-                t,
-                cout,
-                Epilogue { bias: proj.bias, accumulate: false, c_rows: None, row_scale: None },
-                gs,
-            )?;
+            gemm_any(rows, g, cin, &proj.w, t, cout, proj.bias, false, gs, is)?;
             for q in 0..rows {
                 while starts[j + 1] as usize <= r + q {
                     j += 1;
@@ -163,6 +161,11 @@ pub fn pool_features(
 /// Per-worker scratch floats of [`unpool`].
 pub const fn unpool_scratch_len(cin: usize, cskip: usize) -> usize {
     gemm_scratch_len(if cin > cskip { cin } else { cskip })
+}
+
+/// Per-worker i8 scratch bytes of [`unpool`] with int8 weights.
+pub const fn unpool_scratch_i8_len(cin: usize, cskip: usize) -> usize {
+    gemm_i8_scratch_len(if cin > cskip { cin } else { cskip })
 }
 
 /// The unpooling layer's parameters.
@@ -194,11 +197,12 @@ pub fn unpool(
     b_buf: &mut [f32],
     keep_a: Option<&mut [f32]>,
     scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
-    unpool_coarse(exec, coarse, m, layer, b_buf, scratch)?;
+    unpool_coarse(exec, coarse, m, layer, b_buf, scratch, iscratch)?;
     let cout = layer.proj.outputs();
     let b: &[f32] = b_buf;
-    unpool_parent(exec, skip, n, cluster_of, layer, &b[..m * cout], m, out, keep_a, scratch)
+    unpool_parent(exec, skip, n, cluster_of, layer, &b[..m * cout], m, out, keep_a, scratch, iscratch)
 }
 
 /// First half of [`unpool`]: `b = GELU(BN(Linear(coarse)))` for `m` rows.
@@ -209,17 +213,19 @@ pub fn unpool_coarse(
     layer: &Unpool<'_>,
     b_buf: &mut [f32],
     scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
     let (cin, cout) = (layer.proj.inputs(), layer.proj.outputs());
-    if coarse.len() < m * cin || b_buf.len() < m * cout || scratch.stride() < unpool_scratch_len(cin, 0) {
+    let i8_short = layer.proj.w.is_i8() && iscratch.stride() < unpool_scratch_i8_len(cin, 0);
+    if coarse.len() < m * cin || b_buf.len() < m * cout || scratch.stride() < unpool_scratch_len(cin, 0) || i8_short {
         return Err(Error::ShapeMismatch { what: "unpooling.coarse", expected: m * cout, got: b_buf.len() });
     }
     let bshared = SharedMut::new(&mut b_buf[..m * cout]);
     par_rows(exec, m, ROWS, &|r0, rows, worker| {
-        // SAFETY: this task alone writes rows r0..r0+rows of b; own scratch slot.
-        let (b, s) = unsafe { (bshared.part(r0 * cout, rows * cout), scratch.slot(worker)) };
-        let epi = Epilogue { bias: layer.proj.bias, accumulate: false, c_rows: None, row_scale: None };
-        gemm(rows, &coarse[r0 * cin..(r0 + rows) * cin], cin, &layer.proj.w, b, cout, epi, s)?;
+        // SAFETY: this task alone writes rows r0..r0+rows of b; own scratch slots.
+        let (b, s, is) = unsafe { (bshared.part(r0 * cout, rows * cout), scratch.slot(worker), iscratch.slot(worker)) };
+        let a = &coarse[r0 * cin..(r0 + rows) * cin];
+        gemm_any(rows, a, cin, &layer.proj.w, b, cout, layer.proj.bias, false, s, is)?;
         batch_norm_inplace(b, cout, layer.bn.scale, layer.bn.shift);
         gelu_inplace(b);
         Ok(())
@@ -239,6 +245,7 @@ pub fn unpool_parent(
     out: &mut [f32],
     keep_a: Option<&mut [f32]>,
     scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
     let cout = layer.proj_skip.outputs();
     let cskip = layer.proj_skip.inputs();
@@ -249,6 +256,7 @@ pub fn unpool_parent(
         || cluster_of.len() < n
         || keep_a.as_ref().is_some_and(|a| a.len() < n * cout)
         || scratch.stride() < unpool_scratch_len(0, cskip)
+        || (layer.proj_skip.w.is_i8() && iscratch.stride() < unpool_scratch_i8_len(0, cskip))
     {
         return Err(Error::ShapeMismatch { what: "unpooling", expected: n * cout, got: out.len() });
     }
@@ -260,9 +268,9 @@ pub fn unpool_parent(
     par_rows(exec, n, ROWS, &|r0, rows, worker| {
         // SAFETY: this task alone writes rows r0..r0+rows of out (and keep_a);
         // own scratch slot.
-        let (o, s) = unsafe { (oshared.part(r0 * cout, rows * cout), scratch.slot(worker)) };
-        let epi = Epilogue { bias: layer.proj_skip.bias, accumulate: false, c_rows: None, row_scale: None };
-        gemm(rows, &skip[r0 * cskip..(r0 + rows) * cskip], cskip, &layer.proj_skip.w, o, cout, epi, s)?;
+        let (o, s, is) = unsafe { (oshared.part(r0 * cout, rows * cout), scratch.slot(worker), iscratch.slot(worker)) };
+        let a = &skip[r0 * cskip..(r0 + rows) * cskip];
+        gemm_any(rows, a, cskip, &layer.proj_skip.w, o, cout, layer.proj_skip.bias, false, s, is)?;
         batch_norm_inplace(o, cout, layer.bn_skip.scale, layer.bn_skip.shift);
         gelu_inplace(o);
         if let Some(k) = &keep {
@@ -284,6 +292,7 @@ mod tests {
     use super::*;
     use crate::kernels::{pack_nk, packed_len, PackedMatrix, Serial};
     use crate::nn::activation::gelu;
+    use crate::nn::linear::Weights;
     use crate::sparse::serialize::{sort_by_code, Keyed, Order};
     use std::collections::BTreeMap;
     use std::vec::Vec;
@@ -322,7 +331,7 @@ mod tests {
         let bias: Vec<f32> = (0..cout).map(|i| i as f32 * 0.1).collect();
         let mut pw = vec![0.0; packed_len(cout, cin)];
         pack_nk(&w, cout, cin, cin, &mut pw);
-        let proj = Linear { w: PackedMatrix { data: &pw, n: cout, k: cin }, bias: Some(&bias) };
+        let proj = Linear { w: Weights::F32(PackedMatrix { data: &pw, n: cout, k: cin }), bias: Some(&bias) };
         let scale: Vec<f32> = (0..cout).map(|i| 1.0 + i as f32 * 0.05).collect();
         let shift: Vec<f32> = (0..cout).map(|i| -0.1 * i as f32).collect();
         let bn = Bn { scale: &scale, shift: &shift };
@@ -335,7 +344,8 @@ mod tests {
             let m = pool_structure(&fine, p, &mut out).unwrap();
             let mut feat = vec![0.0f32; m * cout];
             let mut sbuf = vec![0.0; pool_scratch_len(cin, cout)];
-            pool_features(&Serial, &x, &fine, &st, m, &proj, &bn, &mut feat, &PerWorker::new(&mut sbuf, 1)).unwrap();
+            let (fs, is) = (PerWorker::new(&mut sbuf, 1), PerWorker::new(&mut [], 1));
+            pool_features(&Serial, &x, &fine, &st, m, &proj, &bn, &mut feat, &fs, &is).unwrap();
             // Reference: group by shifted order-0 code in a map (ascending).
             let mut groups: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
             for (i, &code) in codes[..n].iter().enumerate() {
@@ -377,9 +387,9 @@ mod tests {
         let zeros = vec![0.0f32; cout];
         let half = vec![0.5f32; cout];
         let layer = Unpool {
-            proj: Linear { w: PackedMatrix { data: &pa, n: cout, k: cin }, bias: Some(&half) },
+            proj: Linear { w: Weights::F32(PackedMatrix { data: &pa, n: cout, k: cin }), bias: Some(&half) },
             bn: Bn { scale: &ones, shift: &zeros },
-            proj_skip: Linear { w: PackedMatrix { data: &pb, n: cout, k: cskip }, bias: None },
+            proj_skip: Linear { w: Weights::F32(PackedMatrix { data: &pb, n: cout, k: cskip }), bias: None },
             bn_skip: Bn { scale: &half, shift: &half },
         };
         let mut out = vec![0.0; n * cout];
@@ -398,6 +408,7 @@ mod tests {
             &mut bbuf,
             Some(&mut keep),
             &PerWorker::new(&mut s, 1),
+            &PerWorker::new(&mut [], 1),
         )
         .unwrap();
         for i in 0..n {

@@ -10,24 +10,30 @@
 //! embedding (SubMConv k5 -> BN -> GELU) -> encoder stages (pooling, blocks)
 //! -> decoder stages (unpooling, blocks) -> `N x out_channels` in input
 //! order. A tap callback sees every stage's features and coordinates.
+//!
+//! [`Limits::precision`] selects the weight storage: f32 everywhere, or
+//! [`Precision::Int8`] (packed int8 block layers with per-channel scales in
+//! a second weight region, run on the int8 GEMM with per-worker i8 scratch;
+//! see `layout::keeps_f32` for what stays f32). The plan counts both regions
+//! and the i8 scratch exactly; f32 results do not depend on the int8 code.
 
 use super::block::{self, Ctx};
-use super::config::{DecoderCpe, HeadKind, Limits, Ptv3Config, MAX_STAGES};
+use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config, MAX_STAGES};
 use super::layout::{self, Layout, ModelW};
 use super::timing::{Op, OpTimes, Timer};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
 use crate::arena::{Arena, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
-use crate::kernels::{gemm, gemm_scratch_len, Epilogue, PackedMatrix};
+use crate::kernels::{gemm_scratch_len, PackedI8, PackedMatrix};
 use crate::kernels::{Executor, PerWorker, SharedMut};
 use crate::nn::activation::gelu_inplace;
-use crate::nn::linear::{par_rows, Linear, ROWS};
+use crate::nn::linear::{gemm_any, par_rows, Linear, Weights, ROWS};
 use crate::nn::norm::batch_norm_inplace;
 use crate::nn::pooling::{self, Bn, LevelCodes, PooledLevel, Unpool};
 use crate::sparse::coord_table::CoordTable;
 use crate::sparse::kernel_map::{lex_sort, KernelMap, LexNeighbors};
 use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
-use crate::sparse::subm_conv::{self, ConvWeights};
+use crate::sparse::subm_conv::{self, ConvData, ConvWeights};
 use heapless::Vec;
 
 /// A voxel coordinate the backbone accepts (`[u32; 3]`, or `[i32; 3]` with
@@ -91,6 +97,8 @@ struct Sizes {
     y: usize,
     fs: usize,
     us: usize,
+    /// Per-worker i8 scratch bytes (int8 GEMMs; 0 in f32).
+    is: usize,
     /// Sigma-embedding floats: sinusoid (E), hidden (T), emb (T), SiLU(emb)
     /// (T), one block's projection (max C).
     emb: usize,
@@ -104,34 +112,48 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     if limits.threads == 0 {
         return Err(Error::BadConfig { field: "threads", reason: "must be at least 1" });
     }
-    let mut layout = Layout::default();
+    let mut layout = Layout::new(limits.precision);
     layout::walk(cfg, &mut layout)?;
-    if layout.cursor > u32::MAX as usize {
+    if layout.cursor > u32::MAX as usize || layout.i8_cursor > u32::MAX as usize {
         return Err(Error::CapacityExceeded { what: "weights", capacity: u32::MAX as usize });
     }
+    let int8 = limits.precision == Precision::Int8;
+    // i8 scratch: the int8 GEMM's quantized row block for the longest
+    // reduction of any int8 layer (block convs, linears, qkv, pooling).
+    let mut is = 0usize;
+    let mut need_i8 = |len: usize| {
+        if int8 {
+            is = is.max(len);
+        }
+    };
     let caps = limits.level_capacities(cfg);
     let s_count = cfg.stages();
     let last = s_count - 1;
     let mut work = 0;
     let mut y = layout.staging;
     let mut fs = subm_conv::scratch_f32(5, cfg.in_channels, cfg.enc_channels[0]);
-    let blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
+    let mut blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
         *y = (*y).max(cap * c);
-        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap)));
+        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap), int8));
+        need_i8(block::scratch_i8_len(c, cfg.hidden(c), cfg.emb_channels));
     };
     for s in 0..s_count {
         work = work.max(caps[s] * cfg.enc_channels[s]);
         blocks(&mut fs, &mut y, caps[s], cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s]);
-        if s > 0 {
-            fs = fs.max(pooling::pool_scratch_len(cfg.enc_channels[s - 1], cfg.enc_channels[s]));
-        }
     }
     for s in 0..last {
         let d = cfg.dec_channels[s];
         work = work.max(caps[s] * d);
         y = y.max(caps[s + 1] * d);
         blocks(&mut fs, &mut y, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
+    }
+    for s in 1..s_count {
+        fs = fs.max(pooling::pool_scratch_len(cfg.enc_channels[s - 1], cfg.enc_channels[s]));
+        need_i8(pooling::pool_scratch_i8_len(cfg.enc_channels[s - 1]));
+    }
+    for s in 0..last {
         fs = fs.max(pooling::unpool_scratch_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
+        need_i8(pooling::unpool_scratch_i8_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
     }
     let c0 = cfg.out_channels();
     for h in &cfg.heads {
@@ -145,7 +167,7 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
         fs = fs.max(gemm_scratch_len(e.max(t)));
     }
     let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
-    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, emb })
+    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, is, emb })
 }
 
 /// One resolution level's buffers.
@@ -166,6 +188,7 @@ pub struct Backbone<'a> {
     limits: Limits,
     model: ModelW,
     weights: &'a [f32],
+    weights_i8: &'a [i8],
     levels: Vec<Level<'a>, MAX_STAGES>,
     skip: Vec<&'a mut [f32], MAX_STAGES>,
     work_a: &'a mut [f32],
@@ -180,6 +203,7 @@ pub struct Backbone<'a> {
     lex: &'a mut [u32],
     fscratch: &'a mut [f32],
     uscratch: &'a mut [u32],
+    iscratch: &'a mut [i8],
     emb: &'a mut [f32],
     /// Points of the last successful forward (0: none; heads need one).
     ready: usize,
@@ -187,14 +211,20 @@ pub struct Backbone<'a> {
 
 impl core::fmt::Debug for Backbone<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
-        write!(f, "Backbone({} stages, {} weight floats)", self.cfg.stages(), self.weights.len())
+        write!(
+            f,
+            "Backbone({} stages, {} weight floats, {} int8 weight bytes)",
+            self.cfg.stages(),
+            self.weights.len(),
+            self.weights_i8.len()
+        )
     }
 }
 
 /// Arena bytes by purpose (the parts add up to [`Backbone::plan`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct PlanBreakdown {
-    /// Packed weights.
+    /// Packed weights (f32 region, plus the int8 region in [`Precision::Int8`]).
     pub weights: usize,
     /// Level structure: coordinates, orders, kernel maps, clusters, codes, table.
     pub structure: usize,
@@ -219,7 +249,7 @@ impl<'a> Backbone<'a> {
         let mc = z.caps[0];
         let k = z.orders;
         let mut w = Plan::new();
-        w.add::<f32>(z.layout.cursor);
+        w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor);
         let mut st = Plan::new();
         for (s, &cap) in z.caps.iter().enumerate() {
             st.add::<[u32; 3]>(cap).add::<u32>(k * cap).add_plan(KernelMap::plan(cap, 3));
@@ -234,7 +264,7 @@ impl<'a> Backbone<'a> {
         }
         fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y).add::<f32>(z.emb);
         let mut sc = Plan::new();
-        sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads);
+        sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads).add::<i8>(z.is * z.threads);
         Ok(PlanBreakdown { weights: w.bytes(), structure: st.bytes(), features: fe.bytes(), scratch: sc.bytes() })
     }
 
@@ -271,6 +301,7 @@ impl<'a> Backbone<'a> {
         let mc = z.caps[0];
         let k = z.orders;
         let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
+        let weights_i8 = arena.alloc::<i8>("ptv3.weights_i8", z.layout.i8_cursor)?;
         let mut levels: Vec<Level<'a>, MAX_STAGES> = Vec::new();
         for (s, &cap) in z.caps.iter().enumerate() {
             let coords = arena.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
@@ -296,16 +327,25 @@ impl<'a> Backbone<'a> {
         let emb = arena.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
         let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
+        let iscratch = arena.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
         // Load: the `y` buffer doubles as the staging area of raw tensors.
-        let mut sink =
-            LoadSink { src, opts, weights: &mut weights[..], staging: &mut y[..], layout: Layout::default() };
+        let mut sink = LoadSink {
+            src,
+            opts,
+            weights: &mut weights[..],
+            weights_i8: &mut weights_i8[..],
+            staging: &mut y[..],
+            layout: Layout::new(limits.precision),
+        };
         let model = layout::walk(cfg, &mut sink)?;
         let weights: &'a [f32] = weights;
+        let weights_i8: &'a [i8] = weights_i8;
         Ok(Backbone {
             cfg: cfg.clone(),
             limits: *limits,
             model,
             weights,
+            weights_i8,
             levels,
             skip,
             work_a,
@@ -320,6 +360,7 @@ impl<'a> Backbone<'a> {
             lex,
             fscratch,
             uscratch,
+            iscratch,
             emb,
             ready: 0,
         })
@@ -411,12 +452,11 @@ impl<'a> Backbone<'a> {
                 reason: "the executor has more workers than Limits::threads",
             });
         }
-        let h = self.model.heads[i];
-        let w: &[f32] = self.weights;
-        let conv = ConvWeights { packed: h.w.of(w), bias: h.b.map(|b| b.of(w)), k: 3, cin: c0, cout };
+        let conv = conv_weights(self.weights, self.weights_i8, &self.model.heads[i]);
         let fs = PerWorker::new(&mut self.fscratch[..], self.limits.threads);
+        let is = PerWorker::new(&mut self.iscratch[..], self.limits.threads);
         let us = PerWorker::new(&mut self.uscratch[..], self.limits.threads);
-        subm_conv::subm_conv(feat, &self.levels[0].kmap, &conv, out, exec, &fs, &us)
+        subm_conv::subm_conv(feat, &self.levels[0].kmap, &conv, out, exec, &fs, &is, &us)
     }
 
     /// [`Backbone::forward`] with per-operation timing read from `clock`
@@ -529,8 +569,22 @@ fn bn<'w>(w: &'w [f32], n: &layout::NormW) -> Bn<'w> {
     Bn { scale: n.a.of(w), shift: n.b.of(w) }
 }
 
-fn linear<'w>(w: &'w [f32], l: &layout::LinW) -> Linear<'w> {
-    Linear { w: PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }, bias: l.b.map(|b| b.of(w)) }
+/// The weights of layer `l` (f32 region `w`, int8 region `wi`).
+pub(crate) fn linear<'w>(w: &'w [f32], wi: &'w [i8], l: &layout::LinW) -> Linear<'w> {
+    let m = match l.q {
+        Some(q) => Weights::I8(PackedI8 { data: q.of(wi), scales: l.w.of(w), n: l.out, k: l.inp }),
+        None => Weights::F32(PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }),
+    };
+    Linear { w: m, bias: l.b.map(|b| b.of(w)) }
+}
+
+/// The weights of conv `c`.
+pub(crate) fn conv_weights<'w>(w: &'w [f32], wi: &'w [i8], c: &layout::ConvW) -> ConvWeights<'w> {
+    let packed = match c.q {
+        Some(q) => ConvData::I8 { q: q.of(wi), scales: c.w.of(w) },
+        None => ConvData::F32(c.w.of(w)),
+    };
+    ConvWeights { packed, bias: c.b.map(|b| b.of(w)), k: c.k, cin: c.cin, cout: c.cout }
 }
 
 /// Rows of `x` (`c` wide): BN then GELU, in parallel.
@@ -549,18 +603,18 @@ fn bn_gelu(exec: &dyn Executor, x: &mut [f32], rows: usize, c: usize, b: &Bn<'_>
 fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let (e, t) = (bb.cfg.sigma_embed_dim, bb.cfg.emb_channels);
     let (l0, l2) = bb.model.sigma_mlp.ok_or(Error::BadConfig { field: "sigma_embed", reason: "missing" })?;
-    let w: &[f32] = bb.weights;
+    let (w, wi): (&[f32], &[i8]) = (bb.weights, bb.weights_i8);
     let scratch = &mut bb.fscratch[..];
+    let iscratch = &mut bb.iscratch[..];
     let (sin, rest) = bb.emb.split_at_mut(e);
     let (hidden, rest) = rest.split_at_mut(t);
     let (emb, rest) = rest.split_at_mut(t);
     crate::semradiff::sigma_embed::sinusoidal(c_noise, sin)?;
-    let none = Epilogue { bias: None, accumulate: false, c_rows: None, row_scale: None };
-    let m0 = linear(w, &l0);
-    gemm(1, sin, e, &m0.w, hidden, t, Epilogue { bias: m0.bias, ..none }, scratch)?;
+    let m0 = linear(w, wi, &l0);
+    gemm_any(1, sin, e, &m0.w, hidden, t, m0.bias, false, scratch, iscratch)?;
     crate::nn::activation::silu_inplace(hidden);
-    let m2 = linear(w, &l2);
-    gemm(1, hidden, t, &m2.w, emb, t, Epilogue { bias: m2.bias, ..none }, scratch)?;
+    let m2 = linear(w, wi, &l2);
+    gemm_any(1, hidden, t, &m2.w, emb, t, m2.bias, false, scratch, iscratch)?;
     let silu = &mut rest[..t];
     silu.copy_from_slice(emb);
     crate::nn::activation::silu_inplace(silu);
@@ -568,29 +622,23 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
 }
 
 /// `emb_proj(SiLU(emb))` of block `b` into the tail of `emb` (None without one).
+#[allow(clippy::too_many_arguments)]
 fn block_embedding<'e>(
     cfg: &Ptv3Config,
     w: &[f32],
+    wi: &[i8],
     b: &layout::BlockW,
     emb: &'e mut [f32],
     scratch: &mut [f32],
+    iscratch: &mut [i8],
 ) -> Result<Option<&'e [f32]>> {
     let Some(p) = b.emb_proj else { return Ok(None) };
     let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
     let (head, tail) = emb.split_at_mut(e + 3 * t);
     let silu = &head[e + 2 * t..];
-    let l = linear(w, &p);
+    let l = linear(w, wi, &p);
     let out = &mut tail[..p.out];
-    gemm(
-        1,
-        silu,
-        t,
-        &l.w,
-        out,
-        p.out,
-        Epilogue { bias: l.bias, accumulate: false, c_rows: None, row_scale: None },
-        scratch,
-    )?;
+    gemm_any(1, silu, t, &l.w, out, p.out, l.bias, false, scratch, iscratch)?;
     Ok(Some(&*out))
 }
 
@@ -608,6 +656,7 @@ fn run(
         limits,
         model,
         weights,
+        weights_i8,
         levels,
         skip,
         work_a,
@@ -622,16 +671,19 @@ fn run(
         lex,
         fscratch,
         uscratch,
+        iscratch,
         emb,
         ready: _,
     } = bb;
     let w: &[f32] = weights;
+    let wi: &[i8] = weights_i8;
     let s_count = cfg.stages();
     let k = cfg.order.len();
     let mc = levels[0].cap;
     let fs = PerWorker::new(&mut fscratch[..], limits.threads);
     let us = PerWorker::new(&mut uscratch[..], limits.threads);
-    let ctx = Ctx { exec, w, fs: &fs, us: &us, pre_norm: cfg.pre_norm };
+    let is = PerWorker::new(&mut iscratch[..], limits.threads);
+    let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm };
     let mut work_a: &mut [f32] = work_a;
     let mut work_b: &mut [f32] = work_b;
 
@@ -661,8 +713,8 @@ fn run(
         let x0: &mut [f32] = if s_count > 1 { &mut skip[0][..] } else { &mut work_a[..] };
         lex_sort(&levels[0].coords[..n0], lex_keys, lex, keys, keys_tmp)?;
         let nb = LexNeighbors::new(&levels[0].coords[..n0], &lex[..n0], &lex_keys[..n0], 5)?;
-        let stem = ConvWeights { packed: model.stem.w.of(w), bias: None, k: 5, cin: cfg.in_channels, cout: c0 };
-        subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], exec, &fs, &us)?;
+        let stem = conv_weights(w, wi, &model.stem);
+        subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], exec, &fs, &is, &us)?;
         bn_gelu(exec, x0, n0, c0, &bn(w, &model.stem_bn))?;
         timer.lap(Op::Embedding);
         tap(&Tap { stage: Stage::Embedding, grid_coord: &levels[0].coords[..n0], feat: &x0[..n0 * c0], channels: c0 });
@@ -710,10 +762,11 @@ fn run(
                 &fine,
                 starts,
                 m,
-                &linear(w, &down.proj),
+                &linear(w, wi, &down.proj),
                 &bn(w, &down.bn),
                 &mut x[..m * c],
                 &fs,
+                &is,
             )?;
             timer.lap(Op::Pooling);
             cur = 1 - cur;
@@ -731,7 +784,7 @@ fn run(
         for b in &model.blocks[b0..b1] {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(cfg, w, b, emb, unsafe { fs.slot(0) })?;
+            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slot(0) }, unsafe { is.slot(0) })?;
             block::run(&ctx, b, x, y, work_b, false, e, n, &lv.kmap, order, timer)?;
         }
         tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
@@ -742,15 +795,15 @@ fn run(
         let d = cfg.dec_channels[s];
         let up = model.up[s];
         let layer = Unpool {
-            proj: linear(w, &up.proj),
+            proj: linear(w, wi, &up.proj),
             bn: bn(w, &up.bn),
-            proj_skip: linear(w, &up.skip),
+            proj_skip: linear(w, wi, &up.skip),
             bn_skip: bn(w, &up.skip_bn),
         };
         let m = levels[s + 1].n;
         let lv = &levels[s];
         let n = lv.n;
-        pooling::unpool_coarse(exec, &work_a[..], m, &layer, &mut y[..], &fs)?;
+        pooling::unpool_coarse(exec, &work_a[..], m, &layer, &mut y[..], &fs, &is)?;
         let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
         let keep_a = if keep { Some(&mut work_a[..n * d]) } else { None };
         pooling::unpool_parent(
@@ -764,13 +817,14 @@ fn run(
             &mut work_b[..n * d],
             keep_a,
             &fs,
+            &is,
         )?;
         timer.lap(Op::Unpooling);
         let (b0, b1) = model.dec_blocks[s];
         for (i, b) in model.blocks[b0..b1].iter().enumerate() {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(cfg, w, b, emb, unsafe { fs.slot(0) })?;
+            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slot(0) }, unsafe { is.slot(0) })?;
             block::run(&ctx, b, work_b, y, work_a, keep && i == 0, e, n, &lv.kmap, order, timer)?;
         }
         tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &work_b[..n * d], channels: d });

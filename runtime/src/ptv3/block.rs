@@ -9,36 +9,50 @@
 //! `x` is updated in place; `y` (`n x C`) holds the conv and attention
 //! outputs, `h` (`n x C`) the LayerNorm-ed attention input (and, on entry,
 //! the conv input when `conv_from_h`); everything else is per-worker scratch
-//! ([`scratch_len`]).
+//! ([`scratch_len`], and [`scratch_i8_len`] bytes for int8 layers). Every
+//! matrix product goes through `nn::linear::gemm_any`, so a layer runs on
+//! the GEMM of its stored precision.
 
 use super::layout::BlockW;
 use super::timing::{Op, Timer};
 use crate::error::Result;
-use crate::kernels::{gemm, gemm_scratch_len, Epilogue, Executor, PackedMatrix, PerWorker, SharedMut};
+use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
 use crate::nn::activation::gelu_inplace;
-use crate::nn::attention::{self, AttentionWeights};
-use crate::nn::linear::{par_rows, ROWS};
+use crate::nn::attention::{self, AttentionWeights, QkvData};
+use crate::nn::linear::{gemm_any, par_rows, ROWS};
 use crate::nn::norm::layer_norm_inplace;
 use crate::sparse::kernel_map::Neighbors;
-use crate::sparse::subm_conv::{self, ConvWeights};
+use crate::sparse::subm_conv;
 
 /// What every block of a forward pass shares.
 pub(crate) struct Ctx<'r> {
     pub exec: &'r dyn Executor,
+    /// The f32 weight region.
     pub w: &'r [f32],
+    /// The int8 weight region (empty in f32).
+    pub wi: &'r [i8],
     pub fs: &'r PerWorker<'r, f32>,
+    pub is: &'r PerWorker<'r, i8>,
     pub us: &'r PerWorker<'r, u32>,
     pub pre_norm: bool,
 }
 
 /// Per-worker f32 scratch of a block with `c` channels, `heads`, MLP width
-/// `hidden` and at most `p` points per patch.
-pub(crate) const fn scratch_len(c: usize, heads: usize, hidden: usize, p: usize) -> usize {
-    let conv = subm_conv::scratch_f32(3, c, c);
+/// `hidden` and at most `p` points per patch (`int8`: int8 cpe conv).
+pub(crate) const fn scratch_len(c: usize, heads: usize, hidden: usize, p: usize, int8: bool) -> usize {
+    let conv = if int8 { subm_conv::scratch_f32_int8(3, c, c) } else { subm_conv::scratch_f32(3, c, c) };
     let cpe = ROWS * c + gemm_scratch_len(c);
     let attn = attention::scratch_len(c, heads, p);
     let mlp = ROWS * c + ROWS * hidden + gemm_scratch_len(if hidden > c { hidden } else { c });
     max(max(conv, cpe), max(attn, mlp))
+}
+
+/// Per-worker i8 scratch bytes of an int8 block (`emb` = the `emb_proj`
+/// input width, 0 without one).
+pub(crate) const fn scratch_i8_len(c: usize, hidden: usize, emb: usize) -> usize {
+    let conv = subm_conv::scratch_i8(3, c);
+    let lin = gemm_i8_scratch_len(max(max(c, hidden), emb));
+    max(max(conv, lin), attention::scratch_i8_len(c))
 }
 
 const fn max(a: usize, b: usize) -> usize {
@@ -56,10 +70,6 @@ fn add_to_rows(rows: &mut [f32], e: &[f32]) {
             *v += *d;
         }
     }
-}
-
-fn lin<'w>(w: &'w [f32], l: &super::layout::LinW) -> (PackedMatrix<'w>, Option<&'w [f32]>) {
-    (PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }, l.b.map(|b| b.of(w)))
 }
 
 /// Runs block `b` on `x` (`n x C`). With `conv_from_h` the cpe convolution
@@ -81,7 +91,7 @@ pub(crate) fn run(
     order: &[u32],
     timer: &mut Timer,
 ) -> Result<()> {
-    let w = ctx.w;
+    let (w, wi) = (ctx.w, ctx.wi);
     let c = b.channels;
     let (x, y, h) = (&mut x[..n * c], &mut y[..n * c], &mut h[..n * c]);
     if let Some(e) = emb {
@@ -91,30 +101,21 @@ pub(crate) fn run(
         }
     }
     // 1. Conditional positional encoding.
-    let conv = ConvWeights { packed: b.cpe_conv.w.of(w), bias: b.cpe_conv.b.map(|s| s.of(w)), k: 3, cin: c, cout: c };
+    let conv = super::backbone::conv_weights(w, wi, &b.cpe_conv);
     let conv_in: &[f32] = if conv_from_h { h } else { x };
-    subm_conv::subm_conv(conv_in, nb, &conv, y, ctx.exec, ctx.fs, ctx.us)?;
+    subm_conv::subm_conv(conv_in, nb, &conv, y, ctx.exec, ctx.fs, ctx.is, ctx.us)?;
     timer.lap(Op::Conv);
-    let (lw, lb) = lin(w, &b.cpe_lin);
+    let cpe = super::backbone::linear(w, wi, &b.cpe_lin);
     let (lnw, lnb) = (b.cpe_ln.a.of(w), b.cpe_ln.b.of(w));
     {
         let xs = SharedMut::new(x);
         let y: &[f32] = y;
         par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
-            // SAFETY: rows r0..r0+m belong to this task; own scratch slot.
-            let (xr, s) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker)) };
+            // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
+            let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker), ctx.is.slot(worker)) };
             let (t, gs) = s.split_at_mut(ROWS * c);
             let t = &mut t[..m * c];
-            gemm(
-                m,
-                &y[r0 * c..(r0 + m) * c],
-                c,
-                &lw,
-                t,
-                c,
-                Epilogue { bias: lb, accumulate: false, c_rows: None, row_scale: None },
-                gs,
-            )?;
+            gemm_any(m, &y[r0 * c..(r0 + m) * c], c, &cpe.w, t, c, cpe.bias, false, gs, is)?;
             layer_norm_inplace(t, c, lnw, lnb);
             for (d, v) in xr.iter_mut().zip(t.iter()) {
                 *d += *v;
@@ -125,33 +126,22 @@ pub(crate) fn run(
     timer.lap(Op::CpeLinear);
     // 2. Serialized attention.
     let (n1w, n1b) = (b.norm1.a.of(w), b.norm1.b.of(w));
-    let aw = AttentionWeights {
-        qkv: b.qkv.w.of(w),
-        qkv_bias: b.qkv.b.map(|s| s.of(w)),
-        channels: c,
-        heads: b.heads,
-        scale: b.scale,
+    let qkv = match b.qkv.q {
+        Some(q) => QkvData::I8 { q: q.of(wi), scales: b.qkv.w.of(w) },
+        None => QkvData::F32(b.qkv.w.of(w)),
     };
+    let aw = AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale };
     let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };
-    attention::attention(ctx.exec, x, n, norm, order, b.patch, &aw, y, ctx.fs)?;
-    let (pw, pb) = lin(w, &b.proj);
+    attention::attention(ctx.exec, x, n, norm, order, b.patch, &aw, y, ctx.fs, ctx.is)?;
+    let proj = super::backbone::linear(w, wi, &b.proj);
     {
         let xs = SharedMut::new(&mut *x);
         let y: &[f32] = y;
         let pre = ctx.pre_norm;
         par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
-            // SAFETY: rows r0..r0+m belong to this task; own scratch slot.
-            let (xr, s) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker)) };
-            gemm(
-                m,
-                &y[r0 * c..(r0 + m) * c],
-                c,
-                &pw,
-                xr,
-                c,
-                Epilogue { bias: pb, accumulate: true, c_rows: None, row_scale: None },
-                s,
-            )?;
+            // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
+            let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker), ctx.is.slot(worker)) };
+            gemm_any(m, &y[r0 * c..(r0 + m) * c], c, &proj.w, xr, c, proj.bias, true, s, is)?;
             if !pre {
                 layer_norm_inplace(xr, c, n1w, n1b);
             }
@@ -161,14 +151,14 @@ pub(crate) fn run(
     timer.lap(Op::Attention);
     // 3. MLP.
     let (n2w, n2b) = (b.norm2.a.of(w), b.norm2.b.of(w));
-    let (f1w, f1b) = lin(w, &b.fc1);
-    let (f2w, f2b) = lin(w, &b.fc2);
+    let fc1 = super::backbone::linear(w, wi, &b.fc1);
+    let fc2 = super::backbone::linear(w, wi, &b.fc2);
     let hidden = b.fc1.out;
     let xs = SharedMut::new(x);
     let pre = ctx.pre_norm;
     let r = par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
-        // SAFETY: rows r0..r0+m belong to this task; own scratch slot.
-        let (xr, s) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker)) };
+        // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
+        let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker), ctx.is.slot(worker)) };
         let (h, s) = s.split_at_mut(ROWS * c);
         let (hid, gs) = s.split_at_mut(ROWS * hidden);
         let (h, hid) = (&mut h[..m * c], &mut hid[..m * hidden]);
@@ -176,9 +166,9 @@ pub(crate) fn run(
         if pre {
             layer_norm_inplace(h, c, n2w, n2b);
         }
-        gemm(m, h, c, &f1w, hid, hidden, Epilogue { bias: f1b, accumulate: false, c_rows: None, row_scale: None }, gs)?;
+        gemm_any(m, h, c, &fc1.w, hid, hidden, fc1.bias, false, gs, is)?;
         gelu_inplace(hid);
-        gemm(m, hid, hidden, &f2w, xr, c, Epilogue { bias: f2b, accumulate: true, c_rows: None, row_scale: None }, gs)?;
+        gemm_any(m, hid, hidden, &fc2.w, xr, c, fc2.bias, true, gs, is)?;
         if !pre {
             layer_norm_inplace(xr, c, n2w, n2b);
         }

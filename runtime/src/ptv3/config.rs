@@ -386,6 +386,22 @@ impl Ptv3Config {
     }
 }
 
+/// How the backbone stores and multiplies its weight matrices.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Precision {
+    /// Every weight packed f32, f32 GEMM (bit-exact with the goldens).
+    #[default]
+    F32,
+    /// Every Linear (except the one-row sigma-embedding MLP) and every block
+    /// cpe SubMConv3d stored as packed int8 with per-output-channel f32
+    /// scales and run on the int8 GEMM (activations quantized per row,
+    /// int32 sums, f32 epilogue). The stem conv and the heads stay f32, as
+    /// an int8 export keeps them (docs/blob-format.md); norms, softmax,
+    /// GELU and the attention scores are f32 in both modes.
+    Int8,
+}
+
 /// Run-time limits the arena is planned for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Limits {
@@ -397,12 +413,14 @@ pub struct Limits {
     pub grid: Option<[u32; 3]>,
     /// Most workers of the executor passed to `forward` (per-worker scratch).
     pub threads: usize,
+    /// Weight storage and GEMM precision (changes the weight bytes and scratch).
+    pub precision: Precision,
 }
 
 impl Limits {
-    /// `max_points` points, no grid bound, one thread.
+    /// `max_points` points, no grid bound, one thread, f32.
     pub const fn points(max_points: usize) -> Self {
-        Limits { max_points, grid: None, threads: 1 }
+        Limits { max_points, grid: None, threads: 1, precision: Precision::F32 }
     }
 
     /// Capacity (points) of every level `0..stages` of `cfg`.
@@ -466,7 +484,7 @@ mod tests {
 
     #[test]
     fn grid_bounds_the_levels() {
-        let l = Limits { max_points: 45_000, grid: Some([150, 150, 100]), threads: 2 };
+        let l = Limits { max_points: 45_000, grid: Some([150, 150, 100]), threads: 2, precision: Precision::F32 };
         let caps = l.level_capacities(&Ptv3Config::ours_m());
         assert_eq!(&caps[..], &[45_000, 45_000, 38 * 38 * 25, 19 * 19 * 13, 10 * 10 * 7]);
         let caps = Limits::points(1000).level_capacities(&Ptv3Config::ours_m());

@@ -3,8 +3,14 @@
 //! stages from the deepest) and asks a [`Sink`] for each one. The planner,
 //! the checkpoint checker and the loader are three sinks over the same walk,
 //! so they cannot disagree about names, shapes or the packed layout.
+//!
+//! Weights live in two regions: packed f32 (spans in floats) and, with
+//! [`Precision::Int8`], packed int8 (spans in bytes). An int8 layer's
+//! `q` span is its packed int8 matrix and its `w` span (f32 region) its
+//! per-output-channel scales. Which modules are int8 is decided here, by
+//! name ([`keeps_f32`]), for all sinks at once.
 
-use super::config::{Ptv3Config, MAX_BLOCKS, MAX_HEADS, MAX_STAGES};
+use super::config::{Precision, Ptv3Config, MAX_BLOCKS, MAX_HEADS, MAX_STAGES};
 use crate::error::{Error, Result};
 use core::fmt::Write;
 use heapless::{String, Vec};
@@ -12,32 +18,43 @@ use heapless::{String, Vec};
 /// Longest module path (without prefix) the walk builds.
 pub const MAX_NAME: usize = 96;
 
-/// A range of the packed weight region, in floats (64-byte aligned start).
+/// A range of a packed weight region (64-byte aligned start): in floats of
+/// the f32 region, or in bytes of the int8 region (`q` spans).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Span {
-    /// First float.
+    /// First element.
     pub off: u32,
-    /// Floats.
+    /// Elements.
     pub len: u32,
 }
 
 impl Span {
-    /// The floats of this span in `w`.
-    pub fn of<'w>(&self, w: &'w [f32]) -> &'w [f32] {
+    /// The elements of this span in `w`.
+    pub fn of<'w, T>(&self, w: &'w [T]) -> &'w [T] {
         &w[self.off as usize..(self.off + self.len) as usize]
     }
 
-    /// The floats of this span in `w`, mutable.
-    pub fn of_mut<'w>(&self, w: &'w mut [f32]) -> &'w mut [f32] {
+    /// The elements of this span in `w`, mutable.
+    pub fn of_mut<'w, T>(&self, w: &'w mut [T]) -> &'w mut [T] {
         &mut w[self.off as usize..(self.off + self.len) as usize]
     }
+}
+
+/// Modules that stay f32 in [`Precision::Int8`], as an int8 export keeps
+/// them (tools `keeps_f32_in_int8`): the stem conv (it sees the raw inputs
+/// and Stage II's noisy `x`), the output heads, and the sigma-embedding MLP
+/// (one row per forward, nothing to gain).
+pub fn keeps_f32(module: &str) -> bool {
+    module.contains("embedding.stem.conv") || module.ends_with("_head") || module.contains("sigma_embed.")
 }
 
 /// A linear layer `[out, in]` (+ bias).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct LinW {
-    /// Packed weight.
+    /// Packed f32 weight, or the `out` scales of an int8 weight.
     pub w: Span,
+    /// Packed int8 weight (bytes of the int8 region), if int8.
+    pub q: Option<Span>,
     /// Bias.
     pub b: Option<Span>,
     /// Output features.
@@ -49,8 +66,11 @@ pub struct LinW {
 /// A submanifold convolution.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ConvW {
-    /// Packed weight (`sparse::subm_conv::pack`).
+    /// Packed f32 weight (`sparse::subm_conv::pack`), or the `cout` scales
+    /// of an int8 weight.
     pub w: Span,
+    /// Packed int8 weight (`sparse::subm_conv::pack_i8`), if int8.
+    pub q: Option<Span>,
     /// Bias.
     pub b: Option<Span>,
     /// Kernel size.
@@ -73,8 +93,11 @@ pub struct NormW {
 /// Per-head packed qkv projection.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct QkvW {
-    /// `nn::attention::pack_qkv` weights.
+    /// `nn::attention::pack_qkv` weights, or the `3 C` reordered scales of
+    /// an int8 weight.
     pub w: Span,
+    /// `nn::attention::pack_qkv_i8` weights, if int8.
+    pub q: Option<Span>,
     /// Reordered bias.
     pub b: Option<Span>,
 }
@@ -291,16 +314,46 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
     Ok(m)
 }
 
-/// Assigns spans in walk order (each rounded up to 16 floats = 64 bytes).
+/// Assigns spans in walk order (each rounded up to 16 floats = 64 bytes in
+/// the f32 region, 64 bytes in the int8 region).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Layout {
     /// Floats assigned so far.
     pub cursor: usize,
-    /// Largest raw tensor (floats), for the loader's staging buffer.
+    /// Bytes of the int8 region assigned so far.
+    pub i8_cursor: usize,
+    /// Staging floats the loader needs (largest raw tensor, plus the int8
+    /// conversion's room: [`staging_qkv_i8`], [`staging_conv_i8`]).
     pub staging: usize,
+    /// Which precision the int8-capable modules get.
+    pub precision: Precision,
+}
+
+/// Staging floats of an int8 qkv projection loaded by `weights::LoadSink`:
+/// the raw `3C x C` values (an int8 source's bytes land at their start),
+/// one head's reordered int8 rows (`3 C D` bytes) and `3 C` scales.
+pub const fn staging_qkv_i8(c: usize, heads: usize) -> usize {
+    let d = match c.checked_div(heads) {
+        Some(d) => d,
+        None => 0,
+    };
+    3 * c * c + (3 * d * c).div_ceil(4) + 3 * c
+}
+
+/// Staging floats of an int8 conv loaded by `weights::LoadSink`: the raw
+/// values, one offset's `cin` values of a channel plus the channel maximum
+/// (f32), their quantized bytes, one `cout x cin` int8 block and the `cout`
+/// channel maxima.
+pub const fn staging_conv_i8(k: usize, cin: usize, cout: usize) -> usize {
+    k * k * k * cin * cout + (cin + 1) + (cin + 1).div_ceil(4) + (cout * cin).div_ceil(4) + cout
 }
 
 impl Layout {
+    /// An empty layout for `precision`.
+    pub const fn new(precision: Precision) -> Self {
+        Layout { cursor: 0, i8_cursor: 0, staging: 0, precision }
+    }
+
     /// A span of `len` floats (offsets saturate at `u32::MAX`; the planner
     /// rejects such sizes).
     pub fn take(&mut self, len: usize) -> Span {
@@ -309,22 +362,44 @@ impl Layout {
         s
     }
 
+    /// A span of `len` bytes of the int8 region (offsets saturate likewise).
+    pub fn take_i8(&mut self, len: usize) -> Span {
+        let s = Span { off: self.i8_cursor.min(u32::MAX as usize) as u32, len: len.min(u32::MAX as usize) as u32 };
+        self.i8_cursor = self.i8_cursor.saturating_add(len.div_ceil(64) * 64);
+        s
+    }
+
     /// Notes a raw tensor of `len` floats.
     pub fn stage(&mut self, len: usize) {
         self.staging = self.staging.max(len);
     }
 
+    /// Whether `module` is stored as int8 in this layout.
+    pub fn is_int8(&self, module: &str) -> bool {
+        self.precision == Precision::Int8 && !keeps_f32(module)
+    }
+
     /// The spans (and staging needs) of a linear layer.
-    pub fn linear(&mut self, out: usize, inp: usize, bias: bool) -> LinW {
+    pub fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> LinW {
+        if self.is_int8(module) {
+            self.stage(out * inp);
+            let q = Some(self.take_i8(crate::kernels::packed_i8_len(out, inp)));
+            return LinW { w: self.take(out), q, b: bias.then(|| self.take(out)), out, inp };
+        }
         self.stage(out * inp);
-        LinW { w: self.take(crate::kernels::packed_len(out, inp)), b: bias.then(|| self.take(out)), out, inp }
+        LinW { w: self.take(crate::kernels::packed_len(out, inp)), q: None, b: bias.then(|| self.take(out)), out, inp }
     }
 
     /// The spans of a conv.
-    pub fn conv(&mut self, k: usize, cin: usize, cout: usize, bias: bool) -> ConvW {
+    pub fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> ConvW {
+        if self.is_int8(module) {
+            self.stage(staging_conv_i8(k, cin, cout));
+            let q = Some(self.take_i8(crate::sparse::subm_conv::packed_i8_len(k, cin, cout)));
+            return ConvW { w: self.take(cout), q, b: bias.then(|| self.take(cout)), k, cin, cout };
+        }
         self.stage(k * k * k * cin * cout);
         let w = self.take(crate::sparse::subm_conv::packed_len(k, cin, cout));
-        ConvW { w, b: bias.then(|| self.take(cout)), k, cin, cout }
+        ConvW { w, q: None, b: bias.then(|| self.take(cout)), k, cin, cout }
     }
 
     /// The spans of a norm.
@@ -334,18 +409,24 @@ impl Layout {
     }
 
     /// The spans of a qkv projection.
-    pub fn qkv(&mut self, c: usize, heads: usize, bias: bool) -> QkvW {
+    pub fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> QkvW {
+        if self.is_int8(module) {
+            self.stage(staging_qkv_i8(c, heads));
+            let q = Some(self.take_i8(crate::nn::attention::qkv_packed_i8_len(c, heads)));
+            return QkvW { w: self.take(3 * c), q, b: bias.then(|| self.take(3 * c)) };
+        }
         self.stage(3 * c * c);
-        QkvW { w: self.take(crate::nn::attention::qkv_packed_len(c, heads)), b: bias.then(|| self.take(3 * c)) }
+        let w = self.take(crate::nn::attention::qkv_packed_len(c, heads));
+        QkvW { w, q: None, b: bias.then(|| self.take(3 * c)) }
     }
 }
 
 impl Sink for Layout {
-    fn linear(&mut self, _: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
-        Ok(Layout::linear(self, out, inp, bias))
+    fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
+        Ok(Layout::linear(self, module, out, inp, bias))
     }
-    fn conv(&mut self, _: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
-        Ok(Layout::conv(self, k, cin, cout, bias))
+    fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
+        Ok(Layout::conv(self, module, k, cin, cout, bias))
     }
     fn layer_norm(&mut self, _: &str, c: usize) -> Result<NormW> {
         Ok(self.norm(c))
@@ -353,7 +434,7 @@ impl Sink for Layout {
     fn batch_norm(&mut self, _: &str, c: usize) -> Result<NormW> {
         Ok(self.norm(c))
     }
-    fn qkv(&mut self, _: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
-        Ok(Layout::qkv(self, c, heads, bias))
+    fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
+        Ok(Layout::qkv(self, module, c, heads, bias))
     }
 }

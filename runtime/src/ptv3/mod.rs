@@ -9,6 +9,6 @@ pub mod timing;
 pub mod weights;
 
 pub use backbone::{Backbone, GridCoord, PlanBreakdown, Stage, Tap};
-pub use config::{DecoderCpe, Head, HeadKind, Limits, Ptv3Config};
+pub use config::{DecoderCpe, Head, HeadKind, Limits, Precision, Ptv3Config};
 pub use timing::{Op, OpTimes};
 pub use weights::{check_weights, LoadOptions, WeightReport, WeightSource};

@@ -11,7 +11,7 @@
 //! layout; a shape that fits both needs [`LoadOptions::conv_layout`].
 
 use super::config::Ptv3Config;
-use super::layout::{self, ConvW, Layout, LinW, NormW, QkvW, Sink, MAX_NAME};
+use super::layout::{self, ConvW, Layout, LinW, NormW, QkvW, Sink, Span, MAX_NAME};
 use crate::error::{check_finite, Error, Result};
 use crate::sparse::subm_conv::{self, ConvLayout};
 use core::fmt::{self, Write};
@@ -84,6 +84,16 @@ pub trait WeightSource {
     fn read(&self, name: &str, out: &mut [f32]) -> Result<()>;
     /// Calls `f` once with every tensor name the source holds.
     fn visit_names(&self, f: &mut dyn FnMut(&str));
+    /// Writes tensor `name` as the source stores it in int8, if it does:
+    /// `q` (the tensor's element count, row-major in its stored shape, values
+    /// in `[-127, 127]`) and `scales` (one per `shape[0]` row; an element is
+    /// `q * scales[row]`). Returns `Ok(true)` when filled from stored int8,
+    /// `Ok(false)` (the default) when the source holds no int8 form; the
+    /// loader then quantizes [`WeightSource::read`]'s values itself.
+    fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> Result<bool> {
+        let _ = (name, q, scales);
+        Ok(false)
+    }
 }
 
 /// How to map checkpoint names and layouts.
@@ -257,7 +267,7 @@ impl Sink for CheckSink<'_> {
         if bias {
             self.want(module, "bias", &[out])?;
         }
-        Ok(self.layout.linear(out, inp, bias))
+        Ok(self.layout.linear(module, out, inp, bias))
     }
     fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
         let n = full_name(self.opts.prefix, module, "weight")?;
@@ -272,7 +282,7 @@ impl Sink for CheckSink<'_> {
         if bias {
             self.want(module, "bias", &[cout])?;
         }
-        Ok(self.layout.conv(k, cin, cout, bias))
+        Ok(self.layout.conv(module, k, cin, cout, bias))
     }
     fn layer_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
         self.want(module, "weight", &[c])?;
@@ -295,7 +305,7 @@ impl Sink for CheckSink<'_> {
         if bias {
             self.want(module, "bias", &[3 * c])?;
         }
-        Ok(self.layout.qkv(c, heads, bias))
+        Ok(self.layout.qkv(module, c, heads, bias))
     }
 }
 
@@ -319,11 +329,11 @@ impl NameSink<'_> {
 impl Sink for NameSink<'_> {
     fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
         self.test(module, if bias { &["weight", "bias"] } else { &["weight"] });
-        Ok(self.layout.linear(out, inp, bias))
+        Ok(self.layout.linear(module, out, inp, bias))
     }
     fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
         self.test(module, if bias { &["weight", "bias"] } else { &["weight"] });
-        Ok(self.layout.conv(k, cin, cout, bias))
+        Ok(self.layout.conv(module, k, cin, cout, bias))
     }
     fn layer_norm(&mut self, module: &str, c: usize) -> Result<NormW> {
         self.test(module, &["weight", "bias"]);
@@ -336,7 +346,7 @@ impl Sink for NameSink<'_> {
     }
     fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
         self.test(module, if bias { &["weight", "bias"] } else { &["weight"] });
-        Ok(self.layout.qkv(c, heads, bias))
+        Ok(self.layout.qkv(module, c, heads, bias))
     }
 }
 
@@ -478,16 +488,143 @@ impl fmt::Display for WeightReport {
     }
 }
 
-/// Reads and packs every tensor into the weight region (after a clean check).
+/// Reads and packs every tensor into the weight regions (after a clean
+/// check). Int8 layers (the layout's `q` spans) take a source's stored int8
+/// values as they are ([`WeightSource::read_i8`]) or quantize its f32 values
+/// per output channel (`kernels::quantize_weights`' rule: the same bytes for
+/// every layer shape and conv layout).
 pub(crate) struct LoadSink<'a> {
     pub src: &'a dyn WeightSource,
     pub opts: LoadOptions<'a>,
     pub weights: &'a mut [f32],
+    pub weights_i8: &'a mut [i8],
     pub staging: &'a mut [f32],
     pub layout: Layout,
 }
 
+/// The first `len` floats of `staging`, or the capacity error.
+fn stage_part(staging: &mut [f32], len: usize) -> Result<&mut [f32]> {
+    let capacity = staging.len();
+    staging.get_mut(..len).ok_or(Error::CapacityExceeded { what: "weight staging", capacity })
+}
+
+/// `x` viewed as bytes.
+fn as_bytes(x: &mut [f32]) -> Result<&mut [i8]> {
+    bytemuck::try_cast_slice_mut(x).map_err(|_| Error::WeightRead { reason: "staging cast" })
+}
+
+/// Checks stored int8 scales (finite, not negative).
+fn check_scales(s: &[f32]) -> Result<()> {
+    check_finite("weight scales", s)?;
+    match s.iter().position(|&v| v < 0.0) {
+        Some(i) => Err(Error::BadValue { what: "weight scales", index: i, kind: crate::error::BadValue::Negative }),
+        None => Ok(()),
+    }
+}
+
 impl LoadSink<'_> {
+    /// An int8 linear layer's weight into `q` (packed) and `l.w` (scales).
+    fn linear_i8(&mut self, module: &str, l: &LinW, q: Span) -> Result<()> {
+        let (out, inp) = (l.out, l.inp);
+        let len = out * inp;
+        let n = full_name(self.opts.prefix, module, "weight")?;
+        let vals = stage_part(self.staging, len)?;
+        let scales = l.w.of_mut(self.weights);
+        let dst = q.of_mut(self.weights_i8);
+        let bytes = &mut as_bytes(vals)?[..len];
+        if self.src.read_i8(&n, bytes, scales)? {
+            check_scales(scales)?;
+            return crate::kernels::pack_weights_i8(bytes, out, inp, inp, dst);
+        }
+        self.src.read(&n, vals)?;
+        check_finite("weights", vals)?;
+        crate::kernels::quantize_weights(vals, out, inp, inp, dst, scales)
+    }
+
+    /// An int8 qkv weight (staging: `layout::staging_qkv_i8`).
+    fn qkv_i8(&mut self, module: &str, c: usize, heads: usize, w: &QkvW, q: Span) -> Result<()> {
+        let d = c / heads;
+        let len = 3 * c * c;
+        let tq = 3 * d * c;
+        let n = full_name(self.opts.prefix, module, "weight")?;
+        let all = stage_part(self.staging, layout::staging_qkv_i8(c, heads))?;
+        let (vals, rest) = all.split_at_mut(len);
+        let (tmp, sc) = rest.split_at_mut(tq.div_ceil(4));
+        let tmp = &mut as_bytes(tmp)?[..tq];
+        let sc = &mut sc[..3 * c];
+        let scales = w.w.of_mut(self.weights);
+        let dst = q.of_mut(self.weights_i8);
+        if self.src.read_i8(&n, &mut as_bytes(vals)?[..len], sc)? {
+            check_scales(sc)?;
+            return crate::nn::attention::pack_qkv_i8(&as_bytes(vals)?[..len], sc, c, heads, dst, scales, tmp);
+        }
+        self.src.read(&n, vals)?;
+        check_finite("weights", vals)?;
+        // Head h's rows (q_h, k_h, v_h) quantized into one block, then packed.
+        let per = crate::kernels::packed_i8_len(3 * d, c);
+        for (h, dst) in dst.chunks_exact_mut(per).take(heads).enumerate() {
+            for t in 0..3 {
+                let r0 = t * c + h * d;
+                let s0 = h * 3 * d + t * d;
+                let block = &mut tmp[t * d * c..(t + 1) * d * c];
+                crate::kernels::quantize_rows(d, &vals[r0 * c..], c, c, block, c, &mut scales[s0..s0 + d])?;
+            }
+            crate::kernels::pack_weights_i8(tmp, 3 * d, c, c, dst)?;
+        }
+        Ok(())
+    }
+
+    /// An int8 conv weight (staging: `layout::staging_conv_i8`).
+    fn conv_i8(&mut self, module: &str, c: &ConvW, q: Span, lay: ConvLayout) -> Result<()> {
+        let (k, cin, cout) = (c.k, c.cin, c.cout);
+        let k3 = k * k * k;
+        let (len, width) = (k3 * cin * cout, k3 * cin);
+        let seg = cin;
+        let n = full_name(self.opts.prefix, module, "weight")?;
+        let all = stage_part(self.staging, layout::staging_conv_i8(k, cin, cout))?;
+        let (vals, rest) = all.split_at_mut(len);
+        let (row, rest) = rest.split_at_mut(seg + 1);
+        let (qrow, rest) = rest.split_at_mut((seg + 1).div_ceil(4));
+        let (block, maxes) = rest.split_at_mut((cout * seg).div_ceil(4));
+        let (qrow, block, maxes) =
+            (&mut as_bytes(qrow)?[..seg + 1], &mut as_bytes(block)?[..cout * seg], &mut maxes[..cout]);
+        let scales = c.w.of_mut(self.weights);
+        let dst = q.of_mut(self.weights_i8);
+        // Stored int8 is in the spconv 2 layout of its shape (the blob's).
+        if lay == ConvLayout::Spconv2 && self.src.read_i8(&n, &mut as_bytes(vals)?[..len], scales)? {
+            check_scales(scales)?;
+            return subm_conv::pack_i8(&as_bytes(vals)?[..len], k, cin, cout, dst);
+        }
+        self.src.read(&n, vals)?;
+        check_finite("weights", vals)?;
+        // Element (co, col) of the `[cout x k^3 cin]` matrix, col = o cin + ci.
+        let at = |co: usize, col: usize| match lay {
+            ConvLayout::Spconv2 => vals[co * width + col],
+            ConvLayout::Spconv1 => vals[col * cout + co],
+        };
+        // Channel maxima (integer maximum of |x|'s bits, as the kernels take it).
+        for (co, m) in maxes.iter_mut().enumerate() {
+            let bits = (0..width).fold(0u32, |b, col| b.max(at(co, col).to_bits() & 0x7fff_ffff));
+            *m = f32::from_bits(bits);
+        }
+        // Each offset's values of a channel are quantized with the channel
+        // maximum appended, which gives the whole channel's scale and exactly
+        // the bytes `quantize_weights` gives for the full row.
+        let per = crate::kernels::packed_i8_len(cout, cin);
+        for (sg, dst) in dst.chunks_exact_mut(per).take(k3).enumerate() {
+            for co in 0..cout {
+                for (i, r) in row[..seg].iter_mut().enumerate() {
+                    *r = at(co, sg * seg + i);
+                }
+                row[seg] = maxes[co];
+                crate::kernels::quantize_rows(1, row, seg + 1, seg + 1, qrow, seg + 1, &mut scales[co..co + 1])?;
+                block[co * seg..(co + 1) * seg].copy_from_slice(&qrow[..seg]);
+            }
+            crate::kernels::pack_weights_i8(block, cout, seg, seg, dst)?;
+        }
+        Ok(())
+    }
+
     fn read(&mut self, module: &str, leaf: &str, len: usize, to_staging_at: Option<usize>) -> Result<()> {
         let n = full_name(self.opts.prefix, module, leaf)?;
         let capacity = self.staging.len();
@@ -508,23 +645,31 @@ impl LoadSink<'_> {
 
 impl Sink for LoadSink<'_> {
     fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
-        let l = self.layout.linear(out, inp, bias);
-        self.read(module, "weight", out * inp, Some(0))?;
-        crate::kernels::pack_nk(&self.staging[..out * inp], out, inp, inp, l.w.of_mut(self.weights));
+        let l = self.layout.linear(module, out, inp, bias);
+        if let Some(q) = l.q {
+            self.linear_i8(module, &l, q)?;
+        } else {
+            self.read(module, "weight", out * inp, Some(0))?;
+            crate::kernels::pack_nk(&self.staging[..out * inp], out, inp, inp, l.w.of_mut(self.weights));
+        }
         if let Some(b) = l.b {
             self.read_into(module, "bias", b)?;
         }
         Ok(l)
     }
     fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
-        let c = self.layout.conv(k, cin, cout, bias);
+        let c = self.layout.conv(module, k, cin, cout, bias);
         let n = full_name(self.opts.prefix, module, "weight")?;
         let found = self.src.dims(&n).ok_or(Error::WeightRead { reason: "tensor vanished after the check" })?;
         let lay = conv_layout_of(found, k, cin, cout, self.opts.conv_layout)
             .map_err(|_| Error::WeightRead { reason: "conv layout changed after the check" })?;
-        let len = k * k * k * cin * cout;
-        self.read(module, "weight", len, Some(0))?;
-        subm_conv::pack(&self.staging[..len], lay, k, cin, cout, c.w.of_mut(self.weights));
+        if let Some(q) = c.q {
+            self.conv_i8(module, &c, q, lay)?;
+        } else {
+            let len = k * k * k * cin * cout;
+            self.read(module, "weight", len, Some(0))?;
+            subm_conv::pack(&self.staging[..len], lay, k, cin, cout, c.w.of_mut(self.weights));
+        }
         if let Some(b) = c.b {
             self.read_into(module, "bias", b)?;
         }
@@ -555,9 +700,13 @@ impl Sink for LoadSink<'_> {
         Ok(w)
     }
     fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
-        let q = self.layout.qkv(c, heads, bias);
-        self.read(module, "weight", 3 * c * c, Some(0))?;
-        crate::nn::attention::pack_qkv(&self.staging[..3 * c * c], None, c, heads, q.w.of_mut(self.weights), None);
+        let q = self.layout.qkv(module, c, heads, bias);
+        if let Some(qs) = q.q {
+            self.qkv_i8(module, c, heads, &q, qs)?;
+        } else {
+            self.read(module, "weight", 3 * c * c, Some(0))?;
+            crate::nn::attention::pack_qkv(&self.staging[..3 * c * c], None, c, heads, q.w.of_mut(self.weights), None);
+        }
         if let Some(b) = q.b {
             self.read(module, "bias", 3 * c, Some(0))?;
             let d = c / heads;
@@ -591,15 +740,15 @@ struct CountSink {
 }
 
 impl Sink for CountSink {
-    fn linear(&mut self, _: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
+    fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
         self.c.tensors += 1 + bias as usize;
         self.c.parameters += out * inp + if bias { out } else { 0 };
-        Ok(self.layout.linear(out, inp, bias))
+        Ok(self.layout.linear(module, out, inp, bias))
     }
-    fn conv(&mut self, _: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
+    fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
         self.c.tensors += 1 + bias as usize;
         self.c.parameters += k * k * k * cin * cout + if bias { cout } else { 0 };
-        Ok(self.layout.conv(k, cin, cout, bias))
+        Ok(self.layout.conv(module, k, cin, cout, bias))
     }
     fn layer_norm(&mut self, _: &str, c: usize) -> Result<NormW> {
         self.c.tensors += 2;
@@ -612,9 +761,9 @@ impl Sink for CountSink {
         self.c.buffers += 2 * c;
         Ok(self.layout.norm(c))
     }
-    fn qkv(&mut self, m: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
-        self.linear(m, 3 * c, c, bias)?;
-        Ok(self.layout.qkv(c, heads, bias))
+    fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
+        self.linear(module, 3 * c, c, bias)?;
+        Ok(self.layout.qkv(module, c, heads, bias))
     }
 }
 
@@ -645,14 +794,14 @@ pub fn visit_expected(cfg: &Ptv3Config, f: &mut dyn FnMut(&str, Dims)) -> Result
             if bias {
                 self.t(m, "bias", &[out])?;
             }
-            Ok(self.layout.linear(out, inp, bias))
+            Ok(self.layout.linear(m, out, inp, bias))
         }
         fn conv(&mut self, m: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
             self.t(m, "weight", &[cout, k, k, k, cin])?;
             if bias {
                 self.t(m, "bias", &[cout])?;
             }
-            Ok(self.layout.conv(k, cin, cout, bias))
+            Ok(self.layout.conv(m, k, cin, cout, bias))
         }
         fn layer_norm(&mut self, m: &str, c: usize) -> Result<NormW> {
             self.t(m, "weight", &[c])?;
@@ -670,7 +819,7 @@ pub fn visit_expected(cfg: &Ptv3Config, f: &mut dyn FnMut(&str, Dims)) -> Result
             if bias {
                 self.t(m, "bias", &[3 * c])?;
             }
-            Ok(self.layout.qkv(c, heads, bias))
+            Ok(self.layout.qkv(m, c, heads, bias))
         }
     }
     let mut v = Visit { f, layout: Layout::default() };

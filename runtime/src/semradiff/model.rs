@@ -22,7 +22,7 @@ use crate::kernels::Executor;
 use crate::nn::activation::sigmoid;
 use crate::ptv3::backbone::{PlanBreakdown, Tap};
 use crate::ptv3::weights::{LoadOptions, WeightSource};
-use crate::ptv3::{Backbone, HeadKind, Limits, Ptv3Config};
+use crate::ptv3::{Backbone, HeadKind, Limits, Precision, Ptv3Config};
 use crate::radar::{CartesianGrid, PreprocessConfig};
 
 /// Tensor-name prefix of Stage I.
@@ -134,12 +134,15 @@ pub struct ModelLimits {
     pub threads: usize,
     /// Longest EDM schedule (`edm:N`) a run may ask for.
     pub max_edm_steps: usize,
+    /// Weight precision of both backbones ([`Precision::Int8`]: int8 block
+    /// layers; heads, stems and the sigma embedding stay f32).
+    pub precision: Precision,
 }
 
 impl ModelLimits {
-    /// The limits of a pipeline on `cfg`: M voxels, `threads` workers, EDM up to 40 steps.
+    /// The limits of a pipeline on `cfg`: M voxels, `threads` workers, EDM up to 40 steps, f32.
     pub fn for_config(cfg: &ModelConfig, threads: usize) -> Self {
-        ModelLimits { max_voxels: cfg.max_voxels(), threads, max_edm_steps: 40 }
+        ModelLimits { max_voxels: cfg.max_voxels(), threads, max_edm_steps: 40, precision: Precision::F32 }
     }
 
     fn backbone(&self, grid: &CartesianGrid) -> Limits {
@@ -148,6 +151,7 @@ impl ModelLimits {
             max_points: self.max_voxels,
             grid: Some([g[0] as u32, g[1] as u32, g[2] as u32]),
             threads: self.threads,
+            precision: self.precision,
         }
     }
 }

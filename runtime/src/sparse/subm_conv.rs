@@ -10,6 +10,15 @@
 //! * im2col path (small `k^3 C_in`, e.g. the 125-offset stem on 2 channels):
 //!   gather all offsets of a point into one zero-filled row, one GEMM.
 //!
+//! Int8 weights ([`ConvData::I8`], per-output-channel scales over the whole
+//! `[out, k, k, k, in]` tensor) always take the per-offset path on the int8
+//! GEMM: each gathered neighbour row is quantized with its own scale (an
+//! im2col row would share one scale across all `k^3` neighbours, which cost
+//! about 1 % final label agreement on the tiny model), the products land in
+//! a per-worker block and are then written (centre offset) or added (the
+//! others, in the same order) to the scattered output rows, which is
+//! exactly what an accumulating epilogue would compute.
+//!
 //! Points are visited in the neighbour provider's preferred order (e.g.
 //! lexicographic for [`super::kernel_map::LexNeighbors`]), output rows
 //! scattered by the GEMM. Each output row depends only on its own inputs
@@ -18,7 +27,10 @@
 
 use super::kernel_map::{Neighbors, NONE};
 use crate::error::{Error, Result};
-use crate::kernels::{self, gemm_scratch_len, Epilogue, Executor, MatA, PackedMatrix, PerWorker, Shape, SharedMut};
+use crate::kernels::{
+    self, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA, PackedI8, PackedMatrix,
+    PerWorker, Shape, SharedMut,
+};
 
 /// Output points per task.
 pub const ROWS: usize = 256;
@@ -67,11 +79,50 @@ pub fn pack(src: &[f32], layout: ConvLayout, k: usize, cin: usize, cout: usize, 
     }
 }
 
+/// Bytes of a packed int8 conv weight ([`pack_i8`]).
+pub const fn packed_i8_len(k: usize, cin: usize, cout: usize) -> usize {
+    k * k * k * kernels::packed_i8_len(cout, cin)
+}
+
+/// Packs an int8 conv weight `q` (spconv 2 layout `[out, k, k, k, in]`,
+/// row-major, values in `[-127, 127]`; its per-output-channel scales apply
+/// to every offset) into `out` ([`packed_i8_len`] bytes): one `[cout x cin]`
+/// matrix per offset.
+pub fn pack_i8(q: &[i8], k: usize, cin: usize, cout: usize, out: &mut [i8]) -> Result<()> {
+    let k3 = k * k * k;
+    if out.len() < packed_i8_len(k, cin, cout) {
+        return Err(Error::ShapeMismatch {
+            what: "subm_conv.packed_i8",
+            expected: packed_i8_len(k, cin, cout),
+            got: out.len(),
+        });
+    }
+    let per = kernels::packed_i8_len(cout, cin);
+    for (o, dst) in out.chunks_exact_mut(per).take(k3).enumerate() {
+        kernels::pack_weights_i8(q.get(o * cin..).unwrap_or(&[]), cout, cin, k3 * cin, dst)?;
+    }
+    Ok(())
+}
+
+/// A packed conv weight in either precision.
+#[derive(Clone, Copy, Debug)]
+pub enum ConvData<'a> {
+    /// [`packed_len`] floats from [`pack`].
+    F32(&'a [f32]),
+    /// [`packed_i8_len`] bytes from [`pack_i8`] and `cout` scales.
+    I8 {
+        /// Packed int8 matrices.
+        q: &'a [i8],
+        /// Per-output-channel scales.
+        scales: &'a [f32],
+    },
+}
+
 /// A packed convolution.
 #[derive(Clone, Copy, Debug)]
 pub struct ConvWeights<'a> {
-    /// [`packed_len`] floats from [`pack`].
-    pub packed: &'a [f32],
+    /// The packed weight.
+    pub packed: ConvData<'a>,
     /// `cout` floats, or none.
     pub bias: Option<&'a [f32]>,
     /// Kernel size.
@@ -99,6 +150,19 @@ pub const fn scratch_f32(k: usize, cin: usize, cout: usize) -> usize {
     }
 }
 
+/// Per-worker f32 scratch of a conv with int8 weights: the gathered rows
+/// and the product block.
+pub const fn scratch_f32_int8(k: usize, cin: usize, cout: usize) -> usize {
+    let _ = k;
+    ROWS * cin + ROWS * cout
+}
+
+/// Per-worker i8 scratch of a conv with int8 weights.
+pub const fn scratch_i8(k: usize, cin: usize) -> usize {
+    let _ = k;
+    gemm_i8_scratch_len(cin)
+}
+
 /// Per-worker u32 scratch of a conv.
 pub const fn scratch_u32(k: usize) -> usize {
     ROWS * k * k * k + 3 * ROWS
@@ -106,7 +170,10 @@ pub const fn scratch_u32(k: usize) -> usize {
 
 /// `out [n x cout] = conv(x [n x cin])` over the neighbour structure `nb`,
 /// visiting the points in `nb`'s preferred order (output rows scattered).
-/// Scratch: per worker [`scratch_f32`] floats and [`scratch_u32`] u32s.
+/// Scratch: per worker [`scratch_f32`] floats (int8 weights:
+/// [`scratch_f32_int8`] floats and [`scratch_i8`] bytes in `is`; `is` may be
+/// empty for f32 weights) and [`scratch_u32`] u32s.
+#[allow(clippy::too_many_arguments)]
 pub fn subm_conv(
     x: &[f32],
     nb: &dyn Neighbors,
@@ -114,6 +181,7 @@ pub fn subm_conv(
     out: &mut [f32],
     exec: &dyn Executor,
     fs: &PerWorker<'_, f32>,
+    is: &PerWorker<'_, i8>,
     us: &PerWorker<'_, u32>,
 ) -> Result<()> {
     let (k, cin, cout) = (w.k, w.cin, w.cout);
@@ -121,11 +189,21 @@ pub fn subm_conv(
     if nb.kernel() != k {
         return Err(Error::BadConfig { field: "subm_conv", reason: "kernel map and weights disagree on k" });
     }
+    let (w_got, w_need, f_need, i_need) = match w.packed {
+        ConvData::F32(p) => (p.len(), packed_len(k, cin, cout), scratch_f32(k, cin, cout), 0),
+        ConvData::I8 { q, scales } => {
+            if scales.len() < cout {
+                return Err(Error::ShapeMismatch { what: "subm_conv.scales", expected: cout, got: scales.len() });
+            }
+            (q.len(), packed_i8_len(k, cin, cout), scratch_f32_int8(k, cin, cout), scratch_i8(k, cin))
+        }
+    };
     for (what, got, need) in [
         ("subm_conv.x", x.len(), n * cin),
         ("subm_conv.out", out.len(), n * cout),
-        ("subm_conv.weight", w.packed.len(), packed_len(k, cin, cout)),
-        ("subm_conv.scratch", fs.stride(), scratch_f32(k, cin, cout)),
+        ("subm_conv.weight", w_got, w_need),
+        ("subm_conv.scratch", fs.stride(), f_need),
+        ("subm_conv.scratch_i8", is.stride(), i_need),
         ("subm_conv.scratch_u32", us.stride(), scratch_u32(k)),
     ] {
         if got < need {
@@ -147,7 +225,7 @@ pub fn subm_conv(
         let r0 = t * ROWS;
         let rows = ROWS.min(n - r0);
         // SAFETY: the worker's scratch slots are used by this task only.
-        let (f, u) = unsafe { (fs.slot(worker), us.slot(worker)) };
+        let (f, i, u) = unsafe { (fs.slot(worker), is.slot(worker), us.slot(worker)) };
         let (pts, u) = u.split_at_mut(ROWS);
         match order {
             Some(o) => pts[..rows].copy_from_slice(&o[r0..r0 + rows]),
@@ -160,10 +238,10 @@ pub fn subm_conv(
         let pts = &pts[..rows];
         // The points of this task (a run of a permutation, by the
         // `Neighbors` contract) own their output rows.
-        let r = if uses_im2col(k, cin) {
-            chunk_im2col(x, nb, w, pts, &shared, f, u)
-        } else {
-            chunk_offsets(x, nb, w, pts, &shared, f, u)
+        let r = match (w.packed, uses_im2col(k, cin)) {
+            (ConvData::F32(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
+            (ConvData::F32(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
+            (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(x, nb, w, q, scales, pts, &shared, f, i, u),
         };
         if r.is_err() {
             failed.store(true, core::sync::atomic::Ordering::Relaxed);
@@ -193,21 +271,13 @@ fn gemm_into(
     }
 }
 
-fn chunk_im2col(
-    x: &[f32],
-    nb: &dyn Neighbors,
-    w: &ConvWeights<'_>,
-    pts: &[u32],
-    out: &SharedMut<'_, f32>,
-    f: &mut [f32],
-    u: &mut [u32],
-) -> Result<()> {
-    let (k, cin, cout) = (w.k, w.cin, w.cout);
+/// The im2col rows of a chunk: row `r` holds the `k^3` neighbours of
+/// `pts[r]` (`cin` values each, zeros where a neighbour is absent).
+fn im2col_rows(x: &[f32], nb: &dyn Neighbors, w: &ConvWeights<'_>, pts: &[u32], g: &mut [f32], u: &mut [u32]) {
+    let (k, cin) = (w.k, w.cin);
     let k3 = k * k * k;
     let width = k3 * cin;
-    let rows = pts.len();
-    let (g, gs) = f.split_at_mut(ROWS * width);
-    let nbrs = &mut u[..rows * k3];
+    let nbrs = &mut u[..pts.len() * k3];
     nb.fill_chunk(pts, nbrs);
     for (r, nbr) in nbrs.chunks_exact(k3).enumerate() {
         let row = &mut g[r * width..(r + 1) * width];
@@ -220,43 +290,153 @@ fn chunk_im2col(
             }
         }
     }
-    let pm = PackedMatrix { data: w.packed, n: cout, k: width };
+}
+
+#[allow(clippy::too_many_arguments)]
+fn chunk_im2col(
+    x: &[f32],
+    nb: &dyn Neighbors,
+    w: &ConvWeights<'_>,
+    packed: &[f32],
+    pts: &[u32],
+    out: &SharedMut<'_, f32>,
+    f: &mut [f32],
+    u: &mut [u32],
+) -> Result<()> {
+    let (k, cin, cout) = (w.k, w.cin, w.cout);
+    let width = k * k * k * cin;
+    let rows = pts.len();
+    let (g, gs) = f.split_at_mut(ROWS * width);
+    im2col_rows(x, nb, w, pts, g, u);
+    let pm = PackedMatrix { data: packed, n: cout, k: width };
     let a = MatA { data: &g[..rows * width], ld: width, trans: false, rows: None };
     let epi = Epilogue { bias: w.bias, accumulate: false, c_rows: Some(pts), row_scale: None };
     gemm_into(rows, a, pm, out, cout, epi, gs)
 }
 
+/// Writes (`add == false`) or adds the `cout`-wide rows of `t` to the
+/// output rows `dst` (`C = v` / `C = C + v`, the GEMM epilogue's operations).
+fn scatter_rows(out: &SharedMut<'_, f32>, dst: &[u32], t: &[f32], cout: usize, add: bool) {
+    for (&p, src) in dst.iter().zip(t.chunks_exact(cout)) {
+        // SAFETY: every row in `dst` is a point of the calling task, and
+        // tasks hold disjoint points, so no other thread touches it.
+        let row = unsafe { out.part(p as usize * cout, cout) };
+        if add {
+            for (d, &v) in row.iter_mut().zip(src) {
+                *d += v;
+            }
+        } else {
+            row.copy_from_slice(src);
+        }
+    }
+}
+
+/// The pairs of offset `o` in a chunk: `src[..cnt]` neighbour rows of the
+/// output points `dst[..cnt]`; returns `cnt`.
+fn offset_pairs(nbrs: &[u32], k3: usize, o: usize, pts: &[u32], src: &mut [u32], dst: &mut [u32]) -> usize {
+    let mut cnt = 0;
+    for (r, &p) in pts.iter().enumerate() {
+        let j = nbrs[r * k3 + o];
+        if j != NONE {
+            src[cnt] = j;
+            dst[cnt] = p;
+            cnt += 1;
+        }
+    }
+    cnt
+}
+
+/// The order the per-offset paths visit the `k3` offsets: the centre
+/// (every point is its own neighbour) overwrites the rows first, the others
+/// accumulate in kernel order; the bias comes last.
+fn offset_order(k3: usize) -> impl Iterator<Item = usize> {
+    let center = k3 / 2;
+    (center..center + 1).chain(0..center).chain(center + 1..k3)
+}
+
+/// Splits the task's `u32` scratch into the chunk's neighbour table (filled,
+/// `pts.len() x k3`) and the `src` / `dst` pair lists of one offset; returns
+/// `(k3, centre offset, nbrs, src, dst)`.
+fn chunk_neighbors<'u>(
+    nb: &dyn Neighbors,
+    k: usize,
+    pts: &[u32],
+    u: &'u mut [u32],
+) -> (usize, usize, &'u [u32], &'u mut [u32], &'u mut [u32]) {
+    let k3 = k * k * k;
+    let (nbrs, rest) = u.split_at_mut(ROWS * k3);
+    let (src, dst) = rest.split_at_mut(ROWS);
+    nb.fill_chunk(pts, &mut nbrs[..pts.len() * k3]);
+    (k3, k3 / 2, nbrs, src, dst)
+}
+
+/// [`chunk_offsets`] with int8 weights: per offset the neighbour rows are
+/// copied into one block, multiplied into `t` and written / added to the
+/// output rows in the f32 path's order (centre, the others, bias last).
+#[allow(clippy::too_many_arguments)]
+fn chunk_offsets_i8(
+    x: &[f32],
+    nb: &dyn Neighbors,
+    w: &ConvWeights<'_>,
+    q: &[i8],
+    scales: &[f32],
+    pts: &[u32],
+    out: &SharedMut<'_, f32>,
+    f: &mut [f32],
+    is: &mut [i8],
+    u: &mut [u32],
+) -> Result<()> {
+    let (cin, cout) = (w.cin, w.cout);
+    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
+    let (g, t) = f.split_at_mut(ROWS * cin);
+    let per = kernels::packed_i8_len(cout, cin);
+    for o in offset_order(k3) {
+        let cnt = offset_pairs(nbrs, k3, o, pts, src, dst);
+        if cnt == 0 {
+            continue;
+        }
+        for (r, &j) in src[..cnt].iter().enumerate() {
+            g[r * cin..(r + 1) * cin].copy_from_slice(&x[j as usize * cin..(j as usize + 1) * cin]);
+        }
+        let pw = PackedI8 { data: q.get(o * per..(o + 1) * per).unwrap_or(&[]), scales, n: cout, k: cin };
+        let t = &mut t[..cnt * cout];
+        gemm_i8(cnt, &g[..cnt * cin], cin, &pw, t, cout, EpilogueI8::default(), is)?;
+        scatter_rows(out, &dst[..cnt], t, cout, o != center);
+    }
+    add_bias(out, w.bias, pts, cout);
+    Ok(())
+}
+
+/// `out[p] += bias` for the task's points (the per-offset paths add it last).
+fn add_bias(out: &SharedMut<'_, f32>, bias: Option<&[f32]>, pts: &[u32], cout: usize) {
+    if let Some(b) = bias {
+        for &p in pts {
+            // SAFETY: row p belongs to this task.
+            let row = unsafe { out.part(p as usize * cout, cout) };
+            for (d, s) in row.iter_mut().zip(b) {
+                *d += *s;
+            }
+        }
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 fn chunk_offsets(
     x: &[f32],
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
+    packed: &[f32],
     pts: &[u32],
     out: &SharedMut<'_, f32>,
     gs: &mut [f32],
     u: &mut [u32],
 ) -> Result<()> {
-    let (k, cin, cout) = (w.k, w.cin, w.cout);
-    let k3 = k * k * k;
-    let center = k3 / 2;
-    let rows = pts.len();
-    let (nbrs, rest) = u.split_at_mut(ROWS * k3);
-    let (src, dst) = rest.split_at_mut(ROWS);
-    nb.fill_chunk(pts, &mut nbrs[..rows * k3]);
+    let (cin, cout) = (w.cin, w.cout);
+    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
     let per = kernels::packed_len(cout, cin);
-    // The centre offset (every point is its own neighbour) overwrites the rows
-    // first; the other offsets accumulate in kernel order, the bias comes last.
-    let order = (center..center + 1).chain(0..center).chain(center + 1..k3);
-    for o in order {
-        let pm = PackedMatrix { data: &w.packed[o * per..(o + 1) * per], n: cout, k: cin };
-        let mut cnt = 0;
-        for r in 0..rows {
-            let j = nbrs[r * k3 + o];
-            if j != NONE {
-                src[cnt] = j;
-                dst[cnt] = pts[r];
-                cnt += 1;
-            }
-        }
+    for o in offset_order(k3) {
+        let pm = PackedMatrix { data: &packed[o * per..(o + 1) * per], n: cout, k: cin };
+        let cnt = offset_pairs(nbrs, k3, o, pts, src, dst);
         if cnt == 0 {
             continue;
         }
@@ -273,15 +453,7 @@ fn chunk_offsets(
             gemm_into(cnt, a, pm, out, cout, epi, gs)?;
         }
     }
-    if let Some(b) = w.bias {
-        for &p in pts {
-            // SAFETY: row p belongs to this task.
-            let row = unsafe { out.part(p as usize * cout, cout) };
-            for (d, s) in row.iter_mut().zip(b) {
-                *d += *s;
-            }
-        }
-    }
+    add_bias(out, w.bias, pts, cout);
     Ok(())
 }
 
@@ -365,6 +537,23 @@ mod tests {
         cout: usize,
         mode: usize,
     ) -> Vec<f32> {
+        run_conv_p(coords, x, w2, layout, bias, k, cin, cout, mode, false)
+    }
+
+    /// [`run_conv`] with the weight quantized to int8 (spconv 2 input only) when `int8`.
+    #[allow(clippy::too_many_arguments)]
+    fn run_conv_p(
+        coords: &[[u32; 3]],
+        x: &[f32],
+        w2: &[f32],
+        layout: ConvLayout,
+        bias: Option<&[f32]>,
+        k: usize,
+        cin: usize,
+        cout: usize,
+        mode: usize,
+        int8: bool,
+    ) -> Vec<f32> {
         let n = coords.len();
         let mut buf = vec![0u8; (CoordTable::plan(n).bytes() + KernelMap::plan(n, k).bytes()) + 64];
         let mut arena = Arena::new(&mut buf);
@@ -372,10 +561,20 @@ mod tests {
         table.build("c", coords).unwrap();
         let mut packed = vec![0.0; packed_len(k, cin, cout)];
         pack(w2, layout, k, cin, cout, &mut packed);
-        let w = ConvWeights { packed: &packed, bias, k, cin, cout };
-        let mut f = vec![0.0; scratch_f32(k, cin, cout)];
+        let width = k * k * k * cin;
+        let (mut q, mut scales) = (vec![0i8; width * cout], vec![0.0f32; cout]);
+        let mut packed_q = vec![0i8; packed_i8_len(k, cin, cout)];
+        if int8 {
+            assert_eq!(layout, ConvLayout::Spconv2);
+            kernels::quantize_rows(cout, w2, width, width, &mut q, width, &mut scales).unwrap();
+            pack_i8(&q, k, cin, cout, &mut packed_q).unwrap();
+        }
+        let data = if int8 { ConvData::I8 { q: &packed_q, scales: &scales } } else { ConvData::F32(&packed) };
+        let w = ConvWeights { packed: data, bias, k, cin, cout };
+        let mut f = vec![0.0; scratch_f32(k, cin, cout).max(scratch_f32_int8(k, cin, cout))];
+        let mut i = vec![0i8; if int8 { scratch_i8(k, cin) } else { 0 }];
         let mut u = vec![0u32; scratch_u32(k)];
-        let (fs, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut u, 1));
+        let (fs, is, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut i, 1), PerWorker::new(&mut u, 1));
         let mut out = vec![f32::NAN; n * cout];
         let (mut keys, mut lex) = (vec![0u64; n], vec![0u32; n]);
         let (mut a, mut b) = (vec![Keyed::default(); n], vec![Keyed::default(); n]);
@@ -383,8 +582,8 @@ mod tests {
         let merge = LexNeighbors::new(coords, &lex, &keys, k).unwrap();
         let hash = TableNeighbors { table: &table, coords, k };
         match mode {
-            0 => subm_conv(x, &hash, &w, &mut out, &Serial, &fs, &us).unwrap(),
-            1 => subm_conv(x, &merge, &w, &mut out, &Serial, &fs, &us).unwrap(),
+            0 => subm_conv(x, &hash, &w, &mut out, &Serial, &fs, &is, &us).unwrap(),
+            1 => subm_conv(x, &merge, &w, &mut out, &Serial, &fs, &is, &us).unwrap(),
             _ => {
                 let mut map = KernelMap::new(n, k, &mut arena).unwrap();
                 if mode == 2 {
@@ -392,7 +591,7 @@ mod tests {
                 } else {
                     map.build_from(&merge, &Serial).unwrap();
                 }
-                subm_conv(x, &map, &w, &mut out, &Serial, &fs, &us).unwrap();
+                subm_conv(x, &map, &w, &mut out, &Serial, &fs, &is, &us).unwrap();
             }
         }
         out
@@ -454,6 +653,43 @@ mod tests {
                     let b: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
                     assert_eq!(bits.get_or_insert_with(|| b.clone()), &b);
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn int8_weights_approximate_the_dense_conv() {
+        let mut seed = 0x0bad_5eedu64;
+        let mut coords = Vec::new();
+        for x in 0..12u32 {
+            for y in 0..11u32 {
+                for z in 0..10u32 {
+                    if rnd(&mut seed) < -0.4 {
+                        coords.push([x, y, z]);
+                    }
+                }
+            }
+        }
+        // Shapes the f32 path runs as im2col (27 x 3 <= 512, 125 x 7) and per offset.
+        for &(k, cin, cout) in &[(3usize, 3usize, 5usize), (3, 24, 17), (3, 20, 70), (5, 7, 9)] {
+            let x: Vec<f32> = (0..coords.len() * cin).map(|_| rnd(&mut seed)).collect();
+            let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
+            let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
+            let want = dense_reference(&coords, &x, &w2, Some(&b), k, cin, cout);
+            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+            let mut bits: Option<Vec<u32>> = None;
+            for mode in 0..4 {
+                let got = run_conv_p(&coords, &x, &w2, ConvLayout::Spconv2, Some(&b), k, cin, cout, mode, true);
+                let (mut err, mut e2, mut s2) = (0.0f32, 0.0f64, 0.0f64);
+                for (g, w) in got.iter().zip(&want) {
+                    err = err.max((g - w).abs());
+                    e2 += ((g - w) as f64).powi(2);
+                    s2 += (*w as f64).powi(2);
+                }
+                let sqnr = 10.0 * (s2 / e2.max(1e-30)).log10();
+                assert!(err < 0.03 * scale && sqnr > 30.0, "k {k} cin {cin} cout {cout} mode {mode}: {err} {sqnr} dB");
+                let b: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
+                assert_eq!(bits.get_or_insert_with(|| b.clone()), &b, "int8 bits depend on the neighbour source");
             }
         }
     }

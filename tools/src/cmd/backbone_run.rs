@@ -8,7 +8,7 @@ use clap::{Args, ValueEnum};
 use safetensors::tensor::{Dtype, TensorView};
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::weights::check_weights;
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Stage, Tap};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision, Stage, Tap};
 use semradiff_runtime::sparse::subm_conv::ConvLayout;
 use semradiff_runtime::Arena;
 use std::collections::BTreeMap;
@@ -90,7 +90,7 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
         cfg.in_channels
     );
     ensure!(a.threads >= 1, "--threads must be at least 1");
-    let limits = Limits { max_points: coords.len(), grid: None, threads: a.threads };
+    let limits = Limits { max_points: coords.len(), grid: None, threads: a.threads, precision: Precision::F32 };
     let plan = Backbone::plan(&cfg, &limits)?;
     let mut buf = vec![0u8; plan.bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);

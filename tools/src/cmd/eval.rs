@@ -90,15 +90,23 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         bail!("the model was configured for another sensor or grid than {}", a.data.display());
     }
     let int8 = a.int8.as_ref().map(|p| ModelFile::open(p)).transpose()?;
-    let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: a.edm_steps.max(1) };
+    let limits = ModelLimits {
+        max_voxels: cfg.max_voxels(),
+        threads: a.threads,
+        max_edm_steps: a.edm_steps.max(1),
+        precision: model.precision(),
+    };
     let bytes = Pipeline::plan(&cfg, &limits)?.bytes_unaligned();
     let mut buf = vec![0u8; bytes];
     let mut arena = Arena::new(&mut buf);
     let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena).context("loading --model")?;
-    let mut buf8 = vec![0u8; if int8.is_some() { bytes } else { 0 }];
+    // An int8 blob runs on the int8 kernels.
+    let limits8 = ModelLimits { precision: int8.as_ref().map_or(limits.precision, |m| m.precision()), ..limits };
+    let bytes8 = if int8.is_some() { Pipeline::plan(&cfg, &limits8)?.bytes_unaligned() } else { 0 };
+    let mut buf8 = vec![0u8; bytes8];
     let mut arena8 = Arena::new(&mut buf8);
     let mut pipe8 = match &int8 {
-        Some(m) => Some(Pipeline::new(&cfg, &limits, m, &mut arena8).context("loading --int8")?),
+        Some(m) => Some(Pipeline::new(&cfg, &limits8, m, &mut arena8).context("loading --int8")?),
         None => None,
     };
     let pool;

@@ -10,6 +10,7 @@ use clap::Args;
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::backbone::PlanBreakdown;
 use semradiff_runtime::ptv3::weights::WeightSource;
+use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, ModelConfig, ModelLimits};
 use semradiff_runtime::semradiff::pipeline::{Pipeline, PipelinePlan};
@@ -31,6 +32,9 @@ pub struct MemArgs {
     /// Worker threads the arena is planned for (per-worker scratch).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
+    /// Weight precision to plan for (default: the model's own; an int8 blob is int8).
+    #[arg(long, value_parser = ["f32", "int8"])]
+    pub precision: Option<String>,
     /// Longest EDM schedule a run may use (`edm:N`).
     #[arg(long, default_value_t = 40)]
     pub max_edm_steps: usize,
@@ -63,7 +67,14 @@ pub fn run(a: &MemArgs) -> Result<()> {
         cfg.preprocess = sensor_json::load_preprocess_config(s)?;
         cfg.validate()?;
     }
-    let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: a.max_edm_steps };
+    let precision = match (a.precision.as_deref(), &file) {
+        (Some("int8"), _) => Precision::Int8,
+        (Some(_), _) => Precision::F32,
+        (None, Some(f)) => f.precision(),
+        (None, None) => Precision::F32,
+    };
+    let limits =
+        ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: a.max_edm_steps, precision };
     let plan = Pipeline::plan_breakdown(&cfg, &limits)?;
     let measured = if a.measure { Some(measure(&cfg, &limits, &plan, file.as_ref())?) } else { None };
     if a.json {
@@ -72,7 +83,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
     }
     let g = cfg.preprocess.grid.dims;
     println!(
-        "{name}: sensor {}x{}x{} cube, grid {}x{}x{}, K = {}, q = {} %, M = {} voxels, {} thread(s)",
+        "{name}: sensor {}x{}x{} cube, grid {}x{}x{}, K = {}, q = {} %, M = {} voxels, {} thread(s), {}",
         cfg.preprocess.sensor.range.bins,
         cfg.preprocess.sensor.elevation.bins,
         cfg.preprocess.sensor.azimuth.bins,
@@ -82,12 +93,14 @@ pub fn run(a: &MemArgs) -> Result<()> {
         cfg.preprocess.frames,
         cfg.preprocess.q_percent,
         cfg.max_voxels(),
-        a.threads
+        a.threads,
+        if precision == Precision::Int8 { "int8" } else { "f32" }
     );
     println!("{:<44}{}", "pre-processing (ring of K frames, CFAR)", mib(plan.preprocess));
     let stage = |label: &str, b: &PlanBreakdown| {
         println!("{label:<44}{}", mib(b.total()));
-        println!("  {:<42}{}", "weights (packed f32)", mib(b.weights));
+        let what = if precision == Precision::Int8 { "weights (packed int8 + f32)" } else { "weights (packed f32)" };
+        println!("  {:<42}{}", what, mib(b.weights));
         println!("  {:<42}{}", "structure (coords, orders, kernel maps)", mib(b.structure));
         println!("  {:<42}{}", "features", mib(b.features));
         println!("  {:<42}{}", "per-worker scratch", mib(b.scratch));

@@ -183,12 +183,19 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         None => cfg.sampler.clone(),
     };
     let edm_steps = if let SamplerKind::EdmHeun { steps } = sampler { steps } else { 1 };
-    let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: edm_steps };
-    let bytes = Pipeline::plan(&cfg, &limits)?.bytes_unaligned();
-    let (mut buf_a, mut buf_b) = (vec![0u8; bytes], vec![0u8; bytes]);
+    // Each file in its own precision: an int8 blob on the int8 kernels.
+    let limits_a = ModelLimits {
+        max_voxels: cfg.max_voxels(),
+        threads: a.threads,
+        max_edm_steps: edm_steps,
+        precision: reference.precision(),
+    };
+    let limits_b = ModelLimits { precision: checked.precision(), ..limits_a };
+    let mut buf_a = vec![0u8; Pipeline::plan(&cfg, &limits_a)?.bytes_unaligned()];
+    let mut buf_b = vec![0u8; Pipeline::plan(&cfg, &limits_b)?.bytes_unaligned()];
     let (mut arena_a, mut arena_b) = (Arena::new(&mut buf_a), Arena::new(&mut buf_b));
-    let mut pa = Pipeline::new(&cfg, &limits, &reference, &mut arena_a).context("loading --weights")?;
-    let mut pb = Pipeline::new(&cfg, &limits, &checked, &mut arena_b).context("loading --blob")?;
+    let mut pa = Pipeline::new(&cfg, &limits_a, &reference, &mut arena_a).context("loading --weights")?;
+    let mut pb = Pipeline::new(&cfg, &limits_b, &checked, &mut arena_b).context("loading --blob")?;
     let pool;
     let exec: &dyn Executor = if a.threads > 1 {
         pool = ThreadPool::new(a.threads)?;

@@ -134,7 +134,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let out = OutDir::check(&a.out, a.force, &[&a.data, &a.model])?;
     let staging = Staging::create(&out)?;
 
-    let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: edm_steps };
+    // An int8 blob runs on the int8 kernels (its stored weights as they are).
+    let precision = model.precision();
+    let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: edm_steps, precision };
     let plan = Pipeline::plan(&cfg, &limits)?;
     let mut buf = vec![0u8; plan.bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);

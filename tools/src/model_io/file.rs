@@ -7,6 +7,7 @@ use crate::ptv3_io::safetensors_source::SafetensorsSource;
 use anyhow::{anyhow, bail, Context, Result};
 use semradiff_quant::blob::{AlignedBytes, Blob, DType};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
+use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
 use semradiff_runtime::Error;
 use std::collections::BTreeMap;
@@ -91,6 +92,15 @@ impl ModelFile {
             Source::Safetensors(_) => None,
         }
     }
+
+    /// The precision this file runs in by default: [`Precision::Int8`] for a
+    /// blob holding int8 tensors (an `--dtype int8` export), else f32.
+    pub fn precision(&self) -> Precision {
+        match self.blob_dtypes() {
+            Some([_, _, i8]) if i8 > 0 => Precision::Int8,
+            _ => Precision::F32,
+        }
+    }
 }
 
 impl WeightSource for ModelFile {
@@ -112,6 +122,13 @@ impl WeightSource for ModelFile {
         match &self.source {
             Source::Safetensors(s) => s.visit_names(f),
             Source::Blob(b) => b.visit_names(f),
+        }
+    }
+
+    fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> Result<bool, Error> {
+        match &self.source {
+            Source::Safetensors(_) => Ok(false),
+            Source::Blob(b) => b.read_i8(name, q, scales),
         }
     }
 }
@@ -217,6 +234,26 @@ impl WeightSource for BlobSource {
         for n in self.entries.keys() {
             f(n);
         }
+    }
+
+    /// int8 tensors as stored: the data bytes (i8, row-major in the
+    /// PyTorch / spconv 2 shape) and one scale per `shape[0]` row.
+    fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> Result<bool, Error> {
+        let e = self.entries.get(name).ok_or(Error::WeightRead { reason: "no such tensor" })?;
+        if e.dtype != DType::I8 {
+            return Ok(false);
+        }
+        let numel: usize = e.shape.iter().product();
+        let rows = e.shape.first().copied().unwrap_or(1);
+        if q.len() != numel || scales.len() != rows || e.scales.len() != rows {
+            return Err(Error::WeightRead { reason: "int8 element or scale count differs from the request" });
+        }
+        let data = &self.bytes.as_bytes()[e.data.clone()];
+        for (o, &b) in q.iter_mut().zip(data) {
+            *o = b as i8;
+        }
+        scales.copy_from_slice(&e.scales);
+        Ok(true)
     }
 }
 
