@@ -12,6 +12,7 @@
 //! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`, `int8`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
+use semradiff_benches::{radar_scene, Rng, RCC_GRID as GRID};
 use semradiff_runtime::kernels::{gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, Executor, PackedMatrix};
 use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::timing::ALL_OPS;
@@ -21,112 +22,6 @@ use semradiff_runtime::{Arena, Error};
 use std::collections::{BTreeMap, HashSet};
 use std::sync::OnceLock;
 use std::time::Instant;
-
-const GRID: [u32; 3] = [150, 150, 100];
-
-/// xorshift64* in [0, 1).
-struct Rng(u64);
-impl Rng {
-    fn f(&mut self) -> f64 {
-        self.0 ^= self.0 >> 12;
-        self.0 ^= self.0 << 25;
-        self.0 ^= self.0 >> 27;
-        (self.0.wrapping_mul(0x2545_F491_4F6C_DD1D) >> 11) as f64 / (1u64 << 53) as f64
-    }
-    fn normal(&mut self) -> f64 {
-        let (u, v) = (self.f().max(1e-12), self.f());
-        (-2.0 * u.ln()).sqrt() * (2.0 * std::f64::consts::PI * v).cos()
-    }
-}
-
-/// A radar-like scene of exactly `n` distinct voxels: patchy ground returns
-/// (denser at short range, 1-2 voxels thick), poles with sagging wire pairs,
-/// tree blobs, 30 % isolated clutter. Features: [normalised intensity, CFAR flag].
-fn radar_scene(n: usize, seed: u64) -> (Vec<[u32; 3]>, Vec<f32>) {
-    let mut r = Rng(seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1);
-    let mut set = HashSet::new();
-    let mut pts: Vec<([u32; 3], f32, f32)> = Vec::new();
-    let ground = |x: f64, y: f64| (55.0 + 0.05 * x - 0.03 * y + 1.5 * (x / 23.0).sin() * (y / 31.0).cos()).round();
-    let mut add = |p: [f64; 3], power: f64, det: f64, pts: &mut Vec<([u32; 3], f32, f32)>, r: &mut Rng| {
-        let q = [p[0].round(), p[1].round(), p[2].round()];
-        if (0..3).all(|a| q[a] >= 0.0 && q[a] < GRID[a] as f64) {
-            let v = [q[0] as u32, q[1] as u32, q[2] as u32];
-            if set.insert(v) && pts.len() < n {
-                pts.push((v, power as f32, (r.f() < det) as u8 as f32));
-            }
-        }
-    };
-    let poles = (n / 1500).max(4);
-    let mut tops = Vec::new();
-    for k in 0..poles {
-        let (px, py) = (10.0 + (k as f64 * 137.0) % 130.0, 20.0 + (k as f64 * 53.0) % 110.0);
-        let gz = ground(px, py);
-        for dz in 1..24 {
-            if r.f() < 0.85 {
-                add([px, py, gz + dz as f64], 7.0 * r.f() + 3.0, 0.7, &mut pts, &mut r);
-            }
-        }
-        tops.push([px, py, gz + 23.0]);
-    }
-    for w in tops.windows(2) {
-        for dz in [0.0, -2.0] {
-            let len = ((w[1][0] - w[0][0]).abs().max((w[1][1] - w[0][1]).abs()) * 2.0 + 2.0) as usize;
-            for i in 0..len {
-                let t = i as f64 / (len - 1) as f64;
-                let sag = (4.0 + 0.05 * len as f64) * 4.0 * t * (1.0 - t);
-                if r.f() < 0.75 {
-                    let p = [
-                        w[0][0] + t * (w[1][0] - w[0][0]),
-                        w[0][1] + t * (w[1][1] - w[0][1]),
-                        w[0][2] + dz + t * (w[1][2] - w[0][2]) - sag,
-                    ];
-                    add(p, 3.0 * r.f() + 1.0, 0.5, &mut pts, &mut r);
-                }
-            }
-        }
-    }
-    for _ in 0..(n / 700).max(3) {
-        let (cx, cy) = (10.0 + r.f() * 135.0, 5.0 + r.f() * 140.0);
-        let gz = ground(cx, cy);
-        for dz in 1..8 {
-            add([cx, cy, gz + dz as f64], 2.0 * r.f() + 1.0, 0.4, &mut pts, &mut r);
-        }
-        for _ in 0..(120 + (r.f() * 100.0) as usize) {
-            let p = [cx + r.normal() * 3.5, cy + r.normal() * 3.5, gz + 12.0 + r.normal() * 3.0];
-            add(p, 2.0 * r.f() + 0.5, 0.3, &mut pts, &mut r);
-        }
-    }
-    // 30 % isolated returns spread through the volume (noise, sidelobes):
-    // this reproduces the points per level of baselines.md (50 000 ->
-    // 29 352 -> 15 135 -> 4 477 -> 699 here, 29 262 -> 13 240 -> 4 257 -> 699 there).
-    for _ in 0..n / 100 * 30 {
-        let p = [r.f() * 150.0, r.f() * 150.0, r.f() * 100.0];
-        add(p, 0.5 * r.f(), 0.05, &mut pts, &mut r);
-    }
-    while pts.len() < n {
-        // Ground patches, more of them near the sensor, until n voxels.
-        let (cx, cy) = (148.0 * r.f().powf(1.5), 75.0 + (r.f() - 0.5) * 146.0);
-        let rad = 2.5 + 3.5 * r.f();
-        for ox in -6..=6 {
-            for oy in -6..=6 {
-                if ((ox * ox + oy * oy) as f64) <= rad * rad && r.f() < 0.85 {
-                    let (x, y) = (cx + ox as f64, cy + oy as f64);
-                    let z = ground(x, y) + if r.f() < 0.3 { 1.0 } else { 0.0 };
-                    add([x, y, z], (1.0 + r.normal().abs()) / (1.0 + x / 40.0), 0.08, &mut pts, &mut r);
-                }
-            }
-        }
-    }
-    let lmin = pts.iter().map(|p| p.1.max(1e-6).ln()).fold(f32::INFINITY, f32::min);
-    let lmax = pts.iter().map(|p| p.1.max(1e-6).ln()).fold(f32::NEG_INFINITY, f32::max);
-    // A fixed shuffle so input order is not spatial.
-    for i in (1..pts.len()).rev() {
-        pts.swap(i, (r.f() * (i + 1) as f64) as usize % (i + 1));
-    }
-    let coords = pts.iter().map(|p| p.0).collect();
-    let feat = pts.iter().flat_map(|p| [(p.1.max(1e-6).ln() - lmin) / (lmax - lmin).max(1e-6), p.2]).collect();
-    (coords, feat)
-}
 
 /// Random but well-scaled weights for any configuration (speed only).
 struct RandomWeights(BTreeMap<String, Vec<usize>>);

@@ -8,9 +8,13 @@
 //! output row of each point (input order). The projection `attn.proj` is not
 //! applied here.
 //!
-//! One task per (patch, head). A task gathers the patch's rows (optionally
-//! LayerNorm-ing them), computes that head's q, k, v with one GEMM, then for
-//! query blocks of [`QUERY_BLOCK`]: `S^T = K (q scale)^T` (`[P x 64]`, the
+//! One task per (patch, head group): [`head_group`] heads (all of them when
+//! there are enough patches to keep the workers busy, fewer on the deep,
+//! few-patch levels; a function of the shapes only, never of the thread
+//! count). A task gathers the patch's rows once (optionally LayerNorm-ing
+//! them), computes its heads' q, k, v with one GEMM (the heads' packed
+//! matrices are consecutive panels), then per head and for query blocks of
+//! [`QUERY_BLOCK`]: `S^T = K (q scale)^T` (`[P x 64]`, the
 //! only scores ever stored), column softmax numerators and sums, then
 //! `O = S V / sum` written straight into the output rows (the GEMM reads
 //! `S^T` in place, scatters rows by the order, scales rows by `1 / sum`).
@@ -170,12 +174,39 @@ pub const fn patch_span(n: usize, p: usize, t: usize) -> (usize, usize, usize, u
 }
 
 /// Per-worker scratch floats for channels `c`, `heads`, patch size `p`
-/// (points per patch `min(N, p)`, so `p` bounds it).
+/// (points per patch `min(N, p)`, so `p` bounds it; q, k, v of a whole
+/// [`head_group`] of up to `heads` heads).
 pub const fn scratch_len(c: usize, heads: usize, p: usize) -> usize {
     let d = c / heads;
     let mq = QUERY_BLOCK;
     let k_max = if c > p { c } else { p };
-    p * c + p * 3 * d + NR + mq * d + p * mq + 2 * mq + gemm_scratch_len(if k_max > d { k_max } else { d })
+    p * c + p * 3 * c + NR + mq * d + p * mq + 2 * mq + gemm_scratch_len(if k_max > d { k_max } else { d })
+}
+
+/// Tasks the head grouping aims for: enough for any small worker pool to
+/// balance, few enough that each task shares its gather, LayerNorm and
+/// (int8) row quantization over several heads.
+const MIN_TASKS: usize = 8;
+
+/// Heads one task handles for `patches` patches of `heads` heads of width
+/// `d`: the largest divisor `g` of `heads` leaving at least [`MIN_TASKS`]
+/// tasks (1 when even single heads leave fewer, or when a head's `3 d`
+/// q, k, v rows do not fill whole 16-column panels, so consecutive heads'
+/// packed matrices would not form one). Grouping never changes a bit: every
+/// output element of the qkv GEMM sums its reduction in the same order for
+/// any number of columns.
+pub const fn head_group(patches: usize, heads: usize, d: usize) -> usize {
+    if !(3 * d).is_multiple_of(NR) {
+        return 1;
+    }
+    let mut g = heads;
+    while g > 1 {
+        if heads.is_multiple_of(g) && patches * (heads / g) >= MIN_TASKS {
+            return g;
+        }
+        g -= 1;
+    }
+    1
 }
 
 /// Per-worker i8 scratch bytes with int8 qkv weights for `c` channels.
@@ -201,9 +232,33 @@ pub fn attention(
     scratch: &PerWorker<'_, f32>,
     iscratch: &PerWorker<'_, i8>,
 ) -> Result<()> {
+    attention_with_group(exec, x, n, norm, order, patch, w, out, scratch, iscratch, None)
+}
+
+/// [`attention`] with `group` heads per task (`None` = [`head_group`]); for
+/// benchmarks and tests: every grouping gives the same bits, only the time
+/// differs. A group that does not divide the heads is an error.
+#[allow(clippy::too_many_arguments)]
+pub fn attention_with_group(
+    exec: &dyn Executor,
+    x: &[f32],
+    n: usize,
+    norm: RowNorm<'_>,
+    order: &[u32],
+    patch: usize,
+    w: &AttentionWeights<'_>,
+    out: &mut [f32],
+    scratch: &PerWorker<'_, f32>,
+    iscratch: &PerWorker<'_, i8>,
+    group: Option<usize>,
+) -> Result<()> {
     let (c, heads) = (w.channels, w.heads);
     if heads == 0 || !c.is_multiple_of(heads) || patch == 0 {
         return Err(Error::BadConfig { field: "attention", reason: "channels must be a positive multiple of heads" });
+    }
+    let g = group.unwrap_or(head_group(patch_count(n, patch), heads, c / heads));
+    if g == 0 || !heads.is_multiple_of(g) {
+        return Err(Error::BadConfig { field: "attention.group", reason: "must divide the heads" });
     }
     let need = scratch_len(c, heads, patch.min(n.max(1)));
     let (w_got, w_need, i_need) = match w.qkv {
@@ -233,11 +288,12 @@ pub fn attention(
     let shared = SharedMut::new(&mut out[..n * c]);
     let failed = core::sync::atomic::AtomicBool::new(false);
     let patches = patch_count(n, patch);
-    exec.run(patches * heads, &|task, worker| {
-        let (t, h) = (task / heads, task % heads);
+    let groups = heads / g;
+    exec.run(patches * groups, &|task, worker| {
+        let (t, h0) = (task / groups, task % groups * g);
         // SAFETY: the worker's scratch slots are used by this task only.
         let (s, is) = unsafe { (scratch.slot(worker), iscratch.slot(worker)) };
-        if patch_head(x, n, norm, order, patch, w, t, h, &shared, s, is).is_err() {
+        if patch_heads(x, n, norm, order, patch, w, t, h0..h0 + g, &shared, s, is).is_err() {
             failed.store(true, core::sync::atomic::Ordering::Relaxed);
         }
     });
@@ -247,8 +303,11 @@ pub fn attention(
     Ok(())
 }
 
+/// Patch `t`, heads `hs`: q, k, v of the heads from one GEMM over the
+/// patch's rows (`ld = 3 D |hs|` floats per row, head `hs.start + i` at
+/// columns `3 D i ..`), then per head the score blocks.
 #[allow(clippy::too_many_arguments)]
-fn patch_head(
+fn patch_heads(
     x: &[f32],
     n: usize,
     norm: RowNorm<'_>,
@@ -256,90 +315,90 @@ fn patch_head(
     patch: usize,
     w: &AttentionWeights<'_>,
     t: usize,
-    h: usize,
+    hs: core::ops::Range<usize>,
     out: &SharedMut<'_, f32>,
     s: &mut [f32],
     is: &mut [i8],
 ) -> Result<()> {
     let (c, heads) = (w.channels, w.heads);
     let d = c / heads;
+    let ld = 3 * d * hs.len();
     let (start, len, lo, hi) = patch_span(n, patch, t);
     let mq = QUERY_BLOCK;
     let int8 = matches!(w.qkv, QkvData::I8 { .. });
     let (xs, s) = s.split_at_mut(if norm.is_some() || int8 { len * c } else { 0 });
     // qkv has NR floats of padding: the V panel view reads 16 lanes per row.
-    let (qkv, s) = s.split_at_mut(len * 3 * d + NR);
+    let (qkv, s) = s.split_at_mut(len * ld + NR);
     let (qp, s) = s.split_at_mut(mq * d);
     let (st, s) = s.split_at_mut(len * mq);
     let (inv, s) = s.split_at_mut(mq);
     let (sums, gs) = s.split_at_mut(mq);
-    let bias = w.qkv_bias.map(|b| &b[h * 3 * d..(h + 1) * 3 * d]);
+    let bias = w.qkv_bias.map(|b| &b[hs.start * 3 * d..hs.end * 3 * d]);
     let isa = kernels::isa();
     let epi = Epilogue { bias, accumulate: false, c_rows: None, row_scale: None };
-    match (w.qkv, norm) {
-        (QkvData::I8 { q, scales }, _) => {
-            let per = kernels::packed_i8_len(3 * d, c);
-            let sc = &scales[h * 3 * d..(h + 1) * 3 * d];
-            let wh = PackedI8 { data: &q[h * per..(h + 1) * per], scales: sc, n: 3 * d, k: c };
-            for (i, row) in xs.chunks_exact_mut(c).enumerate() {
-                let p = order[start + i] as usize;
-                row.copy_from_slice(&x[p * c..(p + 1) * c]);
-            }
-            if let Some((g, b)) = norm {
-                super::norm::layer_norm_inplace(xs, c, g, b);
-            }
-            let epi = EpilogueI8 { bias, accumulate: false };
-            gemm_i8(len, xs, c, &wh, &mut qkv[..len * 3 * d], 3 * d, epi, is)?;
+    if !xs.is_empty() {
+        for (i, row) in xs.chunks_exact_mut(c).enumerate() {
+            let p = order[start + i] as usize;
+            row.copy_from_slice(&x[p * c..(p + 1) * c]);
         }
-        (QkvData::F32(packed), Some((g, b))) => {
-            let per = kernels::packed_len(3 * d, c);
-            let wh = kernels::PackedMatrix { data: &packed[h * per..(h + 1) * per], n: 3 * d, k: c };
-            for (i, row) in xs.chunks_exact_mut(c).enumerate() {
-                let p = order[start + i] as usize;
-                row.copy_from_slice(&x[p * c..(p + 1) * c]);
-            }
+        if let Some((g, b)) = norm {
             super::norm::layer_norm_inplace(xs, c, g, b);
-            kernels::gemm(len, xs, c, &wh, &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
-        }
-        (QkvData::F32(packed), None) => {
-            let per = kernels::packed_len(3 * d, c);
-            let wh = kernels::PackedMatrix { data: &packed[h * per..(h + 1) * per], n: 3 * d, k: c };
-            // Gather the patch's rows inside the GEMM.
-            let a = MatA { data: x, ld: c, trans: false, rows: Some(&order[start..start + len]) };
-            gemm_ex(isa, Shape::Tall, len, a, wh.panels(), &mut qkv[..len * 3 * d], 3 * d, epi, gs)?;
         }
     }
-    let mut q0 = lo;
-    while q0 < hi {
-        let m = mq.min(hi - q0);
-        let mp = m.div_ceil(NR) * NR;
-        kernels::pack_nk(&qkv[q0 * 3 * d..], m, d, 3 * d, &mut qp[..mp * d]);
-        for v in qp[..mp * d].iter_mut() {
-            *v *= w.scale;
+    match w.qkv {
+        QkvData::I8 { q, scales } => {
+            let per = kernels::packed_i8_len(3 * d, c);
+            let sc = &scales[hs.start * 3 * d..hs.end * 3 * d];
+            let wh = PackedI8 { data: &q[hs.start * per..hs.end * per], scales: sc, n: ld, k: c };
+            let epi = EpilogueI8 { bias, accumulate: false };
+            gemm_i8(len, xs, c, &wh, &mut qkv[..len * ld], ld, epi, is)?;
         }
-        let q_panels = Panels { data: &qp[..mp * d], n: mp, k: d, row_stride: NR, panel_stride: NR * d };
-        let keys = MatA { data: &qkv[d..], ld: 3 * d, trans: false, rows: None };
-        gemm_ex(isa, Shape::Tall, len, keys, q_panels, &mut st[..len * mp], mp, Epilogue::default(), gs)?;
-        if !kernels::softmax::exp_shift_sum_cols(&mut st[..len * mp], len, mp, &mut sums[..mp]) {
-            return Err(Error::ShapeMismatch { what: "attention.softmax", expected: mp, got: sums.len() });
+        QkvData::F32(packed) => {
+            let per = kernels::packed_len(3 * d, c);
+            let wh = kernels::PackedMatrix { data: &packed[hs.start * per..hs.end * per], n: ld, k: c };
+            if xs.is_empty() {
+                // Gather the patch's rows inside the GEMM.
+                let a = MatA { data: x, ld: c, trans: false, rows: Some(&order[start..start + len]) };
+                gemm_ex(isa, Shape::Tall, len, a, wh.panels(), &mut qkv[..len * ld], ld, epi, gs)?;
+            } else {
+                kernels::gemm(len, xs, c, &wh, &mut qkv[..len * ld], ld, epi, gs)?;
+            }
         }
-        for (r, &z) in inv[..m].iter_mut().zip(&sums[..m]) {
-            *r = 1.0 / z;
+    }
+    for (i, h) in hs.enumerate() {
+        let qkv_h = &qkv[i * 3 * d..];
+        let mut q0 = lo;
+        while q0 < hi {
+            let m = mq.min(hi - q0);
+            let mp = m.div_ceil(NR) * NR;
+            kernels::pack_nk(&qkv_h[q0 * ld..], m, d, ld, &mut qp[..mp * d]);
+            for v in qp[..mp * d].iter_mut() {
+                *v *= w.scale;
+            }
+            let q_panels = Panels { data: &qp[..mp * d], n: mp, k: d, row_stride: NR, panel_stride: NR * d };
+            let keys = MatA { data: &qkv_h[d..], ld, trans: false, rows: None };
+            gemm_ex(isa, Shape::Tall, len, keys, q_panels, &mut st[..len * mp], mp, Epilogue::default(), gs)?;
+            if !kernels::softmax::exp_shift_sum_cols(&mut st[..len * mp], len, mp, &mut sums[..mp]) {
+                return Err(Error::ShapeMismatch { what: "attention.softmax", expected: mp, got: sums.len() });
+            }
+            for (r, &z) in inv[..m].iter_mut().zip(&sums[..m]) {
+                *r = 1.0 / z;
+            }
+            // O [m x D] = P [m x len] V [len x D]: P(q, p) = st[p mp + q] read
+            // in place, V rows as one 16-lane panel, rows scattered to the points.
+            let p_t = MatA { data: &st[..len * mp], ld: mp, trans: true, rows: None };
+            let v = Panels { data: &qkv_h[2 * d..], n: d, k: len, row_stride: ld, panel_stride: NR };
+            let rows = &order[start + q0..start + q0 + m];
+            let epi = Epilogue { bias: None, accumulate: false, c_rows: Some(rows), row_scale: Some(&inv[..m]) };
+            // SAFETY: the view starts at column h D of `out`; this task alone
+            // writes rows `rows` (its patch's output positions) at columns
+            // h D .. h D + D (its heads), so concurrent tasks touch disjoint floats.
+            unsafe {
+                let base = out.as_ptr().add(h * d);
+                kernels::gemm_ex_raw(isa, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
+            }
+            q0 += m;
         }
-        // O [m x D] = P [m x len] V [len x D]: P(q, p) = st[p mp + q] read in
-        // place, V rows as one 16-lane panel, rows scattered to the points.
-        let p_t = MatA { data: &st[..len * mp], ld: mp, trans: true, rows: None };
-        let v = Panels { data: &qkv[2 * d..], n: d, k: len, row_stride: 3 * d, panel_stride: NR };
-        let rows = &order[start + q0..start + q0 + m];
-        let epi = Epilogue { bias: None, accumulate: false, c_rows: Some(rows), row_scale: Some(&inv[..m]) };
-        // SAFETY: the view starts at column h D of `out`; this task alone
-        // writes rows `rows` (its patch's output positions) at columns
-        // h D .. h D + D (its head), so concurrent tasks touch disjoint floats.
-        unsafe {
-            let base = out.as_ptr().add(h * d);
-            kernels::gemm_ex_raw(isa, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
-        }
-        q0 += m;
     }
     Ok(())
 }
@@ -408,8 +467,24 @@ mod tests {
         case_p(n, c, heads, p, threads, false)
     }
 
-    /// One attention run (int8 qkv weights when `int8`) and the f64 reference.
     fn case_p(n: usize, c: usize, heads: usize, p: usize, threads: usize, int8: bool) -> (Vec<f32>, Vec<f32>) {
+        case_g(n, c, heads, p, threads, int8, None, false)
+    }
+
+    /// One attention run (int8 qkv weights when `int8`, `group` heads per
+    /// task, a LayerNorm on the rows when `norm`) and the f64 reference of
+    /// the un-normed run.
+    #[allow(clippy::too_many_arguments)]
+    fn case_g(
+        n: usize,
+        c: usize,
+        heads: usize,
+        p: usize,
+        threads: usize,
+        int8: bool,
+        group: Option<usize>,
+        norm: bool,
+    ) -> (Vec<f32>, Vec<f32>) {
         let mut seed = (n * 131 + c * 7 + p) as u64 | 1;
         let mut rnd = || {
             seed ^= seed << 13;
@@ -440,11 +515,13 @@ mod tests {
         let mut ibuf = vec![0i8; scratch_i8_len(c) * threads];
         let iscratch = PerWorker::new(&mut ibuf, threads);
         let mut out = vec![f32::NAN; n * c];
+        let (gamma, beta): (Vec<f32>, Vec<f32>) = (0..c).map(|i| (1.0 + 0.01 * i as f32, 0.02 * i as f32)).unzip();
+        let rn = if norm { Some((&gamma[..], &beta[..])) } else { None };
         if threads == 1 {
-            attention(&Serial, &x, n, None, &order, p, &aw, &mut out, &scratch, &iscratch).unwrap();
+            attention_with_group(&Serial, &x, n, rn, &order, p, &aw, &mut out, &scratch, &iscratch, group).unwrap();
         } else {
             let pool = ThreadPool::new(threads).unwrap();
-            attention(&pool, &x, n, None, &order, p, &aw, &mut out, &scratch, &iscratch).unwrap();
+            attention_with_group(&pool, &x, n, rn, &order, p, &aw, &mut out, &scratch, &iscratch, group).unwrap();
         }
         (out, naive(&x, n, c, heads, &order, p, &w, &b, scale))
     }
@@ -492,6 +569,55 @@ mod tests {
         let (a, _) = case_p(203, 32, 2, 48, 1, true);
         let (b, _) = case_p(203, 32, 2, 48, 3, true);
         assert_eq!(a, b);
+    }
+
+    #[test]
+    fn head_groups_follow_the_task_count() {
+        // ours-m levels: 45 patches x 2 heads; 4 x 16; 1 x 16.
+        assert_eq!(head_group(45, 2, 16), 2);
+        assert_eq!(head_group(4, 16, 16), 8);
+        assert_eq!(head_group(1, 16, 16), 2);
+        assert_eq!(head_group(3, 2, 16), 1);
+        // 3 D not a whole number of panels: one head per task.
+        assert_eq!(head_group(100, 4, 8), 1);
+    }
+
+    #[test]
+    fn head_grouping_never_changes_a_bit() {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for int8 in [false, true] {
+            for norm in [false, true] {
+                let (base, _) = case_g(203, 64, 4, 48, 1, int8, Some(1), norm);
+                for g in [2, 4] {
+                    let (got, _) = case_g(203, 64, 4, 48, 2, int8, Some(g), norm);
+                    assert_eq!(bits(&got), bits(&base), "int8 {int8} norm {norm} group {g}");
+                }
+            }
+        }
+        let (c, heads) = (64, 4);
+        let aw = AttentionWeights { qkv: QkvData::F32(&[]), qkv_bias: None, channels: c, heads, scale: 1.0 };
+        let mut sbuf = vec![0.0; scratch_len(c, heads, 8)];
+        let scratch = PerWorker::new(&mut sbuf, 1);
+        let iscratch = PerWorker::new(&mut [], 1);
+        let mut out = vec![0.0; 8 * c];
+        let order: Vec<u32> = (0..8).collect();
+        let r = attention_with_group(
+            &Serial,
+            &[0.0; 8 * 64],
+            8,
+            None,
+            &order,
+            8,
+            &aw,
+            &mut out,
+            &scratch,
+            &iscratch,
+            Some(3),
+        );
+        assert!(
+            matches!(r, Err(Error::BadConfig { field: "attention.group", .. })),
+            "a group that does not divide the heads is refused: {r:?}"
+        );
     }
 
     #[test]

@@ -267,6 +267,20 @@ pub fn write_safetensors(
     extra_metadata: &[(&str, String)],
     tensors: &[(String, Vec<usize>, Vec<f32>)],
 ) -> Result<u64> {
+    let data = safetensors_bytes(cfg, preset, extra_metadata, tensors)?;
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, &data).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(data.len() as u64)
+}
+
+/// The bytes [`write_safetensors`] writes (an in-memory model file).
+pub fn safetensors_bytes(
+    cfg: &ModelConfig,
+    preset: &str,
+    extra_metadata: &[(&str, String)],
+    tensors: &[(String, Vec<usize>, Vec<f32>)],
+) -> Result<Vec<u8>> {
     use safetensors::tensor::{Dtype, TensorView};
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> =
         tensors.iter().map(|(n, s, v)| (n.clone(), s.clone(), bytemuck_f32(v))).collect();
@@ -279,11 +293,7 @@ pub fn write_safetensors(
     for (k, v) in extra_metadata {
         meta.insert(k.to_string(), v.clone());
     }
-    let data = safetensors::serialize(views, Some(meta)).map_err(|e| anyhow!("serializing: {e}"))?;
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, &data).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
-    Ok(data.len() as u64)
+    safetensors::serialize(views, Some(meta)).map_err(|e| anyhow!("serializing: {e}"))
 }
 
 fn bytemuck_f32(v: &[f32]) -> Vec<u8> {

@@ -1,0 +1,87 @@
+//! Serialized patch attention (`nn::attention`, pre-norm, patch 1024, head
+//! width 16) on the `ours-m` level shapes at N = 45 000, f32 and int8 qkv
+//! weights, 1 and 2 threads. Each case runs twice in the same process: the
+//! runtime's head grouping ([`head_group`]) and the one-head-per-task
+//! baseline (`group1`), which gathers, LayerNorms and (int8) quantizes the
+//! patch rows once per head. Throughput counts the qkv GEMM (`6 n C^2`) and
+//! the score products (`q k^T` and `P V`: `4 n min(n, P) C`), so criterion's
+//! Gelem/s reads as GFLOP/s.
+//!
+//! `cargo bench -p semradiff-benches --bench attention` (filter e.g.
+//! `attention/enc3`).
+
+use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use semradiff_runtime::kernels::{quantize_rows, Executor, PerWorker, Serial, ThreadPool};
+use semradiff_runtime::nn::attention::{
+    attention_with_group, head_group, pack_qkv, pack_qkv_i8, patch_count, qkv_packed_i8_len, qkv_packed_len,
+    scratch_i8_len, scratch_len, AttentionWeights, QkvData,
+};
+
+/// (name, points, channels, heads) of ours-m's attention levels at N = 45 000.
+const LEVELS: [(&str, usize, usize, usize); 3] =
+    [("enc0", 45_000, 32, 2), ("enc3", 3_800, 256, 16), ("dec0", 45_000, 64, 4)];
+const PATCH: usize = 1024;
+
+fn data(len: usize, seed: u64) -> Vec<f32> {
+    let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
+
+fn bench_attention(c: &mut Criterion) {
+    let mut group = c.benchmark_group("attention");
+    group.sample_size(10);
+    let pool = ThreadPool::new(2).expect("thread pool");
+    for (name, n, ch, heads) in LEVELS {
+        let x = data(n * ch, 1);
+        let w: Vec<f32> = data(3 * ch * ch, 2).iter().map(|v| v * 0.2).collect();
+        let b = data(3 * ch, 3);
+        let (gamma, beta) = (vec![1.0f32; ch], vec![0.0f32; ch]);
+        // A fixed scrambled order (a serialization curve stands in for it).
+        let order: Vec<u32> = (0..n).map(|i| ((i * 7919 + 13) % n) as u32).collect();
+        let mut pw = vec![0.0; qkv_packed_len(ch, heads)];
+        let mut pb = vec![0.0; 3 * ch];
+        pack_qkv(&w, Some(&b), ch, heads, &mut pw, Some(&mut pb));
+        let (mut q, mut qs) = (vec![0i8; 3 * ch * ch], vec![0.0f32; 3 * ch]);
+        quantize_rows(3 * ch, &w, ch, ch, &mut q, ch, &mut qs).expect("quantize");
+        let (mut pq, mut pqs) = (vec![0i8; qkv_packed_i8_len(ch, heads)], vec![0.0f32; 3 * ch]);
+        let mut tmp = vec![0i8; 3 * ch * ch / heads];
+        pack_qkv_i8(&q, &qs, ch, heads, &mut pq, &mut pqs, &mut tmp).expect("pack");
+        let scale = 0.25;
+        let mut sbuf = vec![0.0; scratch_len(ch, heads, PATCH.min(n)) * 2];
+        let scratch = PerWorker::new(&mut sbuf, 2);
+        let mut ibuf = vec![0i8; scratch_i8_len(ch) * 2];
+        let iscratch = PerWorker::new(&mut ibuf, 2);
+        let mut out = vec![0.0f32; n * ch];
+        let flops = 6 * n * ch * ch + 4 * n * n.min(PATCH) * ch;
+        group.throughput(Throughput::Elements(flops as u64));
+        let g = head_group(patch_count(n, PATCH), heads, ch / heads);
+        println!("attention {name}: n {n}, C {ch}, heads {heads}, heads per task {g}");
+        for (prec, data) in [("f32", QkvData::F32(&pw)), ("int8", QkvData::I8 { q: &pq, scales: &pqs })] {
+            let aw = AttentionWeights { qkv: data, qkv_bias: Some(&pb), channels: ch, heads, scale };
+            for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
+                for (label, grouping) in [("grouped", None), ("group1", Some(1))] {
+                    group.bench_function(format!("{name}/{prec}/{threads}thread/{label}"), |bch| {
+                        bch.iter(|| {
+                            let norm = Some((&gamma[..], &beta[..]));
+                            attention_with_group(
+                                exec, &x, n, norm, &order, PATCH, &aw, &mut out, &scratch, &iscratch, grouping,
+                            )
+                            .expect("attention")
+                        })
+                    });
+                }
+            }
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_attention);
+criterion_main!(benches);
