@@ -36,10 +36,11 @@ fn bench_gemm_int8(c: &mut Criterion) {
     let mut group = c.benchmark_group("gemm_int8");
     group.sample_size(20);
     println!("f32 isa {:?}, int8 isa {:?}", isa(), isa_i8());
-    let int8_paths: Vec<IsaI8> = [IsaI8::Avx512Vnni, IsaI8::Avx2, IsaI8::NeonDot, IsaI8::Neon, IsaI8::Generic]
-        .into_iter()
-        .filter(|&i| available_i8(i) && (i != IsaI8::Generic || isa_i8() == IsaI8::Generic))
-        .collect();
+    let int8_paths: Vec<IsaI8> =
+        [IsaI8::Amx, IsaI8::Avx512Vnni, IsaI8::Avx2, IsaI8::NeonDot, IsaI8::Neon, IsaI8::Generic]
+            .into_iter()
+            .filter(|&i| available_i8(i) && (i != IsaI8::Generic || isa_i8() == IsaI8::Generic))
+            .collect();
     for (k, n) in SHAPES {
         let a = data(M * k, 1 + k as u64);
         let w = data(n * k, 2 + n as u64);

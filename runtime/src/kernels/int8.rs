@@ -29,7 +29,7 @@
 //!   and without fused multiply-adds, in every path:
 //!   `v = (acc as f32 * a_scale[i]) * w_scale[j]`; `v = v + bias[j]` (if a
 //!   bias is given); `C[i][j] = C[i][j] + v` when accumulating, else `v`.
-//!   Hence all paths (generic, AVX2, AVX-512 VNNI, NEON, NEON dotprod) are
+//!   Hence all paths (generic, AVX2, AVX-512 VNNI, AMX, NEON, NEON dotprod) are
 //!   bit-exact with each other.
 //!
 //! # Packed weight layout
@@ -62,7 +62,7 @@ pub const KG_I8: usize = 4;
 /// Largest supported reduction length: keeps every i32 sum exact.
 pub const K_MAX_I8: usize = 1 << 17;
 /// Largest row tile of any int8 kernel (sizes the scratch).
-pub const MR_MAX_I8: usize = 12;
+pub const MR_MAX_I8: usize = 32;
 
 /// Bytes of one packed panel (16 columns) for reduction length `k`.
 pub const fn panel_bytes(k: usize) -> usize {
@@ -93,11 +93,16 @@ pub enum IsaI8 {
     Neon,
     /// aarch64 Advanced SIMD with the dot-product extension (`sdot`).
     NeonDot,
+    /// x86_64 AMX-INT8 (`tdpbssd` tiles, 32 x 32 blocks) for reductions that
+    /// are a multiple of 64 and at least 128, the VNNI tile for the others (std on Linux:
+    /// the process asks the kernel for the AMX state once).
+    Amx,
 }
 
 impl IsaI8 {
     /// Every instruction set, in order of preference from the last.
-    pub const ALL: [IsaI8; 5] = [IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Neon, IsaI8::NeonDot];
+    pub const ALL: [IsaI8; 6] =
+        [IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Neon, IsaI8::NeonDot, IsaI8::Amx];
 }
 
 /// The instruction set the int8 kernels use now: the best this CPU runs (run
@@ -118,7 +123,11 @@ fn detect() -> IsaI8 {
         && std::is_x86_feature_detected!("avx512bw")
         && std::is_x86_feature_detected!("avx512vnni")
     {
-        IsaI8::Avx512Vnni
+        if super::int8_amx::available() {
+            IsaI8::Amx
+        } else {
+            IsaI8::Avx512Vnni
+        }
     } else {
         IsaI8::Avx2
     }
@@ -167,8 +176,9 @@ pub fn available_i8(isa: IsaI8) -> bool {
     let have = isa_i8();
     match isa {
         IsaI8::Generic => true,
-        IsaI8::Avx2 => matches!(have, IsaI8::Avx2 | IsaI8::Avx512Vnni),
-        IsaI8::Avx512Vnni => have == IsaI8::Avx512Vnni,
+        IsaI8::Avx2 => matches!(have, IsaI8::Avx2 | IsaI8::Avx512Vnni | IsaI8::Amx),
+        IsaI8::Avx512Vnni => matches!(have, IsaI8::Avx512Vnni | IsaI8::Amx),
+        IsaI8::Amx => have == IsaI8::Amx,
         IsaI8::Neon => matches!(have, IsaI8::Neon | IsaI8::NeonDot),
         IsaI8::NeonDot => have == IsaI8::NeonDot,
     }
@@ -261,7 +271,7 @@ fn quantize_row(isa: IsaI8, row: &[f32], out: &mut [i8], offset: bool) -> f32 {
         #[cfg(target_arch = "x86_64")]
         IsaI8::Avx2 => return unsafe { super::int8_x86::quantize_row_avx2(row, out, off) },
         #[cfg(target_arch = "x86_64")]
-        IsaI8::Avx512Vnni => return unsafe { super::int8_x86::quantize_row_avx512(row, out, off) },
+        IsaI8::Avx512Vnni | IsaI8::Amx => return unsafe { super::int8_x86::quantize_row_avx512(row, out, off) },
         // SAFETY: `isa` is usable, so NEON is available (and `off` is 0:
         // the offset is for VNNI only).
         #[cfg(target_arch = "aarch64")]
@@ -495,6 +505,11 @@ fn select(isa: IsaI8) -> Tiles {
             Tiles { mr: 12, abs: false, np: 2, wide: t::<12, 2>, one: t::<12, 1> }
         }
         #[cfg(target_arch = "x86_64")]
+        IsaI8::Amx => {
+            use super::int8_amx::tile_amx as t;
+            Tiles { mr: super::int8_amx::MR_AMX, abs: false, np: 2, wide: t::<2>, one: t::<1> }
+        }
+        #[cfg(target_arch = "x86_64")]
         IsaI8::Avx2 => {
             use super::int8_x86::tile_avx2 as t;
             Tiles { mr: 4, abs: true, np: 1, wide: t::<4>, one: t::<4> }
@@ -561,7 +576,13 @@ pub fn gemm_i8_on(
     if let Some(b) = epi.bias {
         check("int8.bias", b.len(), Some(n), true)?;
     }
-    let isa = usable(isa);
+    let isa = match usable(isa) {
+        // AMX tiles take whole 64-step reductions only, and below 128 steps
+        // the VNNI tile is faster (kernels bench: the tile store and the f32
+        // epilogue outweigh one tile product).
+        IsaI8::Amx if !k.is_multiple_of(64) || k < 128 => IsaI8::Avx512Vnni,
+        i => i,
+    };
     let t = select(isa);
     let (k4, ks, wps) = (k.div_ceil(KG_I8), k.div_ceil(16) * 16, panel_bytes(k));
     let panels = n.div_ceil(NR_I8);
@@ -571,6 +592,10 @@ pub fn gemm_i8_on(
     // The VNNI kernel's unsigned operand is q + 128 (pad: 128 x zero weights).
     let offset = isa == IsaI8::Avx512Vnni;
     let mut sa = [0.0f32; MR_MAX_I8];
+    // The AMX tiles are configured for this call and released after it.
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: `isa` is usable, so for Amx the CPU has AMX and the OS allows it.
+    let _tiles = (isa == IsaI8::Amx).then(|| unsafe { super::int8_amx::TileScope::new() });
     let mut r0 = 0;
     while r0 < m {
         let mr = t.mr.min(m - r0);
@@ -973,6 +998,11 @@ mod tests {
                 check_all_paths(&problem(m, n, k, seed), "grid");
                 seed += 1;
             }
+        }
+        // Whole 64-step reductions (the AMX tiles) with partial row and column blocks.
+        for &(m, n, k) in &[(70usize, 48usize, 128usize), (33, 33, 256), (64, 96, 192), (17, 16, 128)] {
+            check_all_paths(&problem(m, n, k, seed), "k % 64 == 0");
+            seed += 1;
         }
         for &(m, n, k) in &[(3usize, 31usize, 1100usize), (14, 64, 1024), (1, 257, 513), (26, 40, 1031), (9, 1, 1099)] {
             check_all_paths(&problem(m, n, k, seed), "long k");

@@ -320,7 +320,7 @@ unsafe fn kloop_vnni<const MR: usize, const NP: usize>(t: &TileI8) -> [[__m512i;
 /// AVX-512F; `t` describes rows `< t.mr`, columns `< t.nc` of C, scales and bias.
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // const-bounded index loops keep `acc` in registers
-unsafe fn epilogue_512<const MR: usize, const NP: usize>(t: &TileI8, acc: &[[__m512i; NP]; MR]) {
+pub(crate) unsafe fn epilogue_512<const MR: usize, const NP: usize>(t: &TileI8, acc: &[[__m512i; NP]; MR]) {
     // SAFETY (whole function): the caller's contract; masked-off lanes are
     // never accessed, unmasked ones are columns < nc.
     unsafe {

@@ -24,6 +24,8 @@ pub mod softmax;
 
 #[cfg(target_arch = "aarch64")]
 mod aarch64;
+#[cfg(target_arch = "x86_64")]
+mod int8_amx;
 #[cfg(target_arch = "aarch64")]
 mod int8_neon;
 #[cfg(target_arch = "x86_64")]

@@ -1,0 +1,187 @@
+//! x86_64 AMX-INT8 tile (`tdpbssd`): a 32-row x 32-column (or 32 x 16) block
+//! of C from eight tile registers: `tmm0..3` C (2 row tiles x 2 panels),
+//! `tmm4, tmm5` the quantized rows (16 rows x 64 steps each), `tmm6, tmm7` the
+//! weight panels (16 groups of 4 steps x 16 columns each, the packed layout
+//! of `int8.rs` as it is). Signed x signed, so no offset and no column sums;
+//! the i32 sums are exact, and the epilogue is the VNNI tile's
+//! ([`super::int8_x86::epilogue_512`]), so the bits equal every other path.
+//!
+//! Used only for reductions that are a multiple of 64 (whole tiles) and at
+//! least 128 long (the driver sends other shapes to the VNNI tile). The tile configuration is
+//! loaded once per GEMM call ([`TileScope`]) and released at its end. Linux
+//! makes a process ask for the AMX state first ([`request_permission`]).
+
+use super::int8::{TileI8, NR_I8};
+use super::int8_x86::epilogue_512;
+use core::arch::asm;
+use core::arch::x86_64::*;
+
+/// Rows of one AMX tile (and of the quantized row block per row tile).
+pub(crate) const TILE_ROWS: usize = 16;
+/// Reduction steps per tile (64 bytes per tile row).
+pub(crate) const TILE_K: usize = 64;
+/// Rows per AMX GEMM tile call (two row tiles).
+pub(crate) const MR_AMX: usize = 2 * TILE_ROWS;
+
+/// The 64-byte tile configuration: palette 1, all eight tiles 16 rows x 64 bytes.
+#[repr(C, align(64))]
+struct Config([u8; 64]);
+
+const CONFIG: Config = {
+    let mut c = [0u8; 64];
+    c[0] = 1;
+    let mut t = 0;
+    while t < 8 {
+        c[16 + 2 * t] = 64; // bytes per row (u16, little endian)
+        c[48 + t] = TILE_ROWS as u8;
+        t += 1;
+    }
+    Config(c)
+};
+
+/// Loads the tile configuration on this thread; dropping it releases the
+/// tiles (the thread's AMX state is then clean again).
+pub(crate) struct TileScope(());
+
+impl TileScope {
+    /// # Safety
+    /// AMX-TILE must be available and, on Linux, permitted for this process
+    /// ([`request_permission`] returned true).
+    pub(crate) unsafe fn new() -> TileScope {
+        // SAFETY: the caller's contract; CONFIG is a valid palette-1
+        // configuration, 64-byte aligned.
+        unsafe { asm!("ldtilecfg [{}]", in(reg) CONFIG.0.as_ptr(), options(nostack, readonly)) };
+        TileScope(())
+    }
+}
+
+impl Drop for TileScope {
+    fn drop(&mut self) {
+        // SAFETY: a TileScope exists only after `new` succeeded on a machine
+        // with AMX-TILE; `tilerelease` has no operands.
+        unsafe { asm!("tilerelease", options(nostack, nomem)) };
+    }
+}
+
+/// AMX tile: `MR_AMX` rows x `NP` (1 or 2) panels.
+///
+/// # Safety
+/// AMX-TILE, AMX-INT8 and AVX-512F/BW must be available, a [`TileScope`]
+/// live on this thread; `t.k4` is a multiple of 16; `t` describes `MR_AMX`
+/// block rows of `4 t.k4` signed bytes (`t.lda` apart; rows past `t.mr`
+/// readable), `NP` panels `t.wps` bytes apart, `t.mr` rows by `t.nc` columns
+/// of C and `t.nc` scales (and bias values when non-null).
+// (No `amx-*` target features: they are not stable; the assembler takes
+// the AMX mnemonics in `asm!` without them.)
+#[target_feature(enable = "avx512f,avx512bw")]
+pub(crate) unsafe fn tile_amx<const NP: usize>(t: &TileI8) {
+    let mut buf = [[0i32; 2 * NR_I8]; MR_AMX];
+    let a1 = t.lda * TILE_ROWS;
+    // SAFETY (whole block): the caller's contract bounds every load: per
+    // reduction tile 16 rows x 64 bytes of each row tile (at `a`, `a + 16
+    // lda`, stride `lda`) and 16 x 64 contiguous bytes of each panel; the
+    // stores go to `buf` (32 rows of 128 bytes).
+    unsafe {
+        asm!("tilezero tmm0", "tilezero tmm1", "tilezero tmm2", "tilezero tmm3", options(nostack, nomem));
+        for kb in 0..t.k4 / (TILE_K / 4) {
+            let a = t.a.add(kb * TILE_K);
+            let w = t.w.add(kb * TILE_K * TILE_ROWS);
+            asm!(
+                "tileloadd tmm4, [{a} + {lda}*1]",
+                "tileloadd tmm5, [{a1} + {lda}*1]",
+                "tileloadd tmm6, [{w} + {s64}*1]",
+                "tdpbssd tmm0, tmm4, tmm6",
+                "tdpbssd tmm2, tmm5, tmm6",
+                a = in(reg) a,
+                a1 = in(reg) a.add(a1),
+                lda = in(reg) t.lda,
+                w = in(reg) w,
+                s64 = in(reg) 64usize,
+                options(nostack, readonly),
+            );
+            if NP == 2 {
+                asm!(
+                    "tileloadd tmm7, [{w} + {s64}*1]",
+                    "tdpbssd tmm1, tmm4, tmm7",
+                    "tdpbssd tmm3, tmm5, tmm7",
+                    w = in(reg) w.add(t.wps),
+                    s64 = in(reg) 64usize,
+                    options(nostack, readonly),
+                );
+            }
+        }
+        let c = buf.as_mut_ptr().cast::<i32>();
+        let ld = 2 * NR_I8 * 4;
+        asm!(
+            "tilestored [{c0} + {ld}*1], tmm0",
+            "tilestored [{c2} + {ld}*1], tmm2",
+            c0 = in(reg) c,
+            c2 = in(reg) c.add(TILE_ROWS * 2 * NR_I8),
+            ld = in(reg) ld,
+            options(nostack),
+        );
+        if NP == 2 {
+            asm!(
+                "tilestored [{c1} + {ld}*1], tmm1",
+                "tilestored [{c3} + {ld}*1], tmm3",
+                c1 = in(reg) c.add(NR_I8),
+                c3 = in(reg) c.add(TILE_ROWS * 2 * NR_I8 + NR_I8),
+                ld = in(reg) ld,
+                options(nostack),
+            );
+        }
+        let acc: [[__m512i; NP]; MR_AMX] =
+            core::array::from_fn(|i| core::array::from_fn(|q| _mm512_loadu_si512(buf[i][q * NR_I8..].as_ptr().cast())));
+        epilogue_512::<MR_AMX, NP>(t, &acc);
+    }
+}
+
+/// Whether this CPU has AMX-TILE and AMX-INT8 (CPUID leaf 7, EDX bits 24
+/// and 25) and the OS lets this process use them (asked once, then cached).
+#[cfg(all(feature = "std", target_os = "linux"))]
+pub(crate) fn available() -> bool {
+    use core::sync::atomic::{AtomicU8, Ordering};
+    static STATE: AtomicU8 = AtomicU8::new(0); // 0 unknown, 1 no, 2 yes
+    match STATE.load(Ordering::Relaxed) {
+        1 => false,
+        2 => true,
+        _ => {
+            // CPUID leaf 7 exists on every CPU with AVX-512 (checked first).
+            let edx = __cpuid_count(7, 0).edx;
+            let ok = edx & (1 << 24) != 0 && edx & (1 << 25) != 0 && request_permission();
+            STATE.store(if ok { 2 } else { 1 }, Ordering::Relaxed);
+            ok
+        }
+    }
+}
+
+/// Without std (no OS to ask) or off Linux: never.
+#[cfg(not(all(feature = "std", target_os = "linux")))]
+pub(crate) fn available() -> bool {
+    false
+}
+
+/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: Linux >= 5.16
+/// enables the AMX tile data state for the whole process; true on success.
+#[cfg(all(feature = "std", target_os = "linux"))]
+fn request_permission() -> bool {
+    const SYS_ARCH_PRCTL: usize = 158;
+    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
+    const XFEATURE_XTILEDATA: usize = 18;
+    let ret: isize;
+    // SAFETY: a plain Linux x86_64 system call (number in rax, arguments in
+    // rdi, rsi; rcx and r11 clobbered by `syscall`); it only changes the
+    // process's permitted xsave features and returns 0 or -errno.
+    unsafe {
+        asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL as isize => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    ret == 0
+}
