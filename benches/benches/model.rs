@@ -8,7 +8,8 @@
 //!   `Precision::Int8`.
 //!
 //! Before the criterion cases it prints each model's arena and weight bytes,
-//! blob size, the kept voxels L, and one timed inference per stage.
+//! blob size, the kept voxels L and output points N, and the best of three
+//! interleaved inferences per model split by stage.
 //!
 //! `cargo bench -p semradiff-benches --bench model` (filter e.g. `model/int8`).
 
@@ -17,7 +18,7 @@ use semradiff_benches::radar_scene;
 use semradiff_runtime::kernels::ThreadPool;
 use semradiff_runtime::ptv3::weights::WeightSource;
 use semradiff_runtime::ptv3::Precision;
-use semradiff_runtime::semradiff::model::{InferOptions, Model, ModelConfig, ModelLimits};
+use semradiff_runtime::semradiff::model::{InferOptions, InferStats, Model, ModelConfig, ModelLimits};
 use semradiff_runtime::Arena;
 use semradiff_tools::model_io::export::{export, ExportDtype, ExportOptions};
 use semradiff_tools::model_io::file::safetensors_bytes;
@@ -65,24 +66,43 @@ fn bench_model(c: &mut Criterion) {
     let intensity: Vec<f32> = feat.iter().step_by(2).copied().collect();
     let rpc: Vec<f32> = feat.iter().skip(1).step_by(2).copied().collect();
     let pool = ThreadPool::new(THREADS).expect("pool");
-    let mut group = c.benchmark_group("model");
-    group.sample_size(10);
     let cases: [(&str, &dyn WeightSource, Precision, usize); 3] = [
         ("f32", &gen, Precision::F32, 0),
         ("f16", &f16, Precision::F32, f16_len),
         ("int8", &int8, Precision::Int8, int8_len),
     ];
-    for (name, src, precision, blob_len) in cases {
+    // All three models side by side (the load of a shared machine hits them alike).
+    let mut bufs: Vec<Vec<u8>> = Vec::new();
+    let mut plans = Vec::new();
+    for (_, _, precision, _) in cases {
         let limits = ModelLimits { max_voxels: M, threads: THREADS, max_edm_steps: 1, precision };
-        let plan = Model::plan_breakdown(&cfg, &limits).expect("plan");
-        let mut buf = vec![0u8; Model::plan(&cfg, &limits).expect("plan").bytes_unaligned()];
-        let mut arena = Arena::new(&mut buf);
-        let mut model = Model::new(&cfg, &limits, src, &mut arena).expect("model");
-        let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns) };
-        let s = model.infer(&coords, &intensity, &rpc, &opts, &pool).expect("infer");
-        let blob = if blob_len > 0 { format!(", blob {:.1} MiB", mib(blob_len)) } else { String::new() };
+        plans.push((limits, Model::plan_breakdown(&cfg, &limits).expect("plan")));
+        bufs.push(vec![0u8; Model::plan(&cfg, &limits).expect("plan").bytes_unaligned()]);
+    }
+    let mut models: Vec<Model<'_>> = Vec::new();
+    for (buf, ((_, src, _, _), (limits, _))) in bufs.iter_mut().zip(cases.iter().zip(&plans)) {
+        let mut arena = Arena::new(buf);
+        models.push(Model::new(&cfg, limits, *src, &mut arena).expect("model"));
+    }
+    let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns) };
+    // Best of 3 interleaved inferences per model, split by stage.
+    let mut best: Vec<Option<InferStats>> = vec![None; cases.len()];
+    for _ in 0..3 {
+        for (b, model) in best.iter_mut().zip(models.iter_mut()) {
+            let s = model.infer(&coords, &intensity, &rpc, &opts, &pool).expect("infer");
+            let total = |s: &InferStats| s.stage1_ticks + s.stage2_ticks + s.output_ticks;
+            if b.as_ref().is_none_or(|b| total(&s) < total(b)) {
+                *b = Some(s);
+            }
+        }
+    }
+    let f32_total = best[0].map_or(0, |s| s.stage1_ticks + s.stage2_ticks + s.output_ticks);
+    for ((name, _, _, blob_len), ((_, plan), s)) in cases.iter().zip(plans.iter().zip(&best)) {
+        let s = s.unwrap_or_default();
+        let total = s.stage1_ticks + s.stage2_ticks + s.output_ticks;
+        let blob = if *blob_len > 0 { format!(", blob {:.1} MiB", mib(*blob_len)) } else { String::new() };
         println!(
-            "\nours-m {name}, M = {}, {THREADS} threads: arena {:.1} MiB (weights {:.1} MiB{blob}); L = {}, N = {}; Stage I {:.1} ms, Stage II {:.1} ms, output {:.1} ms",
+            "ours-m {name:4}, M = {}, {THREADS} threads: arena {:.1} MiB (weights {:.1} MiB{blob}); L = {}, N = {}; best of 3 interleaved: Stage I {:.1} ms + Stage II {:.1} ms + output {:.1} ms = {:.1} ms ({:.2}x f32)",
             s.m,
             mib(plan.total()),
             mib(plan.weights()),
@@ -90,8 +110,14 @@ fn bench_model(c: &mut Criterion) {
             s.n,
             s.stage1_ticks as f64 / 1e6,
             s.stage2_ticks as f64 / 1e6,
-            s.output_ticks as f64 / 1e6
+            s.output_ticks as f64 / 1e6,
+            total as f64 / 1e6,
+            f32_total as f64 / total.max(1) as f64
         );
+    }
+    let mut group = c.benchmark_group("model");
+    group.sample_size(10);
+    for ((name, _, _, _), model) in cases.iter().zip(models.iter_mut()) {
         group.bench_function(format!("{name}/{THREADS}thread/{M}"), |b| {
             b.iter(|| model.infer(&coords, &intensity, &rpc, &opts, &pool).expect("infer"))
         });

@@ -122,3 +122,40 @@ pub(crate) unsafe fn exp_shift_sum_neon(row: &mut [f32]) -> f32 {
     }
     sum
 }
+
+/// Column softmax numerators on NEON (see `softmax::exp_shift_sum_cols`):
+/// per 16-column strip the column maxima, then `exp(x - max)` and the sums
+/// over rows in order, four 4-lane vectors at a time.
+///
+/// # Safety
+/// NEON must be available; `cols % 16 == 0`, `sums.len() == cols`,
+/// `st.len()` a multiple of `cols`.
+#[target_feature(enable = "neon")]
+pub(crate) unsafe fn exp_cols_neon(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+    let rows = st.len() / cols;
+    let base = st.as_mut_ptr();
+    for j0 in (0..cols).step_by(16) {
+        // SAFETY (loads/stores below): row p, columns j0 .. j0 + 16 lie inside st.
+        unsafe {
+            let mut m = [vdupq_n_f32(f32::NEG_INFINITY); 4];
+            for p in 0..rows {
+                for (v, mv) in m.iter_mut().enumerate() {
+                    *mv = vmaxq_f32(*mv, vld1q_f32(base.add(p * cols + j0 + 4 * v)));
+                }
+            }
+            let mut s = [vdupq_n_f32(0.0); 4];
+            for p in 0..rows {
+                for v in 0..4 {
+                    let ptr = base.add(p * cols + j0 + 4 * v);
+                    let e = exp4(vsubq_f32(vld1q_f32(ptr), m[v]));
+                    vst1q_f32(ptr, e);
+                    s[v] = vaddq_f32(s[v], e);
+                }
+            }
+            for (v, sv) in s.iter().enumerate() {
+                // SAFETY: sums holds cols floats.
+                vst1q_f32(sums.as_mut_ptr().add(j0 + 4 * v), *sv);
+            }
+        }
+    }
+}

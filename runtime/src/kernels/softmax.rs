@@ -51,6 +51,12 @@ pub fn exp_shift_sum_cols_on(want: Isa, st: &mut [f32], rows: usize, cols: usize
         #[cfg(target_arch = "x86_64")]
         // SAFETY: the probe found AVX-512F; shapes checked above.
         (Isa::Avx512, Isa::Avx512) => unsafe { super::x86_64::exp_cols_avx512(st, cols, sums) },
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: AVX-512 machines have AVX2+FMA as well; shapes checked above.
+        (Isa::Avx2, Isa::Avx2 | Isa::Avx512) => unsafe { super::x86_64::exp_cols_avx2(st, cols, sums) },
+        #[cfg(target_arch = "aarch64")]
+        // SAFETY: the probe found NEON; shapes checked above.
+        (Isa::Neon, Isa::Neon) => unsafe { super::aarch64::exp_cols_neon(st, cols, sums) },
         _ => generic_cols(st, cols, sums),
     }
     true
@@ -116,7 +122,8 @@ mod tests {
     fn column_softmax_matches_rows() {
         let (rows, cols) = (37, 48);
         let st: std::vec::Vec<f32> = (0..rows * cols).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 60.0).collect();
-        for want in [Isa::Generic, Isa::Avx512] {
+        let mut simd: std::vec::Vec<(Isa, std::vec::Vec<f32>, std::vec::Vec<f32>)> = std::vec::Vec::new();
+        for want in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
             let mut got = st.clone();
             let mut sums = vec![0.0; cols];
             assert!(exp_shift_sum_cols_on(want, &mut got, rows, cols, &mut sums));
@@ -128,8 +135,56 @@ mod tests {
                     assert!((col[p] - got[p * cols + j]).abs() <= 2e-7 * col[p].max(1e-30), "{want:?}");
                 }
             }
+            let ran = match want {
+                Isa::Generic => false,
+                Isa::Avx2 => matches!(isa(), Isa::Avx2 | Isa::Avx512),
+                _ => isa() == want,
+            };
+            if ran {
+                simd.push((want, got, sums));
+            }
         }
+        // Every SIMD path computes the same polynomial with the same
+        // operations, so x86 and aarch64 give the same bits (inputs above
+        // -87.3); checked against a scalar transcription of it.
+        let mut want_e = st.clone();
+        let mut want_s = vec![0.0f32; cols];
+        for j in 0..cols {
+            let mx = (0..rows).map(|p| st[p * cols + j]).fold(f32::NEG_INFINITY, f32::max);
+            for p in 0..rows {
+                let e = poly_exp(st[p * cols + j] - mx);
+                want_e[p * cols + j] = e;
+                want_s[j] += e;
+            }
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<std::vec::Vec<_>>();
+        for (isa, got, sums) in &simd {
+            assert_eq!(bits(got), bits(&want_e), "{isa:?} values");
+            assert_eq!(bits(sums), bits(&want_s), "{isa:?} sums");
+        }
+        std::eprintln!(
+            "column softmax SIMD paths checked: {:?}",
+            simd.iter().map(|s| s.0).collect::<std::vec::Vec<_>>()
+        );
         assert!(!exp_shift_sum_cols(&mut [0.0; 10], 1, 10, &mut [0.0; 10]));
+    }
+
+    /// The SIMD exponential in scalar form (x86_64.rs / aarch64.rs): round
+    /// `x log2 e` to even, two-step reduction, degree-7 polynomial by fused
+    /// multiply-adds, times `2^n` (exact).
+    fn poly_exp(x: f32) -> f32 {
+        const LN2_HI: f32 = 0.693_359_4;
+        const LN2_LO: f32 = -2.121_944_4e-4;
+        const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
+        let fx = (x * core::f32::consts::LOG2_E).round_ties_even();
+        let r = (-fx).mul_add(LN2_HI, x);
+        let r = (-fx).mul_add(LN2_LO, r);
+        let mut y = P[0];
+        for &c in &P[1..] {
+            y = y.mul_add(r, c);
+        }
+        let y = y.mul_add(r * r, r) + 1.0;
+        y * f32::from_bits(((fx as i32 + 127) as u32) << 23)
     }
 
     #[test]

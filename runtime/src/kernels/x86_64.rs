@@ -348,6 +348,43 @@ pub(crate) unsafe fn exp_shift_sum_avx2(row: &mut [f32]) -> f32 {
     sum
 }
 
+/// Column softmax numerators on AVX2 (see `softmax::exp_shift_sum_cols`):
+/// per 16-column strip the column maxima, then `exp(x - max)` and the sums
+/// over rows in order, two 8-lane vectors at a time.
+///
+/// # Safety
+/// AVX2 and FMA must be available; `cols % 16 == 0`, `sums.len() == cols`,
+/// `st.len()` a multiple of `cols`.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn exp_cols_avx2(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+    let rows = st.len() / cols;
+    let base = st.as_mut_ptr();
+    for j0 in (0..cols).step_by(16) {
+        // SAFETY (loads/stores below): row p, columns j0 .. j0 + 16 lie inside st.
+        unsafe {
+            let mut m = [_mm256_set1_ps(f32::NEG_INFINITY); 2];
+            for p in 0..rows {
+                for (v, mv) in m.iter_mut().enumerate() {
+                    *mv = _mm256_max_ps(*mv, _mm256_loadu_ps(base.add(p * cols + j0 + 8 * v)));
+                }
+            }
+            let mut s = [_mm256_setzero_ps(); 2];
+            for p in 0..rows {
+                for v in 0..2 {
+                    let ptr = base.add(p * cols + j0 + 8 * v);
+                    let e = exp256(_mm256_sub_ps(_mm256_loadu_ps(ptr), m[v]));
+                    _mm256_storeu_ps(ptr, e);
+                    s[v] = _mm256_add_ps(s[v], e);
+                }
+            }
+            for (v, sv) in s.iter().enumerate() {
+                // SAFETY: sums holds cols floats.
+                _mm256_storeu_ps(sums.as_mut_ptr().add(j0 + 8 * v), *sv);
+            }
+        }
+    }
+}
+
 /// Column softmax numerators (see `softmax::exp_shift_sum_cols`): rows are
 /// swept once per pass, `V` vectors (16 columns each) at a time, rows summed
 /// in order.
