@@ -1,15 +1,12 @@
 //! `semradiff backbone-run` end to end on the tiny golden (tests/golden).
 
+mod common;
+use common::semradiff;
 use semradiff_tools::ptv3_io::safetensors_source::SafetensorsSource;
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 fn golden(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../tests/golden").join(name)
-}
-
-fn semradiff(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
 }
 
 /// `backbone-run` on the tiny golden with `cfg`, writing `out`, plus `extra` arguments.

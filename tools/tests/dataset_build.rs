@@ -1,6 +1,8 @@
 //! `semradiff dataset build` (issue 7): training samples = the runtime's
 //! Stage I input per frame plus the spec's training targets at the M voxels.
 
+mod common;
+use common::semradiff;
 use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 use semradiff_runtime::radar::pfa::Pfa;
@@ -12,7 +14,6 @@ use semradiff_tools::dataset::{CubeDtype, Sequence};
 use semradiff_tools::sim::{SimConfig, Simulator};
 use std::collections::HashMap;
 use std::path::Path;
-use std::process::Command;
 
 fn grid() -> CartesianGrid {
     CartesianGrid::tiny()
@@ -89,10 +90,6 @@ fn the_fine_label_is_the_largest_class_in_the_voxel() {
     assert_eq!(v.len(), 2);
     assert_eq!(v[&g.flat([8, 30, 16])], 3);
     assert_eq!(v[&g.flat([8, 31, 16])], 1);
-}
-
-fn semradiff(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
 }
 
 fn tensor<'a>(st: &'a SafeTensors<'a>, name: &str, dtype: Dtype, shape: &[usize]) -> &'a [u8] {

@@ -2,27 +2,9 @@
 //! preset: f32 round trip, f16 / int8 agreement bounds, corrupt blobs,
 //! release gating.
 
+mod common;
+use common::{err, ok, p, semradiff};
 use std::path::Path;
-use std::process::{Command, Output};
-
-fn semradiff(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
-}
-
-fn ok(o: &Output) -> String {
-    let out = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(o.status.success(), "failed:\nstdout: {out}\nstderr: {}", String::from_utf8_lossy(&o.stderr));
-    out
-}
-
-fn err(o: &Output) -> String {
-    assert!(!o.status.success(), "unexpectedly succeeded: {}", String::from_utf8_lossy(&o.stdout));
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 fn report(path: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()

@@ -1,27 +1,8 @@
 //! `semradiff init-model`, `mem` and `run` end to end on the `tiny` preset.
 
+mod common;
+use common::{err, ok, p, semradiff};
 use semradiff_tools::model_io::ModelFile;
-use std::path::Path;
-use std::process::{Command, Output};
-
-fn semradiff(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
-}
-
-fn ok(o: &Output) -> String {
-    let out = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(o.status.success(), "failed:\nstdout: {out}\nstderr: {}", String::from_utf8_lossy(&o.stderr));
-    out
-}
-
-fn err(o: &Output) -> String {
-    assert!(!o.status.success(), "unexpectedly succeeded: {}", String::from_utf8_lossy(&o.stdout));
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
 
 #[test]
 fn init_model_mem_and_run_work_together() {
@@ -158,4 +139,20 @@ fn model_files_reject_unknown_tensors_and_configs() {
         &mut semradiff_runtime::Arena::new(&mut buf),
     );
     assert!(matches!(r, Err(semradiff_runtime::Error::WeightMismatch { extra: 1, missing: 0, .. })), "{r:?}");
+}
+
+#[test]
+fn a_closed_stdout_pipe_ends_the_process_without_a_panic() {
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_semradiff"))
+        .args(["mem", "--preset", "tiny"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader goes away before the first line
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert_ne!(out.status.code(), Some(101), "a panic exit: {stderr}");
 }

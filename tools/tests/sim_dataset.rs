@@ -2,12 +2,13 @@
 //! surfaces, determinism, the dataset format, `dataset check`, `render` and
 //! the command line.
 
+mod common;
+use common::semradiff;
 use semradiff_runtime::radar::pose::Transform;
 use semradiff_tools::cmd::simulate::write_sequence;
 use semradiff_tools::dataset::{self, check, CubeDtype, FrameData, Sequence};
 use semradiff_tools::sim::{lidar, scene, SimConfig, Simulator};
 use std::path::Path;
-use std::process::Command;
 
 fn tiny(seed: u64, frames: usize) -> Simulator {
     Simulator::new(SimConfig::preset("tiny", seed, frames).unwrap()).unwrap()
@@ -97,10 +98,6 @@ fn frames_round_trip_in_f32_and_f16() {
     let empty = FrameData { lidar_xyz: vec![], lidar_label: vec![], cfar_flat: vec![], cfar_power: vec![], ..frame };
     let (bytes, _) = dataset::encode_frame(&empty, 0, CubeDtype::F32).unwrap();
     assert_eq!(dataset::decode_frame(&bytes).unwrap(), empty);
-}
-
-fn semradiff(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap()
 }
 
 #[test]
