@@ -3,7 +3,7 @@
 //! plan, determinism over thread counts and voxel order, typed errors.
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
-use semradiff_runtime::ptv3::Precision;
+use semradiff_runtime::ptv3::{Backbone, LoadOptions, Precision};
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, Model, ModelConfig, ModelLimits, SemanticPoint};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
@@ -197,4 +197,51 @@ fn bad_inputs_are_typed_errors() {
         Pipeline::new(&cfg, &tight, &w, &mut Arena::new(&mut buf3)),
         Err(Error::BadConfig { field: "max_voxels", .. })
     ));
+}
+
+#[test]
+fn both_networks_share_one_set_of_working_buffers() {
+    let cfg = ModelConfig::preset("tiny").unwrap();
+    let w = GeneratedWeights::for_model(&cfg, 7).unwrap();
+    let bl = ModelLimits::for_config(&cfg, 1).backbone(&cfg.preprocess.grid);
+    let [p1, p2] = Backbone::plan_pair(&cfg.stage1, &cfg.stage2, &bl).unwrap();
+    let alone = [&cfg.stage1, &cfg.stage2].map(|c| Backbone::plan_breakdown(c, &bl).unwrap());
+    assert_eq!(p2.structure + p2.features + p2.scratch, 0, "Stage II holds weights only");
+    assert_eq!((p1.weights, p2.weights), (alone[0].weights, alone[1].weights));
+    let shared = alone[0].total() + alone[1].total() - p1.total() - p2.total();
+    println!("tiny: sharing saves {shared} of {} bytes", alone[0].total() + alone[1].total());
+    assert!(shared >= alone[0].features.min(alone[1].features), "the working buffers are shared");
+    let mut buf = vec![0u8; p1.total() + p2.total() + 64];
+    let mut arena = Arena::new(&mut buf);
+    let opts = |prefix| LoadOptions { prefix, conv_layout: None };
+    let (mut s1, mut s2) =
+        Backbone::new_pair(&cfg.stage1, &cfg.stage2, &bl, &w, opts("stage1."), opts("stage2."), &mut arena).unwrap();
+    assert_eq!(arena.high_water(), p1.total() + p2.total(), "plan_pair == high-water mark");
+    // Some voxels of the tiny grid and a Stage II input (x, C).
+    let coords: Vec<[u32; 3]> = (0..300u32).map(|i| [i % 64, (i * 7) % 64, (i * 13) % 32]).collect();
+    let mut uniq = coords.clone();
+    uniq.sort();
+    uniq.dedup();
+    let c_in = cfg.stage2.in_channels;
+    let feat: Vec<f32> = (0..uniq.len() * c_in).map(|i| ((i * 37 % 101) as f32 - 50.0) / 40.0).collect();
+    let mut out = vec![0.0; uniq.len() * cfg.stage2.out_channels()];
+    let lent = s2.forward_noise(&uniq, &feat, Some(0.1), &mut out, &Serial);
+    assert!(matches!(lent, Err(Error::BadConfig { field: "backbone", .. })), "{lent:?}");
+    s1.swap_work(&mut s2);
+    s2.forward_noise(&uniq, &feat, Some(0.1), &mut out, &Serial).unwrap();
+    let feat1 = vec![0.5f32; uniq.len() * 2];
+    let mut out1 = vec![0.0; uniq.len() * cfg.stage1.out_channels()];
+    assert!(s1.forward(&uniq, &feat1, &mut out1, &Serial).is_err(), "Stage I lent its buffers");
+    // The same bits as a Stage II backbone with buffers of its own.
+    let mut buf2 = vec![0u8; Backbone::plan(&cfg.stage2, &bl).unwrap().bytes_unaligned()];
+    let mut arena2 = Arena::new(&mut buf2);
+    let mut own = Backbone::new(&cfg.stage2, &bl, &w, opts("stage2."), &mut arena2).unwrap();
+    let mut out_own = vec![0.0; out.len()];
+    own.forward_noise(&uniq, &feat, Some(0.1), &mut out_own, &Serial).unwrap();
+    assert_eq!(
+        out.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        out_own.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+    );
+    s1.swap_work(&mut s2);
+    s1.forward(&uniq, &feat1, &mut out1, &Serial).unwrap();
 }

@@ -182,6 +182,10 @@ struct Level<'a> {
     n: usize,
 }
 
+/// The error of a backbone whose working buffers are lent to its pair.
+const LENT: Error =
+    Error::BadConfig { field: "backbone", reason: "its working buffers are lent to the other backbone of its pair" };
+
 /// The PTv3 backbone with its weights and buffers in a caller arena.
 pub struct Backbone<'a> {
     cfg: Ptv3Config,
@@ -189,6 +193,15 @@ pub struct Backbone<'a> {
     model: ModelW,
     weights: &'a [f32],
     weights_i8: &'a [i8],
+    work: Work<'a>,
+    /// Points of the last successful forward (0: none; heads need one).
+    ready: usize,
+}
+
+/// The working buffers of a forward pass (everything but the weights): level
+/// structure, features, scratch. Two backbones that never run at the same
+/// time can share one ([`Backbone::new_pair`], [`Backbone::swap_work`]).
+struct Work<'a> {
     levels: Vec<Level<'a>, MAX_STAGES>,
     skip: Vec<&'a mut [f32], MAX_STAGES>,
     work_a: &'a mut [f32],
@@ -205,8 +218,147 @@ pub struct Backbone<'a> {
     uscratch: &'a mut [u32],
     iscratch: &'a mut [i8],
     emb: &'a mut [f32],
-    /// Points of the last successful forward (0: none; heads need one).
-    ready: usize,
+}
+
+impl<'a> Work<'a> {
+    /// No buffers (a backbone whose working memory is lent out).
+    fn empty() -> Self {
+        Work {
+            levels: Vec::new(),
+            skip: Vec::new(),
+            work_a: &mut [],
+            work_b: &mut [],
+            y: &mut [],
+            codes: [&mut [], &mut []],
+            keys: &mut [],
+            keys_tmp: &mut [],
+            starts: &mut [],
+            table: CoordTable::empty(),
+            lex_keys: &mut [],
+            lex: &mut [],
+            fscratch: &mut [],
+            uscratch: &mut [],
+            iscratch: &mut [],
+            emb: &mut [],
+        }
+    }
+
+    /// Carves the buffers for `z` in [`work_plan`]'s order.
+    fn carve(cfg: &Ptv3Config, z: &Sizes, arena: &mut Arena<'a>) -> Result<Self> {
+        let s_count = cfg.stages();
+        let mc = z.caps[0];
+        let k = z.orders;
+        let mut levels: Vec<Level<'a>, MAX_STAGES> = Vec::new();
+        for (s, &cap) in z.caps.iter().enumerate() {
+            let coords = arena.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
+            let orders = arena.alloc::<u32>("ptv3.level.orders", k * cap)?;
+            let kmap = KernelMap::new(cap, 3, arena)?;
+            let cluster_of = arena.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
+            let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
+        }
+        let codes = [arena.alloc::<u64>("ptv3.codes", k * mc)?, arena.alloc::<u64>("ptv3.codes", k * mc)?];
+        let keys = arena.alloc::<Keyed>("ptv3.sort", mc)?;
+        let keys_tmp = arena.alloc::<Keyed>("ptv3.sort", mc)?;
+        let starts = arena.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
+        let table = CoordTable::new(mc, arena)?;
+        let lex_keys = arena.alloc::<u64>("ptv3.lex_keys", mc)?;
+        let lex = arena.alloc::<u32>("ptv3.lex", mc)?;
+        let mut skip: Vec<&'a mut [f32], MAX_STAGES> = Vec::new();
+        for s in 0..s_count - 1 {
+            let _ = skip.push(arena.alloc::<f32>("ptv3.skip", z.caps[s] * cfg.enc_channels[s])?);
+        }
+        let work_a = arena.alloc::<f32>("ptv3.work", z.work)?;
+        let work_b = arena.alloc::<f32>("ptv3.work", z.work)?;
+        let y = arena.alloc::<f32>("ptv3.y", z.y)?;
+        let emb = arena.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
+        let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
+        let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
+        let iscratch = arena.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
+        Ok(Work {
+            levels,
+            skip,
+            work_a,
+            work_b,
+            y,
+            codes,
+            keys,
+            keys_tmp,
+            starts,
+            table,
+            lex_keys,
+            lex,
+            fscratch,
+            uscratch,
+            iscratch,
+            emb,
+        })
+    }
+}
+
+/// Checks nothing (the caller ran `check_weights`); packs every tensor of
+/// `cfg` from `src` into `weights` / `weights_i8`, staging raw tensors in
+/// `staging`; returns the weight layout.
+#[allow(clippy::too_many_arguments)]
+fn load(
+    cfg: &Ptv3Config,
+    limits: &Limits,
+    src: &dyn WeightSource,
+    opts: LoadOptions<'_>,
+    weights: &mut [f32],
+    weights_i8: &mut [i8],
+    staging: &mut [f32],
+) -> Result<ModelW> {
+    let mut sink = LoadSink { src, opts, weights, weights_i8, staging, layout: Layout::new(limits.precision) };
+    layout::walk(cfg, &mut sink)
+}
+
+/// Bytes of [`Work::carve`] by part: (structure, features, scratch).
+fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> (usize, usize, usize) {
+    let s_count = cfg.stages();
+    let mc = z.caps[0];
+    let k = z.orders;
+    let mut st = Plan::new();
+    for (s, &cap) in z.caps.iter().enumerate() {
+        st.add::<[u32; 3]>(cap).add::<u32>(k * cap).add_plan(KernelMap::plan(cap, 3));
+        st.add::<u32>(if s + 1 < s_count { cap } else { 0 });
+    }
+    st.add::<u64>(k * mc).add::<u64>(k * mc).add::<Keyed>(mc).add::<Keyed>(mc).add::<u32>(mc + 1);
+    st.add_plan(CoordTable::plan(mc));
+    st.add::<u64>(mc).add::<u32>(mc);
+    let mut fe = Plan::new();
+    for s in 0..s_count - 1 {
+        fe.add::<f32>(z.caps[s] * cfg.enc_channels[s]);
+    }
+    fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y).add::<f32>(z.emb);
+    let mut sc = Plan::new();
+    sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads).add::<i8>(z.is * z.threads);
+    (st.bytes(), fe.bytes(), sc.bytes())
+}
+
+/// Bytes of the two weight regions of `z`.
+fn weights_plan(z: &Sizes) -> usize {
+    let mut w = Plan::new();
+    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor);
+    w.bytes()
+}
+
+/// Working-buffer sizes that serve both `a` and `b` (each buffer the larger
+/// of the two; the weight layout stays `a`'s). The two configurations must
+/// have the same levels (capacities, orders, encoder widths).
+fn union_sizes(mut a: Sizes, b: &Sizes, ca: &Ptv3Config, cb: &Ptv3Config) -> Result<Sizes> {
+    if a.caps != b.caps || a.orders != b.orders || ca.enc_channels != cb.enc_channels {
+        return Err(Error::BadConfig {
+            field: "backbone pair",
+            reason: "the two modules differ in levels, orders or encoder channels",
+        });
+    }
+    a.work = a.work.max(b.work);
+    a.y = a.y.max(b.y);
+    a.fs = a.fs.max(b.fs);
+    a.us = a.us.max(b.us);
+    a.is = a.is.max(b.is);
+    a.emb = a.emb.max(b.emb);
+    Ok(a)
 }
 
 impl core::fmt::Debug for Backbone<'_> {
@@ -245,27 +397,22 @@ impl<'a> Backbone<'a> {
     /// Arena bytes of a backbone for `cfg` and `limits`, by purpose.
     pub fn plan_breakdown(cfg: &Ptv3Config, limits: &Limits) -> Result<PlanBreakdown> {
         let z = sizes(cfg, limits)?;
-        let s_count = cfg.stages();
-        let mc = z.caps[0];
-        let k = z.orders;
-        let mut w = Plan::new();
-        w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor);
-        let mut st = Plan::new();
-        for (s, &cap) in z.caps.iter().enumerate() {
-            st.add::<[u32; 3]>(cap).add::<u32>(k * cap).add_plan(KernelMap::plan(cap, 3));
-            st.add::<u32>(if s + 1 < s_count { cap } else { 0 });
-        }
-        st.add::<u64>(k * mc).add::<u64>(k * mc).add::<Keyed>(mc).add::<Keyed>(mc).add::<u32>(mc + 1);
-        st.add_plan(CoordTable::plan(mc));
-        st.add::<u64>(mc).add::<u32>(mc);
-        let mut fe = Plan::new();
-        for s in 0..s_count - 1 {
-            fe.add::<f32>(z.caps[s] * cfg.enc_channels[s]);
-        }
-        fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y).add::<f32>(z.emb);
-        let mut sc = Plan::new();
-        sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads).add::<i8>(z.is * z.threads);
-        Ok(PlanBreakdown { weights: w.bytes(), structure: st.bytes(), features: fe.bytes(), scratch: sc.bytes() })
+        let (structure, features, scratch) = work_plan(cfg, &z);
+        Ok(PlanBreakdown { weights: weights_plan(&z), structure, features, scratch })
+    }
+
+    /// [`Backbone::new_pair`]'s arena bytes: the first backbone's weights
+    /// and the shared working buffers, then the second's weights (its other
+    /// parts are 0).
+    pub fn plan_pair(a: &Ptv3Config, b: &Ptv3Config, limits: &Limits) -> Result<[PlanBreakdown; 2]> {
+        let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
+        let wb = weights_plan(&zb);
+        let u = union_sizes(za, &zb, a, b)?;
+        let (structure, features, scratch) = work_plan(a, &u);
+        Ok([
+            PlanBreakdown { weights: weights_plan(&u), structure, features, scratch },
+            PlanBreakdown { weights: wb, structure: 0, features: 0, scratch: 0 },
+        ])
     }
 
     /// The exact arena plan (from a 64-byte aligned start).
@@ -297,73 +444,75 @@ impl<'a> Backbone<'a> {
         if !counts.is_clean() {
             return Err(counts.error());
         }
-        let s_count = cfg.stages();
-        let mc = z.caps[0];
-        let k = z.orders;
         let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
         let weights_i8 = arena.alloc::<i8>("ptv3.weights_i8", z.layout.i8_cursor)?;
-        let mut levels: Vec<Level<'a>, MAX_STAGES> = Vec::new();
-        for (s, &cap) in z.caps.iter().enumerate() {
-            let coords = arena.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
-            let orders = arena.alloc::<u32>("ptv3.level.orders", k * cap)?;
-            let kmap = KernelMap::new(cap, 3, arena)?;
-            let cluster_of = arena.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
-            let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
-        }
-        let codes = [arena.alloc::<u64>("ptv3.codes", k * mc)?, arena.alloc::<u64>("ptv3.codes", k * mc)?];
-        let keys = arena.alloc::<Keyed>("ptv3.sort", mc)?;
-        let keys_tmp = arena.alloc::<Keyed>("ptv3.sort", mc)?;
-        let starts = arena.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
-        let table = CoordTable::new(mc, arena)?;
-        let lex_keys = arena.alloc::<u64>("ptv3.lex_keys", mc)?;
-        let lex = arena.alloc::<u32>("ptv3.lex", mc)?;
-        let mut skip: Vec<&'a mut [f32], MAX_STAGES> = Vec::new();
-        for s in 0..s_count - 1 {
-            let _ = skip.push(arena.alloc::<f32>("ptv3.skip", z.caps[s] * cfg.enc_channels[s])?);
-        }
-        let work_a = arena.alloc::<f32>("ptv3.work", z.work)?;
-        let work_b = arena.alloc::<f32>("ptv3.work", z.work)?;
-        let y = arena.alloc::<f32>("ptv3.y", z.y)?;
-        let emb = arena.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
-        let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
-        let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
-        let iscratch = arena.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        // Load: the `y` buffer doubles as the staging area of raw tensors.
-        let mut sink = LoadSink {
-            src,
-            opts,
-            weights: &mut weights[..],
-            weights_i8: &mut weights_i8[..],
-            staging: &mut y[..],
-            layout: Layout::new(limits.precision),
-        };
-        let model = layout::walk(cfg, &mut sink)?;
+        let work = Work::carve(cfg, &z, arena)?;
+        // The `y` buffer doubles as the staging area of raw tensors.
+        let model = load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y)?;
         let weights: &'a [f32] = weights;
         let weights_i8: &'a [i8] = weights_i8;
-        Ok(Backbone {
-            cfg: cfg.clone(),
+        Ok(Backbone { cfg: cfg.clone(), limits: *limits, model, weights, weights_i8, work, ready: 0 })
+    }
+
+    /// Two backbones with one set of working buffers (sized for both): the
+    /// first holds it, the second has none until [`Backbone::swap_work`]
+    /// hands it over (Stage I and Stage II run one after the other). Arena
+    /// bytes: [`Backbone::plan_pair`]. Loads `a` from `src` under `opts_a`,
+    /// `b` under `opts_b`.
+    pub fn new_pair(
+        a: &Ptv3Config,
+        b: &Ptv3Config,
+        limits: &Limits,
+        src: &dyn WeightSource,
+        opts_a: LoadOptions<'_>,
+        opts_b: LoadOptions<'_>,
+        arena: &mut Arena<'a>,
+    ) -> Result<(Self, Self)> {
+        let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
+        for (cfg, opts) in [(a, opts_a), (b, opts_b)] {
+            let counts = check_weights(cfg, src, opts, None, &mut |_| {})?;
+            if !counts.is_clean() {
+                return Err(counts.error());
+            }
+        }
+        let (b_cursor, b_i8_cursor) = (zb.layout.cursor, zb.layout.i8_cursor);
+        let u = union_sizes(za, &zb, a, b)?;
+        let wa = arena.alloc::<f32>("ptv3.weights", u.layout.cursor)?;
+        let wa_i8 = arena.alloc::<i8>("ptv3.weights_i8", u.layout.i8_cursor)?;
+        let work = Work::carve(a, &u, arena)?;
+        let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
+        let wb_i8 = arena.alloc::<i8>("ptv3.weights_i8", b_i8_cursor)?;
+        // Both loads stage raw tensors in the shared `y` (sized for both).
+        let model_a = load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y)?;
+        let model_b = load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y)?;
+        let first = Backbone {
+            cfg: a.clone(),
             limits: *limits,
-            model,
-            weights,
-            weights_i8,
-            levels,
-            skip,
-            work_a,
-            work_b,
-            y,
-            codes,
-            keys,
-            keys_tmp,
-            starts,
-            table,
-            lex_keys,
-            lex,
-            fscratch,
-            uscratch,
-            iscratch,
-            emb,
+            model: model_a,
+            weights: wa,
+            weights_i8: wa_i8,
+            work,
             ready: 0,
-        })
+        };
+        let second = Backbone {
+            cfg: b.clone(),
+            limits: *limits,
+            model: model_b,
+            weights: wb,
+            weights_i8: wb_i8,
+            work: Work::empty(),
+            ready: 0,
+        };
+        Ok((first, second))
+    }
+
+    /// Exchanges the working buffers of two backbones (of one
+    /// [`Backbone::new_pair`]); neither keeps the results of its last
+    /// forward, so heads need a new forward.
+    pub fn swap_work(&mut self, other: &mut Backbone<'a>) {
+        core::mem::swap(&mut self.work, &mut other.work);
+        self.ready = 0;
+        other.ready = 0;
     }
 
     /// The configuration.
@@ -453,10 +602,12 @@ impl<'a> Backbone<'a> {
             });
         }
         let conv = conv_weights(self.weights, self.weights_i8, &self.model.heads[i]);
-        let fs = PerWorker::new(&mut self.fscratch[..], self.limits.threads);
-        let is = PerWorker::new(&mut self.iscratch[..], self.limits.threads);
-        let us = PerWorker::new(&mut self.uscratch[..], self.limits.threads);
-        subm_conv::subm_conv(feat, &self.levels[0].kmap, &conv, out, exec, &fs, &is, &us)
+        let wk = &mut self.work;
+        let fs = PerWorker::new(&mut wk.fscratch[..], self.limits.threads);
+        let is = PerWorker::new(&mut wk.iscratch[..], self.limits.threads);
+        let us = PerWorker::new(&mut wk.uscratch[..], self.limits.threads);
+        let level0 = wk.levels.first().ok_or(LENT)?;
+        subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, &fs, &is, &us)
     }
 
     /// [`Backbone::forward`] with per-operation timing read from `clock`
@@ -516,7 +667,7 @@ impl<'a> Backbone<'a> {
             _ => {}
         }
         self.ready = 0;
-        let l0 = &mut self.levels[0];
+        let l0 = self.work.levels.first_mut().ok_or(LENT)?;
         for (i, (dst, c)) in l0.coords.iter_mut().zip(grid_coord).enumerate() {
             *dst = c.get().map_err(|a| Error::BadValue {
                 what: "grid_coord",
@@ -604,9 +755,9 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let (e, t) = (bb.cfg.sigma_embed_dim, bb.cfg.emb_channels);
     let (l0, l2) = bb.model.sigma_mlp.ok_or(Error::BadConfig { field: "sigma_embed", reason: "missing" })?;
     let (w, wi): (&[f32], &[i8]) = (bb.weights, bb.weights_i8);
-    let scratch = &mut bb.fscratch[..];
-    let iscratch = &mut bb.iscratch[..];
-    let (sin, rest) = bb.emb.split_at_mut(e);
+    let scratch = &mut bb.work.fscratch[..];
+    let iscratch = &mut bb.work.iscratch[..];
+    let (sin, rest) = bb.work.emb.split_at_mut(e);
     let (hidden, rest) = rest.split_at_mut(t);
     let (emb, rest) = rest.split_at_mut(t);
     crate::semradiff::sigma_embed::sinusoidal(c_noise, sin)?;
@@ -657,22 +808,25 @@ fn run(
         model,
         weights,
         weights_i8,
-        levels,
-        skip,
-        work_a,
-        work_b,
-        y,
-        codes,
-        keys,
-        keys_tmp,
-        starts,
-        table,
-        lex_keys,
-        lex,
-        fscratch,
-        uscratch,
-        iscratch,
-        emb,
+        work:
+            Work {
+                levels,
+                skip,
+                work_a,
+                work_b,
+                y,
+                codes,
+                keys,
+                keys_tmp,
+                starts,
+                table,
+                lex_keys,
+                lex,
+                fscratch,
+                uscratch,
+                iscratch,
+                emb,
+            },
         ready: _,
     } = bb;
     let w: &[f32] = weights;

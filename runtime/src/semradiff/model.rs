@@ -145,7 +145,8 @@ impl ModelLimits {
         ModelLimits { max_voxels: cfg.max_voxels(), threads, max_edm_steps: 40, precision: Precision::F32 }
     }
 
-    fn backbone(&self, grid: &CartesianGrid) -> Limits {
+    /// The backbone limits of both networks on `grid` (the model's voxel grid).
+    pub fn backbone(&self, grid: &CartesianGrid) -> Limits {
         let g = grid.dims;
         Limits {
             max_points: self.max_voxels,
@@ -159,9 +160,11 @@ impl ModelLimits {
 /// Arena bytes of a [`Model`] by part (they add up to [`Model::plan`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ModelPlan {
-    /// Stage I backbone and heads.
+    /// Stage I backbone and heads, with the working buffers (structure,
+    /// features, scratch) both networks share, sized for either.
     pub stage1: PlanBreakdown,
-    /// Stage II backbone, sigma embedding and head.
+    /// Stage II backbone, sigma embedding and head: weights only (it runs
+    /// on Stage I's working buffers).
     pub stage2: PlanBreakdown,
     /// Stage I outputs, the condition and Stage II's input rows.
     pub stage_buffers: usize,
@@ -310,9 +313,10 @@ impl<'a> Model<'a> {
         b.add::<u32>(keep).add::<[u32; 3]>(limits.max_voxels).add::<f32>(cond).add::<f32>(feat2).add::<f32>(x0);
         let mut out = Plan::new();
         out.add::<SemanticPoint>(limits.max_voxels);
+        let [stage1, stage2] = Backbone::plan_pair(&cfg.stage1, &cfg.stage2, &bl)?;
         Ok(ModelPlan {
-            stage1: Backbone::plan_breakdown(&cfg.stage1, &bl)?,
-            stage2: Backbone::plan_breakdown(&cfg.stage2, &bl)?,
+            stage1,
+            stage2,
             stage_buffers: b.bytes(),
             sampler: Sampler::plan(limits.max_voxels, cfg.classes, limits.max_edm_steps).bytes(),
             output: out.bytes(),
@@ -334,8 +338,10 @@ impl<'a> Model<'a> {
         check_limits(limits)?;
         let bl = limits.backbone(&cfg.preprocess.grid);
         let opts = |prefix| LoadOptions { prefix, conv_layout: None };
-        let stage1 = Backbone::new(&cfg.stage1, &bl, src, opts(STAGE1_PREFIX), arena)?;
-        let stage2 = Backbone::new(&cfg.stage2, &bl, src, opts(STAGE2_PREFIX), arena)?;
+        // One set of working buffers for both networks (they run one after
+        // the other): Stage I holds it, Stage II borrows it while sampling.
+        let (stage1, stage2) =
+            Backbone::new_pair(&cfg.stage1, &cfg.stage2, &bl, src, opts(STAGE1_PREFIX), opts(STAGE2_PREFIX), arena)?;
         let [feat1, hidden, sm, logits, keep, cond, feat2, x0, labels] = stage_lengths(cfg, limits);
         let m = limits.max_voxels;
         let feat1 = arena.alloc::<f32>("model.feat1", feat1)?;
@@ -486,6 +492,13 @@ impl<'a> Model<'a> {
     /// Evaluates the Stage II network `F(x_in; c_noise, C)` once on the kept
     /// voxels of the last inference (`x_in`, `out`: L x S).
     pub fn stage2_network(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32], exec: &dyn Executor) -> Result<()> {
+        self.stage1.swap_work(&mut self.stage2);
+        let r = self.stage2_network_lent(x_in, c_noise, out, exec);
+        self.stage1.swap_work(&mut self.stage2);
+        r
+    }
+
+    fn stage2_network_lent(&mut self, x_in: &[f32], c_noise: f32, out: &mut [f32], exec: &dyn Executor) -> Result<()> {
         let l = self.l;
         let mut net = Stage2Net {
             backbone: &mut self.stage2,
@@ -543,7 +556,23 @@ impl<'a> Model<'a> {
         Ok(())
     }
 
+    /// Stage II sampling with the shared working buffers lent to Stage II
+    /// (and returned, also on error).
     fn run_sampler(
+        &mut self,
+        kind: &SamplerKind,
+        seed: u64,
+        z: Option<&[f32]>,
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&ModelTap<'_>),
+    ) -> Result<usize> {
+        self.stage1.swap_work(&mut self.stage2);
+        let r = self.run_sampler_lent(kind, seed, z, exec, tap);
+        self.stage1.swap_work(&mut self.stage2);
+        r
+    }
+
+    fn run_sampler_lent(
         &mut self,
         kind: &SamplerKind,
         seed: u64,

@@ -42,6 +42,11 @@ impl<'a> CoordTable<'a> {
         p
     }
 
+    /// A table without slots (capacity 0; `build` of any point fails).
+    pub fn empty() -> Self {
+        CoordTable { keys: &mut [], vals: &mut [], shift: 63, len: 0, max_points: 0 }
+    }
+
     /// Carves an empty table for up to `max_points` points.
     pub fn new(max_points: usize, arena: &mut Arena<'a>) -> Result<Self> {
         let s = slots_for(max_points);
@@ -73,8 +78,11 @@ impl<'a> CoordTable<'a> {
         if coords.len() > self.max_points {
             return Err(Error::CapacityExceeded { what, capacity: self.max_points });
         }
-        self.keys.fill(EMPTY);
         self.len = 0;
+        if self.keys.is_empty() {
+            return Ok(()); // `empty()`: no points
+        }
+        self.keys.fill(EMPTY);
         let mask = self.keys.len() - 1;
         for (i, &c) in coords.iter().enumerate() {
             let m = c[0].max(c[1]).max(c[2]);
@@ -104,6 +112,9 @@ impl<'a> CoordTable<'a> {
     #[inline]
     pub fn find(&self, c: [u32; 3]) -> u32 {
         if c[0].max(c[1]).max(c[2]) >= COORD_LIMIT {
+            return NONE;
+        }
+        if self.keys.is_empty() {
             return NONE;
         }
         let key = pack(c);

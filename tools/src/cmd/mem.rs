@@ -105,8 +105,8 @@ pub fn run(a: &MemArgs) -> Result<()> {
         println!("  {:<42}{}", "features", mib(b.features));
         println!("  {:<42}{}", "per-worker scratch", mib(b.scratch));
     };
-    stage("Stage I (backbone + heads)", &plan.model.stage1);
-    stage("Stage II (backbone + sigma embedding + head)", &plan.model.stage2);
+    stage("Stage I (backbone + heads; shared buffers)", &plan.model.stage1);
+    stage("Stage II (weights; uses Stage I's buffers)", &plan.model.stage2);
     println!("{:<44}{}", "stage buffers (masks, condition, inputs)", mib(plan.model.stage_buffers));
     println!("{:<44}{}", format!("sampler (edm up to {} steps)", a.max_edm_steps), mib(plan.model.sampler));
     println!("{:<44}{}", "output (M semantic points)", mib(plan.model.output));
