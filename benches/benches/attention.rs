@@ -11,6 +11,7 @@
 //! `attention/enc3`).
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use semradiff_benches::uniform as data;
 use semradiff_runtime::kernels::{quantize_rows, Executor, PerWorker, Serial, ThreadPool};
 use semradiff_runtime::nn::attention::{
     attention_with_group, head_group, pack_qkv, pack_qkv_i8, patch_count, qkv_packed_i8_len, qkv_packed_len,
@@ -21,18 +22,6 @@ use semradiff_runtime::nn::attention::{
 const LEVELS: [(&str, usize, usize, usize); 3] =
     [("enc0", 45_000, 32, 2), ("enc3", 3_800, 256, 16), ("dec0", 45_000, 64, 4)];
 const PATCH: usize = 1024;
-
-fn data(len: usize, seed: u64) -> Vec<f32> {
-    let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-    (0..len)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
 
 fn bench_attention(c: &mut Criterion) {
     let mut group = c.benchmark_group("attention");

@@ -11,6 +11,7 @@
 //! baseline of the int8 AVX2 path.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use semradiff_benches::uniform as data;
 use semradiff_runtime::kernels::{
     available_i8, gemm, gemm_i8_on, gemm_i8_scratch_len, gemm_on, gemm_scratch_len, isa, isa_i8, pack_nk,
     packed_i8_len, packed_len, quantize_rows, quantize_weights, Epilogue, EpilogueI8, Isa, IsaI8, PackedI8,
@@ -19,18 +20,6 @@ use semradiff_runtime::kernels::{
 
 const M: usize = 1024;
 const SHAPES: [(usize, usize); 6] = [(64, 64), (64, 256), (256, 64), (256, 256), (256, 1024), (1024, 256)];
-
-fn data(len: usize, seed: u64) -> Vec<f32> {
-    let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
-    (0..len)
-        .map(|_| {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-        })
-        .collect()
-}
 
 fn bench_gemm_int8(c: &mut Criterion) {
     let mut group = c.benchmark_group("gemm_int8");

@@ -146,3 +146,16 @@ pub fn radar_scene(n: usize, seed: u64) -> (Vec<[u32; 3]>, Vec<f32>) {
     let feat = pts.iter().flat_map(|p| [(p.1.max(1e-6).ln() - lmin) / (lmax - lmin).max(1e-6), p.2]).collect();
     (coords, feat)
 }
+
+/// `len` deterministic values uniform in [-1, 1) (xorshift64 from `seed`).
+pub fn uniform(len: usize, seed: u64) -> Vec<f32> {
+    let mut x = seed.wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1;
+    (0..len)
+        .map(|_| {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            ((x >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+        })
+        .collect()
+}
