@@ -25,8 +25,11 @@
 //! docs/preprocessing.md, which the tests keep as the reference):
 //!
 //! * Alignment, FOV and grid tests and the voxel key are one branch-free
-//!   kernel per point (AVX2 when the CPU has it, the same IEEE operations in
-//!   the same order otherwise); points outside are dropped as they are found.
+//!   kernel per point (AVX-512F or AVX2 when the CPU has it, the same IEEE
+//!   operations in the same order otherwise); points outside are dropped as
+//!   they are found. The ring commit (bin -> xyz, AVX-512F) and `ln` for I_c
+//!   (libm's `logf` on 8 lanes, AVX2) are vectorised the same way: every SIMD
+//!   path gives the portable code's bits.
 //! * Step 3 needs no full sort: the aligned points, in ring order, are cut
 //!   into contiguous *streams* (`LANES` per thread); each stream is scattered
 //!   stably into buckets of the key's high bits ([`select::KeySplit`]); then
@@ -142,6 +145,70 @@ struct Tables<'a> {
     div_a: DivU32,
     div_z: DivU32,
     div_y: DivU32,
+}
+
+impl Tables<'_> {
+    /// `commit`'s bin -> (x, y, z, power) on 16 bins at a time with AVX-512F
+    /// (the exact multiply-high division of [`DivU32`] on 64-bit lanes, table
+    /// gathers, the same f32 products); returns how many bins it did (whole
+    /// vectors; 0 when A = 1), the caller does the rest. Bins must be below
+    /// R*E*A (indices are clamped to the tables, so any input stays in bounds).
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[target_feature(enable = "avx512f")]
+    fn to_xyz_avx512(&self, bins: &[Bin], xs: &mut [f32], ys: &mut [f32], zs: &mut [f32], ps: &mut [f32]) -> usize {
+        use core::arch::x86_64::*;
+        let (d, m) = (self.div_a.divisor(), self.div_a.multiplier());
+        let (rows, az) = (self.r_cos_el.len().min(self.r_sin_el.len()), self.cos_az.len().min(self.sin_az.len()));
+        if d < 2 || rows == 0 || az == 0 || rows > i32::MAX as usize || az > i32::MAX as usize {
+            return 0;
+        }
+        let n = bins.len().min(xs.len()).min(ys.len()).min(zs.len()).min(ps.len());
+        let (chunks, _) = bins[..n].as_chunks::<16>();
+        let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
+        let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
+        let (m_lo, m_hi) = (_mm512_set1_epi64((m & 0xffff_ffff) as i64), _mm512_set1_epi64((m >> 32) as i64));
+        let dv = _mm512_set1_epi32(d as i32);
+        let (row_max, az_max) = (_mm512_set1_epi32(rows as i32 - 1), _mm512_set1_epi32(az as i32 - 1));
+        // floor(n / d) = (M n) >> 64 on the 64-bit lanes holding n in their
+        // low half: M n = m_hi n 2^32 + m_lo n, and m_hi n + (m_lo n >> 32)
+        // < 2^64, so ((m_lo n >> 32) + m_hi n) >> 32 is exact.
+        let div = |v: __m512i| {
+            let lo = _mm512_srli_epi64::<32>(_mm512_mul_epu32(v, m_lo));
+            _mm512_srli_epi64::<32>(_mm512_add_epi64(lo, _mm512_mul_epu32(v, m_hi)))
+        };
+        for (i, c) in chunks.iter().enumerate() {
+            // SAFETY: `c` is 16 contiguous bins = two 64-byte vectors
+            // (unaligned loads).
+            let (v0, v1) = unsafe {
+                let p = c.as_ptr().cast::<__m512i>();
+                (_mm512_loadu_si512(p), _mm512_loadu_si512(p.add(1)))
+            };
+            let flat = _mm512_permutex2var_epi32(v0, even, v1);
+            let power = _mm512_permutex2var_epi32(v0, odd, v1);
+            // Quotients of the even lanes in the low halves, of the odd lanes
+            // (shifted down first) moved up into the high halves.
+            let q_even = div(flat);
+            let q_odd = div(_mm512_srli_epi64::<32>(flat));
+            let q = _mm512_mask_blend_epi32(0xaaaa, q_even, _mm512_slli_epi64::<32>(q_odd));
+            let a = _mm512_sub_epi32(flat, _mm512_mullo_epi32(q, dv));
+            let (q, a) = (_mm512_min_epu32(q, row_max), _mm512_min_epu32(a, az_max));
+            let j = i * 16;
+            // SAFETY: q < rows and a < az after the clamps, so every gathered
+            // 4-byte lane lies inside its table; j + 16 <= n, the length of
+            // all four outputs (unaligned 64-byte stores).
+            unsafe {
+                let rc = _mm512_i32gather_ps::<4>(q, self.r_cos_el.as_ptr());
+                let rs = _mm512_i32gather_ps::<4>(q, self.r_sin_el.as_ptr());
+                let ca = _mm512_i32gather_ps::<4>(a, self.cos_az.as_ptr());
+                let sa = _mm512_i32gather_ps::<4>(a, self.sin_az.as_ptr());
+                _mm512_storeu_ps(xs.as_mut_ptr().add(j), _mm512_mul_ps(rc, ca));
+                _mm512_storeu_ps(ys.as_mut_ptr().add(j), _mm512_mul_ps(rc, sa));
+                _mm512_storeu_ps(zs.as_mut_ptr().add(j), rs);
+                _mm512_storeu_si512(ps.as_mut_ptr().add(j).cast(), power);
+            }
+        }
+        chunks.len() * 16
+    }
 }
 
 /// Sizes derived from a configuration (shared by [`Pfa::plan`] and [`Pfa::new`]).
@@ -440,9 +507,21 @@ impl<'a> Pfa<'a> {
             &mut self.zs[range.clone()],
             &mut self.ps[range],
         );
-        for (i, b) in self.kept[..kept].iter().enumerate() {
-            [xs[i], ys[i], zs[i]] = to_xyz(t, b.flat);
-            ps[i] = b.power;
+        let bins = &self.kept[..kept];
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let done = if std::is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F (checked just above), the only
+            // requirement of this `#[target_feature]` function.
+            unsafe { t.to_xyz_avx512(bins, xs, ys, zs, ps) }
+        } else {
+            0
+        };
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        let done = 0;
+        let rest = bins.iter().zip(xs.iter_mut().zip(ys.iter_mut())).zip(zs.iter_mut().zip(ps.iter_mut())).skip(done);
+        for ((b, (x, y)), (z, p)) in rest {
+            [*x, *y, *z] = to_xyz(t, b.flat);
+            *p = b.power;
         }
         let detections = detections.min(d);
         let range = region * d..region * d + detections;
@@ -748,6 +827,7 @@ fn align_and_scatter(
                 dst,
                 split,
                 counts,
+                bytemuck::cast_slice_mut::<Bin, u32>(&mut *tmp),
             );
             w += kept;
             out.dropped[0] += dropped[0];
@@ -798,12 +878,56 @@ struct Norm {
 
 impl Norm {
     fn run(&self, keys: &[u32], power: &[f32], vi: &mut [[u32; 3]], ic: &mut [f32]) {
-        for ((&key, &p), (v, c)) in keys.iter().zip(power).zip(vi.iter_mut().zip(ic.iter_mut())) {
+        for (&key, v) in keys.iter().zip(vi.iter_mut()) {
             let (xy, z) = self.grid_z.div_rem(key);
             let (x, y) = self.grid_y.div_rem(xy);
             *v = [x, y, z];
-            *c = if self.spread { (math::ln(p) - self.ln_lo) / (self.ln_hi - self.ln_lo) } else { 1.0 };
         }
+        if !self.spread {
+            ic.fill(1.0);
+            return;
+        }
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above), the only
+            // requirement of this `#[target_feature]` function.
+            return unsafe { self.intensity_avx2(power, ic) };
+        }
+        self.intensity_scalar(power, ic);
+    }
+
+    /// `I_c` of every power (`spread` only).
+    #[inline(always)]
+    fn intensity_scalar(&self, power: &[f32], ic: &mut [f32]) {
+        for (&p, c) in power.iter().zip(ic.iter_mut()) {
+            *c = (math::ln(p) - self.ln_lo) / (self.ln_hi - self.ln_lo);
+        }
+    }
+
+    /// [`Norm::intensity_scalar`] with AVX2: libm's `logf` on 8 lanes
+    /// ([`avx2::ln`], the same f32 operations in the same order), so the
+    /// same bits; vectors holding a zero, subnormal, negative or non-finite
+    /// power (never the case for kept sums, which are positive) go to the
+    /// scalar code.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[target_feature(enable = "avx2")]
+    fn intensity_avx2(&self, power: &[f32], ic: &mut [f32]) {
+        use core::arch::x86_64::*;
+        let n = power.len().min(ic.len());
+        let (power, ic) = (&power[..n], &mut ic[..n]);
+        let (pc, pr) = power.as_chunks::<8>();
+        let (cc, cr) = ic.as_chunks_mut::<8>();
+        let (lo, spread) = (_mm256_set1_ps(self.ln_lo), _mm256_set1_ps(self.ln_hi - self.ln_lo));
+        for (pv, cv) in pc.iter().zip(cc.iter_mut()) {
+            // SAFETY: each chunk is 8 contiguous f32 (unaligned 32-byte load).
+            let x = unsafe { _mm256_loadu_ps(pv.as_ptr()) };
+            match avx2::ln(x) {
+                // SAFETY: 8 contiguous f32 (unaligned 32-byte store).
+                Some(l) => unsafe { _mm256_storeu_ps(cv.as_mut_ptr(), _mm256_div_ps(_mm256_sub_ps(l, lo), spread)) },
+                None => self.intensity_scalar(pv, cv),
+            }
+        }
+        self.intensity_scalar(pr, cr);
     }
 }
 
@@ -893,6 +1017,36 @@ fn min_max(power: &[f32]) -> (f32, f32) {
 /// the end, left all zero) with per-word prefix counts (`rank`) turns each
 /// lookup into one load, a popcount and one store, without branches.
 fn mark_detections(keys: &[u32], detections: &[u32], bits: &mut [u64], rank: &mut [u32], rpc: &mut [f32]) -> usize {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU supports POPCNT (checked just above), the only
+        // requirement of this `#[target_feature]` function.
+        return unsafe { mark_detections_popcnt(keys, detections, bits, rank, rpc) };
+    }
+    mark_detections_portable(keys, detections, bits, rank, rpc)
+}
+
+/// [`mark_detections`] compiled with the POPCNT instruction (same results).
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "popcnt")]
+fn mark_detections_popcnt(
+    keys: &[u32],
+    detections: &[u32],
+    bits: &mut [u64],
+    rank: &mut [u32],
+    rpc: &mut [f32],
+) -> usize {
+    mark_detections_portable(keys, detections, bits, rank, rpc)
+}
+
+#[inline(always)]
+fn mark_detections_portable(
+    keys: &[u32],
+    detections: &[u32],
+    bits: &mut [u64],
+    rank: &mut [u32],
+    rpc: &mut [f32],
+) -> usize {
     let words = bits.len();
     if keys.is_empty() || words == 0 {
         return 0;
@@ -962,13 +1116,21 @@ fn align_points(
     out: &mut [Bin],
     split: &KeySplit,
     counts: &mut [u32],
+    spare: &mut [u32],
 ) -> (usize, [usize; 2]) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above), the only
-        // requirement of this `#[target_feature]` function.
-        return unsafe { align_points_avx2(a, x, y, z, p, out, split, counts) };
+    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU supports AVX-512F and POPCNT (checked just above),
+        // the only requirement of this `#[target_feature]` function.
+        return unsafe { align_points_avx512(a, x, y, z, p, out, split, counts, spare) };
     }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU supports AVX2 and POPCNT (checked just above), the
+        // only requirement of this `#[target_feature]` function.
+        return unsafe { align_points_avx2(a, x, y, z, p, out, split, counts, spare) };
+    }
+    let _ = spare;
     align_points_scalar(a, x, y, z, p, out, split, counts)
 }
 
@@ -999,7 +1161,7 @@ fn align_points_scalar(
 }
 
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 #[allow(clippy::too_many_arguments)]
 fn align_points_avx2(
     a: &Aligner,
@@ -1010,6 +1172,7 @@ fn align_points_avx2(
     out: &mut [Bin],
     split: &KeySplit,
     counts: &mut [u32],
+    spare: &mut [u32],
 ) -> (usize, [usize; 2]) {
     use core::arch::x86_64::*;
     let n = out.len().min(x.len()).min(y.len()).min(z.len()).min(p.len());
@@ -1055,7 +1218,76 @@ fn align_points_avx2(
     let mut dropped = [avx2::sum_lanes(fov_out), avx2::sum_lanes(grid_out)];
     let done = n - xr.len();
     // Bucket counts of the kept points (the tail counts its own).
-    select::count_buckets(split, &out[..w], counts);
+    select::count_buckets_split(split, &out[..w], counts, spare);
+    let (kept, d) =
+        align_points_scalar(a, &x[done..], &y[done..], &z[done..], &p[done..], &mut out[w..], split, counts);
+    dropped[0] += d[0];
+    dropped[1] += d[1];
+    (w + kept, dropped)
+}
+
+/// [`align_points_avx2`] on 16 lanes with AVX-512F: the same kernel
+/// ([`avx512::Consts::key`], the same IEEE operations in the same order), the
+/// inside lanes left-packed with `vpcompressd` into registers.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[target_feature(enable = "avx512f,popcnt")]
+#[allow(clippy::too_many_arguments)]
+fn align_points_avx512(
+    a: &Aligner,
+    x: &[f32],
+    y: &[f32],
+    z: &[f32],
+    p: &[f32],
+    out: &mut [Bin],
+    split: &KeySplit,
+    counts: &mut [u32],
+    spare: &mut [u32],
+) -> (usize, [usize; 2]) {
+    use core::arch::x86_64::*;
+    let n = out.len().min(x.len()).min(y.len()).min(z.len()).min(p.len());
+    let (x, y, z, p) = (&x[..n], &y[..n], &z[..n], &p[..n]);
+    let c = avx512::Consts::new(a);
+    let (xc, xr) = x.as_chunks::<16>();
+    let (yc, _) = y.as_chunks::<16>();
+    let (zc, _) = z.as_chunks::<16>();
+    let (pc, _) = p.as_chunks::<16>();
+    // Bin i of the 16 packed keys / powers -> (key, power) pairs in order.
+    let lo_idx = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+    let hi_idx = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+    let (mut fov_out, mut grid_out) = (0usize, 0usize);
+    let mut w = 0usize;
+    for (((xv, yv), zv), pv) in xc.iter().zip(yc).zip(zc).zip(pc) {
+        // SAFETY: each input chunk is 16 contiguous f32 (unaligned 64-byte loads).
+        let (xv, yv, zv, pw) = unsafe {
+            (
+                _mm512_loadu_ps(xv.as_ptr()),
+                _mm512_loadu_ps(yv.as_ptr()),
+                _mm512_loadu_ps(zv.as_ptr()),
+                _mm512_loadu_si512(pv.as_ptr().cast()),
+            )
+        };
+        let k = c.key(xv, yv, zv);
+        let is_fov = _mm512_cmpeq_epi32_mask(k, c.outside_fov);
+        let is_grid = _mm512_cmpeq_epi32_mask(k, c.outside_grid);
+        fov_out += is_fov.count_ones() as usize;
+        grid_out += is_grid.count_ones() as usize;
+        let inside = !(is_fov | is_grid);
+        let (kp, pp) = (_mm512_maskz_compress_epi32(inside, k), _mm512_maskz_compress_epi32(inside, pw));
+        // SAFETY: w never exceeds the number of points before this chunk and
+        // the chunk ends at or before n <= out.len(), so out[w..w + 16] is in
+        // bounds (128 bytes, unaligned stores). Lanes past the popcount are
+        // overwritten later or lie beyond the returned count.
+        unsafe {
+            let dst = out.as_mut_ptr().add(w).cast::<__m512i>();
+            _mm512_storeu_si512(dst, _mm512_permutex2var_epi32(kp, lo_idx, pp));
+            _mm512_storeu_si512(dst.add(1), _mm512_permutex2var_epi32(kp, hi_idx, pp));
+        }
+        w += inside.count_ones() as usize;
+    }
+    let mut dropped = [fov_out, grid_out];
+    let done = n - xr.len();
+    // Bucket counts of the kept points (the tail counts its own).
+    select::count_buckets_split(split, &out[..w], counts, spare);
     let (kept, d) =
         align_points_scalar(a, &x[done..], &y[done..], &z[done..], &p[done..], &mut out[w..], split, counts);
     dropped[0] += d[0];
@@ -1222,6 +1454,50 @@ mod avx2 {
         }
     }
 
+    /// libm's `logf` (FreeBSD `e_logf.c`) on 8 lanes, the same f32
+    /// operations in the same order, for normal positive finite inputs
+    /// (`None` when a lane is not: zero, subnormal, negative, inf or NaN).
+    /// `x = 1` needs no special case: the general formula gives `+0.0` too.
+    #[inline]
+    #[target_feature(enable = "avx2")]
+    pub(super) fn ln(x: __m256) -> Option<__m256> {
+        // libm's constants, by their bits.
+        const LN2_HI: f32 = f32::from_bits(0x3f31_7180);
+        const LN2_LO: f32 = f32::from_bits(0x3717_f7d1);
+        const LG1: f32 = f32::from_bits(0x3f2a_aaaa);
+        const LG2: f32 = f32::from_bits(0x3ecc_ce13);
+        const LG3: f32 = f32::from_bits(0x3e91_e9ee);
+        const LG4: f32 = f32::from_bits(0x3e78_9e26);
+        let s = _mm256_set1_ps;
+        let (add, sub, mul) = (_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps);
+        let ix = _mm256_castps_si256(x);
+        // Normal: 0x0080_0000 <= bits < 0x7f80_0000 (as i32; negatives fail).
+        let normal = _mm256_and_si256(
+            _mm256_cmpgt_epi32(ix, _mm256_set1_epi32(0x007f_ffff)),
+            _mm256_cmpgt_epi32(_mm256_set1_epi32(0x7f80_0000), ix),
+        );
+        if _mm256_movemask_ps(_mm256_castsi256_ps(normal)) != 0xff {
+            return None;
+        }
+        // Reduce x into [sqrt(2)/2, sqrt(2)].
+        let ix = _mm256_add_epi32(ix, _mm256_set1_epi32(0x3f80_0000 - 0x3f35_04f3));
+        let k = _mm256_sub_epi32(_mm256_srli_epi32::<23>(ix), _mm256_set1_epi32(0x7f));
+        let ix = _mm256_add_epi32(_mm256_and_si256(ix, _mm256_set1_epi32(0x007f_ffff)), _mm256_set1_epi32(0x3f35_04f3));
+        let x = _mm256_castsi256_ps(ix);
+        let f = sub(x, s(1.0));
+        let sv = _mm256_div_ps(f, add(s(2.0), f));
+        let z = mul(sv, sv);
+        let w = mul(z, z);
+        let t1 = mul(w, add(s(LG2), mul(w, s(LG4))));
+        let t2 = mul(z, add(s(LG1), mul(w, s(LG3))));
+        let r = add(t2, t1);
+        let hfsq = mul(mul(s(0.5), f), f);
+        let dk = _mm256_cvtepi32_ps(k);
+        // s * (hfsq + r) + dk * LN2_LO - hfsq + f + dk * LN2_HI, left to right.
+        let acc = add(mul(sv, add(hfsq, r)), mul(dk, s(LN2_LO)));
+        Some(add(add(sub(acc, hfsq), f), mul(dk, s(LN2_HI))))
+    }
+
     /// Sum of the 8 lanes (counts).
     #[target_feature(enable = "avx2")]
     pub(super) fn sum_lanes(v: __m256i) -> usize {
@@ -1229,6 +1505,115 @@ mod avx2 {
         let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b01_00_11_10>(s));
         let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
         _mm_cvtsi128_si32(s) as u32 as usize
+    }
+}
+
+/// The alignment kernel on 16 points at a time with AVX-512F: the
+/// operations of [`avx2::Consts::key`] one for one (comparisons give masks
+/// instead of lane masks), so the same bits.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod avx512 {
+    use super::{Aligner, OUTSIDE_FOV, OUTSIDE_GRID};
+    use core::arch::x86_64::*;
+
+    pub(super) struct Consts {
+        m: [[__m512; 4]; 3],
+        min: [__m512; 3],
+        size: [__m512; 3],
+        dims: [__m512; 3],
+        dim_y: __m512i,
+        dim_z: __m512i,
+        r2_min: __m512,
+        r2_max: __m512,
+        tan_az_min: __m512,
+        tan_az_max: __m512,
+        lo2_coef: __m512,
+        hi2_coef: __m512,
+        el_min_below: bool,
+        el_max_above: bool,
+        pub(super) outside_fov: __m512i,
+        pub(super) outside_grid: __m512i,
+    }
+
+    impl Consts {
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn new(a: &Aligner) -> Consts {
+            let s = |v: f32| _mm512_set1_ps(v);
+            let (g, f) = (&a.grid, &a.fov);
+            Consts {
+                m: a.m.map(|row| row.map(s)),
+                min: g.min.map(s),
+                size: a.vsize.map(s),
+                dims: g.dims.map(|d| s(d as f32)),
+                dim_y: _mm512_set1_epi32(g.dims[1] as i32),
+                dim_z: _mm512_set1_epi32(g.dims[2] as i32),
+                r2_min: s(f.r2_min),
+                r2_max: s(f.r2_max),
+                tan_az_min: s(f.tan_az_min),
+                tan_az_max: s(f.tan_az_max),
+                // tan * tan, the first product of `lo2` / `hi2` (a constant).
+                lo2_coef: s(f.tan_el_min * f.tan_el_min),
+                hi2_coef: s(f.tan_el_max * f.tan_el_max),
+                el_min_below: f.el_min_below,
+                el_max_above: f.el_max_above,
+                outside_fov: _mm512_set1_epi32(OUTSIDE_FOV as i32),
+                outside_grid: _mm512_set1_epi32(OUTSIDE_GRID as i32),
+            }
+        }
+
+        /// Keys of 16 points (same results as `Aligner::key` lane by lane).
+        #[inline]
+        #[target_feature(enable = "avx512f")]
+        pub(super) fn key(&self, x: __m512, y: __m512, z: __m512) -> __m512i {
+            let (add, mul) = (_mm512_add_ps, _mm512_mul_ps);
+            // Transform::apply: ((m0 x + m1 y) + m2 z) + m3.
+            let q: [__m512; 3] = core::array::from_fn(|i| {
+                let m = &self.m[i];
+                add(add(add(mul(m[0], x), mul(m[1], y)), mul(m[2], z)), m[3])
+            });
+            // CartesianGrid::key_or: v = (q - min) / size; ok = v >= 0 & v < dims.
+            let mut ok: __mmask16 = 0xffff;
+            let mut idx = [_mm512_setzero_si512(); 3];
+            for i in 0..3 {
+                let v = _mm512_div_ps(_mm512_sub_ps(q[i], self.min[i]), self.size[i]);
+                ok &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(v, _mm512_setzero_ps())
+                    & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, self.dims[i]);
+                // In range (the only lanes kept) truncation equals `v as i32`.
+                idx[i] = _mm512_cvttps_epi32(v);
+            }
+            let key = _mm512_add_epi32(
+                _mm512_mullo_epi32(_mm512_add_epi32(_mm512_mullo_epi32(idx[0], self.dim_y), idx[1]), self.dim_z),
+                idx[2],
+            );
+            // Fov::contains.
+            let [x, y, z] = q;
+            let rho2 = add(mul(x, x), mul(y, y));
+            let r2 = add(rho2, mul(z, z));
+            let z2 = mul(z, z);
+            let zero = _mm512_setzero_ps();
+            let range_ok = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(r2, self.r2_min)
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(r2, self.r2_max)
+                & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, zero);
+            let az_ok = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(y, mul(self.tan_az_min, x))
+                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(y, mul(self.tan_az_max, x));
+            let lo2 = mul(self.lo2_coef, rho2);
+            let z_up = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z, zero);
+            let lo_ok = if self.el_min_below {
+                z_up | _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z2, lo2)
+            } else {
+                z_up & _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z2, lo2)
+            };
+            let hi2 = mul(self.hi2_coef, rho2);
+            let z_down = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z, zero);
+            let hi_ok = if self.el_max_above {
+                z_down | _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z2, hi2)
+            } else {
+                z_down & _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z2, hi2)
+            };
+            let inside = range_ok & az_ok & lo_ok & hi_ok;
+            let key = _mm512_mask_blend_epi32(ok, self.outside_grid, key);
+            _mm512_mask_blend_epi32(inside, self.outside_fov, key)
+        }
     }
 }
 
@@ -1583,6 +1968,109 @@ mod tests {
         });
     }
 
+    /// The POPCNT build of `mark_detections` equals the portable one.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[test]
+    fn mark_detections_paths_agree() {
+        if !std::is_x86_feature_detected!("popcnt") {
+            return;
+        }
+        let keys: StdVec<u32> = (0..3000u32).map(|i| i * 7 + (i % 5)).collect();
+        let dets: StdVec<u32> = (0..5000u32).map(|i| (i * 13) % 23_000).chain([OUTSIDE_FOV, OUTSIDE_GRID]).collect();
+        let words = 23_000usize.div_ceil(64) + 1;
+        let run = |popcnt: bool| {
+            let (mut bits, mut rank, mut rpc) = (vec![0u64; words], vec![0u32; words], vec![0.0f32; keys.len() + 1]);
+            let hits = if popcnt {
+                // SAFETY (test): POPCNT checked above.
+                unsafe { mark_detections_popcnt(&keys, &dets, &mut bits, &mut rank, &mut rpc) }
+            } else {
+                mark_detections_portable(&keys, &dets, &mut bits, &mut rank, &mut rpc)
+            };
+            assert!(bits.iter().all(|&w| w == 0));
+            (hits, rpc.iter().map(|v| v.to_bits()).collect::<StdVec<_>>())
+        };
+        let want = run(false);
+        assert!(want.0 > 0);
+        assert_eq!(run(true), want);
+    }
+
+    /// The AVX-512 bin -> xyz kernel of `commit` gives the scalar bits for
+    /// every bin of several sensors (A = 2, 3, 177) in random order.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[test]
+    fn simd_bin_centres_match_scalar() {
+        if !std::is_x86_feature_detected!("avx512f") {
+            return;
+        }
+        for a_bins in [2usize, 3, 177] {
+            let mut cfg = PreprocessConfig::tiny();
+            cfg.sensor.azimuth.bins = a_bins;
+            with_pfa(&cfg, |pfa| {
+                let t = &pfa.tables;
+                let n = cfg.sensor.bins();
+                let bins: StdVec<Bin> =
+                    (0..n + 13).map(|i| Bin { flat: ((i * 7919 + 3) % n) as u32, power: i as f32 + 0.25 }).collect();
+                let (mut x, mut y, mut z, mut p) =
+                    (vec![0.0f32; n + 13], vec![0.0; n + 13], vec![0.0; n + 13], vec![0.0; n + 13]);
+                // SAFETY (test): AVX-512F checked above.
+                let done = unsafe { t.to_xyz_avx512(&bins, &mut x, &mut y, &mut z, &mut p) };
+                assert_eq!(done, (n + 13) / 16 * 16);
+                for (i, b) in bins[..done].iter().enumerate() {
+                    let (re, a) = t.div_a.div_rem(b.flat);
+                    let (re, a) = (re as usize, a as usize);
+                    let want = [t.r_cos_el[re] * t.cos_az[a], t.r_cos_el[re] * t.sin_az[a], t.r_sin_el[re], b.power];
+                    assert_eq!(
+                        [x[i], y[i], z[i], p[i]].map(f32::to_bits),
+                        want.map(f32::to_bits),
+                        "A {a_bins} bin {}",
+                        b.flat
+                    );
+                }
+            });
+        }
+    }
+
+    /// The vectorised `ln` gives libm's bits on every normal positive float
+    /// tried (a stride over all of them plus the edges), and the intensity
+    /// kernel falls back to the scalar code on the other inputs.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[test]
+    fn simd_intensity_matches_scalar() {
+        if !std::is_x86_feature_detected!("avx2") {
+            return;
+        }
+        let mut xs: StdVec<f32> = (0x0080_0000u32..0x7f80_0000).step_by(257).map(f32::from_bits).collect();
+        xs.extend([1.0, f32::MIN_POSITIVE, f32::MAX, 0.5, 2.0, core::f32::consts::SQRT_2, 0.70710677]);
+        xs.extend((0..64).map(|i| f32::from_bits(0x3f35_04f3 + i - 32)));
+        for chunk in xs.chunks(8) {
+            let mut v = [1.0f32; 8];
+            v[..chunk.len()].copy_from_slice(chunk);
+            // SAFETY (test): AVX2 checked above; 8 f32 loads / stores.
+            let got = unsafe {
+                let l = avx2::ln(core::arch::x86_64::_mm256_loadu_ps(v.as_ptr())).unwrap();
+                let mut o = [0.0f32; 8];
+                core::arch::x86_64::_mm256_storeu_ps(o.as_mut_ptr(), l);
+                o
+            };
+            for (g, x) in got.iter().zip(v) {
+                assert_eq!(g.to_bits(), math::ln(x).to_bits(), "ln({x:e})");
+            }
+        }
+        let div = DivU32::new(7);
+        let norm = Norm { grid_z: div, grid_y: div, ln_lo: math::ln(0.25), ln_hi: math::ln(9.0e6), spread: true };
+        let mut power: StdVec<f32> = xs.iter().copied().step_by(97).collect();
+        power.extend([0.0, 1e-40, -1.0, f32::INFINITY, f32::NAN, 3.0, 4.0, 5.0, 6.0]);
+        let mut want = vec![0.0f32; power.len()];
+        norm.intensity_scalar(&power, &mut want);
+        let mut got = vec![0.0f32; power.len()];
+        // SAFETY (test): AVX2 checked above.
+        unsafe { norm.intensity_avx2(&power, &mut got) };
+        assert_eq!(
+            got.iter().map(|v| v.to_bits()).collect::<StdVec<_>>(),
+            want.iter().map(|v| v.to_bits()).collect::<StdVec<_>>()
+        );
+    }
+
     /// The vectorised alignment kernels give the scalar kernel's keys, drops and
     /// counts, on random points around (and exactly on) the FOV and grid edges.
     #[test]
@@ -1646,12 +2134,23 @@ mod tests {
             let valid: StdVec<u32> = keys.iter().copied().filter(|&k| k < OUTSIDE_GRID).collect();
             assert_eq!(valid, want.iter().map(|b| b.flat).collect::<StdVec<_>>());
             #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx2") {
-                let avx2 = run(&|o, c| unsafe { align_points_avx2(&align, &xs, &ys, &zs, &ps, o, &split, c) });
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
+                let spare = vec![7u32; 3 * (split.buckets + 1)];
+                let avx2 = run(&|o, c| unsafe {
+                    align_points_avx2(&align, &xs, &ys, &zs, &ps, o, &split, c, &mut spare.clone())
+                });
                 assert_eq!(avx2, scalar, "case {case}");
                 let mut k2 = vec![0u32; n];
                 unsafe { align_keys_avx2(&align, &xs, &ys, &zs, &mut k2) };
                 assert_eq!(k2, keys);
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("popcnt") {
+                let spare = vec![7u32; 3 * (split.buckets + 1)];
+                let avx512 = run(&|o, c| unsafe {
+                    align_points_avx512(&align, &xs, &ys, &zs, &ps, o, &split, c, &mut spare.clone())
+                });
+                assert_eq!(avx512, scalar, "case {case}");
             }
         }
     }

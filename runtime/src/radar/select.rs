@@ -250,7 +250,7 @@ fn sampled_top_k(
     }
     // Every candidate is a positive finite power: its bits are its rank.
     let (flats, powers) = (&flats[..count], &powers[..count]);
-    let t = Threshold::of(k, count, |i| powers[i]);
+    let t = candidates_threshold(k, powers, bytemuck::cast_slice_mut::<Bin, u32>(out));
     let mut taken = 0;
     let mut kept = 0;
     for (&flat, &r) in flats.iter().zip(powers) {
@@ -262,6 +262,30 @@ fn sampled_top_k(
         kept += keep as usize;
     }
     Ok(Some(kept))
+}
+
+/// [`Threshold::of`] the `k` largest (`k >= 1`) of `ranks`, with the
+/// refining passes over the ranks of the k-th largest's first digit only:
+/// they are gathered (in order) into `ties` when it has room for them, which
+/// gives the same threshold (those passes only count ranks with that digit).
+fn candidates_threshold(k: usize, ranks: &[u32], ties: &mut [u32]) -> Threshold {
+    let mut top = [0u32; TOP_BUCKETS];
+    for &r in ranks {
+        top[(r >> TOP_SHIFT) as usize] += 1;
+    }
+    let d = top_digit(k, &top);
+    let equal = top.get(d as usize).map_or(usize::MAX, |&c| c as usize);
+    if equal >= ties.len() {
+        return Threshold::from_top_histogram(k, ranks.len(), &top, |i| ranks[i]);
+    }
+    // Branch-free gather: every rank is written, the count advances on ties
+    // only, so the writes stay below `equal + 1 <= ties.len()`.
+    let mut n = 0usize;
+    for &r in ranks {
+        ties[n] = r;
+        n += (r >> TOP_SHIFT == d) as usize;
+    }
+    Threshold::from_top_histogram(k, n, &top, |i| ties[i])
 }
 
 /// Collects every bin with rank >= `est` (`1 <= est < BAD_RANK`) in flat
@@ -292,9 +316,9 @@ fn collect_at_least(
 /// both paths collect the same candidates.
 fn collect_chunk(chunk: &[f32], base: usize, est: u32, flats: &mut [u32], powers: &mut [u32]) -> (Option<usize>, bool) {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above), the only
-        // requirement of this `#[target_feature]` function.
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
+        // SAFETY: the CPU supports AVX2 and POPCNT (checked just above), the
+        // only requirement of this `#[target_feature]` function.
         return unsafe { collect_chunk_avx2(chunk, base, est, flats, powers) };
     }
     collect_chunk_portable(chunk, base, est, flats, powers)
@@ -391,7 +415,7 @@ const PREFETCH_L2: usize = 16384;
 /// with a table permutation and stored whole, advancing by its popcount, so
 /// there is no branch per candidate; the cube is prefetched ahead.
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
+#[target_feature(enable = "avx2,popcnt")]
 fn collect_chunk_avx2(
     chunk: &[f32],
     base: usize,
@@ -758,6 +782,34 @@ pub fn count_buckets(split: &KeySplit, bins: &[Bin], counts: &mut [u32]) {
     }
 }
 
+/// [`count_buckets`] with `spare` as three more count arrays: bins
+/// alternate between the four, so consecutive bins of one bucket do not wait
+/// for each other's increment; the four are then added into `counts`. `spare`
+/// is scratch (any content on entry); shorter than `3 * (split.buckets + 1)`
+/// means one array. The counts are the same either way.
+pub fn count_buckets_split(split: &KeySplit, bins: &[Bin], counts: &mut [u32], spare: &mut [u32]) {
+    let nb = counts.len();
+    if spare.len() < 3 * nb || bins.len() < 4 * nb {
+        count_buckets(split, bins, counts);
+        return;
+    }
+    let spare = &mut spare[..3 * nb];
+    spare.fill(0);
+    let (c1, rest) = spare.split_at_mut(nb);
+    let (c2, c3) = rest.split_at_mut(nb);
+    let (quads, tail) = bins.as_chunks::<4>();
+    for q in quads {
+        counts[split.bucket(q[0].flat)] += 1;
+        c1[split.bucket(q[1].flat)] += 1;
+        c2[split.bucket(q[2].flat)] += 1;
+        c3[split.bucket(q[3].flat)] += 1;
+    }
+    count_buckets(split, tail, counts);
+    for (((c, a), b), d) in counts.iter_mut().zip(c1.iter()).zip(c2.iter()).zip(c3.iter()) {
+        *c += a + b + d;
+    }
+}
+
 /// Stable scatter: every bin goes to `out[offsets[bucket]]`, which then
 /// advances. `offsets` (`split.buckets + 1` long) come from
 /// [`exclusive_offsets`]; afterwards `offsets[b]` is the end of bucket b.
@@ -965,6 +1017,54 @@ mod tests {
     }
 
     #[test]
+    fn split_bucket_counts_equal_plain_counts() {
+        let split = KeySplit::new(300_000);
+        let nb = split.buckets + 1;
+        let mut x = 99u32;
+        // Runs of nearby keys (like aligned points), some beyond the valid range.
+        let bins: std::vec::Vec<Bin> = (0..50_003u32)
+            .map(|i| {
+                x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                let key = if x.is_multiple_of(97) { u32::MAX - (x & 1) } else { (i / 7 * 13 + (x >> 28)) % 320_000 };
+                Bin { flat: key, power: 1.0 }
+            })
+            .collect();
+        for len in [0, 5, 4 * nb - 1, 4 * nb, 4 * nb + 3, bins.len()] {
+            let mut want = vec![3u32; nb];
+            count_buckets(&split, &bins[..len], &mut want);
+            for spare_len in [0, 3 * nb - 1, 3 * nb, 3 * nb + 10] {
+                let (mut got, mut spare) = (vec![3u32; nb], vec![5u32; spare_len]);
+                count_buckets_split(&split, &bins[..len], &mut got, &mut spare);
+                assert_eq!(got, want, "len {len} spare {spare_len}");
+            }
+        }
+    }
+
+    /// The candidates' threshold (refined on the gathered ties) equals the
+    /// plain threshold, also when the ties do not fit.
+    #[test]
+    fn candidates_threshold_equals_plain_threshold() {
+        let mut x = 5u32;
+        for case in 0..200usize {
+            let n = 1 + case * 37;
+            let levels = 1 + (case as u32 * 7) % 300;
+            let ranks: std::vec::Vec<u32> = (0..n)
+                .map(|_| {
+                    x = x.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+                    (1.0f32 + (x >> 8) as f32 % levels as f32 * 0.37).to_bits()
+                })
+                .collect();
+            for k in [1, n / 3 + 1, n / 2 + 1, n] {
+                let want = Threshold::of(k, n, |i| ranks[i]);
+                for ties in [0, 1, n / 4, n + 1] {
+                    let mut buf = vec![0u32; ties];
+                    assert_eq!(candidates_threshold(k, &ranks, &mut buf), want, "case {case} k {k} ties {ties}");
+                }
+            }
+        }
+    }
+
+    #[test]
     fn radix_sort_is_stable() {
         let mut bins: std::vec::Vec<Bin> =
             (0..1000u32).map(|i| Bin { flat: (i * 7919) % 97, power: i as f32 }).collect();
@@ -1168,7 +1268,7 @@ mod tests {
                 assert_eq!(portable.0, want, "case {case}");
             }
             #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx2") {
+            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
                 let avx2 = run(|c, b, e, f, p| unsafe { collect_chunk_avx2(c, b, e, f, p) });
                 assert_eq!(avx2.2, portable.2, "case {case}");
                 if !want_bad {

@@ -389,6 +389,16 @@ impl DivU32 {
         }
     }
 
+    /// The divisor (1 for `d = 0`).
+    pub const fn divisor(&self) -> u32 {
+        self.d
+    }
+
+    /// The multiplier `M` of [`DivU32::div`] on 64-bit targets (0 for `d = 1`).
+    pub const fn multiplier(&self) -> u64 {
+        self.m
+    }
+
     /// `(n / d, n % d)`.
     #[inline(always)]
     pub fn div_rem(&self, n: u32) -> (u32, u32) {
