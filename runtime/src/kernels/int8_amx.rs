@@ -155,8 +155,9 @@ pub(crate) fn available() -> bool {
     }
 }
 
-/// Without std (no OS to ask) or off Linux: never.
-#[cfg(not(all(feature = "std", target_os = "linux")))]
+/// Off Linux (no way to ask for the tile state here): never. Without std
+/// the int8 kernels are chosen at compile time and AMX is never one.
+#[cfg(all(feature = "std", not(target_os = "linux")))]
 pub(crate) fn available() -> bool {
     false
 }
