@@ -148,6 +148,9 @@ fn print_times(label: &str, t: &semradiff_runtime::ptv3::OpTimes, fl: &[f64; 8])
 }
 
 fn bench_backbone(c: &mut Criterion) {
+    if !semradiff_benches::wanted("backbone") {
+        return; // another group's filter: skip the costly set-up
+    }
     let cfg = Ptv3Config::ours_m();
     let weights = RandomWeights::new(&cfg);
     let pool = ThreadPool::new(2).expect("thread pool");

@@ -41,6 +41,9 @@ fn mib(b: usize) -> f64 {
 }
 
 fn bench_model(c: &mut Criterion) {
+    if !semradiff_benches::wanted("model") {
+        return; // another group's filter: skip the costly set-up
+    }
     let cfg = ModelConfig::preset("ours-m").expect("preset");
     let gen = GeneratedWeights::for_model(&cfg, 7).expect("weights");
     let tensors: Vec<(String, Vec<usize>, Vec<f32>)> =

@@ -32,6 +32,9 @@ fn ms(t: u64) -> f64 {
 }
 
 fn bench_pipeline(c: &mut Criterion) {
+    if !semradiff_benches::wanted("pipeline") {
+        return; // another group's filter: skip the costly set-up
+    }
     let cfg = ModelConfig::preset("ours-m").expect("preset");
     let sim = Simulator::new(SimConfig::preset("paper", 2, 5).expect("sim")).expect("sim");
     let frames: Vec<(Vec<f32>, Pose)> = (0..5).map(|i| (sim.frame(i, 2).expect("frame").cube, sim.poses[i])).collect();

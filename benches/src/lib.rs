@@ -159,3 +159,53 @@ pub fn uniform(len: usize, seed: u64) -> Vec<f32> {
         })
         .collect()
 }
+
+/// Whether the criterion filter on this bench binary's command line (the
+/// first positional argument, if any) may select a case of `group`
+/// (`"backbone"`, `"model"`, ...): false only when it starts with the name
+/// of another group of this crate (`pfa`, `cfar/...`). Benches with costly set-up (building
+/// `ours-m` models, interleaved timing passes) skip it when the filter is
+/// for another group, so `cargo bench -p semradiff-benches -- pfa` stays
+/// quick. Use e.g. `-- model/none` to run a group's set-up and printed
+/// passes without its criterion cases.
+pub fn wanted(group: &str) -> bool {
+    // The criterion groups of benches/benches/*.rs.
+    const GROUPS: [&str; 10] =
+        ["pfa", "cfar", "fft", "backbone", "gemm", "gemm_int8", "quantize_rows", "attention", "model", "pipeline"];
+    // Criterion options that take a value (the value is not a filter).
+    const WITH_VALUE: [&str; 16] = [
+        "--warm-up-time",
+        "--measurement-time",
+        "--sample-size",
+        "--save-baseline",
+        "--baseline",
+        "--baseline-lenient",
+        "--load-baseline",
+        "--output-format",
+        "--color",
+        "--plotting-backend",
+        "--noise-threshold",
+        "--confidence-level",
+        "--significance-level",
+        "--nresamples",
+        "--profile-time",
+        "--format",
+    ];
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut i = 0;
+    while i < args.len() {
+        let a = &args[i];
+        if WITH_VALUE.contains(&a.as_str()) {
+            i += 2;
+            continue;
+        }
+        if !a.starts_with('-') {
+            // Only a filter that names another group of this crate skips
+            // (any other filter may be a regex that matches here).
+            let first = a.split('/').next().unwrap_or(a);
+            return first == group || !GROUPS.contains(&first);
+        }
+        i += 1;
+    }
+    true
+}
