@@ -160,6 +160,29 @@ pub fn uniform(len: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
+// The criterion groups of benches/benches/*.rs.
+const GROUPS: [&str; 10] =
+    ["pfa", "cfar", "fft", "backbone", "gemm", "gemm_int8", "quantize_rows", "attention", "model", "pipeline"];
+// Criterion options that take a value (the value is not a filter).
+const WITH_VALUE: [&str; 16] = [
+    "--warm-up-time",
+    "--measurement-time",
+    "--sample-size",
+    "--save-baseline",
+    "--baseline",
+    "--baseline-lenient",
+    "--load-baseline",
+    "--output-format",
+    "--color",
+    "--plotting-backend",
+    "--noise-threshold",
+    "--confidence-level",
+    "--significance-level",
+    "--nresamples",
+    "--profile-time",
+    "--format",
+];
+
 /// Whether the criterion filter on this bench binary's command line (the
 /// first positional argument, if any) may select a case of `group`
 /// (`"backbone"`, `"model"`, ...): false only when it starts with the name
@@ -169,29 +192,12 @@ pub fn uniform(len: usize, seed: u64) -> Vec<f32> {
 /// quick. Use e.g. `-- model/none` to run a group's set-up and printed
 /// passes without its criterion cases.
 pub fn wanted(group: &str) -> bool {
-    // The criterion groups of benches/benches/*.rs.
-    const GROUPS: [&str; 10] =
-        ["pfa", "cfar", "fft", "backbone", "gemm", "gemm_int8", "quantize_rows", "attention", "model", "pipeline"];
-    // Criterion options that take a value (the value is not a filter).
-    const WITH_VALUE: [&str; 16] = [
-        "--warm-up-time",
-        "--measurement-time",
-        "--sample-size",
-        "--save-baseline",
-        "--baseline",
-        "--baseline-lenient",
-        "--load-baseline",
-        "--output-format",
-        "--color",
-        "--plotting-backend",
-        "--noise-threshold",
-        "--confidence-level",
-        "--significance-level",
-        "--nresamples",
-        "--profile-time",
-        "--format",
-    ];
     let args: Vec<String> = std::env::args().skip(1).collect();
+    wanted_by(&args, group)
+}
+
+/// [`wanted`] for the arguments `args` (without the program name).
+pub fn wanted_by(args: &[String], group: &str) -> bool {
     let mut i = 0;
     while i < args.len() {
         let a = &args[i];
@@ -208,4 +214,25 @@ pub fn wanted(group: &str) -> bool {
         i += 1;
     }
     true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::wanted_by;
+
+    fn args(a: &[&str]) -> Vec<String> {
+        a.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn only_another_groups_filter_skips() {
+        assert!(wanted_by(&args(&["--bench"]), "model"), "no filter");
+        assert!(!wanted_by(&args(&["--bench", "pfa"]), "model"));
+        assert!(!wanted_by(&args(&["--bench", "cfar/paper_1thread"]), "backbone"));
+        assert!(wanted_by(&args(&["--bench", "model/none"]), "model"));
+        assert!(wanted_by(&args(&["--bench", "int8"]), "backbone"), "a regex may match here");
+        // An option's value is not a filter.
+        assert!(wanted_by(&args(&["--bench", "--baseline", "pfa"]), "model"));
+        assert!(!wanted_by(&args(&["--bench", "--warm-up-time", "2", "pfa"]), "model"));
+    }
 }
