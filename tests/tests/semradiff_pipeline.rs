@@ -3,7 +3,7 @@
 //! plan, determinism over thread counts and voxel order, typed errors.
 
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
-use semradiff_runtime::ptv3::{Backbone, LoadOptions, Precision};
+use semradiff_runtime::ptv3::{Backbone, HeadKind, LoadOptions, Precision};
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, Model, ModelConfig, ModelLimits, SemanticPoint};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
@@ -232,6 +232,9 @@ fn both_networks_share_one_set_of_working_buffers() {
     let feat1 = vec![0.5f32; uniq.len() * 2];
     let mut out1 = vec![0.0; uniq.len() * cfg.stage1.out_channels()];
     assert!(s1.forward(&uniq, &feat1, &mut out1, &Serial).is_err(), "Stage I lent its buffers");
+    let mut mask = vec![0.0; uniq.len()];
+    let head = s1.head(HeadKind::Struct, &out1, &mut mask, &Serial);
+    assert!(matches!(head, Err(Error::BadConfig { .. })), "a lender's head refuses: {head:?}");
     // The same bits as a Stage II backbone with buffers of its own.
     let mut buf2 = vec![0u8; Backbone::plan(&cfg.stage2, &bl).unwrap().bytes_unaligned()];
     let mut arena2 = Arena::new(&mut buf2);
