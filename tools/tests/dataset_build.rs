@@ -2,7 +2,7 @@
 //! Stage I input per frame plus the spec's training targets at the M voxels.
 
 mod common;
-use common::semradiff;
+use common::{dir_files, semradiff};
 use safetensors::tensor::Dtype;
 use safetensors::SafeTensors;
 use semradiff_runtime::radar::pfa::Pfa;
@@ -13,7 +13,6 @@ use semradiff_tools::dataset::build::{self, label_volume, targets, TargetParams}
 use semradiff_tools::dataset::{CubeDtype, Sequence};
 use semradiff_tools::sim::{SimConfig, Simulator};
 use std::collections::HashMap;
-use std::path::Path;
 
 fn grid() -> CartesianGrid {
     CartesianGrid::tiny()
@@ -103,16 +102,6 @@ fn f32s(b: &[u8]) -> Vec<f32> {
     b.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap())).collect()
 }
 
-fn read_dir_sorted(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut v: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
-        .collect();
-    v.sort();
-    v
-}
-
 #[test]
 fn build_writes_the_runtime_input_and_targets_deterministically() {
     let tmp = tempfile::tempdir().unwrap();
@@ -135,7 +124,7 @@ fn build_writes_the_runtime_input_and_targets_deterministically() {
         "--verbose",
     ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let (fa, fb) = (read_dir_sorted(&a), read_dir_sorted(&b));
+    let (fa, fb) = (dir_files(&a), dir_files(&b));
     assert_eq!(fa.len(), frames + 1);
     // build.json names the source directory; everything else is byte-identical.
     for (x, y) in fa.iter().zip(&fb) {

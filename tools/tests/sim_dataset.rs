@@ -3,12 +3,11 @@
 //! the command line.
 
 mod common;
-use common::semradiff;
+use common::{dir_files, semradiff};
 use semradiff_runtime::radar::pose::Transform;
 use semradiff_tools::cmd::simulate::write_sequence;
 use semradiff_tools::dataset::{self, check, CubeDtype, FrameData, Sequence};
 use semradiff_tools::sim::{lidar, scene, SimConfig, Simulator};
-use std::path::Path;
 
 fn tiny(seed: u64, frames: usize) -> Simulator {
     Simulator::new(SimConfig::preset("tiny", seed, frames).unwrap()).unwrap()
@@ -46,16 +45,6 @@ fn gt_points_lie_in_the_fov_and_on_their_class_surfaces() {
     }
 }
 
-fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
-    let mut v: Vec<_> = std::fs::read_dir(dir)
-        .unwrap()
-        .map(|e| e.unwrap().path())
-        .map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap()))
-        .collect();
-    v.sort();
-    v
-}
-
 #[test]
 fn same_seed_gives_identical_bytes_for_any_thread_count() {
     let tmp = tempfile::tempdir().unwrap();
@@ -66,7 +55,7 @@ fn same_seed_gives_identical_bytes_for_any_thread_count() {
     write_sequence(&tiny(5, 3), &a, CubeDtype::F32, 1, false).unwrap();
     write_sequence(&tiny(5, 3), &b, CubeDtype::F32, 2, false).unwrap();
     write_sequence(&tiny(6, 3), &c, CubeDtype::F32, 2, false).unwrap();
-    let (fa, fb, fc) = (files(&a), files(&b), files(&c));
+    let (fa, fb, fc) = (dir_files(&a), dir_files(&b), dir_files(&c));
     assert_eq!(fa.len(), 5, "{:?}", fa.iter().map(|f| &f.0).collect::<Vec<_>>());
     assert!(fa == fb, "same seed, different bytes");
     let cube = |f: &[(String, Vec<u8>)]| f.iter().find(|x| x.0 == "000001.safetensors").unwrap().1.clone();
