@@ -561,13 +561,89 @@ pub fn gemm_i8_on(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
+    check_k(w.k)?;
+    if w.k > 0 && m > 0 && w.n > 0 {
+        check("int8.a", a.len(), extent(m, lda, w.k), lda >= w.k)?;
+    }
+    gemm_rows(isa, m, RowsA::F32 { a, lda }, w, c, ldc, epi, scratch)
+}
+
+/// [`gemm_i8`] with `A` already quantized: row `i` is `q[i ldq..i ldq + k]`
+/// (values in `[-127, 127]`, e.g. from [`quantize_rows`]) with scale `scales[i]`. Same bits as [`gemm_i8`] on
+/// the rows those came from; `-128` is an error.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_i8_quantized(
+    m: usize,
+    q: &[i8],
+    ldq: usize,
+    scales: &[f32],
+    w: &PackedI8<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: EpilogueI8<'_>,
+    scratch: &mut [i8],
+) -> Result<()> {
+    let k = w.k;
+    check_k(k)?;
+    if k > 0 && m > 0 && w.n > 0 {
+        check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
+        check("int8.a_scales", scales.len(), Some(m), true)?;
+        if (0..m).any(|i| q[i * ldq..i * ldq + k].contains(&i8::MIN)) {
+            return Err(Error::BadConfig { field: "int8.a_q", reason: "-128 is outside the symmetric range" });
+        }
+    }
+    gemm_i8_quantized_in_range(m, q, ldq, scales, w, c, ldc, epi, scratch)
+}
+
+/// [`gemm_i8_quantized`] without the scan for `-128`, for rows that come
+/// straight from this module's quantizers (which never produce it).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_i8_quantized_in_range(
+    m: usize,
+    q: &[i8],
+    ldq: usize,
+    scales: &[f32],
+    w: &PackedI8<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: EpilogueI8<'_>,
+    scratch: &mut [i8],
+) -> Result<()> {
+    let k = w.k;
+    check_k(k)?;
+    if k > 0 && m > 0 && w.n > 0 {
+        check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
+        check("int8.a_scales", scales.len(), Some(m), true)?;
+    }
+    gemm_rows(isa_i8(), m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
+}
+
+/// Where the rows of `A` come from (lengths checked by the caller).
+#[derive(Clone, Copy)]
+enum RowsA<'a> {
+    /// f32 rows, quantized per row block on the fly.
+    F32 { a: &'a [f32], lda: usize },
+    /// Quantized rows and their scales.
+    I8 { q: &'a [i8], ldq: usize, scales: &'a [f32] },
+}
+
+/// The shared GEMM driver: row blocks of `A` (quantized or copied into the
+/// scratch block in the tile family's form), times every panel.
+#[allow(clippy::too_many_arguments)]
+fn gemm_rows(
+    isa: IsaI8,
+    m: usize,
+    src: RowsA<'_>,
+    w: &PackedI8<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: EpilogueI8<'_>,
+    scratch: &mut [i8],
+) -> Result<()> {
     let (n, k) = (w.n, w.k);
     check_k(k)?;
     if m == 0 || n == 0 {
         return Ok(());
-    }
-    if k > 0 {
-        check("int8.a", a.len(), extent(m, lda, k), lda >= k)?;
     }
     check("int8.packed", w.data.len(), Some(packed_i8_len(n, k)), true)?;
     check("int8.w_scales", w.scales.len(), Some(n), true)?;
@@ -601,9 +677,25 @@ pub fn gemm_i8_on(
         let mr = t.mr.min(m - r0);
         for (i, s) in sa.iter_mut().enumerate().take(mr) {
             let row = &mut block[i * row_bytes..(i + 1) * row_bytes];
-            let src = if k == 0 { &[][..] } else { &a[(r0 + i) * lda..(r0 + i) * lda + k] };
+            let r = r0 + i;
             let (q, rest) = row.split_at_mut(k);
-            *s = quantize_row(isa, src, q, offset);
+            *s = match src {
+                RowsA::F32 { a, lda } => {
+                    let src = if k == 0 { &[][..] } else { &a[r * lda..r * lda + k] };
+                    quantize_row(isa, src, q, offset)
+                }
+                RowsA::I8 { q: aq, ldq, scales } => {
+                    if k > 0 {
+                        q.copy_from_slice(&aq[r * ldq..r * ldq + k]);
+                    }
+                    if offset {
+                        for v in q.iter_mut() {
+                            *v ^= i8::MIN;
+                        }
+                    }
+                    scales[r]
+                }
+            };
             let (pad, abs) = rest.split_at_mut(ks - k);
             pad.fill(if offset { i8::MIN } else { 0 });
             if t.abs {
@@ -1081,6 +1173,46 @@ mod tests {
             // The bound is not vacuous: typical errors are far below it.
             assert!(worst < 0.5, "{m}x{n}x{k}: worst error / bound {worst}");
         }
+    }
+
+    #[test]
+    fn prequantized_rows_give_the_same_bits() {
+        // Every tile family's shapes: partial row tiles, partial panels,
+        // whole-64 reductions (AMX) and odd ones; zero and NaN rows.
+        for (i, &(m, n, k)) in
+            [(1usize, 1usize, 1usize), (5, 17, 7), (13, 33, 64), (37, 48, 128), (33, 20, 203)].iter().enumerate()
+        {
+            let mut p = problem(m, n, k, 40 + i as u64);
+            p.a[..k].fill(0.0);
+            if m > 2 {
+                p.a[2 * k] = f32::NAN;
+            }
+            let (packed, scales) = pack(&p);
+            let w = PackedI8 { data: &packed, scales: &scales, n, k };
+            let (mut q, mut qs) = (vec![0i8; m * k], vec![0.0f32; m]);
+            quantize_rows(m, &p.a, k, k, &mut q, k, &mut qs).unwrap();
+            for acc in [false, true] {
+                let epi = EpilogueI8 { bias: Some(&p.bias[..]), accumulate: acc };
+                let (mut want, mut got) = (p.c0.clone(), p.c0.clone());
+                let mut s = vec![0i8; gemm_i8_scratch_len(k)];
+                gemm_i8(m, &p.a, k, &w, &mut want, n, epi, &mut s).unwrap();
+                gemm_i8_quantized(m, &q, k, &qs, &w, &mut got, n, epi, &mut s).unwrap();
+                let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                assert_eq!(bits(&got), bits(&want), "m {m} n {n} k {k} acc {acc}");
+            }
+        }
+        let p = problem(2, 3, 5, 9);
+        let (packed, scales) = pack(&p);
+        let w = PackedI8 { data: &packed, scales: &scales, n: 3, k: 5 };
+        let (mut c, mut s) = (vec![0.0; 6], vec![0i8; gemm_i8_scratch_len(5)]);
+        let epi = EpilogueI8::default();
+        let q = [1i8, 2, 3, 4, 5, 6, -128, 8, 9, 10];
+        let r = gemm_i8_quantized(2, &q, 5, &[1.0, 1.0], &w, &mut c, 3, epi, &mut s);
+        assert!(matches!(r, Err(Error::BadConfig { field: "int8.a_q", .. })), "{r:?}");
+        let r = gemm_i8_quantized(2, &q[..9], 5, &[1.0, 1.0], &w, &mut c, 3, epi, &mut s);
+        assert!(matches!(r, Err(Error::ShapeMismatch { what: "int8.a_q", .. })), "{r:?}");
+        let r = gemm_i8_quantized(2, &[0; 10], 5, &[1.0], &w, &mut c, 3, epi, &mut s);
+        assert!(matches!(r, Err(Error::ShapeMismatch { what: "int8.a_scales", .. })), "{r:?}");
     }
 
     #[test]

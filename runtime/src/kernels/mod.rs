@@ -35,8 +35,8 @@ mod x86_64;
 
 pub use gemm::{gemm, gemm_ex, gemm_ex_raw, gemm_on, gemm_scratch_len, Epilogue, MatA, Panels, Shape};
 pub use int8::{
-    available_i8, gemm_i8, gemm_i8_on, gemm_i8_scratch_len, isa_i8, pack_weights_i8, packed_i8_len, quantize_rows,
-    quantize_weights, EpilogueI8, IsaI8, PackedI8,
+    available_i8, gemm_i8, gemm_i8_on, gemm_i8_quantized, gemm_i8_scratch_len, isa_i8, pack_weights_i8, packed_i8_len,
+    quantize_rows, quantize_weights, EpilogueI8, IsaI8, PackedI8,
 };
 #[cfg(feature = "std")]
 pub use parallel::ThreadPool;

@@ -99,6 +99,10 @@ struct Sizes {
     us: usize,
     /// Per-worker i8 scratch bytes (int8 GEMMs; 0 in f32).
     is: usize,
+    /// The cpe convolutions' quantized input (int8: `work` bytes and the
+    /// largest level's row count of scales; 0 in f32).
+    cq: usize,
+    cqs: usize,
     /// Sigma-embedding floats: sinusoid (E), hidden (T), emb (T), SiLU(emb)
     /// (T), one block's projection (max C).
     emb: usize,
@@ -167,7 +171,8 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
         fs = fs.max(gemm_scratch_len(e.max(t)));
     }
     let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
-    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, is, emb })
+    let (cq, cqs) = if int8 { (work, caps.iter().copied().max().unwrap_or(0)) } else { (0, 0) };
+    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, is, cq, cqs, emb })
 }
 
 /// One resolution level's buffers.
@@ -218,6 +223,9 @@ struct Work<'a> {
     uscratch: &'a mut [u32],
     iscratch: &'a mut [i8],
     emb: &'a mut [f32],
+    /// A cpe convolution's input rows quantized once (int8) and their scales.
+    conv_q: &'a mut [i8],
+    conv_qs: &'a mut [f32],
 }
 
 impl<'a> Work<'a> {
@@ -239,6 +247,8 @@ impl<'a> Work<'a> {
             fscratch: &mut [],
             uscratch: &mut [],
             iscratch: &mut [],
+            conv_q: &mut [],
+            conv_qs: &mut [],
             emb: &mut [],
         }
     }
@@ -271,6 +281,8 @@ impl<'a> Work<'a> {
         let work_b = arena.alloc::<f32>("ptv3.work", z.work)?;
         let y = arena.alloc::<f32>("ptv3.y", z.y)?;
         let emb = arena.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
+        let conv_q = arena.alloc::<i8>("ptv3.conv_q", z.cq)?;
+        let conv_qs = arena.alloc::<f32>("ptv3.conv_q_scales", z.cqs)?;
         let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         let iscratch = arena.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
@@ -291,6 +303,8 @@ impl<'a> Work<'a> {
             uscratch,
             iscratch,
             emb,
+            conv_q,
+            conv_qs,
         })
     }
 }
@@ -330,6 +344,7 @@ fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> (usize, usize, usize) {
         fe.add::<f32>(z.caps[s] * cfg.enc_channels[s]);
     }
     fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y).add::<f32>(z.emb);
+    fe.add::<i8>(z.cq).add::<f32>(z.cqs);
     let mut sc = Plan::new();
     sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads).add::<i8>(z.is * z.threads);
     (st.bytes(), fe.bytes(), sc.bytes())
@@ -357,6 +372,8 @@ fn union_sizes(mut a: Sizes, b: &Sizes, ca: &Ptv3Config, cb: &Ptv3Config) -> Res
     a.fs = a.fs.max(b.fs);
     a.us = a.us.max(b.us);
     a.is = a.is.max(b.is);
+    a.cq = a.cq.max(b.cq);
+    a.cqs = a.cqs.max(b.cqs);
     a.emb = a.emb.max(b.emb);
     Ok(a)
 }
@@ -826,6 +843,8 @@ fn run(
                 uscratch,
                 iscratch,
                 emb,
+                conv_q,
+                conv_qs,
             },
         ready: _,
     } = bb;
@@ -939,7 +958,8 @@ fn run(
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
             let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slot(0) }, unsafe { is.slot(0) })?;
-            block::run(&ctx, b, x, y, work_b, false, e, n, &lv.kmap, order, timer)?;
+            let cq = (&mut conv_q[..], &mut conv_qs[..]);
+            block::run(&ctx, b, x, y, work_b, false, e, n, &lv.kmap, order, cq, timer)?;
         }
         tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
     }
@@ -979,7 +999,8 @@ fn run(
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
             let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slot(0) }, unsafe { is.slot(0) })?;
-            block::run(&ctx, b, work_b, y, work_a, keep && i == 0, e, n, &lv.kmap, order, timer)?;
+            let cq = (&mut conv_q[..], &mut conv_qs[..]);
+            block::run(&ctx, b, work_b, y, work_a, keep && i == 0, e, n, &lv.kmap, order, cq, timer)?;
         }
         tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &work_b[..n * d], channels: d });
         core::mem::swap(&mut work_a, &mut work_b);

@@ -76,7 +76,9 @@ fn add_to_rows(rows: &mut [f32], e: &[f32]) {
 /// reads `h` instead of `x` (Pointcept's first decoder block); `order` is the
 /// argsort of the block's serialization order. `emb` (C values, Stage II's
 /// `emb_proj(SiLU(emb))`) is first added to every row of `x` and of the
-/// convolution's input (docs/model-format.md).
+/// convolution's input (docs/model-format.md). `conv_q` holds the int8 cpe
+/// convolution's input quantized once per row (`n x C` bytes, `n` scales;
+/// unused in f32).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn run(
     ctx: &Ctx<'_>,
@@ -89,6 +91,7 @@ pub(crate) fn run(
     n: usize,
     nb: &dyn Neighbors,
     order: &[u32],
+    conv_q: (&mut [i8], &mut [f32]),
     timer: &mut Timer,
 ) -> Result<()> {
     let (w, wi) = (ctx.w, ctx.wi);
@@ -103,7 +106,8 @@ pub(crate) fn run(
     // 1. Conditional positional encoding.
     let conv = super::backbone::conv_weights(w, wi, &b.cpe_conv);
     let conv_in: &[f32] = if conv_from_h { h } else { x };
-    subm_conv::subm_conv(conv_in, nb, &conv, y, ctx.exec, ctx.fs, ctx.is, ctx.us)?;
+    let (cq, cqs) = conv_q;
+    subm_conv::subm_conv_prequantized(conv_in, cq, cqs, nb, &conv, y, ctx.exec, ctx.fs, ctx.is, ctx.us)?;
     timer.lap(Op::Conv);
     let cpe = super::backbone::linear(w, wi, &b.cpe_lin);
     let (lnw, lnb) = (b.cpe_ln.a.of(w), b.cpe_ln.b.of(w));

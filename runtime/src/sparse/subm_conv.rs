@@ -157,10 +157,11 @@ pub const fn scratch_f32_int8(k: usize, cin: usize, cout: usize) -> usize {
     ROWS * cin + ROWS * cout
 }
 
-/// Per-worker i8 scratch of a conv with int8 weights.
+/// Per-worker i8 scratch of a conv with int8 weights (the int8 GEMM's row
+/// block, then the gathered pre-quantized rows of [`subm_conv_prequantized`]).
 pub const fn scratch_i8(k: usize, cin: usize) -> usize {
     let _ = k;
-    gemm_i8_scratch_len(cin)
+    gemm_i8_scratch_len(cin) + ROWS * cin
 }
 
 /// Per-worker u32 scratch of a conv.
@@ -176,6 +177,72 @@ pub const fn scratch_u32(k: usize) -> usize {
 #[allow(clippy::too_many_arguments)]
 pub fn subm_conv(
     x: &[f32],
+    nb: &dyn Neighbors,
+    w: &ConvWeights<'_>,
+    out: &mut [f32],
+    exec: &dyn Executor,
+    fs: &PerWorker<'_, f32>,
+    is: &PerWorker<'_, i8>,
+    us: &PerWorker<'_, u32>,
+) -> Result<()> {
+    conv(x, None, nb, w, out, exec, fs, is, us)
+}
+
+/// [`subm_conv`] with int8 weights and the input quantized once: every
+/// row of `x` is quantized per row into `xq` (`n x cin` bytes) and `xs`
+/// (`n` scales) first, then each offset copies its neighbours' quantized
+/// rows instead of re-quantizing their f32 rows. The same bits as
+/// [`subm_conv`] (a row always quantizes to the same bytes and scale),
+/// with one quantization per point instead of one per (point, offset).
+/// f32 weights ignore `xq` / `xs` and run [`subm_conv`].
+#[allow(clippy::too_many_arguments)]
+pub fn subm_conv_prequantized(
+    x: &[f32],
+    xq: &mut [i8],
+    xs: &mut [f32],
+    nb: &dyn Neighbors,
+    w: &ConvWeights<'_>,
+    out: &mut [f32],
+    exec: &dyn Executor,
+    fs: &PerWorker<'_, f32>,
+    is: &PerWorker<'_, i8>,
+    us: &PerWorker<'_, u32>,
+) -> Result<()> {
+    if matches!(w.packed, ConvData::F32(_)) {
+        return conv(x, None, nb, w, out, exec, fs, is, us);
+    }
+    let (n, cin) = (nb.points(), w.cin);
+    for (what, got, need) in
+        [("subm_conv.x", x.len(), n * cin), ("subm_conv.x_q", xq.len(), n * cin), ("subm_conv.x_scales", xs.len(), n)]
+    {
+        if got < need {
+            return Err(Error::ShapeMismatch { what, expected: need, got });
+        }
+    }
+    {
+        let (q, sc) = (SharedMut::new(&mut xq[..n * cin]), SharedMut::new(&mut xs[..n]));
+        let failed = core::sync::atomic::AtomicBool::new(false);
+        exec.run(n.div_ceil(ROWS), &|t, _| {
+            let (r0, m) = (t * ROWS, ROWS.min(n - t * ROWS));
+            // SAFETY: rows r0 .. r0 + m of both buffers belong to this task.
+            let (qr, sr) = unsafe { (q.part(r0 * cin, m * cin), sc.part(r0, m)) };
+            if kernels::quantize_rows(m, &x[r0 * cin..(r0 + m) * cin], cin, cin, qr, cin, sr).is_err() {
+                failed.store(true, core::sync::atomic::Ordering::Relaxed);
+            }
+        });
+        if failed.into_inner() {
+            return Err(Error::ShapeMismatch { what: "subm_conv.quantize", expected: 0, got: 0 });
+        }
+    }
+    conv(x, Some((&xq[..n * cin], &xs[..n])), nb, w, out, exec, fs, is, us)
+}
+
+/// The shared body: `pre` = the input's quantized rows and scales (int8
+/// weights only).
+#[allow(clippy::too_many_arguments)]
+fn conv(
+    x: &[f32],
+    pre: Option<(&[i8], &[f32])>,
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
     out: &mut [f32],
@@ -241,7 +308,10 @@ pub fn subm_conv(
         let r = match (w.packed, uses_im2col(k, cin)) {
             (ConvData::F32(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
             (ConvData::F32(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
-            (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(x, nb, w, q, scales, pts, &shared, f, i, u),
+            (ConvData::I8 { q, scales }, _) => match pre {
+                Some(pre) => chunk_offsets_i8_pre(pre, nb, w, q, scales, pts, &shared, f, i, u),
+                None => chunk_offsets_i8(x, nb, w, q, scales, pts, &shared, f, i, u),
+            },
         };
         if r.is_err() {
             failed.store(true, core::sync::atomic::Ordering::Relaxed);
@@ -401,6 +471,57 @@ fn chunk_offsets_i8(
         let pw = PackedI8 { data: q.get(o * per..(o + 1) * per).unwrap_or(&[]), scales, n: cout, k: cin };
         let t = &mut t[..cnt * cout];
         gemm_i8(cnt, &g[..cnt * cin], cin, &pw, t, cout, EpilogueI8::default(), is)?;
+        scatter_rows(out, &dst[..cnt], t, cout, o != center);
+    }
+    add_bias(out, w.bias, pts, cout);
+    Ok(())
+}
+
+/// [`chunk_offsets_i8`] on pre-quantized input rows `pre` (`n x cin`
+/// bytes, `n` scales): per offset the neighbours' bytes and scales are
+/// gathered and multiplied as they are.
+#[allow(clippy::too_many_arguments)]
+fn chunk_offsets_i8_pre(
+    pre: (&[i8], &[f32]),
+    nb: &dyn Neighbors,
+    w: &ConvWeights<'_>,
+    q: &[i8],
+    scales: &[f32],
+    pts: &[u32],
+    out: &SharedMut<'_, f32>,
+    f: &mut [f32],
+    is: &mut [i8],
+    u: &mut [u32],
+) -> Result<()> {
+    let (cin, cout) = (w.cin, w.cout);
+    let (xq, xs) = pre;
+    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
+    let (gs, t) = f.split_at_mut(ROWS * cin);
+    let (is, gq) = is.split_at_mut(gemm_i8_scratch_len(cin));
+    let per = kernels::packed_i8_len(cout, cin);
+    for o in offset_order(k3) {
+        let cnt = offset_pairs(nbrs, k3, o, pts, src, dst);
+        if cnt == 0 {
+            continue;
+        }
+        for (r, &j) in src[..cnt].iter().enumerate() {
+            let j = j as usize;
+            gq[r * cin..(r + 1) * cin].copy_from_slice(&xq[j * cin..(j + 1) * cin]);
+            gs[r] = xs[j];
+        }
+        let pw = PackedI8 { data: q.get(o * per..(o + 1) * per).unwrap_or(&[]), scales, n: cout, k: cin };
+        let t = &mut t[..cnt * cout];
+        kernels::int8::gemm_i8_quantized_in_range(
+            cnt,
+            &gq[..cnt * cin],
+            cin,
+            &gs[..cnt],
+            &pw,
+            t,
+            cout,
+            EpilogueI8::default(),
+            is,
+        )?;
         scatter_rows(out, &dst[..cnt], t, cout, o != center);
     }
     add_bias(out, w.bias, pts, cout);
@@ -692,6 +813,76 @@ mod tests {
                 assert_eq!(bits.get_or_insert_with(|| b.clone()), &b, "int8 bits depend on the neighbour source");
             }
         }
+    }
+
+    #[test]
+    fn prequantized_input_gives_the_same_bits() {
+        let mut seed = 0x5eed_0fc0_u64;
+        let mut coords = Vec::new();
+        for x in 0..9u32 {
+            for y in 0..8u32 {
+                for z in 0..7u32 {
+                    if rnd(&mut seed) < -0.3 {
+                        coords.push([x, y, z]);
+                    }
+                }
+            }
+        }
+        let n = coords.len();
+        for &(k, cin, cout) in &[(3usize, 24usize, 17usize), (3, 32, 32), (5, 7, 9)] {
+            let mut x: Vec<f32> = (0..n * cin).map(|_| rnd(&mut seed)).collect();
+            // An all-zero row and a NaN row quantize like every other path.
+            x[..cin].fill(0.0);
+            x[cin] = f32::NAN;
+            let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
+            let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let want = run_conv_p(&coords, &x, &w2, ConvLayout::Spconv2, Some(&b), k, cin, cout, 2, true);
+            let got = run_conv_pre(&coords, &x, &w2, Some(&b), k, cin, cout, n).unwrap();
+            assert_eq!(bits(&got), bits(&want), "k {k} cin {cin} cout {cout}");
+        }
+        // Short quantization buffers are typed errors.
+        let (k, cin, cout) = (3, 8, 8);
+        let x = vec![0.5f32; n * cin];
+        let w2 = vec![0.25f32; cout * 27 * cin];
+        let r = run_conv_pre(&coords, &x, &w2, None, k, cin, cout, n - 1);
+        assert!(matches!(r, Err(Error::ShapeMismatch { what: "subm_conv.x_scales", .. })), "{r:?}");
+    }
+
+    /// The int8 conv through [`subm_conv_prequantized`] with `scales_len`
+    /// input scales (kernel map from the hash table).
+    #[allow(clippy::too_many_arguments)]
+    fn run_conv_pre(
+        coords: &[[u32; 3]],
+        x: &[f32],
+        w2: &[f32],
+        bias: Option<&[f32]>,
+        k: usize,
+        cin: usize,
+        cout: usize,
+        scales_len: usize,
+    ) -> Result<Vec<f32>> {
+        let n = coords.len();
+        let mut buf = vec![0u8; (CoordTable::plan(n).bytes() + KernelMap::plan(n, k).bytes()) + 64];
+        let mut arena = Arena::new(&mut buf);
+        let mut table = CoordTable::new(n, &mut arena).unwrap();
+        table.build("c", coords).unwrap();
+        let width = k * k * k * cin;
+        let (mut q, mut scales) = (vec![0i8; width * cout], vec![0.0f32; cout]);
+        let mut packed_q = vec![0i8; packed_i8_len(k, cin, cout)];
+        kernels::quantize_rows(cout, w2, width, width, &mut q, width, &mut scales).unwrap();
+        pack_i8(&q, k, cin, cout, &mut packed_q).unwrap();
+        let w = ConvWeights { packed: ConvData::I8 { q: &packed_q, scales: &scales }, bias, k, cin, cout };
+        let mut f = vec![0.0; scratch_f32_int8(k, cin, cout)];
+        let mut i = vec![0i8; scratch_i8(k, cin)];
+        let mut u = vec![0u32; scratch_u32(k)];
+        let (fs, is, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut i, 1), PerWorker::new(&mut u, 1));
+        let mut map = KernelMap::new(n, k, &mut arena).unwrap();
+        map.build(coords, &table, &Serial).unwrap();
+        let (mut xq, mut xs) = (vec![0i8; n * cin], vec![0.0f32; scales_len]);
+        let mut out = vec![f32::NAN; n * cout];
+        subm_conv_prequantized(x, &mut xq, &mut xs, &map, &w, &mut out, &Serial, &fs, &is, &us)?;
+        Ok(out)
     }
 
     #[test]
