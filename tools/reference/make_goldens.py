@@ -396,8 +396,9 @@ def write_semradiff(out: Path, binary: str | None, meta_w: dict):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default=str(REPO / "tests" / "golden"))
-    ap.add_argument("--cpe-after-unpool", choices=ptv3.CPE_AFTER_UNPOOL, default="sum",
-                    help="sum: ptv3.md as written (default); skip: Pointcept's actual behaviour (see README)")
+    ap.add_argument("--cpe-after-unpool", choices=ptv3.CPE_AFTER_UNPOOL, default="skip",
+                    help="skip: Pointcept's actual behaviour and the committed goldens (default); "
+                         "sum: ptv3.md as written (see README)")
     ap.add_argument("--print-keys", metavar="PRESET", choices=["tiny", "ours-m", "ours-l"],
                     help="print the state_dict keys and shapes of a preset and exit")
     ap.add_argument("--print-model-keys", metavar="PRESET", choices=list(srd.PRESETS),
