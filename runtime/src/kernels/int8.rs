@@ -585,9 +585,11 @@ pub fn gemm_i8_quantized(
 ) -> Result<()> {
     let k = w.k;
     check_k(k)?;
+    if m > 0 && w.n > 0 {
+        check("int8.a_scales", scales.len(), Some(m), true)?;
+    }
     if k > 0 && m > 0 && w.n > 0 {
         check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
-        check("int8.a_scales", scales.len(), Some(m), true)?;
         if (0..m).any(|i| q[i * ldq..i * ldq + k].contains(&i8::MIN)) {
             return Err(Error::BadConfig { field: "int8.a_q", reason: "-128 is outside the symmetric range" });
         }
@@ -609,13 +611,33 @@ pub(crate) fn gemm_i8_quantized_in_range(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
+    gemm_i8_quantized_on(isa_i8(), m, q, ldq, scales, w, c, ldc, epi, scratch)
+}
+
+/// [`gemm_i8_quantized_in_range`] on a chosen instruction set (generic when
+/// unavailable); every choice gives the same bits.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn gemm_i8_quantized_on(
+    isa: IsaI8,
+    m: usize,
+    q: &[i8],
+    ldq: usize,
+    scales: &[f32],
+    w: &PackedI8<'_>,
+    c: &mut [f32],
+    ldc: usize,
+    epi: EpilogueI8<'_>,
+    scratch: &mut [i8],
+) -> Result<()> {
     let k = w.k;
     check_k(k)?;
-    if k > 0 && m > 0 && w.n > 0 {
-        check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
+    if m > 0 && w.n > 0 {
         check("int8.a_scales", scales.len(), Some(m), true)?;
     }
-    gemm_rows(isa_i8(), m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
+    if k > 0 && m > 0 && w.n > 0 {
+        check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
+    }
+    gemm_rows(isa, m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
 }
 
 /// Where the rows of `A` come from (lengths checked by the caller).
@@ -693,7 +715,12 @@ fn gemm_rows(
                             *v ^= i8::MIN;
                         }
                     }
-                    scales[r]
+                    // An empty row quantizes to scale 0 (as `quantize_row`).
+                    if k == 0 {
+                        0.0
+                    } else {
+                        scales[r]
+                    }
                 }
             };
             let (pad, abs) = rest.split_at_mut(ks - k);
@@ -1193,14 +1220,31 @@ mod tests {
             quantize_rows(m, &p.a, k, k, &mut q, k, &mut qs).unwrap();
             for acc in [false, true] {
                 let epi = EpilogueI8 { bias: Some(&p.bias[..]), accumulate: acc };
-                let (mut want, mut got) = (p.c0.clone(), p.c0.clone());
-                let mut s = vec![0i8; gemm_i8_scratch_len(k)];
-                gemm_i8(m, &p.a, k, &w, &mut want, n, epi, &mut s).unwrap();
-                gemm_i8_quantized(m, &q, k, &qs, &w, &mut got, n, epi, &mut s).unwrap();
                 let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+                let mut s = vec![0i8; gemm_i8_scratch_len(k)];
+                let mut want = p.c0.clone();
+                gemm_i8(m, &p.a, k, &w, &mut want, n, epi, &mut s).unwrap();
+                let mut got = p.c0.clone();
+                gemm_i8_quantized(m, &q, k, &qs, &w, &mut got, n, epi, &mut s).unwrap();
                 assert_eq!(bits(&got), bits(&want), "m {m} n {n} k {k} acc {acc}");
+                // Every instruction set's form of the rows (VNNI offset, AVX2 |q|, plain).
+                for isa in paths() {
+                    let mut got = p.c0.clone();
+                    gemm_i8_quantized_on(isa, m, &q, k, &qs, &w, &mut got, n, epi, &mut s).unwrap();
+                    assert_eq!(bits(&got), bits(&want), "{isa:?}: m {m} n {n} k {k} acc {acc}");
+                }
             }
         }
+        // k = 0: scale 0 whatever the caller passes, as gemm_i8 (bias only).
+        let empty = PackedI8 { data: &[0i8; 128], scales: &[1.0; 3], n: 3, k: 0 };
+        let (mut want, mut got) = (vec![7.0f32; 6], vec![7.0f32; 6]);
+        let bias = [0.5f32, -1.0, 2.0];
+        let epi = EpilogueI8 { bias: Some(&bias), accumulate: false };
+        gemm_i8(2, &[], 0, &empty, &mut want, 3, epi, &mut []).unwrap();
+        gemm_i8_quantized(2, &[], 0, &[f32::NAN, 1.0], &empty, &mut got, 3, epi, &mut []).unwrap();
+        assert_eq!(got, want);
+        let r = gemm_i8_quantized(2, &[], 0, &[], &empty, &mut got, 3, epi, &mut []);
+        assert!(matches!(r, Err(Error::ShapeMismatch { what: "int8.a_scales", .. })), "{r:?}");
         let p = problem(2, 3, 5, 9);
         let (packed, scales) = pack(&p);
         let w = PackedI8 { data: &packed, scales: &scales, n: 3, k: 5 };

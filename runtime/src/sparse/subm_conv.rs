@@ -151,17 +151,17 @@ pub const fn scratch_f32(k: usize, cin: usize, cout: usize) -> usize {
 }
 
 /// Per-worker f32 scratch of a conv with int8 weights: the gathered rows
-/// and the product block.
+/// (f32 rows, or for [`subm_conv_prequantized`] the quantized rows in the
+/// same bytes), their scales and the product block.
 pub const fn scratch_f32_int8(k: usize, cin: usize, cout: usize) -> usize {
     let _ = k;
-    ROWS * cin + ROWS * cout
+    ROWS * cin + ROWS + ROWS * cout
 }
 
-/// Per-worker i8 scratch of a conv with int8 weights (the int8 GEMM's row
-/// block, then the gathered pre-quantized rows of [`subm_conv_prequantized`]).
+/// Per-worker i8 scratch of a conv with int8 weights.
 pub const fn scratch_i8(k: usize, cin: usize) -> usize {
     let _ = k;
-    gemm_i8_scratch_len(cin) + ROWS * cin
+    gemm_i8_scratch_len(cin)
 }
 
 /// Per-worker u32 scratch of a conv.
@@ -211,38 +211,16 @@ pub fn subm_conv_prequantized(
     if matches!(w.packed, ConvData::F32(_)) {
         return conv(x, None, nb, w, out, exec, fs, is, us);
     }
-    let (n, cin) = (nb.points(), w.cin);
-    for (what, got, need) in
-        [("subm_conv.x", x.len(), n * cin), ("subm_conv.x_q", xq.len(), n * cin), ("subm_conv.x_scales", xs.len(), n)]
-    {
-        if got < need {
-            return Err(Error::ShapeMismatch { what, expected: need, got });
-        }
-    }
-    {
-        let (q, sc) = (SharedMut::new(&mut xq[..n * cin]), SharedMut::new(&mut xs[..n]));
-        let failed = core::sync::atomic::AtomicBool::new(false);
-        exec.run(n.div_ceil(ROWS), &|t, _| {
-            let (r0, m) = (t * ROWS, ROWS.min(n - t * ROWS));
-            // SAFETY: rows r0 .. r0 + m of both buffers belong to this task.
-            let (qr, sr) = unsafe { (q.part(r0 * cin, m * cin), sc.part(r0, m)) };
-            if kernels::quantize_rows(m, &x[r0 * cin..(r0 + m) * cin], cin, cin, qr, cin, sr).is_err() {
-                failed.store(true, core::sync::atomic::Ordering::Relaxed);
-            }
-        });
-        if failed.into_inner() {
-            return Err(Error::ShapeMismatch { what: "subm_conv.quantize", expected: 0, got: 0 });
-        }
-    }
-    conv(x, Some((&xq[..n * cin], &xs[..n])), nb, w, out, exec, fs, is, us)
+    conv(x, Some((xq, xs)), nb, w, out, exec, fs, is, us)
 }
 
-/// The shared body: `pre` = the input's quantized rows and scales (int8
-/// weights only).
+/// The shared body: everything is checked first; with `pre` (int8 weights
+/// only) the input is then quantized into it once and the offsets gather
+/// the quantized rows.
 #[allow(clippy::too_many_arguments)]
 fn conv(
     x: &[f32],
-    pre: Option<(&[i8], &[f32])>,
+    pre: Option<(&mut [i8], &mut [f32])>,
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
     out: &mut [f32],
@@ -286,6 +264,13 @@ fn conv(
     if order.is_some_and(|o| o.len() != n) {
         return Err(Error::ShapeMismatch { what: "subm_conv.order", expected: n, got: order.map_or(0, |o| o.len()) });
     }
+    let pre = match pre {
+        Some((xq, xs)) => {
+            quantize_input(x, n, cin, xq, xs, exec)?;
+            Some((&xq[..n * cin], &xs[..n]))
+        }
+        None => None,
+    };
     let shared = SharedMut::new(&mut out[..n * cout]);
     let failed = core::sync::atomic::AtomicBool::new(false);
     exec.run(n.div_ceil(ROWS), &|t, worker| {
@@ -319,6 +304,32 @@ fn conv(
     });
     if failed.load(core::sync::atomic::Ordering::Relaxed) {
         return Err(Error::ShapeMismatch { what: "subm_conv.chunk", expected: 0, got: 0 });
+    }
+    Ok(())
+}
+
+/// Quantizes the `n` input rows (`cin` wide) per row into `xq` / `xs`
+/// (row blocks of [`ROWS`] in parallel; every row's bytes and scale are
+/// those `gemm_i8` computes for it).
+fn quantize_input(x: &[f32], n: usize, cin: usize, xq: &mut [i8], xs: &mut [f32], exec: &dyn Executor) -> Result<()> {
+    for (what, got, need) in [("subm_conv.x_q", xq.len(), n * cin), ("subm_conv.x_scales", xs.len(), n)] {
+        if got < need {
+            return Err(Error::ShapeMismatch { what, expected: need, got });
+        }
+    }
+    let (q, sc) = (SharedMut::new(&mut xq[..n * cin]), SharedMut::new(&mut xs[..n]));
+    let failed = core::sync::atomic::AtomicBool::new(false);
+    exec.run(n.div_ceil(ROWS), &|t, _| {
+        let (r0, m) = (t * ROWS, ROWS.min(n - t * ROWS));
+        // SAFETY: rows r0 .. r0 + m of both buffers belong to this task.
+        let (qr, sr) = unsafe { (q.part(r0 * cin, m * cin), sc.part(r0, m)) };
+        if kernels::quantize_rows(m, &x[r0 * cin..(r0 + m) * cin], cin, cin, qr, cin, sr).is_err() {
+            failed.store(true, core::sync::atomic::Ordering::Relaxed);
+        }
+    });
+    if failed.into_inner() {
+        // Unreachable after the checks above (quantize_rows only checks lengths).
+        return Err(Error::ShapeMismatch { what: "subm_conv.x_q", expected: n * cin, got: xq.len() });
     }
     Ok(())
 }
@@ -496,8 +507,10 @@ fn chunk_offsets_i8_pre(
     let (cin, cout) = (w.cin, w.cout);
     let (xq, xs) = pre;
     let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
-    let (gs, t) = f.split_at_mut(ROWS * cin);
-    let (is, gq) = is.split_at_mut(gemm_i8_scratch_len(cin));
+    // The gathered rows' bytes live in the f32 row region (4x their size).
+    let (g, f) = f.split_at_mut(ROWS * cin);
+    let (gs, t) = f.split_at_mut(ROWS);
+    let gq: &mut [i8] = bytemuck::cast_slice_mut(g);
     let per = kernels::packed_i8_len(cout, cin);
     for o in offset_order(k3) {
         let cnt = offset_pairs(nbrs, k3, o, pts, src, dst);
@@ -819,9 +832,9 @@ mod tests {
     fn prequantized_input_gives_the_same_bits() {
         let mut seed = 0x5eed_0fc0_u64;
         let mut coords = Vec::new();
-        for x in 0..9u32 {
-            for y in 0..8u32 {
-                for z in 0..7u32 {
+        for x in 0..14u32 {
+            for y in 0..12u32 {
+                for z in 0..10u32 {
                     if rnd(&mut seed) < -0.3 {
                         coords.push([x, y, z]);
                     }
@@ -829,11 +842,15 @@ mod tests {
             }
         }
         let n = coords.len();
-        for &(k, cin, cout) in &[(3usize, 24usize, 17usize), (3, 32, 32), (5, 7, 9)] {
+        // Several row blocks, a partial last one, two workers.
+        assert!(n > 2 * ROWS && !n.is_multiple_of(ROWS), "{n} points");
+        for &(k, cin, cout) in &[(3usize, 24usize, 17usize), (3, 32, 32), (5, 7, 9), (3, 1, 4), (3, 0, 5)] {
             let mut x: Vec<f32> = (0..n * cin).map(|_| rnd(&mut seed)).collect();
             // An all-zero row and a NaN row quantize like every other path.
-            x[..cin].fill(0.0);
-            x[cin] = f32::NAN;
+            if cin > 0 {
+                x[..cin].fill(0.0);
+                x[cin] = f32::NAN;
+            }
             let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
             let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
@@ -873,15 +890,18 @@ mod tests {
         kernels::quantize_rows(cout, w2, width, width, &mut q, width, &mut scales).unwrap();
         pack_i8(&q, k, cin, cout, &mut packed_q).unwrap();
         let w = ConvWeights { packed: ConvData::I8 { q: &packed_q, scales: &scales }, bias, k, cin, cout };
-        let mut f = vec![0.0; scratch_f32_int8(k, cin, cout)];
-        let mut i = vec![0i8; scratch_i8(k, cin)];
-        let mut u = vec![0u32; scratch_u32(k)];
-        let (fs, is, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut i, 1), PerWorker::new(&mut u, 1));
+        const WORKERS: usize = 2;
+        let mut f = vec![0.0; scratch_f32_int8(k, cin, cout) * WORKERS];
+        let mut i = vec![0i8; scratch_i8(k, cin) * WORKERS];
+        let mut u = vec![0u32; scratch_u32(k) * WORKERS];
+        let fs = PerWorker::new(&mut f, WORKERS);
+        let (is, us) = (PerWorker::new(&mut i, WORKERS), PerWorker::new(&mut u, WORKERS));
         let mut map = KernelMap::new(n, k, &mut arena).unwrap();
         map.build(coords, &table, &Serial).unwrap();
         let (mut xq, mut xs) = (vec![0i8; n * cin], vec![0.0f32; scales_len]);
         let mut out = vec![f32::NAN; n * cout];
-        subm_conv_prequantized(x, &mut xq, &mut xs, &map, &w, &mut out, &Serial, &fs, &is, &us)?;
+        let pool = crate::kernels::ThreadPool::new(WORKERS).unwrap();
+        subm_conv_prequantized(x, &mut xq, &mut xs, &map, &w, &mut out, &pool, &fs, &is, &us)?;
         Ok(out)
     }
 
