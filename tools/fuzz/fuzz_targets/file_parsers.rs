@@ -1,0 +1,73 @@
+//! Fuzzes every file parser of the command line: the first byte picks the
+//! parser, the rest is the file. Any input must parse or be refused with an
+//! error, never panic; what parses is used the way the commands use it.
+//!
+//! Parsers: `.npy` (header and f32 / u8 data), TUM trajectories, PLY, the
+//! raw-cube JSON sidecar, sensor JSON, model JSON configurations (Sem-RaDiff
+//! and PTv3), dataset frame files and model files (safetensors or blob,
+//! `ModelFile::from_bytes`: container, configuration, tensor names).
+#![no_main]
+
+use libfuzzer_sys::fuzz_target;
+use semradiff_tools::dataset::decode_frame;
+use semradiff_tools::io::{npy, ply, raw, sensor_json, tum};
+use semradiff_tools::model_io::{config, file::ModelFile};
+use semradiff_tools::ptv3_io::config_json;
+
+fuzz_target!(|data: &[u8]| {
+    let Some((&which, file)) = data.split_first() else { return };
+    let text = std::str::from_utf8(file).ok();
+    match which % 10 {
+        0 => {
+            if let Ok(a) = npy::decode::<f32>(file) {
+                assert_eq!(a.data.len(), a.shape.iter().product::<usize>());
+            }
+            let _ = npy::decode::<u8>(file);
+            let _ = npy::parse_header(file);
+        }
+        1 => {
+            if let Ok(poses) = tum::parse(file) {
+                let _ = tum::to_string(&poses);
+            }
+        }
+        2 => {
+            if let Ok((_, cloud)) = ply::parse(file) {
+                for (_, col) in cloud.columns() {
+                    for i in 0..col.len() {
+                        let _ = col.get_f64(i);
+                    }
+                }
+            }
+        }
+        3 => {
+            if let Some(t) = text {
+                let _ = raw::parse_sidecar(t);
+            }
+        }
+        4 => {
+            if let Some(t) = text {
+                if let Ok(cfg) = sensor_json::from_json_str(t) {
+                    let _ = sensor_json::to_json(&cfg);
+                }
+            }
+        }
+        5 => {
+            if let Some(t) = text {
+                let _ = config::parse(t);
+            }
+        }
+        6 => {
+            if let Some(t) = text {
+                let _ = config_json::parse(t);
+            }
+        }
+        7 => {
+            let _ = decode_frame(file);
+        }
+        _ => {
+            if let Ok(m) = ModelFile::from_bytes(file.to_vec()) {
+                let _ = (m.config(), m.blob_dtypes(), m.precision());
+            }
+        }
+    }
+});

@@ -1,0 +1,56 @@
+#!/usr/bin/env python3
+"""Writes the seeds of the `file_parsers` fuzz target (tools/fuzz/seeds/):
+one small valid input per parser, each prefixed with the selector byte the
+target reads first (see fuzz_targets/file_parsers.rs).
+
+    python3 tools/fuzz/make_seeds.py [SEQUENCE_FRAME.safetensors]
+
+Run from the repository root. Needs numpy and safetensors. The frame seed is
+the first 4000 bytes of a dataset frame (`semradiff simulate` or `semradiff
+demo` writes them); without one the existing seed is kept.
+"""
+import io
+import json
+import struct
+import sys
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import save
+
+OUT = Path("tools/fuzz/seeds")
+
+
+def write(name: str, selector: int, data: bytes):
+    (OUT / name).write_bytes(bytes([selector]) + data)
+
+
+def metadata(path: str) -> dict:
+    with open(path, "rb") as f:
+        n = struct.unpack("<Q", f.read(8))[0]
+        return json.loads(f.read(n)).get("__metadata__", {})
+
+
+def main():
+    OUT.mkdir(parents=True, exist_ok=True)
+    b = io.BytesIO()
+    np.save(b, np.arange(12, dtype=np.float32).reshape(3, 4))
+    write("npy_f32", 0, b.getvalue())
+    write("tum", 1, b"# t x y z qx qy qz qw\n0.0 1 2 3 0 0 0 1\n0.1 1.5 2 3 0 0 0.7071068 0.7071068\n")
+    write("ply_ascii", 2, b"ply\nformat ascii 1.0\nelement vertex 2\nproperty float x\nproperty float y\n"
+          b"property float z\nproperty uchar label\nend_header\n0 0 0 1\n1 2 3 2\n")
+    write("raw_sidecar", 3, json.dumps({"shape": [4, 3, 5], "dtype": "f32", "order": "C"}).encode())
+    model_cfg = metadata("models/tiny.safetensors")["semradiff.model"]
+    write("sensor_json", 4, json.dumps(json.loads(model_cfg)["preprocess"]).encode())
+    write("model_config", 5, model_cfg.encode())
+    write("ptv3_config", 6, metadata("tests/golden/ptv3_tiny_io.safetensors")["config"].encode())
+    if len(sys.argv) > 1:
+        write("frame_head", 7, Path(sys.argv[1]).read_bytes()[:4000])
+    st = save({"stage1.embedding.stem.conv.weight": np.zeros((2, 2), np.float32)},
+              metadata={"semradiff.model": model_cfg})
+    write("model_file", 8, st)
+    write("blob", 9, Path("quant/fuzz/seeds/small.srb").read_bytes())
+
+
+if __name__ == "__main__":
+    main()
