@@ -569,8 +569,9 @@ pub fn gemm_i8_on(
 }
 
 /// [`gemm_i8`] with `A` already quantized: row `i` is `q[i ldq..i ldq + k]`
-/// (values in `[-127, 127]`, e.g. from [`quantize_rows`]) with scale `scales[i]`. Same bits as [`gemm_i8`] on
-/// the rows those came from; `-128` is an error.
+/// (values in `[-127, 127]`, e.g. from [`quantize_rows`]) with scale
+/// `scales[i]`. Same bits as [`gemm_i8`] on the rows those came from;
+/// `-128` is an error.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_i8_quantized(
     m: usize,
@@ -583,18 +584,12 @@ pub fn gemm_i8_quantized(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
+    check_quantized(m, q, ldq, scales, w)?;
     let k = w.k;
-    check_k(k)?;
-    if m > 0 && w.n > 0 {
-        check("int8.a_scales", scales.len(), Some(m), true)?;
+    if k > 0 && w.n > 0 && (0..m).any(|i| q[i * ldq..i * ldq + k].contains(&i8::MIN)) {
+        return Err(Error::BadConfig { field: "int8.a_q", reason: "-128 is outside the symmetric range" });
     }
-    if k > 0 && m > 0 && w.n > 0 {
-        check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
-        if (0..m).any(|i| q[i * ldq..i * ldq + k].contains(&i8::MIN)) {
-            return Err(Error::BadConfig { field: "int8.a_q", reason: "-128 is outside the symmetric range" });
-        }
-    }
-    gemm_i8_quantized_in_range(m, q, ldq, scales, w, c, ldc, epi, scratch)
+    gemm_rows(isa_i8(), m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
 }
 
 /// [`gemm_i8_quantized`] without the scan for `-128`, for rows that come
@@ -629,15 +624,22 @@ pub(crate) fn gemm_i8_quantized_on(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
+    check_quantized(m, q, ldq, scales, w)?;
+    gemm_rows(isa, m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
+}
+
+/// The length checks of a quantized `A` (`m` rows of `w.k` bytes `ldq`
+/// apart, `m` scales) and of the reduction length.
+fn check_quantized(m: usize, q: &[i8], ldq: usize, scales: &[f32], w: &PackedI8<'_>) -> Result<()> {
     let k = w.k;
     check_k(k)?;
     if m > 0 && w.n > 0 {
         check("int8.a_scales", scales.len(), Some(m), true)?;
+        if k > 0 {
+            check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
+        }
     }
-    if k > 0 && m > 0 && w.n > 0 {
-        check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
-    }
-    gemm_rows(isa, m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
+    Ok(())
 }
 
 /// Where the rows of `A` come from (lengths checked by the caller).

@@ -293,10 +293,7 @@ fn conv(
         let r = match (w.packed, uses_im2col(k, cin)) {
             (ConvData::F32(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
             (ConvData::F32(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
-            (ConvData::I8 { q, scales }, _) => match pre {
-                Some(pre) => chunk_offsets_i8_pre(pre, nb, w, q, scales, pts, &shared, f, i, u),
-                None => chunk_offsets_i8(x, nb, w, q, scales, pts, &shared, f, i, u),
-            },
+            (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(x, pre, nb, w, q, scales, pts, &shared, f, i, u),
         };
         if r.is_err() {
             failed.store(true, core::sync::atomic::Ordering::Relaxed);
@@ -454,9 +451,13 @@ fn chunk_neighbors<'u>(
 /// [`chunk_offsets`] with int8 weights: per offset the neighbour rows are
 /// copied into one block, multiplied into `t` and written / added to the
 /// output rows in the f32 path's order (centre, the others, bias last).
+/// With `pre` (the input's quantized rows and scales, `n x cin` bytes and
+/// `n` floats) the neighbours' bytes and scales are gathered instead of
+/// their f32 rows, and multiplied as they are.
 #[allow(clippy::too_many_arguments)]
 fn chunk_offsets_i8(
     x: &[f32],
+    pre: Option<(&[i8], &[f32])>,
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
     q: &[i8],
@@ -469,72 +470,36 @@ fn chunk_offsets_i8(
 ) -> Result<()> {
     let (cin, cout) = (w.cin, w.cout);
     let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
-    let (g, t) = f.split_at_mut(ROWS * cin);
-    let per = kernels::packed_i8_len(cout, cin);
-    for o in offset_order(k3) {
-        let cnt = offset_pairs(nbrs, k3, o, pts, src, dst);
-        if cnt == 0 {
-            continue;
-        }
-        for (r, &j) in src[..cnt].iter().enumerate() {
-            g[r * cin..(r + 1) * cin].copy_from_slice(&x[j as usize * cin..(j as usize + 1) * cin]);
-        }
-        let pw = PackedI8 { data: q.get(o * per..(o + 1) * per).unwrap_or(&[]), scales, n: cout, k: cin };
-        let t = &mut t[..cnt * cout];
-        gemm_i8(cnt, &g[..cnt * cin], cin, &pw, t, cout, EpilogueI8::default(), is)?;
-        scatter_rows(out, &dst[..cnt], t, cout, o != center);
-    }
-    add_bias(out, w.bias, pts, cout);
-    Ok(())
-}
-
-/// [`chunk_offsets_i8`] on pre-quantized input rows `pre` (`n x cin`
-/// bytes, `n` scales): per offset the neighbours' bytes and scales are
-/// gathered and multiplied as they are.
-#[allow(clippy::too_many_arguments)]
-fn chunk_offsets_i8_pre(
-    pre: (&[i8], &[f32]),
-    nb: &dyn Neighbors,
-    w: &ConvWeights<'_>,
-    q: &[i8],
-    scales: &[f32],
-    pts: &[u32],
-    out: &SharedMut<'_, f32>,
-    f: &mut [f32],
-    is: &mut [i8],
-    u: &mut [u32],
-) -> Result<()> {
-    let (cin, cout) = (w.cin, w.cout);
-    let (xq, xs) = pre;
-    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
-    // The gathered rows' bytes live in the f32 row region (4x their size).
     let (g, f) = f.split_at_mut(ROWS * cin);
     let (gs, t) = f.split_at_mut(ROWS);
-    let gq: &mut [i8] = bytemuck::cast_slice_mut(g);
     let per = kernels::packed_i8_len(cout, cin);
     for o in offset_order(k3) {
         let cnt = offset_pairs(nbrs, k3, o, pts, src, dst);
         if cnt == 0 {
             continue;
         }
-        for (r, &j) in src[..cnt].iter().enumerate() {
-            let j = j as usize;
-            gq[r * cin..(r + 1) * cin].copy_from_slice(&xq[j * cin..(j + 1) * cin]);
-            gs[r] = xs[j];
-        }
         let pw = PackedI8 { data: q.get(o * per..(o + 1) * per).unwrap_or(&[]), scales, n: cout, k: cin };
         let t = &mut t[..cnt * cout];
-        kernels::int8::gemm_i8_quantized_in_range(
-            cnt,
-            &gq[..cnt * cin],
-            cin,
-            &gs[..cnt],
-            &pw,
-            t,
-            cout,
-            EpilogueI8::default(),
-            is,
-        )?;
+        let epi = EpilogueI8::default();
+        match pre {
+            None => {
+                for (r, &j) in src[..cnt].iter().enumerate() {
+                    g[r * cin..(r + 1) * cin].copy_from_slice(&x[j as usize * cin..(j as usize + 1) * cin]);
+                }
+                gemm_i8(cnt, &g[..cnt * cin], cin, &pw, t, cout, epi, is)?;
+            }
+            Some((xq, xs)) => {
+                // The gathered bytes live in the f32 row region (4x their size).
+                let gq: &mut [i8] = bytemuck::cast_slice_mut(&mut g[..]);
+                for (r, &j) in src[..cnt].iter().enumerate() {
+                    let j = j as usize;
+                    gq[r * cin..(r + 1) * cin].copy_from_slice(&xq[j * cin..(j + 1) * cin]);
+                    gs[r] = xs[j];
+                }
+                let (gq, gs) = (&gq[..cnt * cin], &gs[..cnt]);
+                kernels::int8::gemm_i8_quantized_in_range(cnt, gq, cin, gs, &pw, t, cout, epi, is)?;
+            }
+        }
         scatter_rows(out, &dst[..cnt], t, cout, o != center);
     }
     add_bias(out, w.bias, pts, cout);
@@ -744,20 +709,27 @@ mod tests {
         w1
     }
 
-    #[test]
-    fn matches_dense_conv_on_active_sites() {
-        let mut seed = 0x1234_5678u64;
-        // ~35 % of a 12 x 11 x 10 box active.
+    /// The sites of a `dims` box whose `rnd` draw falls below `below`, in
+    /// x, y, z order.
+    fn random_box(seed: &mut u64, dims: [u32; 3], below: f32) -> Vec<[u32; 3]> {
         let mut coords = Vec::new();
-        for x in 0..12u32 {
-            for y in 0..11u32 {
-                for z in 0..10u32 {
-                    if rnd(&mut seed) < -0.3 {
+        for x in 0..dims[0] {
+            for y in 0..dims[1] {
+                for z in 0..dims[2] {
+                    if rnd(seed) < below {
                         coords.push([x, y, z]);
                     }
                 }
             }
         }
+        coords
+    }
+
+    #[test]
+    fn matches_dense_conv_on_active_sites() {
+        let mut seed = 0x1234_5678u64;
+        // ~35 % of a 12 x 11 x 10 box active.
+        let mut coords = random_box(&mut seed, [12, 11, 10], -0.3);
         // Shuffle so input order is not spatial.
         for i in (1..coords.len()).rev() {
             let j = ((rnd(&mut seed) + 1.0) * 0.5 * i as f32) as usize % (i + 1);
@@ -794,16 +766,7 @@ mod tests {
     #[test]
     fn int8_weights_approximate_the_dense_conv() {
         let mut seed = 0x0bad_5eedu64;
-        let mut coords = Vec::new();
-        for x in 0..12u32 {
-            for y in 0..11u32 {
-                for z in 0..10u32 {
-                    if rnd(&mut seed) < -0.4 {
-                        coords.push([x, y, z]);
-                    }
-                }
-            }
-        }
+        let coords = random_box(&mut seed, [12, 11, 10], -0.4);
         // Shapes the f32 path runs as im2col (27 x 3 <= 512, 125 x 7) and per offset.
         for &(k, cin, cout) in &[(3usize, 3usize, 5usize), (3, 24, 17), (3, 20, 70), (5, 7, 9)] {
             let x: Vec<f32> = (0..coords.len() * cin).map(|_| rnd(&mut seed)).collect();
@@ -831,16 +794,7 @@ mod tests {
     #[test]
     fn prequantized_input_gives_the_same_bits() {
         let mut seed = 0x5eed_0fc0_u64;
-        let mut coords = Vec::new();
-        for x in 0..14u32 {
-            for y in 0..12u32 {
-                for z in 0..10u32 {
-                    if rnd(&mut seed) < -0.3 {
-                        coords.push([x, y, z]);
-                    }
-                }
-            }
-        }
+        let coords = random_box(&mut seed, [14, 12, 10], -0.3);
         let n = coords.len();
         // Several row blocks, a partial last one, two workers.
         assert!(n > 2 * ROWS && !n.is_multiple_of(ROWS), "{n} points");
