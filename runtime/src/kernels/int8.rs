@@ -561,10 +561,6 @@ pub fn gemm_i8_on(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    check_k(w.k)?;
-    if w.k > 0 && m > 0 && w.n > 0 {
-        check("int8.a", a.len(), extent(m, lda, w.k), lda >= w.k)?;
-    }
     gemm_rows(isa, m, RowsA::F32 { a, lda }, w, c, ldc, epi, scratch)
 }
 
@@ -584,7 +580,7 @@ pub fn gemm_i8_quantized(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    check_quantized(m, q, ldq, scales, w)?;
+    check_rows(m, RowsA::I8 { q, ldq, scales }, w)?;
     let k = w.k;
     if k > 0 && w.n > 0 && (0..m).any(|i| q[i * ldq..i * ldq + k].contains(&i8::MIN)) {
         return Err(Error::BadConfig { field: "int8.a_q", reason: "-128 is outside the symmetric range" });
@@ -624,25 +620,31 @@ pub(crate) fn gemm_i8_quantized_on(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    check_quantized(m, q, ldq, scales, w)?;
     gemm_rows(isa, m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
 }
 
-/// The length checks of a quantized `A` (`m` rows of `w.k` bytes `ldq`
-/// apart, `m` scales) and of the reduction length.
-fn check_quantized(m: usize, q: &[i8], ldq: usize, scales: &[f32], w: &PackedI8<'_>) -> Result<()> {
+/// The reduction length and the length checks of `A` (`m` rows of `w.k`
+/// values; quantized rows also `m` scales); nothing to check without output.
+fn check_rows(m: usize, src: RowsA<'_>, w: &PackedI8<'_>) -> Result<()> {
     let k = w.k;
     check_k(k)?;
-    if m > 0 && w.n > 0 {
-        check("int8.a_scales", scales.len(), Some(m), true)?;
-        if k > 0 {
-            check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
-        }
+    if m == 0 || w.n == 0 {
+        return Ok(());
     }
-    Ok(())
+    match src {
+        RowsA::F32 { a, lda } if k > 0 => check("int8.a", a.len(), extent(m, lda, k), lda >= k),
+        RowsA::I8 { q, ldq, scales } => {
+            check("int8.a_scales", scales.len(), Some(m), true)?;
+            if k > 0 {
+                check("int8.a_q", q.len(), extent(m, ldq, k), ldq >= k)?;
+            }
+            Ok(())
+        }
+        RowsA::F32 { .. } => Ok(()),
+    }
 }
 
-/// Where the rows of `A` come from (lengths checked by the caller).
+/// Where the rows of `A` come from.
 #[derive(Clone, Copy)]
 enum RowsA<'a> {
     /// f32 rows, quantized per row block on the fly.
@@ -665,7 +667,7 @@ fn gemm_rows(
     scratch: &mut [i8],
 ) -> Result<()> {
     let (n, k) = (w.n, w.k);
-    check_k(k)?;
+    check_rows(m, src, w)?;
     if m == 0 || n == 0 {
         return Ok(());
     }

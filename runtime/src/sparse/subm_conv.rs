@@ -208,15 +208,12 @@ pub fn subm_conv_prequantized(
     is: &PerWorker<'_, i8>,
     us: &PerWorker<'_, u32>,
 ) -> Result<()> {
-    if matches!(w.packed, ConvData::F32(_)) {
-        return conv(x, None, nb, w, out, exec, fs, is, us);
-    }
     conv(x, Some((xq, xs)), nb, w, out, exec, fs, is, us)
 }
 
-/// The shared body: everything is checked first; with `pre` (int8 weights
-/// only) the input is then quantized into it once and the offsets gather
-/// the quantized rows.
+/// The shared body: everything is checked first; with `pre` and int8
+/// weights the input is then quantized into it once and the offsets gather
+/// the quantized rows (f32 weights ignore `pre`).
 #[allow(clippy::too_many_arguments)]
 fn conv(
     x: &[f32],
@@ -264,12 +261,12 @@ fn conv(
     if order.is_some_and(|o| o.len() != n) {
         return Err(Error::ShapeMismatch { what: "subm_conv.order", expected: n, got: order.map_or(0, |o| o.len()) });
     }
-    let pre = match pre {
-        Some((xq, xs)) => {
+    let pre = match (pre, w.packed) {
+        (Some((xq, xs)), ConvData::I8 { .. }) => {
             quantize_input(x, n, cin, xq, xs, exec)?;
             Some((&xq[..n * cin], &xs[..n]))
         }
-        None => None,
+        _ => None,
     };
     let shared = SharedMut::new(&mut out[..n * cout]);
     let failed = core::sync::atomic::AtomicBool::new(false);
