@@ -1,15 +1,17 @@
-//! PTv3 backbone forward (`ours-m`, f32 and int8) on radar-like voxel sets in
+//! PTv3 backbone forward (`ours-m`, f32, int8 and f16) on radar-like voxel sets in
 //! the 150 x 150 x 100 RCC grid, N = 20 000 and 45 000, 1 and 2 threads; plus
 //! the f32 GEMM peak. Before each case it prints the arena bytes (with the
 //! weight bytes), the points per level and a per-op breakdown with effective
 //! GFLOP/s (dense FLOPs as PyTorch's counter sees them; sparse convs counted
 //! from their real pairs; int8 cases count the same operations).
 //!
-//! Cases: `backbone/ours-m/{1,2}thread/N` (f32, as before) and
+//! Cases: `backbone/ours-m/{1,2}thread/N` (f32, as before),
 //! `backbone/ours-m_N_int8_{1,2}thread` (`Precision::Int8`, the same weights
-//! quantized at load), in the same run.
+//! quantized at load) and `backbone/ours-m_N_f16_{1,2}thread`
+//! (`Precision::F16`, the weights rounded to packed halves at load), in the
+//! same run; `gemm/` times the f32 GEMM on f32 and on f16 panels.
 //!
-//! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`, `int8`).
+//! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`, `int8`, `f16`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use semradiff_benches::{radar_scene, Rng, RCC_GRID as GRID};
@@ -159,18 +161,19 @@ fn bench_backbone(c: &mut Criterion) {
     let mib = |b: usize| b as f64 / (1 << 20) as f64;
     for n in [20_000usize, 45_000] {
         let (coords, feat) = radar_scene(n, 2002);
-        // Both precisions side by side, the same weights (int8: quantized at load).
+        // The precisions side by side, the same weights (int8: quantized at
+        // load; f16: rounded to halves at load).
         let lim = |precision| Limits { max_points: n, grid: Some(GRID), threads: 2, precision };
-        let precisions = [Precision::F32, Precision::Int8];
+        let precisions = [Precision::F32, Precision::Int8, Precision::F16];
         let plans = precisions.map(|p| Backbone::plan(&cfg, &lim(p)).expect("plan"));
         let parts = precisions.map(|p| Backbone::plan_breakdown(&cfg, &lim(p)).expect("plan"));
-        let (mut buf_f, mut buf_q) = (vec![0u8; plans[0].bytes_unaligned()], vec![0u8; plans[1].bytes_unaligned()]);
-        let (mut arena_f, mut arena_q) = (Arena::new(&mut buf_f), Arena::new(&mut buf_q));
+        let mut bufs = plans.map(|p| vec![0u8; p.bytes_unaligned()]);
         let opts = LoadOptions::default();
-        let mut bbs = [
-            Backbone::new(&cfg, &lim(Precision::F32), &weights, opts, &mut arena_f).expect("backbone"),
-            Backbone::new(&cfg, &lim(Precision::Int8), &weights, opts, &mut arena_q).expect("backbone"),
-        ];
+        let mut bbs: Vec<Backbone<'_>> = Vec::new();
+        for (buf, p) in bufs.iter_mut().zip(precisions) {
+            let mut arena = Arena::new(buf);
+            bbs.push(Backbone::new(&cfg, &lim(p), &weights, opts, &mut arena).expect("backbone"));
+        }
         let mut out = vec![0.0f32; n * cfg.out_channels()];
         let mut levels: Vec<Vec<[u32; 3]>> = vec![Vec::new(); cfg.stages()];
         bbs[0]
@@ -182,7 +185,7 @@ fn bench_backbone(c: &mut Criterion) {
             .expect("forward");
         let fl = flops(&cfg, &levels);
         println!("\nours-m N = {n}: points per level {:?}", levels.iter().map(|l| l.len()).collect::<Vec<_>>());
-        for (name, (plan, p)) in ["f32", "int8"].iter().zip(plans.iter().zip(&parts)) {
+        for (name, (plan, p)) in precisions.map(|p| p.name()).iter().zip(plans.iter().zip(&parts)) {
             println!(
                 "  {name:4}: arena {} bytes ({:.1} MiB: weights {:.1} ({} bytes), structure {:.1}, features {:.1}, scratch {:.1} for 2 workers)",
                 plan.bytes(),
@@ -195,9 +198,9 @@ fn bench_backbone(c: &mut Criterion) {
             );
         }
         for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-            // Interleaved f32 / int8 passes (the load of a shared machine hits
-            // both alike); best of 4 each.
-            let mut best: [Option<semradiff_runtime::ptv3::OpTimes>; 2] = [None, None];
+            // Interleaved f32 / int8 / f16 passes (the load of a shared
+            // machine hits them alike); best of 4 each.
+            let mut best: [Option<semradiff_runtime::ptv3::OpTimes>; 3] = [None; 3];
             for _ in 0..4 {
                 for (b, bb) in best.iter_mut().zip(bbs.iter_mut()) {
                     let t = bb.forward_timed(&coords, &feat, &mut out, exec, now_ns).expect("forward");
@@ -206,20 +209,22 @@ fn bench_backbone(c: &mut Criterion) {
                     }
                 }
             }
-            let [tf, tq] = best.map(|b| b.unwrap_or_default());
+            let [tf, tq, th] = best.map(|b| b.unwrap_or_default());
             print_times(&format!("f32, {threads} thread(s)"), &tf, &fl);
             print_times(&format!("int8, {threads} thread(s)"), &tq, &fl);
-            println!(
-                "  int8 speed-up, {threads} thread(s): {:.2}x (best of 4 interleaved passes: {:.1} ms -> {:.1} ms)",
-                tf.total() as f64 / tq.total().max(1) as f64,
-                tf.total() as f64 / 1e6,
-                tq.total() as f64 / 1e6
-            );
-            for (bb, int8) in bbs.iter_mut().zip([false, true]) {
-                let id = if int8 {
-                    BenchmarkId::from_parameter(format!("ours-m_{n}_int8_{threads}thread"))
-                } else {
-                    BenchmarkId::new(format!("ours-m/{threads}thread"), n)
+            print_times(&format!("f16, {threads} thread(s)"), &th, &fl);
+            for (name, t) in [("int8", &tq), ("f16", &th)] {
+                println!(
+                    "  {name} speed-up, {threads} thread(s): {:.2}x (best of 4 interleaved passes: {:.1} ms -> {:.1} ms)",
+                    tf.total() as f64 / t.total().max(1) as f64,
+                    tf.total() as f64 / 1e6,
+                    t.total() as f64 / 1e6
+                );
+            }
+            for (bb, p) in bbs.iter_mut().zip(precisions) {
+                let id = match p {
+                    Precision::F32 => BenchmarkId::new(format!("ours-m/{threads}thread"), n),
+                    _ => BenchmarkId::from_parameter(format!("ours-m_{n}_{}_{threads}thread", p.name())),
                 };
                 group.bench_with_input(id, &n, |b, _| {
                     b.iter(|| bb.forward(&coords, &feat, &mut out, exec).expect("forward"))
@@ -237,6 +242,10 @@ fn bench_gemm(c: &mut Criterion) {
     let mut packed = vec![0.0; packed_len(n, k)];
     pack_nk(&w, n, k, k, &mut packed);
     let pm = PackedMatrix { data: &packed, n, k };
+    // The same weights as packed halves (the f16 weight kernels).
+    let mut packed_h = vec![half::f16::ZERO; packed_len(n, k)];
+    pack_nk(&w, n, k, k, &mut packed_h);
+    let ph = PackedMatrix { data: &packed_h, n, k };
     let mut cbuf = vec![0.0f32; m * n];
     let pool = ThreadPool::new(2).expect("thread pool");
     let rows = 256;
@@ -244,17 +253,25 @@ fn bench_gemm(c: &mut Criterion) {
     group.throughput(Throughput::Elements((2 * m * n * k) as u64));
     for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
         let mut scratch = vec![0.0f32; gemm_scratch_len(k) * threads];
-        group.bench_function(format!("{m}x{n}x{k}/{threads}thread"), |b| {
-            b.iter(|| {
-                let out = semradiff_runtime::kernels::SharedMut::new(&mut cbuf);
-                let s = semradiff_runtime::kernels::PerWorker::new(&mut scratch, threads);
-                exec.run(m / rows, &|t, worker| {
-                    // SAFETY: task t alone writes rows t*rows .. (t+1)*rows; own scratch slot.
-                    let (cpart, sp) = unsafe { (out.part(t * rows * n, rows * n), s.slot(worker)) };
-                    let _ = gemm(rows, &a[t * rows * k..], k, &pm, cpart, n, Epilogue::default(), sp);
-                });
-            })
-        });
+        for half_weights in [false, true] {
+            let name = if half_weights { "f16w" } else { "f32" };
+            group.bench_function(format!("{m}x{n}x{k}/{name}/{threads}thread"), |b| {
+                b.iter(|| {
+                    let out = semradiff_runtime::kernels::SharedMut::new(&mut cbuf);
+                    let s = semradiff_runtime::kernels::PerWorker::new(&mut scratch, threads);
+                    exec.run(m / rows, &|t, worker| {
+                        // SAFETY: task t alone writes rows t*rows .. (t+1)*rows; own scratch slot.
+                        let (cpart, sp) = unsafe { (out.part(t * rows * n, rows * n), s.slot(worker)) };
+                        let a = &a[t * rows * k..];
+                        let _ = if half_weights {
+                            gemm(rows, a, k, &ph, cpart, n, Epilogue::default(), sp)
+                        } else {
+                            gemm(rows, a, k, &pm, cpart, n, Epilogue::default(), sp)
+                        };
+                    });
+                })
+            });
+        }
     }
     group.finish();
 }

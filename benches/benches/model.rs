@@ -2,8 +2,9 @@
 //! a radar-like Stage I input of M = 45 000 voxels in the 150 x 150 x 100
 //! grid, 2 threads, from the same generated weights in three forms:
 //! - `f32`: the f32 weights (`semradiff init-model`),
-//! - `f16`: the blob `semradiff export --dtype f16` writes (weights stored
-//!   as IEEE half, widened at load, computed in f32),
+//! - `f16`: the blob `semradiff export --dtype f16` writes, run in
+//!   `Precision::F16` (matrices kept as packed IEEE half in the arena,
+//!   widened inside the f32 GEMM tiles),
 //! - `int8`: the blob `semradiff export --dtype int8` writes, run in
 //!   `Precision::Int8`.
 //!
@@ -71,7 +72,7 @@ fn bench_model(c: &mut Criterion) {
     let pool = ThreadPool::new(THREADS).expect("pool");
     let cases: [(&str, &dyn WeightSource, Precision, usize); 3] = [
         ("f32", &gen, Precision::F32, 0),
-        ("f16", &f16, Precision::F32, f16_len),
+        ("f16", &f16, f16.precision(), f16_len),
         ("int8", &int8, Precision::Int8, int8_len),
     ];
     // All three models side by side (the load of a shared machine hits them alike).

@@ -1,5 +1,6 @@
-//! Zero heap allocations during a PTv3 forward pass, in f32 and in
-//! `Precision::Int8` (int8 weights and scratch), on one thread and on a
+//! Zero heap allocations during a PTv3 forward pass, in f32, in
+//! `Precision::Int8` (int8 weights and scratch) and in `Precision::F16`
+//! (packed half weights), on one thread and on a
 //! two-worker pool (a counting global allocator; one test per binary so no
 //! other test allocates meanwhile).
 
@@ -49,15 +50,15 @@ fn forward_never_allocates() {
     let cfg = Ptv3Config::tiny();
     let pool = ThreadPool::new(2).unwrap();
     let execs: [&dyn Executor; 2] = [&Serial, &pool];
-    for precision in [Precision::F32, Precision::Int8] {
+    for precision in [Precision::F32, Precision::Int8, Precision::F16] {
         let limits = Limits { max_points: coords.len(), grid: None, threads: 2, precision };
         let mut buf = vec![0u8; Backbone::plan(&cfg, &limits).unwrap().bytes_unaligned()];
         let mut arena = Arena::new(&mut buf);
         let opts = LoadOptions { prefix: "backbone.", conv_layout: None };
         let mut bb = Backbone::new(&cfg, &limits, &weights, opts, &mut arena).unwrap();
-        if precision == Precision::Int8 {
+        if precision != Precision::F32 {
             let dbg = format!("{bb:?}");
-            assert!(dbg.contains("int8 weight bytes") && !dbg.contains(" 0 int8"), "{dbg}");
+            assert!(dbg.contains("int8 / f16 weight bytes") && !dbg.contains(" 0 int8"), "{dbg}");
         }
         let mut out = vec![0.0; coords.len() * 16];
         for exec in execs {

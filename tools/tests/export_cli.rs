@@ -77,6 +77,22 @@ fn exports_round_trip_and_stay_within_their_bounds() {
     }
     assert!(agreement[1] >= agreement[2]);
 
+    // An f16 blob runs in f16 (packed halves in the arena): its planned
+    // weights are about half those of the same blob planned in f32, and the
+    // planner's figure is what loading it uses (`--measure`).
+    let f16_blob = d("tiny_f16_fold.srb");
+    let text = ok(&semradiff(&["mem", "--model", p(&f16_blob), "--measure"]));
+    assert!(text.contains("thread(s), f16") && text.contains("weights (packed f16 + f32)"), "{text}");
+    let plan = |extra: &[&str]| {
+        let mut args = vec!["mem", "--model", p(&f16_blob), "--json", "--measure"];
+        args.extend_from_slice(extra);
+        let v: serde_json::Value = serde_json::from_str(&ok(&semradiff(&args))).unwrap();
+        assert_eq!(v["measured_high_water"], v["total"], "{v}");
+        v["weights"].as_f64().unwrap()
+    };
+    let (w16, w32) = (plan(&[]), plan(&["--precision", "f32"]));
+    assert!(w32 / w16 > 1.8 && w32 / w16 < 2.0, "weights f32 {w32} vs f16 {w16}");
+
     // The gate fails loudly.
     let blob = d("tiny_int8_fold.srb");
     let e = err(&semradiff(&[

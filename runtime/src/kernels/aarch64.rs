@@ -1,22 +1,32 @@
 //! aarch64 Advanced SIMD (NEON) kernels: the GEMM tile and the softmax exponential.
 
 use super::gemm::Tile;
-use super::NR;
+use super::{PanelElem, NR};
 use core::arch::aarch64::*;
 
-/// NEON tile: `MR` rows x one panel of 16 columns (four q registers per row).
+/// NEON tile: `MR` rows x one panel of 16 columns (four q registers per
+/// row; f16 panels widened by `fcvtl` / `fcvtl2`).
 ///
 /// # Safety
 /// NEON must be available; the pointers in `t` must cover a `[k][MR]` packed A
 /// block, one `k x 16` weight panel, `t.mr` rows by `t.nc` columns of C and,
 /// when non-null, `t.nc` bias values.
 #[target_feature(enable = "neon")]
-pub(crate) unsafe fn tile_neon<const MR: usize>(t: &Tile) {
+pub(crate) unsafe fn tile_neon<const MR: usize, E: PanelElem>(t: &Tile<E>) {
     let mut acc = [[vdupq_n_f32(0.0); 4]; MR];
     let (mut ap, mut bp) = (t.ap, t.bp);
     for _ in 0..t.k {
         // SAFETY: one panel row (16 floats) and MR packed A values per k step.
-        let b = unsafe { [vld1q_f32(bp), vld1q_f32(bp.add(4)), vld1q_f32(bp.add(8)), vld1q_f32(bp.add(12))] };
+        let b = unsafe {
+            if E::HALF {
+                let (b0, b1) = widen8(bp as *const u16);
+                let (b2, b3) = widen8((bp as *const u16).add(8));
+                [b0, b1, b2, b3]
+            } else {
+                let p = bp as *const f32;
+                [vld1q_f32(p), vld1q_f32(p.add(4)), vld1q_f32(p.add(8)), vld1q_f32(p.add(12))]
+            }
+        };
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: as above.
             let av = vdupq_n_f32(unsafe { *ap.add(i) });
@@ -53,6 +63,31 @@ pub(crate) unsafe fn tile_neon<const MR: usize>(t: &Tile) {
             }
         }
     }
+}
+
+/// 8 IEEE halves at `p` widened exactly to two f32 vectors (`fcvtl`,
+/// `fcvtl2`: base AArch64 instructions; the intrinsics need the unstable
+/// `f16` type).
+///
+/// # Safety
+/// NEON; `p` covers 8 `u16`.
+#[inline(always)]
+unsafe fn widen8(p: *const u16) -> (float32x4_t, float32x4_t) {
+    // SAFETY: the caller's contract.
+    let h = unsafe { vld1q_u16(p) };
+    let (lo, hi): (float32x4_t, float32x4_t);
+    // SAFETY: two register-to-register conversions; no memory, stack or flags.
+    unsafe {
+        core::arch::asm!(
+            "fcvtl {lo:v}.4s, {h:v}.4h",
+            "fcvtl2 {hi:v}.4s, {h:v}.8h",
+            h = in(vreg) h,
+            lo = out(vreg) lo,
+            hi = out(vreg) hi,
+            options(pure, nomem, nostack, preserves_flags)
+        );
+    }
+    (lo, hi)
 }
 
 const EXP_LO: f32 = -87.336_54;

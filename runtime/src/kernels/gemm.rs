@@ -13,7 +13,7 @@
 //! into tasks. Tile choice depends only on the shapes, never on the thread
 //! count.
 
-use super::{isa, Isa, PackedMatrix, NR};
+use super::{isa, Isa, PackedMatrix, PanelElem, NR};
 use crate::error::{Error, Result};
 
 /// What happens after the product: `C = (A W^T + bias) [+ C_old]`, and
@@ -51,10 +51,11 @@ pub struct MatA<'a> {
 /// `data[(j / 16) panel_stride + p row_stride + j % 16]`. A [`PackedMatrix`]
 /// has `row_stride = 16`, `panel_stride = 16 k`; a row-major `[k x n]` buffer
 /// with `n % 16 == 0` is a view with `row_stride = n`, `panel_stride = 16`.
+/// Elements are f32 or f16 ([`PanelElem`]; f16 is widened exactly on load).
 #[derive(Clone, Copy, Debug)]
-pub struct Panels<'a> {
+pub struct Panels<'a, E: PanelElem = f32> {
     /// The elements.
-    pub data: &'a [f32],
+    pub data: &'a [E],
     /// Output columns.
     pub n: usize,
     /// Reduction length.
@@ -65,9 +66,9 @@ pub struct Panels<'a> {
     pub panel_stride: usize,
 }
 
-impl<'a> PackedMatrix<'a> {
+impl<'a, E: PanelElem> PackedMatrix<'a, E> {
     /// The panel view of a packed matrix.
-    pub fn panels(&self) -> Panels<'a> {
+    pub fn panels(&self) -> Panels<'a, E> {
         Panels { data: self.data, n: self.n, k: self.k, row_stride: NR, panel_stride: NR * self.k }
     }
 }
@@ -91,8 +92,8 @@ pub const fn gemm_scratch_len(k: usize) -> usize {
 }
 
 /// Raw arguments of one tile call: rows `[0, mr)` of the packed `A` block
-/// times `NP` panels starting at `bp`, writing `nc` columns of `C`.
-pub(crate) struct Tile {
+/// times `NP` panels (elements `E`) starting at `bp`, writing `nc` columns of `C`.
+pub(crate) struct Tile<E = f32> {
     pub k: usize,
     /// A at the tile's first row; element `(i, p)` at `ap + i a_rs + p a_cs`
     /// (a packed `[k][MR]` block has `a_rs = 1`, `a_cs = MR`).
@@ -107,7 +108,7 @@ pub(crate) struct Tile {
     #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     pub a_idx: *const u32,
     /// First weight panel.
-    pub bp: *const f32,
+    pub bp: *const E,
     /// Distance between reduction steps in a panel.
     pub brow: usize,
     /// Distance between panels (read by multi-panel tiles only).
@@ -130,9 +131,9 @@ pub(crate) struct Tile {
 }
 
 /// A tile kernel. Safety: every pointer in `Tile` covers what it describes.
-pub(crate) type TileFn = unsafe fn(&Tile);
+pub(crate) type TileFn<E> = unsafe fn(&Tile<E>);
 
-impl Tile {
+impl<E> Tile<E> {
     /// Start of output row `i < mr`.
     ///
     /// # Safety
@@ -163,15 +164,15 @@ impl Tile {
 }
 
 /// `C = A W^T (+ bias) (+ C)` for `m` rows with a packed weight matrix; `a`
-/// row `i` starts at `i lda`, `c` row `i` at `i ldc`. `scratch` holds
-/// [`gemm_scratch_len`]`(k)` floats. Errors (never panics) when a slice is
-/// too short for the stated shapes.
+/// row `i` starts at `i lda`, `c` row `i` at `i ldc`; `w` holds f32 or f16.
+/// `scratch` holds [`gemm_scratch_len`]`(k)` floats. Errors (never panics)
+/// when a slice is too short for the stated shapes.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm(
+pub fn gemm<E: PanelElem>(
     m: usize,
     a: &[f32],
     lda: usize,
-    w: &PackedMatrix<'_>,
+    w: &PackedMatrix<'_, E>,
     c: &mut [f32],
     ldc: usize,
     epi: Epilogue<'_>,
@@ -183,12 +184,12 @@ pub fn gemm(
 
 /// [`gemm`] on a chosen instruction set (generic when `isa` is not available).
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_on(
+pub fn gemm_on<E: PanelElem>(
     isa: Isa,
     m: usize,
     a: &[f32],
     lda: usize,
-    w: &PackedMatrix<'_>,
+    w: &PackedMatrix<'_, E>,
     c: &mut [f32],
     ldc: usize,
     epi: Epilogue<'_>,
@@ -200,12 +201,12 @@ pub fn gemm_on(
 
 /// The general entry: any [`MatA`], any [`Panels`] view, a tile family.
 #[allow(clippy::too_many_arguments)]
-pub fn gemm_ex(
+pub fn gemm_ex<E: PanelElem>(
     isa: Isa,
     shape: Shape,
     m: usize,
     a: MatA<'_>,
-    w: Panels<'_>,
+    w: Panels<'_, E>,
     c: &mut [f32],
     ldc: usize,
     epi: Epilogue<'_>,
@@ -223,12 +224,12 @@ pub fn gemm_ex(
 /// may access the elements this call writes (rows `c_rows[i]` or `i`,
 /// columns `0 .. n` at stride `ldc`) while it runs.
 #[allow(clippy::too_many_arguments)]
-pub unsafe fn gemm_ex_raw(
+pub unsafe fn gemm_ex_raw<E: PanelElem>(
     isa: Isa,
     shape: Shape,
     m: usize,
     a: MatA<'_>,
-    w: Panels<'_>,
+    w: Panels<'_, E>,
     c: *mut f32,
     c_len: usize,
     ldc: usize,
@@ -259,7 +260,7 @@ pub unsafe fn gemm_ex_raw(
     if let Some(b) = epi.bias {
         check("gemm.bias", b.len(), n, true)?;
     }
-    let t = select(usable(isa), shape, n, a.rows.is_some(), a.trans);
+    let t = select::<E>(usable(isa), shape, n, a.rows.is_some(), a.trans);
     // SAFETY: the checks above bound every access; the caller guarantees
     // exclusivity of the written elements.
     unsafe { drive(m, a, &w, c, ldc, epi, scratch, t) };
@@ -292,17 +293,16 @@ fn usable(want: Isa) -> Isa {
 }
 
 /// A tile family on one ISA: row tile, panels per wide call, wide tile, one-panel tile.
-#[derive(Clone, Copy)]
-struct Tiles {
+struct Tiles<E> {
     mr: usize,
     np: usize,
-    wide: TileFn,
-    one: TileFn,
+    wide: TileFn<E>,
+    one: TileFn<E>,
     /// The tiles read A in place (any strides); otherwise A is packed first.
     direct: bool,
 }
 
-fn select(isa: Isa, shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles {
+fn select<E: PanelElem>(isa: Isa, shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles<E> {
     let _ = (shape, n, gather, trans);
     match isa {
         #[cfg(target_arch = "x86_64")]
@@ -314,37 +314,75 @@ fn select(isa: Isa, shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles 
             // each) use 8-row tiles.
             if gather {
                 if n == 3 * NR {
-                    Tiles { mr: 8, np: 3, wide: t::<8, 3, true, false>, one: t::<8, 1, true, false>, direct: true }
+                    Tiles {
+                        mr: 8,
+                        np: 3,
+                        wide: t::<8, 3, true, false, E>,
+                        one: t::<8, 1, true, false, E>,
+                        direct: true,
+                    }
                 } else {
-                    Tiles { mr: 8, np: 2, wide: t::<8, 2, true, false>, one: t::<8, 1, true, false>, direct: true }
+                    Tiles {
+                        mr: 8,
+                        np: 2,
+                        wide: t::<8, 2, true, false, E>,
+                        one: t::<8, 1, true, false, E>,
+                        direct: true,
+                    }
                 }
             } else if trans {
                 if n <= NR {
-                    Tiles { mr: 16, np: 1, wide: t::<16, 1, false, true>, one: t::<16, 1, false, true>, direct: true }
+                    Tiles {
+                        mr: 16,
+                        np: 1,
+                        wide: t::<16, 1, false, true, E>,
+                        one: t::<16, 1, false, true, E>,
+                        direct: true,
+                    }
                 } else {
-                    Tiles { mr: 6, np: 4, wide: t::<6, 4, false, true>, one: t::<6, 1, false, true>, direct: true }
+                    Tiles {
+                        mr: 6,
+                        np: 4,
+                        wide: t::<6, 4, false, true, E>,
+                        one: t::<6, 1, false, true, E>,
+                        direct: true,
+                    }
                 }
             } else if shape == Shape::Short && n > NR {
-                Tiles { mr: 6, np: 4, wide: t::<6, 4, false, false>, one: t::<6, 1, false, false>, direct: true }
+                Tiles { mr: 6, np: 4, wide: t::<6, 4, false, false, E>, one: t::<6, 1, false, false, E>, direct: true }
             } else if n <= NR {
-                Tiles { mr: 12, np: 1, wide: t::<12, 1, false, false>, one: t::<12, 1, false, false>, direct: true }
+                Tiles {
+                    mr: 12,
+                    np: 1,
+                    wide: t::<12, 1, false, false, E>,
+                    one: t::<12, 1, false, false, E>,
+                    direct: true,
+                }
             } else if n == 3 * NR {
-                Tiles { mr: 8, np: 3, wide: t::<8, 3, false, false>, one: t::<8, 1, false, false>, direct: true }
+                Tiles { mr: 8, np: 3, wide: t::<8, 3, false, false, E>, one: t::<8, 1, false, false, E>, direct: true }
             } else {
-                Tiles { mr: 12, np: 2, wide: t::<12, 2, false, false>, one: t::<12, 1, false, false>, direct: true }
+                Tiles {
+                    mr: 12,
+                    np: 2,
+                    wide: t::<12, 2, false, false, E>,
+                    one: t::<12, 1, false, false, E>,
+                    direct: true,
+                }
             }
         }
         #[cfg(target_arch = "x86_64")]
         Isa::Avx2 => {
             use super::x86_64::tile_avx2 as t;
-            Tiles { mr: 6, np: 1, wide: t::<6>, one: t::<6>, direct: false }
+            Tiles { mr: 6, np: 1, wide: t::<6, E>, one: t::<6, E>, direct: false }
         }
         #[cfg(target_arch = "aarch64")]
         Isa::Neon => {
             use super::aarch64::tile_neon as t;
-            Tiles { mr: 6, np: 1, wide: t::<6>, one: t::<6>, direct: false }
+            Tiles { mr: 6, np: 1, wide: t::<6, E>, one: t::<6, E>, direct: false }
         }
-        _ => Tiles { mr: 4, np: 1, wide: super::generic::tile::<4>, one: super::generic::tile::<4>, direct: false },
+        _ => {
+            Tiles { mr: 4, np: 1, wide: super::generic::tile::<4, E>, one: super::generic::tile::<4, E>, direct: false }
+        }
     }
 }
 
@@ -352,15 +390,15 @@ fn select(isa: Isa, shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles 
 /// `c` covers every element the shapes address (checked by `gemm_ex_raw`)
 /// and is not written by anyone else meanwhile.
 #[allow(clippy::too_many_arguments)]
-unsafe fn drive(
+unsafe fn drive<E: PanelElem>(
     m: usize,
     a: MatA<'_>,
-    w: &Panels<'_>,
+    w: &Panels<'_, E>,
     c: *mut f32,
     ldc: usize,
     epi: Epilogue<'_>,
     scratch: &mut [f32],
-    t: Tiles,
+    t: Tiles<E>,
 ) {
     let (n, k) = (w.n, w.k);
     let panels = n.div_ceil(NR);
@@ -624,6 +662,80 @@ mod tests {
         let mut c = vec![0.0; n];
         let mut s = vec![0.0; gemm_scratch_len(k)];
         assert!(gemm_ex(isa(), Shape::Tall, 1, am, pm.panels(), &mut c, n, Epilogue::default(), &mut s).is_err());
+    }
+
+    #[test]
+    fn f16_panels_give_the_bits_of_their_f32_values() {
+        // Weights rounded to f16 (normals, subnormals, signed zeros, the
+        // largest half), packed once as f16 and once widened to f32: every
+        // ISA and tile family (12 x 32, 8 x 48, 12 x 16, gathered 8-row
+        // tiles, scattered and accumulating epilogues) gives the same bits.
+        use half::f16;
+        let specials = [6.1e-5f32, 5.96e-8, -3.0e-6, 0.0, -0.0, 65504.0, -1.0e-3];
+        for &(m, n, k, gather) in &[
+            (30usize, 64usize, 40usize, false),
+            (17, 48, 32, false),
+            (13, 16, 7, false),
+            (29, 37, 21, true),
+            (25, 48, 64, true),
+            (3, 5, 1, false),
+        ] {
+            let rows_a = m + 11;
+            let a: Vec<f32> = (0..rows_a * k).map(|i| ((i * 31 % 47) as f32 - 23.0) / 11.0).collect();
+            let w: Vec<f32> =
+                (0..n * k)
+                    .map(|i| {
+                        if i % 13 == 0 {
+                            specials[i / 13 % specials.len()]
+                        } else {
+                            ((i * 7 % 29) as f32 - 14.0) / 9.3
+                        }
+                    })
+                    .collect();
+            let wh: Vec<f32> = w.iter().map(|&v| f16::from_f32(v).to_f32()).collect();
+            let mut p32 = vec![0.0f32; packed_len(n, k)];
+            pack_nk(&wh, n, k, k, &mut p32);
+            let mut p16 = vec![f16::ZERO; packed_len(n, k)];
+            pack_nk(&w, n, k, k, &mut p16);
+            assert!(p16.iter().zip(&p32).all(|(h, f)| h.to_f32().to_bits() == f.to_bits()));
+            let bias: Vec<f32> = (0..n).map(|j| j as f32 / 7.0 - 2.0).collect();
+            let a_rows: Vec<u32> = (0..m as u32).map(|i| (i * 13 + 5) % rows_a as u32).collect();
+            let c_rows: Vec<u32> = (0..m as u32).map(|i| (i * 17 + 3) % m as u32).collect();
+            let distinct = {
+                let mut r = c_rows.clone();
+                r.sort_unstable();
+                r.dedup();
+                r.len() == m
+            };
+            for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+                let run_with = |p: Panels<'_, f32>, q: Panels<'_, f16>| {
+                    let am = MatA { data: &a, ld: k, trans: false, rows: gather.then_some(&a_rows[..]) };
+                    let epi = Epilogue {
+                        bias: Some(&bias),
+                        accumulate: gather,
+                        c_rows: (gather && distinct).then_some(&c_rows[..]),
+                        row_scale: None,
+                    };
+                    let c0: Vec<f32> = (0..m * n).map(|i| (i % 5) as f32 - 2.0).collect();
+                    let (mut c1, mut c2) = (c0.clone(), c0);
+                    let mut s = vec![0.0; gemm_scratch_len(k)];
+                    gemm_ex(isa, Shape::Tall, m, am, p, &mut c1, n, epi, &mut s).unwrap();
+                    gemm_ex(isa, Shape::Tall, m, am, q, &mut c2, n, epi, &mut s).unwrap();
+                    (c1, c2)
+                };
+                let pm32 = PackedMatrix { data: &p32[..], n, k };
+                let pm16 = PackedMatrix { data: &p16[..], n, k };
+                let (c32, c16) = run_with(pm32.panels(), pm16.panels());
+                assert!(c32.iter().zip(&c16).all(|(x, y)| x.to_bits() == y.to_bits()), "{isa:?} {m}x{n}x{k} {gather}");
+                if !gather {
+                    let mut c = vec![0.0; m * n];
+                    let mut s = vec![0.0; gemm_scratch_len(k)];
+                    gemm_on(isa, m, &a, k, &pm16, &mut c, n, Epilogue::default(), &mut s).unwrap();
+                    let want = naive(m, n, k, &a, &wh, None, None);
+                    assert!(close(&c, &want, k), "{isa:?} {m}x{n}x{k} vs oracle");
+                }
+            }
+        }
     }
 
     #[test]

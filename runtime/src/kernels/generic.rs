@@ -2,15 +2,15 @@
 //! the path on targets without one (e.g. Cortex-M).
 
 use super::gemm::Tile;
-use super::NR;
+use super::{PanelElem, NR};
 
 /// Generic GEMM tile: `MR` rows x one panel of [`NR`] columns.
 ///
 /// # Safety
 /// The pointers in `t` must cover a `[k][MR]` packed A block, one `k x NR`
-/// weight panel (steps `t.brow` apart), `t.mr` rows by `t.nc` columns of C (row stride `t.ldc`) and,
+/// weight panel of f32 or f16 elements (steps `t.brow` apart), `t.mr` rows by `t.nc` columns of C (row stride `t.ldc`) and,
 /// when non-null, `t.nc` bias values.
-pub(crate) unsafe fn tile<const MR: usize>(t: &Tile) {
+pub(crate) unsafe fn tile<const MR: usize, E: PanelElem>(t: &Tile<E>) {
     let mut acc = [[0.0f32; NR]; MR];
     // SAFETY: the caller guarantees the packed A block holds `k MR` floats.
     let a = unsafe { core::slice::from_raw_parts(t.ap, t.k * MR) };
@@ -19,7 +19,7 @@ pub(crate) unsafe fn tile<const MR: usize>(t: &Tile) {
         let bp = unsafe { core::slice::from_raw_parts(t.bp.add(p * t.brow), NR) };
         for (row, &av) in acc.iter_mut().zip(ap) {
             for (s, &bv) in row.iter_mut().zip(bp) {
-                *s += av * bv;
+                *s += av * bv.to_f32();
             }
         }
     }

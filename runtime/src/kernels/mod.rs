@@ -14,6 +14,10 @@
 //! Weight layout: a matrix `W [n x k]` (PyTorch `[out, in]`) is packed once
 //! into column panels of [`NR`] = 16 rows of `W`: `packed[(jp k + p) 16 + jj] =
 //! W[jp 16 + jj][p]`, zero padded to a multiple of 16 rows ([`pack_nk`]).
+//! The panels hold f32 or IEEE half ([`PanelElem`]): f16 panels take half
+//! the bytes and every tile widens them exactly to f32 as it loads them, so
+//! an f16 weight gives the bits of the same f32 weight (`vcvtph2ps` on
+//! x86_64, `fcvtl` on aarch64, `half` on the generic tile).
 
 pub mod activation;
 pub mod gemm;
@@ -52,7 +56,7 @@ pub const NR: usize = 16;
 pub enum Isa {
     /// Portable Rust, no intrinsics (the reference).
     Generic,
-    /// x86_64 AVX2 + FMA.
+    /// x86_64 AVX2 + FMA (+ F16C, which every AVX2 CPU has, for f16 weights).
     Avx2,
     /// x86_64 AVX-512F.
     Avx512,
@@ -96,7 +100,10 @@ pub fn isa() -> Isa {
 fn detect() -> Isa {
     if std::is_x86_feature_detected!("avx512f") {
         Isa::Avx512
-    } else if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    } else if std::is_x86_feature_detected!("avx2")
+        && std::is_x86_feature_detected!("fma")
+        && std::is_x86_feature_detected!("f16c")
+    {
         Isa::Avx2
     } else {
         Isa::Generic
@@ -107,7 +114,7 @@ fn detect() -> Isa {
 fn detect() -> Isa {
     if cfg!(target_feature = "avx512f") {
         Isa::Avx512
-    } else if cfg!(all(target_feature = "avx2", target_feature = "fma")) {
+    } else if cfg!(all(target_feature = "avx2", target_feature = "fma", target_feature = "f16c")) {
         Isa::Avx2
     } else {
         Isa::Generic
@@ -137,25 +144,68 @@ fn detect() -> Isa {
     Isa::Generic
 }
 
-/// A matrix `W [n x k]` packed into [`NR`]-row panels (see the module docs).
+/// Storage type of packed float weights: `f32`, or `half::f16` (IEEE
+/// binary16, widened exactly to f32 where a tile loads it).
+pub trait PanelElem: bytemuck::Pod + Default + Send + Sync + sealed::Sealed {
+    /// Stored as IEEE half (the tiles convert on load).
+    const HALF: bool;
+    /// The stored value of `v` (round to nearest even for half).
+    fn from_f32(v: f32) -> Self;
+    /// The value as f32 (exact).
+    fn to_f32(self) -> f32;
+}
+
+mod sealed {
+    pub trait Sealed {}
+    impl Sealed for f32 {}
+    impl Sealed for half::f16 {}
+}
+
+impl PanelElem for f32 {
+    const HALF: bool = false;
+    #[inline(always)]
+    fn from_f32(v: f32) -> Self {
+        v
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        self
+    }
+}
+
+impl PanelElem for half::f16 {
+    const HALF: bool = true;
+    #[inline(always)]
+    fn from_f32(v: f32) -> Self {
+        half::f16::from_f32(v)
+    }
+    #[inline(always)]
+    fn to_f32(self) -> f32 {
+        half::f16::to_f32(self)
+    }
+}
+
+/// A matrix `W [n x k]` packed into [`NR`]-row panels (see the module docs)
+/// of f32 or f16 elements.
 #[derive(Clone, Copy, Debug)]
-pub struct PackedMatrix<'a> {
-    /// `packed_len(n, k)` floats.
-    pub data: &'a [f32],
+pub struct PackedMatrix<'a, E: PanelElem = f32> {
+    /// `packed_len(n, k)` elements.
+    pub data: &'a [E],
     /// Rows of `W` (output features).
     pub n: usize,
     /// Columns of `W` (input features, the reduction length).
     pub k: usize,
 }
 
-/// Floats a packed `n x k` matrix occupies.
+/// Elements a packed `n x k` matrix occupies.
 pub const fn packed_len(n: usize, k: usize) -> usize {
     n.div_ceil(NR) * NR * k
 }
 
 /// Packs `W [n x k]` (row `j` at `w[j ldw..]`) into panels; `out` must hold
-/// `packed_len(n, k)` floats. Pad rows are zero.
-pub fn pack_nk(w: &[f32], n: usize, k: usize, ldw: usize, out: &mut [f32]) {
+/// `packed_len(n, k)` elements (f32, or f16 rounded to nearest even). Pad
+/// rows are zero.
+pub fn pack_nk<E: PanelElem>(w: &[f32], n: usize, k: usize, ldw: usize, out: &mut [E]) {
     if k == 0 {
         return;
     }
@@ -165,11 +215,11 @@ pub fn pack_nk(w: &[f32], n: usize, k: usize, ldw: usize, out: &mut [f32]) {
             if j < n {
                 let row = &w[j * ldw..j * ldw + k];
                 for (p, &v) in row.iter().enumerate() {
-                    panel[p * NR + jj] = v;
+                    panel[p * NR + jj] = E::from_f32(v);
                 }
             } else {
                 for p in 0..k {
-                    panel[p * NR + jj] = 0.0;
+                    panel[p * NR + jj] = E::default();
                 }
             }
         }
@@ -177,8 +227,9 @@ pub fn pack_nk(w: &[f32], n: usize, k: usize, ldw: usize, out: &mut [f32]) {
 }
 
 /// Packs the transpose of `B [k x n]` (row `p` at `b[p ldb..]`), i.e. the
-/// `W = B^T` of `C = A B`, into panels; `out` holds `packed_len(n, k)` floats.
-pub fn pack_kn(b: &[f32], k: usize, n: usize, ldb: usize, out: &mut [f32]) {
+/// `W = B^T` of `C = A B`, into panels; `out` holds `packed_len(n, k)`
+/// elements (f32, or f16 rounded to nearest even).
+pub fn pack_kn<E: PanelElem>(b: &[f32], k: usize, n: usize, ldb: usize, out: &mut [E]) {
     if k == 0 {
         return;
     }
@@ -187,8 +238,10 @@ pub fn pack_kn(b: &[f32], k: usize, n: usize, ldb: usize, out: &mut [f32]) {
         let w = NR.min(n - j0);
         for p in 0..k {
             let dst = &mut panel[p * NR..p * NR + NR];
-            dst[..w].copy_from_slice(&b[p * ldb + j0..p * ldb + j0 + w]);
-            dst[w..].fill(0.0);
+            for (d, &v) in dst[..w].iter_mut().zip(&b[p * ldb + j0..p * ldb + j0 + w]) {
+                *d = E::from_f32(v);
+            }
+            dst[w..].fill(E::default());
         }
     }
 }

@@ -4,18 +4,27 @@
 //! kernels (`gemm.rs`, `softmax.rs` tests).
 
 use super::gemm::Tile;
-use super::NR;
+use super::{PanelElem, NR};
 use core::arch::x86_64::*;
 
-/// AVX-512 tile: `MR` rows x `NP` panels of 16 columns, one zmm per panel row.
+/// AVX-512 tile: `MR` rows x `NP` panels of 16 columns, one zmm per panel
+/// row (f16 panels widened by `vcvtph2ps` as they load).
 ///
 /// # Safety
 /// AVX-512F must be available; the pointers in `t` must cover rows `< t.mr`
-/// of A (strides `a_rs`, `a_cs`), `NP` panels of `k` steps of 16 floats (`t.brow` apart, panels `t.bpanel` apart), `t.mr` rows
+/// of A (strides `a_rs`, `a_cs`), `NP` panels of `k` steps of 16 elements (`t.brow` apart, panels `t.bpanel` apart), `t.mr` rows
 /// by `t.nc` columns of C and, when non-null, `t.nc` bias values.
 #[target_feature(enable = "avx512f")]
 #[allow(clippy::needless_range_loop)] // const-bounded index loops keep `acc` in registers
-pub(crate) unsafe fn tile_avx512<const MR: usize, const NP: usize, const GATHER: bool, const TRANS: bool>(t: &Tile) {
+pub(crate) unsafe fn tile_avx512<
+    const MR: usize,
+    const NP: usize,
+    const GATHER: bool,
+    const TRANS: bool,
+    E: PanelElem,
+>(
+    t: &Tile<E>,
+) {
     // Rows past `mr` re-read the last valid row; their results are not stored.
     // Contiguous rows are written as base + i a_rs so the compiler can use
     // scaled addressing instead of one register per row; a full transposed
@@ -23,19 +32,19 @@ pub(crate) unsafe fn tile_avx512<const MR: usize, const NP: usize, const GATHER:
     let last = t.mr.max(1) - 1;
     // SAFETY (all row pointers): rows < mr of A lie inside the caller's A.
     let acc = if TRANS && t.mr == MR {
-        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.ap.add(i))) }
+        unsafe { kloop::<MR, NP, E>(t, core::array::from_fn(|i| t.ap.add(i))) }
     } else if GATHER {
-        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.a_row(i))) }
+        unsafe { kloop::<MR, NP, E>(t, core::array::from_fn(|i| t.a_row(i))) }
     } else if TRANS {
-        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.ap.add(i.min(last)))) }
+        unsafe { kloop::<MR, NP, E>(t, core::array::from_fn(|i| t.ap.add(i.min(last)))) }
     } else {
-        unsafe { kloop::<MR, NP>(t, core::array::from_fn(|i| t.ap.add(i.min(last) * t.a_rs))) }
+        unsafe { kloop::<MR, NP, E>(t, core::array::from_fn(|i| t.ap.add(i.min(last) * t.a_rs))) }
     };
     // Only tiny, fully unrolled loops touch `acc`, so it stays in registers.
     let full = t.mr == MR && t.nc == NP * NR && t.c_idx.is_null() && t.row_scale.is_null();
     if full {
         // SAFETY: a full contiguous tile: rows < MR, columns < NP 16 of C.
-        unsafe { store_full::<MR, NP>(t, &acc) };
+        unsafe { store_full::<MR, NP, E>(t, &acc) };
         return;
     }
     let mut tile = [[[0.0f32; NR]; NP]; MR];
@@ -55,7 +64,10 @@ pub(crate) unsafe fn tile_avx512<const MR: usize, const NP: usize, const GATHER:
 /// AVX-512F; `rows[i]` start valid A rows (stepping `t.a_cs`), `t.bp` valid
 /// panels (see [`tile_avx512`]).
 #[inline(always)]
-unsafe fn kloop<const MR: usize, const NP: usize>(t: &Tile, mut rows: [*const f32; MR]) -> [[__m512; NP]; MR] {
+unsafe fn kloop<const MR: usize, const NP: usize, E: PanelElem>(
+    t: &Tile<E>,
+    mut rows: [*const f32; MR],
+) -> [[__m512; NP]; MR] {
     // SAFETY (whole function): the caller's contract.
     unsafe {
         let mut acc = [[_mm512_setzero_ps(); NP]; MR];
@@ -63,7 +75,7 @@ unsafe fn kloop<const MR: usize, const NP: usize>(t: &Tile, mut rows: [*const f3
         for _ in 0..t.k {
             let mut bv = [_mm512_setzero_ps(); NP];
             for (q, b) in bv.iter_mut().enumerate() {
-                *b = _mm512_loadu_ps(bp.add(q * t.bpanel));
+                *b = load16(bp.add(q * t.bpanel));
             }
             for (row, a) in acc.iter_mut().zip(rows.iter()) {
                 let av = _mm512_set1_ps(**a);
@@ -80,13 +92,29 @@ unsafe fn kloop<const MR: usize, const NP: usize>(t: &Tile, mut rows: [*const f3
     }
 }
 
+/// 16 panel elements from `p` as f32 (f16 widened exactly).
+///
+/// # Safety
+/// AVX-512F; `p` covers 16 elements.
+#[inline(always)]
+unsafe fn load16<E: PanelElem>(p: *const E) -> __m512 {
+    // SAFETY: the caller's contract; `E` is f16 exactly when HALF.
+    unsafe {
+        if E::HALF {
+            _mm512_cvtph_ps(_mm256_loadu_si256(p as *const __m256i))
+        } else {
+            _mm512_loadu_ps(p as *const f32)
+        }
+    }
+}
+
 /// Epilogue of a full, contiguous tile without row scale, from registers.
 ///
 /// # Safety
 /// AVX-512F; `t` describes `MR` rows by `NP 16` columns of C (and bias).
 #[inline(always)]
 #[allow(clippy::needless_range_loop)] // const-bounded index loops: fully unrolled, `acc` stays in registers
-unsafe fn store_full<const MR: usize, const NP: usize>(t: &Tile, acc: &[[__m512; NP]; MR]) {
+unsafe fn store_full<const MR: usize, const NP: usize, E>(t: &Tile<E>, acc: &[[__m512; NP]; MR]) {
     // SAFETY (whole function): the caller's contract.
     unsafe {
         let mut bias = [_mm512_setzero_ps(); NP];
@@ -137,7 +165,7 @@ unsafe fn store_full<const MR: usize, const NP: usize>(t: &Tile, acc: &[[__m512;
 /// AVX-512F; `t` describes rows `< t.mr`, columns `< t.nc` of C (and bias,
 /// row scale).
 #[target_feature(enable = "avx512f")]
-unsafe fn store_partial<const MR: usize, const NP: usize>(t: &Tile, tile: &[[[f32; NR]; NP]; MR]) {
+unsafe fn store_partial<const MR: usize, const NP: usize, E>(t: &Tile<E>, tile: &[[[f32; NR]; NP]; MR]) {
     for (i, row) in tile.iter().enumerate().take(t.mr) {
         // SAFETY: row i < mr of C; the row scale (if any) covers rows < mr.
         let (crow, scale) = unsafe { (t.c_row(i), if t.row_scale.is_null() { 1.0 } else { *t.row_scale.add(i) }) };
@@ -168,17 +196,27 @@ unsafe fn store_partial<const MR: usize, const NP: usize>(t: &Tile, tile: &[[[f3
     }
 }
 
-/// AVX2 tile: `MR` rows x one panel of 16 columns (two ymm per row).
+/// AVX2 tile: `MR` rows x one panel of 16 columns (two ymm per row; f16
+/// panels widened by F16C `vcvtph2ps`).
 ///
 /// # Safety
-/// AVX2 and FMA must be available; pointer contract as [`tile_avx512`] with one panel.
-#[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn tile_avx2<const MR: usize>(t: &Tile) {
+/// AVX2, FMA and F16C must be available; pointer contract as [`tile_avx512`] with one panel.
+#[target_feature(enable = "avx2,fma,f16c")]
+pub(crate) unsafe fn tile_avx2<const MR: usize, E: PanelElem>(t: &Tile<E>) {
     let mut acc = [[_mm256_setzero_ps(); 2]; MR];
     let (mut ap, mut bp) = (t.ap, t.bp);
     for _ in 0..t.k {
         // SAFETY: one panel row (16 floats) and MR packed A values per k step.
-        let (b0, b1) = unsafe { (_mm256_loadu_ps(bp), _mm256_loadu_ps(bp.add(8))) };
+        let (b0, b1) = unsafe {
+            if E::HALF {
+                (
+                    _mm256_cvtph_ps(_mm_loadu_si128(bp as *const __m128i)),
+                    _mm256_cvtph_ps(_mm_loadu_si128(bp.add(8) as *const __m128i)),
+                )
+            } else {
+                (_mm256_loadu_ps(bp as *const f32), _mm256_loadu_ps(bp.add(8) as *const f32))
+            }
+        };
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: as above.
             let av = _mm256_set1_ps(unsafe { *ap.add(i) });

@@ -35,11 +35,13 @@ use crate::kernels::{
 pub const QUERY_BLOCK: usize = 64;
 
 /// Per-head packed `qkv` matrices `[3 D x C]` (rows q_h, k_h, v_h) in
-/// either precision.
+/// any weight precision.
 #[derive(Clone, Copy, Debug)]
 pub enum QkvData<'a> {
     /// [`qkv_packed_len`] floats from [`pack_qkv`].
     F32(&'a [f32]),
+    /// [`qkv_packed_len`] halves from [`pack_qkv`] (widened by the GEMM tiles).
+    F16(&'a [half::f16]),
     /// [`qkv_packed_i8_len`] bytes and `3 C` scales (head-major row order)
     /// from [`pack_qkv_i8`].
     I8 {
@@ -65,7 +67,7 @@ pub struct AttentionWeights<'a> {
     pub scale: f32,
 }
 
-/// Floats of the per-head packed qkv weights.
+/// Elements (f32 or f16) of the per-head packed qkv weights.
 pub const fn qkv_packed_len(c: usize, heads: usize) -> usize {
     heads * kernels::packed_len(3 * (c / heads), c)
 }
@@ -114,8 +116,16 @@ pub fn pack_qkv_i8(
 }
 
 /// Reorders a PyTorch `qkv.weight [3C x C]` (output channel `t C + h D + j`)
-/// into per-head packed blocks, and the bias likewise.
-pub fn pack_qkv(w: &[f32], bias: Option<&[f32]>, c: usize, heads: usize, out_w: &mut [f32], out_b: Option<&mut [f32]>) {
+/// into per-head packed blocks of f32 or f16 (rounded to nearest even), and
+/// the bias likewise.
+pub fn pack_qkv<E: kernels::PanelElem>(
+    w: &[f32],
+    bias: Option<&[f32]>,
+    c: usize,
+    heads: usize,
+    out_w: &mut [E],
+    out_b: Option<&mut [f32]>,
+) {
     let d = c / heads;
     let per = kernels::packed_len(3 * d, c);
     for (h, dst) in out_w.chunks_exact_mut(per).take(heads).enumerate() {
@@ -127,11 +137,11 @@ pub fn pack_qkv(w: &[f32], bias: Option<&[f32]>, c: usize, heads: usize, out_w: 
                     let (t, j) = (r / d, r % d);
                     let src = &w[(t * c + h * d + j) * c..(t * c + h * d + j + 1) * c];
                     for (p, &v) in src.iter().enumerate() {
-                        panel[p * NR + jj] = v;
+                        panel[p * NR + jj] = E::from_f32(v);
                     }
                 } else {
                     for p in 0..c {
-                        panel[p * NR + jj] = 0.0;
+                        panel[p * NR + jj] = E::default();
                     }
                 }
             }
@@ -263,6 +273,7 @@ pub fn attention_with_group(
     let need = scratch_len(c, heads, patch.min(n.max(1)));
     let (w_got, w_need, i_need) = match w.qkv {
         QkvData::F32(p) => (p.len(), qkv_packed_len(c, heads), 0),
+        QkvData::F16(p) => (p.len(), qkv_packed_len(c, heads), 0),
         QkvData::I8 { q, scales } => {
             if scales.len() < 3 * c {
                 return Err(Error::ShapeMismatch { what: "attention.qkv_scales", expected: 3 * c, got: scales.len() });
@@ -301,6 +312,41 @@ pub fn attention_with_group(
         return Err(Error::ShapeMismatch { what: "attention.task", expected: 0, got: 0 });
     }
     Ok(())
+}
+
+/// The packed `[3 D |hs| x C]` block of heads `hs` (f32 or f16 panels).
+fn head_block<'w, E: kernels::PanelElem>(
+    packed: &'w [E],
+    hs: &core::ops::Range<usize>,
+    d: usize,
+    c: usize,
+) -> kernels::PackedMatrix<'w, E> {
+    let per = kernels::packed_len(3 * d, c);
+    kernels::PackedMatrix { data: &packed[hs.start * per..hs.end * per], n: 3 * d * hs.len(), k: c }
+}
+
+/// The qkv rows of a patch from float weights `wh`: from the normalised
+/// copy `xs` (`len x C`) when there is one, else gathering rows `rows` of `x`
+/// inside the GEMM.
+#[allow(clippy::too_many_arguments)]
+fn qkv_float<E: kernels::PanelElem>(
+    isa: kernels::Isa,
+    len: usize,
+    x: &[f32],
+    rows: &[u32],
+    xs: &[f32],
+    wh: &kernels::PackedMatrix<'_, E>,
+    qkv: &mut [f32],
+    epi: Epilogue<'_>,
+    gs: &mut [f32],
+) -> Result<()> {
+    let (c, ld) = (wh.k, wh.n);
+    if xs.is_empty() {
+        let a = MatA { data: x, ld: c, trans: false, rows: Some(rows) };
+        gemm_ex(isa, Shape::Tall, len, a, wh.panels(), qkv, ld, epi, gs)
+    } else {
+        kernels::gemm(len, xs, c, wh, qkv, ld, epi, gs)
+    }
 }
 
 /// Patch `t`, heads `hs`: q, k, v of the heads from one GEMM over the
@@ -354,15 +400,12 @@ fn patch_heads(
             gemm_i8(len, xs, c, &wh, &mut qkv[..len * ld], ld, epi, is)?;
         }
         QkvData::F32(packed) => {
-            let per = kernels::packed_len(3 * d, c);
-            let wh = kernels::PackedMatrix { data: &packed[hs.start * per..hs.end * per], n: ld, k: c };
-            if xs.is_empty() {
-                // Gather the patch's rows inside the GEMM.
-                let a = MatA { data: x, ld: c, trans: false, rows: Some(&order[start..start + len]) };
-                gemm_ex(isa, Shape::Tall, len, a, wh.panels(), &mut qkv[..len * ld], ld, epi, gs)?;
-            } else {
-                kernels::gemm(len, xs, c, &wh, &mut qkv[..len * ld], ld, epi, gs)?;
-            }
+            let wh = head_block(packed, &hs, d, c);
+            qkv_float(isa, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
+        }
+        QkvData::F16(packed) => {
+            let wh = head_block(packed, &hs, d, c);
+            qkv_float(isa, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
         }
     }
     for (i, h) in hs.enumerate() {

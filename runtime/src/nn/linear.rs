@@ -1,7 +1,8 @@
 //! Linear layers `y = x W^T + b` (W `[out, in]`, PyTorch layout) over many
 //! rows, split into fixed row chunks (one task each) on an executor.
 //!
-//! A layer's weights are packed f32 or packed int8 with per-output-channel
+//! A layer's weights are packed f32, packed f16 (widened by the f32 GEMM
+//! tiles) or packed int8 with per-output-channel
 //! scales ([`Weights`]); [`gemm_any`] runs the matching GEMM. The int8 GEMM
 //! quantizes every row of `A` on the fly (per row, into the caller's i8
 //! scratch), sums in i32 and dequantizes in an f32 epilogue
@@ -17,11 +18,13 @@ use crate::kernels::{
 /// Rows per task of the row-parallel helpers.
 pub const ROWS: usize = 96;
 
-/// A packed weight matrix `W [n x k]` in either precision.
+/// A packed weight matrix `W [n x k]` in any weight precision.
 #[derive(Clone, Copy, Debug)]
 pub enum Weights<'a> {
     /// Packed f32 (`kernels::pack_nk`).
     F32(PackedMatrix<'a>),
+    /// Packed IEEE half (`kernels::pack_nk`), widened by the f32 GEMM's tiles.
+    F16(PackedMatrix<'a, half::f16>),
     /// Packed int8 with one f32 scale per output column (`kernels::pack_weights_i8`).
     I8(PackedI8<'a>),
 }
@@ -31,6 +34,7 @@ impl Weights<'_> {
     pub fn n(&self) -> usize {
         match self {
             Weights::F32(w) => w.n,
+            Weights::F16(w) => w.n,
             Weights::I8(w) => w.n,
         }
     }
@@ -38,6 +42,7 @@ impl Weights<'_> {
     pub fn k(&self) -> usize {
         match self {
             Weights::F32(w) => w.k,
+            Weights::F16(w) => w.k,
             Weights::I8(w) => w.k,
         }
     }
@@ -48,8 +53,8 @@ impl Weights<'_> {
 }
 
 /// `C [m x n] (=|+=) A [m x k] W^T + bias` on the GEMM of `w`'s precision
-/// (`a` row `i` at `i lda`, `c` row `i` at `i ldc`). Scratch: f32 weights
-/// use `fs` ([`gemm_scratch_len`]`(k)` floats), int8 weights `is`
+/// (`a` row `i` at `i lda`, `c` row `i` at `i ldc`). Scratch: f32 and f16
+/// weights use `fs` ([`gemm_scratch_len`]`(k)` floats), int8 weights `is`
 /// ([`gemm_i8_scratch_len`]`(k)` bytes); the other may be empty.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_any(
@@ -66,6 +71,7 @@ pub fn gemm_any(
 ) -> Result<()> {
     match w {
         Weights::F32(p) => gemm(m, a, lda, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
+        Weights::F16(p) => gemm(m, a, lda, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
         Weights::I8(p) => gemm_i8(m, a, lda, p, c, ldc, EpilogueI8 { bias, accumulate }, is),
     }
 }

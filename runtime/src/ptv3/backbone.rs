@@ -350,6 +350,14 @@ fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> (usize, usize, usize) {
     (st.bytes(), fe.bytes(), sc.bytes())
 }
 
+/// Arena name of the byte region of packed int8 / f16 matrices.
+fn byte_region(p: Precision) -> &'static str {
+    match p {
+        Precision::F16 => "ptv3.weights_f16",
+        Precision::F32 | Precision::Int8 => "ptv3.weights_i8",
+    }
+}
+
 /// Bytes of the two weight regions of `z`.
 fn weights_plan(z: &Sizes) -> usize {
     let mut w = Plan::new();
@@ -382,7 +390,7 @@ impl core::fmt::Debug for Backbone<'_> {
     fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
         write!(
             f,
-            "Backbone({} stages, {} weight floats, {} int8 weight bytes)",
+            "Backbone({} stages, {} weight floats, {} int8 / f16 weight bytes)",
             self.cfg.stages(),
             self.weights.len(),
             self.weights_i8.len()
@@ -393,7 +401,8 @@ impl core::fmt::Debug for Backbone<'_> {
 /// Arena bytes by purpose (the parts add up to [`Backbone::plan`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct PlanBreakdown {
-    /// Packed weights (f32 region, plus the int8 region in [`Precision::Int8`]).
+    /// Packed weights (f32 region, plus the byte region of int8 or f16
+    /// matrices in [`Precision::Int8`] / [`Precision::F16`]).
     pub weights: usize,
     /// Level structure: coordinates, orders, kernel maps, clusters, codes, table.
     pub structure: usize,
@@ -462,7 +471,7 @@ impl<'a> Backbone<'a> {
             return Err(counts.error());
         }
         let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
-        let weights_i8 = arena.alloc::<i8>("ptv3.weights_i8", z.layout.i8_cursor)?;
+        let weights_i8 = arena.alloc::<i8>(byte_region(limits.precision), z.layout.i8_cursor)?;
         let work = Work::carve(cfg, &z, arena)?;
         // The `y` buffer doubles as the staging area of raw tensors.
         let model = load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y)?;
@@ -495,10 +504,10 @@ impl<'a> Backbone<'a> {
         let (b_cursor, b_i8_cursor) = (zb.layout.cursor, zb.layout.i8_cursor);
         let u = union_sizes(za, &zb, a, b)?;
         let wa = arena.alloc::<f32>("ptv3.weights", u.layout.cursor)?;
-        let wa_i8 = arena.alloc::<i8>("ptv3.weights_i8", u.layout.i8_cursor)?;
+        let wa_i8 = arena.alloc::<i8>(byte_region(limits.precision), u.layout.i8_cursor)?;
         let work = Work::carve(a, &u, arena)?;
         let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
-        let wb_i8 = arena.alloc::<i8>("ptv3.weights_i8", b_i8_cursor)?;
+        let wb_i8 = arena.alloc::<i8>(byte_region(limits.precision), b_i8_cursor)?;
         // Both loads stage raw tensors in the shared `y` (sized for both).
         let model_a = load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y)?;
         let model_b = load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y)?;
@@ -737,20 +746,29 @@ fn bn<'w>(w: &'w [f32], n: &layout::NormW) -> Bn<'w> {
     Bn { scale: n.a.of(w), shift: n.b.of(w) }
 }
 
-/// The weights of layer `l` (f32 region `w`, int8 region `wi`).
+/// An f16 span of the byte region as halves (spans start 64-byte aligned
+/// and hold whole halves; anything else gives an empty slice, which the
+/// kernels' length checks then report).
+pub(crate) fn halves<'w>(wi: &'w [i8], h: &layout::Span) -> &'w [half::f16] {
+    bytemuck::try_cast_slice(h.of(wi)).unwrap_or(&[])
+}
+
+/// The weights of layer `l` (f32 region `w`, byte region `wi`: int8 or f16).
 pub(crate) fn linear<'w>(w: &'w [f32], wi: &'w [i8], l: &layout::LinW) -> Linear<'w> {
-    let m = match l.q {
-        Some(q) => Weights::I8(PackedI8 { data: q.of(wi), scales: l.w.of(w), n: l.out, k: l.inp }),
-        None => Weights::F32(PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }),
+    let m = match (l.q, l.h) {
+        (Some(q), _) => Weights::I8(PackedI8 { data: q.of(wi), scales: l.w.of(w), n: l.out, k: l.inp }),
+        (None, Some(h)) => Weights::F16(PackedMatrix { data: halves(wi, &h), n: l.out, k: l.inp }),
+        (None, None) => Weights::F32(PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }),
     };
     Linear { w: m, bias: l.b.map(|b| b.of(w)) }
 }
 
 /// The weights of conv `c`.
 pub(crate) fn conv_weights<'w>(w: &'w [f32], wi: &'w [i8], c: &layout::ConvW) -> ConvWeights<'w> {
-    let packed = match c.q {
-        Some(q) => ConvData::I8 { q: q.of(wi), scales: c.w.of(w) },
-        None => ConvData::F32(c.w.of(w)),
+    let packed = match (c.q, c.h) {
+        (Some(q), _) => ConvData::I8 { q: q.of(wi), scales: c.w.of(w) },
+        (None, Some(h)) => ConvData::F16(halves(wi, &h)),
+        (None, None) => ConvData::F32(c.w.of(w)),
     };
     ConvWeights { packed, bias: c.b.map(|b| b.of(w)), k: c.k, cin: c.cin, cout: c.cout }
 }

@@ -400,6 +400,23 @@ pub enum Precision {
     /// an int8 export keeps them (docs/blob-format.md); norms, softmax,
     /// GELU and the attention scores are f32 in both modes.
     Int8,
+    /// Every Linear, conv and qkv matrix (stem and heads included, as an
+    /// `--dtype f16` export stores them) packed as IEEE half, widened exactly
+    /// to f32 inside the f32 GEMM's tiles: half the weight bytes of
+    /// [`Precision::F32`], and the bits of an f32 run on the same
+    /// f16-rounded weights. Norms and biases stay f32.
+    F16,
+}
+
+impl Precision {
+    /// The command-line / report name: `f32`, `int8` or `f16`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Int8 => "int8",
+            Precision::F16 => "f16",
+        }
+    }
 }
 
 /// Run-time limits the arena is planned for.

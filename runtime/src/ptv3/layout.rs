@@ -5,10 +5,13 @@
 //! so they cannot disagree about names, shapes or the packed layout.
 //!
 //! Weights live in two regions: packed f32 (spans in floats) and, with
-//! [`Precision::Int8`], packed int8 (spans in bytes). An int8 layer's
+//! [`Precision::Int8`] or [`Precision::F16`], a byte region of packed
+//! low-precision matrices (spans in bytes, 64-byte aligned). An int8 layer's
 //! `q` span is its packed int8 matrix and its `w` span (f32 region) its
-//! per-output-channel scales. Which modules are int8 is decided here, by
-//! name ([`keeps_f32`]), for all sinks at once.
+//! per-output-channel scales; an f16 layer's `h` span holds its packed
+//! halves (2 bytes each) and its `w` span is empty. Which modules are int8
+//! is decided here, by name ([`keeps_f32`]), for all sinks at once; in f16
+//! every matrix is f16.
 
 use super::config::{Precision, Ptv3Config, MAX_BLOCKS, MAX_HEADS, MAX_STAGES};
 use crate::error::{Error, Result};
@@ -51,10 +54,12 @@ pub fn keeps_f32(module: &str) -> bool {
 /// A linear layer `[out, in]` (+ bias).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct LinW {
-    /// Packed f32 weight, or the `out` scales of an int8 weight.
+    /// Packed f32 weight, or the `out` scales of an int8 weight (empty for f16).
     pub w: Span,
-    /// Packed int8 weight (bytes of the int8 region), if int8.
+    /// Packed int8 weight (bytes of the byte region), if int8.
     pub q: Option<Span>,
+    /// Packed f16 weight (bytes of the byte region), if f16.
+    pub h: Option<Span>,
     /// Bias.
     pub b: Option<Span>,
     /// Output features.
@@ -67,10 +72,12 @@ pub struct LinW {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct ConvW {
     /// Packed f32 weight (`sparse::subm_conv::pack`), or the `cout` scales
-    /// of an int8 weight.
+    /// of an int8 weight (empty for f16).
     pub w: Span,
     /// Packed int8 weight (`sparse::subm_conv::pack_i8`), if int8.
     pub q: Option<Span>,
+    /// Packed f16 weight (`sparse::subm_conv::pack`, bytes), if f16.
+    pub h: Option<Span>,
     /// Bias.
     pub b: Option<Span>,
     /// Kernel size.
@@ -94,10 +101,12 @@ pub struct NormW {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct QkvW {
     /// `nn::attention::pack_qkv` weights, or the `3 C` reordered scales of
-    /// an int8 weight.
+    /// an int8 weight (empty for f16).
     pub w: Span,
     /// `nn::attention::pack_qkv_i8` weights, if int8.
     pub q: Option<Span>,
+    /// `nn::attention::pack_qkv` halves (bytes), if f16.
+    pub h: Option<Span>,
     /// Reordered bias.
     pub b: Option<Span>,
 }
@@ -320,7 +329,7 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
 pub struct Layout {
     /// Floats assigned so far.
     pub cursor: usize,
-    /// Bytes of the int8 region assigned so far.
+    /// Bytes of the byte region (int8 or f16 matrices) assigned so far.
     pub i8_cursor: usize,
     /// Staging floats the loader needs (largest raw tensor, plus the int8
     /// conversion's room: [`staging_qkv_i8`], [`staging_conv_i8`]).
@@ -362,7 +371,7 @@ impl Layout {
         s
     }
 
-    /// A span of `len` bytes of the int8 region (offsets saturate likewise).
+    /// A span of `len` bytes of the byte region (offsets saturate likewise).
     pub fn take_i8(&mut self, len: usize) -> Span {
         let s = Span { off: self.i8_cursor.min(u32::MAX as usize) as u32, len: len.min(u32::MAX as usize) as u32 };
         self.i8_cursor = self.i8_cursor.saturating_add(len.div_ceil(64) * 64);
@@ -379,15 +388,30 @@ impl Layout {
         self.precision == Precision::Int8 && !keeps_f32(module)
     }
 
+    /// Whether the matrices are stored as f16 in this layout (all of them).
+    pub fn is_f16(&self) -> bool {
+        self.precision == Precision::F16
+    }
+
+    /// A packed float matrix of `len` elements: f16 bytes (`h`, with an
+    /// empty `w`) or f32 floats (`w`).
+    fn take_float(&mut self, len: usize) -> (Span, Option<Span>) {
+        if self.is_f16() {
+            (Span::default(), Some(self.take_i8(len.saturating_mul(2))))
+        } else {
+            (self.take(len), None)
+        }
+    }
+
     /// The spans (and staging needs) of a linear layer.
     pub fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> LinW {
-        if self.is_int8(module) {
-            self.stage(out * inp);
-            let q = Some(self.take_i8(crate::kernels::packed_i8_len(out, inp)));
-            return LinW { w: self.take(out), q, b: bias.then(|| self.take(out)), out, inp };
-        }
         self.stage(out * inp);
-        LinW { w: self.take(crate::kernels::packed_len(out, inp)), q: None, b: bias.then(|| self.take(out)), out, inp }
+        if self.is_int8(module) {
+            let q = Some(self.take_i8(crate::kernels::packed_i8_len(out, inp)));
+            return LinW { w: self.take(out), q, h: None, b: bias.then(|| self.take(out)), out, inp };
+        }
+        let (w, h) = self.take_float(crate::kernels::packed_len(out, inp));
+        LinW { w, q: None, h, b: bias.then(|| self.take(out)), out, inp }
     }
 
     /// The spans of a conv.
@@ -395,11 +419,11 @@ impl Layout {
         if self.is_int8(module) {
             self.stage(staging_conv_i8(k, cin, cout));
             let q = Some(self.take_i8(crate::sparse::subm_conv::packed_i8_len(k, cin, cout)));
-            return ConvW { w: self.take(cout), q, b: bias.then(|| self.take(cout)), k, cin, cout };
+            return ConvW { w: self.take(cout), q, h: None, b: bias.then(|| self.take(cout)), k, cin, cout };
         }
         self.stage(k * k * k * cin * cout);
-        let w = self.take(crate::sparse::subm_conv::packed_len(k, cin, cout));
-        ConvW { w, q: None, b: bias.then(|| self.take(cout)), k, cin, cout }
+        let (w, h) = self.take_float(crate::sparse::subm_conv::packed_len(k, cin, cout));
+        ConvW { w, q: None, h, b: bias.then(|| self.take(cout)), k, cin, cout }
     }
 
     /// The spans of a norm.
@@ -413,11 +437,11 @@ impl Layout {
         if self.is_int8(module) {
             self.stage(staging_qkv_i8(c, heads));
             let q = Some(self.take_i8(crate::nn::attention::qkv_packed_i8_len(c, heads)));
-            return QkvW { w: self.take(3 * c), q, b: bias.then(|| self.take(3 * c)) };
+            return QkvW { w: self.take(3 * c), q, h: None, b: bias.then(|| self.take(3 * c)) };
         }
         self.stage(3 * c * c);
-        let w = self.take(crate::nn::attention::qkv_packed_len(c, heads));
-        QkvW { w, q: None, b: bias.then(|| self.take(3 * c)) }
+        let (w, h) = self.take_float(crate::nn::attention::qkv_packed_len(c, heads));
+        QkvW { w, q: None, h, b: bias.then(|| self.take(3 * c)) }
     }
 }
 

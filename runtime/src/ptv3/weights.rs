@@ -492,7 +492,8 @@ impl fmt::Display for WeightReport {
 /// check). Int8 layers (the layout's `q` spans) take a source's stored int8
 /// values as they are ([`WeightSource::read_i8`]) or quantize its f32 values
 /// per output channel (`kernels::quantize_weights`' rule: the same bytes for
-/// every layer shape and conv layout).
+/// every layer shape and conv layout). F16 layers (`h` spans) round the
+/// source's values to nearest even (exact for an f16 source).
 pub(crate) struct LoadSink<'a> {
     pub src: &'a dyn WeightSource,
     pub opts: LoadOptions<'a>,
@@ -511,6 +512,26 @@ fn stage_part(staging: &mut [f32], len: usize) -> Result<&mut [f32]> {
 /// `x` viewed as bytes.
 fn as_bytes(x: &mut [f32]) -> Result<&mut [i8]> {
     bytemuck::try_cast_slice_mut(x).map_err(|_| Error::WeightRead { reason: "staging cast" })
+}
+
+/// An f16 span of the byte region viewed as halves (64-byte aligned starts,
+/// even lengths: the cast only fails on a corrupted layout).
+fn as_halves(x: &mut [i8]) -> Result<&mut [half::f16]> {
+    bytemuck::try_cast_slice_mut(x).map_err(|_| Error::WeightRead { reason: "f16 span cast" })
+}
+
+/// Checks that every value fits the f16 range (an f32 source loaded in
+/// `Precision::F16`; larger magnitudes would round to infinity).
+fn check_f16_range(values: &[f32]) -> Result<()> {
+    let max = half::f16::MAX.to_f32();
+    match values.iter().position(|v| v.abs() > max) {
+        Some(index) => Err(Error::BadValue {
+            what: "weights (beyond the f16 range)",
+            index,
+            kind: crate::error::BadValue::Infinite,
+        }),
+        None => Ok(()),
+    }
 }
 
 /// Checks stored int8 scales (finite, not negative).
@@ -650,7 +671,14 @@ impl Sink for LoadSink<'_> {
             self.linear_i8(module, &l, q)?;
         } else {
             self.read(module, "weight", out * inp, Some(0))?;
-            crate::kernels::pack_nk(&self.staging[..out * inp], out, inp, inp, l.w.of_mut(self.weights));
+            let src = &self.staging[..out * inp];
+            match l.h {
+                Some(h) => {
+                    check_f16_range(src)?;
+                    crate::kernels::pack_nk(src, out, inp, inp, as_halves(h.of_mut(self.weights_i8))?);
+                }
+                None => crate::kernels::pack_nk(src, out, inp, inp, l.w.of_mut(self.weights)),
+            }
         }
         if let Some(b) = l.b {
             self.read_into(module, "bias", b)?;
@@ -668,7 +696,14 @@ impl Sink for LoadSink<'_> {
         } else {
             let len = k * k * k * cin * cout;
             self.read(module, "weight", len, Some(0))?;
-            subm_conv::pack(&self.staging[..len], lay, k, cin, cout, c.w.of_mut(self.weights));
+            let src = &self.staging[..len];
+            match c.h {
+                Some(h) => {
+                    check_f16_range(src)?;
+                    subm_conv::pack(src, lay, k, cin, cout, as_halves(h.of_mut(self.weights_i8))?);
+                }
+                None => subm_conv::pack(src, lay, k, cin, cout, c.w.of_mut(self.weights)),
+            }
         }
         if let Some(b) = c.b {
             self.read_into(module, "bias", b)?;
@@ -705,7 +740,15 @@ impl Sink for LoadSink<'_> {
             self.qkv_i8(module, c, heads, &q, qs)?;
         } else {
             self.read(module, "weight", 3 * c * c, Some(0))?;
-            crate::nn::attention::pack_qkv(&self.staging[..3 * c * c], None, c, heads, q.w.of_mut(self.weights), None);
+            let src = &self.staging[..3 * c * c];
+            match q.h {
+                Some(h) => {
+                    check_f16_range(src)?;
+                    let dst = as_halves(h.of_mut(self.weights_i8))?;
+                    crate::nn::attention::pack_qkv(src, None, c, heads, dst, None);
+                }
+                None => crate::nn::attention::pack_qkv(src, None, c, heads, q.w.of_mut(self.weights), None),
+            }
         }
         if let Some(b) = q.b {
             self.read(module, "bias", 3 * c, Some(0))?;

@@ -50,7 +50,7 @@ pub const fn uses_im2col(k: usize, cin: usize) -> bool {
     k * k * k * cin <= 512
 }
 
-/// Floats of a packed conv weight.
+/// Elements (f32 or f16) of a packed conv weight.
 pub const fn packed_len(k: usize, cin: usize, cout: usize) -> usize {
     let k3 = k * k * k;
     if uses_im2col(k, cin) {
@@ -60,8 +60,9 @@ pub const fn packed_len(k: usize, cin: usize, cout: usize) -> usize {
     }
 }
 
-/// Packs a conv weight `src` (layout `layout`) into `out` (`packed_len` floats).
-pub fn pack(src: &[f32], layout: ConvLayout, k: usize, cin: usize, cout: usize, out: &mut [f32]) {
+/// Packs a conv weight `src` (layout `layout`) into `out` ([`packed_len`]
+/// f32, or f16 rounded to nearest even).
+pub fn pack<E: kernels::PanelElem>(src: &[f32], layout: ConvLayout, k: usize, cin: usize, cout: usize, out: &mut [E]) {
     let k3 = k * k * k;
     if uses_im2col(k, cin) {
         match layout {
@@ -104,11 +105,13 @@ pub fn pack_i8(q: &[i8], k: usize, cin: usize, cout: usize, out: &mut [i8]) -> R
     Ok(())
 }
 
-/// A packed conv weight in either precision.
+/// A packed conv weight in any weight precision.
 #[derive(Clone, Copy, Debug)]
 pub enum ConvData<'a> {
     /// [`packed_len`] floats from [`pack`].
     F32(&'a [f32]),
+    /// [`packed_len`] halves from [`pack`] (widened by the GEMM tiles).
+    F16(&'a [half::f16]),
     /// [`packed_i8_len`] bytes from [`pack_i8`] and `cout` scales.
     I8 {
         /// Packed int8 matrices.
@@ -233,6 +236,7 @@ fn conv(
     }
     let (w_got, w_need, f_need, i_need) = match w.packed {
         ConvData::F32(p) => (p.len(), packed_len(k, cin, cout), scratch_f32(k, cin, cout), 0),
+        ConvData::F16(p) => (p.len(), packed_len(k, cin, cout), scratch_f32(k, cin, cout), 0),
         ConvData::I8 { q, scales } => {
             if scales.len() < cout {
                 return Err(Error::ShapeMismatch { what: "subm_conv.scales", expected: cout, got: scales.len() });
@@ -290,6 +294,8 @@ fn conv(
         let r = match (w.packed, uses_im2col(k, cin)) {
             (ConvData::F32(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
             (ConvData::F32(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
+            (ConvData::F16(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
+            (ConvData::F16(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
             (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(x, pre, nb, w, q, scales, pts, &shared, f, i, u),
         };
         if r.is_err() {
@@ -330,10 +336,10 @@ fn quantize_input(x: &[f32], n: usize, cin: usize, xq: &mut [i8], xs: &mut [f32]
 
 /// One GEMM into the shared output, rows `epi.c_rows`.
 #[allow(clippy::too_many_arguments)]
-fn gemm_into(
+fn gemm_into<E: kernels::PanelElem>(
     m: usize,
     a: MatA<'_>,
-    w: PackedMatrix<'_>,
+    w: PackedMatrix<'_, E>,
     out: &SharedMut<'_, f32>,
     cout: usize,
     epi: Epilogue<'_>,
@@ -368,11 +374,11 @@ fn im2col_rows(x: &[f32], nb: &dyn Neighbors, w: &ConvWeights<'_>, pts: &[u32], 
 }
 
 #[allow(clippy::too_many_arguments)]
-fn chunk_im2col(
+fn chunk_im2col<E: kernels::PanelElem>(
     x: &[f32],
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
-    packed: &[f32],
+    packed: &[E],
     pts: &[u32],
     out: &SharedMut<'_, f32>,
     f: &mut [f32],
@@ -517,11 +523,11 @@ fn add_bias(out: &SharedMut<'_, f32>, bias: Option<&[f32]>, pts: &[u32], cout: u
 }
 
 #[allow(clippy::too_many_arguments)]
-fn chunk_offsets(
+fn chunk_offsets<E: kernels::PanelElem>(
     x: &[f32],
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
-    packed: &[f32],
+    packed: &[E],
     pts: &[u32],
     out: &SharedMut<'_, f32>,
     gs: &mut [f32],

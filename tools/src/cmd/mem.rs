@@ -32,8 +32,9 @@ pub struct MemArgs {
     /// Worker threads the arena is planned for (per-worker scratch).
     #[arg(long, default_value_t = 1)]
     pub threads: usize,
-    /// Weight precision to plan for (default: the model's own; an int8 blob is int8).
-    #[arg(long, value_parser = ["f32", "int8"])]
+    /// Weight precision to plan for (default: the model's own; an int8 blob
+    /// is int8, an f16 blob f16).
+    #[arg(long, value_parser = ["f32", "f16", "int8"])]
     pub precision: Option<String>,
     /// Longest EDM schedule a run may use (`edm:N`).
     #[arg(long, default_value_t = 40)]
@@ -69,6 +70,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
     }
     let precision = match (a.precision.as_deref(), &file) {
         (Some("int8"), _) => Precision::Int8,
+        (Some("f16"), _) => Precision::F16,
         (Some(_), _) => Precision::F32,
         (None, Some(f)) => f.precision(),
         (None, None) => Precision::F32,
@@ -94,12 +96,16 @@ pub fn run(a: &MemArgs) -> Result<()> {
         cfg.preprocess.q_percent,
         cfg.max_voxels(),
         a.threads,
-        if precision == Precision::Int8 { "int8" } else { "f32" }
+        precision.name()
     );
     println!("{:<44}{}", "pre-processing (ring of K frames, CFAR)", mib(plan.preprocess));
     let stage = |label: &str, b: &PlanBreakdown| {
         println!("{label:<44}{}", mib(b.total()));
-        let what = if precision == Precision::Int8 { "weights (packed int8 + f32)" } else { "weights (packed f32)" };
+        let what = match precision {
+            Precision::Int8 => "weights (packed int8 + f32)",
+            Precision::F16 => "weights (packed f16 + f32)",
+            Precision::F32 => "weights (packed f32)",
+        };
         println!("  {:<42}{}", what, mib(b.weights));
         println!("  {:<42}{}", "structure (coords, orders, kernel maps)", mib(b.structure));
         println!("  {:<42}{}", "features", mib(b.features));

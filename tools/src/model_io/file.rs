@@ -94,10 +94,13 @@ impl ModelFile {
     }
 
     /// The precision this file runs in by default: [`Precision::Int8`] for a
-    /// blob holding int8 tensors (an `--dtype int8` export), else f32.
+    /// blob holding int8 tensors (an `--dtype int8` export),
+    /// [`Precision::F16`] for one holding f16 tensors (`--dtype f16`: the
+    /// matrices stay packed halves in the arena), else f32.
     pub fn precision(&self) -> Precision {
         match self.blob_dtypes() {
             Some([_, _, i8]) if i8 > 0 => Precision::Int8,
+            Some([_, f16, _]) if f16 > 0 => Precision::F16,
             _ => Precision::F32,
         }
     }
