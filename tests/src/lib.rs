@@ -4,8 +4,10 @@
 //! implementing the runtime's `WeightSource`), the deterministic
 //! [`generated::GeneratedWeights`] of tools/reference/GENERATED_WEIGHTS.md,
 //! a Pointcept-kwargs JSON reader ([`config_json`]) and the golden-file
-//! comparison ([`golden`]).
+//! comparison ([`golden`]), and one backbone forward in a chosen precision
+//! ([`backbone_run`]).
 
+pub mod backbone_run;
 pub mod golden;
 
 pub use semradiff_tools::model_io::generated;

@@ -5,44 +5,12 @@
 //! weights beyond the f16 range are a typed error.
 
 use semradiff_runtime::error::BadValue;
-use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision, Ptv3Config};
+use semradiff_runtime::ptv3::{Backbone, LoadOptions, Precision, Ptv3Config};
 use semradiff_runtime::{Arena, Error};
+use semradiff_tests::backbone_run::{input, limits, run, Run};
 use semradiff_tests::generated::GeneratedWeights;
-use semradiff_tests::golden::Taps;
-use semradiff_tests::golden_path;
-use semradiff_tests::safetensors_source::SafetensorsSource;
-
-fn limits(n: usize, threads: usize, precision: Precision) -> Limits {
-    Limits { max_points: n, grid: Some([150, 150, 100]), threads, precision }
-}
-
-fn input(name: &str) -> (Vec<[i32; 3]>, Vec<f32>) {
-    let io = SafetensorsSource::open(&golden_path(name)).unwrap();
-    (io.i32_rows3("grid_coord").unwrap(), io.f32s("feat").unwrap().0)
-}
-
-/// Output and stage taps of one forward; asserts planner == high-water mark.
-fn run(
-    cfg: &Ptv3Config,
-    src: &dyn WeightSource,
-    coords: &[[i32; 3]],
-    feat: &[f32],
-    exec: &dyn Executor,
-    precision: Precision,
-) -> (Vec<f32>, Taps) {
-    let limits = limits(coords.len(), exec.workers(), precision);
-    let plan = Backbone::plan(cfg, &limits).unwrap();
-    let mut buf = vec![0u8; plan.bytes_unaligned()];
-    let mut arena = Arena::new(&mut buf);
-    let mut bb = Backbone::new(cfg, &limits, src, LoadOptions::default(), &mut arena).unwrap();
-    assert_eq!(arena.high_water(), plan.bytes(), "{precision:?}: planner == high-water mark");
-    let mut out = vec![0.0; coords.len() * cfg.out_channels()];
-    let mut taps = Taps::default();
-    bb.forward_with_taps(coords, feat, &mut out, exec, &mut |t| taps.record(t)).unwrap();
-    (out, taps)
-}
 
 /// Whether `name` is a matrix the runtime packs (linear, conv, qkv weight).
 fn is_matrix(src: &dyn WeightSource, name: &str) -> bool {
@@ -75,13 +43,13 @@ fn bits(v: &[f32]) -> Vec<u32> {
     v.iter().map(|x| x.to_bits()).collect()
 }
 
-fn assert_same_bits(label: &str, a: &(Vec<f32>, Taps), b: &(Vec<f32>, Taps)) {
-    assert_eq!(a.1 .0.len(), b.1 .0.len(), "{label}: taps");
-    assert!(a.1 .0.len() >= 3, "{label}: taps");
-    for (k, t) in &a.1 .0 {
-        assert_eq!(bits(&t.feat), bits(&b.1 .0[k].feat), "{label}: {k}");
+fn assert_same_bits(label: &str, a: &Run, b: &Run) {
+    assert_eq!(a.taps.0.len(), b.taps.0.len(), "{label}: taps");
+    assert!(a.taps.0.len() >= 3, "{label}: taps");
+    for (k, t) in &a.taps.0 {
+        assert_eq!(bits(&t.feat), bits(&b.taps.0[k].feat), "{label}: {k}");
     }
-    assert_eq!(bits(&a.0), bits(&b.0), "{label}: output");
+    assert_eq!(bits(&a.out), bits(&b.out), "{label}: output");
 }
 
 #[test]
@@ -102,7 +70,7 @@ fn f16_weights_give_the_bits_of_f32_on_rounded_weights() {
         assert_same_bits(name, &h1, &h2);
         // The rounding is real: f32 on the unrounded weights differs.
         let plain = run(&cfg, &w, &coords, &feat, &pool, Precision::F32);
-        assert_ne!(bits(&plain.0), bits(&h2.0), "{name}: the f16 weights really ran");
+        assert_ne!(bits(&plain.out), bits(&h2.out), "{name}: the f16 weights really ran");
     }
 }
 

@@ -5,48 +5,12 @@
 //! 1 and 2 threads give the same bits; int8 weights held by the source are
 //! used as stored.
 
-use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision, Ptv3Config};
-use semradiff_runtime::{Arena, Error};
+use semradiff_runtime::ptv3::{Backbone, Precision, Ptv3Config};
+use semradiff_runtime::Error;
+use semradiff_tests::backbone_run::{input, limits, run, Run};
 use semradiff_tests::generated::GeneratedWeights;
-use semradiff_tests::golden::Taps;
-use semradiff_tests::golden_path;
-use semradiff_tests::safetensors_source::SafetensorsSource;
-
-struct Run {
-    out: Vec<f32>,
-    taps: Taps,
-}
-
-fn limits(n: usize, threads: usize, precision: Precision) -> Limits {
-    Limits { max_points: n, grid: Some([150, 150, 100]), threads, precision }
-}
-
-fn run(
-    cfg: &Ptv3Config,
-    src: &dyn WeightSource,
-    coords: &[[i32; 3]],
-    feat: &[f32],
-    exec: &dyn Executor,
-    precision: Precision,
-) -> Run {
-    let limits = limits(coords.len(), exec.workers(), precision);
-    let plan = Backbone::plan(cfg, &limits).unwrap();
-    let mut buf = vec![0u8; plan.bytes_unaligned()];
-    let mut arena = Arena::new(&mut buf);
-    let mut bb = Backbone::new(cfg, &limits, src, LoadOptions::default(), &mut arena).unwrap();
-    assert_eq!(arena.high_water(), plan.bytes(), "{precision:?}: planner == high-water mark");
-    let mut out = vec![0.0; coords.len() * cfg.out_channels()];
-    let mut taps = Taps::default();
-    bb.forward_with_taps(coords, feat, &mut out, exec, &mut |t| taps.record(t)).unwrap();
-    Run { out, taps }
-}
-
-fn input(name: &str) -> (Vec<[i32; 3]>, Vec<f32>) {
-    let io = SafetensorsSource::open(&golden_path(name)).unwrap();
-    (io.i32_rows3("grid_coord").unwrap(), io.f32s("feat").unwrap().0)
-}
 
 /// (cosine, SQNR dB) of `q` against the reference `x`.
 fn agreement(x: &[f32], q: &[f32]) -> (f64, f64) {
