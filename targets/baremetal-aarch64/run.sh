@@ -13,8 +13,13 @@
 #        f32-generic  both forced onto the portable kernels: `digest`,
 #                     `inputs` and `stage2-x` (the bits of Stage II's
 #                     final floats) must be equal
-#        f16, int8    the f16 / int8 blobs (widened / dequantized to f32):
-#                     `digest` and `inputs` must be equal
+#        f16          the f16 blob on the f16-weight kernels (exact widening,
+#                     so the f32 case's bits): `digest` and `inputs` equal
+#        int8         the int8 blob on the int8 kernels: `inputs` equal, the
+#                     `digest` reported (per-ISA f32 rounding can move a
+#                     requantized code, hence a label)
+#        int8-generic the int8 blob on the portable kernels: `digest`,
+#                     `inputs` and `stage2-x` must be equal
 #   4. cross-check: `semradiff run` (which parses the blob's JSON
 #      configuration) gives the same M, L, N and class counts on the last
 #      frame as the firmware's `ModelConfig::preset("tiny")`.
@@ -116,15 +121,17 @@ build_fw f32 model.srb
 build_fw f32-generic model.srb generic-kernels
 build_fw f16 model-f16.srb
 build_fw int8 model-int8.srb
+build_fw int8-generic model-int8.srb generic-kernels
 
 t_build=$SECONDS
-for c in f32 f32-generic f16 int8; do
+for c in f32 f32-generic f16 int8 int8-generic; do
     echo "== $c: host"
     case $c in
         f32) host_run f32 ;;
         f32-generic) host_run f32-generic --generic ;;
         f16) host_run f16 --model assets/model-f16.srb ;;
         int8) host_run int8 --model assets/model-int8.srb ;;
+        int8-generic) host_run int8-generic --model assets/model-int8.srb --generic ;;
     esac
     echo "== $c: qemu-system-aarch64"
     boot "$c"
@@ -135,7 +142,19 @@ echo "== comparison"
 same f32 digest inputs
 same f32-generic digest inputs stage2-x
 same f16 digest inputs
-same int8 digest inputs
+same int8 inputs
+same int8-generic digest inputs stage2-x
+a=$(line digest "$out/int8.host.txt")
+b=$(line digest "$out/int8.qemu.txt")
+if [ "$a" = "$b" ]; then
+    echo "info  int8 digest equal on both ISAs' SIMD kernels: $a"
+else
+    echo "info  int8 digest differs between the host's and NEON's SIMD kernels (expected: the int8 sums"
+    echo "      are exact, but the f32 softmax / GELU rounding differs per ISA and the per-row"
+    echo "      requantization of the next layer's input can move a code; int8-generic above is bit-exact)"
+    echo "        host: $a"
+    echo "        qemu: $b"
+fi
 a=$(line stage2-x "$out/f32.host.txt")
 b=$(line stage2-x "$out/f32.qemu.txt")
 if [ "$a" = "$b" ]; then

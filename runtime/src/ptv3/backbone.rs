@@ -19,7 +19,7 @@
 
 use super::block::{self, Ctx};
 use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config, MAX_STAGES};
-use super::layout::{self, Layout, ModelW};
+use super::layout::{self, Layout, LowSpan, ModelW};
 use super::timing::{Op, OpTimes, Timer};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
 use crate::arena::{Arena, Plan};
@@ -755,20 +755,20 @@ pub(crate) fn halves<'w>(wi: &'w [i8], h: &layout::Span) -> &'w [half::f16] {
 
 /// The weights of layer `l` (f32 region `w`, byte region `wi`: int8 or f16).
 pub(crate) fn linear<'w>(w: &'w [f32], wi: &'w [i8], l: &layout::LinW) -> Linear<'w> {
-    let m = match (l.q, l.h) {
-        (Some(q), _) => Weights::I8(PackedI8 { data: q.of(wi), scales: l.w.of(w), n: l.out, k: l.inp }),
-        (None, Some(h)) => Weights::F16(PackedMatrix { data: halves(wi, &h), n: l.out, k: l.inp }),
-        (None, None) => Weights::F32(PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }),
+    let m = match l.q {
+        Some(LowSpan::I8(q)) => Weights::I8(PackedI8 { data: q.of(wi), scales: l.w.of(w), n: l.out, k: l.inp }),
+        Some(LowSpan::F16(h)) => Weights::F16(PackedMatrix { data: halves(wi, &h), n: l.out, k: l.inp }),
+        None => Weights::F32(PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }),
     };
     Linear { w: m, bias: l.b.map(|b| b.of(w)) }
 }
 
 /// The weights of conv `c`.
 pub(crate) fn conv_weights<'w>(w: &'w [f32], wi: &'w [i8], c: &layout::ConvW) -> ConvWeights<'w> {
-    let packed = match (c.q, c.h) {
-        (Some(q), _) => ConvData::I8 { q: q.of(wi), scales: c.w.of(w) },
-        (None, Some(h)) => ConvData::F16(halves(wi, &h)),
-        (None, None) => ConvData::F32(c.w.of(w)),
+    let packed = match c.q {
+        Some(LowSpan::I8(q)) => ConvData::I8 { q: q.of(wi), scales: c.w.of(w) },
+        Some(LowSpan::F16(h)) => ConvData::F16(halves(wi, &h)),
+        None => ConvData::F32(c.w.of(w)),
     };
     ConvWeights { packed, bias: c.b.map(|b| b.of(w)), k: c.k, cin: c.cin, cout: c.cout }
 }

@@ -13,7 +13,7 @@
 //! matrix product goes through `nn::linear::gemm_any`, so a layer runs on
 //! the GEMM of its stored precision.
 
-use super::layout::BlockW;
+use super::layout::{BlockW, LowSpan};
 use super::timing::{Op, Timer};
 use crate::error::Result;
 use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
@@ -130,10 +130,10 @@ pub(crate) fn run(
     timer.lap(Op::CpeLinear);
     // 2. Serialized attention.
     let (n1w, n1b) = (b.norm1.a.of(w), b.norm1.b.of(w));
-    let qkv = match (b.qkv.q, b.qkv.h) {
-        (Some(q), _) => QkvData::I8 { q: q.of(wi), scales: b.qkv.w.of(w) },
-        (None, Some(h)) => QkvData::F16(super::backbone::halves(wi, &h)),
-        (None, None) => QkvData::F32(b.qkv.w.of(w)),
+    let qkv = match b.qkv.q {
+        Some(LowSpan::I8(q)) => QkvData::I8 { q: q.of(wi), scales: b.qkv.w.of(w) },
+        Some(LowSpan::F16(h)) => QkvData::F16(super::backbone::halves(wi, &h)),
+        None => QkvData::F32(b.qkv.w.of(w)),
     };
     let aw = AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale };
     let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };

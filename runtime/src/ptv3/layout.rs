@@ -7,9 +7,10 @@
 //! Weights live in two regions: packed f32 (spans in floats) and, with
 //! [`Precision::Int8`] or [`Precision::F16`], a byte region of packed
 //! low-precision matrices (spans in bytes, 64-byte aligned). An int8 layer's
-//! `q` span is its packed int8 matrix and its `w` span (f32 region) its
-//! per-output-channel scales; an f16 layer's `h` span holds its packed
-//! halves (2 bytes each) and its `w` span is empty. Which modules are int8
+//! `q` span ([`LowSpan::I8`]) is its packed int8 matrix and its `w` span
+//! (f32 region) its per-output-channel scales; an f16 layer's `q` span
+//! ([`LowSpan::F16`]) holds its packed halves (2 bytes each) and its `w`
+//! span is empty. Which modules are int8
 //! is decided here, by name ([`keeps_f32`]), for all sinks at once; in f16
 //! every matrix is f16.
 
@@ -43,6 +44,17 @@ impl Span {
     }
 }
 
+/// A packed matrix in the byte region: int8 codes or f16 halves (one enum,
+/// so a layer descriptor is no larger than with int8 alone: the load-time
+/// stack holds many of them).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum LowSpan {
+    /// Packed int8 codes (bytes).
+    I8(Span),
+    /// Packed f16 halves (bytes, two per element).
+    F16(Span),
+}
+
 /// Modules that stay f32 in [`Precision::Int8`], as an int8 export keeps
 /// them (tools `keeps_f32_in_int8`): the stem conv (it sees the raw inputs
 /// and Stage II's noisy `x`), the output heads, and the sigma-embedding MLP
@@ -56,10 +68,8 @@ pub fn keeps_f32(module: &str) -> bool {
 pub struct LinW {
     /// Packed f32 weight, or the `out` scales of an int8 weight (empty for f16).
     pub w: Span,
-    /// Packed int8 weight (bytes of the byte region), if int8.
-    pub q: Option<Span>,
-    /// Packed f16 weight (bytes of the byte region), if f16.
-    pub h: Option<Span>,
+    /// Packed int8 or f16 weight (bytes of the byte region), if not f32.
+    pub q: Option<LowSpan>,
     /// Bias.
     pub b: Option<Span>,
     /// Output features.
@@ -74,10 +84,9 @@ pub struct ConvW {
     /// Packed f32 weight (`sparse::subm_conv::pack`), or the `cout` scales
     /// of an int8 weight (empty for f16).
     pub w: Span,
-    /// Packed int8 weight (`sparse::subm_conv::pack_i8`), if int8.
-    pub q: Option<Span>,
-    /// Packed f16 weight (`sparse::subm_conv::pack`, bytes), if f16.
-    pub h: Option<Span>,
+    /// Packed int8 weight (`sparse::subm_conv::pack_i8`) or f16 weight
+    /// (`sparse::subm_conv::pack`, bytes), if not f32.
+    pub q: Option<LowSpan>,
     /// Bias.
     pub b: Option<Span>,
     /// Kernel size.
@@ -103,10 +112,9 @@ pub struct QkvW {
     /// `nn::attention::pack_qkv` weights, or the `3 C` reordered scales of
     /// an int8 weight (empty for f16).
     pub w: Span,
-    /// `nn::attention::pack_qkv_i8` weights, if int8.
-    pub q: Option<Span>,
-    /// `nn::attention::pack_qkv` halves (bytes), if f16.
-    pub h: Option<Span>,
+    /// `nn::attention::pack_qkv_i8` weights or `nn::attention::pack_qkv`
+    /// halves (bytes), if not f32.
+    pub q: Option<LowSpan>,
     /// Reordered bias.
     pub b: Option<Span>,
 }
@@ -393,11 +401,11 @@ impl Layout {
         self.precision == Precision::F16
     }
 
-    /// A packed float matrix of `len` elements: f16 bytes (`h`, with an
+    /// A packed float matrix of `len` elements: f16 bytes (`q`, with an
     /// empty `w`) or f32 floats (`w`).
-    fn take_float(&mut self, len: usize) -> (Span, Option<Span>) {
+    fn take_float(&mut self, len: usize) -> (Span, Option<LowSpan>) {
         if self.is_f16() {
-            (Span::default(), Some(self.take_i8(len.saturating_mul(2))))
+            (Span::default(), Some(LowSpan::F16(self.take_i8(len.saturating_mul(2)))))
         } else {
             (self.take(len), None)
         }
@@ -407,23 +415,23 @@ impl Layout {
     pub fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> LinW {
         self.stage(out * inp);
         if self.is_int8(module) {
-            let q = Some(self.take_i8(crate::kernels::packed_i8_len(out, inp)));
-            return LinW { w: self.take(out), q, h: None, b: bias.then(|| self.take(out)), out, inp };
+            let q = Some(LowSpan::I8(self.take_i8(crate::kernels::packed_i8_len(out, inp))));
+            return LinW { w: self.take(out), q, b: bias.then(|| self.take(out)), out, inp };
         }
-        let (w, h) = self.take_float(crate::kernels::packed_len(out, inp));
-        LinW { w, q: None, h, b: bias.then(|| self.take(out)), out, inp }
+        let (w, q) = self.take_float(crate::kernels::packed_len(out, inp));
+        LinW { w, q, b: bias.then(|| self.take(out)), out, inp }
     }
 
     /// The spans of a conv.
     pub fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> ConvW {
         if self.is_int8(module) {
             self.stage(staging_conv_i8(k, cin, cout));
-            let q = Some(self.take_i8(crate::sparse::subm_conv::packed_i8_len(k, cin, cout)));
-            return ConvW { w: self.take(cout), q, h: None, b: bias.then(|| self.take(cout)), k, cin, cout };
+            let q = Some(LowSpan::I8(self.take_i8(crate::sparse::subm_conv::packed_i8_len(k, cin, cout))));
+            return ConvW { w: self.take(cout), q, b: bias.then(|| self.take(cout)), k, cin, cout };
         }
         self.stage(k * k * k * cin * cout);
-        let (w, h) = self.take_float(crate::sparse::subm_conv::packed_len(k, cin, cout));
-        ConvW { w, q: None, h, b: bias.then(|| self.take(cout)), k, cin, cout }
+        let (w, q) = self.take_float(crate::sparse::subm_conv::packed_len(k, cin, cout));
+        ConvW { w, q, b: bias.then(|| self.take(cout)), k, cin, cout }
     }
 
     /// The spans of a norm.
@@ -436,12 +444,12 @@ impl Layout {
     pub fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> QkvW {
         if self.is_int8(module) {
             self.stage(staging_qkv_i8(c, heads));
-            let q = Some(self.take_i8(crate::nn::attention::qkv_packed_i8_len(c, heads)));
-            return QkvW { w: self.take(3 * c), q, h: None, b: bias.then(|| self.take(3 * c)) };
+            let q = Some(LowSpan::I8(self.take_i8(crate::nn::attention::qkv_packed_i8_len(c, heads))));
+            return QkvW { w: self.take(3 * c), q, b: bias.then(|| self.take(3 * c)) };
         }
         self.stage(3 * c * c);
-        let (w, h) = self.take_float(crate::nn::attention::qkv_packed_len(c, heads));
-        QkvW { w, q: None, h, b: bias.then(|| self.take(3 * c)) }
+        let (w, q) = self.take_float(crate::nn::attention::qkv_packed_len(c, heads));
+        QkvW { w, q, b: bias.then(|| self.take(3 * c)) }
     }
 }
 

@@ -11,7 +11,7 @@
 //! layout; a shape that fits both needs [`LoadOptions::conv_layout`].
 
 use super::config::Ptv3Config;
-use super::layout::{self, ConvW, Layout, LinW, NormW, QkvW, Sink, Span, MAX_NAME};
+use super::layout::{self, ConvW, Layout, LinW, LowSpan, NormW, QkvW, Sink, Span, MAX_NAME};
 use crate::error::{check_finite, Error, Result};
 use crate::sparse::subm_conv::{self, ConvLayout};
 use core::fmt::{self, Write};
@@ -667,17 +667,17 @@ impl LoadSink<'_> {
 impl Sink for LoadSink<'_> {
     fn linear(&mut self, module: &str, out: usize, inp: usize, bias: bool) -> Result<LinW> {
         let l = self.layout.linear(module, out, inp, bias);
-        if let Some(q) = l.q {
+        if let Some(LowSpan::I8(q)) = l.q {
             self.linear_i8(module, &l, q)?;
         } else {
             self.read(module, "weight", out * inp, Some(0))?;
             let src = &self.staging[..out * inp];
-            match l.h {
-                Some(h) => {
+            match l.q {
+                Some(LowSpan::F16(h)) => {
                     check_f16_range(src)?;
                     crate::kernels::pack_nk(src, out, inp, inp, as_halves(h.of_mut(self.weights_i8))?);
                 }
-                None => crate::kernels::pack_nk(src, out, inp, inp, l.w.of_mut(self.weights)),
+                _ => crate::kernels::pack_nk(src, out, inp, inp, l.w.of_mut(self.weights)),
             }
         }
         if let Some(b) = l.b {
@@ -691,18 +691,18 @@ impl Sink for LoadSink<'_> {
         let found = self.src.dims(&n).ok_or(Error::WeightRead { reason: "tensor vanished after the check" })?;
         let lay = conv_layout_of(found, k, cin, cout, self.opts.conv_layout)
             .map_err(|_| Error::WeightRead { reason: "conv layout changed after the check" })?;
-        if let Some(q) = c.q {
+        if let Some(LowSpan::I8(q)) = c.q {
             self.conv_i8(module, &c, q, lay)?;
         } else {
             let len = k * k * k * cin * cout;
             self.read(module, "weight", len, Some(0))?;
             let src = &self.staging[..len];
-            match c.h {
-                Some(h) => {
+            match c.q {
+                Some(LowSpan::F16(h)) => {
                     check_f16_range(src)?;
                     subm_conv::pack(src, lay, k, cin, cout, as_halves(h.of_mut(self.weights_i8))?);
                 }
-                None => subm_conv::pack(src, lay, k, cin, cout, c.w.of_mut(self.weights)),
+                _ => subm_conv::pack(src, lay, k, cin, cout, c.w.of_mut(self.weights)),
             }
         }
         if let Some(b) = c.b {
@@ -736,18 +736,18 @@ impl Sink for LoadSink<'_> {
     }
     fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {
         let q = self.layout.qkv(module, c, heads, bias);
-        if let Some(qs) = q.q {
+        if let Some(LowSpan::I8(qs)) = q.q {
             self.qkv_i8(module, c, heads, &q, qs)?;
         } else {
             self.read(module, "weight", 3 * c * c, Some(0))?;
             let src = &self.staging[..3 * c * c];
-            match q.h {
-                Some(h) => {
+            match q.q {
+                Some(LowSpan::F16(h)) => {
                     check_f16_range(src)?;
                     let dst = as_halves(h.of_mut(self.weights_i8))?;
                     crate::nn::attention::pack_qkv(src, None, c, heads, dst, None);
                 }
-                None => crate::nn::attention::pack_qkv(src, None, c, heads, q.w.of_mut(self.weights), None),
+                _ => crate::nn::attention::pack_qkv(src, None, c, heads, q.w.of_mut(self.weights), None),
             }
         }
         if let Some(b) = q.b {

@@ -6,8 +6,11 @@
 //! bytes:
 //!
 //! - [`BlobWeights`]: the runtime's [`WeightSource`] over a zero-copy
-//!   [`Blob`] (f32 as is, f16 widened, int8 dequantized `q * scale[row]`);
-//! - [`run`]: checks the blob, plans and carves the arena, loads both
+//!   [`Blob`] (f32 as is, f16 widened exactly, int8 codes and scales as
+//!   stored);
+//! - [`run`]: checks the blob, plans and carves the arena for the blob's
+//!   precision ([`precision_of`]: an int8 blob on the int8 kernels, an f16
+//!   blob on the f16-weight kernels, as `semradiff run` does), loads both
 //!   stages, pushes the K frames, infers once (one-step consistency, seed 1,
 //!   [`Serial`]) and returns a [`Report`];
 //! - [`Report::write`]: the lines both builds print, the `digest` line first
@@ -25,6 +28,7 @@ use core::fmt;
 use semradiff_quant::blob::{Blob, BlobError, DType};
 use semradiff_runtime::kernels::Serial;
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
+use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, ModelConfig, ModelLimits, SemanticPoint};
 use semradiff_runtime::semradiff::pipeline::{Pipeline, PipelinePlan, PipelineStats};
@@ -92,10 +96,28 @@ impl fmt::Display for FwError {
     }
 }
 
+/// The precision a blob runs in, from its tensors per stored dtype
+/// `[f32, f16, int8]` ([`BlobWeights::dtype_counts`]): int8 tensors make it
+/// [`Precision::Int8`], else f16 tensors [`Precision::F16`], else f32 (the
+/// rule of `semradiff run`).
+pub fn precision_of(dtype_counts: [usize; 3]) -> Precision {
+    match dtype_counts {
+        [_, _, i8] if i8 > 0 => Precision::Int8,
+        [_, f16, _] if f16 > 0 => Precision::F16,
+        _ => Precision::F32,
+    }
+}
+
+/// The precision of the blob in `bytes` (parsed and checked).
+pub fn blob_precision(bytes: &[u8]) -> Result<Precision, FwError> {
+    Ok(precision_of(BlobWeights::new(Blob::parse(bytes)?).dtype_counts()))
+}
+
 /// The configuration and arena limits the firmware runs with: the `tiny`
 /// preset, M voxels, one worker, one-step sampling (no EDM schedule, so the
-/// sampler part of the arena is planned for a single step).
-pub fn config() -> (ModelConfig, ModelLimits) {
+/// sampler part of the arena is planned for a single step), weights in
+/// `precision`.
+pub fn config(precision: Precision) -> (ModelConfig, ModelLimits) {
     // `preset("tiny")` is a constant of the runtime; it exists.
     let cfg = match ModelConfig::preset(PRESET) {
         Some(c) => c,
@@ -103,6 +125,7 @@ pub fn config() -> (ModelConfig, ModelLimits) {
     };
     let mut limits = ModelLimits::for_config(&cfg, 1);
     limits.max_edm_steps = 1;
+    limits.precision = precision;
     (cfg, limits)
 }
 
@@ -112,8 +135,8 @@ fn unreachable_preset() -> ! {
 }
 
 /// `Pipeline::arena_bytes` for [`config`]: what the static arena must hold.
-pub fn arena_bytes() -> Result<usize, FwError> {
-    let (cfg, limits) = config();
+pub fn arena_bytes(precision: Precision) -> Result<usize, FwError> {
+    let (cfg, limits) = config(precision);
     Ok(Pipeline::arena_bytes(&cfg, &limits)?)
 }
 
@@ -145,13 +168,12 @@ fn contains(hay: &str, needle: &str) -> bool {
 /// are read straight from the blob's bytes (flash / `.rodata`).
 ///
 /// - f32: as stored;
-/// - f16: widened with `half` (exact);
-/// - int8 (symmetric, per output channel): dequantized to `q * scale[row]`,
-///   `row` the index along `shape[0]`. This is the fallback that works with
-///   any runtime: the loader gets f32 and packs f32 weights, so an int8 blob
-///   saves flash, not RAM or time. (The runtime's native int8 kernels take
-///   the stored codes through their own entry point; this crate does not use
-///   them yet.)
+/// - f16: widened with `half` (exact; in [`Precision::F16`] the loader
+///   rounds them back to the same halves and keeps them packed);
+/// - int8 (symmetric, per output channel): [`WeightSource::read_i8`] hands
+///   the stored codes and scales to the loader as they are (the int8
+///   kernels run them); [`WeightSource::read`] gives `q * scale[row]`,
+///   `row` the index along `shape[0]`, for any other use.
 #[derive(Clone, Copy, Debug)]
 pub struct BlobWeights<'a> {
     blob: Blob<'a>,
@@ -234,6 +256,22 @@ impl WeightSource for BlobWeights<'_> {
         for t in self.blob.tensors() {
             f(t.name);
         }
+    }
+
+    fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> semradiff_runtime::Result<bool> {
+        let t = self.blob.tensor(name).ok_or(read_err("no such tensor"))?;
+        if t.dtype != DType::I8 {
+            return Ok(false);
+        }
+        let stored = t.scales().ok_or(read_err("int8 tensor without scales"))?;
+        if q.len() != t.numel() || t.data.len() != q.len() || stored.len() != scales.len() {
+            return Err(read_err("int8 tensor sizes differ from the request"));
+        }
+        for (o, &b) in q.iter_mut().zip(t.data) {
+            *o = b as i8;
+        }
+        scales.copy_from_slice(stored);
+        Ok(true)
     }
 }
 
@@ -333,6 +371,8 @@ pub struct Report {
     pub arena_used: usize,
     /// Weight tensors per stored dtype `[f32, f16, int8]`.
     pub dtypes: [usize; 3],
+    /// The precision the model ran in ([`precision_of`] the dtypes).
+    pub precision: Precision,
     /// The kernel ISA the run used (`Generic`, `Neon`, `Avx512`...).
     pub isa: semradiff_runtime::kernels::Isa,
     /// Clock ticks per second (0 without a clock).
@@ -364,8 +404,14 @@ impl Report {
         )?;
         writeln!(
             w,
-            "arena planned={} used={} | weights f32={} f16={} int8={} | kernels {:?}",
-            self.arena_planned, self.arena_used, self.dtypes[0], self.dtypes[1], self.dtypes[2], self.isa
+            "arena planned={} used={} | weights f32={} f16={} int8={} | precision {} | kernels {:?}",
+            self.arena_planned,
+            self.arena_used,
+            self.dtypes[0],
+            self.dtypes[1],
+            self.dtypes[2],
+            self.precision.name(),
+            self.isa
         )?;
         let (p, m) = (&self.plan, &self.plan.model);
         let part = |b: &semradiff_runtime::ptv3::backbone::PlanBreakdown| {
@@ -431,7 +477,10 @@ pub fn run(
     if cfg!(target_endian = "big") {
         return Err(FwError::BadAssets("the assets are little-endian; this target is big-endian"));
     }
-    let (cfg, limits) = config();
+    let blob = Blob::parse(assets.blob)?;
+    check_config(&blob)?;
+    let weights = BlobWeights::new(blob);
+    let (cfg, limits) = config(precision_of(weights.dtype_counts()));
     let need = Pipeline::arena_bytes(&cfg, &limits)?;
     if arena.len() < need {
         return Err(FwError::ArenaTooSmall { have: arena.len(), need });
@@ -439,9 +488,6 @@ pub fn run(
     if !(arena.as_ptr() as usize).is_multiple_of(64) {
         return Err(FwError::ArenaMisaligned);
     }
-    let blob = Blob::parse(assets.blob)?;
-    check_config(&blob)?;
-    let weights = BlobWeights::new(blob);
 
     let s = &cfg.preprocess.sensor;
     let bins = s.range.bins * s.elevation.bins * s.azimuth.bins;
@@ -481,6 +527,7 @@ pub fn run(
         plan: Pipeline::plan_breakdown(&cfg, &limits)?,
         arena_used: arena.high_water(),
         dtypes: weights.dtype_counts(),
+        precision: limits.precision,
         isa: semradiff_runtime::kernels::isa(),
         ticks_per_s: clock.map_or(0, |c| c.ticks_per_s),
         inputs_fnv: [fnv_bytes(assets.blob), fnv_bytes(assets.cubes), fnv_bytes(assets.poses)],

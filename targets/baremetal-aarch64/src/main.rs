@@ -39,7 +39,7 @@ mod fw {
     use core::panic::PanicInfo;
     use core::sync::atomic::{AtomicUsize, Ordering};
 
-    use semradiff_baremetal_aarch64::{arena_bytes, run, Assets, Clock, FwError};
+    use semradiff_baremetal_aarch64::{arena_bytes, blob_precision, run, Assets, Clock, FwError};
     use semradiff_runtime::arena::AlignedBuffer;
 
     /// `ARENA_BYTES` and `CUBE_DIMS`, computed by build.rs with the planner.
@@ -368,7 +368,7 @@ __vectors:
         );
         // The planner has the last word: a static buffer sized by another
         // configuration or runtime version is refused here.
-        let need = arena_bytes()?;
+        let need = arena_bytes(blob_precision(&BLOB.0)?)?;
         if plan::ARENA_BYTES < need {
             return Err(FwError::ArenaTooSmall { have: plan::ARENA_BYTES, need });
         }

@@ -18,7 +18,7 @@ use std::process::ExitCode;
 use std::sync::OnceLock;
 use std::time::Instant;
 
-use semradiff_baremetal_aarch64::{arena_bytes, config, run, Assets, Clock, POSE_VALUES};
+use semradiff_baremetal_aarch64::{arena_bytes, blob_precision, config, run, Assets, Clock, POSE_VALUES};
 
 fn usage() -> ! {
     eprintln!(
@@ -93,7 +93,7 @@ fn read_tum(path: &Path, frames: usize) -> Result<Vec<[f64; POSE_VALUES]>, Strin
 }
 
 fn assets(seq: &Path, frames: usize, out: &Path) -> Result<(), String> {
-    let (cfg, _) = config();
+    let (cfg, _) = config(semradiff_runtime::ptv3::Precision::F32);
     let s = &cfg.preprocess.sensor;
     let dims = [s.range.bins, s.elevation.bins, s.azimuth.bins];
     let mut cubes = Vec::new();
@@ -136,7 +136,8 @@ fn digest(dir: &Path, model: Option<PathBuf>, generic: bool) -> Result<(), Strin
     let blob = AlignedVec::from_bytes(&read(&model)?);
     let cubes = AlignedVec::from_bytes(&read(&dir.join("cubes.f32le"))?);
     let poses = read(&dir.join("poses.f64le"))?;
-    let mut arena = AlignedVec::zeroed(arena_bytes().map_err(|e| e.to_string())?);
+    let precision = blob_precision(blob.as_ref()).map_err(|e| e.to_string())?;
+    let mut arena = AlignedVec::zeroed(arena_bytes(precision).map_err(|e| e.to_string())?);
     let assets = Assets { blob: blob.as_ref(), cubes: cubes.as_ref(), poses: &poses };
     now_ns();
     let report = run(&assets, arena.as_mut(), Some(Clock { now: now_ns, ticks_per_s: 1_000_000_000 }), None)
