@@ -92,6 +92,13 @@ fn exports_round_trip_and_stay_within_their_bounds() {
     };
     let (w16, w32) = (plan(&[]), plan(&["--precision", "f32"]));
     assert!(w32 / w16 > 1.8 && w32 / w16 < 2.0, "weights f32 {w32} vs f16 {w16}");
+    for (blob, want) in [("tiny_f16_fold.srb", "f16"), ("tiny_int8_fold.srb", "int8"), ("tiny_f32.srb", "f32")] {
+        let out = format!("r_precision_{want}");
+        run(&d(blob), &out);
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(d(&out).join("run.json")).unwrap()).unwrap();
+        assert_eq!(summary["precision"], want, "{blob}");
+    }
 
     // The gate fails loudly.
     let blob = d("tiny_int8_fold.srb");

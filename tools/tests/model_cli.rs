@@ -47,6 +47,8 @@ fn init_model_mem_and_run_work_together() {
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(run1.join("run.json")).unwrap()).unwrap();
     assert_eq!(summary["frames"].as_array().unwrap().len(), 6);
+    assert_eq!(summary["precision"], "f32");
+    assert!(text.contains("f32 weights"), "{text}");
     let n5 = summary["frames"][5]["n"].as_u64().unwrap();
     assert!(n5 > 0);
     // PCD header and point count agree with the summary.

@@ -96,6 +96,8 @@ struct Summary {
     sampler: String,
     seed: u64,
     threads: usize,
+    /// Weight precision the model ran in (`f32`, `f16`, `int8`: the file's own).
+    precision: &'static str,
     arena_bytes: usize,
     frames: Vec<FrameRecord>,
     mean_ms: [f64; 5],
@@ -205,6 +207,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         sampler: sampler.to_string(),
         seed: a.seed,
         threads: a.threads,
+        precision: precision.name(),
         arena_bytes: plan.bytes(),
         frames: records.clone(),
         mean_ms: mean,
@@ -215,9 +218,10 @@ pub fn run(a: &RunArgs) -> Result<()> {
     staging.commit(&out)?;
     let mean_of = |f: fn(&FrameRecord) -> usize| records.iter().map(f).sum::<usize>() as f64 / records.len() as f64;
     println!(
-        "{frames} frames in {wall:.2} s ({:.2} frames/s), sampler {sampler}, {} thread(s), arena {:.1} MiB",
+        "{frames} frames in {wall:.2} s ({:.2} frames/s), sampler {sampler}, {} thread(s), {} weights, arena {:.1} MiB",
         frames as f64 / wall,
         a.threads,
+        precision.name(),
         plan.bytes() as f64 / 1048576.0
     );
     println!(
