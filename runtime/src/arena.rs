@@ -102,6 +102,31 @@ impl<'a> Arena<'a> {
             .map_err(|_| Error::BadConfig { field: what, reason: "element alignment exceeds the arena alignment" })
     }
 
+    /// Moves `value` into a carve of `size_of::<T>()` bytes (planned as
+    /// `Plan::add::<T>(1)`) and returns it: for descriptors too large to be
+    /// moved around on a small stack (a backbone's layer table). The value
+    /// is never dropped (the arena frees nothing), so use it for plain data.
+    /// Fails with [`Error::ArenaTooSmall`] like [`Arena::alloc`], and with
+    /// [`Error::BadConfig`] for a type aligned beyond [`ALIGN`].
+    pub fn place<T>(&mut self, what: &'static str, value: T) -> Result<&'a mut T> {
+        if core::mem::align_of::<T>() > ALIGN {
+            return Err(Error::BadConfig { field: what, reason: "element alignment exceeds the arena alignment" });
+        }
+        let size = core::mem::size_of::<T>();
+        let head = self.alloc::<u8>(what, size)?;
+        let ptr = if size == 0 { core::ptr::NonNull::<T>::dangling().as_ptr() } else { head.as_mut_ptr().cast::<T>() };
+        // SAFETY: `head` is an exclusive carve of `size_of::<T>()` bytes that
+        // starts 64-byte aligned (T's alignment divides 64, checked above), or
+        // `ptr` is the dangling aligned pointer of a zero-sized T; writing the
+        // value there and handing out the only reference for the arena's
+        // lifetime is sound (nothing else aliases it; never dropping it is a
+        // leak, which is safe).
+        unsafe {
+            ptr.write(value);
+            Ok(&mut *ptr)
+        }
+    }
+
     /// Bytes carved so far (from the aligned start). Carves are never freed, so
     /// this is also the high-water mark.
     pub fn high_water(&self) -> usize {
@@ -142,6 +167,30 @@ const _: () = assert!(round_up(1) == ALIGN && round_up(ALIGN) == ALIGN);
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn placed_values_are_planned_aligned_and_kept() {
+        #[derive(Clone, Copy, PartialEq, Debug)]
+        struct Table {
+            rows: [(u32, Option<u16>); 100],
+            tail: u8,
+        }
+        let t = Table { rows: [(7, Some(3)); 100], tail: 9 };
+        let mut plan = Plan::new();
+        plan.add::<f32>(3).add::<Table>(1).add::<()>(1);
+        let mut buf = AlignedBuffer::<4096>::new();
+        let mut arena = Arena::new(&mut buf.0);
+        let _ = arena.alloc::<f32>("a", 3).unwrap();
+        let placed = arena.place("table", t).unwrap();
+        assert_eq!(*placed, t);
+        assert_eq!(placed as *const Table as usize % ALIGN, 0);
+        arena.place("unit", ()).unwrap();
+        assert_eq!(arena.high_water(), plan.bytes());
+        // Too little room is the arena's typed error.
+        let mut small = AlignedBuffer::<256>::new();
+        let mut arena = Arena::new(&mut small.0);
+        assert!(matches!(arena.place("table", t), Err(Error::ArenaTooSmall { what: "table", .. })));
+    }
 
     #[test]
     fn plan_equals_high_water() {

@@ -195,7 +195,9 @@ const LENT: Error =
 pub struct Backbone<'a> {
     cfg: Ptv3Config,
     limits: Limits,
-    model: ModelW,
+    /// The layer table (spans, shapes), kept in the arena: it is tens of KB
+    /// (`MAX_BLOCKS` blocks), too much to move through a small stack.
+    model: &'a ModelW,
     weights: &'a [f32],
     weights_i8: &'a [i8],
     work: Work<'a>,
@@ -358,10 +360,10 @@ fn byte_region(p: Precision) -> &'static str {
     }
 }
 
-/// Bytes of the two weight regions of `z`.
+/// Bytes of the two weight regions of `z` and of the layer table.
 fn weights_plan(z: &Sizes) -> usize {
     let mut w = Plan::new();
-    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor);
+    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor).add::<ModelW>(1);
     w.bytes()
 }
 
@@ -402,7 +404,8 @@ impl core::fmt::Debug for Backbone<'_> {
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct PlanBreakdown {
     /// Packed weights (f32 region, plus the byte region of int8 or f16
-    /// matrices in [`Precision::Int8`] / [`Precision::F16`]).
+    /// matrices in [`Precision::Int8`] / [`Precision::F16`]) and the layer
+    /// table (`size_of::<ModelW>()`, kept in the arena).
     pub weights: usize,
     /// Level structure: coordinates, orders, kernel maps, clusters, codes, table.
     pub structure: usize,
@@ -474,7 +477,8 @@ impl<'a> Backbone<'a> {
         let weights_i8 = arena.alloc::<i8>(byte_region(limits.precision), z.layout.i8_cursor)?;
         let work = Work::carve(cfg, &z, arena)?;
         // The `y` buffer doubles as the staging area of raw tensors.
-        let model = load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y)?;
+        let model =
+            arena.place("ptv3.layers", load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y)?)?;
         let weights: &'a [f32] = weights;
         let weights_i8: &'a [i8] = weights_i8;
         Ok(Backbone { cfg: cfg.clone(), limits: *limits, model, weights, weights_i8, work, ready: 0 })
@@ -509,8 +513,8 @@ impl<'a> Backbone<'a> {
         let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
         let wb_i8 = arena.alloc::<i8>(byte_region(limits.precision), b_i8_cursor)?;
         // Both loads stage raw tensors in the shared `y` (sized for both).
-        let model_a = load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y)?;
-        let model_b = load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y)?;
+        let model_a = arena.place("ptv3.layers", load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y)?)?;
+        let model_b = arena.place("ptv3.layers", load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y)?)?;
         let first = Backbone {
             cfg: a.clone(),
             limits: *limits,
