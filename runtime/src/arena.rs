@@ -190,6 +190,10 @@ mod tests {
         let mut small = AlignedBuffer::<256>::new();
         let mut arena = Arena::new(&mut small.0);
         assert!(matches!(arena.place("table", t), Err(Error::ArenaTooSmall { what: "table", .. })));
+        // A type aligned beyond the arena's 64 bytes is refused, not misplaced.
+        #[repr(align(128))]
+        struct Wide(#[allow(dead_code)] u8);
+        assert!(matches!(arena.place("wide", Wide(1)), Err(Error::BadConfig { field: "wide", .. })));
     }
 
     #[test]
