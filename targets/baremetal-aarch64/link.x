@@ -19,7 +19,7 @@ MEMORY
     RAM (rwx) : ORIGIN = 0x40080000, LENGTH = 0x10000000 - 0x80000
 }
 
-STACK_SIZE = 0x80000; /* 512 KiB (peak 222 KiB at load); the run reports how much it used */
+STACK_SIZE = 0x80000; /* 512 KiB (peak 83 KiB at load); the run reports how much it used */
 
 SECTIONS
 {

@@ -117,7 +117,7 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
         return Err(Error::BadConfig { field: "threads", reason: "must be at least 1" });
     }
     let mut layout = Layout::new(limits.precision);
-    layout::walk(cfg, &mut layout)?;
+    layout::visit(cfg, &mut layout)?;
     if layout.cursor > u32::MAX as usize || layout.i8_cursor > u32::MAX as usize {
         return Err(Error::CapacityExceeded { what: "weights", capacity: u32::MAX as usize });
     }
@@ -313,7 +313,7 @@ impl<'a> Work<'a> {
 
 /// Checks nothing (the caller ran `check_weights`); packs every tensor of
 /// `cfg` from `src` into `weights` / `weights_i8`, staging raw tensors in
-/// `staging`; returns the weight layout.
+/// `staging`; writes the layer table into `out`.
 #[allow(clippy::too_many_arguments)]
 fn load(
     cfg: &Ptv3Config,
@@ -323,9 +323,10 @@ fn load(
     weights: &mut [f32],
     weights_i8: &mut [i8],
     staging: &mut [f32],
-) -> Result<ModelW> {
+    out: &mut ModelW,
+) -> Result<()> {
     let mut sink = LoadSink { src, opts, weights, weights_i8, staging, layout: Layout::new(limits.precision) };
-    layout::walk(cfg, &mut sink)
+    layout::walk_into(cfg, &mut sink, Some(out))
 }
 
 /// Bytes of [`Work::carve`] by part: (structure, features, scratch).
@@ -477,8 +478,9 @@ impl<'a> Backbone<'a> {
         let weights_i8 = arena.alloc::<i8>(byte_region(limits.precision), z.layout.i8_cursor)?;
         let work = Work::carve(cfg, &z, arena)?;
         // The `y` buffer doubles as the staging area of raw tensors.
-        let model =
-            arena.place("ptv3.layers", load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y)?)?;
+        let model = arena.place("ptv3.layers", ModelW::default())?;
+        load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y, model)?;
+        let model: &'a ModelW = model;
         let weights: &'a [f32] = weights;
         let weights_i8: &'a [i8] = weights_i8;
         Ok(Backbone { cfg: cfg.clone(), limits: *limits, model, weights, weights_i8, work, ready: 0 })
@@ -513,8 +515,11 @@ impl<'a> Backbone<'a> {
         let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
         let wb_i8 = arena.alloc::<i8>(byte_region(limits.precision), b_i8_cursor)?;
         // Both loads stage raw tensors in the shared `y` (sized for both).
-        let model_a = arena.place("ptv3.layers", load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y)?)?;
-        let model_b = arena.place("ptv3.layers", load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y)?)?;
+        let model_a = arena.place("ptv3.layers", ModelW::default())?;
+        load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y, model_a)?;
+        let model_b = arena.place("ptv3.layers", ModelW::default())?;
+        load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y, model_b)?;
+        let (model_a, model_b): (&'a ModelW, &'a ModelW) = (model_a, model_b);
         let first = Backbone {
             cfg: a.clone(),
             limits: *limits,

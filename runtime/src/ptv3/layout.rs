@@ -261,22 +261,40 @@ fn push<T, const N: usize>(v: &mut Vec<T, N>, x: T, what: &'static str) -> Resul
 
 /// Visits every module of `cfg` (validated first) in state_dict order. A
 /// stage module ([`Ptv3Config::is_stage_module`]) has its backbone under
-/// `backbone.`, then its heads, then `sigma_embed.mlp.{0,2}`.
+/// `backbone.`, then its heads, then `sigma_embed.mlp.{0,2}`. Returns the
+/// layer table (tens of KB: see [`walk_into`] to fill one in place, or
+/// [`visit`] when only the sink's side effects matter).
 pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
+    let mut m = ModelW::default();
+    walk_into(cfg, sink, Some(&mut m))?;
+    Ok(m)
+}
+
+/// [`walk`] without building the layer table (planner, checker, counters).
+pub fn visit(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<()> {
+    walk_into(cfg, sink, None)
+}
+
+/// [`walk`] writing the layer table into `out` (every field set) when given,
+/// so that no copy of it lives on the stack.
+pub fn walk_into(cfg: &Ptv3Config, sink: &mut dyn Sink, mut out: Option<&mut ModelW>) -> Result<()> {
     cfg.validate()?;
     let s_count = cfg.stages();
     let bb = if cfg.is_stage_module() { "backbone." } else { "" };
-    let mut m = ModelW {
-        stem: sink.conv(
-            &name(format_args!("{bb}embedding.stem.conv"))?,
-            5,
-            cfg.in_channels,
-            cfg.enc_channels[0],
-            false,
-        )?,
-        stem_bn: sink.batch_norm(&name(format_args!("{bb}embedding.stem.norm"))?, cfg.enc_channels[0])?,
-        ..ModelW::default()
-    };
+    let stem =
+        sink.conv(&name(format_args!("{bb}embedding.stem.conv"))?, 5, cfg.in_channels, cfg.enc_channels[0], false)?;
+    let stem_bn = sink.batch_norm(&name(format_args!("{bb}embedding.stem.norm"))?, cfg.enc_channels[0])?;
+    if let Some(m) = out.as_deref_mut() {
+        m.stem = stem;
+        m.stem_bn = stem_bn;
+        m.down.clear();
+        m.up.clear();
+        m.enc_blocks.clear();
+        m.dec_blocks.clear();
+        m.blocks.clear();
+        m.heads.clear();
+        m.sigma_mlp = None;
+    }
     for s in 0..s_count {
         let c = cfg.enc_channels[s];
         let down = if s > 0 {
@@ -287,18 +305,27 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
         } else {
             None
         };
-        push(&mut m.down, down, "stages")?;
         let base = name(format_args!("{bb}enc.enc{s}."))?;
-        let start = m.blocks.len();
+        let start = out.as_deref().map_or(0, |m| m.blocks.len());
+        if let Some(m) = out.as_deref_mut() {
+            push(&mut m.down, down, "stages")?;
+        }
         for i in 0..cfg.enc_depths[s] {
             let b = block(sink, cfg, &base, c, cfg.enc_num_head[s], cfg.enc_patch_size[s], i)?;
-            push(&mut m.blocks, b, "blocks")?;
+            if let Some(m) = out.as_deref_mut() {
+                push(&mut m.blocks, b, "blocks")?;
+            }
         }
-        push(&mut m.enc_blocks, (start, m.blocks.len()), "stages")?;
+        if let Some(m) = out.as_deref_mut() {
+            let end = m.blocks.len();
+            push(&mut m.enc_blocks, (start, end), "stages")?;
+        }
     }
-    for _ in 0..s_count.saturating_sub(1) {
-        push(&mut m.up, UpW::default(), "stages")?;
-        push(&mut m.dec_blocks, (0, 0), "stages")?;
+    if let Some(m) = out.as_deref_mut() {
+        for _ in 0..s_count.saturating_sub(1) {
+            push(&mut m.up, UpW::default(), "stages")?;
+            push(&mut m.dec_blocks, (0, 0), "stages")?;
+        }
     }
     for s in (0..s_count.saturating_sub(1)).rev() {
         let c = cfg.dec_channels[s];
@@ -309,26 +336,36 @@ pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
             skip: sink.linear(&name(format_args!("{base}proj_skip.0"))?, c, cfg.enc_channels[s], true)?,
             skip_bn: sink.batch_norm(&name(format_args!("{base}proj_skip.1"))?, c)?,
         };
-        m.up[s] = up;
         let base = name(format_args!("{bb}dec.dec{s}."))?;
-        let start = m.blocks.len();
+        let start = out.as_deref().map_or(0, |m| m.blocks.len());
+        if let Some(m) = out.as_deref_mut() {
+            m.up[s] = up;
+        }
         for i in 0..cfg.dec_depths[s] {
             let b = block(sink, cfg, &base, c, cfg.dec_num_head[s], cfg.dec_patch_size[s], i)?;
-            push(&mut m.blocks, b, "blocks")?;
+            if let Some(m) = out.as_deref_mut() {
+                push(&mut m.blocks, b, "blocks")?;
+            }
         }
-        m.dec_blocks[s] = (start, m.blocks.len());
+        if let Some(m) = out.as_deref_mut() {
+            m.dec_blocks[s] = (start, m.blocks.len());
+        }
     }
     let c0 = cfg.out_channels();
     for h in &cfg.heads {
         let conv = sink.conv(h.kind.module(), 3, c0, h.channels, true)?;
-        push(&mut m.heads, conv, "heads")?;
+        if let Some(m) = out.as_deref_mut() {
+            push(&mut m.heads, conv, "heads")?;
+        }
     }
     if cfg.sigma_embed_dim > 0 {
         let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
-        m.sigma_mlp =
-            Some((sink.linear("sigma_embed.mlp.0", t, e, true)?, sink.linear("sigma_embed.mlp.2", t, t, true)?));
+        let mlp = (sink.linear("sigma_embed.mlp.0", t, e, true)?, sink.linear("sigma_embed.mlp.2", t, t, true)?);
+        if let Some(m) = out {
+            m.sigma_mlp = Some(mlp);
+        }
     }
-    Ok(m)
+    Ok(())
 }
 
 /// Assigns spans in walk order (each rounded up to 16 floats = 64 bytes in

@@ -365,14 +365,14 @@ pub fn check_weights(
         return Err(Error::CapacityExceeded { what: "weight name prefix", capacity: MAX_PREFIX });
     }
     let mut sink = CheckSink { src, opts, scan, counts: IssueCounts::default(), visit, layout: Layout::default() };
-    layout::walk(cfg, &mut sink)?;
+    layout::visit(cfg, &mut sink)?;
     let mut counts = sink.counts;
     let visit = sink.visit;
     let mut failure = None;
     src.visit_names(&mut |n: &str| {
         let Some(rest) = n.strip_prefix(opts.prefix) else { return };
         let mut ns = NameSink { name: rest, found: false, layout: Layout::default() };
-        if let Err(e) = layout::walk(cfg, &mut ns) {
+        if let Err(e) = layout::visit(cfg, &mut ns) {
             failure = Some(e);
         }
         if !ns.found {
@@ -813,7 +813,7 @@ impl Sink for CountSink {
 /// Counts the tensors and parameters `cfg` expects.
 pub fn tensor_counts(cfg: &Ptv3Config) -> Result<TensorCounts> {
     let mut s = CountSink { c: TensorCounts::default(), layout: Layout::default() };
-    layout::walk(cfg, &mut s)?;
+    layout::visit(cfg, &mut s)?;
     Ok(s.c)
 }
 
@@ -866,7 +866,7 @@ pub fn visit_expected(cfg: &Ptv3Config, f: &mut dyn FnMut(&str, Dims)) -> Result
         }
     }
     let mut v = Visit { f, layout: Layout::default() };
-    layout::walk(cfg, &mut v).map(|_| ())
+    layout::visit(cfg, &mut v)
 }
 
 #[cfg(test)]
