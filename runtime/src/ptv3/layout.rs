@@ -1,4 +1,4 @@
-//! The network's structure, written down once: [`walk`] visits every module
+//! The network's structure, written down once: [`walk_into`] visits every module
 //! of a configuration in state_dict order (embedding, encoder stages, decoder
 //! stages from the deepest) and asks a [`Sink`] for each one. The planner,
 //! the checkpoint checker and the loader are three sinks over the same walk,
@@ -259,24 +259,16 @@ fn push<T, const N: usize>(v: &mut Vec<T, N>, x: T, what: &'static str) -> Resul
     v.push(x).map_err(|_| Error::CapacityExceeded { what, capacity: N })
 }
 
-/// Visits every module of `cfg` (validated first) in state_dict order. A
-/// stage module ([`Ptv3Config::is_stage_module`]) has its backbone under
-/// `backbone.`, then its heads, then `sigma_embed.mlp.{0,2}`. Returns the
-/// layer table (tens of KB: see [`walk_into`] to fill one in place, or
-/// [`visit`] when only the sink's side effects matter).
-pub fn walk(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<ModelW> {
-    let mut m = ModelW::default();
-    walk_into(cfg, sink, Some(&mut m))?;
-    Ok(m)
-}
-
-/// [`walk`] without building the layer table (planner, checker, counters).
+/// [`walk_into`] without building the layer table (planner, checker, counters).
 pub fn visit(cfg: &Ptv3Config, sink: &mut dyn Sink) -> Result<()> {
     walk_into(cfg, sink, None)
 }
 
-/// [`walk`] writing the layer table into `out` (every field set) when given,
-/// so that no copy of it lives on the stack.
+/// Visits every module of `cfg` (validated first) in state_dict order. A
+/// stage module ([`Ptv3Config::is_stage_module`]) has its backbone under
+/// `backbone.`, then its heads, then `sigma_embed.mlp.{0,2}`. With `out`,
+/// writes the layer table there (every field set; it is tens of KB, so the
+/// loader fills one placed in the arena instead of returning it by value).
 pub fn walk_into(cfg: &Ptv3Config, sink: &mut dyn Sink, mut out: Option<&mut ModelW>) -> Result<()> {
     cfg.validate()?;
     let s_count = cfg.stages();

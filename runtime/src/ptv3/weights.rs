@@ -514,24 +514,18 @@ fn as_bytes(x: &mut [f32]) -> Result<&mut [i8]> {
     bytemuck::try_cast_slice_mut(x).map_err(|_| Error::WeightRead { reason: "staging cast" })
 }
 
-/// An f16 span of the byte region viewed as halves (64-byte aligned starts,
-/// even lengths: the cast only fails on a corrupted layout).
-fn as_halves(x: &mut [i8]) -> Result<&mut [half::f16]> {
-    bytemuck::try_cast_slice_mut(x).map_err(|_| Error::WeightRead { reason: "f16 span cast" })
-}
-
-/// Checks that every value fits the f16 range (an f32 source loaded in
-/// `Precision::F16`; larger magnitudes would round to infinity).
-fn check_f16_range(values: &[f32]) -> Result<()> {
+/// The f16 span `x` of the byte region as halves to pack `values` into,
+/// after checking that every value fits the f16 range (an f32 source loaded
+/// in `Precision::F16`; larger magnitudes would round to infinity). Spans
+/// start 64-byte aligned with even lengths: the cast only fails on a
+/// corrupted layout.
+fn f16_target<'x>(values: &[f32], x: &'x mut [i8]) -> Result<&'x mut [half::f16]> {
     let max = half::f16::MAX.to_f32();
-    match values.iter().position(|v| v.abs() > max) {
-        Some(index) => Err(Error::BadValue {
-            what: "weights (beyond the f16 range)",
-            index,
-            kind: crate::error::BadValue::Infinite,
-        }),
-        None => Ok(()),
+    if let Some(index) = values.iter().position(|v| v.abs() > max) {
+        let kind = crate::error::BadValue::Infinite;
+        return Err(Error::BadValue { what: "weights (beyond the f16 range)", index, kind });
     }
+    bytemuck::try_cast_slice_mut(x).map_err(|_| Error::WeightRead { reason: "f16 span cast" })
 }
 
 /// Checks stored int8 scales (finite, not negative).
@@ -674,8 +668,7 @@ impl Sink for LoadSink<'_> {
             let src = &self.staging[..out * inp];
             match l.q {
                 Some(LowSpan::F16(h)) => {
-                    check_f16_range(src)?;
-                    crate::kernels::pack_nk(src, out, inp, inp, as_halves(h.of_mut(self.weights_i8))?);
+                    crate::kernels::pack_nk(src, out, inp, inp, f16_target(src, h.of_mut(self.weights_i8))?)
                 }
                 _ => crate::kernels::pack_nk(src, out, inp, inp, l.w.of_mut(self.weights)),
             }
@@ -699,8 +692,7 @@ impl Sink for LoadSink<'_> {
             let src = &self.staging[..len];
             match c.q {
                 Some(LowSpan::F16(h)) => {
-                    check_f16_range(src)?;
-                    subm_conv::pack(src, lay, k, cin, cout, as_halves(h.of_mut(self.weights_i8))?);
+                    subm_conv::pack(src, lay, k, cin, cout, f16_target(src, h.of_mut(self.weights_i8))?)
                 }
                 _ => subm_conv::pack(src, lay, k, cin, cout, c.w.of_mut(self.weights)),
             }
@@ -743,9 +735,8 @@ impl Sink for LoadSink<'_> {
             let src = &self.staging[..3 * c * c];
             match q.q {
                 Some(LowSpan::F16(h)) => {
-                    check_f16_range(src)?;
-                    let dst = as_halves(h.of_mut(self.weights_i8))?;
-                    crate::nn::attention::pack_qkv(src, None, c, heads, dst, None);
+                    let dst = f16_target(src, h.of_mut(self.weights_i8))?;
+                    crate::nn::attention::pack_qkv(src, None, c, heads, dst, None)
                 }
                 _ => crate::nn::attention::pack_qkv(src, None, c, heads, q.w.of_mut(self.weights), None),
             }
