@@ -105,12 +105,14 @@ struct Edited {
     drop: Vec<&'static str>,
     extra: Vec<(&'static str, Vec<usize>)>,
     reshape: Vec<(&'static str, Vec<usize>)>,
+    /// (tensor, flat index, value) written over what the checkpoint holds.
+    poison: Vec<(&'static str, usize, f32)>,
     spconv1: bool,
 }
 
 impl Edited {
     fn new() -> Self {
-        Edited { inner: tiny_weights(), drop: vec![], extra: vec![], reshape: vec![], spconv1: false }
+        Edited { inner: tiny_weights(), drop: vec![], extra: vec![], reshape: vec![], poison: vec![], spconv1: false }
     }
     fn is_conv(&self, name: &str) -> bool {
         self.inner.entry(name).is_some_and(|e| e.shape.len() == 5)
@@ -134,7 +136,11 @@ impl WeightSource for Edited {
     }
     fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
         if !(self.spconv1 && self.is_conv(name)) {
-            return self.inner.read(name, out);
+            self.inner.read(name, out)?;
+            for &(_, i, v) in self.poison.iter().filter(|p| p.0 == name) {
+                out[i] = v;
+            }
+            return Ok(());
         }
         let s = self.inner.entry(name).unwrap().shape.clone();
         let (cout, k3, cin) = (s[0], s[1] * s[2] * s[3], s[4]);
@@ -199,6 +205,21 @@ fn weight_problems_are_listed_by_name_and_shape() {
     let r = WeightReport::check(&cfg, &tiny_weights(), LoadOptions { prefix: "module.backbone.", conv_layout: None })
         .unwrap();
     assert_eq!((r.counts.missing, r.counts.extra, r.unlisted()), (131, 0, 131 - 32));
+}
+
+#[test]
+fn a_negative_batch_norm_variance_is_refused_at_load() {
+    // It would fold to a NaN scale, and every output would silently be NaN.
+    let cfg = Ptv3Config::tiny();
+    let limits = Limits::points(100);
+    let mut buf = vec![0u8; Backbone::plan(&cfg, &limits).unwrap().bytes_unaligned()];
+    for (value, what) in [(-0.5f32, "batch_norm.running_var"), (f32::NAN, "weights")] {
+        let mut src = Edited::new();
+        src.poison = vec![("backbone.dec.dec0.up.proj_skip.1.running_var", 3, value)];
+        let mut arena = Arena::new(&mut buf);
+        let e = Backbone::new(&cfg, &limits, &src, OPTS, &mut arena).unwrap_err();
+        assert!(matches!(e, Error::BadValue { what: w, index: 3, .. } if w == what), "{e:?}");
+    }
 }
 
 #[test]

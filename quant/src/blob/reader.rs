@@ -1,7 +1,8 @@
 //! Zero-copy, validating blob reader (no_std, no allocation).
 
 use super::{
-    BlobError, DType, CRC_OFFSET, ENDIAN_MARK, ENTRY_BYTES, HEADER_BYTES, MAGIC, MAX_RANK, PAYLOAD_ALIGN, VERSION,
+    BlobError, DType, CRC_OFFSET, ENDIAN_MARK, ENTRY_BYTES, HEADER_BYTES, MAGIC, MAX_RANK, MAX_TENSORS, PAYLOAD_ALIGN,
+    VERSION,
 };
 use crate::crc32::Crc32;
 
@@ -110,6 +111,9 @@ impl<'a> Blob<'a> {
         let payload_bytes = u64_at(bytes, 32);
         let config_bytes = u32_at(bytes, 40) as u64;
         let bad = |field| BlobError::BadField { field, tensor: None };
+        if tensor_count > MAX_TENSORS {
+            return Err(bad("tensor_count"));
+        }
         if u32_at(bytes, 44) != 0 || bytes[52..64].iter().any(|&b| b != 0) {
             return Err(bad("reserved"));
         }
@@ -151,7 +155,7 @@ impl<'a> Blob<'a> {
         let mut at = blob.table;
         for index in 0..tensor_count {
             let (t, next) = blob.entry(at, index)?;
-            // Names are unique (O(n^2) without allocation; tables are small).
+            // Names are unique (O(n^2) without allocation; at most MAX_TENSORS entries).
             let mut other = blob.table;
             for j in 0..index {
                 let (u, n) = blob.entry(other, j)?;

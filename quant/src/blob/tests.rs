@@ -92,6 +92,23 @@ fn header_errors_are_typed() {
     b[table + 2] = 9;
     recrc(&mut b);
     assert_eq!(parse(&b), Err(BlobError::BadField { field: "dtype", tensor: Some(0) }));
+    // A huge table count is refused before the (quadratic) name check.
+    let mut b = bytes.clone();
+    b[20..24].copy_from_slice(&(MAX_TENSORS + 1).to_le_bytes());
+    recrc(&mut b);
+    assert_eq!(parse(&b), Err(BlobError::BadField { field: "tensor_count", tensor: None }));
+}
+
+#[test]
+fn the_writer_stops_at_max_tensors() {
+    let mut w = BlobWriter::new("{}");
+    for i in 0..MAX_TENSORS {
+        w.add_f32(&std::format!("t{i}"), &[], &[0.0]).unwrap();
+    }
+    let r = w.add_f32("one.more", &[], &[0.0]);
+    assert_eq!(r, Err(BlobError::BadField { field: "tensor_count", tensor: Some(MAX_TENSORS) }));
+    let b = AlignedBytes::new(&w.finish());
+    assert_eq!(Blob::parse(b.as_bytes()).unwrap().len(), MAX_TENSORS as usize);
 }
 
 #[test]

@@ -1,7 +1,8 @@
 //! Blob writer (std): collects tensors, lays them out, checksums the file.
 
 use super::{
-    BlobError, DType, CRC_OFFSET, ENDIAN_MARK, ENTRY_BYTES, HEADER_BYTES, MAGIC, MAX_RANK, PAYLOAD_ALIGN, VERSION,
+    BlobError, DType, CRC_OFFSET, ENDIAN_MARK, ENTRY_BYTES, HEADER_BYTES, MAGIC, MAX_RANK, MAX_TENSORS, PAYLOAD_ALIGN,
+    VERSION,
 };
 use crate::crc32::crc32;
 use std::string::String;
@@ -48,6 +49,9 @@ impl BlobWriter {
         }
         if shape.iter().product::<usize>() * dtype.size() != data.len() {
             return Err(bad("data_bytes"));
+        }
+        if self.entries.len() >= MAX_TENSORS as usize {
+            return Err(bad("tensor_count"));
         }
         if self.entries.iter().any(|e| e.name == name) {
             return Err(BlobError::DuplicateName { tensor: self.entries.len() as u32 });

@@ -8,10 +8,25 @@
 //! for any number of threads. The worker id a task receives only selects a
 //! per-worker scratch buffer.
 
+use crate::error::{Error, Result};
+use core::cell::UnsafeCell;
 use core::marker::PhantomData;
+use core::sync::atomic::{AtomicBool, Ordering};
 
 /// Runs independent tasks, possibly in parallel.
-pub trait Executor: Sync {
+///
+/// # Safety
+/// The kernels hand every task raw, unsynchronised access to its worker's
+/// scratch ([`PerWorker::slot`]) and to its own part of shared outputs
+/// ([`SharedMut::part`]), so an implementation must guarantee, for each
+/// call of [`Executor::run`]:
+/// * `task(i, w)` runs exactly once for every `i in 0..tasks`;
+/// * every worker id `w` is `< workers()`, and two tasks with the same
+///   worker id never run at the same time;
+/// * `run` returns only after every task has finished.
+///
+/// [`Serial`] and `ThreadPool` (feature `std`) uphold this.
+pub unsafe trait Executor: Sync {
     /// Number of workers; worker ids passed to tasks are `< workers()`.
     fn workers(&self) -> usize;
     /// Runs `task(i, worker)` once for every `i in 0..tasks` and returns when
@@ -23,13 +38,61 @@ pub trait Executor: Sync {
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Serial;
 
-impl Executor for Serial {
+// SAFETY: every task runs once, in order, on the calling thread as worker 0.
+unsafe impl Executor for Serial {
     fn workers(&self) -> usize {
         1
     }
     fn run(&self, tasks: usize, task: &(dyn Fn(usize, usize) + Sync)) {
         for i in 0..tasks {
             task(i, 0);
+        }
+    }
+}
+
+/// The error of a parallel run: tasks [`report`](TaskErrors::report) their
+/// failures and the run returns the one of the lowest task index, so the
+/// error (what and where) is the same for any thread count. No allocation;
+/// a short spin lock guards the slot (taken only on failure).
+pub struct TaskErrors {
+    lock: AtomicBool,
+    slot: UnsafeCell<Option<(usize, Error)>>,
+}
+
+// SAFETY: `slot` is only accessed while `lock` is held (`report`) or through
+// `&mut self` / by value (`into_result`), so accesses never overlap.
+unsafe impl Sync for TaskErrors {}
+
+impl Default for TaskErrors {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl TaskErrors {
+    /// No error yet.
+    pub const fn new() -> Self {
+        TaskErrors { lock: AtomicBool::new(false), slot: UnsafeCell::new(None) }
+    }
+
+    /// Records `error` of task `task`; keeps the lowest task's.
+    pub fn report(&self, task: usize, error: Error) {
+        while self.lock.compare_exchange_weak(false, true, Ordering::Acquire, Ordering::Relaxed).is_err() {
+            core::hint::spin_loop();
+        }
+        // SAFETY: the lock is held, so no other access to `slot` is live.
+        let slot = unsafe { &mut *self.slot.get() };
+        if slot.is_none_or(|(t, _)| task < t) {
+            *slot = Some((task, error));
+        }
+        self.lock.store(false, Ordering::Release);
+    }
+
+    /// `Err` with the lowest failing task's error, `Ok` when none failed.
+    pub fn into_result(self) -> Result<()> {
+        match self.slot.into_inner() {
+            Some((_, e)) => Err(e),
+            None => Ok(()),
         }
     }
 }
@@ -185,10 +248,17 @@ mod pool {
     /// A fixed set of worker threads, created once. [`Executor::run`] hands
     /// them a task without allocating (futex-based `Mutex`/`Condvar`), so a
     /// forward pass on a pool performs no heap allocation.
+    ///
+    /// One run uses the workers at a time: a run started while another is
+    /// in progress (from a second thread sharing the pool, or from inside a
+    /// task) runs its tasks serially on its own calling thread as worker 0,
+    /// with the same results.
     pub struct ThreadPool {
         shared: Arc<Shared>,
         handles: Vec<JoinHandle<()>>,
         workers: usize,
+        /// Held for the whole of a parallel run.
+        running: Mutex<()>,
     }
 
     impl core::fmt::Debug for ThreadPool {
@@ -222,7 +292,7 @@ mod pool {
                     std::thread::Builder::new().name(format!("semradiff-{id}")).spawn(move || worker_loop(&sh, id))?;
                 handles.push(h);
             }
-            Ok(ThreadPool { shared, handles, workers })
+            Ok(ThreadPool { shared, handles, workers, running: Mutex::new(()) })
         }
     }
 
@@ -253,18 +323,32 @@ mod pool {
         }
     }
 
-    impl Executor for ThreadPool {
+    // SAFETY: `running` admits one parallel run at a time (any other runs
+    // serially on its caller as worker 0); within a run each worker thread
+    // (the caller is worker 0, spawned thread `id` is worker `id`) claims task
+    // indices from one atomic counter, so every index runs once and a worker
+    // id is only ever on one thread; `run` waits until `busy` is 0.
+    unsafe impl Executor for ThreadPool {
         fn workers(&self) -> usize {
             self.workers
         }
 
         fn run(&self, tasks: usize, task: &(dyn Fn(usize, usize) + Sync)) {
-            if self.workers == 1 || tasks <= 1 {
+            let serial = || {
                 for i in 0..tasks {
                     task(i, 0);
                 }
-                return;
+            };
+            if self.workers == 1 || tasks <= 1 {
+                return serial();
             }
+            // A task that panicked on the caller's thread poisons the lock;
+            // the pool's state is still consistent (`Wait` restored it).
+            let _running = match self.running.try_lock() {
+                Ok(g) => g,
+                Err(std::sync::TryLockError::Poisoned(e)) => e.into_inner(),
+                Err(std::sync::TryLockError::WouldBlock) => return serial(),
+            };
             // SAFETY: only the lifetime is erased (same fat pointer layout); the
             // wait below keeps `task` borrowed until no worker can touch it.
             let job = Job(unsafe {
@@ -323,6 +407,21 @@ mod tests {
     use core::sync::atomic::{AtomicUsize, Ordering};
 
     #[test]
+    fn the_lowest_failing_task_names_the_error() {
+        let pool = ThreadPool::new(2).unwrap();
+        for exec in [&Serial as &dyn Executor, &pool] {
+            let errors = TaskErrors::new();
+            exec.run(100, &|i, _| {
+                if i % 7 == 3 {
+                    errors.report(i, Error::ShapeMismatch { what: "task", expected: i, got: 0 });
+                }
+            });
+            assert_eq!(errors.into_result(), Err(Error::ShapeMismatch { what: "task", expected: 3, got: 0 }));
+        }
+        assert_eq!(TaskErrors::new().into_result(), Ok(()));
+    }
+
+    #[test]
     fn serial_runs_every_task_once() {
         let hits = AtomicUsize::new(0);
         Serial.run(17, &|i, w| {
@@ -348,6 +447,39 @@ mod tests {
             hits.fetch_add(1, Ordering::Relaxed);
         });
         assert_eq!(hits.load(Ordering::Relaxed), 10);
+    }
+
+    #[test]
+    fn a_pool_shared_by_threads_and_nested_runs_keep_the_contract() {
+        // Two threads drive one pool at once, and tasks start nested runs:
+        // every task of every run must run exactly once, with worker ids of
+        // one run never on two threads at a time.
+        let pool = ThreadPool::new(2).unwrap();
+        std::thread::scope(|s| {
+            for t in 0..2usize {
+                let pool = &pool;
+                s.spawn(move || {
+                    for round in 0..200 {
+                        let hits: std::vec::Vec<AtomicUsize> = (0..64).map(|_| AtomicUsize::new(0)).collect();
+                        let in_use = [AtomicUsize::new(0), AtomicUsize::new(0)];
+                        pool.run(64, &|i, w| {
+                            assert_eq!(in_use[w].fetch_add(1, Ordering::SeqCst), 0, "worker {w} on two threads");
+                            hits[i].fetch_add(1, Ordering::SeqCst);
+                            if i == 7 && round % 20 == t {
+                                let inner = AtomicUsize::new(0);
+                                pool.run(5, &|_, w2| {
+                                    assert_eq!(w2, 0);
+                                    inner.fetch_add(1, Ordering::SeqCst);
+                                });
+                                assert_eq!(inner.load(Ordering::SeqCst), 5);
+                            }
+                            in_use[w].fetch_sub(1, Ordering::SeqCst);
+                        });
+                        assert!(hits.iter().all(|h| h.load(Ordering::SeqCst) == 1), "thread {t} round {round}");
+                    }
+                });
+            }
+        });
     }
 
     #[test]

@@ -293,25 +293,35 @@ pub fn attention_with_group(
             return Err(Error::ShapeMismatch { what, expected: want, got });
         }
     }
-    if order[..n].iter().any(|&i| i as usize >= n) {
-        return Err(Error::BadConfig { field: "attention.order", reason: "not a permutation of the points" });
+    if let Some(b) = w.qkv_bias {
+        if b.len() < 3 * c {
+            return Err(Error::ShapeMismatch { what: "attention.qkv_bias", expected: 3 * c, got: b.len() });
+        }
+    }
+    // Each point's output row is written by the one task owning its sorted
+    // position, so a repeated point would be written by two tasks at once.
+    // `out` (overwritten below in full) marks the points seen.
+    let seen = &mut out[..n];
+    seen.fill(0.0);
+    for &i in &order[..n] {
+        match seen.get_mut(i as usize) {
+            Some(s) if *s == 0.0 => *s = 1.0,
+            _ => return Err(Error::BadConfig { field: "attention.order", reason: "not a permutation of the points" }),
+        }
     }
     let shared = SharedMut::new(&mut out[..n * c]);
-    let failed = core::sync::atomic::AtomicBool::new(false);
+    let errors = kernels::TaskErrors::new();
     let patches = patch_count(n, patch);
     let groups = heads / g;
     exec.run(patches * groups, &|task, worker| {
         let (t, h0) = (task / groups, task % groups * g);
         // SAFETY: the worker's scratch slots are used by this task only.
         let (s, is) = unsafe { (scratch.slot(worker), iscratch.slot(worker)) };
-        if patch_heads(x, n, norm, order, patch, w, t, h0..h0 + g, &shared, s, is).is_err() {
-            failed.store(true, core::sync::atomic::Ordering::Relaxed);
+        if let Err(e) = patch_heads(x, n, norm, order, patch, w, t, h0..h0 + g, &shared, s, is) {
+            errors.report(task, e);
         }
     });
-    if failed.into_inner() {
-        return Err(Error::ShapeMismatch { what: "attention.task", expected: 0, got: 0 });
-    }
-    Ok(())
+    errors.into_result()
 }
 
 /// The packed `[3 D |hs| x C]` block of heads `hs` (f32 or f16 panels).
@@ -661,6 +671,34 @@ mod tests {
             matches!(r, Err(Error::BadConfig { field: "attention.group", .. })),
             "a group that does not divide the heads is refused: {r:?}"
         );
+    }
+
+    #[test]
+    fn an_order_that_repeats_a_point_or_a_short_bias_is_refused() {
+        // With a repeated point two patch tasks would write one output row
+        // at once (a data race on the pool); both are refused before any task.
+        let (n, c, heads, p) = (4usize, 16usize, 1usize, 2usize);
+        let w = vec![0.01f32; 3 * c * c];
+        let mut pw = vec![0.0; qkv_packed_len(c, heads)];
+        pack_qkv(&w, None, c, heads, &mut pw, None);
+        let bias = vec![0.0f32; 3 * c];
+        let mut sbuf = vec![0.0; scratch_len(c, heads, p) * 2];
+        let scratch = PerWorker::new(&mut sbuf, 2);
+        let iscratch = PerWorker::new(&mut [], 2);
+        let pool = ThreadPool::new(2).unwrap();
+        let x = vec![0.5f32; n * c];
+        let run = |order: &[u32], b: &[f32]| {
+            let aw = AttentionWeights { qkv: QkvData::F32(&pw), qkv_bias: Some(b), channels: c, heads, scale: 0.25 };
+            let mut out = vec![0.0f32; n * c];
+            attention(&pool, &x, n, None, order, p, &aw, &mut out, &scratch, &iscratch)
+        };
+        for order in [[0u32, 1, 0, 1], [0, 1, 2, 2], [0, 1, 2, 4]] {
+            let r = run(&order, &bias);
+            assert!(matches!(r, Err(Error::BadConfig { field: "attention.order", .. })), "{order:?}: {r:?}");
+        }
+        let r = run(&[3, 1, 2, 0], &bias[..3 * c - 1]);
+        assert!(matches!(r, Err(Error::ShapeMismatch { what: "attention.qkv_bias", .. })), "{r:?}");
+        assert!(run(&[3, 1, 2, 0], &bias).is_ok());
     }
 
     #[test]

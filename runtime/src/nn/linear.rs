@@ -97,7 +97,8 @@ impl Linear<'_> {
 }
 
 /// Runs `f(r0, m, worker)` for every chunk `r0 .. r0 + m` of `chunk` rows out
-/// of `rows`, one task per chunk; returns an error if any task failed.
+/// of `rows`, one task per chunk; returns the error of the first failing
+/// chunk (the same for any thread count).
 pub fn par_rows(
     exec: &dyn Executor,
     rows: usize,
@@ -105,17 +106,14 @@ pub fn par_rows(
     f: &(dyn Fn(usize, usize, usize) -> Result<()> + Sync),
 ) -> Result<()> {
     let chunk = chunk.max(1);
-    let failed = core::sync::atomic::AtomicBool::new(false);
+    let errors = crate::kernels::TaskErrors::new();
     exec.run(rows.div_ceil(chunk), &|t, worker| {
         let r0 = t * chunk;
-        if f(r0, chunk.min(rows - r0), worker).is_err() {
-            failed.store(true, core::sync::atomic::Ordering::Relaxed);
+        if let Err(e) = f(r0, chunk.min(rows - r0), worker) {
+            errors.report(t, e);
         }
     });
-    if failed.into_inner() {
-        return Err(Error::ShapeMismatch { what: "row task", expected: rows, got: 0 });
-    }
-    Ok(())
+    errors.into_result()
 }
 
 /// Per-worker scratch floats of [`linear_rows`] for `inputs` features.

@@ -7,6 +7,7 @@
 //!   `y = x * scale + shift` with `scale = w / sqrt(running_var + eps)`,
 //!   `shift = b - running_mean * scale` (PyTorch's CPU inference form).
 
+use crate::error::{BadValue, Error, Result};
 use crate::math;
 
 /// LayerNorm epsilon (PyTorch default).
@@ -174,13 +175,29 @@ pub fn layer_norm(src: &[f32], dst: &mut [f32], c: usize, w: &[f32], b: &[f32]) 
 }
 
 /// Folds eval BatchNorm parameters into `(scale, shift)` (in place over
-/// `weight -> scale` and `bias -> shift`).
-pub fn fold_batch_norm(weight: &mut [f32], bias: &mut [f32], mean: &[f32], var: &[f32]) {
-    for (((w, b), &m), &v) in weight.iter_mut().zip(bias.iter_mut()).zip(mean).zip(var) {
-        let scale = *w / math::sqrt(v + BN_EPS);
-        *w = scale;
-        *b -= m * scale;
+/// `weight -> scale` and `bias -> shift`). A variance that is negative or not
+/// finite is an error naming `batch_norm.running_var` and the channel (it
+/// would make every output NaN), and so is a fold that overflows
+/// (`batch_norm.scale` / `batch_norm.shift`); nothing is written then.
+pub fn fold_batch_norm(weight: &mut [f32], bias: &mut [f32], mean: &[f32], var: &[f32]) -> Result<()> {
+    crate::error::check_non_negative("batch_norm.running_var", var)?;
+    let fold = |w: f32, b: f32, m: f32, v: f32| {
+        let scale = w / math::sqrt(v + BN_EPS);
+        (scale, b - m * scale)
+    };
+    for (c, (((&w, &b), &m), &v)) in weight.iter().zip(bias.iter()).zip(mean).zip(var).enumerate() {
+        let (scale, shift) = fold(w, b, m, v);
+        for (what, x) in [("batch_norm.scale", scale), ("batch_norm.shift", shift)] {
+            if !x.is_finite() {
+                let kind = if x.is_nan() { BadValue::NaN } else { BadValue::Infinite };
+                return Err(Error::BadValue { what, index: c, kind });
+            }
+        }
     }
+    for (((w, b), &m), &v) in weight.iter_mut().zip(bias.iter_mut()).zip(mean).zip(var) {
+        (*w, *b) = fold(*w, *b, m, v);
+    }
+    Ok(())
 }
 
 multiversion! {
@@ -240,11 +257,29 @@ mod tests {
     }
 
     #[test]
+    fn a_negative_variance_or_an_overflowing_fold_is_refused() {
+        let (w0, b0) = (vec![1.5f32, -0.5], vec![0.25f32, 0.0]);
+        for (var, mean, what, index) in [
+            ([0.7f32, -0.5], [0.0f32, 0.0], "batch_norm.running_var", 1),
+            ([f32::NAN, 1.0], [0.0, 0.0], "batch_norm.running_var", 0),
+            ([0.7, 0.0], [0.0, f32::MAX], "batch_norm.shift", 1),
+        ] {
+            let (mut w, mut b) = (w0.clone(), b0.clone());
+            let e = fold_batch_norm(&mut w, &mut b, &mean, &var).unwrap_err();
+            assert!(matches!(e, Error::BadValue { what: x, index: i, .. } if x == what && i == index), "{e:?}");
+            assert_eq!((w, b), (w0.clone(), b0.clone()), "nothing written");
+        }
+        let (mut w, mut b) = (vec![1e38f32], vec![0.0f32]);
+        let e = fold_batch_norm(&mut w, &mut b, &[0.0], &[0.0]).unwrap_err();
+        assert!(matches!(e, Error::BadValue { what: "batch_norm.scale", index: 0, kind: BadValue::Infinite }), "{e:?}");
+    }
+
+    #[test]
     fn batch_norm_fold_is_the_eval_formula() {
         let (mut w, mut b) = (vec![1.5f32, -0.5], vec![0.25f32, 0.0]);
         let (mean, var) = ([0.2f32, -1.0], [0.7f32, 2.0]);
         let (w0, b0) = (w.clone(), b.clone());
-        fold_batch_norm(&mut w, &mut b, &mean, &var);
+        fold_batch_norm(&mut w, &mut b, &mean, &var).unwrap();
         let mut x = vec![3.0f32, -2.0, 0.5, 10.0];
         let x0 = x.clone();
         batch_norm_inplace(&mut x, 2, &w, &b);

@@ -18,7 +18,7 @@
 //! and the i8 scratch exactly; f32 results do not depend on the int8 code.
 
 use super::block::{self, Ctx};
-use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config, MAX_STAGES};
+use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
 use super::layout::{self, Layout, LowSpan, ModelW};
 use super::timing::{Op, OpTimes, Timer};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
@@ -110,11 +110,27 @@ struct Sizes {
 
 fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     cfg.validate()?;
-    if limits.max_points == 0 {
-        return Err(Error::BadConfig { field: "max_points", reason: "must be at least 1" });
+    // Points are indexed by u32 everywhere (orders, kernel maps).
+    if limits.max_points == 0 || limits.max_points > u32::MAX as usize {
+        return Err(Error::BadConfig { field: "max_points", reason: "must be 1..=2^32 - 1" });
     }
-    if limits.threads == 0 {
-        return Err(Error::BadConfig { field: "threads", reason: "must be at least 1" });
+    if limits.threads == 0 || limits.threads > MAX_THREADS {
+        return Err(Error::BadConfig { field: "threads", reason: "must be 1..=MAX_THREADS" });
+    }
+    // With the configuration's bounds (MAX_CHANNELS, MAX_PATCH) every size
+    // product below fits a 64-bit usize; a 32-bit target checks the largest
+    // ones first (points x widest row, widest conv, patch scratch per worker).
+    if usize::BITS < 64 {
+        let widest = cfg.widest() as u128;
+        let patch = cfg.enc_patch_size.iter().chain(cfg.dec_patch_size.iter()).copied().max().unwrap_or(1) as u128;
+        let envelope = [
+            limits.max_points as u128 * widest * 64,
+            125 * widest * widest * 8,
+            (patch * (patch + 16 * widest) * 16 + 125 * widest * 16) * limits.threads as u128,
+        ];
+        if envelope.iter().any(|&b| b > usize::MAX as u128) {
+            return Err(Error::CapacityExceeded { what: "plan sizes (points x channels)", capacity: usize::MAX });
+        }
     }
     let mut layout = Layout::new(limits.precision);
     layout::visit(cfg, &mut layout)?;

@@ -16,6 +16,14 @@ pub const MAX_STAGES: usize = 8;
 pub const MAX_ORDERS: usize = 8;
 /// Most transformer blocks over the whole network (encoder + decoder).
 pub const MAX_BLOCKS: usize = 64;
+/// Widest feature row [`Ptv3Config::validate`] accepts (channels, MLP
+/// hidden width, head and embedding widths): keeps every size product of the
+/// planner far inside `usize` on 64-bit targets.
+pub const MAX_CHANNELS: usize = 1 << 16;
+/// Largest attention patch [`Ptv3Config::validate`] accepts.
+pub const MAX_PATCH: usize = 1 << 20;
+/// Most workers [`Limits::threads`] may plan for.
+pub const MAX_THREADS: usize = 1024;
 /// Most output heads of a stage module.
 pub const MAX_HEADS: usize = 4;
 
@@ -288,6 +296,16 @@ impl Ptv3Config {
         self.enc_depths.iter().sum::<usize>() + self.dec_depths.iter().sum::<usize>()
     }
 
+    /// The widest feature row of the network (input, stage, MLP hidden,
+    /// head and embedding widths).
+    pub fn widest(&self) -> usize {
+        let stages = self.enc_channels.iter().chain(self.dec_channels.iter()).copied();
+        let hidden = stages.clone().map(|c| self.hidden(c));
+        let heads = self.heads.iter().map(|h| h.channels);
+        let fixed = [self.in_channels, self.emb_channels, self.sigma_embed_dim];
+        stages.chain(hidden).chain(heads).chain(fixed).max().unwrap_or(0)
+    }
+
     /// Checks every rule; the error names the first offending field.
     pub fn validate(&self) -> Result<()> {
         let bad = |field: &'static str, reason: &'static str| Err(Error::BadConfig { field, reason });
@@ -295,8 +313,11 @@ impl Ptv3Config {
         if s == 0 {
             return bad("enc_depths", "needs at least one stage");
         }
-        if self.in_channels == 0 {
-            return bad("in_channels", "must be at least 1");
+        if self.in_channels == 0 || self.in_channels > MAX_CHANNELS {
+            return bad("in_channels", "must be 1..=MAX_CHANNELS");
+        }
+        if self.emb_channels > MAX_CHANNELS || self.sigma_embed_dim > MAX_CHANNELS {
+            return bad("sigma_embed", "wider than MAX_CHANNELS");
         }
         if self.order.is_empty() {
             return bad("order", "needs at least one order");
@@ -349,11 +370,14 @@ impl Ptv3Config {
                 if h == 0 || !c.is_multiple_of(h) {
                     return bad(fh, "heads must divide the channels");
                 }
-                if p == 0 {
-                    return bad(fp, "patch size must be at least 1");
+                if p == 0 || p > MAX_PATCH {
+                    return bad(fp, "patch size must be 1..=MAX_PATCH");
                 }
-                if self.hidden(c) == 0 {
-                    return bad("mlp_ratio", "gives an empty MLP");
+                if c > MAX_CHANNELS {
+                    return bad(fc, "more channels than MAX_CHANNELS");
+                }
+                if self.hidden(c) == 0 || self.hidden(c) > MAX_CHANNELS {
+                    return bad("mlp_ratio", "gives an empty MLP or one wider than MAX_CHANNELS");
                 }
             }
         }
@@ -375,8 +399,8 @@ impl Ptv3Config {
             return bad("sigma_embed.dim", "must be even and at least 4");
         }
         for (i, h) in self.heads.iter().enumerate() {
-            if h.channels == 0 {
-                return bad("heads", "a head needs at least one channel");
+            if h.channels == 0 || h.channels > MAX_CHANNELS {
+                return bad("heads", "a head needs 1..=MAX_CHANNELS channels");
             }
             if self.heads[..i].iter().any(|o| o.kind == h.kind) {
                 return bad("heads", "a head kind appears twice");
@@ -422,13 +446,14 @@ impl Precision {
 /// Run-time limits the arena is planned for.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Limits {
-    /// Most input points (voxels) per forward.
+    /// Most input points (voxels) per forward (`1..=2^32 - 1`).
     pub max_points: usize,
     /// Exclusive upper bound of the input coordinates per axis, if known
     /// (e.g. the RCC grid 150 x 150 x 100). It bounds the pooled levels
     /// (at most one point per coarse cell), which shrinks the plan.
     pub grid: Option<[u32; 3]>,
-    /// Most workers of the executor passed to `forward` (per-worker scratch).
+    /// Most workers of the executor passed to `forward` (per-worker
+    /// scratch; `1..=`[`MAX_THREADS`]).
     pub threads: usize,
     /// Weight storage and GEMM precision (changes the weight bytes and scratch).
     pub precision: Precision,
@@ -497,6 +522,37 @@ mod tests {
         let mut c = Ptv3Config::tiny();
         c.order.clear();
         assert!(matches!(c.validate(), Err(Error::BadConfig { field: "order", .. })));
+    }
+
+    #[test]
+    fn sizes_that_would_overflow_the_planner_are_refused() {
+        // 2^32 channels would wrap `k^3 cin cout` (a panic in debug builds).
+        let field = |c: &Ptv3Config| match c.validate() {
+            Err(Error::BadConfig { field, .. }) => field,
+            other => panic!("{other:?}"),
+        };
+        let mut c = Ptv3Config::tiny();
+        c.enc_channels[2] = 1 << 32;
+        c.enc_num_head[2] = 1;
+        assert_eq!(field(&c), "enc_channels");
+        let mut c = Ptv3Config::tiny();
+        c.mlp_ratio = 1e9;
+        assert_eq!(field(&c), "mlp_ratio");
+        let mut c = Ptv3Config::tiny();
+        c.dec_patch_size[0] = MAX_PATCH + 1;
+        assert_eq!(field(&c), "dec_patch_size");
+        let mut c = Ptv3Config::tiny();
+        c.in_channels = MAX_CHANNELS + 1;
+        assert_eq!(field(&c), "in_channels");
+        let c = Ptv3Config::ours_m().stage1(4);
+        assert_eq!(c.widest(), 1024);
+        for (max_points, threads, want) in
+            [(100, usize::MAX, "threads"), (100, MAX_THREADS + 1, "threads"), (usize::MAX, 1, "max_points")]
+        {
+            let l = Limits { max_points, grid: None, threads, precision: Precision::F32 };
+            let r = crate::ptv3::Backbone::plan(&Ptv3Config::tiny(), &l);
+            assert!(matches!(r, Err(Error::BadConfig { field, .. }) if field == want), "{r:?}");
+        }
     }
 
     #[test]

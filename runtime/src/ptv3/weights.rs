@@ -723,7 +723,7 @@ impl Sink for LoadSink<'_> {
         let (head, tail) = self.weights.split_at_mut(b0.max(a0));
         let (sa, sb) =
             if a0 < b0 { (&mut head[a0..a0 + c], &mut tail[..c]) } else { (&mut tail[..c], &mut head[b0..b0 + c]) };
-        crate::nn::norm::fold_batch_norm(sa, sb, &self.staging[..c], &self.staging[c..2 * c]);
+        crate::nn::norm::fold_batch_norm(sa, sb, &self.staging[..c], &self.staging[c..2 * c])?;
         Ok(w)
     }
     fn qkv(&mut self, module: &str, c: usize, heads: usize, bias: bool) -> Result<QkvW> {

@@ -178,12 +178,19 @@ impl<'a> Cfar<'a> {
             let per = groups.div_ceil(threads.min(16));
             let rows = pass.shape[0];
             let mut counts = [0usize; 16];
-            std::thread::scope(|s| {
+            {
+                // At most `threads.min(16)` chunks; each job is taken once.
                 let chunks = self.sums.chunks_mut(64 * per).zip(self.mask.chunks_mut(rows * per));
-                for (i, ((sums, mask), slot)) in chunks.zip(counts.iter_mut()).enumerate() {
-                    s.spawn(move || *slot = pass.range_chunk(cube, i * 64 * per, sums, mask));
-                }
-            });
+                let jobs: heapless::Vec<_, 16> =
+                    chunks.zip(counts.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
+                // The persistent helpers (started by `set_threads`): no thread
+                // is spawned per frame.
+                super::select::pool::run(jobs.len(), |i| {
+                    if let Some(((sums, mask), slot)) = jobs[i].lock().unwrap_or_else(|e| e.into_inner()).take() {
+                        *slot = pass.range_chunk(cube, i * 64 * per, sums, mask);
+                    }
+                });
+            }
             return counts.iter().sum();
         }
         let _ = (threads, groups);

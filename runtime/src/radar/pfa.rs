@@ -413,8 +413,12 @@ impl<'a> Pfa<'a> {
 
     /// Worker threads for the per-cube passes and the accumulation (std
     /// only; 1 = no threads). Results are bit-identical for every value.
+    /// With std the `threads - 1` persistent helper threads start here, so
+    /// frames pushed afterwards spawn and allocate nothing.
     pub fn set_threads(&mut self, threads: usize) {
         self.threads = threads.clamp(1, 16);
+        #[cfg(feature = "std")]
+        super::select::pool::start(self.threads - 1);
     }
 
     /// Frames currently in the ring (<= K).

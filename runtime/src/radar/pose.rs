@@ -49,7 +49,9 @@ impl Pose {
         Pose { translation: t, ..Pose::IDENTITY }
     }
 
-    /// Checks that every entry is finite and the rotation is orthonormal (1e-6).
+    /// Checks that every entry is finite and the rotation is a proper
+    /// rotation: orthonormal (1e-6) with determinant +1 (a reflection would
+    /// mirror every frame).
     pub fn validate(&self) -> Result<()> {
         let r = &self.rotation;
         if !r.iter().flatten().chain(self.translation.iter()).all(|v| v.is_finite()) {
@@ -63,6 +65,11 @@ impl Pose {
                     return Err(Error::BadPose { reason: "rotation is not orthonormal" });
                 }
             }
+        }
+        let det = r[0][0] * (r[1][1] * r[2][2] - r[1][2] * r[2][1]) - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
+            + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
+        if det < 0.0 {
+            return Err(Error::BadPose { reason: "rotation is a reflection (determinant -1)" });
         }
         Ok(())
     }
@@ -151,6 +158,14 @@ mod tests {
         for i in 0..3 {
             assert!((moved[i] - in_current[i]).abs() < 1e-5);
         }
+    }
+
+    #[test]
+    fn a_reflection_is_not_a_pose() {
+        let mut p = yaw(30.0, [1.0, 0.0, 0.0]);
+        p.validate().unwrap();
+        p.rotation[2] = p.rotation[2].map(|v| -v);
+        assert_eq!(p.validate(), Err(Error::BadPose { reason: "rotation is a reflection (determinant -1)" }));
     }
 
     #[test]

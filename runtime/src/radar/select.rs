@@ -589,11 +589,7 @@ pub(crate) mod pool {
     fn reserve() -> Option<&'static Helper> {
         for h in helpers().iter() {
             if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
-                h.started.call_once(|| {
-                    let spawned =
-                        std::thread::Builder::new().name("semradiff-pfa".into()).spawn(move || helper_loop(h));
-                    h.alive.store(spawned.is_ok(), Ordering::Release);
-                });
+                spawn_once(h);
                 if h.alive.load(Ordering::Acquire) {
                     return Some(h);
                 }
@@ -602,6 +598,24 @@ pub(crate) mod pool {
             }
         }
         None
+    }
+
+    /// Starts the threads of the first `count` helpers now (at most
+    /// [`HELPERS`]), so that the first parallel pass does not spawn (and
+    /// allocate) on the caller's hot path. Helpers still start on first use
+    /// when several callers need more at once.
+    pub(crate) fn start(count: usize) {
+        for h in helpers().iter().take(count) {
+            spawn_once(h);
+        }
+    }
+
+    /// Starts `h`'s thread unless it was started (or failed to start) before.
+    fn spawn_once(h: &'static Helper) {
+        h.started.call_once(|| {
+            let spawned = std::thread::Builder::new().name("semradiff-pfa".into()).spawn(move || helper_loop(h));
+            h.alive.store(spawned.is_ok(), Ordering::Release);
+        });
     }
 
     unsafe fn call<F: Fn(usize) + Sync>(data: *const (), index: usize) {

@@ -128,7 +128,7 @@ impl SensorGeometry {
         [self.range.bins, self.elevation.bins, self.azimuth.bins]
     }
 
-    /// Number of bins R * E * A.
+    /// Number of bins R * E * A (fits `usize` once [`Self::validate`] passed).
     pub const fn bins(&self) -> usize {
         self.range.bins * self.elevation.bins * self.azimuth.bins
     }
@@ -158,8 +158,11 @@ impl SensorGeometry {
         self.range.validate()?;
         self.elevation.validate("sensor.elevation")?;
         self.azimuth.validate("sensor.azimuth")?;
-        if self.bins() > u32::MAX as usize {
-            return Err(bad("sensor", "more than 2^32 bins"));
+        // In u128, so that a 32-bit target cannot wrap before the check
+        // (after it, `bins()` fits every target's usize).
+        let bins = self.range.bins as u128 * self.elevation.bins as u128 * self.azimuth.bins as u128;
+        if bins > u32::MAX as u128 || bins > usize::MAX as u128 {
+            return Err(bad("sensor", "more than 2^32 - 1 bins"));
         }
         Ok(())
     }
@@ -276,7 +279,7 @@ impl CartesianGrid {
         CartesianGrid { dims: [64, 64, 32], min: [4.0, -20.0, -20.0], max: [40.0, 20.0, 10.0] }
     }
 
-    /// Number of voxels X * Y * Z.
+    /// Number of voxels X * Y * Z (fits `usize` once [`Self::validate`] passed).
     pub const fn voxels(&self) -> usize {
         self.dims[0] * self.dims[1] * self.dims[2]
     }
@@ -349,7 +352,8 @@ impl CartesianGrid {
                 return Err(bad("grid", "each axis needs finite min < max"));
             }
         }
-        if self.voxels() >= (u32::MAX - 1) as usize {
+        // In u64 (each axis < 2^16), so that a 32-bit target cannot wrap.
+        if self.dims.iter().map(|&d| d as u64).product::<u64>() >= (u32::MAX - 1) as u64 {
             return Err(bad("grid.dims", "at most 2^32 - 2 voxels"));
         }
         Ok(())
@@ -426,6 +430,19 @@ mod tests {
         CartesianGrid::paper().validate().unwrap();
         assert_eq!(SensorGeometry::paper().bins(), 166 * 94 * 177);
         assert_eq!(CartesianGrid::paper().voxels(), 2_250_000);
+    }
+
+    #[test]
+    fn too_many_bins_or_voxels_are_refused_without_wrapping() {
+        // 65535^3 voxels and 65537 x 65536 x 1 bins: both wrap a 32-bit usize
+        // to a small number, so the checks must not multiply in usize.
+        let grid = CartesianGrid { dims: [65_535; 3], ..CartesianGrid::paper() };
+        assert!(matches!(grid.validate(), Err(Error::BadConfig { field: "grid.dims", .. })));
+        let mut s = SensorGeometry::paper();
+        s.range.bins = 65_537;
+        s.elevation.bins = 65_536;
+        s.azimuth.bins = 1;
+        assert!(matches!(s.validate(), Err(Error::BadConfig { field: "sensor", .. })), "{:?}", s.validate());
     }
 
     #[test]

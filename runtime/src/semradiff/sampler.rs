@@ -272,7 +272,7 @@ impl<'a> Sampler<'a> {
         out: &mut [f32],
     ) -> Result<usize> {
         let n = out.len();
-        if steps == 0 || steps + 1 > self.schedule.len() {
+        if steps == 0 || steps >= self.schedule.len() {
             return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.schedule.len().saturating_sub(1) });
         }
         cfg.edm_schedule(&mut self.schedule[..steps + 1]);
@@ -465,7 +465,12 @@ mod tests {
         let c = coords(4);
         assert!(matches!(s.run(&mut net, &k, &cfg, 0, &c, &mut out), Err(Error::ShapeMismatch { .. })));
         let mut out = vec![0.0f32; 20];
-        let many = SamplerKind::EdmHeun { steps: 9 };
-        assert!(matches!(s.run(&mut net, &many, &cfg, 0, &c, &mut out), Err(Error::CapacityExceeded { .. })));
+        for steps in [5, 9, usize::MAX] {
+            let many = SamplerKind::EdmHeun { steps };
+            let r = s.run(&mut net, &many, &cfg, 0, &c, &mut out);
+            assert!(matches!(r, Err(Error::CapacityExceeded { what: "EDM steps", capacity: 4 })), "{steps}: {r:?}");
+        }
+        let four = SamplerKind::EdmHeun { steps: 4 };
+        assert!(s.run(&mut net, &four, &cfg, 0, &c, &mut out).is_ok());
     }
 }

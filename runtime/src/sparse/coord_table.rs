@@ -75,6 +75,16 @@ impl<'a> CoordTable<'a> {
     /// Errors: more than `max_points` points, a coordinate `>= 2^16`, or a
     /// coordinate seen before (`Duplicate` names the later index).
     pub fn build(&mut self, what: &'static str, coords: &[[u32; 3]]) -> Result<()> {
+        let r = self.fill(what, coords);
+        if r.is_err() {
+            // No half-built table: a failed build finds nothing.
+            self.keys.fill(EMPTY);
+            self.len = 0;
+        }
+        r
+    }
+
+    fn fill(&mut self, what: &'static str, coords: &[[u32; 3]]) -> Result<()> {
         if coords.len() > self.max_points {
             return Err(Error::CapacityExceeded { what, capacity: self.max_points });
         }

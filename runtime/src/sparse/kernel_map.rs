@@ -12,6 +12,17 @@ use crate::arena::{Arena, Plan};
 use crate::error::{Error, Result};
 use crate::kernels::{Executor, SharedMut};
 
+/// Largest kernel size a map or a convolution accepts.
+pub const MAX_KERNEL: usize = 9;
+
+/// `k` must be odd (a centred kernel) and `1..=MAX_KERNEL`.
+pub(crate) fn check_kernel(k: usize) -> Result<()> {
+    if k == 0 || k.is_multiple_of(2) || k > MAX_KERNEL {
+        return Err(Error::BadConfig { field: "kernel size", reason: "must be odd and 1..=MAX_KERNEL" });
+    }
+    Ok(())
+}
+
 /// Where a convolution finds the neighbours of its output points.
 ///
 /// # Safety
@@ -61,6 +72,7 @@ impl<'t> LexNeighbors<'t> {
     /// From [`lex_sort`]'s output for `coords`; checks that `lex` is a
     /// permutation with ascending `keys` (O(n), no memory).
     pub fn new(coords: &'t [[u32; 3]], lex: &'t [u32], keys: &'t [u64], k: usize) -> Result<Self> {
+        check_kernel(k)?;
         let n = coords.len();
         let sorted = keys.len() == n && lex.len() == n && keys.windows(2).all(|w| w[0] < w[1]);
         let consistent =
@@ -220,14 +232,18 @@ impl<'a> KernelMap<'a> {
         p
     }
 
-    /// Carves an empty map.
+    /// Carves an empty map (`k` odd, `1..=`[`MAX_KERNEL`]).
     pub fn new(max_points: usize, k: usize, arena: &mut Arena<'a>) -> Result<Self> {
+        check_kernel(k)?;
         let nbr = arena.alloc::<u32>("kernel_map", max_points.saturating_mul(k * k * k))?;
         Ok(KernelMap { nbr, k, n: 0, capacity: max_points })
     }
 
     /// Fills the map for `coords` (whose table is `table`), in parallel.
     pub fn build(&mut self, coords: &[[u32; 3]], table: &CoordTable<'_>, exec: &dyn Executor) -> Result<()> {
+        if table.len() != coords.len() {
+            return Err(Error::BadConfig { field: "kernel_map", reason: "the table was not built from these points" });
+        }
         let src = TableNeighbors { table, coords, k: self.k };
         self.build_from(&src, exec)
     }
@@ -263,8 +279,7 @@ impl<'a> KernelMap<'a> {
                     unsafe { out.part(i as usize * k3, k3) }.copy_from_slice(row);
                 }
             });
-            self.n = n;
-            return Ok(());
+            return self.finish(n);
         }
         let out = SharedMut::new(&mut self.nbr[..n * k3]);
         exec.run(n.div_ceil(BUILD_ROWS), &|t, _| {
@@ -276,6 +291,23 @@ impl<'a> KernelMap<'a> {
                 src.fill(i, row);
             }
         });
+        self.finish(n)
+    }
+
+    /// Accepts a filled map of `n` points once every entry is a point
+    /// (`< n`) or [`NONE`]: a [`Neighbors`] source built from other points
+    /// is an error here, not an out-of-bounds read in a convolution.
+    fn finish(&mut self, n: usize) -> Result<()> {
+        let k3 = self.k * self.k * self.k;
+        if let Some(at) = self.nbr[..n * k3].iter().position(|&j| j != NONE && j as usize >= n) {
+            self.n = 0;
+            return Err(Error::OutOfRange {
+                what: "kernel_map",
+                index: at / k3,
+                value: self.nbr[at] as usize,
+                limit: n,
+            });
+        }
         self.n = n;
         Ok(())
     }
@@ -389,5 +421,33 @@ mod tests {
                 assert_eq!(m.row(i)[o], want);
             }
         }
+    }
+
+    #[test]
+    fn bad_kernels_and_mismatched_tables_are_errors() {
+        let coords: std::vec::Vec<[u32; 3]> = (0..300u32).map(|i| [i % 7, (i / 7) % 6, i / 42]).collect();
+        let mut buf = vec![0u8; (CoordTable::plan(300).bytes() + KernelMap::plan(300, 3).bytes()) + 64];
+        let mut arena = Arena::new(&mut buf);
+        for k in [0, 2, 4, MAX_KERNEL + 2] {
+            let r = KernelMap::new(10, k, &mut arena).map(|_| ());
+            assert!(matches!(r, Err(Error::BadConfig { field: "kernel size", .. })), "k {k}: {r:?}");
+            let r = LexNeighbors::new(&[], &[], &[], k).map(|_| ());
+            assert!(matches!(r, Err(Error::BadConfig { field: "kernel size", .. })), "k {k}: {r:?}");
+        }
+        let mut t = CoordTable::new(300, &mut arena).unwrap();
+        let mut m = KernelMap::new(300, 3, &mut arena).unwrap();
+        t.build("c", &coords).unwrap();
+        // A table of 300 points with the first 100 of them.
+        let r = m.build(&coords[..100], &t, &Serial);
+        assert!(matches!(r, Err(Error::BadConfig { field: "kernel_map", .. })), "{r:?}");
+        // A neighbour source pointing past the points is refused after the fill.
+        let src = TableNeighbors { table: &t, coords: &coords[..100], k: 3 };
+        let r = m.build_from(&src, &Serial);
+        assert!(matches!(r, Err(Error::OutOfRange { what: "kernel_map", limit: 100, .. })), "{r:?}");
+        // A failed table build leaves nothing behind to be found.
+        let mut dup = coords.clone();
+        dup[200] = dup[3];
+        assert!(matches!(t.build("c", &dup), Err(Error::Duplicate { index: 200, .. })));
+        assert_eq!((t.len(), t.find(coords[3]), t.find(coords[299])), (0, NONE, NONE));
     }
 }

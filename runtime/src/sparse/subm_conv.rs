@@ -230,6 +230,7 @@ fn conv(
     us: &PerWorker<'_, u32>,
 ) -> Result<()> {
     let (k, cin, cout) = (w.k, w.cin, w.cout);
+    super::kernel_map::check_kernel(k)?;
     let n = nb.points();
     if nb.kernel() != k {
         return Err(Error::BadConfig { field: "subm_conv", reason: "kernel map and weights disagree on k" });
@@ -273,7 +274,7 @@ fn conv(
         _ => None,
     };
     let shared = SharedMut::new(&mut out[..n * cout]);
-    let failed = core::sync::atomic::AtomicBool::new(false);
+    let errors = kernels::TaskErrors::new();
     exec.run(n.div_ceil(ROWS), &|t, worker| {
         let r0 = t * ROWS;
         let rows = ROWS.min(n - r0);
@@ -298,14 +299,11 @@ fn conv(
             (ConvData::F16(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
             (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(x, pre, nb, w, q, scales, pts, &shared, f, i, u),
         };
-        if r.is_err() {
-            failed.store(true, core::sync::atomic::Ordering::Relaxed);
+        if let Err(e) = r {
+            errors.report(t, e);
         }
     });
-    if failed.load(core::sync::atomic::Ordering::Relaxed) {
-        return Err(Error::ShapeMismatch { what: "subm_conv.chunk", expected: 0, got: 0 });
-    }
-    Ok(())
+    errors.into_result()
 }
 
 /// Quantizes the `n` input rows (`cin` wide) per row into `xq` / `xs`
@@ -318,20 +316,16 @@ fn quantize_input(x: &[f32], n: usize, cin: usize, xq: &mut [i8], xs: &mut [f32]
         }
     }
     let (q, sc) = (SharedMut::new(&mut xq[..n * cin]), SharedMut::new(&mut xs[..n]));
-    let failed = core::sync::atomic::AtomicBool::new(false);
+    let errors = kernels::TaskErrors::new();
     exec.run(n.div_ceil(ROWS), &|t, _| {
         let (r0, m) = (t * ROWS, ROWS.min(n - t * ROWS));
         // SAFETY: rows r0 .. r0 + m of both buffers belong to this task.
         let (qr, sr) = unsafe { (q.part(r0 * cin, m * cin), sc.part(r0, m)) };
-        if kernels::quantize_rows(m, &x[r0 * cin..(r0 + m) * cin], cin, cin, qr, cin, sr).is_err() {
-            failed.store(true, core::sync::atomic::Ordering::Relaxed);
+        if let Err(e) = kernels::quantize_rows(m, &x[r0 * cin..(r0 + m) * cin], cin, cin, qr, cin, sr) {
+            errors.report(t, e);
         }
     });
-    if failed.into_inner() {
-        // Unreachable after the checks above (quantize_rows only checks lengths).
-        return Err(Error::ShapeMismatch { what: "subm_conv.x_q", expected: n * cin, got: xq.len() });
-    }
-    Ok(())
+    errors.into_result()
 }
 
 /// One GEMM into the shared output, rows `epi.c_rows`.

@@ -147,7 +147,8 @@ fn take_bn(t: &mut Tensors, module: &str) -> Result<(Vec<f32>, Vec<f32>)> {
     let (w, b, m, v) = (get("weight")?, get("bias")?, get("running_mean")?, get("running_var")?);
     let mut scale = w;
     let mut shift = b;
-    semradiff_runtime::nn::norm::fold_batch_norm(&mut scale, &mut shift, &m, &v);
+    semradiff_runtime::nn::norm::fold_batch_norm(&mut scale, &mut shift, &m, &v)
+        .map_err(|e| anyhow!("{module}: {e}"))?;
     Ok((scale, shift))
 }
 
