@@ -45,4 +45,16 @@ fn eval_prints_the_paper_table_and_writes_json() {
         assert_eq!(r["at"][1]["frames"], 3);
     }
     assert_eq!(std::fs::read_to_string(p("e.md")).unwrap().lines().count(), 7);
+    // Refused up front: a report over an input, bad thread counts.
+    let fails = |args: &[&str], want: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{args:?}: {err}");
+    };
+    let before = std::fs::read(p("m.srb")).unwrap();
+    let base = ["eval", "--model", &p("m.safetensors"), "--data", &p("seq"), "--edm-steps", "0"];
+    fails(&[&base[..], &["--int8", &p("m.srb"), "--json", &p("m.srb")]].concat(), "is one of the inputs");
+    assert_eq!(std::fs::read(p("m.srb")).unwrap(), before, "the blob is untouched");
+    fails(&[&base[..], &["--threads", "100000"]].concat(), "thread count in 1..=1024");
+    fails(&[&base[..], &["--edm-steps", "18446744073709551615"]].concat(), "error");
 }

@@ -5,6 +5,9 @@ use crate::error::{Error, Result};
 
 /// Largest K (frames accumulated) the runtime supports.
 pub const MAX_FRAMES: usize = 16;
+/// Largest `cfar.max_detections` (the paper's sensor has 2.8 M bins; its
+/// preset keeps 8 192 detections): bounds the detection buffers.
+pub const MAX_DETECTIONS: usize = 1 << 24;
 
 /// Optional second CA-CFAR pass across range (along azimuth); a cell is a
 /// detection only when it passes both.
@@ -100,8 +103,8 @@ impl PreprocessConfig {
         if !(c.pfa > 0.0 && c.pfa < 1.0) {
             return Err(Error::BadConfig { field: "cfar.pfa", reason: "must be in (0, 1)" });
         }
-        if c.max_detections == 0 {
-            return Err(Error::BadConfig { field: "cfar.max_detections", reason: "must be at least 1" });
+        if c.max_detections == 0 || c.max_detections > MAX_DETECTIONS {
+            return Err(Error::BadConfig { field: "cfar.max_detections", reason: "must be 1..=MAX_DETECTIONS (2^24)" });
         }
         if self.points_per_frame() == 0 || self.voxels_kept() == 0 {
             return Err(Error::BadConfig {
@@ -153,5 +156,11 @@ mod tests {
         let mut p = PreprocessConfig::tiny();
         p.cfar.max_detections = 0;
         assert!(p.validate().is_err());
+        // A huge cap would only size a huge buffer (2^40 aborted on allocation).
+        for (m, ok) in [(98_305, true), (MAX_DETECTIONS, true), (MAX_DETECTIONS + 1, false), (1 << 62, false)] {
+            p.cfar.max_detections = m;
+            let r = p.validate();
+            assert_eq!(r.is_ok(), ok, "{m}: {r:?}");
+        }
     }
 }

@@ -626,8 +626,11 @@ fn check_limits(l: &ModelLimits) -> Result<()> {
     if l.max_voxels == 0 {
         return Err(Error::BadConfig { field: "max_voxels", reason: "must be at least 1" });
     }
-    if l.threads == 0 {
-        return Err(Error::BadConfig { field: "threads", reason: "must be at least 1" });
+    if l.threads == 0 || l.threads > crate::ptv3::config::MAX_THREADS {
+        return Err(Error::BadConfig { field: "threads", reason: "must be 1..=MAX_THREADS (1024)" });
+    }
+    if l.max_edm_steps > super::sampler::MAX_EDM_STEPS {
+        return Err(Error::BadConfig { field: "max_edm_steps", reason: "at most MAX_EDM_STEPS (1000)" });
     }
     Ok(())
 }

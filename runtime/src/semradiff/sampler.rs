@@ -21,6 +21,9 @@ use crate::math;
 
 /// Largest number of sigmas a multi-step consistency sampler takes.
 pub const MAX_CONSISTENCY_STEPS: usize = 8;
+/// Most EDM Heun steps (`edm:N`; the paper's baseline is 40): bounds the
+/// sampler's schedule and so every plan built from it.
+pub const MAX_EDM_STEPS: usize = 1000;
 
 /// The network `F` of Stage II: `out = F(x_in; c_noise, C)` for L x S inputs
 /// (row-major), where `x_in = c_in x` is already scaled. The condition `C`
@@ -88,8 +91,8 @@ impl SamplerKind {
                 Ok(SamplerKind::Consistency(v))
             }
             ("edm", Some(a)) => match a.parse::<usize>() {
-                Ok(steps) if steps >= 1 => Ok(SamplerKind::EdmHeun { steps }),
-                _ => bad("edm:N needs a step count >= 1"),
+                Ok(steps) if (1..=MAX_EDM_STEPS).contains(&steps) => Ok(SamplerKind::EdmHeun { steps }),
+                _ => bad("edm:N needs 1 <= N <= 1000 steps"),
             },
             _ => bad("expected cd, cd:N, cd:S1,S2,... or edm:N"),
         }

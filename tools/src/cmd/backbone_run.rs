@@ -45,7 +45,7 @@ pub struct BackboneRunArgs {
     #[arg(long)]
     pub conv_layout: Option<Layout>,
     /// Worker threads (results are identical for any value).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
 }
 

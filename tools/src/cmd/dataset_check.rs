@@ -63,7 +63,7 @@ pub struct BuildArgs {
     #[arg(long)]
     pub no_lidar: bool,
     /// Pre-processing worker threads (results are identical for any value).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Replace a non-empty --out.
     #[arg(long)]

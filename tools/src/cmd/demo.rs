@@ -46,7 +46,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 0)]
     pub edm_steps: usize,
     /// Worker threads.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
 }
 

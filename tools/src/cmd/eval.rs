@@ -45,7 +45,7 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Worker threads.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Write the rows as JSON.
     #[arg(long, value_name = "REPORT.json")]
@@ -173,6 +173,17 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
 
 /// Runs the command.
 pub fn run(a: &EvalArgs) -> Result<()> {
+    // A report path that is one of the inputs would overwrite it.
+    let inputs = [Some(&a.model), a.int8.as_ref()];
+    for (flag, out) in [("--json", &a.json), ("--markdown", &a.markdown)] {
+        let Some(out) = out else { continue };
+        let Ok(o) = out.canonicalize() else { continue }; // a new file
+        let is_input = inputs.iter().flatten().any(|i| i.canonicalize().is_ok_and(|i| i == o));
+        let in_data = a.data.canonicalize().is_ok_and(|d| o.starts_with(d));
+        if is_input || in_data {
+            bail!("{flag} {} is one of the inputs (the model, the blob or a file of the sequence)", out.display());
+        }
+    }
     let rows = evaluate_rows(a)?;
     let md = markdown(&rows);
     println!("{} scored frame(s) of {}\n", rows[0].at[0].frames, a.data.display());

@@ -30,7 +30,7 @@ pub struct MemArgs {
     #[arg(long, value_name = "paper|tiny|FILE.json")]
     pub sensor: Option<String>,
     /// Worker threads the arena is planned for (per-worker scratch).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Weight precision to plan for (default: the model's own; an int8 blob
     /// is int8, an f16 blob f16).

@@ -16,6 +16,25 @@ pub mod simulate;
 
 use clap::{Parser, Subcommand};
 
+/// Most worker threads a command accepts (the runtime's `MAX_THREADS`).
+pub const MAX_THREADS: usize = semradiff_runtime::ptv3::config::MAX_THREADS;
+
+/// `--threads`: an integer in `1..=MAX_THREADS`.
+pub fn threads_arg(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (1..=MAX_THREADS).contains(&n) => Ok(n),
+        _ => Err(format!("expected a thread count in 1..={MAX_THREADS}, got `{s}`")),
+    }
+}
+
+/// A finite number (thresholds: NaN or infinity would disable a gate).
+pub fn finite_arg(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        _ => Err(format!("expected a finite number, got `{s}`")),
+    }
+}
+
 /// `semradiff`: the Sem-RaDiff radar pipeline on files.
 #[derive(Debug, Parser)]
 #[command(name = "semradiff", version, about = "Sem-RaDiff radar perception on files", long_about = None)]

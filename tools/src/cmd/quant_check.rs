@@ -44,16 +44,16 @@ pub struct QuantCheckArgs {
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Worker threads.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Write the report as JSON here.
     #[arg(long, value_name = "REPORT.json")]
     pub json: Option<PathBuf>,
     /// Fail when mIoU at 0.5 m drops by more than this many points (percent).
-    #[arg(long)]
+    #[arg(long, value_parser = super::finite_arg)]
     pub max_miou_drop: Option<f64>,
     /// Fail when the final label agreement on shared voxels is below this (percent).
-    #[arg(long)]
+    #[arg(long, value_parser = super::finite_arg)]
     pub min_label_agreement: Option<f64>,
 }
 

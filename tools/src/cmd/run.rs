@@ -44,7 +44,7 @@ pub struct RunArgs {
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
     /// Worker threads (results are identical for any value).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Only the first N frames.
     #[arg(long)]

@@ -193,5 +193,9 @@ mod tests {
         }
         assert_eq!(SamplerKind::parse("cd:2", &cfg.sigma).unwrap().evaluations(), 2);
         assert_eq!(SamplerKind::parse("edm:40", &cfg.sigma).unwrap().evaluations(), 79);
+        assert!(SamplerKind::parse("edm:1000", &cfg.sigma).is_ok());
+        for bad in ["edm:0", "edm:1001", "edm:18446744073709551615", "edm:99999999999999999999"] {
+            assert!(SamplerKind::parse(bad, &cfg.sigma).is_err(), "{bad}");
+        }
     }
 }
