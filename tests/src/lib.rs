@@ -5,9 +5,11 @@
 //! [`generated::GeneratedWeights`] of tools/reference/GENERATED_WEIGHTS.md,
 //! a Pointcept-kwargs JSON reader ([`config_json`]) and the golden-file
 //! comparison ([`golden`]), and one backbone forward in a chosen precision
-//! ([`backbone_run`]).
+//! ([`backbone_run`]), and a counting global allocator
+//! ([`counting_alloc`]).
 
 pub mod backbone_run;
+pub mod counting_alloc;
 pub mod golden;
 
 pub use semradiff_tools::model_io::generated;

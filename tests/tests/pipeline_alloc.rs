@@ -9,36 +9,9 @@ use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::semradiff::model::{InferOptions, ModelConfig, ModelLimits};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
 use semradiff_runtime::Arena;
+use semradiff_tests::counting_alloc::{allocations_during, Counting};
 use semradiff_tests::generated::GeneratedWeights;
 use semradiff_tools::sim::{SimConfig, Simulator};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
-struct Counting;
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards every call to the system allocator unchanged.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::SeqCst) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::SeqCst) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -57,16 +30,15 @@ fn frames_and_inference_never_allocate_after_new() {
         let mut arena = Arena::new(&mut buf);
         let mut pipe = Pipeline::new(&cfg, &limits, &weights, &mut arena).unwrap();
         let opts = InferOptions { seed: 1, sampler: None, clock: None };
-        ALLOCS.store(0, Ordering::SeqCst);
-        COUNTING.store(true, Ordering::SeqCst);
-        let mut result = Ok(());
-        for (cube, pose) in cubes.iter().zip(&sim.poses) {
-            result = result.and_then(|_| pipe.push_frame(cube, pose).map(|_| ()));
-        }
-        let stats = result.and_then(|_| pipe.infer(&opts, exec));
-        COUNTING.store(false, Ordering::SeqCst);
+        let (stats, allocs) = allocations_during(|| {
+            let mut result = Ok(());
+            for (cube, pose) in cubes.iter().zip(&sim.poses) {
+                result = result.and_then(|_| pipe.push_frame(cube, pose).map(|_| ()));
+            }
+            result.and_then(|_| pipe.infer(&opts, exec))
+        });
         let stats = stats.unwrap();
         assert!(stats.model.m > 100, "M = {}", stats.model.m);
-        assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "{} worker(s)", exec.workers());
+        assert_eq!(allocs, 0, "{} worker(s)", exec.workers());
     }
 }

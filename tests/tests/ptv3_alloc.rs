@@ -7,36 +7,9 @@
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Precision, Ptv3Config};
 use semradiff_runtime::Arena;
+use semradiff_tests::counting_alloc::{allocations_during, Counting};
 use semradiff_tests::golden_path;
 use semradiff_tests::safetensors_source::SafetensorsSource;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
-struct Counting;
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: forwards every call to the system allocator unchanged.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, l: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::SeqCst) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(l) }
-    }
-    unsafe fn dealloc(&self, p: *mut u8, l: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(p, l) }
-    }
-    unsafe fn realloc(&self, p: *mut u8, l: Layout, n: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::SeqCst) {
-            ALLOCS.fetch_add(1, Ordering::SeqCst);
-        }
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(p, l, n) }
-    }
-}
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -63,12 +36,9 @@ fn forward_never_allocates() {
         let mut out = vec![0.0; coords.len() * 16];
         for exec in execs {
             bb.forward(&coords, &feat, &mut out, exec).unwrap(); // warm-up
-            ALLOCS.store(0, Ordering::SeqCst);
-            COUNTING.store(true, Ordering::SeqCst);
-            let r = bb.forward(&coords, &feat, &mut out, exec);
-            COUNTING.store(false, Ordering::SeqCst);
+            let (r, allocs) = allocations_during(|| bb.forward(&coords, &feat, &mut out, exec));
             r.unwrap();
-            assert_eq!(ALLOCS.load(Ordering::SeqCst), 0, "{precision:?}, {} worker(s)", exec.workers());
+            assert_eq!(allocs, 0, "{precision:?}, {} worker(s)", exec.workers());
         }
     }
 }
