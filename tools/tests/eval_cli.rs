@@ -56,5 +56,6 @@ fn eval_prints_the_paper_table_and_writes_json() {
     fails(&[&base[..], &["--int8", &p("m.srb"), "--json", &p("m.srb")]].concat(), "is one of the inputs");
     assert_eq!(std::fs::read(p("m.srb")).unwrap(), before, "the blob is untouched");
     fails(&[&base[..], &["--threads", "100000"]].concat(), "thread count in 1..=1024");
+    fails(&[&base[..], &["--int8", &p("m.safetensors")]].concat(), "not an int8 blob");
     fails(&[&base[..], &["--edm-steps", "18446744073709551615"]].concat(), "error");
 }

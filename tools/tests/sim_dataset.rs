@@ -3,7 +3,7 @@
 //! the command line.
 
 mod common;
-use common::{dir_files, semradiff};
+use common::{dir_files, p, semradiff};
 use semradiff_runtime::radar::pose::Transform;
 use semradiff_tools::cmd::simulate::write_sequence;
 use semradiff_tools::dataset::{self, check, CubeDtype, FrameData, Sequence};
@@ -103,6 +103,13 @@ fn simulate_check_render_from_the_command_line() {
     // Refuses to overwrite without --force.
     let again = semradiff(&["simulate", "--preset", "tiny", "--frames", "2", "--out", d]);
     assert!(!again.status.success());
+    // A reference SNR that is not a finite, physical level is a usage error
+    // (NaN used to be written as `null`, which no reader accepts).
+    let other = tmp.path().join("other");
+    for db in ["nan", "inf", "1e30", "-200"] {
+        let o = semradiff(&["simulate", "--preset", "tiny", "--frames", "1", "--snr-ref-db", db, "--out", p(&other)]);
+        assert!(!o.status.success() && !other.exists(), "{db}: {}", String::from_utf8_lossy(&o.stderr));
+    }
     let out = semradiff(&["render", d, "--frame", "3"]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let png_path = dir.join("render").join("000003.png");
@@ -137,4 +144,39 @@ fn check_reports_broken_directories() {
     assert_eq!(rep.frames_ok, 0);
     assert!(rep.errors.iter().any(|e| e.contains("lidar_label[0] = 9")), "{:?}", rep.errors);
     assert!(rep.errors.iter().any(|e| e.contains("frame 1")), "{:?}", rep.errors);
+}
+
+#[test]
+fn frames_are_checked_against_the_sequence_before_use() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    std::fs::create_dir(&dir).unwrap();
+    write_sequence(&tiny(3, 3), &dir, CubeDtype::F32, 2, false).unwrap();
+    let seq = Sequence::open(&dir).unwrap();
+    for i in 0..3 {
+        seq.frame_checked(i, true).unwrap();
+    }
+    let err = |seq: &Sequence, i: usize, truth: bool| format!("{:#}", seq.frame_checked(i, truth).unwrap_err());
+    // Ground-truth problems stop what scores against it, not a plain run.
+    let mut f = seq.frame(1).unwrap();
+    f.lidar_label[0] = 200;
+    *f.cfar_flat.last_mut().unwrap() = u32::MAX;
+    dataset::write_frame(&dir, 1, &f, CubeDtype::F32).unwrap();
+    let e = err(&seq, 1, true);
+    assert!(e.contains("frame 1 (000001.safetensors)") && e.contains("lidar_label[0] = 200"), "{e}");
+    assert!(e.contains("beyond the cube"), "{e}");
+    seq.frame_checked(1, false).unwrap();
+    // A cube of another shape than the sensor's stops everything.
+    let mut g = seq.frame(2).unwrap();
+    g.shape = [g.shape[2], g.shape[1], g.shape[0]];
+    dataset::write_frame(&dir, 2, &g, CubeDtype::F32).unwrap();
+    assert!(err(&seq, 2, false).contains("cube shape"), "{}", err(&seq, 2, false));
+    // A duplicated pose line shifts the later poses: caught by the timestamps.
+    let poses = std::fs::read_to_string(dir.join("poses.tum")).unwrap();
+    let lines: Vec<&str> = poses.lines().filter(|l| !l.starts_with('#') && !l.trim().is_empty()).collect();
+    let shifted = [lines[0], lines[0], lines[1]].join("\n") + "\n";
+    std::fs::write(dir.join("poses.tum"), shifted).unwrap();
+    let seq = Sequence::open(&dir).unwrap();
+    seq.frame_checked(0, false).unwrap();
+    assert!(err(&seq, 1, false).contains("differs from its pose's"), "{}", err(&seq, 1, false));
 }

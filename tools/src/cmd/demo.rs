@@ -142,7 +142,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let seq = Sequence::open(&seq_dir)?;
     let first = seq.len().saturating_sub(3).max(m.config().preprocess.frames.min(seq.len()) - 1);
     for i in first..seq.len() {
-        let frame = seq.frame(i)?;
+        let frame = seq.frame_checked(i, true)?;
         let (_, ply) = crate::io::ply::read(&a.out.join("points").join(format!("{i:06}.ply")))
             .with_context(|| format!("reading the points of frame {i}"))?;
         let (xyz, labels) = ply_points(&ply)?;

@@ -14,6 +14,7 @@ use crate::model_io::ModelFile;
 use anyhow::{bail, Context, Result};
 use clap::Args;
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
+use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::semradiff::model::{InferOptions, ModelLimits};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
 use semradiff_runtime::semradiff::sampler::SamplerKind;
@@ -90,6 +91,15 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         bail!("the model was configured for another sensor or grid than {}", a.data.display());
     }
     let int8 = a.int8.as_ref().map(|p| ModelFile::open(p)).transpose()?;
+    if let (Some(p), Some(m)) = (&a.int8, &int8) {
+        if m.precision() != Precision::Int8 {
+            bail!(
+                "--int8 {}: a {} model, not an int8 blob (semradiff export --dtype int8)",
+                p.display(),
+                m.precision().name()
+            );
+        }
+    }
     let limits = ModelLimits {
         max_voxels: cfg.max_voxels(),
         threads: a.threads,
@@ -124,7 +134,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let sensor = cfg.preprocess.sensor;
     let mut scored = 0;
     for i in 0..frames {
-        let f = seq.frame(i).with_context(|| format!("frame {i}"))?;
+        let f = seq.frame_checked(i, true)?;
         let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
         pipe.push_frame(&f.cube, pose).with_context(|| format!("frame {i}"))?;
         if let Some(p) = pipe8.as_mut() {

@@ -214,7 +214,7 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     let mut metrics: [[Vec<Metrics>; 2]; 2] = Default::default();
     let s = cfg.classes;
     for i in 0..frames {
-        let frame = seq.frame(i).with_context(|| format!("frame {i}"))?;
+        let frame = seq.frame_checked(i, true)?;
         let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
         pa.push_frame(&frame.cube, pose).with_context(|| format!("frame {i}"))?;
         // Reference run: keep every stage's activations of the last evaluation.

@@ -43,7 +43,7 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     };
     let sensor = seq.meta.preprocess().sensor;
     for i in frames {
-        let frame = seq.frame(i)?;
+        let frame = seq.frame_checked(i, true)?;
         let det = detection_points(&sensor, &frame.cfar_flat);
         let c = Counts::of(&det, &frame.lidar_xyz, 0.5);
         let info = RenderInfo {

@@ -159,7 +159,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let mut records = Vec::with_capacity(frames);
     let started = Instant::now();
     for i in 0..frames {
-        let frame = seq.frame(i).with_context(|| format!("frame {i}"))?;
+        let frame = seq.frame_checked(i, false)?;
         let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
         let t0 = now_ns();
         pipe.push_frame(&frame.cube, pose).with_context(|| format!("frame {i}"))?;

@@ -49,7 +49,7 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub force: bool,
     /// SNR of a 1 m^2 target at 10 m on boresight [default: 45 dB].
-    #[arg(long, value_name = "DB")]
+    #[arg(long, value_name = "DB", allow_hyphen_values = true, value_parser = super::finite_arg)]
     pub snr_ref_db: Option<f64>,
     /// No receiver noise (for calibration).
     #[arg(long)]
@@ -70,6 +70,10 @@ impl SimulateArgs {
         }
         let mut cfg = SimConfig::preset(&self.preset, self.seed, self.frames)?;
         if let Some(db) = self.snr_ref_db {
+            // Beyond about +-150 dB the cube is pure noise or overflows f32.
+            if !(-150.0..=150.0).contains(&db) {
+                bail!("--snr-ref-db {db}: expected -150..=150 dB");
+            }
             cfg.radar.snr_ref_db = db;
         }
         cfg.radar.noise = !self.no_noise;

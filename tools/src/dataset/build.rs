@@ -308,7 +308,7 @@ pub fn build_into(
         fine_per_class: [0; CLASSES],
     };
     for i in 0..seq.len() {
-        let frame = seq.frame(i).with_context(|| format!("frame {i}"))?;
+        let frame = seq.frame_checked(i, true)?;
         let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
         pfa.push_frame(&frame.cube, pose).with_context(|| format!("frame {i}"))?;
         let input = pfa.accumulate().with_context(|| format!("frame {i}"))?;

@@ -272,7 +272,11 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
 }
 
 /// Per-frame structural checks.
-fn frame_errors(f: &FrameData, sensor: &SensorGeometry, fov: &semradiff_runtime::radar::sensor::Fov) -> Vec<String> {
+pub(crate) fn frame_errors(
+    f: &FrameData,
+    sensor: &SensorGeometry,
+    fov: &semradiff_runtime::radar::sensor::Fov,
+) -> Vec<String> {
     let mut e = Vec::new();
     if f.shape != sensor.shape() {
         e.push(format!("cube shape {:?}, expected {:?}", f.shape, sensor.shape()));

@@ -271,6 +271,31 @@ impl Sequence {
         decode_frame(&bytes).with_context(|| format!("decoding {}", path.display()))
     }
 
+    /// Reads frame `i` and checks it against the sequence before use: the
+    /// cube's shape is the sensor's and its timestamp is its pose's (a
+    /// duplicated or missing pose line would shift every later pose); with
+    /// `truth`, also what `dataset check` requires of the ground truth and
+    /// the CFAR detections (labels 1..=4, finite points inside the FOV,
+    /// strictly ascending in-range `cfar_flat`). The error names the frame,
+    /// its file and every problem.
+    pub fn frame_checked(&self, i: usize, truth: bool) -> Result<FrameData> {
+        let frame = self.frame(i)?;
+        let sensor = self.meta.preprocess().sensor;
+        sensor.validate().map_err(|e| anyhow::anyhow!("sequence.json: sensor: {e}"))?;
+        let mut problems = check::frame_errors(&frame, &sensor, &sensor.fov());
+        if !truth && frame.shape == sensor.shape() {
+            problems.clear();
+        }
+        if let Some((t, _)) = self.poses.get(i) {
+            if (t - frame.timestamp).abs() > 1e-6 {
+                problems
+                    .push(format!("timestamp {} differs from its pose's {t} ({})", frame.timestamp, self.meta.poses));
+            }
+        }
+        ensure!(problems.is_empty(), "frame {i} ({}): {}", self.meta.frame_files[i], problems.join("; "));
+        Ok(frame)
+    }
+
     /// Recorded pose of frame `i`.
     pub fn pose(&self, i: usize) -> Option<&Pose> {
         self.poses.get(i).map(|(_, p)| p)
