@@ -248,3 +248,50 @@ fn both_networks_share_one_set_of_working_buffers() {
     s1.swap_work(&mut s2);
     s1.forward(&uniq, &feat1, &mut out1, &Serial).unwrap();
 }
+
+/// Generated weights with every value of one tensor replaced.
+struct Overridden<'a> {
+    inner: &'a GeneratedWeights,
+    name: &'static str,
+    value: f32,
+}
+
+impl semradiff_runtime::ptv3::WeightSource for Overridden<'_> {
+    fn dims(&self, name: &str) -> Option<semradiff_runtime::ptv3::weights::Dims> {
+        self.inner.dims(name)
+    }
+    fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
+        self.inner.read(name, out)?;
+        if name == self.name {
+            out.fill(self.value);
+        }
+        Ok(())
+    }
+    fn visit_names(&self, f: &mut dyn FnMut(&str)) {
+        self.inner.visit_names(f)
+    }
+}
+
+#[test]
+fn overflowing_weights_are_an_error_not_an_empty_cloud() {
+    // Finite weights whose products overflow would make every logit NaN,
+    // and argmax would call every voxel free (N = 0, no error).
+    let cfg = ModelConfig::preset("tiny").unwrap();
+    let limits = ModelLimits { max_edm_steps: 2, ..ModelLimits::for_config(&cfg, 1) };
+    let w = weights(&cfg);
+    let (cubes, poses) = sequence();
+    for (name, what) in
+        [("stage1.sem_head.weight", "stage1.sem_head output"), ("stage2.out_head.weight", "stage2.out_head output")]
+    {
+        let src = Overridden { inner: &w, name, value: 3e38 };
+        let mut buf = vec![0u8; Pipeline::plan(&cfg, &limits).unwrap().bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut pipe = Pipeline::new(&cfg, &limits, &src, &mut arena).unwrap();
+        for (c, p) in cubes.iter().zip(poses) {
+            pipe.push_frame(c, p).unwrap();
+        }
+        let r = pipe.infer(&InferOptions { seed: 1, sampler: None, clock: None }, &Serial);
+        assert!(matches!(r, Err(Error::BadValue { what: w, .. }) if w == what), "{name}: {r:?}");
+        assert!(pipe.points().is_empty(), "no stale points after the error");
+    }
+}

@@ -164,3 +164,27 @@ fn export_reports_every_bad_tensor_and_honours_prefixes() {
     let e = err(&semradiff(&["export", "--weights", p(&w), "--dtype", "f32", "--out", p(&out)]));
     assert!(e.contains("Missing stage1.backbone.embedding.stem.conv.weight"), "{e}");
 }
+
+#[test]
+fn outputs_never_replace_an_input_or_leave_a_partial_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let m = dir.path().join("m.safetensors");
+    ok(&semradiff(&["init-model", "--preset", "tiny", "--out", p(&m)]));
+    let before = std::fs::read(&m).unwrap();
+    let e = err(&semradiff(&["export", "--weights", p(&m), "--dtype", "f32", "--out", p(&m), "--force"]));
+    assert!(e.contains("is one of the inputs"), "{e}");
+    assert_eq!(std::fs::read(&m).unwrap(), before);
+    // A directory where the output file should go: refused, nothing left over.
+    let d = dir.path().join("d");
+    std::fs::create_dir(&d).unwrap();
+    for args in [
+        vec!["init-model", "--preset", "tiny", "--force", "--out", p(&d)],
+        vec!["export", "--weights", p(&m), "--dtype", "int8", "--force", "--out", p(&d)],
+    ] {
+        let e = err(&semradiff(&args));
+        assert!(e.contains("is a directory"), "{args:?}: {e}");
+    }
+    let names: Vec<String> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert!(names.iter().all(|n| !n.contains("partial")), "{names:?}");
+}

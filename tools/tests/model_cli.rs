@@ -141,6 +141,16 @@ fn model_files_reject_unknown_tensors_and_configs() {
         &mut semradiff_runtime::Arena::new(&mut buf),
     );
     assert!(matches!(r, Err(semradiff_runtime::Error::WeightMismatch { extra: 1, missing: 0, .. })), "{r:?}");
+    // The command line names the tensor (the runtime's error only counts it).
+    let e = semradiff_tools::model_io::file::explain_load_error(r.err().unwrap(), &cfg, &f).to_string();
+    assert!(e.contains("unexpected: stage2.backbone.enc.enc0.block0.extra.weight [2]"), "{e}");
+    assert!(!e.contains("stage1.*"), "stage I has no problem: {e}");
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_semradiff"))
+        .args(["mem", "--model", path.to_str().unwrap(), "--measure"])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("block0.extra.weight"), "{err}");
 }
 
 #[test]

@@ -446,7 +446,7 @@ impl<'a> Model<'a> {
         }
         let t2 = tick();
         stats.stage2_ticks = t2.wrapping_sub(t1);
-        self.output();
+        self.output()?;
         stats.n = self.n;
         stats.output_ticks = tick().wrapping_sub(t2);
         Ok(stats)
@@ -462,7 +462,7 @@ impl<'a> Model<'a> {
         }
         check_finite("noise", z)?;
         let evals = self.run_sampler(kind, 0, Some(z), exec, &mut |_| {})?;
-        self.output();
+        self.output()?;
         Ok(evals)
     }
 
@@ -536,6 +536,12 @@ impl<'a> Model<'a> {
         })?;
         self.stage1.head(HeadKind::Struct, hidden, &mut self.struct_mask[..m], exec)?;
         self.stage1.head(HeadKind::Sem, hidden, &mut self.logits[..m * s], exec)?;
+        // Finite inputs and weights can still overflow to NaN / infinity
+        // (e.g. a weight of 3e38); argmax would then silently call every
+        // voxel free.
+        self.m = 0;
+        check_finite("stage1.struct_head output", &self.struct_mask[..m])?;
+        check_finite("stage1.sem_head output", &self.logits[..m * s])?;
         self.m = m;
         let mut l = 0;
         let denom = (s - 1) as f32;
@@ -607,8 +613,10 @@ impl<'a> Model<'a> {
         }
     }
 
-    fn output(&mut self) {
+    fn output(&mut self) -> Result<()> {
         let s = self.cfg.classes;
+        self.n = 0;
+        check_finite("stage2.out_head output", &self.x0[..self.l * s])?;
         let grid = self.cfg.preprocess.grid;
         let mut n = 0;
         for (row, &c) in self.x0[..self.l * s].chunks_exact(s).zip(self.coords[..self.l].iter()) {
@@ -619,6 +627,7 @@ impl<'a> Model<'a> {
             }
         }
         self.n = n;
+        Ok(())
     }
 }
 

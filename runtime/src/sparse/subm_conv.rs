@@ -348,12 +348,20 @@ fn gemm_into<E: kernels::PanelElem>(
 
 /// The im2col rows of a chunk: row `r` holds the `k^3` neighbours of
 /// `pts[r]` (`cin` values each, zeros where a neighbour is absent).
-fn im2col_rows(x: &[f32], nb: &dyn Neighbors, w: &ConvWeights<'_>, pts: &[u32], g: &mut [f32], u: &mut [u32]) {
+fn im2col_rows(
+    x: &[f32],
+    nb: &dyn Neighbors,
+    w: &ConvWeights<'_>,
+    pts: &[u32],
+    g: &mut [f32],
+    u: &mut [u32],
+) -> Result<()> {
     let (k, cin) = (w.k, w.cin);
     let k3 = k * k * k;
     let width = k3 * cin;
     let nbrs = &mut u[..pts.len() * k3];
     nb.fill_chunk(pts, nbrs);
+    check_neighbours(nbrs, nb.points())?;
     for (r, nbr) in nbrs.chunks_exact(k3).enumerate() {
         let row = &mut g[r * width..(r + 1) * width];
         for (o, &j) in nbr.iter().enumerate() {
@@ -364,6 +372,19 @@ fn im2col_rows(x: &[f32], nb: &dyn Neighbors, w: &ConvWeights<'_>, pts: &[u32], 
                 dst.copy_from_slice(&x[j as usize * cin..(j as usize + 1) * cin]);
             }
         }
+    }
+    Ok(())
+}
+
+/// Every neighbour a [`Neighbors`] source gave is a point (`< n`) or
+/// [`NONE`]; a source built from other points (e.g. a `TableNeighbors`
+/// with another level's table) is an error, not an out-of-bounds read.
+fn check_neighbours(nbrs: &[u32], n: usize) -> Result<()> {
+    match nbrs.iter().position(|&j| j != NONE && j as usize >= n) {
+        Some(at) => {
+            Err(Error::OutOfRange { what: "subm_conv neighbour", index: at, value: nbrs[at] as usize, limit: n })
+        }
+        None => Ok(()),
     }
 }
 
@@ -382,7 +403,7 @@ fn chunk_im2col<E: kernels::PanelElem>(
     let width = k * k * k * cin;
     let rows = pts.len();
     let (g, gs) = f.split_at_mut(ROWS * width);
-    im2col_rows(x, nb, w, pts, g, u);
+    im2col_rows(x, nb, w, pts, g, u)?;
     let pm = PackedMatrix { data: packed, n: cout, k: width };
     let a = MatA { data: &g[..rows * width], ld: width, trans: false, rows: None };
     let epi = Epilogue { bias: w.bias, accumulate: false, c_rows: Some(pts), row_scale: None };
@@ -429,20 +450,19 @@ fn offset_order(k3: usize) -> impl Iterator<Item = usize> {
     (center..center + 1).chain(0..center).chain(center + 1..k3)
 }
 
+/// `(k3, centre offset, neighbour table, src pairs, dst pairs)` of a chunk.
+type ChunkNeighbours<'u> = (usize, usize, &'u [u32], &'u mut [u32], &'u mut [u32]);
+
 /// Splits the task's `u32` scratch into the chunk's neighbour table (filled,
 /// `pts.len() x k3`) and the `src` / `dst` pair lists of one offset; returns
 /// `(k3, centre offset, nbrs, src, dst)`.
-fn chunk_neighbors<'u>(
-    nb: &dyn Neighbors,
-    k: usize,
-    pts: &[u32],
-    u: &'u mut [u32],
-) -> (usize, usize, &'u [u32], &'u mut [u32], &'u mut [u32]) {
+fn chunk_neighbors<'u>(nb: &dyn Neighbors, k: usize, pts: &[u32], u: &'u mut [u32]) -> Result<ChunkNeighbours<'u>> {
     let k3 = k * k * k;
     let (nbrs, rest) = u.split_at_mut(ROWS * k3);
     let (src, dst) = rest.split_at_mut(ROWS);
     nb.fill_chunk(pts, &mut nbrs[..pts.len() * k3]);
-    (k3, k3 / 2, nbrs, src, dst)
+    check_neighbours(&nbrs[..pts.len() * k3], nb.points())?;
+    Ok((k3, k3 / 2, nbrs, src, dst))
 }
 
 /// [`chunk_offsets`] with int8 weights: per offset the neighbour rows are
@@ -466,7 +486,7 @@ fn chunk_offsets_i8(
     u: &mut [u32],
 ) -> Result<()> {
     let (cin, cout) = (w.cin, w.cout);
-    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
+    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u)?;
     let (g, f) = f.split_at_mut(ROWS * cin);
     let (gs, t) = f.split_at_mut(ROWS);
     let per = kernels::packed_i8_len(cout, cin);
@@ -528,7 +548,7 @@ fn chunk_offsets<E: kernels::PanelElem>(
     u: &mut [u32],
 ) -> Result<()> {
     let (cin, cout) = (w.cin, w.cout);
-    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u);
+    let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u)?;
     let per = kernels::packed_len(cout, cin);
     for o in offset_order(k3) {
         let pm = PackedMatrix { data: &packed[o * per..(o + 1) * per], n: cout, k: cin };
@@ -720,6 +740,37 @@ mod tests {
             }
         }
         coords
+    }
+
+    #[test]
+    fn neighbours_of_other_points_and_bad_kernels_are_errors() {
+        // A table of 40 points handed over with the first 10 of them: its
+        // neighbours index past `x`; both conv paths (im2col for small cin,
+        // per offset for large) refuse instead of reading out of bounds.
+        let mut seed = 7u64;
+        let coords = random_box(&mut seed, [6, 6, 6], 0.0);
+        let n = coords.len();
+        assert!(n > 40);
+        let mut buf = vec![0u8; CoordTable::plan(n).bytes() + 64];
+        let mut arena = Arena::new(&mut buf);
+        let mut table = CoordTable::new(n, &mut arena).unwrap();
+        table.build("c", &coords).unwrap();
+        for (k, cin, cout) in [(3usize, 2usize, 4usize), (3, 64, 8), (2, 2, 4)] {
+            let packed = vec![0.0f32; packed_len(k, cin, cout)];
+            let w = ConvWeights { packed: ConvData::F32(&packed), bias: None, k, cin, cout };
+            let mut f = vec![0.0; scratch_f32(k, cin, cout)];
+            let mut u = vec![0u32; scratch_u32(k)];
+            let (fs, is, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut [], 1), PerWorker::new(&mut u, 1));
+            let few = &coords[..10];
+            let hash = TableNeighbors { table: &table, coords: few, k };
+            let (x, mut out) = (vec![1.0f32; 10 * cin], vec![0.0f32; 10 * cout]);
+            let r = subm_conv(&x, &hash, &w, &mut out, &Serial, &fs, &is, &us);
+            if k == 2 {
+                assert!(matches!(r, Err(Error::BadConfig { field: "kernel size", .. })), "{r:?}");
+            } else {
+                assert!(matches!(r, Err(Error::OutOfRange { what: "subm_conv neighbour", limit: 10, .. })), "{r:?}");
+            }
+        }
     }
 
     #[test]

@@ -120,9 +120,7 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
         }
     }
     let bytes = safetensors::serialize(tensors, None)?;
-    let tmp = a.out.with_extension("partial");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    crate::io::out_dir::write_file_atomic(&a.out, &bytes)?;
     println!(
         "{} points -> {} x {} features; {} stages; arena {:.1} MiB; wrote {}",
         coords.len(),

@@ -10,6 +10,7 @@ use crate::dataset::check::detection_points;
 use crate::dataset::Sequence;
 use crate::eval::metrics::{evaluate, geometric, Metrics, CLASSES};
 use crate::eval::table::{markdown, summarize, Row, TAUS};
+use crate::model_io::file::explain_load_error;
 use crate::model_io::ModelFile;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -109,14 +110,20 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let bytes = Pipeline::plan(&cfg, &limits)?.bytes_unaligned();
     let mut buf = vec![0u8; bytes];
     let mut arena = Arena::new(&mut buf);
-    let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena).context("loading --model")?;
+    let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena)
+        .map_err(|e| explain_load_error(e, &cfg, &model))
+        .context("loading --model")?;
     // An int8 blob runs on the int8 kernels.
     let limits8 = ModelLimits { precision: int8.as_ref().map_or(limits.precision, |m| m.precision()), ..limits };
     let bytes8 = if int8.is_some() { Pipeline::plan(&cfg, &limits8)?.bytes_unaligned() } else { 0 };
     let mut buf8 = vec![0u8; bytes8];
     let mut arena8 = Arena::new(&mut buf8);
     let mut pipe8 = match &int8 {
-        Some(m) => Some(Pipeline::new(&cfg, &limits8, m, &mut arena8).context("loading --int8")?),
+        Some(m) => Some(
+            Pipeline::new(&cfg, &limits8, m, &mut arena8)
+                .map_err(|e| explain_load_error(e, &cfg, m))
+                .context("loading --int8")?,
+        ),
         None => None,
     };
     let pool;

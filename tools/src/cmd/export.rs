@@ -57,6 +57,10 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     if a.out.exists() && !a.force {
         bail!("{} exists (use --force to replace it)", a.out.display());
     }
+    let same = |p: &std::path::Path| a.out.canonicalize().ok().is_some_and(|o| p.canonicalize().is_ok_and(|p| p == o));
+    if same(&a.weights) || a.config.as_deref().is_some_and(same) {
+        bail!("--out {} is one of the inputs (even --force never replaces them)", a.out.display());
+    }
     let src = SafetensorsSource::open(&a.weights).map_err(|e| anyhow!(e)).context("--weights")?;
     let parsed = match &a.config {
         Some(p) => {
@@ -86,9 +90,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         preset: parsed.preset.clone(),
     };
     let report = export(&src, &parsed.config, &opts).with_context(|| format!("exporting {}", a.weights.display()))?;
-    let tmp = a.out.with_extension("partial");
-    std::fs::write(&tmp, &report.blob).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, &a.out).with_context(|| format!("writing {}", a.out.display()))?;
+    crate::io::out_dir::write_file_atomic(&a.out, &report.blob)?;
     if !a.quiet {
         println!("{:<64} {:>22} {:>5} {:>10} {:>12}", "tensor", "shape", "dtype", "bytes", "max |err|");
         for t in &report.tensors {

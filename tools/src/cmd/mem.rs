@@ -3,6 +3,7 @@
 //! one frame and prints the arena high-water mark next to the plan.
 
 use crate::io::sensor_json;
+use crate::model_io::file::explain_load_error;
 use crate::model_io::generated::GeneratedWeights;
 use crate::model_io::ModelFile;
 use anyhow::{bail, Context, Result};
@@ -160,7 +161,7 @@ fn measure(cfg: &ModelConfig, limits: &ModelLimits, plan: &PipelinePlan, file: O
     };
     let mut buf = vec![0u8; Pipeline::plan(cfg, limits)?.bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);
-    let mut pipe = Pipeline::new(cfg, limits, src, &mut arena)?;
+    let mut pipe = Pipeline::new(cfg, limits, src, &mut arena).map_err(|e| explain_load_error(e, cfg, src))?;
     let cube = synthetic_cube(cfg.preprocess.sensor.bins(), 1);
     pipe.push_frame(&cube, &Pose::from_translation([0.0; 3]))?;
     let pool;

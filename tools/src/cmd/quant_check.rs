@@ -9,6 +9,7 @@
 use crate::dataset::Sequence;
 use crate::eval::metrics::{evaluate, Metrics};
 use crate::eval::table::summarize;
+use crate::model_io::file::explain_load_error;
 use crate::model_io::ModelFile;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -194,8 +195,12 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     let mut buf_a = vec![0u8; Pipeline::plan(&cfg, &limits_a)?.bytes_unaligned()];
     let mut buf_b = vec![0u8; Pipeline::plan(&cfg, &limits_b)?.bytes_unaligned()];
     let (mut arena_a, mut arena_b) = (Arena::new(&mut buf_a), Arena::new(&mut buf_b));
-    let mut pa = Pipeline::new(&cfg, &limits_a, &reference, &mut arena_a).context("loading --weights")?;
-    let mut pb = Pipeline::new(&cfg, &limits_b, &checked, &mut arena_b).context("loading --blob")?;
+    let mut pa = Pipeline::new(&cfg, &limits_a, &reference, &mut arena_a)
+        .map_err(|e| explain_load_error(e, &cfg, &reference))
+        .context("loading --weights")?;
+    let mut pb = Pipeline::new(&cfg, &limits_b, &checked, &mut arena_b)
+        .map_err(|e| explain_load_error(e, &cfg, &checked))
+        .context("loading --blob")?;
     let pool;
     let exec: &dyn Executor = if a.threads > 1 {
         pool = ThreadPool::new(a.threads)?;

@@ -11,6 +11,7 @@ use crate::dataset::{Sequence, CLASS_COLOURS};
 use crate::io::out_dir::{OutDir, Staging};
 use crate::io::ply::{Column, PlyFormat, PlyWriter};
 use crate::io::sensor_json;
+use crate::model_io::file::explain_load_error;
 use crate::model_io::ModelFile;
 use anyhow::{bail, Context, Result};
 use clap::Args;
@@ -142,7 +143,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let plan = Pipeline::plan(&cfg, &limits)?;
     let mut buf = vec![0u8; plan.bytes_unaligned()];
     let mut arena = Arena::new(&mut buf);
-    let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena).context("loading the model")?;
+    let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena)
+        .map_err(|e| explain_load_error(e, &cfg, &model))
+        .context("loading the model")?;
     let pool;
     let exec: &dyn Executor = if a.threads > 1 {
         pool = ThreadPool::new(a.threads)?;

@@ -129,3 +129,21 @@ impl Drop for Staging {
         }
     }
 }
+
+/// Writes `bytes` to the file `path` atomically: into `PATH.partial` next to
+/// it, then renamed over `path`. A directory at `path` is refused before
+/// anything is written, and a failed write or rename removes the partial
+/// file, so no `.partial` is left behind.
+pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    if path.is_dir() {
+        bail!("{}: is a directory, expected a file path", path.display());
+    }
+    let tmp = path.with_extension("partial");
+    let r = std::fs::write(&tmp, bytes)
+        .with_context(|| format!("writing {}", tmp.display()))
+        .and_then(|_| std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display())));
+    if r.is_err() {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    r
+}

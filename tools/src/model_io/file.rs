@@ -271,9 +271,7 @@ pub fn write_safetensors(
     tensors: &[(String, Vec<usize>, Vec<f32>)],
 ) -> Result<u64> {
     let data = safetensors_bytes(cfg, preset, extra_metadata, tensors)?;
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, &data).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    crate::io::out_dir::write_file_atomic(path, &data)?;
     Ok(data.len() as u64)
 }
 
@@ -301,4 +299,24 @@ pub fn safetensors_bytes(
 
 fn bytemuck_f32(v: &[f32]) -> Vec<u8> {
     v.iter().flat_map(|x| x.to_le_bytes()).collect()
+}
+
+/// `e` as a command-line error; a name / shape mismatch gets the weight
+/// report of each stage appended (which tensors are missing, unexpected or
+/// mis-shaped, with their shapes), since the runtime's error only counts
+/// them.
+pub fn explain_load_error(e: Error, cfg: &ModelConfig, src: &dyn WeightSource) -> anyhow::Error {
+    use semradiff_runtime::ptv3::{LoadOptions, WeightReport};
+    if !matches!(e, Error::WeightMismatch { .. }) {
+        return e.into();
+    }
+    let mut text = format!("{e}");
+    for (prefix, stage) in [(STAGE1_PREFIX, &cfg.stage1), (STAGE2_PREFIX, &cfg.stage2)] {
+        match WeightReport::check(stage, src, LoadOptions { prefix, conv_layout: None }) {
+            Ok(r) if r.counts.total() > 0 => text += &format!("\n{prefix}*: {r}"),
+            Ok(_) => {}
+            Err(e) => text += &format!("\n{prefix}*: the check failed: {e}"),
+        }
+    }
+    anyhow!(text.trim_end().to_string())
 }
