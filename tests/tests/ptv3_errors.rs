@@ -242,6 +242,18 @@ fn spconv1_layout_gives_the_same_bits() {
     let a = run(&tiny_weights(), None);
     assert_eq!(a, run(&v1, None));
     assert_eq!(a, run(&v1, Some(semradiff_runtime::sparse::subm_conv::ConvLayout::Spconv1)));
+    // spconv 2 weights read as spconv 1: the report expects the spconv 1
+    // shape (it used to print the found shape as the expected one).
+    let opts = LoadOptions {
+        prefix: "backbone.",
+        conv_layout: Some(semradiff_runtime::sparse::subm_conv::ConvLayout::Spconv1),
+    };
+    let r = WeightReport::check(&cfg, &tiny_weights(), opts).unwrap();
+    let stem = r.entries.iter().find(|e| e.name == "backbone.embedding.stem.conv.weight").unwrap();
+    assert_eq!(
+        (stem.kind, stem.expected.unwrap().to_string(), stem.found.unwrap().to_string()),
+        (IssueKind::Misshaped, "[5, 5, 5, 2, 16]".to_string(), "[16, 5, 5, 5, 2]".to_string())
+    );
 }
 
 #[test]

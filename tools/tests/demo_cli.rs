@@ -44,4 +44,12 @@ fn the_demo_writes_tables_points_and_renders() {
     let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&a2).output().unwrap();
     assert!(!o.status.success());
     assert!(foreign.join("keep.txt").is_file());
+    // Fewer frames than the model accumulates: refused before anything is written.
+    let short = dir.path().join("short");
+    let mut a3 = args.clone();
+    a3[2] = "3".into();
+    a3[pos + 1] = short.display().to_string();
+    let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&a3).output().unwrap();
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("the demo needs at least") && !short.exists(), "{err}");
 }

@@ -174,6 +174,12 @@ fn outputs_never_replace_an_input_or_leave_a_partial_file() {
     let e = err(&semradiff(&["export", "--weights", p(&m), "--dtype", "f32", "--out", p(&m), "--force"]));
     assert!(e.contains("is one of the inputs"), "{e}");
     assert_eq!(std::fs::read(&m).unwrap(), before);
+    // A blob where a safetensors checkpoint is expected is named as such.
+    let blob = dir.path().join("m.srb");
+    ok(&semradiff(&["export", "--weights", p(&m), "--dtype", "int8", "--out", p(&blob), "--quiet"]));
+    let e =
+        err(&semradiff(&["export", "--weights", p(&blob), "--dtype", "f32", "--out", p(&dir.path().join("x.srb"))]));
+    assert!(e.contains("m.srb: a semradiff weight blob (`export` output), not a safetensors file"), "{e}");
     // A directory where the output file should go: refused, nothing left over.
     let d = dir.path().join("d");
     std::fs::create_dir(&d).unwrap();

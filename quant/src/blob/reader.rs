@@ -145,6 +145,15 @@ impl<'a> Blob<'a> {
             return Err(bad("config_bytes"));
         }
         let config = core::str::from_utf8(&bytes[HEADER_BYTES..config_end as usize]).map_err(|_| bad("config"))?;
+        // All padding is zero (docs/blob-format.md): after the configuration
+        // and between the table and the payload.
+        let zero = |r: core::ops::Range<usize>| bytes.get(r).is_some_and(|p| p.iter().all(|&x| x == 0));
+        if pad8(config_end as usize) > header_end
+            || !zero(config_end as usize..pad8(config_end as usize))
+            || !zero(header_end..payload_offset as usize)
+        {
+            return Err(bad("padding"));
+        }
         let payload = &bytes[payload_offset as usize..];
         if !(payload.as_ptr() as usize).is_multiple_of(PAYLOAD_ALIGN) {
             return Err(BlobError::Misaligned);
@@ -210,6 +219,9 @@ impl<'a> Blob<'a> {
             return Err(bad("name"));
         }
         let name = core::str::from_utf8(&b[at + ENTRY_BYTES..name_end]).map_err(|_| bad("name"))?;
+        if b.get(name_end..pad8(name_end)).is_none_or(|pad| pad.iter().any(|&x| x != 0)) {
+            return Err(bad("padding"));
+        }
         let data = self.payload_range(data_offset, data_bytes).ok_or(bad("data_offset"))?;
         let scales = match (dtype, qscheme) {
             (DType::I8, 1) => {

@@ -100,6 +100,25 @@ fn header_errors_are_typed() {
 }
 
 #[test]
+fn non_zero_padding_is_refused() {
+    // Config "{}" ends at 66 (padded to 72); entry "abc" ends at 72 + 64 + 3
+    // (padded to 144 = header_bytes); the payload starts at 192.
+    let mut w = BlobWriter::new("{}");
+    w.add_f32("abc", &[1], &[1.0]).unwrap();
+    let bytes = w.finish();
+    assert_eq!(u32::from_le_bytes(bytes[16..20].try_into().unwrap()), 144);
+    assert_eq!(u64::from_le_bytes(bytes[24..32].try_into().unwrap()), 192);
+    assert!(Blob::parse(AlignedBytes::new(&bytes).as_bytes()).is_ok());
+    for i in [66, 71, 139, 143, 144, 191] {
+        let mut b = bytes.clone();
+        b[i] = 1;
+        recrc(&mut b);
+        let r = Blob::parse(AlignedBytes::new(&b).as_bytes()).map(|_| ());
+        assert!(matches!(r, Err(BlobError::BadField { field: "padding", .. })), "byte {i}: {r:?}");
+    }
+}
+
+#[test]
 fn the_writer_stops_at_max_tensors() {
     let mut w = BlobWriter::new("{}");
     for i in 0..MAX_TENSORS {

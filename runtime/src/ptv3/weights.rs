@@ -271,7 +271,11 @@ impl Sink for CheckSink<'_> {
     }
     fn conv(&mut self, module: &str, k: usize, cin: usize, cout: usize, bias: bool) -> Result<ConvW> {
         let n = full_name(self.opts.prefix, module, "weight")?;
-        let want = Dims::new(&[cout, k, k, k, cin]);
+        // The expected shape in the layout asked for (spconv 2 unless forced).
+        let want = match self.opts.conv_layout {
+            Some(ConvLayout::Spconv1) => Dims::new(&[k, k, k, cin, cout]),
+            _ => Dims::new(&[cout, k, k, k, cin]),
+        };
         match self.src.dims(&n) {
             None => self.issue(IssueKind::Missing, &n, Some(want), None),
             Some(d) => match conv_layout_of(d, k, cin, cout, self.opts.conv_layout) {

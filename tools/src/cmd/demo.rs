@@ -78,6 +78,10 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     if m.config().preprocess.sensor != tiny.sensor || m.config().preprocess.grid != tiny.grid {
         bail!("the demo simulates the `tiny` sensor and grid; {} is configured for another one", model.display());
     }
+    let k = m.config().preprocess.frames;
+    if a.frames < k {
+        bail!("--frames {}: the model accumulates K = {k} frames, so the demo needs at least {k}", a.frames);
+    }
     if a.out.exists() && !a.out.join("demo.json").is_file() {
         bail!("{} exists and was not written by `semradiff demo`; choose another --out", a.out.display());
     }

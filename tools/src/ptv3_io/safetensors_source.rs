@@ -31,11 +31,14 @@ impl SafetensorsSource {
     /// Reads and indexes `path`.
     pub fn open(path: &std::path::Path) -> Result<Self, String> {
         let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-        Self::from_bytes(bytes)
+        Self::from_bytes(bytes).map_err(|e| format!("{}: {e}", path.display()))
     }
 
     /// Indexes a file image.
     pub fn from_bytes(bytes: Vec<u8>) -> Result<Self, String> {
+        if bytes.starts_with(&semradiff_quant::blob::MAGIC) {
+            return Err("a semradiff weight blob (`export` output), not a safetensors file".into());
+        }
         let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| e.to_string())?;
         let metadata = meta.metadata().clone().unwrap_or_default();
         let st = SafeTensors::deserialize(&bytes).map_err(|e| e.to_string())?;
