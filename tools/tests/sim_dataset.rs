@@ -180,3 +180,37 @@ fn frames_are_checked_against_the_sequence_before_use() {
     seq.frame_checked(0, false).unwrap();
     assert!(err(&seq, 1, false).contains("differs from its pose's"), "{}", err(&seq, 1, false));
 }
+
+#[test]
+fn check_catches_bad_cfar_powers_noise_and_frame_numbers() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    std::fs::create_dir(&dir).unwrap();
+    write_sequence(&tiny(4, 3), &dir, CubeDtype::F32, 2, false).unwrap();
+    assert!(check::check(&dir, false).unwrap().errors.is_empty());
+    let seq = Sequence::open(&dir).unwrap();
+    // A NaN detection power.
+    let mut f = seq.frame(0).unwrap();
+    assert!(!f.cfar_power.is_empty());
+    f.cfar_power[0] = f32::NAN;
+    dataset::write_frame(&dir, 0, &f, CubeDtype::F32).unwrap();
+    // Frame 1's file holding frame 2 (its metadata says 2).
+    std::fs::copy(dir.join("000002.safetensors"), dir.join("000001.safetensors")).unwrap();
+    // A noise power that makes every SNR infinite.
+    let meta_path = dir.join("sequence.json");
+    let mut meta: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta_path).unwrap()).unwrap();
+    meta["cube"]["noise_power"] = 0.0.into();
+    std::fs::write(&meta_path, meta.to_string()).unwrap();
+    let errors = check::check(&dir, false).unwrap().errors.join("\n");
+    for want in ["cfar_power[0] = NaN", "its metadata says frame 2, but it is listed as frame 1", "noise_power 0"] {
+        assert!(errors.contains(want), "{want}: {errors}");
+    }
+    // A frame without its detection tensors is not "no detections".
+    let bytes = std::fs::read(dir.join("000002.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+    let kept: Vec<(String, safetensors::tensor::TensorView<'_>)> =
+        st.tensors().into_iter().filter(|(n, _)| n != "cfar_power").collect();
+    let no_power = safetensors::serialize(kept, None).unwrap();
+    let e = format!("{:#}", dataset::decode_frame(&no_power).unwrap_err());
+    assert!(e.contains("cfar_power"), "{e}");
+}

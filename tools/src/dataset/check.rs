@@ -152,6 +152,9 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
         return Ok(rep);
     }
     let sensor = cfg.sensor;
+    if !(meta.cube.noise_power.is_finite() && meta.cube.noise_power > 0.0) {
+        rep.errors.push(format!("cube.noise_power {} is not a positive finite power", meta.cube.noise_power));
+    }
     if meta.cube.shape != sensor.shape() {
         rep.errors.push(format!("cube.shape {:?} differs from the sensor's {:?}", meta.cube.shape, sensor.shape()));
     }
@@ -300,6 +303,9 @@ pub(crate) fn frame_errors(
     }
     if f.cfar_flat.windows(2).any(|w| w[0] >= w[1]) {
         e.push("cfar_flat is not strictly ascending".into());
+    }
+    if let Some(i) = f.cfar_power.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
+        e.push(format!("cfar_power[{i}] = {} is not a finite non-negative power", f.cfar_power[i]));
     }
     e
 }

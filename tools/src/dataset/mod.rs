@@ -184,6 +184,18 @@ fn f32s(view: &TensorView, name: &str) -> Result<Vec<f32>> {
     Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
 
+/// The frame file's `semradiff` metadata (`{"frame": i, "timestamp": t}`).
+fn frame_meta(meta: &safetensors::tensor::Metadata) -> Option<serde_json::Value> {
+    let text = meta.metadata().as_ref()?.get("semradiff")?;
+    serde_json::from_str::<serde_json::Value>(text).ok()
+}
+
+/// The frame number a frame file's metadata states, if it states one.
+pub fn frame_number(bytes: &[u8]) -> Option<u64> {
+    let (_, meta) = SafeTensors::read_metadata(bytes).ok()?;
+    frame_meta(&meta)?["frame"].as_u64()
+}
+
 /// Decodes safetensors bytes of a frame (checks names, dtypes and shapes).
 pub fn decode_frame(bytes: &[u8]) -> Result<FrameData> {
     let (_, meta) = SafeTensors::read_metadata(bytes)?;
@@ -202,22 +214,15 @@ pub fn decode_frame(bytes: &[u8]) -> Result<FrameData> {
     let label = st.tensor("lidar_label").context("tensor `lidar_label`")?;
     ensure!(label.dtype() == Dtype::U8, "lidar_label: dtype {:?}, expected U8", label.dtype());
     ensure!(label.shape() == [xyz.shape()[0]], "lidar_label: shape {:?}, expected [{}]", label.shape(), xyz.shape()[0]);
-    let (cfar_flat, cfar_power) = match (st.tensor("cfar_flat"), st.tensor("cfar_power")) {
-        (Ok(f), Ok(p)) => {
-            ensure!(f.dtype() == Dtype::U32, "cfar_flat: dtype {:?}, expected U32", f.dtype());
-            ensure!(f.shape().len() == 1 && p.shape() == f.shape(), "cfar_flat / cfar_power shapes differ");
-            let flat = f.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
-            (flat, f32s(&p, "cfar_power")?)
-        }
-        _ => (Vec::new(), Vec::new()),
-    };
-    let timestamp = meta
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("semradiff"))
-        .and_then(|s| serde_json::from_str::<serde_json::Value>(s).ok())
-        .and_then(|v| v["timestamp"].as_f64())
-        .unwrap_or(f64::NAN);
+    // Both are part of the format (D may be 0): a missing one is an error,
+    // not "no detections".
+    let f = st.tensor("cfar_flat").context("tensor `cfar_flat`")?;
+    let p = st.tensor("cfar_power").context("tensor `cfar_power`")?;
+    ensure!(f.dtype() == Dtype::U32, "cfar_flat: dtype {:?}, expected U32", f.dtype());
+    ensure!(f.shape().len() == 1 && p.shape() == f.shape(), "cfar_flat / cfar_power shapes differ");
+    let cfar_flat = f.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
+    let cfar_power = f32s(&p, "cfar_power")?;
+    let timestamp = frame_meta(&meta).and_then(|v| v["timestamp"].as_f64()).unwrap_or(f64::NAN);
     Ok(FrameData {
         shape,
         cube: cube_values,
@@ -268,6 +273,9 @@ impl Sequence {
             self.meta.frame_files.get(i).with_context(|| format!("frame {i} beyond the {} frames", self.len()))?;
         let path = self.dir.join(name);
         let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        if let Some(k) = frame_number(&bytes).filter(|&k| k != i as u64) {
+            bail!("{}: its metadata says frame {k}, but it is listed as frame {i}", path.display());
+        }
         decode_frame(&bytes).with_context(|| format!("decoding {}", path.display()))
     }
 
