@@ -258,7 +258,8 @@ fn bench_gemm(c: &mut Criterion) {
             group.bench_function(format!("{m}x{n}x{k}/{name}/{threads}thread"), |b| {
                 b.iter(|| {
                     let out = semradiff_runtime::kernels::SharedMut::new(&mut cbuf);
-                    let s = semradiff_runtime::kernels::PerWorker::new(&mut scratch, threads);
+                    let per_worker = semradiff_runtime::kernels::PerWorker::new(&mut scratch, threads);
+                    let s = per_worker.slots();
                     exec.run(m / rows, &|t, worker| {
                         // SAFETY: task t alone writes rows t*rows .. (t+1)*rows; own scratch slot.
                         let (cpart, sp) = unsafe { (out.part(t * rows * n, rows * n), s.slot(worker)) };

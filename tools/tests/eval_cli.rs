@@ -57,5 +57,6 @@ fn eval_prints_the_paper_table_and_writes_json() {
     assert_eq!(std::fs::read(p("m.srb")).unwrap(), before, "the blob is untouched");
     fails(&[&base[..], &["--threads", "100000"]].concat(), "thread count in 1..=1024");
     fails(&[&base[..], &["--int8", &p("m.safetensors")]].concat(), "not an int8 blob");
-    fails(&[&base[..], &["--edm-steps", "18446744073709551615"]].concat(), "error");
+    let huge = ["eval", "--model", &p("m.safetensors"), "--data", &p("seq"), "--edm-steps", "18446744073709551615"];
+    fails(&huge, "max_edm_steps");
 }

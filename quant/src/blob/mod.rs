@@ -41,9 +41,9 @@ pub const ENTRY_BYTES: usize = 64;
 pub const PAYLOAD_ALIGN: usize = 64;
 /// Largest tensor rank.
 pub const MAX_RANK: usize = 6;
-/// Most tensors in one blob (both `ours-l` stages hold about 1 500): bounds
-/// the reader's allocation-free duplicate-name check, which is quadratic.
-pub const MAX_TENSORS: u32 = 8192;
+/// Most tensors in one blob (both `ours-l` stages hold 1 418): bounds the
+/// reader's allocation-free duplicate-name check, which is quadratic.
+pub const MAX_TENSORS: u32 = 4096;
 /// Byte offset of the CRC-32 field in the header.
 pub const CRC_OFFSET: usize = 48;
 

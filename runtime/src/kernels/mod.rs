@@ -44,7 +44,7 @@ pub use int8::{
 };
 #[cfg(feature = "std")]
 pub use parallel::ThreadPool;
-pub use parallel::{Executor, PerWorker, Serial, SharedMut, TaskErrors};
+pub use parallel::{Executor, PerWorker, Serial, SharedMut, Slots, TaskErrors};
 
 use core::sync::atomic::{AtomicU8, Ordering};
 

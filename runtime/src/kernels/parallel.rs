@@ -149,18 +149,50 @@ impl<'a, T> SharedMut<'a, T> {
 }
 
 /// Per-worker scratch: slot `w` is `data[w stride .. (w + 1) stride]`.
+///
+/// A `PerWorker` is deliberately not `Sync`: one kernel call at a time uses
+/// it, from the thread that owns it, and hands its tasks the [`Slots`] view
+/// for that one executor run. (Two threads sharing one `PerWorker` would
+/// both give their worker 0 the same slot.)
 pub struct PerWorker<'a, T> {
     shared: SharedMut<'a, T>,
     stride: usize,
+    _one_thread: PhantomData<core::cell::Cell<()>>,
 }
 
 impl<'a, T> PerWorker<'a, T> {
     /// Splits `data` into `workers` equal slots (a remainder is unused).
     pub fn new(data: &'a mut [T], workers: usize) -> Self {
         let stride = data.len() / workers.max(1);
-        PerWorker { shared: SharedMut::new(data), stride }
+        PerWorker { shared: SharedMut::new(data), stride, _one_thread: PhantomData }
     }
 
+    /// Elements per slot.
+    pub fn stride(&self) -> usize {
+        self.stride
+    }
+
+    /// The slots as the tasks of one executor run see them.
+    pub fn slots(&self) -> Slots<'_, T> {
+        Slots { shared: &self.shared, stride: self.stride }
+    }
+}
+
+/// The slots of a [`PerWorker`] for the tasks of one executor run (`Sync`,
+/// so a task closure can hold it).
+pub struct Slots<'s, T> {
+    shared: &'s SharedMut<'s, T>,
+    stride: usize,
+}
+
+impl<T> Clone for Slots<'_, T> {
+    fn clone(&self) -> Self {
+        *self
+    }
+}
+impl<T> Copy for Slots<'_, T> {}
+
+impl<'s, T> Slots<'s, T> {
     /// Elements per slot.
     pub fn stride(&self) -> usize {
         self.stride
@@ -169,10 +201,12 @@ impl<'a, T> PerWorker<'a, T> {
     /// Slot `w` (empty if `w` is out of range).
     ///
     /// # Safety
-    /// At most one slice of slot `w` may be alive at a time; executors give a
-    /// worker id to one thread at a time, so a task may take its worker's slot.
+    /// At most one slice of slot `w` may be alive at a time. Within one
+    /// [`Executor::run`] a worker id is on one thread at a time (the trait's
+    /// contract), and the `PerWorker` behind these slots serves one run at a
+    /// time (it is not `Sync`), so a task may take its worker's slot.
     #[allow(clippy::mut_from_ref)]
-    pub unsafe fn slot(&self, w: usize) -> &mut [T] {
+    pub unsafe fn slot(&self, w: usize) -> &'s mut [T] {
         // SAFETY: distinct workers get disjoint ranges; the caller upholds
         // exclusivity within a worker.
         unsafe { self.shared.part(w * self.stride, self.stride) }
@@ -401,6 +435,19 @@ mod pool {
     }
 }
 
+// `PerWorker` must not be `Sync`: two threads sharing one would both give
+// their worker 0 the same slot. (Fails to compile if it were: the trait
+// call below would then be ambiguous between the two impls.)
+#[cfg(test)]
+const _: () = {
+    trait AmbiguousIfSync<A> {
+        fn check() {}
+    }
+    impl<T: ?Sized> AmbiguousIfSync<()> for T {}
+    impl<T: ?Sized + Sync> AmbiguousIfSync<u8> for T {}
+    let _ = <PerWorker<'static, f32> as AmbiguousIfSync<_>>::check;
+};
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -466,9 +513,10 @@ mod tests {
                             assert_eq!(in_use[w].fetch_add(1, Ordering::SeqCst), 0, "worker {w} on two threads");
                             hits[i].fetch_add(1, Ordering::SeqCst);
                             if i == 7 && round % 20 == t {
+                                // Serial while the pool is busy, parallel when it is free.
                                 let inner = AtomicUsize::new(0);
                                 pool.run(5, &|_, w2| {
-                                    assert_eq!(w2, 0);
+                                    assert!(w2 < 2);
                                     inner.fetch_add(1, Ordering::SeqCst);
                                 });
                                 assert_eq!(inner.load(Ordering::SeqCst), 5);

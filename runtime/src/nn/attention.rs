@@ -263,7 +263,7 @@ pub fn attention_with_group(
     group: Option<usize>,
 ) -> Result<()> {
     let (c, heads) = (w.channels, w.heads);
-    if heads == 0 || !c.is_multiple_of(heads) || patch == 0 {
+    if heads == 0 || c == 0 || !c.is_multiple_of(heads) || patch == 0 {
         return Err(Error::BadConfig { field: "attention", reason: "channels must be a positive multiple of heads" });
     }
     let g = group.unwrap_or(head_group(patch_count(n, patch), heads, c / heads));
@@ -313,6 +313,7 @@ pub fn attention_with_group(
     let errors = kernels::TaskErrors::new();
     let patches = patch_count(n, patch);
     let groups = heads / g;
+    let (scratch, iscratch) = (scratch.slots(), iscratch.slots());
     exec.run(patches * groups, &|task, worker| {
         let (t, h0) = (task / groups, task % groups * g);
         // SAFETY: the worker's scratch slots are used by this task only.

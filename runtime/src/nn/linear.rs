@@ -145,6 +145,7 @@ pub fn linear_rows(
         return Err(Error::ShapeMismatch { what: "linear", expected: rows * k, got: x.len() });
     }
     let out = SharedMut::new(&mut y[..rows * n]);
+    let (scratch, iscratch) = (scratch.slots(), iscratch.slots());
     par_rows(exec, rows, ROWS, &|r0, m, worker| {
         // SAFETY: this task alone writes rows r0..r0+m; the worker's scratch
         // slots are used by this task only.

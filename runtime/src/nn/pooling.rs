@@ -122,6 +122,7 @@ pub fn pool_features(
         return Err(Error::ShapeMismatch { what: "pooling", expected: m * cout, got: out.len() });
     }
     let shared = SharedMut::new(&mut out[..m * cout]);
+    let (scratch, iscratch) = (scratch.slots(), iscratch.slots());
     par_rows(exec, m, CLUSTERS, &|j0, mc, worker| {
         // SAFETY: this task alone writes clusters j0..j0+mc; the worker's
         // scratch slots are used by this task only.
@@ -221,6 +222,7 @@ pub fn unpool_coarse(
         return Err(Error::ShapeMismatch { what: "unpooling.coarse", expected: m * cout, got: b_buf.len() });
     }
     let bshared = SharedMut::new(&mut b_buf[..m * cout]);
+    let (scratch, iscratch) = (scratch.slots(), iscratch.slots());
     par_rows(exec, m, ROWS, &|r0, rows, worker| {
         // SAFETY: this task alone writes rows r0..r0+rows of b; own scratch slots.
         let (b, s, is) = unsafe { (bshared.part(r0 * cout, rows * cout), scratch.slot(worker), iscratch.slot(worker)) };
@@ -265,6 +267,7 @@ pub fn unpool_parent(
     }
     let oshared = SharedMut::new(&mut out[..n * cout]);
     let keep = keep_a.map(|a| SharedMut::new(&mut a[..n * cout]));
+    let (scratch, iscratch) = (scratch.slots(), iscratch.slots());
     par_rows(exec, n, ROWS, &|r0, rows, worker| {
         // SAFETY: this task alone writes rows r0..r0+rows of out (and keep_a);
         // own scratch slot.

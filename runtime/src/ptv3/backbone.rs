@@ -1000,7 +1000,7 @@ fn run(
         for b in &model.blocks[b0..b1] {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slot(0) }, unsafe { is.slot(0) })?;
+            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
             let cq = (&mut conv_q[..], &mut conv_qs[..]);
             block::run(&ctx, b, x, y, work_b, false, e, n, &lv.kmap, order, cq, timer)?;
         }
@@ -1041,7 +1041,7 @@ fn run(
         for (i, b) in model.blocks[b0..b1].iter().enumerate() {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slot(0) }, unsafe { is.slot(0) })?;
+            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
             let cq = (&mut conv_q[..], &mut conv_qs[..]);
             block::run(&ctx, b, work_b, y, work_a, keep && i == 0, e, n, &lv.kmap, order, cq, timer)?;
         }

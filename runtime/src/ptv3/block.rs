@@ -114,9 +114,10 @@ pub(crate) fn run(
     {
         let xs = SharedMut::new(x);
         let y: &[f32] = y;
+        let (fss, iss) = (ctx.fs.slots(), ctx.is.slots());
         par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
             // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
-            let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker), ctx.is.slot(worker)) };
+            let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), fss.slot(worker), iss.slot(worker)) };
             let (t, gs) = s.split_at_mut(ROWS * c);
             let t = &mut t[..m * c];
             gemm_any(m, &y[r0 * c..(r0 + m) * c], c, &cpe.w, t, c, cpe.bias, false, gs, is)?;
@@ -143,9 +144,10 @@ pub(crate) fn run(
         let xs = SharedMut::new(&mut *x);
         let y: &[f32] = y;
         let pre = ctx.pre_norm;
+        let (fss, iss) = (ctx.fs.slots(), ctx.is.slots());
         par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
             // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
-            let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker), ctx.is.slot(worker)) };
+            let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), fss.slot(worker), iss.slot(worker)) };
             gemm_any(m, &y[r0 * c..(r0 + m) * c], c, &proj.w, xr, c, proj.bias, true, s, is)?;
             if !pre {
                 layer_norm_inplace(xr, c, n1w, n1b);
@@ -161,9 +163,10 @@ pub(crate) fn run(
     let hidden = b.fc1.out;
     let xs = SharedMut::new(x);
     let pre = ctx.pre_norm;
+    let (fss, iss) = (ctx.fs.slots(), ctx.is.slots());
     let r = par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
         // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
-        let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), ctx.fs.slot(worker), ctx.is.slot(worker)) };
+        let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), fss.slot(worker), iss.slot(worker)) };
         let (h, s) = s.split_at_mut(ROWS * c);
         let (hid, gs) = s.split_at_mut(ROWS * hidden);
         let (h, hid) = (&mut h[..m * c], &mut hid[..m * hidden]);

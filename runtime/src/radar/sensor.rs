@@ -435,7 +435,9 @@ mod tests {
     #[test]
     fn too_many_bins_or_voxels_are_refused_without_wrapping() {
         // 65535^3 voxels and 65537 x 65536 x 1 bins: both wrap a 32-bit usize
-        // to a small number, so the checks must not multiply in usize.
+        // to a small number, so the checks must not multiply in usize. (On
+        // the 64-bit hosts CI tests on, the old checks refused them too; this
+        // pins the refusal, the 32-bit wrap itself is not exercised.)
         let grid = CartesianGrid { dims: [65_535; 3], ..CartesianGrid::paper() };
         assert!(matches!(grid.validate(), Err(Error::BadConfig { field: "grid.dims", .. })));
         let mut s = SensorGeometry::paper();

@@ -275,6 +275,7 @@ fn conv(
     };
     let shared = SharedMut::new(&mut out[..n * cout]);
     let errors = kernels::TaskErrors::new();
+    let (fs, is, us) = (fs.slots(), is.slots(), us.slots());
     exec.run(n.div_ceil(ROWS), &|t, worker| {
         let r0 = t * ROWS;
         let rows = ROWS.min(n - r0);
@@ -361,7 +362,7 @@ fn im2col_rows(
     let width = k3 * cin;
     let nbrs = &mut u[..pts.len() * k3];
     nb.fill_chunk(pts, nbrs);
-    check_neighbours(nbrs, nb.points())?;
+    check_neighbours(nbrs, pts, nb.points())?;
     for (r, nbr) in nbrs.chunks_exact(k3).enumerate() {
         let row = &mut g[r * width..(r + 1) * width];
         for (o, &j) in nbr.iter().enumerate() {
@@ -379,11 +380,16 @@ fn im2col_rows(
 /// Every neighbour a [`Neighbors`] source gave is a point (`< n`) or
 /// [`NONE`]; a source built from other points (e.g. a `TableNeighbors`
 /// with another level's table) is an error, not an out-of-bounds read.
-fn check_neighbours(nbrs: &[u32], n: usize) -> Result<()> {
+/// The error names the output point (`index`) and the neighbour (`value`).
+fn check_neighbours(nbrs: &[u32], pts: &[u32], n: usize) -> Result<()> {
+    let k3 = (nbrs.len() / pts.len().max(1)).max(1);
     match nbrs.iter().position(|&j| j != NONE && j as usize >= n) {
-        Some(at) => {
-            Err(Error::OutOfRange { what: "subm_conv neighbour", index: at, value: nbrs[at] as usize, limit: n })
-        }
+        Some(at) => Err(Error::OutOfRange {
+            what: "subm_conv neighbour",
+            index: pts[at / k3] as usize,
+            value: nbrs[at] as usize,
+            limit: n,
+        }),
         None => Ok(()),
     }
 }
@@ -461,7 +467,7 @@ fn chunk_neighbors<'u>(nb: &dyn Neighbors, k: usize, pts: &[u32], u: &'u mut [u3
     let (nbrs, rest) = u.split_at_mut(ROWS * k3);
     let (src, dst) = rest.split_at_mut(ROWS);
     nb.fill_chunk(pts, &mut nbrs[..pts.len() * k3]);
-    check_neighbours(&nbrs[..pts.len() * k3], nb.points())?;
+    check_neighbours(&nbrs[..pts.len() * k3], pts, nb.points())?;
     Ok((k3, k3 / 2, nbrs, src, dst))
 }
 

@@ -27,6 +27,15 @@ pub fn threads_arg(s: &str) -> Result<usize, String> {
     }
 }
 
+/// `--threads` of the commands that spawn a thread per chunk (`simulate`):
+/// an integer in `1..=16`.
+pub fn few_threads_arg(s: &str) -> Result<usize, String> {
+    match s.parse::<usize>() {
+        Ok(n) if (1..=16).contains(&n) => Ok(n),
+        _ => Err(format!("expected a thread count in 1..=16, got `{s}`")),
+    }
+}
+
 /// A finite number (thresholds: NaN or infinity would disable a gate).
 pub fn finite_arg(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {

@@ -42,8 +42,8 @@ pub struct SimulateArgs {
     /// the exact ones go to poses_true.tum.
     #[arg(long)]
     pub pose_noise: bool,
-    /// Worker threads (output identical for any value) [default: available cores].
-    #[arg(long)]
+    /// Worker threads, 1..=16 (output identical for any value) [default: available cores, at most 16].
+    #[arg(long, value_parser = super::few_threads_arg)]
     pub threads: Option<usize>,
     /// Replace DIR if it exists.
     #[arg(long)]
@@ -186,7 +186,8 @@ pub fn write_sequence(
 /// Runs `semradiff simulate`.
 pub fn run(args: &SimulateArgs) -> Result<()> {
     let cfg = args.config()?;
-    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).max(1);
+    let threads =
+        args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).clamp(1, 16);
     let out = &args.out;
     if out.exists() {
         let empty = out.is_dir() && std::fs::read_dir(out)?.next().is_none();

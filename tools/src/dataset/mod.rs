@@ -290,10 +290,13 @@ impl Sequence {
         let frame = self.frame(i)?;
         let sensor = self.meta.preprocess().sensor;
         sensor.validate().map_err(|e| anyhow::anyhow!("sequence.json: sensor: {e}"))?;
-        let mut problems = check::frame_errors(&frame, &sensor, &sensor.fov());
-        if !truth && frame.shape == sensor.shape() {
-            problems.clear();
-        }
+        let mut problems = if truth {
+            check::frame_errors(&frame, &sensor, &sensor.fov())
+        } else if frame.shape != sensor.shape() {
+            vec![format!("cube shape {:?}, expected {:?}", frame.shape, sensor.shape())]
+        } else {
+            Vec::new()
+        };
         if let Some((t, _)) = self.poses.get(i) {
             if (t - frame.timestamp).abs() > 1e-6 {
                 problems
