@@ -112,7 +112,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let mut arena = Arena::new(&mut buf);
     let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena)
         .map_err(|e| explain_load_error(e, &cfg, &model))
-        .context("loading --model")?;
+        .with_context(|| format!("loading --model {}", a.model.display()))?;
     // An int8 blob runs on the int8 kernels.
     let limits8 = ModelLimits { precision: int8.as_ref().map_or(limits.precision, |m| m.precision()), ..limits };
     let bytes8 = if int8.is_some() { Pipeline::plan(&cfg, &limits8)?.bytes_unaligned() } else { 0 };
@@ -120,9 +120,9 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let mut arena8 = Arena::new(&mut buf8);
     let mut pipe8 = match &int8 {
         Some(m) => Some(
-            Pipeline::new(&cfg, &limits8, m, &mut arena8)
-                .map_err(|e| explain_load_error(e, &cfg, m))
-                .context("loading --int8")?,
+            Pipeline::new(&cfg, &limits8, m, &mut arena8).map_err(|e| explain_load_error(e, &cfg, m)).with_context(
+                || format!("loading --int8 {}", a.int8.as_deref().unwrap_or(std::path::Path::new("")).display()),
+            )?,
         ),
         None => None,
     };

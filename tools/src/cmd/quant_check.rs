@@ -197,10 +197,10 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     let (mut arena_a, mut arena_b) = (Arena::new(&mut buf_a), Arena::new(&mut buf_b));
     let mut pa = Pipeline::new(&cfg, &limits_a, &reference, &mut arena_a)
         .map_err(|e| explain_load_error(e, &cfg, &reference))
-        .context("loading --weights")?;
+        .with_context(|| format!("loading --weights {}", a.weights.display()))?;
     let mut pb = Pipeline::new(&cfg, &limits_b, &checked, &mut arena_b)
         .map_err(|e| explain_load_error(e, &cfg, &checked))
-        .context("loading --blob")?;
+        .with_context(|| format!("loading --blob {}", a.blob.display()))?;
     let pool;
     let exec: &dyn Executor = if a.threads > 1 {
         pool = ThreadPool::new(a.threads)?;

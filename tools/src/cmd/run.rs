@@ -145,7 +145,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let mut arena = Arena::new(&mut buf);
     let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena)
         .map_err(|e| explain_load_error(e, &cfg, &model))
-        .context("loading the model")?;
+        .with_context(|| format!("loading the model {}", a.model.display()))?;
     let pool;
     let exec: &dyn Executor = if a.threads > 1 {
         pool = ThreadPool::new(a.threads)?;

@@ -35,6 +35,9 @@ impl OutDir {
         let exists = match std::fs::symlink_metadata(out) {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => false,
             Err(e) => return Err(e).with_context(|| format!("--out {}", out.display())),
+            Ok(m) if m.file_type().is_symlink() => {
+                bail!("--out {}: is a symbolic link; give the directory it points to", out.display())
+            }
             Ok(m) if !m.is_dir() => bail!("--out {}: exists and is not a directory", out.display()),
             Ok(_) => {
                 let empty =
@@ -146,4 +149,26 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
     }
     r
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_symlinked_out_is_named_as_such_and_a_directory_is_not_a_file() {
+        let tmp = tempfile::tempdir().unwrap();
+        let real = tmp.path().join("real");
+        std::fs::create_dir(&real).unwrap();
+        let link = tmp.path().join("link");
+        std::os::unix::fs::symlink(&real, &link).unwrap();
+        let e = OutDir::check(&link, true, &[]).unwrap_err().to_string();
+        assert!(e.contains("is a symbolic link"), "{e}");
+        let e = write_file_atomic(&real, b"x").unwrap_err().to_string();
+        assert!(e.contains("is a directory"), "{e}");
+        let file = tmp.path().join("f.bin");
+        write_file_atomic(&file, b"abc").unwrap();
+        assert_eq!(std::fs::read(&file).unwrap(), b"abc");
+        assert!(!tmp.path().join("f.partial").exists());
+    }
 }
