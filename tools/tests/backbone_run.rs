@@ -83,3 +83,21 @@ fn unsupported_keys_are_refused() {
     assert!(!r.status.success());
     assert!(String::from_utf8_lossy(&r.stderr).contains("enable_rpe"));
 }
+
+#[test]
+fn overflowing_outputs_and_outputs_over_inputs_are_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    // qk_scale 1e30 overflows the attention scores: NaN in every stage.
+    let cfg = config_file(dir.path(), r#", "qk_scale": 1e30"#);
+    let out = dir.path().join("o.safetensors");
+    let r = backbone_run(&cfg, &out, &["--prefix", "backbone."]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("NaN or infinity") && !out.exists(), "{err}");
+    // --out onto the configuration file.
+    let cfg = config_file(dir.path(), "");
+    let before = std::fs::read(&cfg).unwrap();
+    let r = backbone_run(&cfg, &cfg, &["--prefix", "backbone."]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(!r.status.success() && err.contains("would overwrite the input"), "{err}");
+    assert_eq!(std::fs::read(&cfg).unwrap(), before);
+}

@@ -53,10 +53,31 @@ fn eval_prints_the_paper_table_and_writes_json() {
     };
     let before = std::fs::read(p("m.srb")).unwrap();
     let base = ["eval", "--model", &p("m.safetensors"), "--data", &p("seq"), "--edm-steps", "0"];
-    fails(&[&base[..], &["--int8", &p("m.srb"), "--json", &p("m.srb")]].concat(), "is one of the inputs");
+    fails(&[&base[..], &["--int8", &p("m.srb"), "--json", &p("m.srb")]].concat(), "would overwrite the input");
     assert_eq!(std::fs::read(p("m.srb")).unwrap(), before, "the blob is untouched");
     fails(&[&base[..], &["--threads", "100000"]].concat(), "thread count in 1..=1024");
     fails(&[&base[..], &["--int8", &p("m.safetensors")]].concat(), "not an int8 blob");
+    // An int8 blob of another configuration (K = 4 instead of 5).
+    let src = semradiff_tools::ptv3_io::safetensors_source::SafetensorsSource::open(std::path::Path::new(&p(
+        "m.safetensors",
+    )))
+    .unwrap();
+    let mut c: serde_json::Value = serde_json::from_str(src.meta("semradiff.model").unwrap()).unwrap();
+    c["preprocess"]["frames"] = 4.into();
+    std::fs::write(p("k4.json"), c.to_string()).unwrap();
+    run(&[
+        "export",
+        "--weights",
+        &p("m.safetensors"),
+        "--config",
+        &p("k4.json"),
+        "--dtype",
+        "int8",
+        "--out",
+        &p("k4.srb"),
+        "--quiet",
+    ]);
+    fails(&[&base[..], &["--int8", &p("k4.srb")]].concat(), "another model configuration");
     let huge = ["eval", "--model", &p("m.safetensors"), "--data", &p("seq"), "--edm-steps", "18446744073709551615"];
     fails(&huge, "max_edm_steps");
 }

@@ -114,6 +114,21 @@ fn exports_round_trip_and_stay_within_their_bounds() {
         "100.5",
     ]));
     assert!(e.contains("quant-check failed") && e.contains("below 100.5"), "{e}");
+    // A gate over nothing fails too: the same sequence with every cube zero
+    // (no voxel kept by either run) used to pass any threshold.
+    let zseq = d("zseq");
+    ok(&semradiff(&["simulate", "--preset", "tiny", "--frames", "6", "--seed", "3", "--out", p(&zseq)]));
+    let zs = semradiff_tools::dataset::Sequence::open(&zseq).unwrap();
+    for i in 0..zs.len() {
+        let mut f = zs.frame(i).unwrap();
+        f.cube.iter_mut().for_each(|v| *v = 0.0);
+        (f.cfar_flat, f.cfar_power) = (Vec::new(), Vec::new());
+        semradiff_tools::dataset::write_frame(&zseq, i, &f, semradiff_tools::dataset::CubeDtype::F32).unwrap();
+    }
+    let args = ["quant-check", "--weights", p(&model), "--blob", p(&blob), "--data", p(&zseq)];
+    let e = err(&semradiff(&[&args[..], &["--min-label-agreement", "99"]].concat()));
+    assert!(e.contains("nothing to compare"), "{e}");
+    ok(&semradiff(&args));
 
     // Corrupt and truncated blobs are refused with the reason.
     let mut bytes = std::fs::read(&blob).unwrap();

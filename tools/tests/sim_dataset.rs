@@ -214,3 +214,36 @@ fn check_catches_bad_cfar_powers_noise_and_frame_numbers() {
     let e = format!("{:#}", dataset::decode_frame(&no_power).unwrap_err());
     assert!(e.contains("cfar_power"), "{e}");
 }
+
+#[test]
+fn commands_refuse_an_inconsistent_sequence_and_reports_over_inputs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    std::fs::create_dir(&dir).unwrap();
+    write_sequence(&tiny(5, 3), &dir, CubeDtype::F32, 2, false).unwrap();
+    Sequence::open_checked(&dir).unwrap();
+    let meta_path = dir.join("sequence.json");
+    let good: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&meta_path).unwrap()).unwrap();
+    for (edit, want) in [
+        (("frames", serde_json::json!(4)), "3 frame files listed for 4 frames"),
+        (("frames", serde_json::json!(u64::MAX)), "frame files listed for"),
+    ] {
+        let mut m = good.clone();
+        m[edit.0] = edit.1;
+        std::fs::write(&meta_path, m.to_string()).unwrap();
+        let e = format!("{:#}", Sequence::open_checked(&dir).unwrap_err());
+        assert!(e.contains(want), "{want}: {e}");
+    }
+    let mut m = good.clone();
+    m["cube"]["shape"] = serde_json::json!([1, 2, 3]);
+    std::fs::write(&meta_path, m.to_string()).unwrap();
+    let e = format!("{:#}", Sequence::open_checked(&dir).unwrap_err());
+    assert!(e.contains("differs from the sensor's"), "{e}");
+    std::fs::write(&meta_path, good.to_string()).unwrap();
+    // `dataset check --json` onto one of the sequence's files.
+    let frame = dir.join("000001.safetensors");
+    let before = std::fs::read(&frame).unwrap();
+    let o = semradiff(&["dataset", "check", p(&dir), "--json", p(&frame)]);
+    assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("would overwrite the input"));
+    assert_eq!(std::fs::read(&frame).unwrap(), before);
+}

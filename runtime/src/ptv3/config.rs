@@ -20,6 +20,9 @@ pub const MAX_BLOCKS: usize = 64;
 /// hidden width, head and embedding widths): keeps every size product of the
 /// planner far inside `usize` on 64-bit targets.
 pub const MAX_CHANNELS: usize = 1 << 16;
+/// Narrowest attention head (`channels / heads`) [`Ptv3Config::validate`]
+/// accepts (PTv3 configurations use 16 or more).
+pub const MIN_HEAD_WIDTH: usize = 6;
 /// Largest attention patch [`Ptv3Config::validate`] accepts.
 pub const MAX_PATCH: usize = 1 << 20;
 /// Most workers [`Limits::threads`] may plan for.
@@ -370,6 +373,11 @@ impl Ptv3Config {
                 if h == 0 || !c.is_multiple_of(h) {
                     return bad(fh, "heads must divide the channels");
                 }
+                // The attention kernel reads each head's q, k, v rows as
+                // 16-lane panels: 3 x head width must be at least 16.
+                if c / h < MIN_HEAD_WIDTH {
+                    return bad(fh, "leaves fewer than MIN_HEAD_WIDTH (6) channels per head");
+                }
                 if p == 0 || p > MAX_PATCH {
                     return bad(fp, "patch size must be 1..=MAX_PATCH");
                 }
@@ -538,6 +546,11 @@ mod tests {
         let mut c = Ptv3Config::tiny();
         c.mlp_ratio = 1e9;
         assert_eq!(field(&c), "mlp_ratio");
+        let mut c = Ptv3Config::tiny();
+        c.dec_num_head[1] = 8; // 32 channels / 8 heads = width 4
+        assert_eq!(field(&c), "dec_num_head");
+        c.dec_num_head[1] = 4; // width 8
+        c.validate().unwrap();
         let mut c = Ptv3Config::tiny();
         c.dec_patch_size[0] = MAX_PATCH + 1;
         assert_eq!(field(&c), "dec_patch_size");

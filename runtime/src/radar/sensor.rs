@@ -348,8 +348,13 @@ impl CartesianGrid {
             if self.dims[i] == 0 || self.dims[i] > u16::MAX as usize {
                 return Err(bad("grid.dims", "each axis needs 1..=65535 voxels"));
             }
-            if !(self.min[i].is_finite() && self.max[i].is_finite() && self.min[i] < self.max[i]) {
-                return Err(bad("grid", "each axis needs finite min < max"));
+            // The extent and the voxel size must be finite too (3e38 - -3e38
+            // overflows f32, and every point would land in one voxel).
+            let extent = self.max[i] - self.min[i];
+            let voxel = extent / self.dims[i] as f32;
+            let ordered = self.min[i].is_finite() && self.max[i].is_finite() && self.min[i] < self.max[i];
+            if !(ordered && extent.is_finite() && voxel.is_finite() && voxel > 0.0) {
+                return Err(bad("grid", "each axis needs finite min < max with a finite extent"));
             }
         }
         // In u64 (each axis < 2^16), so that a 32-bit target cannot wrap.
@@ -440,6 +445,8 @@ mod tests {
         // pins the refusal, the 32-bit wrap itself is not exercised.)
         let grid = CartesianGrid { dims: [65_535; 3], ..CartesianGrid::paper() };
         assert!(matches!(grid.validate(), Err(Error::BadConfig { field: "grid.dims", .. })));
+        let far = CartesianGrid { min: [-3e38; 3], max: [3e38; 3], ..CartesianGrid::paper() };
+        assert!(matches!(far.validate(), Err(Error::BadConfig { field: "grid", .. })), "an extent overflowing f32");
         let mut s = SensorGeometry::paper();
         s.range.bins = 65_537;
         s.elevation.bins = 65_536;

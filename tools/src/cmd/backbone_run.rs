@@ -59,6 +59,7 @@ fn stage_key(stage: Stage) -> String {
 
 /// Runs the command.
 pub fn run(a: &BackboneRunArgs) -> Result<()> {
+    crate::io::out_dir::refuse_inputs("--out", &a.out, &[&a.config, &a.weights, &a.input])?;
     let text = std::fs::read_to_string(&a.config).with_context(|| format!("reading {}", a.config.display()))?;
     let cfg =
         config_json::parse(&text).map_err(anyhow::Error::msg).with_context(|| format!("{}", a.config.display()))?;
@@ -92,7 +93,7 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
     ensure!(a.threads >= 1, "--threads must be at least 1");
     let limits = Limits { max_points: coords.len(), grid: None, threads: a.threads, precision: Precision::F32 };
     let plan = Backbone::plan(&cfg, &limits)?;
-    let mut buf = vec![0u8; plan.bytes_unaligned()];
+    let mut buf = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buf);
     let mut backbone = Backbone::new(&cfg, &limits, &weights, opts, &mut arena)?;
     let pool;
@@ -104,11 +105,22 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
     };
     let mut out = vec![0.0f32; coords.len() * cfg.out_channels()];
     let mut taps: BTreeMap<String, (Vec<u8>, Vec<u8>, usize, usize)> = BTreeMap::new();
+    // The first stage whose output is not finite (overflowing inputs or
+    // weights): reported instead of writing NaN tensors.
+    let mut first_bad: Option<(String, usize)> = None;
     backbone.forward_with_taps(&coords, &feat, &mut out, exec, &mut |t: &Tap<'_>| {
+        if first_bad.is_none() {
+            if let Some(i) = t.feat.iter().position(|v| !v.is_finite()) {
+                first_bad = Some((stage_key(t.stage), i));
+            }
+        }
         let f: Vec<u8> = t.feat.iter().flat_map(|v| v.to_le_bytes()).collect();
         let g: Vec<u8> = t.grid_coord.iter().flatten().flat_map(|&v| (v as i32).to_le_bytes()).collect();
         taps.insert(stage_key(t.stage), (f, g, t.grid_coord.len(), t.channels));
     })?;
+    if let Some((stage, i)) = first_bad {
+        bail!("stage `{stage}` output holds NaN or infinity at flat index {i}: the inputs or weights overflow f32");
+    }
     let out_bytes: Vec<u8> = out.iter().flat_map(|v| v.to_le_bytes()).collect();
     let names: Vec<(String, String)> = taps.keys().map(|k| (format!("{k}.feat"), format!("{k}.grid_coord"))).collect();
     let mut tensors =

@@ -82,6 +82,9 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
 }
 
 fn run_check(args: &CheckArgs) -> Result<()> {
+    if let Some(out) = &args.json {
+        crate::io::out_dir::refuse_inputs("--json", out, &[&args.dir])?;
+    }
     let rep = check::check(&args.dir, !args.quick)?;
     print!("{}", check::format_report(&rep, &args.dir));
     if let Some(path) = &args.json {

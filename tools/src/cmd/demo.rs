@@ -143,7 +143,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
 
     println!("4/4 rendering GT / CFAR / Sem-RaDiff -> {}", a.out.join("render").display());
     std::fs::create_dir_all(a.out.join("render"))?;
-    let seq = Sequence::open(&seq_dir)?;
+    let seq = Sequence::open_checked(&seq_dir)?;
     let first = seq.len().saturating_sub(3).max(m.config().preprocess.frames.min(seq.len()) - 1);
     for i in first..seq.len() {
         let frame = seq.frame_checked(i, true)?;

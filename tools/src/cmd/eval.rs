@@ -86,7 +86,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     }
     let model = ModelFile::open(&a.model)?;
     let cfg = model.config().clone();
-    let seq = Sequence::open(&a.data)?;
+    let seq = Sequence::open_checked(&a.data)?;
     let sc = seq.meta.preprocess();
     if sc.grid != cfg.preprocess.grid || sc.sensor != cfg.preprocess.sensor {
         bail!("the model was configured for another sensor or grid than {}", a.data.display());
@@ -100,6 +100,10 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
                 m.precision().name()
             );
         }
+        let c8 = m.config();
+        if c8.stage1 != cfg.stage1 || c8.stage2 != cfg.stage2 || c8.preprocess != cfg.preprocess {
+            bail!("--int8 {} holds another model configuration than --model {}", p.display(), a.model.display());
+        }
     }
     let limits = ModelLimits {
         max_voxels: cfg.max_voxels(),
@@ -108,7 +112,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         precision: model.precision(),
     };
     let bytes = Pipeline::plan(&cfg, &limits)?.bytes_unaligned();
-    let mut buf = vec![0u8; bytes];
+    let mut buf = crate::io::arena_buffer(bytes)?;
     let mut arena = Arena::new(&mut buf);
     let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena)
         .map_err(|e| explain_load_error(e, &cfg, &model))
@@ -116,7 +120,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     // An int8 blob runs on the int8 kernels.
     let limits8 = ModelLimits { precision: int8.as_ref().map_or(limits.precision, |m| m.precision()), ..limits };
     let bytes8 = if int8.is_some() { Pipeline::plan(&cfg, &limits8)?.bytes_unaligned() } else { 0 };
-    let mut buf8 = vec![0u8; bytes8];
+    let mut buf8 = crate::io::arena_buffer(bytes8)?;
     let mut arena8 = Arena::new(&mut buf8);
     let mut pipe8 = match &int8 {
         Some(m) => Some(
@@ -191,14 +195,11 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
 /// Runs the command.
 pub fn run(a: &EvalArgs) -> Result<()> {
     // A report path that is one of the inputs would overwrite it.
-    let inputs = [Some(&a.model), a.int8.as_ref()];
+    let mut inputs = vec![a.model.as_path(), a.data.as_path()];
+    inputs.extend(a.int8.as_deref());
     for (flag, out) in [("--json", &a.json), ("--markdown", &a.markdown)] {
-        let Some(out) = out else { continue };
-        let Ok(o) = out.canonicalize() else { continue }; // a new file
-        let is_input = inputs.iter().flatten().any(|i| i.canonicalize().is_ok_and(|i| i == o));
-        let in_data = a.data.canonicalize().is_ok_and(|d| o.starts_with(d));
-        if is_input || in_data {
-            bail!("{flag} {} is one of the inputs (the model, the blob or a file of the sequence)", out.display());
+        if let Some(out) = out {
+            crate::io::out_dir::refuse_inputs(flag, out, &inputs)?;
         }
     }
     let rows = evaluate_rows(a)?;

@@ -159,7 +159,7 @@ fn measure(cfg: &ModelConfig, limits: &ModelLimits, plan: &PipelinePlan, file: O
             &generated
         }
     };
-    let mut buf = vec![0u8; Pipeline::plan(cfg, limits)?.bytes_unaligned()];
+    let mut buf = crate::io::arena_buffer(Pipeline::plan(cfg, limits)?.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buf);
     let mut pipe = Pipeline::new(cfg, limits, src, &mut arena).map_err(|e| explain_load_error(e, cfg, src))?;
     let cube = synthetic_cube(cfg.preprocess.sensor.bins(), 1);

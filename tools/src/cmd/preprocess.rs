@@ -138,7 +138,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
         .threads
         .map_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get().min(16)), |n| n as usize);
     let plan = Pfa::plan(&cfg).context("planning the pre-processing memory")?;
-    let mut buffer = vec![0u8; plan.bytes_unaligned()];
+    let mut buffer = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buffer);
     let mut pfa = Pfa::new(&cfg, &mut arena).context("setting up the pre-processing")?;
     pfa.set_threads(threads);

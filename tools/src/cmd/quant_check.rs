@@ -165,6 +165,9 @@ fn points(p: &[SemanticPoint]) -> (Vec<[f32; 3]>, Vec<u8>) {
 
 /// Runs the command.
 pub fn run(a: &QuantCheckArgs) -> Result<()> {
+    if let Some(out) = &a.json {
+        crate::io::out_dir::refuse_inputs("--json", out, &[&a.weights, &a.blob, &a.data])?;
+    }
     if a.threads == 0 {
         bail!("--threads must be at least 1");
     }
@@ -175,7 +178,7 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     if cfg_b.stage1 != cfg.stage1 || cfg_b.stage2 != cfg.stage2 || cfg_b.preprocess != cfg.preprocess {
         bail!("{} and {} hold different model configurations", a.weights.display(), a.blob.display());
     }
-    let seq = Sequence::open(&a.data)?;
+    let seq = Sequence::open_checked(&a.data)?;
     if seq.meta.preprocess().grid != cfg.preprocess.grid || seq.meta.preprocess().sensor != cfg.preprocess.sensor {
         bail!("the model was configured for another sensor or grid than {}", a.data.display());
     }
@@ -192,8 +195,8 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         precision: reference.precision(),
     };
     let limits_b = ModelLimits { precision: checked.precision(), ..limits_a };
-    let mut buf_a = vec![0u8; Pipeline::plan(&cfg, &limits_a)?.bytes_unaligned()];
-    let mut buf_b = vec![0u8; Pipeline::plan(&cfg, &limits_b)?.bytes_unaligned()];
+    let mut buf_a = crate::io::arena_buffer(Pipeline::plan(&cfg, &limits_a)?.bytes_unaligned())?;
+    let mut buf_b = crate::io::arena_buffer(Pipeline::plan(&cfg, &limits_b)?.bytes_unaligned())?;
     let (mut arena_a, mut arena_b) = (Arena::new(&mut buf_a), Arena::new(&mut buf_b));
     let mut pa = Pipeline::new(&cfg, &limits_a, &reference, &mut arena_a)
         .map_err(|e| explain_load_error(e, &cfg, &reference))
@@ -319,10 +322,19 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         metrics: table,
         violations: Vec::new(),
     };
+    // A gate over nothing would pass vacuously (e.g. a sequence of empty
+    // cubes: no voxel kept, no class scored).
+    let gated = a.max_miou_drop.is_some() || a.min_label_agreement.is_some();
+    if gated && shared == 0 {
+        report.violations.push("no voxel was kept by both runs: there is nothing to compare".into());
+    }
     if let Some(max) = a.max_miou_drop {
-        let drop = report.metrics["0.5"][2].miou.map_or(0.0, |d| -d);
-        if drop > max {
-            report.violations.push(format!("mIoU at 0.5 m drops by {drop:.2} points (allowed {max})"));
+        match report.metrics["0.5"][2].miou {
+            Some(d) if -d > max => {
+                report.violations.push(format!("mIoU at 0.5 m drops by {:.4} points (allowed {max})", -d))
+            }
+            Some(_) => {}
+            None => report.violations.push("mIoU at 0.5 m is undefined (no class scored in either run)".into()),
         }
     }
     if let Some(min) = a.min_label_agreement {

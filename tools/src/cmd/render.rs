@@ -31,7 +31,7 @@ pub struct RenderArgs {
 
 /// Runs `semradiff render`.
 pub fn run(args: &RenderArgs) -> Result<()> {
-    let seq = Sequence::open(&args.dir)?;
+    let seq = Sequence::open_checked(&args.dir)?;
     let out = args.out.clone().unwrap_or_else(|| args.dir.join("render"));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let frames: Vec<usize> = if args.all {

@@ -112,7 +112,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     }
     let model = ModelFile::open(&a.model)?;
     let cfg = model.config().clone();
-    let seq = Sequence::open(&a.data)?;
+    let seq = Sequence::open_checked(&a.data)?;
     let seq_cfg = seq.meta.preprocess();
     if seq_cfg.sensor != cfg.preprocess.sensor || seq_cfg.grid != cfg.preprocess.grid {
         bail!(
@@ -141,7 +141,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let precision = model.precision();
     let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: edm_steps, precision };
     let plan = Pipeline::plan(&cfg, &limits)?;
-    let mut buf = vec![0u8; plan.bytes_unaligned()];
+    let mut buf = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buf);
     let mut pipe = Pipeline::new(&cfg, &limits, &model, &mut arena)
         .map_err(|e| explain_load_error(e, &cfg, &model))

@@ -287,7 +287,7 @@ pub fn build_into(
     };
     let grid = cfg.grid;
     let plan = Pfa::plan(&cfg).context("planning the pre-processing memory")?;
-    let mut buffer = vec![0u8; plan.bytes_unaligned()];
+    let mut buffer = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buffer);
     let mut pfa = Pfa::new(&cfg, &mut arena).context("setting up the pre-processing")?;
     pfa.set_threads(threads.max(1));
@@ -387,7 +387,7 @@ pub fn build(
     verbose: bool,
 ) -> Result<Summary> {
     params.validate()?;
-    let seq = Sequence::open(seq_dir)?;
+    let seq = Sequence::open_checked(seq_dir)?;
     if seq.is_empty() {
         bail!("{}: no frames", seq_dir.display());
     }

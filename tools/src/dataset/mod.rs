@@ -257,6 +257,40 @@ impl Sequence {
         Ok(Sequence { dir: dir.to_path_buf(), meta, poses })
     }
 
+    /// [`Sequence::open`] plus the sequence-level rules `dataset check`
+    /// applies, for the commands that consume a sequence: a valid
+    /// configuration, one file and one pose per frame, `cube.shape` equal to
+    /// the sensor's and a positive finite noise power.
+    pub fn open_checked(dir: &Path) -> Result<Sequence> {
+        let seq = Self::open(dir)?;
+        let m = &seq.meta;
+        let cfg = m.preprocess();
+        let at = dir.join("sequence.json");
+        cfg.validate().map_err(|e| anyhow::anyhow!("{}: configuration: {e}", at.display()))?;
+        ensure!(
+            m.frame_files.len() == m.frames,
+            "{}: {} frame files listed for {} frames",
+            at.display(),
+            m.frame_files.len(),
+            m.frames
+        );
+        ensure!(seq.poses.len() == m.frames, "{}: {} poses for {} frames", m.poses, seq.poses.len(), m.frames);
+        ensure!(
+            m.cube.shape == cfg.sensor.shape(),
+            "{}: cube.shape {:?} differs from the sensor's {:?}",
+            at.display(),
+            m.cube.shape,
+            cfg.sensor.shape()
+        );
+        ensure!(
+            m.cube.noise_power.is_finite() && m.cube.noise_power > 0.0,
+            "{}: cube.noise_power {} is not a positive finite power",
+            at.display(),
+            m.cube.noise_power
+        );
+        Ok(seq)
+    }
+
     /// Number of frames.
     pub fn len(&self) -> usize {
         self.meta.frame_files.len()

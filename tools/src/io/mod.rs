@@ -33,3 +33,42 @@ pub struct Array<T> {
 pub fn element_count(shape: &[usize]) -> Option<usize> {
     shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))
 }
+
+/// A zeroed arena buffer of `bytes` bytes, or an error naming the size
+/// when the machine cannot provide it (instead of the allocator's abort):
+/// a configuration can plan more memory than the host has. Zeroed pages come
+/// from the allocator (`calloc`-like), so a large arena is not written here.
+pub fn arena_buffer(bytes: usize) -> anyhow::Result<Vec<u8>> {
+    if bytes == 0 {
+        return Ok(Vec::new());
+    }
+    let fail = || {
+        anyhow::anyhow!(
+            "cannot allocate the planned arena of {bytes} bytes ({:.1} GiB); \
+             reduce the grid, q_percent, K or --threads (`semradiff mem` shows the plan)",
+            bytes as f64 / (1u64 << 30) as f64
+        )
+    };
+    let layout = std::alloc::Layout::array::<u8>(bytes).map_err(|_| fail())?;
+    // SAFETY: `layout` has a non-zero size (bytes > 0).
+    let ptr = unsafe { std::alloc::alloc_zeroed(layout) };
+    if ptr.is_null() {
+        return Err(fail());
+    }
+    // SAFETY: `ptr` comes from the global allocator with the layout of
+    // `bytes` u8s (size `bytes`, align 1), which is what a `Vec<u8>` of
+    // capacity `bytes` owns, and all `bytes` bytes are initialised (zero).
+    Ok(unsafe { Vec::from_raw_parts(ptr, bytes, bytes) })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn an_arena_the_machine_cannot_hold_is_an_error_not_an_abort() {
+        let e = super::arena_buffer(usize::MAX).unwrap_err().to_string();
+        assert!(e.contains("cannot allocate the planned arena"), "{e}");
+        let v = super::arena_buffer(4096).unwrap();
+        assert!(v.len() == 4096 && v.iter().all(|&b| b == 0));
+        assert!(super::arena_buffer(0).unwrap().is_empty());
+    }
+}

@@ -133,6 +133,21 @@ impl Drop for Staging {
     }
 }
 
+/// Refuses an output path `out` (given as `flag`) that is one of the input
+/// files or lies inside one of the input directories: writing it would
+/// overwrite an input. A path that does not exist yet is always fine.
+pub fn refuse_inputs(flag: &str, out: &Path, inputs: &[&Path]) -> Result<()> {
+    let Ok(o) = out.canonicalize() else { return Ok(()) };
+    for input in inputs {
+        if let Ok(i) = input.canonicalize() {
+            if o == i || (i.is_dir() && o.starts_with(&i)) {
+                bail!("{flag} {} would overwrite the input {}", out.display(), input.display());
+            }
+        }
+    }
+    Ok(())
+}
+
 /// Writes `bytes` to the file `path` atomically: into `PATH.partial` next to
 /// it, then renamed over `path`. A directory at `path` is refused before
 /// anything is written, and a failed write or rename removes the partial

@@ -155,7 +155,7 @@ impl Simulator {
 /// The runtime's CA-CFAR on one cube: kept detections and the count before the cap.
 pub fn run_cfar(cfg: &PreprocessConfig, cube: &[f32], threads: usize) -> Result<(Vec<Bin>, usize)> {
     let plan = Cfar::plan(cfg);
-    let mut buffer = vec![0u8; plan.bytes_unaligned()];
+    let mut buffer = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buffer);
     let mut cfar = Cfar::new(cfg, &mut arena).map_err(|e| anyhow::anyhow!("CFAR setup: {e}"))?;
     let mut out = vec![Bin::default(); cfg.cfar.max_detections];
