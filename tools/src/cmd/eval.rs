@@ -81,9 +81,6 @@ impl Scores {
 
 /// The rows of `semradiff eval` for `a` (also used by `semradiff demo`).
 pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
-    if a.threads == 0 {
-        bail!("--threads must be at least 1");
-    }
     let model = ModelFile::open(&a.model)?;
     let cfg = model.config().clone();
     let seq = Sequence::open_checked(&a.data)?;

@@ -54,9 +54,6 @@ fn mib(b: usize) -> String {
 
 /// Runs the command.
 pub fn run(a: &MemArgs) -> Result<()> {
-    if a.threads == 0 {
-        bail!("--threads must be at least 1");
-    }
     let (mut cfg, name, file) = match (&a.model, &a.preset) {
         (Some(p), _) => {
             let f = ModelFile::open(p)?;

@@ -168,9 +168,6 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     if let Some(out) = &a.json {
         crate::io::out_dir::refuse_inputs("--json", out, &[&a.weights, &a.blob, &a.data])?;
     }
-    if a.threads == 0 {
-        bail!("--threads must be at least 1");
-    }
     let reference = ModelFile::open(&a.weights)?;
     let checked = ModelFile::open(&a.blob)?;
     let cfg = reference.config().clone();

@@ -107,9 +107,6 @@ struct Summary {
 
 /// Runs the command.
 pub fn run(a: &RunArgs) -> Result<()> {
-    if a.threads == 0 {
-        bail!("--threads must be at least 1");
-    }
     let model = ModelFile::open(&a.model)?;
     let cfg = model.config().clone();
     let seq = Sequence::open_checked(&a.data)?;

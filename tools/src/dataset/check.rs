@@ -147,23 +147,14 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
         noise_power: meta.cube.noise_power,
         ..Default::default()
     };
-    if let Err(e) = cfg.validate() {
-        rep.errors.push(format!("sequence.json: configuration: {e}"));
-        return Ok(rep);
+    match seq.problems() {
+        Err(e) => {
+            rep.errors.push(e);
+            return Ok(rep);
+        }
+        Ok(p) => rep.errors.extend(p),
     }
     let sensor = cfg.sensor;
-    if !(meta.cube.noise_power.is_finite() && meta.cube.noise_power > 0.0) {
-        rep.errors.push(format!("cube.noise_power {} is not a positive finite power", meta.cube.noise_power));
-    }
-    if meta.cube.shape != sensor.shape() {
-        rep.errors.push(format!("cube.shape {:?} differs from the sensor's {:?}", meta.cube.shape, sensor.shape()));
-    }
-    if meta.frame_files.len() != meta.frames {
-        rep.errors.push(format!("{} frame files listed for {} frames", meta.frame_files.len(), meta.frames));
-    }
-    if seq.poses.len() != meta.frames {
-        rep.errors.push(format!("{}: {} poses for {} frames", meta.poses, seq.poses.len(), meta.frames));
-    }
     if let Some(t) = &meta.poses_true {
         match crate::io::tum::read(&dir.join(t)) {
             Ok(p) if p.len() == meta.frames => {}
@@ -275,14 +266,19 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
 }
 
 /// Per-frame structural checks.
+/// The cube's shape when it is not the sensor's.
+pub(crate) fn shape_error(f: &FrameData, sensor: &SensorGeometry) -> Option<String> {
+    (f.shape != sensor.shape()).then(|| format!("cube shape {:?}, expected {:?}", f.shape, sensor.shape()))
+}
+
 pub(crate) fn frame_errors(
     f: &FrameData,
     sensor: &SensorGeometry,
     fov: &semradiff_runtime::radar::sensor::Fov,
 ) -> Vec<String> {
     let mut e = Vec::new();
-    if f.shape != sensor.shape() {
-        e.push(format!("cube shape {:?}, expected {:?}", f.shape, sensor.shape()));
+    if let Some(bad) = shape_error(f, sensor) {
+        e.push(bad);
         return e;
     }
     if let Some(i) = f.cube.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {

@@ -257,38 +257,41 @@ impl Sequence {
         Ok(Sequence { dir: dir.to_path_buf(), meta, poses })
     }
 
-    /// [`Sequence::open`] plus the sequence-level rules `dataset check`
-    /// applies, for the commands that consume a sequence: a valid
-    /// configuration, one file and one pose per frame, `cube.shape` equal to
-    /// the sensor's and a positive finite noise power.
+    /// The sequence-level rules `dataset check` applies: `Err` with the
+    /// reason when the configuration itself is invalid (nothing else can be
+    /// checked then), else every violated rule (one file and one pose per
+    /// frame, `cube.shape` equal to the sensor's, a positive finite noise
+    /// power).
+    pub fn problems(&self) -> std::result::Result<Vec<String>, String> {
+        let m = &self.meta;
+        let cfg = m.preprocess();
+        cfg.validate().map_err(|e| format!("sequence.json: configuration: {e}"))?;
+        let mut p = Vec::new();
+        if !(m.cube.noise_power.is_finite() && m.cube.noise_power > 0.0) {
+            p.push(format!("cube.noise_power {} is not a positive finite power", m.cube.noise_power));
+        }
+        if m.cube.shape != cfg.sensor.shape() {
+            p.push(format!("cube.shape {:?} differs from the sensor's {:?}", m.cube.shape, cfg.sensor.shape()));
+        }
+        if m.frame_files.len() != m.frames {
+            p.push(format!("{} frame files listed for {} frames", m.frame_files.len(), m.frames));
+        }
+        if self.poses.len() != m.frames {
+            p.push(format!("{}: {} poses for {} frames", m.poses, self.poses.len(), m.frames));
+        }
+        Ok(p)
+    }
+
+    /// [`Sequence::open`] plus [`Sequence::problems`], for the commands that
+    /// consume a sequence: any problem is an error naming `sequence.json`.
     pub fn open_checked(dir: &Path) -> Result<Sequence> {
         let seq = Self::open(dir)?;
-        let m = &seq.meta;
-        let cfg = m.preprocess();
         let at = dir.join("sequence.json");
-        cfg.validate().map_err(|e| anyhow::anyhow!("{}: configuration: {e}", at.display()))?;
-        ensure!(
-            m.frame_files.len() == m.frames,
-            "{}: {} frame files listed for {} frames",
-            at.display(),
-            m.frame_files.len(),
-            m.frames
-        );
-        ensure!(seq.poses.len() == m.frames, "{}: {} poses for {} frames", m.poses, seq.poses.len(), m.frames);
-        ensure!(
-            m.cube.shape == cfg.sensor.shape(),
-            "{}: cube.shape {:?} differs from the sensor's {:?}",
-            at.display(),
-            m.cube.shape,
-            cfg.sensor.shape()
-        );
-        ensure!(
-            m.cube.noise_power.is_finite() && m.cube.noise_power > 0.0,
-            "{}: cube.noise_power {} is not a positive finite power",
-            at.display(),
-            m.cube.noise_power
-        );
-        Ok(seq)
+        match seq.problems() {
+            Err(e) => bail!("{}: {e}", dir.display()),
+            Ok(p) if !p.is_empty() => bail!("{}: {}", at.display(), p.join("; ")),
+            Ok(_) => Ok(seq),
+        }
     }
 
     /// Number of frames.
@@ -326,10 +329,8 @@ impl Sequence {
         sensor.validate().map_err(|e| anyhow::anyhow!("sequence.json: sensor: {e}"))?;
         let mut problems = if truth {
             check::frame_errors(&frame, &sensor, &sensor.fov())
-        } else if frame.shape != sensor.shape() {
-            vec![format!("cube shape {:?}, expected {:?}", frame.shape, sensor.shape())]
         } else {
-            Vec::new()
+            check::shape_error(&frame, &sensor).into_iter().collect()
         };
         if let Some((t, _)) = self.poses.get(i) {
             if (t - frame.timestamp).abs() > 1e-6 {
