@@ -1,9 +1,11 @@
 //! Serialized patch attention (`nn::attention`, pre-norm, patch 1024, head
 //! width 16) on the `ours-m` level shapes at N = 45 000, f32 and int8 qkv
-//! weights, 1 and 2 threads. Each case runs twice in the same process: the
-//! runtime's head grouping ([`head_group`]) and the one-head-per-task
-//! baseline (`group1`), which gathers, LayerNorms and (int8) quantizes the
-//! patch rows once per head. Throughput counts the qkv GEMM (`6 n C^2`) and
+//! weights, 1 and 2 threads. The f32 and int8 cases run twice in the same
+//! process: the runtime's head grouping ([`head_group`]) and the
+//! one-head-per-task baseline (`group1`), which gathers, LayerNorms and
+//! (int8) quantizes the patch rows once per head. `int8-attn` is int8 qkv
+//! with the int8 attention core (`Core::Int8`, `Precision::Int8Attention`);
+//! its baseline is the `int8` case (f32 core) of the same run. Throughput counts the qkv GEMM (`6 n C^2`) and
 //! the score products (`q k^T` and `P V`: `4 n min(n, P) C`), so criterion's
 //! Gelem/s reads as GFLOP/s.
 //!
@@ -15,7 +17,7 @@ use semradiff_benches::uniform as data;
 use semradiff_runtime::kernels::{quantize_rows, Executor, PerWorker, Serial, ThreadPool};
 use semradiff_runtime::nn::attention::{
     attention_with_group, head_group, pack_qkv, pack_qkv_i8, patch_count, qkv_packed_i8_len, qkv_packed_len,
-    scratch_i8_len, scratch_len, AttentionWeights, QkvData,
+    scratch_i8_len, scratch_len, AttentionWeights, Core, QkvData,
 };
 
 /// (name, points, channels, heads) of ours-m's attention levels at N = 45 000.
@@ -43,19 +45,24 @@ fn bench_attention(c: &mut Criterion) {
         let mut tmp = vec![0i8; 3 * ch * ch / heads];
         pack_qkv_i8(&q, &qs, ch, heads, &mut pq, &mut pqs, &mut tmp).expect("pack");
         let scale = 0.25;
-        let mut sbuf = vec![0.0; scratch_len(ch, heads, PATCH.min(n)) * 2];
+        let mut sbuf = vec![0.0; scratch_len(ch, heads, PATCH.min(n), true) * 2];
         let scratch = PerWorker::new(&mut sbuf, 2);
-        let mut ibuf = vec![0i8; scratch_i8_len(ch) * 2];
+        let mut ibuf = vec![0i8; scratch_i8_len(ch, heads, PATCH.min(n), true) * 2];
         let iscratch = PerWorker::new(&mut ibuf, 2);
         let mut out = vec![0.0f32; n * ch];
         let flops = 6 * n * ch * ch + 4 * n * n.min(PATCH) * ch;
         group.throughput(Throughput::Elements(flops as u64));
         let g = head_group(patch_count(n, PATCH), heads, ch / heads);
         println!("attention {name}: n {n}, C {ch}, heads {heads}, heads per task {g}");
-        for (prec, data) in [("f32", QkvData::F32(&pw)), ("int8", QkvData::I8 { q: &pq, scales: &pqs })] {
-            let aw = AttentionWeights { qkv: data, qkv_bias: Some(&pb), channels: ch, heads, scale };
+        let int8 = QkvData::I8 { q: &pq, scales: &pqs };
+        for (prec, data, core) in
+            [("f32", QkvData::F32(&pw), Core::F32), ("int8", int8, Core::F32), ("int8-attn", int8, Core::Int8)]
+        {
+            let aw = AttentionWeights { qkv: data, qkv_bias: Some(&pb), channels: ch, heads, scale, core };
+            let groupings: &[(&str, Option<usize>)] =
+                if core == Core::F32 { &[("grouped", None), ("group1", Some(1))] } else { &[("grouped", None)] };
             for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-                for (label, grouping) in [("grouped", None), ("group1", Some(1))] {
+                for &(label, grouping) in groupings {
                     group.bench_function(format!("{name}/{prec}/{threads}thread/{label}"), |bch| {
                         bch.iter(|| {
                             let norm = Some((&gamma[..], &beta[..]));

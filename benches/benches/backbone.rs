@@ -8,8 +8,9 @@
 //! Cases: `backbone/ours-m/{1,2}thread/N` (f32, as before),
 //! `backbone/ours-m_N_int8_{1,2}thread` (`Precision::Int8`, the same weights
 //! quantized at load) and `backbone/ours-m_N_f16_{1,2}thread`
-//! (`Precision::F16`, the weights rounded to packed halves at load), in the
-//! same run; `gemm/` times the f32 GEMM on f32 and on f16 panels.
+//! (`Precision::F16`, the weights rounded to packed halves at load) and
+//! `backbone/ours-m_N_int8-attn_{1,2}thread` (`Precision::Int8Attention`:
+//! int8 plus the int8 attention core, opt-in), in the same run; `gemm/` times the f32 GEMM on f32 and on f16 panels.
 //!
 //! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`, `int8`, `f16`).
 
@@ -164,7 +165,7 @@ fn bench_backbone(c: &mut Criterion) {
         // The precisions side by side, the same weights (int8: quantized at
         // load; f16: rounded to halves at load).
         let lim = |precision| Limits { max_points: n, grid: Some(GRID), threads: 2, precision };
-        let precisions = [Precision::F32, Precision::Int8, Precision::F16];
+        let precisions = [Precision::F32, Precision::Int8, Precision::F16, Precision::Int8Attention];
         let plans = precisions.map(|p| Backbone::plan(&cfg, &lim(p)).expect("plan"));
         let parts = precisions.map(|p| Backbone::plan_breakdown(&cfg, &lim(p)).expect("plan"));
         let mut bufs = plans.map(|p| vec![0u8; p.bytes_unaligned()]);
@@ -187,7 +188,7 @@ fn bench_backbone(c: &mut Criterion) {
         println!("\nours-m N = {n}: points per level {:?}", levels.iter().map(|l| l.len()).collect::<Vec<_>>());
         for (name, (plan, p)) in precisions.map(|p| p.name()).iter().zip(plans.iter().zip(&parts)) {
             println!(
-                "  {name:4}: arena {} bytes ({:.1} MiB: weights {:.1} ({} bytes), structure {:.1}, features {:.1}, scratch {:.1} for 2 workers)",
+                "  {name:9}: arena {} bytes ({:.1} MiB: weights {:.1} ({} bytes), structure {:.1}, features {:.1}, scratch {:.1} for 2 workers)",
                 plan.bytes(),
                 mib(plan.bytes()),
                 mib(p.weights),
@@ -198,9 +199,9 @@ fn bench_backbone(c: &mut Criterion) {
             );
         }
         for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-            // Interleaved f32 / int8 / f16 passes (the load of a shared
-            // machine hits them alike); best of 4 each.
-            let mut best: [Option<semradiff_runtime::ptv3::OpTimes>; 3] = [None; 3];
+            // Interleaved f32 / int8 / f16 / int8-attn passes (the load of a
+            // shared machine hits them alike); best of 4 each.
+            let mut best: [Option<semradiff_runtime::ptv3::OpTimes>; 4] = [None; 4];
             for _ in 0..4 {
                 for (b, bb) in best.iter_mut().zip(bbs.iter_mut()) {
                     let t = bb.forward_timed(&coords, &feat, &mut out, exec, now_ns).expect("forward");
@@ -209,11 +210,12 @@ fn bench_backbone(c: &mut Criterion) {
                     }
                 }
             }
-            let [tf, tq, th] = best.map(|b| b.unwrap_or_default());
+            let [tf, tq, th, ta] = best.map(|b| b.unwrap_or_default());
             print_times(&format!("f32, {threads} thread(s)"), &tf, &fl);
             print_times(&format!("int8, {threads} thread(s)"), &tq, &fl);
             print_times(&format!("f16, {threads} thread(s)"), &th, &fl);
-            for (name, t) in [("int8", &tq), ("f16", &th)] {
+            print_times(&format!("int8-attn, {threads} thread(s)"), &ta, &fl);
+            for (name, t) in [("int8", &tq), ("f16", &th), ("int8-attn", &ta)] {
                 println!(
                     "  {name} speed-up, {threads} thread(s): {:.2}x (best of 4 interleaved passes: {:.1} ms -> {:.1} ms)",
                     tf.total() as f64 / t.total().max(1) as f64,

@@ -1,12 +1,14 @@
 //! The whole `ours-m` model (Stage I + one-step Stage II, `Model::infer`) on
 //! a radar-like Stage I input of M = 45 000 voxels in the 150 x 150 x 100
-//! grid, 2 threads, from the same generated weights in three forms:
+//! grid, 2 threads, from the same generated weights in four forms:
 //! - `f32`: the f32 weights (`semradiff init-model`),
 //! - `f16`: the blob `semradiff export --dtype f16` writes, run in
 //!   `Precision::F16` (matrices kept as packed IEEE half in the arena,
 //!   widened inside the f32 GEMM tiles),
 //! - `int8`: the blob `semradiff export --dtype int8` writes, run in
-//!   `Precision::Int8`.
+//!   `Precision::Int8`,
+//! - `int8-attn`: the same int8 blob in `Precision::Int8Attention` (the
+//!   opt-in int8 attention core, `semradiff run --int8-attention`).
 //!
 //! Before the criterion cases it prints each model's arena and weight bytes,
 //! blob size, the kept voxels L and output points N, and the best of three
@@ -70,12 +72,13 @@ fn bench_model(c: &mut Criterion) {
     let intensity: Vec<f32> = feat.iter().step_by(2).copied().collect();
     let rpc: Vec<f32> = feat.iter().skip(1).step_by(2).copied().collect();
     let pool = ThreadPool::new(THREADS).expect("pool");
-    let cases: [(&str, &dyn WeightSource, Precision, usize); 3] = [
+    let cases: [(&str, &dyn WeightSource, Precision, usize); 4] = [
         ("f32", &gen, Precision::F32, 0),
         ("f16", &f16, f16.precision(), f16_len),
         ("int8", &int8, Precision::Int8, int8_len),
+        ("int8-attn", &int8, Precision::Int8Attention, int8_len),
     ];
-    // All three models side by side (the load of a shared machine hits them alike).
+    // All four models side by side (the load of a shared machine hits them alike).
     let mut bufs: Vec<Vec<u8>> = Vec::new();
     let mut plans = Vec::new();
     for (_, _, precision, _) in cases {
@@ -106,7 +109,7 @@ fn bench_model(c: &mut Criterion) {
         let total = s.stage1_ticks + s.stage2_ticks + s.output_ticks;
         let blob = if *blob_len > 0 { format!(", blob {:.1} MiB", mib(*blob_len)) } else { String::new() };
         println!(
-            "ours-m {name:4}, M = {}, {THREADS} threads: arena {:.1} MiB (weights {:.1} MiB{blob}); L = {}, N = {}; best of 3 interleaved: Stage I {:.1} ms + Stage II {:.1} ms + output {:.1} ms = {:.1} ms ({:.2}x f32)",
+            "ours-m {name:9}, M = {}, {THREADS} threads: arena {:.1} MiB (weights {:.1} MiB{blob}); L = {}, N = {}; best of 3 interleaved: Stage I {:.1} ms + Stage II {:.1} ms + output {:.1} ms = {:.1} ms ({:.2}x f32)",
             s.m,
             mib(plan.total()),
             mib(plan.weights()),

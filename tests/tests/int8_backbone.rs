@@ -28,6 +28,12 @@ fn agreement(x: &[f32], q: &[f32]) -> (f64, f64) {
 
 /// Every stage and the output of the int8 run within the issue's bounds.
 fn check_stages(label: &str, f: &Run, q: &Run) {
+    check_stages_within(label, f, q, 0.99, 20.0)
+}
+
+/// Every stage and the output of `q` within cosine `min_cos` and SQNR
+/// `min_sqnr` dB of `f`.
+fn check_stages_within(label: &str, f: &Run, q: &Run, min_cos: f64, min_sqnr: f64) {
     let mut keys: Vec<&String> = f.taps.0.keys().collect();
     keys.sort();
     assert!(keys.len() >= 3, "{label}: taps");
@@ -36,11 +42,11 @@ fn check_stages(label: &str, f: &Run, q: &Run) {
         assert_eq!(a.coords, b.coords, "{label} {key}: the structure does not depend on the precision");
         let (cos, sqnr) = agreement(&a.feat, &b.feat);
         println!("{label} {key:16} rows {:6}  cosine {cos:.5}  SQNR {sqnr:5.1} dB", a.coords.len());
-        assert!(cos >= 0.99 && sqnr >= 20.0, "{label} {key}: cosine {cos}, SQNR {sqnr} dB");
+        assert!(cos >= min_cos && sqnr >= min_sqnr, "{label} {key}: cosine {cos}, SQNR {sqnr} dB");
     }
     let (cos, sqnr) = agreement(&f.out, &q.out);
     println!("{label} {:16} cosine {cos:.5}  SQNR {sqnr:5.1} dB", "out");
-    assert!(cos >= 0.99 && sqnr >= 20.0, "{label} out: cosine {cos}, SQNR {sqnr} dB");
+    assert!(cos >= min_cos && sqnr >= min_sqnr, "{label} out: cosine {cos}, SQNR {sqnr} dB");
     assert_ne!(f.out, q.out, "{label}: the int8 path really ran");
 }
 
@@ -63,6 +69,28 @@ fn ours_m_int8_tracks_f32_at_every_stage() {
     let f = run(&cfg, &w, &coords, &feat, &pool, Precision::F32);
     let q = run(&cfg, &w, &coords, &feat, &pool, Precision::Int8);
     check_stages("ours-m", &f, &q);
+}
+
+/// The opt-in int8 attention core (`Precision::Int8Attention`, decisions
+/// item 24): looser bounds than issue 6's int8 (its scores are int8 too),
+/// and it must differ from plain int8 (the core really ran).
+#[test]
+fn int8_attention_tracks_f32_at_every_stage() {
+    let pool = ThreadPool::new(2).unwrap();
+    for (name, cfg, seed) in
+        [("ptv3_tiny_io.safetensors", Ptv3Config::tiny(), 42), ("ptv3_oursm_io.safetensors", Ptv3Config::ours_m(), 7)]
+    {
+        let (coords, feat) = input(name);
+        let w = GeneratedWeights::new(&cfg, seed).unwrap();
+        let f = run(&cfg, &w, &coords, &feat, &pool, Precision::F32);
+        let q = run(&cfg, &w, &coords, &feat, &pool, Precision::Int8);
+        let a = run(&cfg, &w, &coords, &feat, &pool, Precision::Int8Attention);
+        check_stages_within(&format!("{name} int8-attn"), &f, &a, 0.99, 25.0);
+        assert_ne!(a.out, q.out, "{name}: the int8 core ran");
+        let one = run(&cfg, &w, &coords, &feat, &Serial, Precision::Int8Attention);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&one.out), bits(&a.out), "{name}: 1 and 2 threads");
+    }
 }
 
 #[test]

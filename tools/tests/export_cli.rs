@@ -100,6 +100,52 @@ fn exports_round_trip_and_stay_within_their_bounds() {
         assert_eq!(summary["precision"], want, "{blob}");
     }
 
+    // The opt-in int8 attention core: `run --int8-attention` on an int8
+    // blob runs `int8-attn`, `quant-check --int8-attention` measures it
+    // (looser than int8: its scores are int8 as well), `mem` plans it with
+    // the planner's figure measured, and any other model is refused.
+    let int8_blob = d("tiny_int8_fold.srb");
+    let args = ["run", "--model", p(&int8_blob), "--data", p(&seq), "--seed", "4", "--quiet", "--int8-attention"];
+    ok(&semradiff(&[&args[..], &["--out", p(&d("r_attn"))]].concat()));
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("r_attn").join("run.json")).unwrap()).unwrap();
+    assert_eq!(summary["precision"], "int8-attn");
+    let json = d("qc_int8_attn.json");
+    let qc = ok(&semradiff(&[
+        "quant-check",
+        "--weights",
+        p(&model),
+        "--blob",
+        p(&int8_blob),
+        "--data",
+        p(&seq),
+        "--int8-attention",
+        "--json",
+        p(&json),
+        "--min-label-agreement",
+        "95",
+    ]));
+    assert!(qc.contains("(int8-attn)"), "{qc}");
+    let r = report(&json);
+    assert_eq!(r["blob_precision"], "int8-attn");
+    assert!(r["final_label_agreement"].as_f64().unwrap() >= 95.0, "{r}");
+    for l in r["layers"].as_array().unwrap() {
+        assert!(l["sqnr_db"].as_f64().unwrap_or(f64::INFINITY) >= 15.0, "int8-attn: {l}");
+    }
+    let text = ok(&semradiff(&["mem", "--model", p(&int8_blob), "--precision", "int8-attn", "--measure"]));
+    assert!(text.contains("thread(s), int8-attn") && text.contains("= plan"), "{text}");
+    let e = err(&semradiff(&[
+        "run",
+        "--model",
+        p(&model),
+        "--data",
+        p(&seq),
+        "--int8-attention",
+        "--out",
+        p(&d("r_attn_f32")),
+    ]));
+    assert!(e.contains("--int8-attention needs an int8 blob") && e.contains("f32"), "{e}");
+
     // The gate fails loudly.
     let blob = d("tiny_int8_fold.srb");
     let e = err(&semradiff(&[

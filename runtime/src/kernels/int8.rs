@@ -185,11 +185,21 @@ pub fn available_i8(isa: IsaI8) -> bool {
 }
 
 /// `want` if this machine runs it, else the generic kernels.
-fn usable(want: IsaI8) -> IsaI8 {
+pub(crate) fn usable(want: IsaI8) -> IsaI8 {
     if available_i8(want) {
         want
     } else {
         IsaI8::Generic
+    }
+}
+
+/// The int8 attention core's path for `want` (`attn_i8.rs`): AMX has no
+/// such kernel (VNNI instead), plain NEON none (generic instead).
+pub(crate) fn usable_attn(want: IsaI8) -> IsaI8 {
+    match usable(want) {
+        IsaI8::Amx => IsaI8::Avx512Vnni,
+        IsaI8::Neon => IsaI8::Generic,
+        isa => isa,
     }
 }
 
@@ -224,7 +234,7 @@ const TINY_BITS: u32 = 0x0d80_0000;
 const INF_BITS: u32 = 0x7f80_0000;
 /// `1.5 * 2^23`: adding and subtracting it rounds `|x| <= 2^22` to an
 /// integer, ties to even (IEEE default rounding).
-const MAGIC: f32 = 12_582_912.0;
+pub(crate) const MAGIC: f32 = 12_582_912.0;
 
 /// How a row quantizes, from the bits of its largest magnitude.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -264,7 +274,7 @@ pub(crate) fn q1(x: f32, inv: f32) -> i8 {
 /// Quantizes `row` into `out` (same length) on `isa` (must be usable);
 /// returns the row scale. With `offset`, stores `q ^ 0x80` (= `q + 128` as
 /// u8, the VNNI kernel's unsigned operand).
-fn quantize_row(isa: IsaI8, row: &[f32], out: &mut [i8], offset: bool) -> f32 {
+pub(crate) fn quantize_row(isa: IsaI8, row: &[f32], out: &mut [i8], offset: bool) -> f32 {
     let off = if offset { i8::MIN } else { 0 };
     match isa {
         // SAFETY: `isa` is usable, so AVX2 (resp. AVX-512F) is available.

@@ -136,6 +136,35 @@ pub(crate) unsafe fn tile_amx<const NP: usize>(t: &TileI8) {
     }
 }
 
+/// `acc[i][j] = sum_key codes[i][key] vq[key][j]` for 16 queries and 16
+/// channels: one `tdpbssd` per 64 keys (the weights are 0..=127, so signed).
+///
+/// # Safety
+/// AMX-INT8 usable and a [`TileScope`] live; `codes` 16 x `lp` bytes, `vp`
+/// `lp / 4` rows of 64 bytes (one 16-channel block), `acc` 16 x 16 words;
+/// `lp` a multiple of 64.
+pub(crate) unsafe fn values_tiles(codes: &[i8], vp: &[i8], lp: usize, acc: &mut [i32]) {
+    debug_assert!(codes.len() >= 16 * lp && vp.len() >= 16 * lp && acc.len() >= 256 && lp.is_multiple_of(64));
+    // SAFETY (whole block): per 64 keys, 16 rows of 64 bytes of `codes`
+    // (`lp` apart) and 16 x 64 contiguous bytes of `vp`; 16 x 64 bytes out.
+    unsafe {
+        asm!("tilezero tmm1", options(nostack, nomem));
+        for kc in 0..lp / 64 {
+            asm!(
+                "tileloadd tmm5, [{a} + {lda}*1]",
+                "tileloadd tmm7, [{v} + {s64}*1]",
+                "tdpbssd tmm1, tmm5, tmm7",
+                a = in(reg) codes.as_ptr().add(kc * 64),
+                lda = in(reg) lp,
+                v = in(reg) vp.as_ptr().add(kc * 1024),
+                s64 = in(reg) 64usize,
+                options(nostack, readonly),
+            );
+        }
+        asm!("tilestored [{c} + {s64}*1], tmm1", c = in(reg) acc.as_mut_ptr(), s64 = in(reg) 64usize, options(nostack));
+    }
+}
+
 /// Whether this CPU has AMX-TILE and AMX-INT8 (CPUID leaf 7, EDX bits 24
 /// and 25) and the OS lets this process use them (asked once, then cached).
 #[cfg(all(feature = "std", target_os = "linux"))]

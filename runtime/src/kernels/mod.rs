@@ -20,6 +20,7 @@
 //! x86_64, `fcvtl` on aarch64, `half` on the generic tile).
 
 pub mod activation;
+pub mod attn_i8;
 pub mod gemm;
 pub mod generic;
 pub mod int8;
@@ -30,8 +31,14 @@ pub mod softmax;
 mod aarch64;
 #[cfg(target_arch = "x86_64")]
 mod int8_amx;
+// `macro_use`: the int8 attention kernels issue `sdot` the same way.
 #[cfg(target_arch = "aarch64")]
+#[macro_use]
 mod int8_neon;
+#[cfg(target_arch = "aarch64")]
+mod attn_i8_neon;
+#[cfg(target_arch = "x86_64")]
+mod attn_i8_x86;
 #[cfg(target_arch = "x86_64")]
 mod int8_x86;
 #[cfg(target_arch = "x86_64")]

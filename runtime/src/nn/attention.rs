@@ -24,11 +24,16 @@
 //! gathered (and LayerNorm-ed) into the f32 scratch, then the head's q, k, v
 //! come from the int8 GEMM (rows quantized per row, [`scratch_i8_len`] bytes
 //! of i8 scratch); the scores, softmax and `P V` stay f32.
+//!
+//! With [`Core::Int8`] (opt-in, `Precision::Int8Attention`) each head's
+//! keys and values are quantized per channel and packed once per patch, and
+//! every query row runs the int8 core of [`kernels::attn_i8`] (int8 scores,
+//! 7-bit softmax weights, exact i32 sums) instead of the f32 score blocks.
 
 use crate::error::{Error, Result};
 use crate::kernels::{
-    self, gemm_ex, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA, PackedI8,
-    Panels, PerWorker, Shape, SharedMut, NR,
+    self, attn_i8, gemm_ex, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA,
+    PackedI8, Panels, PerWorker, Shape, SharedMut, NR,
 };
 
 /// Queries per score block.
@@ -52,6 +57,16 @@ pub enum QkvData<'a> {
     },
 }
 
+/// Which arithmetic computes `softmax(q k^T) v` inside a patch.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Core {
+    /// f32 scores, softmax and `P V` (the default of every precision).
+    #[default]
+    F32,
+    /// The int8 core of [`kernels::attn_i8`] (`Precision::Int8Attention`).
+    Int8,
+}
+
 /// Per-head packed `qkv` weights of one attention layer.
 #[derive(Clone, Copy, Debug)]
 pub struct AttentionWeights<'a> {
@@ -65,6 +80,8 @@ pub struct AttentionWeights<'a> {
     pub heads: usize,
     /// Multiplier of q (`qk_scale` or `D^-0.5`, rounded to f32).
     pub scale: f32,
+    /// The arithmetic of the attention core.
+    pub core: Core,
 }
 
 /// Elements (f32 or f16) of the per-head packed qkv weights.
@@ -185,12 +202,14 @@ pub const fn patch_span(n: usize, p: usize, t: usize) -> (usize, usize, usize, u
 
 /// Per-worker scratch floats for channels `c`, `heads`, patch size `p`
 /// (points per patch `min(N, p)`, so `p` bounds it; q, k, v of a whole
-/// [`head_group`] of up to `heads` heads).
-pub const fn scratch_len(c: usize, heads: usize, p: usize) -> usize {
+/// [`head_group`] of up to `heads` heads), with the [`Core::Int8`] words
+/// and a block of output rows when `int8_core`.
+pub const fn scratch_len(c: usize, heads: usize, p: usize, int8_core: bool) -> usize {
     let d = c / heads;
     let mq = QUERY_BLOCK;
     let k_max = if c > p { c } else { p };
-    p * c + p * 3 * c + NR + mq * d + p * mq + 2 * mq + gemm_scratch_len(if k_max > d { k_max } else { d })
+    let core = if int8_core { attn_i8::scratch_words(p, d) + attn_i8::BLOCK * d } else { 0 };
+    p * c + p * 3 * c + NR + mq * d + p * mq + 2 * mq + gemm_scratch_len(if k_max > d { k_max } else { d }) + core
 }
 
 /// Tasks the head grouping aims for: enough for any small worker pool to
@@ -219,9 +238,17 @@ pub const fn head_group(patches: usize, heads: usize, d: usize) -> usize {
     1
 }
 
-/// Per-worker i8 scratch bytes with int8 qkv weights for `c` channels.
-pub const fn scratch_i8_len(c: usize) -> usize {
-    gemm_i8_scratch_len(c)
+/// Per-worker i8 scratch bytes with int8 qkv weights for `c` channels
+/// (and, when `int8_core`, the packed keys and values of `heads` heads of
+/// patches of at most `p` points).
+pub const fn scratch_i8_len(c: usize, heads: usize, p: usize, int8_core: bool) -> usize {
+    let gemm = gemm_i8_scratch_len(c);
+    let core = if int8_core { attn_i8::scratch_bytes(p, c / heads) } else { 0 };
+    if core > gemm {
+        core
+    } else {
+        gemm
+    }
 }
 
 /// Optional LayerNorm applied to each gathered row (pre-norm blocks).
@@ -270,15 +297,18 @@ pub fn attention_with_group(
     if g == 0 || !heads.is_multiple_of(g) {
         return Err(Error::BadConfig { field: "attention.group", reason: "must divide the heads" });
     }
-    let need = scratch_len(c, heads, patch.min(n.max(1)));
+    let pl = patch.min(n.max(1));
+    let int8_core = w.core == Core::Int8;
+    let need = scratch_len(c, heads, pl, int8_core);
+    let core_i8 = if int8_core { attn_i8::scratch_bytes(pl, c / heads) } else { 0 };
     let (w_got, w_need, i_need) = match w.qkv {
-        QkvData::F32(p) => (p.len(), qkv_packed_len(c, heads), 0),
-        QkvData::F16(p) => (p.len(), qkv_packed_len(c, heads), 0),
+        QkvData::F32(p) => (p.len(), qkv_packed_len(c, heads), core_i8),
+        QkvData::F16(p) => (p.len(), qkv_packed_len(c, heads), core_i8),
         QkvData::I8 { q, scales } => {
             if scales.len() < 3 * c {
                 return Err(Error::ShapeMismatch { what: "attention.qkv_scales", expected: 3 * c, got: scales.len() });
             }
-            (q.len(), qkv_packed_i8_len(c, heads), scratch_i8_len(c))
+            (q.len(), qkv_packed_i8_len(c, heads), scratch_i8_len(c, heads, pl, int8_core))
         }
     };
     for (what, got, want) in [
@@ -419,6 +449,23 @@ fn patch_heads(
             qkv_float(isa, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
         }
     }
+    if w.core == Core::Int8 {
+        // The GEMM is done: its scratch (sized with the core words) is free.
+        return int8_core(
+            &qkv[..len * ld + NR],
+            ld,
+            d,
+            c,
+            lo,
+            hi,
+            &order[start..start + len],
+            w.scale,
+            hs,
+            out,
+            gs,
+            is,
+        );
+    }
     for (i, h) in hs.enumerate() {
         let qkv_h = &qkv[i * 3 * d..];
         let mut q0 = lo;
@@ -450,6 +497,51 @@ fn patch_heads(
             unsafe {
                 let base = out.as_ptr().add(h * d);
                 kernels::gemm_ex_raw(isa, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
+            }
+            q0 += m;
+        }
+    }
+    Ok(())
+}
+
+/// [`Core::Int8`] for heads `hs` of one patch: q, k, v of head
+/// `hs.start + i` at columns `3 D i ..` of `qkv` (`ld` floats per row, the
+/// patch's rows in sorted order `rows`); queries `lo..hi` write their rows.
+#[allow(clippy::too_many_arguments)]
+fn int8_core(
+    qkv: &[f32],
+    ld: usize,
+    d: usize,
+    c: usize,
+    lo: usize,
+    hi: usize,
+    rows: &[u32],
+    scale: f32,
+    hs: core::ops::Range<usize>,
+    out: &SharedMut<'_, f32>,
+    s: &mut [f32],
+    is: &mut [i8],
+) -> Result<()> {
+    let len = rows.len();
+    let isa = kernels::isa_i8();
+    let (words, s) = s.split_at_mut(attn_i8::scratch_words(len, d));
+    let ob = &mut s[..attn_i8::BLOCK * d];
+    for (i, h) in hs.enumerate() {
+        let qkv_h = &qkv[i * 3 * d..];
+        let k = attn_i8::Rows { data: &qkv_h[d..], ld };
+        let v = attn_i8::Rows { data: &qkv_h[2 * d..], ld };
+        let mut kv = attn_i8::pack_kv(isa, k, v, len, d, is, words)?;
+        let mut q0 = lo;
+        while q0 < hi {
+            let m = attn_i8::BLOCK.min(hi - q0);
+            kv.attend_block(&qkv_h[q0 * ld..], ld, m, scale, &mut ob[..m * d])?;
+            for (i, o) in ob[..m * d].chunks_exact(d).enumerate() {
+                let p = rows[q0 + i] as usize;
+                // SAFETY: this task alone writes row `p` (a point of its
+                // patch's output positions) at columns h D .. h D + D (one of
+                // its heads): concurrent tasks touch disjoint floats; `p < n`
+                // (checked order).
+                unsafe { out.part(p * c + h * d, d) }.copy_from_slice(o);
             }
             q0 += m;
         }
@@ -522,12 +614,12 @@ mod tests {
     }
 
     fn case_p(n: usize, c: usize, heads: usize, p: usize, threads: usize, int8: bool) -> (Vec<f32>, Vec<f32>) {
-        case_g(n, c, heads, p, threads, int8, None, false)
+        case_g(n, c, heads, p, threads, int8, None, false, Core::F32)
     }
 
     /// One attention run (int8 qkv weights when `int8`, `group` heads per
-    /// task, a LayerNorm on the rows when `norm`) and the f64 reference of
-    /// the un-normed run.
+    /// task, a LayerNorm on the rows when `norm`, the attention core
+    /// `core`) and the f64 reference of the un-normed run.
     #[allow(clippy::too_many_arguments)]
     fn case_g(
         n: usize,
@@ -538,6 +630,7 @@ mod tests {
         int8: bool,
         group: Option<usize>,
         norm: bool,
+        core: Core,
     ) -> (Vec<f32>, Vec<f32>) {
         let mut seed = (n * 131 + c * 7 + p) as u64 | 1;
         let mut rnd = || {
@@ -562,11 +655,12 @@ mod tests {
         let mut tmp = vec![0i8; 3 * c * c / heads];
         pack_qkv_i8(&q, &qs, c, heads, &mut pq, &mut pqs, &mut tmp).unwrap();
         let data = if int8 { QkvData::I8 { q: &pq, scales: &pqs } } else { QkvData::F32(&pw) };
-        let aw = AttentionWeights { qkv: data, qkv_bias: Some(&pb), channels: c, heads, scale };
-        let len = scratch_len(c, heads, p.min(n));
+        let aw = AttentionWeights { qkv: data, qkv_bias: Some(&pb), channels: c, heads, scale, core };
+        let int8_core = core == Core::Int8;
+        let len = scratch_len(c, heads, p.min(n), int8_core);
         let mut sbuf = vec![0.0; len * threads];
         let scratch = PerWorker::new(&mut sbuf, threads);
-        let mut ibuf = vec![0i8; scratch_i8_len(c) * threads];
+        let mut ibuf = vec![0i8; scratch_i8_len(c, heads, p.min(n), int8_core) * threads];
         let iscratch = PerWorker::new(&mut ibuf, threads);
         let mut out = vec![f32::NAN; n * c];
         let (gamma, beta): (Vec<f32>, Vec<f32>) = (0..c).map(|i| (1.0 + 0.01 * i as f32, 0.02 * i as f32)).unzip();
@@ -625,6 +719,42 @@ mod tests {
         assert_eq!(a, b);
     }
 
+    /// SQNR (dB) of `got` against `want`.
+    fn sqnr(got: &[f32], want: &[f32]) -> f64 {
+        let (mut num, mut den) = (0.0f64, 0.0f64);
+        for (g, w) in got.iter().zip(want) {
+            num += (*g as f64 - *w as f64).powi(2);
+            den += (*w as f64).powi(2);
+        }
+        10.0 * (den / num).log10()
+    }
+
+    #[test]
+    fn int8_core_is_close_to_the_f64_reference() {
+        // Every patch rule (one patch, full patches, an overlapping last
+        // one), head widths 8 and 16, int8 and f32 qkv weights.
+        for &(n, c, heads, p) in &[(30, 16, 1, 64), (128, 32, 2, 64), (203, 48, 3, 64), (150, 64, 4, 20), (77, 8, 1, 7)]
+        {
+            for int8 in [false, true] {
+                let (got, want) = case_g(n, c, heads, p, 1, int8, None, false, Core::Int8);
+                let db = sqnr(&got, &want);
+                assert!(db > 30.0, "n {n} c {c} h {heads} p {p} int8 {int8}: SQNR {db:.1} dB");
+                let (f32_core, _) = case_g(n, c, heads, p, 1, int8, None, false, Core::F32);
+                assert!(got != f32_core, "the int8 core ran");
+            }
+        }
+    }
+
+    #[test]
+    fn int8_core_bits_do_not_depend_on_threads_or_grouping() {
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        let (base, _) = case_g(203, 64, 4, 48, 1, true, Some(1), true, Core::Int8);
+        for (threads, g) in [(1, 4), (2, 1), (3, 2), (2, 4)] {
+            let (got, _) = case_g(203, 64, 4, 48, threads, true, Some(g), true, Core::Int8);
+            assert_eq!(bits(&got), bits(&base), "threads {threads} group {g}");
+        }
+    }
+
     #[test]
     fn head_groups_follow_the_task_count() {
         // ours-m levels: 45 patches x 2 heads; 4 x 16; 1 x 16.
@@ -641,16 +771,23 @@ mod tests {
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         for int8 in [false, true] {
             for norm in [false, true] {
-                let (base, _) = case_g(203, 64, 4, 48, 1, int8, Some(1), norm);
+                let (base, _) = case_g(203, 64, 4, 48, 1, int8, Some(1), norm, Core::F32);
                 for g in [2, 4] {
-                    let (got, _) = case_g(203, 64, 4, 48, 2, int8, Some(g), norm);
+                    let (got, _) = case_g(203, 64, 4, 48, 2, int8, Some(g), norm, Core::F32);
                     assert_eq!(bits(&got), bits(&base), "int8 {int8} norm {norm} group {g}");
                 }
             }
         }
         let (c, heads) = (64, 4);
-        let aw = AttentionWeights { qkv: QkvData::F32(&[]), qkv_bias: None, channels: c, heads, scale: 1.0 };
-        let mut sbuf = vec![0.0; scratch_len(c, heads, 8)];
+        let aw = AttentionWeights {
+            qkv: QkvData::F32(&[]),
+            qkv_bias: None,
+            channels: c,
+            heads,
+            scale: 1.0,
+            core: Core::F32,
+        };
+        let mut sbuf = vec![0.0; scratch_len(c, heads, 8, false)];
         let scratch = PerWorker::new(&mut sbuf, 1);
         let iscratch = PerWorker::new(&mut [], 1);
         let mut out = vec![0.0; 8 * c];
@@ -683,13 +820,20 @@ mod tests {
         let mut pw = vec![0.0; qkv_packed_len(c, heads)];
         pack_qkv(&w, None, c, heads, &mut pw, None);
         let bias = vec![0.0f32; 3 * c];
-        let mut sbuf = vec![0.0; scratch_len(c, heads, p) * 2];
+        let mut sbuf = vec![0.0; scratch_len(c, heads, p, false) * 2];
         let scratch = PerWorker::new(&mut sbuf, 2);
         let iscratch = PerWorker::new(&mut [], 2);
         let pool = ThreadPool::new(2).unwrap();
         let x = vec![0.5f32; n * c];
         let run = |order: &[u32], b: &[f32]| {
-            let aw = AttentionWeights { qkv: QkvData::F32(&pw), qkv_bias: Some(b), channels: c, heads, scale: 0.25 };
+            let aw = AttentionWeights {
+                qkv: QkvData::F32(&pw),
+                qkv_bias: Some(b),
+                channels: c,
+                heads,
+                scale: 0.25,
+                core: Core::F32,
+            };
             let mut out = vec![0.0f32; n * c];
             attention(&pool, &x, n, None, order, p, &aw, &mut out, &scratch, &iscratch)
         };

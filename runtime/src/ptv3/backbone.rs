@@ -137,7 +137,8 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     if layout.cursor > u32::MAX as usize || layout.i8_cursor > u32::MAX as usize {
         return Err(Error::CapacityExceeded { what: "weights", capacity: u32::MAX as usize });
     }
-    let int8 = limits.precision == Precision::Int8;
+    let int8 = limits.precision.int8_weights();
+    let int8_core = limits.precision == Precision::Int8Attention;
     // i8 scratch: the int8 GEMM's quantized row block for the longest
     // reduction of any int8 layer (block convs, linears, qkv, pooling).
     let mut is = 0usize;
@@ -154,8 +155,8 @@ fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     let mut fs = subm_conv::scratch_f32(5, cfg.in_channels, cfg.enc_channels[0]);
     let mut blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
         *y = (*y).max(cap * c);
-        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap), int8));
-        need_i8(block::scratch_i8_len(c, cfg.hidden(c), cfg.emb_channels));
+        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap), int8, int8_core));
+        need_i8(block::scratch_i8_len(c, h, cfg.hidden(c), cfg.emb_channels, p.min(cap), int8_core));
     };
     for s in 0..s_count {
         work = work.max(caps[s] * cfg.enc_channels[s]);
@@ -373,7 +374,7 @@ fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> (usize, usize, usize) {
 fn byte_region(p: Precision) -> &'static str {
     match p {
         Precision::F16 => "ptv3.weights_f16",
-        Precision::F32 | Precision::Int8 => "ptv3.weights_i8",
+        Precision::F32 | Precision::Int8 | Precision::Int8Attention => "ptv3.weights_i8",
     }
 }
 
@@ -899,7 +900,8 @@ fn run(
     let fs = PerWorker::new(&mut fscratch[..], limits.threads);
     let us = PerWorker::new(&mut uscratch[..], limits.threads);
     let is = PerWorker::new(&mut iscratch[..], limits.threads);
-    let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm };
+    let int8_core = limits.precision == Precision::Int8Attention;
+    let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm, int8_core };
     let mut work_a: &mut [f32] = work_a;
     let mut work_b: &mut [f32] = work_b;
 

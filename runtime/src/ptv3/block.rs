@@ -18,7 +18,7 @@ use super::timing::{Op, Timer};
 use crate::error::Result;
 use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
 use crate::nn::activation::gelu_inplace;
-use crate::nn::attention::{self, AttentionWeights, QkvData};
+use crate::nn::attention::{self, AttentionWeights, Core, QkvData};
 use crate::nn::linear::{gemm_any, par_rows, ROWS};
 use crate::nn::norm::layer_norm_inplace;
 use crate::sparse::kernel_map::Neighbors;
@@ -35,24 +35,34 @@ pub(crate) struct Ctx<'r> {
     pub is: &'r PerWorker<'r, i8>,
     pub us: &'r PerWorker<'r, u32>,
     pub pre_norm: bool,
+    /// The attention core in int8 ([`super::Precision::Int8Attention`]).
+    pub int8_core: bool,
 }
 
 /// Per-worker f32 scratch of a block with `c` channels, `heads`, MLP width
-/// `hidden` and at most `p` points per patch (`int8`: int8 cpe conv).
-pub(crate) const fn scratch_len(c: usize, heads: usize, hidden: usize, p: usize, int8: bool) -> usize {
+/// `hidden` and at most `p` points per patch (`int8`: int8 cpe conv;
+/// `int8_core`: the int8 attention core).
+pub(crate) const fn scratch_len(c: usize, heads: usize, hidden: usize, p: usize, int8: bool, int8_core: bool) -> usize {
     let conv = if int8 { subm_conv::scratch_f32_int8(3, c, c) } else { subm_conv::scratch_f32(3, c, c) };
     let cpe = ROWS * c + gemm_scratch_len(c);
-    let attn = attention::scratch_len(c, heads, p);
+    let attn = attention::scratch_len(c, heads, p, int8_core);
     let mlp = ROWS * c + ROWS * hidden + gemm_scratch_len(if hidden > c { hidden } else { c });
     max(max(conv, cpe), max(attn, mlp))
 }
 
 /// Per-worker i8 scratch bytes of an int8 block (`emb` = the `emb_proj`
-/// input width, 0 without one).
-pub(crate) const fn scratch_i8_len(c: usize, hidden: usize, emb: usize) -> usize {
+/// input width, 0 without one; `p` points per patch at most).
+pub(crate) const fn scratch_i8_len(
+    c: usize,
+    heads: usize,
+    hidden: usize,
+    emb: usize,
+    p: usize,
+    int8_core: bool,
+) -> usize {
     let conv = subm_conv::scratch_i8(3, c);
     let lin = gemm_i8_scratch_len(max(max(c, hidden), emb));
-    max(max(conv, lin), attention::scratch_i8_len(c))
+    max(max(conv, lin), attention::scratch_i8_len(c, heads, p, int8_core))
 }
 
 const fn max(a: usize, b: usize) -> usize {
@@ -136,7 +146,9 @@ pub(crate) fn run(
         Some(LowSpan::F16(h)) => QkvData::F16(super::backbone::halves(wi, &h)),
         None => QkvData::F32(b.qkv.w.of(w)),
     };
-    let aw = AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale };
+    let core = if ctx.int8_core { Core::Int8 } else { Core::F32 };
+    let aw =
+        AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale, core };
     let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };
     attention::attention(ctx.exec, x, n, norm, order, b.patch, &aw, y, ctx.fs, ctx.is)?;
     let proj = super::backbone::linear(w, wi, &b.proj);

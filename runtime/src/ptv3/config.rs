@@ -438,16 +438,29 @@ pub enum Precision {
     /// [`Precision::F32`], and the bits of an f32 run on the same
     /// f16-rounded weights. Norms and biases stay f32.
     F16,
+    /// [`Precision::Int8`] (the same weights and layers) with the attention
+    /// core in int8 as well: q, k, v quantized per (patch, head), the scores
+    /// and `P V` summed exactly in i32, 7-bit softmax weights
+    /// (`kernels::attn_i8`). Opt-in: it changes issue 6's accuracy contract
+    /// (docs/decisions.md item 24), so gate it with `quant-check`.
+    Int8Attention,
 }
 
 impl Precision {
-    /// The command-line / report name: `f32`, `int8` or `f16`.
+    /// The command-line / report name: `f32`, `int8`, `f16` or `int8-attn`.
     pub const fn name(self) -> &'static str {
         match self {
             Precision::F32 => "f32",
             Precision::Int8 => "int8",
             Precision::F16 => "f16",
+            Precision::Int8Attention => "int8-attn",
         }
+    }
+
+    /// Whether the block layers hold int8 weights ([`Precision::Int8`] or
+    /// [`Precision::Int8Attention`]).
+    pub const fn int8_weights(self) -> bool {
+        matches!(self, Precision::Int8 | Precision::Int8Attention)
     }
 }
 

@@ -422,7 +422,7 @@ impl Layout {
 
     /// Whether `module` is stored as int8 in this layout.
     pub fn is_int8(&self, module: &str) -> bool {
-        self.precision == Precision::Int8 && !keeps_f32(module)
+        self.precision.int8_weights() && !keeps_f32(module)
     }
 
     /// Whether the matrices are stored as f16 in this layout (all of them).

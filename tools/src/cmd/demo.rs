@@ -139,6 +139,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         frames: None,
         force: false,
         quiet: true,
+        int8_attention: false,
     })?;
 
     println!("4/4 rendering GT / CFAR / Sem-RaDiff -> {}", a.out.join("render").display());

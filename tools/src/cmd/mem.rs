@@ -34,8 +34,8 @@ pub struct MemArgs {
     #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Weight precision to plan for (default: the model's own; an int8 blob
-    /// is int8, an f16 blob f16).
-    #[arg(long, value_parser = ["f32", "f16", "int8"])]
+    /// is int8, an f16 blob f16; int8-attn: int8 with the int8 attention core).
+    #[arg(long, value_parser = ["f32", "f16", "int8", "int8-attn"])]
     pub precision: Option<String>,
     /// Longest EDM schedule a run may use (`edm:N`).
     #[arg(long, default_value_t = 40)]
@@ -68,6 +68,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
     }
     let precision = match (a.precision.as_deref(), &file) {
         (Some("int8"), _) => Precision::Int8,
+        (Some("int8-attn"), _) => Precision::Int8Attention,
         (Some("f16"), _) => Precision::F16,
         (Some(_), _) => Precision::F32,
         (None, Some(f)) => f.precision(),
@@ -100,7 +101,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
     let stage = |label: &str, b: &PlanBreakdown| {
         println!("{label:<44}{}", mib(b.total()));
         let what = match precision {
-            Precision::Int8 => "weights (packed int8 + f32)",
+            Precision::Int8 | Precision::Int8Attention => "weights (packed int8 + f32)",
             Precision::F16 => "weights (packed f16 + f32)",
             Precision::F32 => "weights (packed f32)",
         };

@@ -32,6 +32,10 @@ pub struct QuantCheckArgs {
     /// The exported model to check (blob, or any model file).
     #[arg(long, value_name = "MODEL.srb")]
     pub blob: PathBuf,
+    /// Run the int8 blob with the int8 attention core as well (what `run
+    /// --int8-attention` does), to gate that mode.
+    #[arg(long)]
+    pub int8_attention: bool,
     /// Sequence directory with LiDAR ground truth (docs/dataset.md).
     #[arg(long, value_name = "SEQDIR")]
     pub data: PathBuf,
@@ -107,6 +111,8 @@ pub struct Report {
     pub weights: String,
     /// Checked model.
     pub blob: String,
+    /// Precision the checked model ran in (`f32`, `f16`, `int8`, `int8-attn`).
+    pub blob_precision: String,
     /// Frames compared.
     pub frames: usize,
     /// Per backbone stage.
@@ -191,7 +197,9 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         max_edm_steps: edm_steps,
         precision: reference.precision(),
     };
-    let limits_b = ModelLimits { precision: checked.precision(), ..limits_a };
+    let precision_b =
+        checked.precision_with(a.int8_attention).with_context(|| format!("--blob {}", a.blob.display()))?;
+    let limits_b = ModelLimits { precision: precision_b, ..limits_a };
     let mut buf_a = crate::io::arena_buffer(Pipeline::plan(&cfg, &limits_a)?.bytes_unaligned())?;
     let mut buf_b = crate::io::arena_buffer(Pipeline::plan(&cfg, &limits_b)?.bytes_unaligned())?;
     let (mut arena_a, mut arena_b) = (Arena::new(&mut buf_a), Arena::new(&mut buf_b));
@@ -309,6 +317,7 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     let mut report = Report {
         weights: a.weights.display().to_string(),
         blob: a.blob.display().to_string(),
+        blob_precision: precision_b.name().to_string(),
         frames,
         layers,
         stage1_label_agreement: pct(s1_same, s1_total),
@@ -353,7 +362,7 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
 }
 
 fn print_report(r: &Report) {
-    println!("{} vs {} on {} frame(s)", r.blob, r.weights, r.frames);
+    println!("{} ({}) vs {} on {} frame(s)", r.blob, r.blob_precision, r.weights, r.frames);
     println!("{:<20} {:>10} {:>12} {:>10}", "stage", "SQNR dB", "cosine", "rows");
     for l in &r.layers {
         let sq = l.sqnr_db.map_or("exact".to_string(), |v| format!("{v:.1}"));

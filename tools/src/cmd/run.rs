@@ -56,6 +56,10 @@ pub struct RunArgs {
     /// Do not draw a progress bar.
     #[arg(long)]
     pub quiet: bool,
+    /// With an int8 blob: run the attention core in int8 too (faster, less
+    /// accurate; check it with `quant-check --int8-attention` first).
+    #[arg(long)]
+    pub int8_attention: bool,
 }
 
 /// Nanoseconds since the first call (the runtime's tick clock).
@@ -135,7 +139,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
     let staging = Staging::create(&out)?;
 
     // An int8 blob runs on the int8 kernels (its stored weights as they are).
-    let precision = model.precision();
+    let precision = model.precision_with(a.int8_attention).with_context(|| format!("--model {}", a.model.display()))?;
     let limits = ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: edm_steps, precision };
     let plan = Pipeline::plan(&cfg, &limits)?;
     let mut buf = crate::io::arena_buffer(plan.bytes_unaligned())?;

@@ -104,6 +104,21 @@ impl ModelFile {
             _ => Precision::F32,
         }
     }
+
+    /// [`ModelFile::precision`], or [`Precision::Int8Attention`] when
+    /// `int8_attention` (the `--int8-attention` flag; an int8 blob only).
+    pub fn precision_with(&self, int8_attention: bool) -> anyhow::Result<Precision> {
+        match (self.precision(), int8_attention) {
+            (p, false) => Ok(p),
+            (Precision::Int8, true) => Ok(Precision::Int8Attention),
+            (p, true) => {
+                anyhow::bail!(
+                    "--int8-attention needs an int8 blob (semradiff export --dtype int8), not a {} model",
+                    p.name()
+                )
+            }
+        }
+    }
 }
 
 impl WeightSource for ModelFile {

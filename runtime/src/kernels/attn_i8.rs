@@ -1,0 +1,675 @@
+//! Int8 attention core of one (patch, head): `softmax(q k^T) v` with q, k,
+//! v and the softmax weights in int8 and every product summed exactly in i32
+//! (the opt-in [`crate::ptv3::Precision::Int8Attention`]; docs/decisions.md
+//! item 24). Not issue 6's default scheme, which keeps this math f32.
+//!
+//! # Scheme (every path: generic, AVX2, AVX-512 VNNI, AMX, NEON dotprod)
+//!
+//! For a patch of `len` keys and head width `d`, with `Q(x, inv)` the
+//! rounding of [`super::int8`] (`rne(clamp(x inv, -127, 127))`) and the row
+//! rule `row_q` there (scale `max / 127`, zero below `2^-100`):
+//!
+//! 1. **Keys, per channel.** `ks[j] = max_key |k[key][j]| / 127`,
+//!    `kq[key][j] = Q(k[key][j], 127 / max)`.
+//! 2. **Values, per channel.** The same: `vs[j]`, `vq[key][j]`.
+//! 3. **A query, per row.** `u[j] = (q[j] * qk_scale) * ks[j]` (f32, in this
+//!    order), then `u` is quantized as one row: `qs`, `qq[j]`.
+//! 4. **Scores.** `s[key] = sum_j qq[j] kq[key][j]` (i32, exact), so
+//!    `score = qs s`; `mx = max_key s`.
+//! 5. **Softmax weights, 7 bits.** With `c = qs * log2(e)` and
+//!    `b = (mx as f32) * c`: `t = clamp(fma(s, c, -b), -9, 0)`,
+//!    `n = rne(t)`, `f = t - n`, `y = poly(f) * 2^n` with the cubic
+//!    [`POLY`] (`127 * 2^f` to 7.5e-5 relative, Horner with fused
+//!    multiply-adds), `p[key] = rne(y)` in `0..=127` (127 at the maximum,
+//!    0 below `2^-9`); `z = sum_key p[key]` (i32, at least 127).
+//! 6. **Output.** `acc[j] = sum_key p[key] vq[key][j]` (i32, exact) and
+//!    `o[j] = (acc[j] as f32) * (vs[j] * (1 / (z as f32)))`.
+//!
+//! Every step is IEEE f32 arithmetic in a fixed order or exact integer
+//! arithmetic, so all paths give the same bits. Non-finite keys or values
+//! (scale NaN) make the whole (patch, head) output NaN, a non-finite query
+//! its own row: as the f32 softmax would.
+//!
+//! # Packed layouts (built by [`pack_kv`])
+//!
+//! `dp = ceil(d / 4) 4`, `dv = ceil(d / 16) 16`, `lp = ceil(len / 64) 64`;
+//! padding is zero (padded keys never count: their score is replaced by
+//! `i32::MIN` before the maximum and their weight by 0 before `z` and
+//! `P V`). The VNNI sums `(q + 128) k` may wrap in i32 for very wide heads;
+//! subtracting `corr` (also modulo 2^32) still gives the exact `s`.
+//! * keys `[lp / 16][dp / 4][16 keys][4 channels]` i8 (one 64-byte block per
+//!   16 keys and 4 channels), plus `corr[key] = 128 sum_j kq[key][j]` (i32,
+//!   the VNNI kernel's unsigned-operand correction);
+//! * values `[lp / 4][dv / 16][16 channels][4 keys]` i8.
+
+use super::int8::{q1, row_q, RowQ};
+use super::IsaI8;
+use crate::error::{Error, Result};
+
+/// Coefficients (constant term first) of the cubic for `127 * 2^f` on
+/// `f` in `[-0.5, 0.5]` (weighted least squares, max relative error 7.5e-5).
+pub const POLY: [f32; 4] = [126.990_87, 88.044_14, 30.811_615, 7.006_801_6];
+/// `log2(e)` in f32.
+pub const LOG2E: f32 = core::f32::consts::LOG2_E;
+/// Lower clamp of the base-2 exponent: `127 * 2^-9 < 0.5`, so weights of
+/// scores at least 9 octaves below the maximum are exactly 0.
+pub const T_MIN: f32 = -9.0;
+/// Longest patch (keys) the exact i32 sums allow (`127 * 127 * 2^17 < 2^31`).
+pub const MAX_KEYS: usize = 1 << 17;
+/// Widest head the exact i32 sums allow.
+pub const MAX_HEAD: usize = 1 << 17;
+
+const fn round_up(x: usize, m: usize) -> usize {
+    x.div_ceil(m) * m
+}
+
+/// `(dp, dv, lp)`: padded key channels, value channels and keys.
+pub const fn padded(len: usize, d: usize) -> (usize, usize, usize) {
+    (round_up(d, 4), round_up(d, 16), round_up(len, 64))
+}
+
+/// Queries per [`Kv::attend_block`] (one AMX tile of rows: `P V` of 16
+/// queries per tile product).
+pub const BLOCK: usize = 16;
+
+/// Bytes of i8 scratch for a patch of `len` keys, head width `d`.
+pub const fn scratch_bytes(len: usize, d: usize) -> usize {
+    let (dp, dv, lp) = padded(len, d);
+    lp * dp + lp * dv + BLOCK * lp + dv
+}
+
+/// 32-bit words (f32 or i32) of scratch for `len` keys, head width `d`.
+pub const fn scratch_words(len: usize, d: usize) -> usize {
+    let (dp, dv, lp) = padded(len, d);
+    lp + lp + dp + dv + BLOCK * dv + dv
+}
+
+/// The packed keys and values of one (patch, head), in caller scratch.
+pub struct Kv<'s> {
+    len: usize,
+    d: usize,
+    kp: &'s mut [i8],
+    vp: &'s mut [i8],
+    codes: &'s mut [i8],
+    qq: &'s mut [i8],
+    corr: &'s mut [i32],
+    scores: &'s mut [i32],
+    ks: &'s mut [f32],
+    vs: &'s mut [f32],
+    acc: &'s mut [i32],
+    u: &'s mut [f32],
+    /// The path `attend` runs (`usable_attn` of the caller's choice).
+    isa: IsaI8,
+    /// `attend_block` runs `P V` on AMX tiles (head width 16).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+    amx: bool,
+    /// Keys or values held NaN / infinity: every output is NaN.
+    non_finite: bool,
+}
+
+/// f32 rows: row `i` at `data[i ld..i ld + width]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Rows<'a> {
+    /// The backing floats.
+    pub data: &'a [f32],
+    /// Floats between consecutive rows.
+    pub ld: usize,
+}
+
+impl Rows<'_> {
+    fn check(&self, what: &'static str, rows: usize, d: usize) -> Result<()> {
+        let need = if rows == 0 { 0 } else { (rows - 1) * self.ld + d };
+        if self.ld < d || self.data.len() < need {
+            return Err(Error::ShapeMismatch { what, expected: need, got: self.data.len() });
+        }
+        Ok(())
+    }
+}
+
+/// Per-channel scales of `rows` (`len x d`) into `scales` and the
+/// quantization reciprocals into `inv` (0 for a zero or non-finite channel,
+/// which quantizes to zeros); whether a channel was non-finite.
+fn channel_scales(rows: &Rows<'_>, len: usize, d: usize, scales: &mut [f32], inv: &mut [f32]) -> bool {
+    let max: &mut [u32] = bytemuck::cast_slice_mut(&mut inv[..d]);
+    max.fill(0);
+    for i in 0..len {
+        for (m, x) in max.iter_mut().zip(&rows.data[i * rows.ld..i * rows.ld + d]) {
+            *m = (*m).max(x.to_bits() & 0x7fff_ffff);
+        }
+    }
+    let mut non_finite = false;
+    for (s, iv) in scales[..d].iter_mut().zip(inv[..d].iter_mut()) {
+        let (scale, r) = match row_q(iv.to_bits()) {
+            RowQ::Zero => (0.0, 0.0),
+            RowQ::NonFinite => (f32::NAN, 0.0),
+            RowQ::Scaled { scale, inv } => (scale, inv),
+        };
+        non_finite |= scale.is_nan();
+        *s = scale;
+        *iv = r;
+    }
+    non_finite
+}
+
+/// Quantizes and packs keys `k` and values `v` (`len x d` each) into the
+/// scratch (`bytes`: [`scratch_bytes`], `words`: [`scratch_words`]).
+pub fn pack_kv<'s>(
+    isa: IsaI8,
+    k: Rows<'_>,
+    v: Rows<'_>,
+    len: usize,
+    d: usize,
+    bytes: &'s mut [i8],
+    words: &'s mut [f32],
+) -> Result<Kv<'s>> {
+    if len == 0 || len > MAX_KEYS || d == 0 || d > MAX_HEAD {
+        return Err(Error::BadConfig {
+            field: "attention.int8",
+            reason: "keys must be 1..=2^17 and head width 1..=2^17",
+        });
+    }
+    k.check("attention.int8.keys", len, d)?;
+    v.check("attention.int8.values", len, d)?;
+    let (dp, dv, lp) = padded(len, d);
+    for (what, got, want) in [
+        ("attention.int8.scratch", bytes.len(), scratch_bytes(len, d)),
+        ("attention.int8.words", words.len(), scratch_words(len, d)),
+    ] {
+        if got < want {
+            return Err(Error::ShapeMismatch { what, expected: want, got });
+        }
+    }
+    let (kp, rest) = bytes.split_at_mut(lp * dp);
+    let (vp, rest) = rest.split_at_mut(lp * dv);
+    let (codes, qq) = rest.split_at_mut(BLOCK * lp);
+    let words: &mut [i32] = bytemuck::cast_slice_mut(&mut words[..scratch_words(len, d)]);
+    let (corr, rest) = words.split_at_mut(lp);
+    let (scores, rest) = rest.split_at_mut(lp);
+    let (ks, rest) = rest.split_at_mut(dp);
+    let (vs, rest) = rest.split_at_mut(dv);
+    let (acc, u) = rest.split_at_mut(BLOCK * dv);
+    let ks: &mut [f32] = bytemuck::cast_slice_mut(ks);
+    let vs: &mut [f32] = bytemuck::cast_slice_mut(vs);
+    let u: &mut [f32] = bytemuck::cast_slice_mut(u);
+    kp.fill(0);
+    vp.fill(0);
+    // Per-channel scales and reciprocals (`acc` holds the values' for a moment).
+    let (d4, v16) = (dp / 4, dv / 16);
+    let vinv: &mut [f32] = bytemuck::cast_slice_mut(&mut acc[..d]);
+    let non_finite = channel_scales(&k, len, d, ks, u) | channel_scales(&v, len, d, vs, vinv);
+    // Quantize row by row (`inv = 0`: a zero or non-finite channel gives 0)
+    // and scatter into the packed layouts.
+    let vinv: &[f32] = bytemuck::cast_slice(&acc[..d]);
+    let amx = d == 16 && super::int8::usable(isa) == IsaI8::Amx;
+    let isa = super::int8::usable_attn(isa);
+    #[cfg(target_arch = "x86_64")]
+    if d == 16 && isa == IsaI8::Avx512Vnni && k.ld == v.ld {
+        // SAFETY: AVX-512 is usable; the rows were checked above, `kp` and
+        // `vp` hold `lp 16 >= ceil(len / 4) 64` bytes.
+        unsafe { super::attn_i8_x86::pack16_avx512(k.data, v.data, k.ld, len, u, vinv, kp, vp) };
+        return Ok(finish(len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite));
+    }
+    let mut row = [0i8; 16];
+    for i in 0..len {
+        let (kb, l) = (i / 16, i % 16);
+        let kr = &k.data[i * k.ld..i * k.ld + d];
+        for (j0, (xs, invs)) in kr.chunks(16).zip(u[..d].chunks(16)).enumerate() {
+            for ((q, &x), &iv) in row.iter_mut().zip(xs).zip(invs) {
+                *q = q1(x, iv);
+            }
+            for (b, &q) in row[..xs.len()].iter().enumerate() {
+                let j = 16 * j0 + b;
+                kp[((kb * d4 + j / 4) * 16 + l) * 4 + j % 4] = q;
+            }
+        }
+        let vr = &v.data[i * v.ld..i * v.ld + d];
+        for (cb, (xs, invs)) in vr.chunks(16).zip(vinv[..d].chunks(16)).enumerate() {
+            for ((q, &x), &iv) in row.iter_mut().zip(xs).zip(invs) {
+                *q = q1(x, iv);
+            }
+            let base = (i / 4 * v16 + cb) * 64 + i % 4;
+            for (c, &q) in row[..xs.len()].iter().enumerate() {
+                vp[base + 4 * c] = q;
+            }
+        }
+    }
+    Ok(finish(len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite))
+}
+
+/// The key corrections of the packed keys, and the [`Kv`].
+#[allow(clippy::too_many_arguments)]
+fn finish<'s>(
+    len: usize,
+    d: usize,
+    kp: &'s mut [i8],
+    vp: &'s mut [i8],
+    codes: &'s mut [i8],
+    qq: &'s mut [i8],
+    corr: &'s mut [i32],
+    scores: &'s mut [i32],
+    ks: &'s mut [f32],
+    vs: &'s mut [f32],
+    acc: &'s mut [i32],
+    u: &'s mut [f32],
+    isa: IsaI8,
+    amx: bool,
+    non_finite: bool,
+) -> Kv<'s> {
+    let d4 = padded(len, d).0 / 4;
+    for (key, c) in corr.iter_mut().enumerate() {
+        let (kb, l) = (key / 16, key % 16);
+        let sum: i32 =
+            (0..d4).map(|jq| kp[(kb * d4 + jq) * 64 + 4 * l..][..4].iter().map(|&q| q as i32).sum::<i32>()).sum();
+        *c = 128 * sum;
+    }
+    Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite }
+}
+
+impl Kv<'_> {
+    /// Attention output `o` (`d` floats) of the query `q` (`d` floats,
+    /// unscaled; `qk_scale` is the softmax temperature, e.g. `D^-0.5`), on
+    /// the path chosen in [`pack_kv`].
+    pub fn attend(&mut self, q: &[f32], qk_scale: f32, o: &mut [f32]) -> Result<()> {
+        let d = self.d;
+        if q.len() < d || o.len() < d {
+            return Err(Error::ShapeMismatch { what: "attention.int8.query", expected: d, got: q.len().min(o.len()) });
+        }
+        // Step 3: the query row, scaled by the key scales, quantized (for
+        // VNNI as `q + 128`, its unsigned operand).
+        let qs = match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: the path is usable (AVX-512 VNNI); 16 values each.
+            IsaI8::Avx512Vnni if d == 16 => unsafe {
+                super::attn_i8_x86::query16_avx512(q, qk_scale, self.ks, self.qq, true)
+            },
+            isa => {
+                for ((u, &x), &k) in self.u.iter_mut().zip(&q[..d]).zip(&self.ks[..d]) {
+                    *u = (x * qk_scale) * k;
+                }
+                super::int8::quantize_row(isa, &self.u[..d], &mut self.qq[..d], isa == IsaI8::Avx512Vnni)
+            }
+        };
+        if self.non_finite || qs.is_nan() {
+            o[..d].fill(f32::NAN);
+            return Ok(());
+        }
+        let z = self.weights_and_values(self.isa, qs);
+        let r = 1.0 / (z as f32);
+        for ((o, &a), &s) in o[..d].iter_mut().zip(&self.acc[..d]).zip(&self.vs[..d]) {
+            *o = (a as f32) * (s * r);
+        }
+        Ok(())
+    }
+
+    /// [`Kv::attend`] for `m <= BLOCK` queries (row `i` at `q[i ld..]`,
+    /// outputs at `o[i d..]`): on AMX tiles when `pack_kv` chose them (the
+    /// same bits), else query by query.
+    pub fn attend_block(&mut self, q: &[f32], ld: usize, m: usize, qk_scale: f32, o: &mut [f32]) -> Result<()> {
+        let d = self.d;
+        let need = if m == 0 { 0 } else { (m - 1) * ld + d };
+        if m > BLOCK || ld < d || q.len() < need || o.len() < m * d {
+            return Err(Error::ShapeMismatch { what: "attention.int8.block", expected: need.max(m * d), got: q.len() });
+        }
+        #[cfg(target_arch = "x86_64")]
+        if self.amx && !self.non_finite {
+            // SAFETY: `amx` is set only where the AMX path is usable and
+            // d == 16; the scratch has the block lengths of `scratch_*`.
+            unsafe { self.block_amx(q, ld, m, qk_scale, o) };
+            return Ok(());
+        }
+        for i in 0..m {
+            self.attend(&q[i * ld..i * ld + d], qk_scale, &mut o[i * d..(i + 1) * d])?;
+        }
+        Ok(())
+    }
+
+    /// [`Kv::attend_block`] with `P V` on AMX: per query the VNNI scores and
+    /// the weights into row `i` of the block's weights, then one `tdpbssd`
+    /// per 64 keys for all `BLOCK` queries. (Scores on AMX tiles too were
+    /// slower: a block's 16 score rows, 64 KiB, leave L1.)
+    ///
+    /// # Safety
+    /// AMX-INT8 and AVX-512 VNNI usable, `d == 16`, shapes checked by the caller.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn block_amx(&mut self, q: &[f32], ld: usize, m: usize, qk_scale: f32, o: &mut [f32]) {
+        use super::attn_i8_x86 as x;
+        let (len, lp) = (self.len, padded(self.len, 16).2);
+        let full = (len / 16) * 16;
+        let mut qs = [f32::NAN; BLOCK];
+        let mut z = [1i32; BLOCK];
+        let scores = &mut self.scores[..lp];
+        for i in 0..BLOCK {
+            let codes = &mut self.codes[i * lp..(i + 1) * lp];
+            if i < m {
+                // SAFETY: AVX-512 VNNI is usable; 16 floats and 16 bytes.
+                qs[i] = unsafe { x::query16_avx512(&q[i * ld..i * ld + 16], qk_scale, self.ks, self.qq, true) };
+            }
+            if i >= m || qs[i].is_nan() {
+                codes.fill(0);
+                continue;
+            }
+            // SAFETY: as above; `kp` holds `lp / 16` blocks of 4 x 64 bytes,
+            // `corr`, `scores` and `codes` `lp` values.
+            let mx = unsafe { x::scores_avx512(self.qq, &self.kp[..lp * 16], &self.corr[..lp], 4, scores, full) };
+            let mx = mx.max(tail_max(scores, full, len));
+            let c = qs[i] * LOG2E;
+            // SAFETY: as above.
+            z[i] = unsafe { x::weights_avx512(scores, c, (mx as f32) * c, codes, lp) } - zero_tail(codes, len);
+        }
+        // SAFETY: AMX is usable (the caller); `codes` BLOCK rows of `lp`
+        // bytes, `vp` `lp / 4` rows of 64 bytes (v16 = 1), `acc` BLOCK x 16 words.
+        unsafe {
+            let _tiles = super::int8_amx::TileScope::new();
+            super::int8_amx::values_tiles(self.codes, self.vp, lp, self.acc);
+        }
+        for i in 0..m {
+            let out = &mut o[i * 16..(i + 1) * 16];
+            if qs[i].is_nan() {
+                out.fill(f32::NAN);
+                continue;
+            }
+            let r = 1.0 / (z[i] as f32);
+            for ((o, &a), &s) in out.iter_mut().zip(&self.acc[i * 16..(i + 1) * 16]).zip(&self.vs[..16]) {
+                *o = (a as f32) * (s * r);
+            }
+        }
+    }
+
+    /// Steps 4-6 for the quantized query in `qq` (scale `qs`) on a usable
+    /// `isa`; returns `z` and leaves `acc`.
+    fn weights_and_values(&mut self, isa: IsaI8, qs: f32) -> i32 {
+        let (dp, dv, lp) = padded(self.len, self.d);
+        // `qq` holds `dv >= dp` bytes (zero past `d`): NEON reads it 16 at a time.
+        let (len, d4, v16) = (self.len, dp / 4, dv / 16);
+        let full = (len / 16) * 16;
+        let (qq, kp, corr, scores) = (&self.qq[..dv], &self.kp[..lp * dp], &self.corr[..lp], &mut self.scores[..lp]);
+        let (codes, acc) = (&mut self.codes[..lp], &mut self.acc[..dv]);
+        let _ = corr; // (only the VNNI kernel subtracts the key corrections)
+                      // Scores; the kernels return the maximum over the first `full` keys.
+        let mut mx = match isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `usable_attn` returned AVX-512 VNNI, so the CPU has it;
+            // the slices have the padded lengths of the module docs.
+            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::scores_avx512(qq, kp, corr, d4, scores, full) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above, for AVX2.
+            IsaI8::Avx2 => unsafe { super::attn_i8_x86::scores_avx2(qq, kp, d4, scores, full) },
+            #[cfg(target_arch = "aarch64")]
+            // SAFETY: as above, for NEON with the dot-product extension.
+            IsaI8::NeonDot => unsafe { super::attn_i8_neon::scores_dot(qq, kp, d4, scores, full) },
+            _ => scores_generic(qq, kp, d4, scores, full),
+        };
+        mx = mx.max(tail_max(scores, full, len));
+        let c = qs * LOG2E;
+        let b = (mx as f32) * c;
+        let mut z = match isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::weights_avx512(scores, c, b, codes, lp) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            IsaI8::Avx2 => unsafe { super::attn_i8_x86::weights_avx2(scores, c, b, codes, lp) },
+            #[cfg(target_arch = "aarch64")]
+            // SAFETY: as above.
+            IsaI8::NeonDot => unsafe { super::attn_i8_neon::weights_neon(scores, c, b, codes, lp) },
+            _ => weights_generic(scores, c, b, codes, lp),
+        };
+        z -= zero_tail(codes, len);
+        match isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::values_avx512(codes, self.vp, lp, v16, acc) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above.
+            IsaI8::Avx2 => unsafe { super::attn_i8_x86::values_avx2(codes, self.vp, lp, v16, acc) },
+            #[cfg(target_arch = "aarch64")]
+            // SAFETY: as above.
+            IsaI8::NeonDot => unsafe { super::attn_i8_neon::values_dot(codes, self.vp, lp, v16, acc) },
+            _ => values_generic(codes, self.vp, lp, v16, acc),
+        }
+        z
+    }
+}
+
+/// The maximum of the scores `full..len` (keys past the SIMD blocks), after
+/// replacing the padded keys' scores (`len..`) by `i32::MIN`.
+fn tail_max(scores: &mut [i32], full: usize, len: usize) -> i32 {
+    let mut mx = i32::MIN;
+    for (key, s) in scores.iter_mut().enumerate().skip(full) {
+        if key < len {
+            mx = mx.max(*s);
+        } else {
+            *s = i32::MIN;
+        }
+    }
+    mx
+}
+
+/// Zeroes the weights of the padded keys (`len..`; with a zero query every
+/// score is 0, so they are not 0 by themselves); returns their old sum.
+fn zero_tail(codes: &mut [i8], len: usize) -> i32 {
+    let mut sum = 0;
+    for w in &mut codes[len..] {
+        sum += *w as i32;
+        *w = 0;
+    }
+    sum
+}
+
+/// Step 5 for one score, given `c` and `b` (the reference every SIMD path
+/// matches): the 7-bit softmax weight.
+#[inline]
+pub(crate) fn weight(s: i32, c: f32, b: f32) -> i8 {
+    let t = libm::fmaf(s as f32, c, -b).clamp(T_MIN, 0.0);
+    let n = (t + super::int8::MAGIC) - super::int8::MAGIC;
+    let f = t - n;
+    let p = libm::fmaf(libm::fmaf(libm::fmaf(POLY[3], f, POLY[2]), f, POLY[1]), f, POLY[0]);
+    // n is an integer in [-9, 0]: 2^n from its exponent bits, exact.
+    let y = p * f32::from_bits(((n as i32 + 127) as u32) << 23);
+    ((y + super::int8::MAGIC) - super::int8::MAGIC) as i32 as i8
+}
+
+/// Scores of all `scores.len()` keys (`d4` groups of 4 channels); returns
+/// the maximum over the first `full` keys.
+pub(crate) fn scores_generic(qq: &[i8], kp: &[i8], d4: usize, scores: &mut [i32], full: usize) -> i32 {
+    let mut mx = i32::MIN;
+    for (key, out) in scores.iter_mut().enumerate() {
+        let (kb, l) = (key / 16, key % 16);
+        let mut s = 0i32;
+        for j in 0..4 * d4 {
+            s += qq[j] as i32 * kp[((kb * d4 + j / 4) * 16 + l) * 4 + j % 4] as i32;
+        }
+        *out = s;
+        if key < full {
+            mx = mx.max(s);
+        }
+    }
+    mx
+}
+
+/// Weights of the first `lp` scores into `codes`; returns their sum.
+pub(crate) fn weights_generic(scores: &[i32], c: f32, b: f32, codes: &mut [i8], lp: usize) -> i32 {
+    let mut z = 0i32;
+    for (w, &s) in codes[..lp].iter_mut().zip(&scores[..lp]) {
+        *w = weight(s, c, b);
+        z += *w as i32;
+    }
+    z
+}
+
+/// `acc[j] = sum_key codes[key] vq[key][j]` for `16 v16` channels.
+pub(crate) fn values_generic(codes: &[i8], vp: &[i8], lp: usize, v16: usize, acc: &mut [i32]) {
+    for (j, a) in acc.iter_mut().enumerate().take(16 * v16) {
+        let mut sum = 0i32;
+        for key in 0..lp {
+            sum += codes[key] as i32 * vp[((key / 4 * v16 + j / 16) * 16 + j % 16) * 4 + key % 4] as i32;
+        }
+        *a = sum;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::vec::Vec;
+
+    fn rnd(seed: &mut u64) -> f32 {
+        *seed ^= *seed << 13;
+        *seed ^= *seed >> 7;
+        *seed ^= *seed << 17;
+        ((*seed >> 40) % 20001) as f32 / 10000.0 - 1.0
+    }
+
+    /// f64 softmax attention of every query.
+    fn reference(q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32) -> Vec<f64> {
+        let mut out = Vec::new();
+        for qi in q.chunks_exact(d) {
+            let s: Vec<f64> = k
+                .chunks_exact(d)
+                .map(|kr| qi.iter().zip(kr).map(|(a, b)| *a as f64 * *b as f64).sum::<f64>() * scale as f64)
+                .collect();
+            let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+            let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+            let z: f64 = e.iter().sum();
+            for j in 0..d {
+                out.push((0..len).map(|i| e[i] * v[i * d + j] as f64).sum::<f64>() / z);
+            }
+        }
+        out
+    }
+
+    fn run(isa: IsaI8, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32) -> Vec<f32> {
+        run_as(isa, q, k, v, len, d, scale, false)
+    }
+
+    /// One query at a time, or (`block`) in blocks of up to [`BLOCK`].
+    #[allow(clippy::too_many_arguments)]
+    fn run_as(isa: IsaI8, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32, block: bool) -> Vec<f32> {
+        let mut bytes = vec![0i8; scratch_bytes(len, d)];
+        let mut words = vec![0.0f32; scratch_words(len, d)];
+        let (kr, vr) = (Rows { data: k, ld: d }, Rows { data: v, ld: d });
+        let mut kv = pack_kv(isa, kr, vr, len, d, &mut bytes, &mut words).unwrap();
+        assert_eq!(kv.amx, isa == IsaI8::Amx && d == 16 && super::super::available_i8(IsaI8::Amx));
+        let mut out = vec![0.0f32; q.len()];
+        if block {
+            for (qb, ob) in q.chunks(BLOCK * d).zip(out.chunks_mut(BLOCK * d)) {
+                kv.attend_block(qb, d, qb.len() / d, scale, ob).unwrap();
+            }
+        } else {
+            for (qi, o) in q.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+                kv.attend(qi, scale, o).unwrap();
+            }
+        }
+        out
+    }
+
+    fn data(len: usize, d: usize, mq: usize, seed: u64, spread: f32) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+        let mut s = seed | 1;
+        let q = (0..mq * d).map(|_| rnd(&mut s) * spread).collect();
+        let k = (0..len * d).map(|_| rnd(&mut s) * spread).collect();
+        let v = (0..len * d).map(|_| rnd(&mut s)).collect();
+        (q, k, v)
+    }
+
+    #[test]
+    fn weight_is_round_127_exp() {
+        // Scores on a fine grid below the maximum: the weight is within one
+        // code of 127 e^(x) and exactly 127 at the maximum, 0 far below.
+        let c = 0.01 * LOG2E;
+        let b = 1000.0 * c;
+        assert_eq!(weight(1000, c, b), 127);
+        for s in -2000..=1000 {
+            let want = 127.0 * (((s - 1000) as f64) * 0.01).exp();
+            let got = weight(s, c, b) as f64;
+            assert!((got - want).abs() <= 0.5 + 1e-3, "s {s}: {got} vs {want}");
+        }
+        assert_eq!(weight(i32::MIN, c, b), 0);
+    }
+
+    #[test]
+    fn every_path_is_bit_exact_with_generic() {
+        for (len, d) in [(1usize, 16usize), (7, 16), (16, 16), (100, 16), (1024, 16), (37, 5), (64, 32), (33, 20)] {
+            let (q, k, v) = data(len, d, 37, (len * 31 + d) as u64, 2.0);
+            let scale = 1.0 / (d as f32).sqrt();
+            let want = run(IsaI8::Generic, &q, &k, &v, len, d, scale);
+            for isa in [IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::Neon, IsaI8::NeonDot] {
+                for block in [false, true] {
+                    let got = run_as(isa, &q, &k, &v, len, d, scale, block);
+                    let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
+                    assert!(same, "{isa:?} block {block} len {len} d {d}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn close_to_f64_softmax() {
+        // Error relative to the largest value magnitude (1): int8 q, k, v and
+        // 7-bit weights keep the output within a few per cent.
+        for (len, d, spread) in [(1024usize, 16usize, 1.0f32), (1024, 16, 3.0), (300, 32, 2.0), (5, 16, 1.0)] {
+            let (q, k, v) = data(len, d, 16, (len + d) as u64 * 7, spread);
+            let scale = 1.0 / (d as f32).sqrt();
+            let got = run(IsaI8::Generic, &q, &k, &v, len, d, scale);
+            let want = reference(&q, &k, &v, len, d, scale);
+            let (mut num, mut den) = (0.0f64, 0.0f64);
+            for (g, w) in got.iter().zip(&want) {
+                num += (*g as f64 - w) * (*g as f64 - w);
+                den += w * w;
+            }
+            let sqnr = 10.0 * (den / num).log10();
+            println!("len {len} d {d} spread {spread}: SQNR {sqnr:.1} dB");
+            assert!(sqnr > 20.0, "len {len} d {d} spread {spread}: SQNR {sqnr:.1} dB");
+        }
+    }
+
+    #[test]
+    fn non_finite_inputs_give_nan_not_panics() {
+        let (len, d) = (40, 16);
+        let (q, mut k, v) = data(len, d, 2, 5, 1.0);
+        let scale = 0.25;
+        let mut qn = q.clone();
+        qn[3] = f32::NAN;
+        let out = run(IsaI8::Generic, &qn, &k, &v, len, d, scale);
+        assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()));
+        let k0 = k.clone();
+        k[17] = f32::INFINITY;
+        for isa in [IsaI8::Generic, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::NeonDot] {
+            assert!(run(isa, &q, &k, &v, len, d, scale).iter().all(|x| x.is_nan()));
+            assert!(run_as(isa, &q, &k, &v, len, d, scale, true).iter().all(|x| x.is_nan()));
+            let out = run_as(isa, &qn, &k0, &v, len, d, scale, true);
+            assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()), "{isa:?}");
+        }
+    }
+
+    #[test]
+    fn one_key_returns_its_value_and_zero_rows_work() {
+        let d = 16;
+        let (q, k, v) = data(1, d, 1, 9, 1.0);
+        let out = run(IsaI8::Generic, &q, &k, &v, 1, d, 0.25);
+        for (o, x) in out.iter().zip(&v) {
+            assert!((o - x).abs() <= 1.0 / 254.0 + 1e-6, "{o} vs {x}");
+        }
+        // All-zero keys: uniform weights, output = the mean value (quantized).
+        let zeros = vec![0.0f32; 8 * d];
+        let (q, _, v) = data(8, d, 1, 11, 1.0);
+        let out = run(IsaI8::Avx512Vnni, &q, &zeros, &v, 8, d, 0.25);
+        for j in 0..d {
+            let mean: f32 = (0..8).map(|i| v[i * d + j]).sum::<f32>() / 8.0;
+            assert!((out[j] - mean).abs() < 0.01, "{} vs {mean}", out[j]);
+        }
+    }
+
+    #[test]
+    fn bad_shapes_are_errors() {
+        let mut bytes = vec![0i8; scratch_bytes(16, 16)];
+        let mut words = vec![0.0f32; scratch_words(16, 16)];
+        let x = vec![0.0f32; 16 * 16];
+        let r = Rows { data: &x, ld: 16 };
+        assert!(pack_kv(IsaI8::Generic, r, r, 0, 16, &mut bytes, &mut words).is_err());
+        assert!(pack_kv(IsaI8::Generic, r, r, 17, 16, &mut bytes, &mut words).is_err());
+        assert!(pack_kv(IsaI8::Generic, r, r, 16, 16, &mut bytes[..10], &mut words).is_err());
+        let mut kv = pack_kv(IsaI8::Generic, r, r, 16, 16, &mut bytes, &mut words).unwrap();
+        let mut o = [0.0f32; 4];
+        assert!(kv.attend(&x[..16], 1.0, &mut o).is_err());
+    }
+}
