@@ -57,6 +57,10 @@ fn eval_prints_the_paper_table_and_writes_json() {
     assert_eq!(std::fs::read(p("m.srb")).unwrap(), before, "the blob is untouched");
     fails(&[&base[..], &["--threads", "100000"]].concat(), "thread count in 1..=1024");
     fails(&[&base[..], &["--int8", &p("m.safetensors")]].concat(), "not an int8 blob");
+    // The int8 row with the int8 attention core, and the flag alone refused.
+    let out = run(&[&base[..], &["--int8", &p("m.srb"), "--int8-attention"]].concat());
+    assert!(out.contains("one-step (int8 blob, int8 attention)"), "{out}");
+    fails(&[&base[..], &["--int8-attention"]].concat(), "--int8");
     // An int8 blob of another configuration (K = 4 instead of 5).
     let src = semradiff_tools::ptv3_io::safetensors_source::SafetensorsSource::open(std::path::Path::new(&p(
         "m.safetensors",

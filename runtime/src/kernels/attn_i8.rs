@@ -194,7 +194,7 @@ pub fn pack_kv<'s>(
     kp.fill(0);
     vp.fill(0);
     // Per-channel scales and reciprocals (`acc` holds the values' for a moment).
-    let (d4, v16) = (dp / 4, dv / 16);
+    let d4 = dp / 4;
     let vinv: &mut [f32] = bytemuck::cast_slice_mut(&mut acc[..d]);
     let non_finite = channel_scales(&k, len, d, ks, u) | channel_scales(&v, len, d, vs, vinv);
     // Quantize row by row (`inv = 0`: a zero or non-finite channel gives 0)
@@ -202,18 +202,47 @@ pub fn pack_kv<'s>(
     let vinv: &[f32] = bytemuck::cast_slice(&acc[..d]);
     let amx = d == 16 && super::int8::usable(isa) == IsaI8::Amx;
     let isa = super::int8::usable_attn(isa);
-    #[cfg(target_arch = "x86_64")]
-    if d == 16 && isa == IsaI8::Avx512Vnni && k.ld == v.ld {
+    let vector = cfg!(target_arch = "x86_64") && d == 16 && isa == IsaI8::Avx512Vnni && k.ld == v.ld;
+    if vector {
+        #[cfg(target_arch = "x86_64")]
         // SAFETY: AVX-512 is usable; the rows were checked above, `kp` and
         // `vp` hold `lp 16 >= ceil(len / 4) 64` bytes.
-        unsafe { super::attn_i8_x86::pack16_avx512(k.data, v.data, k.ld, len, u, vinv, kp, vp) };
-        return Ok(finish(len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite));
+        unsafe {
+            super::attn_i8_x86::pack16_avx512(k.data, v.data, k.ld, len, u, vinv, kp, vp)
+        };
+    } else {
+        pack_rows(&k, &v, len, d, u, vinv, kp, vp);
     }
+    // The VNNI correction of every key: 128 times the sum of its bytes.
+    for (key, c) in corr.iter_mut().enumerate() {
+        let (kb, l) = (key / 16, key % 16);
+        let sum: i32 =
+            (0..d4).map(|jq| kp[(kb * d4 + jq) * 64 + 4 * l..][..4].iter().map(|&q| q as i32).sum::<i32>()).sum();
+        *c = 128 * sum;
+    }
+    Ok(Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite })
+}
+
+/// The portable packing: rows of `k` and `v` quantized with the channel
+/// reciprocals `kinv`, `vinv` and scattered into `kp` and `vp`.
+#[allow(clippy::too_many_arguments)]
+fn pack_rows(
+    k: &Rows<'_>,
+    v: &Rows<'_>,
+    len: usize,
+    d: usize,
+    kinv: &[f32],
+    vinv: &[f32],
+    kp: &mut [i8],
+    vp: &mut [i8],
+) {
+    let (dp, dv, _) = padded(len, d);
+    let (d4, v16) = (dp / 4, dv / 16);
     let mut row = [0i8; 16];
     for i in 0..len {
         let (kb, l) = (i / 16, i % 16);
         let kr = &k.data[i * k.ld..i * k.ld + d];
-        for (j0, (xs, invs)) in kr.chunks(16).zip(u[..d].chunks(16)).enumerate() {
+        for (j0, (xs, invs)) in kr.chunks(16).zip(kinv[..d].chunks(16)).enumerate() {
             for ((q, &x), &iv) in row.iter_mut().zip(xs).zip(invs) {
                 *q = q1(x, iv);
             }
@@ -233,36 +262,6 @@ pub fn pack_kv<'s>(
             }
         }
     }
-    Ok(finish(len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite))
-}
-
-/// The key corrections of the packed keys, and the [`Kv`].
-#[allow(clippy::too_many_arguments)]
-fn finish<'s>(
-    len: usize,
-    d: usize,
-    kp: &'s mut [i8],
-    vp: &'s mut [i8],
-    codes: &'s mut [i8],
-    qq: &'s mut [i8],
-    corr: &'s mut [i32],
-    scores: &'s mut [i32],
-    ks: &'s mut [f32],
-    vs: &'s mut [f32],
-    acc: &'s mut [i32],
-    u: &'s mut [f32],
-    isa: IsaI8,
-    amx: bool,
-    non_finite: bool,
-) -> Kv<'s> {
-    let d4 = padded(len, d).0 / 4;
-    for (key, c) in corr.iter_mut().enumerate() {
-        let (kb, l) = (key / 16, key % 16);
-        let sum: i32 =
-            (0..d4).map(|jq| kp[(kb * d4 + jq) * 64 + 4 * l..][..4].iter().map(|&q| q as i32).sum::<i32>()).sum();
-        *c = 128 * sum;
-    }
-    Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite }
 }
 
 impl Kv<'_> {

@@ -115,6 +115,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     let rows = evaluate_rows(&EvalArgs {
         model: eval_model,
         int8,
+        int8_attention: false,
         data: seq_dir.clone(),
         edm_steps: a.edm_steps,
         frames: None,

@@ -31,6 +31,9 @@ pub struct EvalArgs {
     /// Also score this exported (int8) blob, one-step.
     #[arg(long, value_name = "MODEL.srb")]
     pub int8: Option<PathBuf>,
+    /// Run the --int8 blob with the int8 attention core (`run --int8-attention`).
+    #[arg(long, requires = "int8")]
+    pub int8_attention: bool,
     /// Sequence directory with LiDAR ground truth.
     #[arg(long, value_name = "SEQDIR")]
     pub data: PathBuf,
@@ -115,7 +118,11 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         .map_err(|e| explain_load_error(e, &cfg, &model))
         .with_context(|| format!("loading --model {}", a.model.display()))?;
     // An int8 blob runs on the int8 kernels.
-    let limits8 = ModelLimits { precision: int8.as_ref().map_or(limits.precision, |m| m.precision()), ..limits };
+    let precision8 = match &int8 {
+        Some(m) => m.precision_with(a.int8_attention)?,
+        None => limits.precision,
+    };
+    let limits8 = ModelLimits { precision: precision8, ..limits };
     let bytes8 = if int8.is_some() { Pipeline::plan(&cfg, &limits8)?.bytes_unaligned() } else { 0 };
     let mut buf8 = crate::io::arena_buffer(bytes8)?;
     let mut arena8 = Arena::new(&mut buf8);
@@ -181,7 +188,12 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let mut rows = vec![cfar.row("CFAR", false), stage1.row("Stage I only (coarse voxels)", true)];
     rows.push(ours.row("Sem-RaDiff one-step (f32)", true));
     if pipe8.is_some() {
-        rows.push(ours8.row("Sem-RaDiff one-step (int8 blob)", true));
+        let label = if a.int8_attention {
+            "Sem-RaDiff one-step (int8 blob, int8 attention)"
+        } else {
+            "Sem-RaDiff one-step (int8 blob)"
+        };
+        rows.push(ours8.row(label, true));
     }
     if a.edm_steps > 0 {
         rows.push(ours_edm.row(&format!("Sem-RaDiff EDM-{} (f32)", a.edm_steps), true));
