@@ -16,12 +16,16 @@
 //!    order), then `u` is quantized as one row: `qs`, `qq[j]`.
 //! 4. **Scores.** `s[key] = sum_j qq[j] kq[key][j]` (i32, exact), so
 //!    `score = qs s`; `mx = max_key s`.
-//! 5. **Softmax weights, 7 bits.** With `c = qs * log2(e)` and
-//!    `b = (mx as f32) * c`: `t = clamp(fma(s, c, -b), -9, 0)`,
+//! 5. **Softmax weights, 7 bits.** With `c = qs * log2(e)` and the exact
+//!    integer distance to the maximum `e = max(s, mx - 2^30) - mx` (in
+//!    `[-2^30, 0]`; `mx - 2^30` saturating): `t = max((e as f32) * c, -9)`,
 //!    `n = rne(t)`, `f = t - n`, `y = poly(f) * 2^n` with the cubic
 //!    [`POLY`] (`127 * 2^f` to 7.5e-5 relative, Horner with fused
-//!    multiply-adds), `p[key] = rne(y)` in `0..=127` (127 at the maximum,
-//!    0 below `2^-9`); `z = sum_key p[key]` (i32, at least 127).
+//!    multiply-adds), `p[key] = rne(y)` in `0..=127` (exactly 127 at the
+//!    maximum, where `t = 0`; 0 below `2^-9`); `z = sum_key p[key]` (i32, at
+//!    least 127, so `1 / z` is finite). (A first version took `t` from
+//!    `fma(s, c, -(mx as f32) c)`: for logits beyond ~2^27 the rounding of
+//!    the product made even the maximum's weight 0 and the output NaN.)
 //! 6. **Output.** `acc[j] = sum_key p[key] vq[key][j]` (i32, exact) and
 //!    `o[j] = (acc[j] as f32) * (vs[j] * (1 / (z as f32)))`.
 //!
@@ -118,11 +122,19 @@ pub struct Rows<'a> {
 
 impl Rows<'_> {
     fn check(&self, what: &'static str, rows: usize, d: usize) -> Result<()> {
-        let need = if rows == 0 { 0 } else { (rows - 1) * self.ld + d };
-        if self.ld < d || self.data.len() < need {
-            return Err(Error::ShapeMismatch { what, expected: need, got: self.data.len() });
+        let need = extent(rows, self.ld, d);
+        match need {
+            Some(need) if self.ld >= d && self.data.len() >= need => Ok(()),
+            _ => Err(Error::ShapeMismatch { what, expected: need.unwrap_or(usize::MAX), got: self.data.len() }),
         }
-        Ok(())
+    }
+}
+
+/// `(rows - 1) ld + width` floats (0 for no rows), or `None` on overflow.
+fn extent(rows: usize, ld: usize, width: usize) -> Option<usize> {
+    match rows {
+        0 => Some(0),
+        _ => (rows - 1).checked_mul(ld)?.checked_add(width),
     }
 }
 
@@ -305,7 +317,7 @@ impl Kv<'_> {
     /// same bits), else query by query.
     pub fn attend_block(&mut self, q: &[f32], ld: usize, m: usize, qk_scale: f32, o: &mut [f32]) -> Result<()> {
         let d = self.d;
-        let need = if m == 0 { 0 } else { (m - 1) * ld + d };
+        let need = extent(m, ld, d).unwrap_or(usize::MAX);
         if m > BLOCK || ld < d || q.len() < need || o.len() < m * d {
             return Err(Error::ShapeMismatch { what: "attention.int8.block", expected: need.max(m * d), got: q.len() });
         }
@@ -353,7 +365,7 @@ impl Kv<'_> {
             let mx = mx.max(tail_max(scores, full, len));
             let c = qs[i] * LOG2E;
             // SAFETY: as above.
-            z[i] = unsafe { x::weights_avx512(scores, c, (mx as f32) * c, codes, lp) } - zero_tail(codes, len);
+            z[i] = unsafe { x::weights_avx512(scores, c, mx, codes, lp) } - zero_tail(codes, len);
         }
         // SAFETY: AMX is usable (the caller); `codes` BLOCK rows of `lp`
         // bytes, `vp` `lp / 4` rows of 64 bytes (v16 = 1), `acc` BLOCK x 16 words.
@@ -400,18 +412,17 @@ impl Kv<'_> {
         };
         mx = mx.max(tail_max(scores, full, len));
         let c = qs * LOG2E;
-        let b = (mx as f32) * c;
         let mut z = match isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::weights_avx512(scores, c, b, codes, lp) },
+            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::weights_avx512(scores, c, mx, codes, lp) },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
-            IsaI8::Avx2 => unsafe { super::attn_i8_x86::weights_avx2(scores, c, b, codes, lp) },
+            IsaI8::Avx2 => unsafe { super::attn_i8_x86::weights_avx2(scores, c, mx, codes, lp) },
             #[cfg(target_arch = "aarch64")]
             // SAFETY: as above.
-            IsaI8::NeonDot => unsafe { super::attn_i8_neon::weights_neon(scores, c, b, codes, lp) },
-            _ => weights_generic(scores, c, b, codes, lp),
+            IsaI8::NeonDot => unsafe { super::attn_i8_neon::weights_neon(scores, c, mx, codes, lp) },
+            _ => weights_generic(scores, c, mx, codes, lp),
         };
         z -= zero_tail(codes, len);
         match isa {
@@ -455,11 +466,19 @@ fn zero_tail(codes: &mut [i8], len: usize) -> i32 {
     sum
 }
 
-/// Step 5 for one score, given `c` and `b` (the reference every SIMD path
-/// matches): the 7-bit softmax weight.
+/// `mx - 2^30`, saturating: the lowest score [`weight`] distinguishes
+/// (lower ones, and the padded keys' `i32::MIN`, count as this far below).
 #[inline]
-pub(crate) fn weight(s: i32, c: f32, b: f32) -> i8 {
-    let t = libm::fmaf(s as f32, c, -b).clamp(T_MIN, 0.0);
+pub(crate) fn floor(mx: i32) -> i32 {
+    mx.saturating_sub(1 << 30)
+}
+
+/// Step 5 for one score, given `c` and the maximum `mx` (the reference
+/// every SIMD path matches): the 7-bit softmax weight.
+#[inline]
+pub(crate) fn weight(s: i32, c: f32, mx: i32) -> i8 {
+    let e = s.max(floor(mx)) - mx;
+    let t = ((e as f32) * c).max(T_MIN);
     let n = (t + super::int8::MAGIC) - super::int8::MAGIC;
     let f = t - n;
     let p = libm::fmaf(libm::fmaf(libm::fmaf(POLY[3], f, POLY[2]), f, POLY[1]), f, POLY[0]);
@@ -487,10 +506,10 @@ pub(crate) fn scores_generic(qq: &[i8], kp: &[i8], d4: usize, scores: &mut [i32]
 }
 
 /// Weights of the first `lp` scores into `codes`; returns their sum.
-pub(crate) fn weights_generic(scores: &[i32], c: f32, b: f32, codes: &mut [i8], lp: usize) -> i32 {
+pub(crate) fn weights_generic(scores: &[i32], c: f32, mx: i32, codes: &mut [i8], lp: usize) -> i32 {
     let mut z = 0i32;
     for (w, &s) in codes[..lp].iter_mut().zip(&scores[..lp]) {
-        *w = weight(s, c, b);
+        *w = weight(s, c, mx);
         z += *w as i32;
     }
     z
@@ -575,14 +594,37 @@ mod tests {
         // Scores on a fine grid below the maximum: the weight is within one
         // code of 127 e^(x) and exactly 127 at the maximum, 0 far below.
         let c = 0.01 * LOG2E;
-        let b = 1000.0 * c;
-        assert_eq!(weight(1000, c, b), 127);
+        assert_eq!(weight(1000, c, 1000), 127);
         for s in -2000..=1000 {
             let want = 127.0 * (((s - 1000) as f64) * 0.01).exp();
-            let got = weight(s, c, b) as f64;
+            let got = weight(s, c, 1000) as f64;
             assert!((got - want).abs() <= 0.5 + 1e-3, "s {s}: {got} vs {want}");
         }
-        assert_eq!(weight(i32::MIN, c, b), 0);
+        assert_eq!(weight(i32::MIN, c, 1000), 0);
+        // Extreme maxima and scales: the maximum weighs 127, nothing wraps.
+        for (mx, c) in [(i32::MAX, 1e-3), (i32::MIN + 5, 1e-3), (2_000_000_000, 1e10), (7, 0.0)] {
+            assert_eq!(weight(mx, c, mx), 127, "mx {mx} c {c}");
+            assert!(weight(i32::MIN, c, mx) >= 0);
+        }
+    }
+
+    #[test]
+    fn huge_logits_stay_finite() {
+        // Every query and key element equal to x: all scores equal the
+        // maximum, far beyond 2^27 after scaling. A first version rounded
+        // `max * c` and lost the maximum's weight: z = 0, NaN outputs.
+        let (len, d) = (20, 16);
+        for x in [3000.0f32, 6922.0, 12_000.0, 17_800.0, 1e6, 1e18] {
+            let q = vec![x; d];
+            let k = vec![x; len * d];
+            let v: Vec<f32> = (0..len * d).map(|i| (i % 7) as f32 - 3.0).collect();
+            for isa in [IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::NeonDot] {
+                for block in [false, true] {
+                    let out = run_as(isa, &q, &k, &v, len, d, 0.25, block);
+                    assert!(out.iter().all(|o| o.is_finite()), "x {x} {isa:?} block {block}: {out:?}");
+                }
+            }
+        }
     }
 
     #[test]
@@ -667,8 +709,13 @@ mod tests {
         assert!(pack_kv(IsaI8::Generic, r, r, 0, 16, &mut bytes, &mut words).is_err());
         assert!(pack_kv(IsaI8::Generic, r, r, 17, 16, &mut bytes, &mut words).is_err());
         assert!(pack_kv(IsaI8::Generic, r, r, 16, 16, &mut bytes[..10], &mut words).is_err());
+        let wide = Rows { data: &x, ld: 1 << 62 };
+        assert!(pack_kv(IsaI8::Generic, wide, r, 3, 16, &mut bytes, &mut words).is_err());
         let mut kv = pack_kv(IsaI8::Generic, r, r, 16, 16, &mut bytes, &mut words).unwrap();
         let mut o = [0.0f32; 4];
         assert!(kv.attend(&x[..16], 1.0, &mut o).is_err());
+        let mut ob = [0.0f32; 3 * 16];
+        assert!(kv.attend_block(&x, 1 << 62, 3, 1.0, &mut ob).is_err());
+        assert!(kv.attend_block(&x, 16, 17, 1.0, &mut ob).is_err());
     }
 }

@@ -10,7 +10,7 @@
 //! `lp`, `vp`: `lp 16 v16` bytes, `acc`: `16 v16`; `scores.len()` and `lp`
 //! multiples of 16).
 
-use super::attn_i8::{POLY, T_MIN};
+use super::attn_i8::{floor, POLY, T_MIN};
 use core::arch::aarch64::*;
 use core::arch::asm;
 
@@ -60,9 +60,9 @@ pub(crate) unsafe fn scores_dot(qq: &[i8], kp: &[i8], d4: usize, scores: &mut [i
 /// 4 weights (`weight` in `attn_i8.rs`) of the scores `s`.
 #[inline]
 #[target_feature(enable = "neon")]
-fn weights4(s: int32x4_t, cv: float32x4_t, nb: float32x4_t, p: &[float32x4_t; 4]) -> int32x4_t {
-    let t = vfmaq_f32(nb, vcvtq_f32_s32(s), cv);
-    let t = vminq_f32(vmaxq_f32(t, vdupq_n_f32(T_MIN)), vdupq_n_f32(0.0));
+fn weights4(s: int32x4_t, cv: float32x4_t, mx: (int32x4_t, int32x4_t), p: &[float32x4_t; 4]) -> int32x4_t {
+    let e = vcvtq_f32_s32(vsubq_s32(vmaxq_s32(s, mx.1), mx.0));
+    let t = vmaxq_f32(vmulq_f32(e, cv), vdupq_n_f32(T_MIN));
     let n = vrndnq_f32(t);
     let f = vsubq_f32(t, n);
     let y = vfmaq_f32(p[0], vfmaq_f32(p[1], vfmaq_f32(p[2], p[3], f), f), f);
@@ -74,16 +74,16 @@ fn weights4(s: int32x4_t, cv: float32x4_t, nb: float32x4_t, p: &[float32x4_t; 4]
 /// The 7-bit weights of the first `lp` scores (a multiple of 16) into
 /// `codes`; returns their sum.
 #[target_feature(enable = "neon")]
-pub(crate) unsafe fn weights_neon(scores: &[i32], c: f32, b: f32, codes: &mut [i8], lp: usize) -> i32 {
+pub(crate) unsafe fn weights_neon(scores: &[i32], c: f32, mx: i32, codes: &mut [i8], lp: usize) -> i32 {
     debug_assert!(scores.len() >= lp && codes.len() >= lp && lp.is_multiple_of(16));
-    let (cv, nb) = (vdupq_n_f32(c), vdupq_n_f32(-b));
+    let (cv, m) = (vdupq_n_f32(c), (vdupq_n_s32(mx), vdupq_n_s32(floor(mx))));
     let p = POLY.map(|x| vdupq_n_f32(x));
     let mut z = vdupq_n_s32(0);
     for i in (0..lp).step_by(16) {
         // SAFETY: 16 scores and 16 codes at `i < lp`.
         unsafe {
             let sp = scores.as_ptr().add(i);
-            let w = [0, 4, 8, 12].map(|o| weights4(vld1q_s32(sp.add(o)), cv, nb, &p));
+            let w = [0, 4, 8, 12].map(|o| weights4(vld1q_s32(sp.add(o)), cv, m, &p));
             z = vaddq_s32(z, vaddq_s32(vaddq_s32(w[0], w[1]), vaddq_s32(w[2], w[3])));
             // 0..=127: the narrowing moves are exact.
             let lo = vcombine_s16(vmovn_s32(w[0]), vmovn_s32(w[1]));

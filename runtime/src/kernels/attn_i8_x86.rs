@@ -9,7 +9,7 @@
 //! bytes, `corr` and `codes`: `scores.len()`, `vp`: `lp 16 v16` bytes,
 //! `acc`: `16 v16`; `scores.len()` and `lp` multiples of 16).
 
-use super::attn_i8::{POLY, T_MIN};
+use super::attn_i8::{floor, POLY, T_MIN};
 use super::int8::{row_q, RowQ};
 use core::arch::x86_64::*;
 
@@ -170,21 +170,22 @@ pub(crate) unsafe fn pack16_avx512(
 /// The 7-bit weights of the first `lp` scores (a multiple of 16) into
 /// `codes`; returns their sum (`weight` in `attn_i8.rs`, 16 lanes).
 #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-pub(crate) unsafe fn weights_avx512(scores: &[i32], c: f32, b: f32, codes: &mut [i8], lp: usize) -> i32 {
+pub(crate) unsafe fn weights_avx512(scores: &[i32], c: f32, mx: i32, codes: &mut [i8], lp: usize) -> i32 {
     debug_assert!(scores.len() >= lp && codes.len() >= lp && lp.is_multiple_of(16));
-    let (cv, nb) = (_mm512_set1_ps(c), _mm512_set1_ps(-b));
-    let (lo, hi) = (_mm512_set1_ps(T_MIN), _mm512_setzero_ps());
+    let (cv, lo) = (_mm512_set1_ps(c), _mm512_set1_ps(T_MIN));
+    let (mxv, fl) = (_mm512_set1_epi32(mx), _mm512_set1_epi32(floor(mx)));
     let p = POLY.map(|x| _mm512_set1_ps(x));
     let mut z = _mm512_setzero_si512();
     for i in (0..lp).step_by(16) {
         // SAFETY: 16 scores and 16 codes at `i < lp`.
         unsafe {
-            let s = _mm512_cvtepi32_ps(_mm512_loadu_si512(scores.as_ptr().add(i) as *const __m512i));
-            let t = _mm512_min_ps(_mm512_max_ps(_mm512_fmadd_ps(s, cv, nb), lo), hi);
+            let s = _mm512_loadu_si512(scores.as_ptr().add(i) as *const __m512i);
+            let e = _mm512_cvtepi32_ps(_mm512_sub_epi32(_mm512_max_epi32(s, fl), mxv));
+            let t = _mm512_max_ps(_mm512_mul_ps(e, cv), lo);
             let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
             let f = _mm512_sub_ps(t, n);
             let y = _mm512_fmadd_ps(_mm512_fmadd_ps(_mm512_fmadd_ps(p[3], f, p[2]), f, p[1]), f, p[0]);
-            // n in [-9, 0] and y in [88, 128): y 2^n is exact, as in `weight`.
+            // n in [-9, 0] and y in [89, 180]: y 2^n is exact, as in `weight`.
             let w = _mm512_cvtps_epi32(_mm512_scalef_ps(y, n));
             z = _mm512_add_epi32(z, w);
             _mm_storeu_si128(codes.as_mut_ptr().add(i) as *mut __m128i, _mm512_cvtepi32_epi8(w));
@@ -260,9 +261,9 @@ pub(crate) unsafe fn scores_avx2(qq: &[i8], kp: &[i8], d4: usize, scores: &mut [
 /// 8 weights (`weight` in `attn_i8.rs`) of the scores `s`.
 #[inline]
 #[target_feature(enable = "avx2,fma")]
-fn weights8_avx2(s: __m256i, cv: __m256, nb: __m256, p: &[__m256; 4]) -> __m256i {
-    let t = _mm256_fmadd_ps(_mm256_cvtepi32_ps(s), cv, nb);
-    let t = _mm256_min_ps(_mm256_max_ps(t, _mm256_set1_ps(T_MIN)), _mm256_setzero_ps());
+fn weights8_avx2(s: __m256i, cv: __m256, mx: (__m256i, __m256i), p: &[__m256; 4]) -> __m256i {
+    let e = _mm256_cvtepi32_ps(_mm256_sub_epi32(_mm256_max_epi32(s, mx.1), mx.0));
+    let t = _mm256_max_ps(_mm256_mul_ps(e, cv), _mm256_set1_ps(T_MIN));
     let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(t);
     let f = _mm256_sub_ps(t, n);
     let y = _mm256_fmadd_ps(_mm256_fmadd_ps(_mm256_fmadd_ps(p[3], f, p[2]), f, p[1]), f, p[0]);
@@ -274,17 +275,17 @@ fn weights8_avx2(s: __m256i, cv: __m256, nb: __m256, p: &[__m256; 4]) -> __m256i
 
 /// [`weights_avx512`] on AVX2.
 #[target_feature(enable = "avx2,fma")]
-pub(crate) unsafe fn weights_avx2(scores: &[i32], c: f32, b: f32, codes: &mut [i8], lp: usize) -> i32 {
+pub(crate) unsafe fn weights_avx2(scores: &[i32], c: f32, mx: i32, codes: &mut [i8], lp: usize) -> i32 {
     debug_assert!(scores.len() >= lp && codes.len() >= lp && lp.is_multiple_of(16));
-    let (cv, nb) = (_mm256_set1_ps(c), _mm256_set1_ps(-b));
+    let (cv, m) = (_mm256_set1_ps(c), (_mm256_set1_epi32(mx), _mm256_set1_epi32(floor(mx))));
     let p = POLY.map(|x| _mm256_set1_ps(x));
     let mut z = _mm256_setzero_si256();
     for i in (0..lp).step_by(16) {
         // SAFETY: 16 scores and 16 codes at `i < lp`.
         unsafe {
             let sp = scores.as_ptr().add(i) as *const __m256i;
-            let lo = weights8_avx2(_mm256_loadu_si256(sp), cv, nb, &p);
-            let hi = weights8_avx2(_mm256_loadu_si256(sp.add(1)), cv, nb, &p);
+            let lo = weights8_avx2(_mm256_loadu_si256(sp), cv, m, &p);
+            let hi = weights8_avx2(_mm256_loadu_si256(sp.add(1)), cv, m, &p);
             z = _mm256_add_epi32(z, _mm256_add_epi32(lo, hi));
             // 0..=127 fit i16 and i8: pack, then undo the per-lane interleave.
             let w16 = _mm256_permute4x64_epi64::<0xd8>(_mm256_packs_epi32(lo, hi));

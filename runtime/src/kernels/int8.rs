@@ -199,8 +199,18 @@ pub(crate) fn usable_attn(want: IsaI8) -> IsaI8 {
     match usable(want) {
         IsaI8::Amx => IsaI8::Avx512Vnni,
         IsaI8::Neon => IsaI8::Generic,
+        // Its AVX2 kernels use FMA, which the int8 GEMM's AVX2 path does not.
+        IsaI8::Avx2 if !has_fma() => IsaI8::Generic,
         isa => isa,
     }
+}
+
+/// Whether the CPU has FMA (x86_64; run-time detection with std).
+fn has_fma() -> bool {
+    #[cfg(all(target_arch = "x86_64", feature = "std"))]
+    return std::is_x86_feature_detected!("fma");
+    #[cfg(not(all(target_arch = "x86_64", feature = "std")))]
+    return cfg!(target_feature = "fma");
 }
 
 /// A packed int8 weight matrix (see the module docs for the layout).
