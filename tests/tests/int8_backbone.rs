@@ -3,7 +3,8 @@
 //! inputs, every stage within cosine >= 0.99 and SQNR >= 20 dB of f32; the
 //! plan equals the high-water mark; the weight region shrinks about 4x;
 //! 1 and 2 threads give the same bits; int8 weights held by the source are
-//! used as stored.
+//! used as stored. `Precision::Int8Attention` (the opt-in int8 attention
+//! core) within cosine >= 0.99 and SQNR >= 25 dB at every stage.
 
 use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
