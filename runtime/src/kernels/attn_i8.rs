@@ -54,7 +54,7 @@ use crate::error::{Error, Result};
 /// `f` in `[-0.5, 0.5]` (weighted least squares, max relative error 7.5e-5).
 pub const POLY: [f32; 4] = [126.990_87, 88.044_14, 30.811_615, 7.006_801_6];
 /// `log2(e)` in f32.
-pub const LOG2E: f32 = core::f32::consts::LOG2_E;
+const LOG2E: f32 = core::f32::consts::LOG2_E;
 /// Lower clamp of the base-2 exponent: `127 * 2^-9 < 0.5`, so weights of
 /// scores at least 9 octaves below the maximum are exactly 0.
 pub const T_MIN: f32 = -9.0;
@@ -96,6 +96,8 @@ pub struct Kv<'s> {
     vp: &'s mut [i8],
     codes: &'s mut [i8],
     qq: &'s mut [i8],
+    /// The VNNI kernel's key corrections (filled for that path only).
+    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     corr: &'s mut [i32],
     scores: &'s mut [i32],
     ks: &'s mut [f32],
@@ -132,9 +134,10 @@ impl Rows<'_> {
 
 /// `(rows - 1) ld + width` floats (0 for no rows), or `None` on overflow.
 fn extent(rows: usize, ld: usize, width: usize) -> Option<usize> {
-    match rows {
-        0 => Some(0),
-        _ => (rows - 1).checked_mul(ld)?.checked_add(width),
+    if rows == 0 {
+        Some(0)
+    } else {
+        super::int8::extent(rows, ld, width)
     }
 }
 
@@ -225,12 +228,15 @@ pub fn pack_kv<'s>(
     } else {
         pack_rows(&k, &v, len, d, u, vinv, kp, vp);
     }
-    // The VNNI correction of every key: 128 times the sum of its bytes.
-    for (key, c) in corr.iter_mut().enumerate() {
-        let (kb, l) = (key / 16, key % 16);
-        let sum: i32 =
-            (0..d4).map(|jq| kp[(kb * d4 + jq) * 64 + 4 * l..][..4].iter().map(|&q| q as i32).sum::<i32>()).sum();
-        *c = 128 * sum;
+    // The VNNI correction of every key: 128 times the sum of its bytes
+    // (only that kernel reads it).
+    if isa == IsaI8::Avx512Vnni {
+        for (key, c) in corr.iter_mut().enumerate() {
+            let (kb, l) = (key / 16, key % 16);
+            let sum: i32 =
+                (0..d4).map(|jq| kp[(kb * d4 + jq) * 64 + 4 * l..][..4].iter().map(|&q| q as i32).sum::<i32>()).sum();
+            *c = 128 * sum;
+        }
     }
     Ok(Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite })
 }
@@ -285,9 +291,37 @@ impl Kv<'_> {
         if q.len() < d || o.len() < d {
             return Err(Error::ShapeMismatch { what: "attention.int8.query", expected: d, got: q.len().min(o.len()) });
         }
-        // Step 3: the query row, scaled by the key scales, quantized (for
-        // VNNI as `q + 128`, its unsigned operand).
-        let qs = match self.isa {
+        let qs = self.quantize_query(q, qk_scale);
+        if self.non_finite || qs.is_nan() {
+            o[..d].fill(f32::NAN);
+            return Ok(());
+        }
+        let z = self.weights_row(self.isa, qs, 0);
+        let (dv, lp) = (padded(self.len, d).1, padded(self.len, d).2);
+        let (codes, acc) = (&self.codes[..lp], &mut self.acc[..dv]);
+        match self.isa {
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: `usable_attn` returned AVX-512 VNNI, so the CPU has it;
+            // the slices have the padded lengths of the module docs.
+            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::values_avx512(codes, self.vp, lp, dv / 16, acc) },
+            #[cfg(target_arch = "x86_64")]
+            // SAFETY: as above, for AVX2.
+            IsaI8::Avx2 => unsafe { super::attn_i8_x86::values_avx2(codes, self.vp, lp, dv / 16, acc) },
+            #[cfg(target_arch = "aarch64")]
+            // SAFETY: as above, for NEON with the dot-product extension.
+            IsaI8::NeonDot => unsafe { super::attn_i8_neon::values_dot(codes, self.vp, lp, dv / 16, acc) },
+            _ => values_generic(codes, self.vp, lp, dv / 16, acc),
+        }
+        self.output(0, z, &mut o[..d]);
+        Ok(())
+    }
+
+    /// Step 3: the query row scaled by the key scales, quantized into `qq`
+    /// (for VNNI as `q + 128`, its unsigned operand); returns `qs` (NaN for
+    /// a non-finite row).
+    fn quantize_query(&mut self, q: &[f32], qk_scale: f32) -> f32 {
+        let d = self.d;
+        match self.isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: the path is usable (AVX-512 VNNI); 16 values each.
             IsaI8::Avx512Vnni if d == 16 => unsafe {
@@ -299,17 +333,16 @@ impl Kv<'_> {
                 }
                 super::int8::quantize_row(isa, &self.u[..d], &mut self.qq[..d], isa == IsaI8::Avx512Vnni)
             }
-        };
-        if self.non_finite || qs.is_nan() {
-            o[..d].fill(f32::NAN);
-            return Ok(());
         }
-        let z = self.weights_and_values(self.isa, qs);
+    }
+
+    /// Step 6's division: output row `o` from `acc` row `i` and the sum `z`.
+    fn output(&self, i: usize, z: i32, o: &mut [f32]) {
+        let d = self.d;
         let r = 1.0 / (z as f32);
-        for ((o, &a), &s) in o[..d].iter_mut().zip(&self.acc[..d]).zip(&self.vs[..d]) {
+        for ((o, &a), &s) in o[..d].iter_mut().zip(&self.acc[i * d..(i + 1) * d]).zip(&self.vs[..d]) {
             *o = (a as f32) * (s * r);
         }
-        Ok(())
     }
 
     /// [`Kv::attend`] for `m <= BLOCK` queries (row `i` at `q[i ld..]`,
@@ -343,29 +376,18 @@ impl Kv<'_> {
     /// AMX-INT8 and AVX-512 VNNI usable, `d == 16`, shapes checked by the caller.
     #[cfg(target_arch = "x86_64")]
     unsafe fn block_amx(&mut self, q: &[f32], ld: usize, m: usize, qk_scale: f32, o: &mut [f32]) {
-        use super::attn_i8_x86 as x;
-        let (len, lp) = (self.len, padded(self.len, 16).2);
-        let full = (len / 16) * 16;
+        let lp = padded(self.len, 16).2;
         let mut qs = [f32::NAN; BLOCK];
         let mut z = [1i32; BLOCK];
-        let scores = &mut self.scores[..lp];
         for i in 0..BLOCK {
-            let codes = &mut self.codes[i * lp..(i + 1) * lp];
             if i < m {
-                // SAFETY: AVX-512 VNNI is usable; 16 floats and 16 bytes.
-                qs[i] = unsafe { x::query16_avx512(&q[i * ld..i * ld + 16], qk_scale, self.ks, self.qq, true) };
+                qs[i] = self.quantize_query(&q[i * ld..i * ld + 16], qk_scale);
             }
             if i >= m || qs[i].is_nan() {
-                codes.fill(0);
-                continue;
+                self.codes[i * lp..(i + 1) * lp].fill(0);
+            } else {
+                z[i] = self.weights_row(IsaI8::Avx512Vnni, qs[i], i);
             }
-            // SAFETY: as above; `kp` holds `lp / 16` blocks of 4 x 64 bytes,
-            // `corr`, `scores` and `codes` `lp` values.
-            let mx = unsafe { x::scores_avx512(self.qq, &self.kp[..lp * 16], &self.corr[..lp], 4, scores, full) };
-            let mx = mx.max(tail_max(scores, full, len));
-            let c = qs[i] * LOG2E;
-            // SAFETY: as above.
-            z[i] = unsafe { x::weights_avx512(scores, c, mx, codes, lp) } - zero_tail(codes, len);
         }
         // SAFETY: AMX is usable (the caller); `codes` BLOCK rows of `lp`
         // bytes, `vp` `lp / 4` rows of 64 bytes (v16 = 1), `acc` BLOCK x 16 words.
@@ -377,31 +399,29 @@ impl Kv<'_> {
             let out = &mut o[i * 16..(i + 1) * 16];
             if qs[i].is_nan() {
                 out.fill(f32::NAN);
-                continue;
-            }
-            let r = 1.0 / (z[i] as f32);
-            for ((o, &a), &s) in out.iter_mut().zip(&self.acc[i * 16..(i + 1) * 16]).zip(&self.vs[..16]) {
-                *o = (a as f32) * (s * r);
+            } else {
+                self.output(i, z[i], out);
             }
         }
     }
 
-    /// Steps 4-6 for the quantized query in `qq` (scale `qs`) on a usable
-    /// `isa`; returns `z` and leaves `acc`.
-    fn weights_and_values(&mut self, isa: IsaI8, qs: f32) -> i32 {
+    /// Steps 4-5 for the quantized query in `qq` (scale `qs`) on a usable
+    /// `isa`: its weights into row `row` of `codes`; returns their sum `z`.
+    fn weights_row(&mut self, isa: IsaI8, qs: f32, row: usize) -> i32 {
         let (dp, dv, lp) = padded(self.len, self.d);
         // `qq` holds `dv >= dp` bytes (zero past `d`): NEON reads it 16 at a time.
-        let (len, d4, v16) = (self.len, dp / 4, dv / 16);
+        let (len, d4) = (self.len, dp / 4);
         let full = (len / 16) * 16;
-        let (qq, kp, corr, scores) = (&self.qq[..dv], &self.kp[..lp * dp], &self.corr[..lp], &mut self.scores[..lp]);
-        let (codes, acc) = (&mut self.codes[..lp], &mut self.acc[..dv]);
-        let _ = corr; // (only the VNNI kernel subtracts the key corrections)
-                      // Scores; the kernels return the maximum over the first `full` keys.
-        let mut mx = match isa {
+        let (qq, kp, scores) = (&self.qq[..dv], &self.kp[..lp * dp], &mut self.scores[..lp]);
+        let codes = &mut self.codes[row * lp..(row + 1) * lp];
+        // Scores; the kernels return the maximum over the first `full` keys.
+        let mx = match isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: `usable_attn` returned AVX-512 VNNI, so the CPU has it;
             // the slices have the padded lengths of the module docs.
-            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::scores_avx512(qq, kp, corr, d4, scores, full) },
+            IsaI8::Avx512Vnni => unsafe {
+                super::attn_i8_x86::scores_avx512(qq, kp, &self.corr[..lp], d4, scores, full)
+            },
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above, for AVX2.
             IsaI8::Avx2 => unsafe { super::attn_i8_x86::scores_avx2(qq, kp, d4, scores, full) },
@@ -410,9 +430,9 @@ impl Kv<'_> {
             IsaI8::NeonDot => unsafe { super::attn_i8_neon::scores_dot(qq, kp, d4, scores, full) },
             _ => scores_generic(qq, kp, d4, scores, full),
         };
-        mx = mx.max(tail_max(scores, full, len));
+        let mx = mx.max(tail_max(scores, full, len));
         let c = qs * LOG2E;
-        let mut z = match isa {
+        let z = match isa {
             #[cfg(target_arch = "x86_64")]
             // SAFETY: as above.
             IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::weights_avx512(scores, c, mx, codes, lp) },
@@ -424,20 +444,7 @@ impl Kv<'_> {
             IsaI8::NeonDot => unsafe { super::attn_i8_neon::weights_neon(scores, c, mx, codes, lp) },
             _ => weights_generic(scores, c, mx, codes, lp),
         };
-        z -= zero_tail(codes, len);
-        match isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::values_avx512(codes, self.vp, lp, v16, acc) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            IsaI8::Avx2 => unsafe { super::attn_i8_x86::values_avx2(codes, self.vp, lp, v16, acc) },
-            #[cfg(target_arch = "aarch64")]
-            // SAFETY: as above.
-            IsaI8::NeonDot => unsafe { super::attn_i8_neon::values_dot(codes, self.vp, lp, v16, acc) },
-            _ => values_generic(codes, self.vp, lp, v16, acc),
-        }
-        z
+        z - zero_tail(codes, len)
     }
 }
 

@@ -317,7 +317,7 @@ pub(crate) fn quantize_row(isa: IsaI8, row: &[f32], out: &mut [i8], offset: bool
 }
 
 /// `rows * ld` style extent `(rows - 1) ld + width` without overflow.
-fn extent(rows: usize, ld: usize, width: usize) -> Option<usize> {
+pub(crate) fn extent(rows: usize, ld: usize, width: usize) -> Option<usize> {
     rows.checked_sub(1)?.checked_mul(ld)?.checked_add(width)
 }
 
