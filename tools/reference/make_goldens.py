@@ -393,6 +393,25 @@ def write_semradiff(out: Path, binary: str | None, meta_w: dict):
     print(f"semradiff tiny ({src}):", meta["counts"], "near ties", meta["near_ties"])
 
 
+def write_qk1e30(out: Path, meta: dict):
+    """ptv3_tiny_qk1e30_out: the tiny golden's weights and input with
+    qk_scale = 1e30. The attention scores (~1e31) are finite in f32, so the
+    softmax is one-hot and the output finite: the answer every kernel set
+    must give (tools/tests/backbone_run.rs)."""
+    cfg = ptv3.preset("tiny", in_channels=2)
+    cfg["qk_scale"] = 1e30
+    sd = gw.generate_state_dict(ptv3.state_shapes(ptv3.preset("tiny", in_channels=2)), TINY_SEED)
+    grid, feat = radar_scene(TINY_SCENE_SEED, n_ground=800, n_clutter=30, n_poles=4, n_trees=3)
+    t = run(cfg, sd, grid, feat, meta["cpe_after_unpool"])
+    y = t["out.feat"]
+    assert torch.isfinite(y).all(), "qk_scale 1e30 gave a non-finite output"
+    save_file({"out.feat": y}, str(out / "ptv3_tiny_qk1e30_out.safetensors"),
+              metadata={"config": json.dumps(cfg, sort_keys=True), "seed": str(TINY_SEED),
+                        "scene_seed": str(TINY_SCENE_SEED), "weights": "ptv3_tiny_weights.safetensors",
+                        "input": "ptv3_tiny_io.safetensors (grid_coord, feat)", **meta})
+    print(f"tiny qk_scale 1e30: out.feat {tuple(y.shape)}, max |x| {y.abs().max().item():.4f}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default=str(REPO / "tests" / "golden"))
@@ -403,7 +422,7 @@ def main(argv=None):
                     help="print the state_dict keys and shapes of a preset and exit")
     ap.add_argument("--print-model-keys", metavar="PRESET", choices=list(srd.PRESETS),
                     help="print the full Sem-RaDiff model's keys and shapes (both stages) of a preset and exit")
-    ap.add_argument("--only", choices=["all", "ptv3", "semradiff"], default="all",
+    ap.add_argument("--only", choices=["all", "ptv3", "semradiff", "qk1e30"], default="all",
                     help="which goldens to write (default all)")
     ap.add_argument("--semradiff", metavar="BIN", default=os.environ.get("SEMRADIFF_BIN"),
                     help="the `semradiff` binary: recompute the Stage I input of semradiff_tiny_io "
@@ -428,6 +447,10 @@ def main(argv=None):
     if args.only in ("all", "semradiff"):
         write_semradiff(out, args.semradiff, meta_w)
     if args.only == "semradiff":
+        return
+    if args.only in ("all", "qk1e30"):
+        write_qk1e30(out, meta_common)
+    if args.only == "qk1e30":
         return
 
     # --- tiny: weights stored + io --------------------------------------

@@ -4,8 +4,8 @@
     python3 -m pytest tools/reference/test_reference.py -q
     python3 tools/reference/test_reference.py          # same, without pytest
 
-The shared folder is located relative to the repository root (../shared
-beside the repo, as in CI); SEMRADIFF_SHARED overrides it.
+Every input is inside the repository (the reference serialization codes are
+runtime/tests/data/serialization.json; provenance in docs/spec/README.md).
 """
 from __future__ import annotations
 
@@ -34,9 +34,8 @@ from semradiff_ref import serialization as ser  # noqa: E402
 torch.set_num_threads(1)
 
 
-def shared_dir() -> Path:
-    env = os.environ.get("SEMRADIFF_SHARED")
-    return Path(env) if env else REPO.parent / "shared"
+def vectors_path() -> Path:
+    return REPO / "runtime" / "tests" / "data" / "serialization.json"
 
 
 def _raises(fn, exc=Exception):
@@ -55,8 +54,8 @@ _ORDER_FIELDS = [("z", "z"), ("z-trans", "z_trans"), ("hilbert", "hilbert"), ("h
 
 
 def test_serialization_vectors():
-    path = shared_dir() / "vectors" / "serialization.json"
-    assert path.exists(), f"missing {path} (set SEMRADIFF_SHARED)"
+    path = vectors_path()
+    assert path.exists(), f"missing {path}"
     rows = json.loads(path.read_text())["rows"]
     assert len(rows) == 280
     # batched per depth (the vectorised path) ...

@@ -2,6 +2,7 @@
 
 mod common;
 use common::semradiff;
+use semradiff_runtime::kernels::{runnable_isas, Isa};
 use semradiff_tools::ptv3_io::safetensors_source::SafetensorsSource;
 use std::path::{Path, PathBuf};
 
@@ -84,15 +85,83 @@ fn unsupported_keys_are_refused() {
     assert!(String::from_utf8_lossy(&r.stderr).contains("enable_rpe"));
 }
 
+/// `backbone-run` of the tiny golden with `cfg`, the kernels capped at `isa`
+/// (`SEMRADIFF_ISA`).
+fn backbone_run_on(isa: &str, cfg: &Path, out: &Path) -> std::process::Output {
+    let w = golden("ptv3_tiny_weights.safetensors");
+    let input = golden("ptv3_tiny_io.safetensors");
+    std::process::Command::new(env!("CARGO_BIN_EXE_semradiff"))
+        .env("SEMRADIFF_ISA", isa)
+        .args(["backbone-run", "--prefix", "backbone."])
+        .arg("--config")
+        .arg(cfg)
+        .arg("--weights")
+        .arg(w)
+        .arg("--input")
+        .arg(input)
+        .arg("--out")
+        .arg(out)
+        .output()
+        .unwrap()
+}
+
 #[test]
-fn overflowing_outputs_and_outputs_over_inputs_are_refused() {
+fn extreme_finite_scores_give_the_reference_answer_on_every_isa() {
+    // qk_scale 1e30: attention scores near 1e31, finite in f32, so softmax is
+    // one-hot. Pointcept's PyTorch PTv3 gives finite features (max |x| 4.63)
+    // on this golden, and so must every kernel set: the AVX-512 exponential
+    // once turned the finite 2e31 score spreads into NaN (issue 16).
     let dir = tempfile::tempdir().unwrap();
-    // qk_scale 1e30 overflows the attention scores: NaN in every stage.
     let cfg = config_file(dir.path(), r#", "qk_scale": 1e30"#);
+    let mut outs: Vec<(Isa, Vec<f32>)> = Vec::new();
+    for isa in runnable_isas("backbone-run qk_scale 1e30") {
+        let out = dir.path().join(format!("o-{}.safetensors", isa.name()));
+        let r = backbone_run_on(isa.name(), &cfg, &out);
+        assert!(r.status.success(), "{isa:?}: {}", String::from_utf8_lossy(&r.stderr));
+        let (feat, _) = SafetensorsSource::open(&out).unwrap().f32s("feat").unwrap();
+        assert!(feat.iter().all(|x| x.is_finite()), "{isa:?}: non-finite output");
+        let peak = feat.iter().fold(0.0f32, |m, x| m.max(x.abs()));
+        assert!(peak > 1.0 && peak < 10.0, "{isa:?}: max |x| {peak} (PyTorch: 4.63)");
+        outs.push((isa, feat));
+    }
+    // The PyTorch reference on the same weights and input
+    // (tools/reference/make_goldens.py --only qk1e30).
+    let want = SafetensorsSource::open(&golden("ptv3_tiny_qk1e30_out.safetensors")).unwrap();
+    let (want, _) = want.f32s("out.feat").unwrap();
+    for (isa, feat) in &outs {
+        assert_eq!(feat.len(), want.len(), "{isa:?}");
+        let err = feat.iter().zip(&want).map(|(x, y)| (x - y).abs() / y.abs().max(1.0)).fold(0.0f32, f32::max);
+        assert!(err <= 1e-4, "{isa:?} vs PyTorch: {err}");
+    }
+    // Scores that do overflow f32 (qk_scale 1e38: infinite scores) end in
+    // the documented error on every kernel set, and write nothing.
+    let cfg = config_file(dir.path(), r#", "qk_scale": 1e38"#);
+    for isa in runnable_isas("backbone-run qk_scale 1e38") {
+        let out = dir.path().join("inf.safetensors");
+        let r = backbone_run_on(isa.name(), &cfg, &out);
+        let err = String::from_utf8_lossy(&r.stderr);
+        assert!(!r.status.success() && err.contains("NaN or infinity") && !out.exists(), "{isa:?}: {err}");
+    }
+}
+
+#[test]
+fn an_unknown_or_unavailable_kernel_set_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_file(dir.path(), "");
     let out = dir.path().join("o.safetensors");
-    let r = backbone_run(&cfg, &out, &["--prefix", "backbone."]);
-    let err = String::from_utf8_lossy(&r.stderr);
-    assert!(!r.status.success() && err.contains("NaN or infinity") && !out.exists(), "{err}");
+    let run = |isa: &str| backbone_run_on(isa, &cfg, &out);
+    let err = String::from_utf8_lossy(&run("sse9").stderr).into_owned();
+    assert!(err.contains("SEMRADIFF_ISA=sse9: unknown kernel set"), "{err}");
+    // The other architecture's kernels are never available.
+    let foreign = if cfg!(target_arch = "aarch64") { "avx2" } else { "neon" };
+    let err = String::from_utf8_lossy(&run(foreign).stderr).into_owned();
+    assert!(err.contains("this CPU does not run the"), "{err}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn an_output_over_an_input_is_refused() {
+    let dir = tempfile::tempdir().unwrap();
     // --out onto the configuration file.
     let cfg = config_file(dir.path(), "");
     let before = std::fs::read(&cfg).unwrap();

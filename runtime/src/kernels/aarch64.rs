@@ -115,6 +115,14 @@ fn exp4(x: float32x4_t) -> float32x4_t {
     vmulq_f32(y, pow2)
 }
 
+/// `x > m ? x : m` per lane: the portable max rule (a NaN `x` is passed
+/// over; `vmaxq_f32` would return it).
+#[inline]
+#[target_feature(enable = "neon")]
+fn max_skip_nan(x: float32x4_t, m: float32x4_t) -> float32x4_t {
+    vbslq_f32(vcgtq_f32(x, m), x, m)
+}
+
 /// Replaces `row` by `exp(row - max(row))` and returns the sum (NEON).
 ///
 /// # Safety
@@ -126,7 +134,7 @@ pub(crate) unsafe fn exp_shift_sum_neon(row: &mut [f32]) -> f32 {
     let mut vmax = vdupq_n_f32(f32::NEG_INFINITY);
     for c in row[..full].chunks_exact(4) {
         // SAFETY: c holds 4 floats.
-        vmax = vmaxq_f32(vmax, unsafe { vld1q_f32(c.as_ptr()) });
+        vmax = max_skip_nan(unsafe { vld1q_f32(c.as_ptr()) }, vmax);
     }
     let mx = row[full..].iter().fold(vmaxvq_f32(vmax), |a, &b| a.max(b));
     let m = vdupq_n_f32(mx);
@@ -175,7 +183,7 @@ pub(crate) unsafe fn exp_cols_neon(st: &mut [f32], cols: usize, sums: &mut [f32]
             let mut m = [vdupq_n_f32(f32::NEG_INFINITY); 4];
             for p in 0..rows {
                 for (v, mv) in m.iter_mut().enumerate() {
-                    *mv = vmaxq_f32(*mv, vld1q_f32(base.add(p * cols + j0 + 4 * v)));
+                    *mv = max_skip_nan(vld1q_f32(base.add(p * cols + j0 + 4 * v)), *mv);
                 }
             }
             let mut s = [vdupq_n_f32(0.0); 4];

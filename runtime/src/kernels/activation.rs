@@ -36,7 +36,7 @@ mod tests {
     #[test]
     fn every_path_is_within_1e6_of_f64() {
         let xs: std::vec::Vec<f32> = (-200_000..=200_000).map(|i| i as f32 / 20_000.0).collect();
-        for want in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+        for want in crate::kernels::runnable_isas("gelu") {
             let mut y = xs.clone();
             gelu_inplace_on(want, &mut y);
             let mut worst = 0.0f64;

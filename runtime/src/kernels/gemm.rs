@@ -594,7 +594,7 @@ mod tests {
                 }
             }
             let w = Panels { data: &b, n, k, row_stride: n, panel_stride: NR };
-            for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+            for isa in crate::kernels::runnable_isas("gemm") {
                 for shape in [Shape::Tall, Shape::Short] {
                     let mut c = vec![0.0; m * n];
                     let mut s = vec![0.0; gemm_scratch_len(k)];
@@ -617,7 +617,7 @@ mod tests {
         let a_rows: Vec<u32> = (0..m as u32).map(|i| (i * 13 + 5) % rows_a as u32).collect();
         let c_rows: Vec<u32> = (0..m as u32).map(|i| (i * 17 + 3) % 31 * 2).collect(); // distinct, < 62
         let c0: Vec<f32> = (0..62 * n).map(|i| (i % 5) as f32).collect();
-        for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+        for isa in crate::kernels::runnable_isas("gemm") {
             let mut c = c0.clone();
             let mut s = vec![0.0; gemm_scratch_len(k)];
             let am = MatA { data: &a, ld: k, trans: false, rows: Some(&a_rows) };
@@ -639,7 +639,7 @@ mod tests {
         let v: Vec<f32> = (0..len * 3 * d + NR).map(|i| ((i * 5 % 11) as f32 - 5.0) / 3.0).collect();
         let scale: Vec<f32> = (0..mq).map(|i| 1.0 / (i as f32 + 1.5)).collect();
         let rows: Vec<u32> = (0..mq as u32).map(|i| (i * 7) % 29).collect();
-        for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+        for isa in crate::kernels::runnable_isas("gemm") {
             let mut out = vec![0.0f32; 29 * 24];
             let a = MatA { data: &st, ld: 32, trans: true, rows: None };
             let w = Panels { data: &v[2 * d..], n: d, k: len, row_stride: 3 * d, panel_stride: NR };
@@ -707,7 +707,7 @@ mod tests {
                 r.dedup();
                 r.len() == m
             };
-            for isa in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+            for isa in crate::kernels::runnable_isas("gemm") {
                 let run_with = |p: Panels<'_, f32>, q: Panels<'_, f16>| {
                     let am = MatA { data: &a, ld: k, trans: false, rows: gather.then_some(&a_rows[..]) };
                     let epi = Epilogue {

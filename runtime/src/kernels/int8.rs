@@ -107,11 +107,16 @@ impl IsaI8 {
 
 /// The instruction set the int8 kernels use now: the best this CPU runs (run
 /// time probe with `std`, compile-time target features without). Follows
-/// [`super::force_generic`]: when the f32 kernels are generic, so are these.
+/// the f32 kernels' [`super::limit_isa`] cap: generic f32 means generic
+/// int8, AVX2 f32 (on an AVX-512 machine too) means AVX2 int8.
 pub fn isa_i8() -> IsaI8 {
     match isa() {
         Isa::Generic => IsaI8::Generic,
-        _ => detect(),
+        Isa::Avx2 => match detect() {
+            IsaI8::Generic => IsaI8::Generic,
+            _ => IsaI8::Avx2,
+        },
+        Isa::Avx512 | Isa::Neon => detect(),
     }
 }
 
@@ -182,6 +187,27 @@ pub fn available_i8(isa: IsaI8) -> bool {
         IsaI8::Neon => matches!(have, IsaI8::Neon | IsaI8::NeonDot),
         IsaI8::NeonDot => have == IsaI8::NeonDot,
     }
+}
+
+/// Test support: those of `list` this machine runs now; each other one is
+/// reported on stderr as not run (see [`super::runnable_isas`]).
+#[cfg(feature = "std")]
+#[doc(hidden)]
+pub fn runnable_i8(test: &str, list: &[IsaI8]) -> std::vec::Vec<IsaI8> {
+    let mut out = std::vec::Vec::new();
+    for &i in list {
+        let built = match i {
+            IsaI8::Generic => true,
+            IsaI8::Avx2 | IsaI8::Avx512Vnni | IsaI8::Amx => cfg!(target_arch = "x86_64"),
+            IsaI8::Neon | IsaI8::NeonDot => cfg!(target_arch = "aarch64"),
+        };
+        if available_i8(i) {
+            out.push(i);
+        } else if built {
+            super::report_not_run(test, &std::format!("{i:?} int8"));
+        }
+    }
+    out
 }
 
 /// `want` if this machine runs it, else the generic kernels.
@@ -851,7 +877,7 @@ mod tests {
     }
 
     fn paths() -> Vec<IsaI8> {
-        IsaI8::ALL.into_iter().filter(|&i| available_i8(i)).collect()
+        runnable_i8("int8 kernels", &IsaI8::ALL)
     }
 
     fn same_bits(a: &[f32], b: &[f32]) -> bool {

@@ -5,8 +5,10 @@
 //! Kernel table (tract style): a portable generic tile is always there and is
 //! the oracle; per-architecture tiles (AVX2+FMA, AVX-512F on x86_64, NEON on
 //! aarch64) override it after a CPU probe (run time with `std`, compile-time
-//! target features without). [`force_generic`] switches the probe off, e.g. to
-//! compare paths. Every tile computes each output element as one sequential
+//! target features without). [`limit_isa`] caps the choice for the whole
+//! process (e.g. AVX2 on an AVX-512 machine; [`force_generic`] is the portable
+//! cap), to compare paths; the tools read it from `SEMRADIFF_ISA`. The radar
+//! pre-processing still probes on its own (x86_64 only) and ignores the cap. Every tile computes each output element as one sequential
 //! sum over `k` (plus bias, plus the old value when accumulating), so results
 //! do not depend on where a row sits in a tile, on the tiling of the caller or
 //! on the thread count.
@@ -71,19 +73,133 @@ pub enum Isa {
     Neon,
 }
 
-static FORCED_GENERIC: AtomicU8 = AtomicU8::new(0);
+static CAP: AtomicU8 = AtomicU8::new(CAP_NONE);
 static DETECTED: AtomicU8 = AtomicU8::new(0);
 
-/// Forces (or stops forcing) the generic kernels for the whole process.
-pub fn force_generic(on: bool) {
-    FORCED_GENERIC.store(on as u8, Ordering::Relaxed);
+/// [`CAP`] when no limit is set.
+const CAP_NONE: u8 = u8::MAX;
+
+impl Isa {
+    /// Every instruction set, portable first.
+    pub const ALL: [Isa; 4] = [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon];
+
+    /// Rank within its architecture: 0 portable, higher is wider (x86_64:
+    /// AVX2 1, AVX-512 2; aarch64: NEON 1).
+    const fn rank(self) -> u8 {
+        match self {
+            Isa::Generic => 0,
+            Isa::Avx2 | Isa::Neon => 1,
+            Isa::Avx512 => 2,
+        }
+    }
+
+    /// Whether this build holds kernels for it (the portable ones always;
+    /// AVX2 / AVX-512 on x86_64, NEON on aarch64).
+    pub const fn built(self) -> bool {
+        match self {
+            Isa::Generic => true,
+            Isa::Avx2 | Isa::Avx512 => cfg!(target_arch = "x86_64"),
+            Isa::Neon => cfg!(target_arch = "aarch64"),
+        }
+    }
+
+    /// Parses a name as written by `Debug` in lower case (`generic`,
+    /// `avx2`, `avx512`, `neon`); `None` for anything else.
+    pub fn from_name(name: &str) -> Option<Isa> {
+        Isa::ALL.into_iter().find(|i| i.name().eq_ignore_ascii_case(name))
+    }
+
+    /// The lower-case name ([`Isa::from_name`] reads it back).
+    pub const fn name(self) -> &'static str {
+        match self {
+            Isa::Generic => "generic",
+            Isa::Avx2 => "avx2",
+            Isa::Avx512 => "avx512",
+            Isa::Neon => "neon",
+        }
+    }
 }
 
-/// The instruction set the kernels use now.
+/// Forces (or stops forcing) the generic kernels for the whole process:
+/// `limit_isa(Some(Isa::Generic))` / `limit_isa(None)`.
+pub fn force_generic(on: bool) {
+    limit_isa(if on { Some(Isa::Generic) } else { None });
+}
+
+/// Limits the kernels of the whole process to `cap` and narrower: with
+/// `Some(Isa::Avx2)` an AVX-512 machine runs the AVX2 kernels (f32 and
+/// int8), with `Some(Isa::Generic)` every machine runs the portable ones.
+/// A cap of another architecture (NEON on x86_64, AVX2 on aarch64) or one
+/// the CPU lacks leaves the best kernels the CPU has up to that rank, so
+/// [`isa`] always names kernels that can run. `None` lifts the limit.
+pub fn limit_isa(cap: Option<Isa>) {
+    let code = match cap {
+        None => CAP_NONE,
+        Some(i) => i.rank(),
+    };
+    CAP.store(code, Ordering::Relaxed);
+}
+
+/// The instruction set the kernels use now: the CPU's best, within the
+/// [`limit_isa`] cap.
 pub fn isa() -> Isa {
-    if FORCED_GENERIC.load(Ordering::Relaxed) != 0 {
-        return Isa::Generic;
+    let found = detected();
+    let cap = CAP.load(Ordering::Relaxed);
+    if found.rank() <= cap {
+        return found;
     }
+    // Only x86_64 has two ranks above the portable code.
+    match (found, cap) {
+        (Isa::Avx512, 1) => Isa::Avx2,
+        _ => Isa::Generic,
+    }
+}
+
+/// Whether this machine runs `want` now (within the [`limit_isa`] cap).
+pub fn available(want: Isa) -> bool {
+    let have = isa();
+    match want {
+        Isa::Generic => true,
+        Isa::Avx2 => matches!(have, Isa::Avx2 | Isa::Avx512),
+        Isa::Avx512 | Isa::Neon => have == want,
+    }
+}
+
+/// Test support: the instruction sets of [`Isa::ALL`] this machine runs now.
+/// Each one it cannot run is reported on stderr as not run (written past
+/// the test harness's capture, so it shows in every log): a test that could
+/// not exercise a kernel says so instead of passing on the portable code.
+#[cfg(feature = "std")]
+#[doc(hidden)]
+pub fn runnable_isas(test: &str) -> std::vec::Vec<Isa> {
+    let mut out = std::vec::Vec::new();
+    for i in Isa::ALL {
+        if available(i) {
+            out.push(i);
+        } else if i.built() {
+            report_not_run(test, i.name());
+        }
+    }
+    out
+}
+
+/// Writes "TEST: NOT RUN on this CPU: the KERNELS kernels" to stderr once
+/// per (test, kernels) pair.
+#[cfg(feature = "std")]
+#[doc(hidden)]
+pub fn report_not_run(test: &str, kernels: &str) {
+    use std::io::Write;
+    static SEEN: std::sync::Mutex<std::vec::Vec<std::string::String>> = std::sync::Mutex::new(std::vec::Vec::new());
+    let key = std::format!("{test}: NOT RUN on this CPU: the {kernels} kernels");
+    let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
+    if !seen.contains(&key) {
+        let _ = writeln!(std::io::stderr(), "{key}");
+        seen.push(key);
+    }
+}
+
+/// The CPU's best instruction set, probed once.
+fn detected() -> Isa {
     match DETECTED.load(Ordering::Relaxed) {
         1 => Isa::Generic,
         2 => Isa::Avx2,

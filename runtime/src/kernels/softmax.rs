@@ -102,7 +102,7 @@ mod tests {
     fn every_path_matches_libm() {
         // -90 .. 0 in fine steps, shifted by a max of 0.
         let base: std::vec::Vec<f32> = (0..=90_000).map(|i| -(i as f32) / 1000.0).collect();
-        for want in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+        for want in crate::kernels::runnable_isas("softmax") {
             for len in [1usize, 7, 16, 33, base.len()] {
                 let mut row = base[..len].to_vec();
                 let sum = exp_shift_sum_on(want, &mut row);
@@ -123,7 +123,7 @@ mod tests {
         let (rows, cols) = (37, 48);
         let st: std::vec::Vec<f32> = (0..rows * cols).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 60.0).collect();
         let mut simd: std::vec::Vec<(Isa, std::vec::Vec<f32>, std::vec::Vec<f32>)> = std::vec::Vec::new();
-        for want in [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon] {
+        for want in crate::kernels::runnable_isas("softmax") {
             let mut got = st.clone();
             let mut sums = vec![0.0; cols];
             assert!(exp_shift_sum_cols_on(want, &mut got, rows, cols, &mut sums));

@@ -264,12 +264,26 @@ const LN2_HI: f32 = 0.693_359_4;
 const LN2_LO: f32 = -2.121_944_4e-4;
 const P: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
 
-/// `exp(x)`: `n = round(x log2 e)`, `r = x - n ln 2` in two FMA steps,
-/// degree-7 polynomial for `e^r`, then `scalef` (`* 2^n`), which saturates
-/// to infinity / zero on its own (no clamp needed) and propagates NaN.
+// The AVX-512 exponential's input range: below `EXP512_LO` the result is
+// 0 (as `scalef` gives from -104 on), above `EXP512_HI` infinity (as from
+// 88.73 on). The clamp keeps the two-step reduction exact: without it an
+// input of -2e31 (a finite score 1e31 below the row maximum) or -inf left a
+// huge or NaN remainder, and the polynomial turned it into NaN where libm
+// gives 0 (issue 16).
+const EXP512_LO: f32 = -110.0;
+const EXP512_HI: f32 = 89.0;
+
+/// `exp(x)`: `x` clamped to [-110, 89] (NaN kept: the clamp's operands are
+/// ordered so that `max`/`min` return the NaN), `n = round(x log2 e)`,
+/// `r = x - n ln 2` in two FMA steps, degree-7 polynomial for `e^r`, then
+/// `scalef` (`* 2^n`), which saturates to infinity / zero (subnormals on the
+/// way) and propagates NaN. Inside the clamp range this is bit for bit the
+/// unclamped computation.
 #[inline]
 #[target_feature(enable = "avx512f")]
 fn exp512(x: __m512) -> __m512 {
+    // MAXPS / MINPS return the second operand when either is NaN.
+    let x = _mm512_min_ps(_mm512_set1_ps(EXP512_HI), _mm512_max_ps(_mm512_set1_ps(EXP512_LO), x));
     let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(
         x,
         _mm512_set1_ps(LOG2E),
@@ -300,11 +314,13 @@ pub(crate) unsafe fn exp_shift_sum_avx512(row: &mut [f32]) -> f32 {
     // SAFETY (all loads and stores below): offsets < full are whole vectors
     // inside `row`; the tail is masked to the `n - full` remaining elements.
     while i < full {
-        vmax = _mm512_max_ps(vmax, unsafe { _mm512_loadu_ps(ptr.add(i)) });
+        // The new value first: MAXPS returns the second operand when one is
+        // NaN, so a NaN element is passed over, as the portable `v > max`.
+        vmax = _mm512_max_ps(unsafe { _mm512_loadu_ps(ptr.add(i)) }, vmax);
         i += 16;
     }
     let t = unsafe { _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), tail, ptr.add(full)) };
-    vmax = _mm512_max_ps(vmax, t);
+    vmax = _mm512_max_ps(t, vmax);
     let m = _mm512_set1_ps(_mm512_reduce_max_ps(vmax));
     let mut vsum = _mm512_setzero_ps();
     i = 0;
@@ -325,7 +341,9 @@ pub(crate) unsafe fn exp_shift_sum_avx512(row: &mut [f32]) -> f32 {
 #[inline]
 #[target_feature(enable = "avx2,fma")]
 fn exp256(x: __m256) -> __m256 {
-    let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(EXP_LO)), _mm256_set1_ps(EXP_HI));
+    // MAXPS / MINPS return the second operand when either is NaN: `x` last,
+    // so a NaN stays NaN (as libm's exp) instead of becoming EXP_LO.
+    let x = _mm256_min_ps(_mm256_set1_ps(EXP_HI), _mm256_max_ps(_mm256_set1_ps(EXP_LO), x));
     let fx =
         _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(x, _mm256_set1_ps(LOG2E)));
     let r = _mm256_fnmadd_ps(fx, _mm256_set1_ps(LN2_HI), x);
@@ -352,7 +370,8 @@ pub(crate) unsafe fn exp_shift_sum_avx2(row: &mut [f32]) -> f32 {
     let mut vmax = _mm256_set1_ps(f32::NEG_INFINITY);
     for c in row[..full].chunks_exact(8) {
         // SAFETY: c holds 8 floats.
-        vmax = _mm256_max_ps(vmax, unsafe { _mm256_loadu_ps(c.as_ptr()) });
+        // The new value first: a NaN element is passed over (see exp_shift_sum_avx512).
+        vmax = _mm256_max_ps(unsafe { _mm256_loadu_ps(c.as_ptr()) }, vmax);
     }
     let mut lanes = [0.0f32; 8];
     // SAFETY: lanes holds 8 floats.
@@ -403,7 +422,8 @@ pub(crate) unsafe fn exp_cols_avx2(st: &mut [f32], cols: usize, sums: &mut [f32]
             let mut m = [_mm256_set1_ps(f32::NEG_INFINITY); 2];
             for p in 0..rows {
                 for (v, mv) in m.iter_mut().enumerate() {
-                    *mv = _mm256_max_ps(*mv, _mm256_loadu_ps(base.add(p * cols + j0 + 8 * v)));
+                    // New value first: a NaN is passed over, as the portable `v > max`.
+                    *mv = _mm256_max_ps(_mm256_loadu_ps(base.add(p * cols + j0 + 8 * v)), *mv);
                 }
             }
             let mut s = [_mm256_setzero_ps(); 2];
@@ -456,7 +476,8 @@ unsafe fn exp_cols_v<const V: usize>(st: &mut [f32], cols: usize, j0: usize, sum
     // SAFETY (loads/stores below): row p, columns j0 .. j0 + 16 V lie inside st.
     for p in 0..rows {
         for (v, mv) in m.iter_mut().enumerate() {
-            *mv = _mm512_max_ps(*mv, unsafe { _mm512_loadu_ps(base.add(p * cols + j0 + 16 * v)) });
+            // New value first: a NaN is passed over, as the portable `v > max`.
+            *mv = _mm512_max_ps(unsafe { _mm512_loadu_ps(base.add(p * cols + j0 + 16 * v)) }, *mv);
         }
     }
     let mut s = [_mm512_setzero_ps(); V];

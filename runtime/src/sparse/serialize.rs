@@ -259,12 +259,12 @@ mod tests {
     const ORDERS: [Order; 4] = [Order::Z, Order::ZTrans, Order::Hilbert, Order::HilbertTrans];
 
     #[test]
-    fn shared_vectors_match() {
-        let dir = std::env::var("SEMRADIFF_SHARED")
-            .unwrap_or_else(|_| concat!(env!("CARGO_MANIFEST_DIR"), "/../../shared").into());
-        let path = std::path::Path::new(&dir).join("vectors/serialization.json");
-        let text = std::fs::read_to_string(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    fn reference_vectors_match() {
+        // Pointcept's own codes, copied into the repository with their
+        // provenance (docs/spec/README.md); compiled in, so the test runs
+        // wherever the crate builds (qemu included).
+        let text = include_str!("../../tests/data/serialization.json");
+        let v: serde_json::Value = serde_json::from_str(text).unwrap();
         let rows = v["rows"].as_array().unwrap();
         assert_eq!(rows.len(), 280);
         for row in rows {

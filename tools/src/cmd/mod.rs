@@ -84,6 +84,7 @@ pub enum Command {
 
 /// Runs a parsed command line.
 pub fn run(cli: &Cli) -> anyhow::Result<()> {
+    limit_kernels_from_env()?;
     match &cli.command {
         Command::Preprocess(args) => preprocess::run(args),
         Command::Simulate(args) => simulate::run(args),
@@ -98,4 +99,31 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::Eval(args) => eval::run(args),
         Command::Demo(args) => demo::run(args),
     }
+}
+
+/// The environment variable that caps the compute kernels of a command
+/// (`generic`, `avx2`, `avx512`, `neon`): e.g. `SEMRADIFF_ISA=avx2` runs the
+/// AVX2 kernels on an AVX-512 machine, `generic` the portable ones.
+pub const ISA_ENV: &str = "SEMRADIFF_ISA";
+
+/// Applies [`ISA_ENV`] when set: an unknown name, or kernels this CPU (or
+/// build) cannot run, is an error rather than a silent fallback.
+pub fn limit_kernels_from_env() -> anyhow::Result<()> {
+    use semradiff_runtime::kernels::{self, Isa};
+    let Some(raw) = std::env::var_os(ISA_ENV) else { return Ok(()) };
+    let name = raw.to_string_lossy();
+    let want = Isa::from_name(name.trim()).ok_or_else(|| {
+        anyhow::anyhow!("{ISA_ENV}={name}: unknown kernel set (expected generic, avx2, avx512 or neon)")
+    })?;
+    kernels::limit_isa(Some(want));
+    let got = kernels::isa();
+    if got != want {
+        kernels::limit_isa(None);
+        anyhow::bail!(
+            "{ISA_ENV}={name}: this CPU does not run the {} kernels (its best: {})",
+            want.name(),
+            kernels::isa().name()
+        );
+    }
+    Ok(())
 }
