@@ -6,13 +6,14 @@ use std::process::ExitCode;
 
 fn main() -> ExitCode {
     restore_sigpipe();
+    // A usage error exits with cmd::exit_code::USAGE (clap's own 2).
     let cli = Cli::parse();
     match cmd::run(&cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             // `{:#}` prints the whole context chain on one line.
             eprintln!("error: {e:#}");
-            ExitCode::FAILURE
+            ExitCode::from(cmd::exit_code_of(&e))
         }
     }
 }

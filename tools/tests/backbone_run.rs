@@ -101,3 +101,33 @@ fn overflowing_outputs_and_outputs_over_inputs_are_refused() {
     assert!(!r.status.success() && err.contains("would overwrite the input"), "{err}");
     assert_eq!(std::fs::read(&cfg).unwrap(), before);
 }
+
+#[test]
+fn the_output_is_staged_under_a_hidden_name_never_over_a_users_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config_file(dir.path(), "");
+    // `out.partial` is what the output used to be staged to (and then renamed away).
+    let mine = dir.path().join("out.partial");
+    std::fs::write(&mine, b"my notes").unwrap();
+    // Missing parents are created, as by every command.
+    let out = dir.path().join("new/sub/out.safetensors");
+    let r = backbone_run(&cfg, &out, &["--prefix", "backbone."]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert!(SafetensorsSource::open(&out).unwrap().entry("feat").is_some());
+    let out2 = dir.path().join("out.safetensors");
+    let r = backbone_run(&cfg, &out2, &["--prefix", "backbone."]);
+    assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
+    assert_eq!(std::fs::read(&mine).unwrap(), b"my notes");
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["PTV3.json", "new", "out.partial", "out.safetensors"]);
+    // A symbolic link as --out is refused, as by every command.
+    let link = dir.path().join("link.safetensors");
+    std::os::unix::fs::symlink(&mine, &link).unwrap();
+    let r = backbone_run(&cfg, &link, &["--prefix", "backbone."]);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert_eq!(r.status.code(), Some(1), "{err}");
+    assert!(err.contains("is a symbolic link"), "{err}");
+    assert_eq!(std::fs::read(&mine).unwrap(), b"my notes");
+}

@@ -23,7 +23,17 @@ fn the_demo_writes_tables_points_and_renders() {
     let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&args).output().unwrap();
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
-    assert!(stdout.contains("| CFAR |") && stdout.contains("at 0.5 m: CFAR IoU"), "{stdout}");
+    // A compact table that fits a terminal; the full one in metrics.md.
+    assert!(stdout.contains("at 0.5 m: CFAR IoU") && !stdout.contains("| CFAR |"), "{stdout}");
+    assert!(stdout.lines().any(|l| l.starts_with("CFAR ")), "{stdout}");
+    let table: Vec<&str> = stdout.lines().skip_while(|l| !l.starts_with("method (at 0.5 m, %)")).take(4).collect();
+    assert!(table.len() == 4 && table.iter().all(|l| l.chars().count() <= 100), "{stdout}");
+    for col in ["mIoU", "ground", "tree", "pole", "wire", "CD (m)", "IoU", "prec.", "recall"] {
+        assert!(table[0].contains(col), "{col}: {stdout}");
+    }
+    assert!(std::fs::read_to_string(out.join("metrics.md")).unwrap().contains("| CFAR |"));
+    assert!(stdout.contains("rendered frames 4 to 5") && stdout.contains("models/README.md"), "{stdout}");
+    assert!(!stdout.contains("/../"), "printed paths are normalised: {stdout}");
     for f in ["metrics.md", "metrics.json", "demo.json", "sequence/sequence.json", "points/run.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }
@@ -32,9 +42,36 @@ fn the_demo_writes_tables_points_and_renders() {
     }
     let pngs = std::fs::read_dir(out.join("render")).unwrap().count();
     assert_eq!(pngs, 2, "frames 4 and 5 (K = 5 needs 4 warm-up frames)");
+    // A failed run (a reference that is no model) leaves the previous
+    // output as it was, and does not stop the next valid run.
+    let snapshot = |dir: &Path| {
+        let mut v: Vec<(String, Vec<u8>)> = Vec::new();
+        for sub in ["", "render", "points", "sequence"] {
+            for e in std::fs::read_dir(dir.join(sub)).unwrap() {
+                let p = e.unwrap().path();
+                if p.is_file() {
+                    v.push((p.display().to_string(), std::fs::read(&p).unwrap()));
+                }
+            }
+        }
+        v.sort();
+        v
+    };
+    let before = snapshot(&out);
+    std::fs::write(dir.path().join("bad.safetensors"), "not a model").unwrap();
+    let mut bad = args.clone();
+    bad.extend(["--reference".into(), dir.path().join("bad.safetensors").display().to_string()]);
+    let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&bad).output().unwrap();
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--reference"), "{e}");
+    assert!(snapshot(&out) == before, "the failed run changed the previous output");
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.retain(|n| n.starts_with('.'));
+    assert!(names.is_empty(), "staging left behind: {names:?}");
     // A second run replaces its own output; a foreign folder is refused.
     let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(&args).output().unwrap();
-    assert!(o.status.success());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let foreign = dir.path().join("foreign");
     std::fs::create_dir(&foreign).unwrap();
     std::fs::write(foreign.join("keep.txt"), "x").unwrap();

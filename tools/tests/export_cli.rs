@@ -82,7 +82,7 @@ fn exports_round_trip_and_stay_within_their_bounds() {
     // planner's figure is what loading it uses (`--measure`).
     let f16_blob = d("tiny_f16_fold.srb");
     let text = ok(&semradiff(&["mem", "--model", p(&f16_blob), "--measure"]));
-    assert!(text.contains("thread(s), f16") && text.contains("weights (packed f16 + f32)"), "{text}");
+    assert!(text.contains(", 1 thread, f16") && text.contains("weights (packed f16 + f32)"), "{text}");
     let plan = |extra: &[&str]| {
         let mut args = vec!["mem", "--model", p(&f16_blob), "--json", "--measure"];
         args.extend_from_slice(extra);
@@ -133,7 +133,7 @@ fn exports_round_trip_and_stay_within_their_bounds() {
         assert!(l["sqnr_db"].as_f64().unwrap_or(f64::INFINITY) >= 15.0, "int8-attn: {l}");
     }
     let text = ok(&semradiff(&["mem", "--model", p(&int8_blob), "--precision", "int8-attn", "--measure"]));
-    assert!(text.contains("thread(s), int8-attn") && text.contains("= plan"), "{text}");
+    assert!(text.contains(", 1 thread, int8-attn") && text.contains("= plan"), "{text}");
     let e = err(&semradiff(&[
         "run",
         "--model",
@@ -254,4 +254,82 @@ fn outputs_never_replace_an_input_or_leave_a_partial_file() {
     let names: Vec<String> =
         std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert!(names.iter().all(|n| !n.contains("partial")), "{names:?}");
+}
+
+#[test]
+fn file_outputs_never_destroy_a_users_file_of_the_old_staging_name() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    // A model named `model.partial`: `export --out model.srb` used to stage
+    // its blob into `model.partial` (the input) and rename it away.
+    ok(&semradiff(&["init-model", "--preset", "tiny", "--out", p(&d("model.partial"))]));
+    let weights = std::fs::read(d("model.partial")).unwrap();
+    ok(&semradiff(&[
+        "export",
+        "--weights",
+        p(&d("model.partial")),
+        "--dtype",
+        "int8",
+        "--quiet",
+        "--out",
+        p(&d("model.srb")),
+    ]));
+    assert_eq!(std::fs::read(d("model.partial")).unwrap(), weights, "the input survives");
+    assert!(semradiff_tools::model_io::ModelFile::open(&d("model.srb")).is_ok());
+    // `init-model --out notes.safetensors` used to overwrite and delete `notes.partial`.
+    std::fs::write(d("notes.partial"), "my notes").unwrap();
+    ok(&semradiff(&["init-model", "--preset", "tiny", "--out", p(&d("notes.safetensors"))]));
+    ok(&semradiff(&["init-model", "--preset", "tiny", "--force", "--out", p(&d("notes.safetensors"))]));
+    assert_eq!(std::fs::read_to_string(d("notes.partial")).unwrap(), "my notes");
+    // Missing parents are created (the rule of every command).
+    ok(&semradiff(&[
+        "export",
+        "--weights",
+        p(&d("notes.safetensors")),
+        "--dtype",
+        "f16",
+        "--quiet",
+        "--out",
+        p(&d("blobs/f16/m.srb")),
+    ]));
+    assert!(d("blobs/f16/m.srb").is_file());
+    let mut names: Vec<String> =
+        std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["blobs", "model.partial", "model.srb", "notes.partial", "notes.safetensors"]);
+}
+
+#[test]
+fn a_failed_gate_has_its_own_exit_code() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |n: &str| dir.path().join(n);
+    ok(&semradiff(&["init-model", "--preset", "tiny", "--out", p(&d("m.safetensors"))]));
+    ok(&semradiff(&[
+        "export",
+        "--weights",
+        p(&d("m.safetensors")),
+        "--dtype",
+        "int8",
+        "--quiet",
+        "--out",
+        p(&d("m.srb")),
+    ]));
+    ok(&semradiff(&["simulate", "--preset", "tiny", "--frames", "6", "--seed", "3", "--out", p(&d("seq"))]));
+    let (model, seq) = (d("m.safetensors"), d("seq"));
+    let qc = |blob: &Path, extra: &[&str]| {
+        let args = ["quant-check", "--weights", p(&model), "--blob", p(blob), "--data", p(&seq)];
+        semradiff(&[&args[..], extra].concat())
+    };
+    let o = qc(&d("m.srb"), &["--min-label-agreement", "100.5", "--json", p(&d("r.json"))]);
+    let e = err(&o);
+    assert_eq!(o.status.code(), Some(3), "a gate failure: {e}");
+    assert!(e.contains("quant-check failed") && d("r.json").is_file(), "{e}");
+    // An error (a missing file) is 1, a usage error 2, a passing gate 0.
+    let o = qc(&d("missing.srb"), &["--min-label-agreement", "0"]);
+    assert_eq!(o.status.code(), Some(1), "{}", err(&o));
+    let o = qc(&d("m.srb"), &["--min-label-agreement", "nan"]);
+    assert_eq!(o.status.code(), Some(2), "{}", err(&o));
+    let o = qc(&d("m.srb"), &["--min-label-agreement", "0"]);
+    ok(&o);
+    assert_eq!(o.status.code(), Some(0));
 }

@@ -373,7 +373,9 @@ fn missing_inputs_are_rejected() {
         "--out",
         "no/such/out",
     ]);
-    assert!(!o.status.success() && stderr(&o).contains("parent directory no/such does not exist"), "{}", stderr(&o));
+    // Missing parents are created, as by every command (README, "Output paths").
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(fx.path("no/such/out/preprocess.json").is_file());
     let o = fx.run_raw(&["preprocess", "--sensor", "huge", "--cubes", "cubes", "--poses", "poses.tum", "--out", "out"]);
     assert!(!o.status.success() && stderr(&o).contains("--sensor: huge"), "{}", stderr(&o));
     assert!(!fx.path("out").exists());

@@ -247,3 +247,115 @@ fn commands_refuse_an_inconsistent_sequence_and_reports_over_inputs() {
     assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains("would overwrite the input"));
     assert_eq!(std::fs::read(&frame).unwrap(), before);
 }
+
+/// The entries of `dir`, sorted by name.
+fn names(dir: &std::path::Path) -> Vec<String> {
+    let mut v: Vec<String> =
+        std::fs::read_dir(dir).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    v.sort();
+    v
+}
+
+#[test]
+fn simulate_refuses_a_file_or_a_link_up_front_and_cleans_up_after_killed_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let t = |n: &str| tmp.path().join(n);
+    // --out FILE --force: refused before simulating, nothing left behind.
+    std::fs::write(t("notes.txt"), "mine").unwrap();
+    let o = semradiff(&["simulate", "--preset", "tiny", "--frames", "2", "--force", "--out", p(&t("notes.txt"))]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{e}");
+    assert!(
+        e.contains("exists and is not a directory") && !String::from_utf8_lossy(&o.stdout).contains("scene:"),
+        "{e}"
+    );
+    assert_eq!(std::fs::read_to_string(t("notes.txt")).unwrap(), "mine");
+    assert_eq!(names(tmp.path()), ["notes.txt"]);
+    // A symbolic link is refused (it used to be replaced by a directory).
+    std::fs::create_dir(t("real")).unwrap();
+    std::os::unix::fs::symlink(t("real"), t("link")).unwrap();
+    let o = semradiff(&["simulate", "--preset", "tiny", "--frames", "2", "--force", "--out", p(&t("link"))]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("is a symbolic link"), "{e}");
+    assert!(std::fs::symlink_metadata(t("link")).unwrap().file_type().is_symlink());
+    // Staging directories of killed runs: a dead process's are removed by
+    // the next run, a live one's (this test's parent) are kept.
+    let dead = format!(".seq.partial-{}-0", i32::MAX);
+    let old_style = format!(".seq.partial-{}", i32::MAX);
+    let live = format!(".seq.partial-{}-0", std::os::unix::process::parent_id());
+    for n in [&dead, &old_style, &live] {
+        std::fs::create_dir(t(n)).unwrap();
+        std::fs::write(t(n).join("000000.safetensors"), "half").unwrap();
+    }
+    // Missing parents are created, and `1 thread` is singular.
+    let o = semradiff(&["simulate", "--preset", "tiny", "--frames", "1", "--threads", "1", "--out", p(&t("seq"))]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(out.contains(", 1 thread)"), "{out}");
+    assert_eq!(names(tmp.path()), [live.as_str(), "link", "notes.txt", "real", "seq"]);
+    let o = semradiff(&["simulate", "--preset", "tiny", "--frames", "1", "--out", p(&t("a/b/seq"))]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(t("a/b/seq/sequence.json").is_file());
+}
+
+#[test]
+fn render_checks_every_frame_first_and_publishes_only_complete_sets() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    std::fs::create_dir(&dir).unwrap();
+    write_sequence(&tiny(4, 3), &dir, CubeDtype::F32, 2, false).unwrap();
+    let before = names(&dir);
+    // A frame that does not exist: refused before anything is written.
+    let o = semradiff(&["render", p(&dir), "--frame", "0", "--frame", "7"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--frame 7") && e.contains("0..3"), "{e}");
+    assert_eq!(names(&dir), before, "no render/ folder, no PNG");
+    // A frame that fails while rendering (a corrupt file): no PNG of the
+    // frames before it reaches the final folder, no staging is left.
+    let f2 = dir.join("000002.safetensors");
+    let good = std::fs::read(&f2).unwrap();
+    std::fs::write(&f2, &good[..good.len() / 2]).unwrap();
+    let o = semradiff(&["render", p(&dir), "--all"]);
+    assert!(!o.status.success());
+    assert_eq!(names(&dir), before);
+    assert_eq!(names(tmp.path()), ["seq"]);
+    std::fs::write(&f2, &good).unwrap();
+    // Rendering adds to the folder: other frames' PNGs are kept.
+    let o = semradiff(&["render", p(&dir), "--frame", "2"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let o = semradiff(&["render", p(&dir), "--frame", "0", "--frame", "1"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(names(&dir.join("render")), ["000000.png", "000001.png", "000002.png"]);
+    assert_eq!(names(tmp.path()), ["seq"]);
+}
+
+#[test]
+fn dataset_check_problems_exit_with_the_gate_code() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("seq");
+    std::fs::create_dir(&dir).unwrap();
+    write_sequence(&tiny(2, 2), &dir, CubeDtype::F32, 2, false).unwrap();
+    let o = semradiff(&["dataset", "check", "--quick", p(&dir)]);
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let seq = Sequence::open(&dir).unwrap();
+    let mut f = seq.frame(0).unwrap();
+    f.lidar_label[0] = 9;
+    dataset::write_frame(&dir, 0, &f, CubeDtype::F32).unwrap();
+    let o = semradiff(&["dataset", "check", "--quick", p(&dir)]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(3), "problems found: {e}");
+    assert!(e.contains("1 problem(s)"), "{e}");
+    // A directory that is not a sequence at all is an error (1).
+    let o = semradiff(&["dataset", "check", p(&tmp.path().join("missing"))]);
+    assert_eq!(o.status.code(), Some(1), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
+fn the_readme_example_folders_are_ignored_by_git() {
+    let gitignore =
+        std::fs::read_to_string(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.gitignore")).unwrap();
+    let lines: Vec<&str> = gitignore.lines().map(str::trim).collect();
+    for folder in ["/data/", "/semradiff-demo/"] {
+        assert!(lines.contains(&folder), "{folder} missing from .gitignore");
+    }
+}

@@ -44,8 +44,8 @@ pub struct BackboneRunArgs {
     /// Conv weight layout when the shape cannot tell (default: detect).
     #[arg(long)]
     pub conv_layout: Option<Layout>,
-    /// Worker threads (results are identical for any value).
-    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
+    /// Worker threads: the available cores, at most 16 (results are identical for any value).
+    #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
 }
 
@@ -60,6 +60,7 @@ fn stage_key(stage: Stage) -> String {
 /// Runs the command.
 pub fn run(a: &BackboneRunArgs) -> Result<()> {
     crate::io::out_dir::refuse_inputs("--out", &a.out, &[&a.config, &a.weights, &a.input])?;
+    crate::io::out_dir::check_file_out(&a.out).context("--out")?;
     let text = std::fs::read_to_string(&a.config).with_context(|| format!("reading {}", a.config.display()))?;
     let cfg =
         config_json::parse(&text).map_err(anyhow::Error::msg).with_context(|| format!("{}", a.config.display()))?;

@@ -3,11 +3,12 @@
 //! cube's noise floor, SNR at the ground-truth points per class, and the CFAR
 //! detections' precision / recall against the ground truth at 0.25 m and
 //! 0.5 m (the paper's metric definitions, plus the conventional recall).
-//! Exits with an error when any check fails. `semradiff dataset build` writes
+//! Exits with code 3 ([`super::exit_code::GATE_FAILED`]) when any check
+//! fails, 1 when the directory cannot be read at all. `semradiff dataset build` writes
 //! the training samples (`crate::dataset::build`).
 
 use crate::dataset::check;
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use std::path::PathBuf;
 
 /// `semradiff dataset ...`.
@@ -62,8 +63,8 @@ pub struct BuildArgs {
     /// Do not copy the LiDAR points into the samples.
     #[arg(long)]
     pub no_lidar: bool,
-    /// Pre-processing worker threads (results are identical for any value).
-    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
+    /// Pre-processing worker threads: the available cores, at most 16 (results are identical for any value).
+    #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
     /// Replace a non-empty --out.
     #[arg(long)]
@@ -84,15 +85,16 @@ pub fn run(args: &DatasetArgs) -> Result<()> {
 fn run_check(args: &CheckArgs) -> Result<()> {
     if let Some(out) = &args.json {
         crate::io::out_dir::refuse_inputs("--json", out, &[&args.dir])?;
+        crate::io::out_dir::check_file_out(out).context("--json")?;
     }
     let rep = check::check(&args.dir, !args.quick)?;
     print!("{}", check::format_report(&rep, &args.dir));
     if let Some(path) = &args.json {
         let text = serde_json::to_string_pretty(&rep)?;
-        std::fs::write(path, text + "\n").with_context(|| format!("writing {}", path.display()))?;
+        crate::io::out_dir::write_file_atomic(path, (text + "\n").as_bytes()).context("--json")?;
     }
     if !rep.errors.is_empty() {
-        bail!("{}: {} problem(s)", args.dir.display(), rep.errors.len());
+        return Err(super::GateFailure(format!("{}: {} problem(s)", args.dir.display(), rep.errors.len())).into());
     }
     Ok(())
 }

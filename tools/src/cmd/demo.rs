@@ -10,7 +10,8 @@ use super::eval::{evaluate_rows, EvalArgs};
 use super::run::RunArgs;
 use super::simulate::SimulateArgs;
 use crate::dataset::Sequence;
-use crate::eval::table::markdown;
+use crate::eval::table::{compact, markdown};
+use crate::io::out_dir::{write_file_atomic, OutDir, Staging};
 use crate::model_io::ModelFile;
 use crate::render::render_comparison;
 use anyhow::{bail, Context, Result};
@@ -27,7 +28,8 @@ pub const HELD_OUT_SEED: u64 = 4242;
 /// Arguments of `semradiff demo`.
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Output folder (replaced if it exists and was written by a previous demo).
+    /// Output folder (created with its parents; replaced, once the new demo succeeded, if it
+    /// was written by a previous demo).
     #[arg(long, default_value = "semradiff-demo")]
     pub out: PathBuf,
     /// Model to run (default: the bundled int8 model).
@@ -45,17 +47,22 @@ pub struct DemoArgs {
     /// EDM steps of the EDM row (0: none).
     #[arg(long, default_value_t = 0)]
     pub edm_steps: usize,
-    /// Worker threads.
-    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
+    /// Worker threads: the available cores, at most 16 (results are identical for any value).
+    #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
 }
 
-/// The repository's `models/` files, looked up next to this crate.
+/// The repository's `models/` files, looked up next to this crate (the
+/// repository root, without a `tools/..` detour in printed paths).
 fn bundled(rel: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+    let tools = Path::new(env!("CARGO_MANIFEST_DIR"));
+    tools.parent().unwrap_or(Path::new("..")).join(rel)
 }
 
-/// Runs the command.
+/// Runs the command. Every argument is checked before anything is written;
+/// the outputs are staged in a hidden directory next to `--out` that replaces
+/// it only when the whole demo succeeded, so a failed run leaves the
+/// previous output as it was.
 pub fn run(a: &DemoArgs) -> Result<()> {
     let model = a.model.clone().unwrap_or_else(|| bundled(BUNDLED_INT8));
     if !model.is_file() {
@@ -78,19 +85,36 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     if m.config().preprocess.sensor != tiny.sensor || m.config().preprocess.grid != tiny.grid {
         bail!("the demo simulates the `tiny` sensor and grid; {} is configured for another one", model.display());
     }
+    if let Some(r) = &reference {
+        let rm = ModelFile::open(r).with_context(|| format!("--reference {}", r.display()))?;
+        let (c, cr) = (m.config(), rm.config());
+        if c.stage1 != cr.stage1 || c.stage2 != cr.stage2 || c.preprocess != cr.preprocess {
+            bail!("--reference {}: holds another model configuration than {}", r.display(), model.display());
+        }
+    }
     let k = m.config().preprocess.frames;
     if a.frames < k {
         bail!("--frames {}: the model accumulates K = {k} frames, so the demo needs at least {k}", a.frames);
     }
-    if a.out.exists() && !a.out.join("demo.json").is_file() {
+    let foreign = a.out.is_dir()
+        && !a.out.join("demo.json").is_file()
+        && std::fs::read_dir(&a.out).with_context(|| format!("--out {}", a.out.display()))?.next().is_some();
+    if foreign {
         bail!("{} exists and was not written by `semradiff demo`; choose another --out", a.out.display());
     }
-    if a.out.exists() {
-        std::fs::remove_dir_all(&a.out).with_context(|| format!("replacing {}", a.out.display()))?;
-    }
-    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
-    let seq_dir = a.out.join("sequence");
-    println!("1/4 simulating a held-out tiny sequence: {} frames, seed {} -> {}", a.frames, a.seed, seq_dir.display());
+    let mut inputs = vec![model.as_path()];
+    inputs.extend(reference.as_deref());
+    let out = OutDir::check(&a.out, true, &inputs)?;
+    let staging = Staging::create(&out)?;
+    let dir = staging.path.as_path();
+
+    let seq_dir = dir.join("sequence");
+    println!(
+        "1/4 simulating a held-out tiny sequence: {} frames, seed {} -> {}",
+        a.frames,
+        a.seed,
+        a.out.join("sequence").display()
+    );
     let sim = SimulateArgs {
         preset: "tiny".into(),
         frames: a.frames,
@@ -98,7 +122,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         out: seq_dir.clone(),
         dtype: crate::dataset::CubeDtype::F32,
         pose_noise: false,
-        threads: Some(a.threads),
+        threads: Some(a.threads.min(16)),
         force: false,
         snr_ref_db: None,
         no_noise: false,
@@ -126,8 +150,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         markdown: None,
     })?;
     let md = markdown(&rows);
-    std::fs::write(a.out.join("metrics.md"), &md)?;
-    std::fs::write(a.out.join("metrics.json"), serde_json::to_string_pretty(&rows)? + "\n")?;
+    write_file_atomic(&dir.join("metrics.md"), md.as_bytes())?;
+    write_file_atomic(&dir.join("metrics.json"), (serde_json::to_string_pretty(&rows)? + "\n").as_bytes())?;
 
     println!("3/4 running {} on every frame -> {}", model.display(), a.out.join("points").display());
     super::run::run(&RunArgs {
@@ -135,7 +159,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         data: seq_dir.clone(),
         sampler: None,
         seed: 0,
-        out: a.out.join("points"),
+        out: dir.join("points"),
         threads: a.threads,
         frames: None,
         force: false,
@@ -143,18 +167,19 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         int8_attention: false,
     })?;
 
-    println!("4/4 rendering GT / CFAR / Sem-RaDiff -> {}", a.out.join("render").display());
-    std::fs::create_dir_all(a.out.join("render"))?;
     let seq = Sequence::open_checked(&seq_dir)?;
-    let first = seq.len().saturating_sub(3).max(m.config().preprocess.frames.min(seq.len()) - 1);
+    let first = seq.len().saturating_sub(3).max(k.min(seq.len()).saturating_sub(1));
+    let last = seq.len().saturating_sub(1);
+    println!("4/4 rendering GT / CFAR / Sem-RaDiff -> {}", a.out.join("render").display());
+    std::fs::create_dir(dir.join("render")).context("creating render/")?;
     for i in first..seq.len() {
         let frame = seq.frame_checked(i, true)?;
-        let (_, ply) = crate::io::ply::read(&a.out.join("points").join(format!("{i:06}.ply")))
+        let (_, ply) = crate::io::ply::read(&dir.join("points").join(format!("{i:06}.ply")))
             .with_context(|| format!("reading the points of frame {i}"))?;
         let (xyz, labels) = ply_points(&ply)?;
         let title = format!("SEM-RADIFF DEMO, FRAME {i}, SEED {}", a.seed);
         let img = render_comparison(&frame, (&xyz, &labels), &m.config().preprocess.sensor, &title, "sem-radiff");
-        img.save(&a.out.join("render").join(format!("{i:06}.png")))?;
+        img.save(&dir.join("render").join(format!("{i:06}.png")))?;
     }
     let summary = serde_json::json!({
         "tool": "semradiff demo",
@@ -162,10 +187,14 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         "reference": reference.as_ref().map(|p| p.display().to_string()),
         "seed": a.seed,
         "frames": a.frames,
+        "rendered_frames": (first..seq.len()).collect::<Vec<_>>(),
         "rows": rows,
     });
-    std::fs::write(a.out.join("demo.json"), serde_json::to_string_pretty(&summary)? + "\n")?;
-    println!("\n{md}");
+    write_file_atomic(&dir.join("demo.json"), (serde_json::to_string_pretty(&summary)? + "\n").as_bytes())?;
+    staging.commit(&out)?;
+
+    let scored = rows[0].at[1].frames;
+    println!("\n{}", compact(&rows));
     let (cfar, ours) = (&rows[0].at[1], &rows[if reference.is_some() { 3 } else { 2 }].at[1]);
     let show = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.1} %"));
     println!(
@@ -176,7 +205,19 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         show(ours.iou),
         show(ours.precision)
     );
-    println!("wrote {}: metrics.md, metrics.json, sequence/, points/ (PLY, PCD), render/ (PNG)", a.out.display());
+    println!(
+        "means over {scored} scored frame(s) (the first K - 1 = {} only warm the ring up); \
+         the full table at 0.25 m and 0.5 m: {}",
+        k - 1,
+        a.out.join("metrics.md").display()
+    );
+    println!("what the numbers mean and what to expect of them: models/README.md (the model card)");
+    let frames = if first == last { format!("frame {first}") } else { format!("frames {first} to {last}") };
+    println!("rendered {frames} (the last ones): {}", a.out.join("render").join("NNNNNN.png").display());
+    println!(
+        "wrote {}: metrics.md, metrics.json, demo.json, sequence/, points/ (PLY, PCD), render/ (PNG)",
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -189,4 +230,15 @@ fn ply_points(ply: &crate::io::ply::PlyWriter) -> Result<(Vec<[f32; 3]>, Vec<u8>
         bail!("unexpected PLY columns");
     };
     Ok((x.iter().zip(y).zip(z).map(|((&x, &y), &z)| [x, y, z]).collect(), l.clone()))
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn bundled_paths_have_no_parent_detour() {
+        let p = super::bundled(super::BUNDLED_INT8);
+        assert!(!p.components().any(|c| c == std::path::Component::ParentDir), "{}", p.display());
+        let root = p.parent().and_then(|m| m.parent()).unwrap();
+        assert!(p.ends_with("models/tiny-int8.srb") && root.join("tools/src").is_dir(), "{}", p.display());
+    }
 }

@@ -49,8 +49,8 @@ pub struct EvalArgs {
     /// Noise seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Worker threads.
-    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
+    /// Worker threads: the available cores, at most 16 (results are identical for any value).
+    #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
     /// Write the rows as JSON.
     #[arg(long, value_name = "REPORT.json")]
@@ -209,6 +209,7 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     for (flag, out) in [("--json", &a.json), ("--markdown", &a.markdown)] {
         if let Some(out) = out {
             crate::io::out_dir::refuse_inputs(flag, out, &inputs)?;
+            crate::io::out_dir::check_file_out(out).context(flag)?;
         }
     }
     let rows = evaluate_rows(a)?;
@@ -216,11 +217,11 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     println!("{} scored frame(s) of {}\n", rows[0].at[0].frames, a.data.display());
     print!("{md}");
     if let Some(p) = &a.markdown {
-        std::fs::write(p, &md).with_context(|| format!("writing {}", p.display()))?;
+        crate::io::out_dir::write_file_atomic(p, md.as_bytes()).context("--markdown")?;
     }
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_string_pretty(&rows)? + "\n")
-            .with_context(|| format!("writing {}", p.display()))?;
+        crate::io::out_dir::write_file_atomic(p, (serde_json::to_string_pretty(&rows)? + "\n").as_bytes())
+            .context("--json")?;
     }
     Ok(())
 }

@@ -54,6 +54,7 @@ pub struct ExportArgs {
 
 /// Runs the command.
 pub fn run(a: &ExportArgs) -> Result<()> {
+    crate::io::out_dir::check_file_out(&a.out).context("--out")?;
     if a.out.exists() && !a.force {
         bail!("{} exists (use --force to replace it)", a.out.display());
     }

@@ -30,7 +30,9 @@ pub struct MemArgs {
     /// Sensor / grid to plan for (default: the model's own): paper, tiny or a sensor JSON file.
     #[arg(long, value_name = "paper|tiny|FILE.json")]
     pub sensor: Option<String>,
-    /// Worker threads the arena is planned for (per-worker scratch).
+    /// Worker threads the arena is planned for (per-worker scratch); 1 by
+    /// default, the target board's count rather than this machine's (the
+    /// commands that run work default to the available cores).
     #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
     pub threads: usize,
     /// Weight precision to plan for (default: the model's own; an int8 blob
@@ -84,7 +86,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
     }
     let g = cfg.preprocess.grid.dims;
     println!(
-        "{name}: sensor {}x{}x{} cube, grid {}x{}x{}, K = {}, q = {} %, M = {} voxels, {} thread(s), {}",
+        "{name}: sensor {}x{}x{} cube, grid {}x{}x{}, K = {}, q = {} %, M = {} voxels, {}, {}",
         cfg.preprocess.sensor.range.bins,
         cfg.preprocess.sensor.elevation.bins,
         cfg.preprocess.sensor.azimuth.bins,
@@ -94,7 +96,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
         cfg.preprocess.frames,
         cfg.preprocess.q_percent,
         cfg.max_voxels(),
-        a.threads,
+        super::threads_label(a.threads),
         precision.name()
     );
     println!("{:<44}{}", "pre-processing (ring of K frames, CFAR)", mib(plan.preprocess));

@@ -16,8 +16,56 @@ pub mod simulate;
 
 use clap::{Parser, Subcommand};
 
+/// Exit codes of `semradiff` (README, "Exit codes").
+pub mod exit_code {
+    /// Success (a gate or check that ran and passed included).
+    pub const SUCCESS: u8 = 0;
+    /// An error: bad input, an unreadable or unwritable file, a refused
+    /// output path, an internal failure.
+    pub const ERROR: u8 = 1;
+    /// A usage error: unknown flag, missing or malformed argument (clap).
+    pub const USAGE: u8 = 2;
+    /// A gate or check ran to completion and failed: `quant-check` thresholds,
+    /// `dataset check` problems.
+    pub const GATE_FAILED: u8 = 3;
+}
+
+/// A gate or check that ran to completion and failed: exits with
+/// [`exit_code::GATE_FAILED`], so scripts tell it apart from an error.
+#[derive(Debug)]
+pub struct GateFailure(pub String);
+
+impl std::fmt::Display for GateFailure {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for GateFailure {}
+
+/// The exit code of a command's error: [`exit_code::GATE_FAILED`] for a
+/// [`GateFailure`] (with or without added context), else [`exit_code::ERROR`].
+pub fn exit_code_of(e: &anyhow::Error) -> u8 {
+    if e.downcast_ref::<GateFailure>().is_some() {
+        exit_code::GATE_FAILED
+    } else {
+        exit_code::ERROR
+    }
+}
+
 /// Most worker threads a command accepts (the runtime's `MAX_THREADS`).
 pub const MAX_THREADS: usize = semradiff_runtime::ptv3::config::MAX_THREADS;
+
+/// The default `--threads` of every command that runs work: the available
+/// cores, at most 16 (results are identical for any thread count).
+pub fn default_threads() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 16)
+}
+
+/// `N thread` / `N threads`.
+pub fn threads_label(n: usize) -> String {
+    format!("{n} thread{}", if n == 1 { "" } else { "s" })
+}
 
 /// `--threads`: an integer in `1..=MAX_THREADS`.
 pub fn threads_arg(s: &str) -> Result<usize, String> {

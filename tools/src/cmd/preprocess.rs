@@ -25,7 +25,8 @@
 //! staging directory next to `OUT` that is renamed to `OUT` only when every
 //! frame succeeded, and removed otherwise. `OUT` must not exist or be an
 //! empty directory, unless `--force` (then it is replaced, on success only).
-//! `OUT`'s parent directory must exist.
+//! Missing parent directories of `OUT` are created (the rule of every
+//! command, [`crate::io::out_dir`]).
 
 use crate::io::cube::{self, CubeFile};
 use crate::io::npy;
@@ -180,7 +181,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
     };
     let json_path = staging.path.join("preprocess.json");
     let text = serde_json::to_string_pretty(&summary).context("encoding preprocess.json")?;
-    std::fs::write(&json_path, text + "\n").with_context(|| format!("writing {}", json_path.display()))?;
+    crate::io::out_dir::write_file_atomic(&json_path, (text + "\n").as_bytes())?;
 
     // 3. Publish.
     staging.commit(&out)?;

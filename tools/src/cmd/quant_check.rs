@@ -4,7 +4,8 @@
 //! label / keep agreement; final label agreement on the voxels both runs
 //! kept; the paper's metrics against the LiDAR ground truth at 0.25 m and
 //! 0.5 m for both, with the deltas. Prints a table, writes JSON, and exits
-//! non-zero when a threshold is violated, so a release can be gated on it.
+//! with its own code 3 ([`super::exit_code::GATE_FAILED`]; 1 is an error)
+//! when a threshold is violated, so a release can be gated on it.
 
 use crate::dataset::Sequence;
 use crate::eval::metrics::{evaluate, Metrics};
@@ -48,8 +49,8 @@ pub struct QuantCheckArgs {
     /// Noise seed (the same for both runs).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Worker threads.
-    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
+    /// Worker threads: the available cores, at most 16 (results are identical for any value).
+    #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
     /// Write the report as JSON here.
     #[arg(long, value_name = "REPORT.json")]
@@ -173,6 +174,7 @@ fn points(p: &[SemanticPoint]) -> (Vec<[f32; 3]>, Vec<u8>) {
 pub fn run(a: &QuantCheckArgs) -> Result<()> {
     if let Some(out) = &a.json {
         crate::io::out_dir::refuse_inputs("--json", out, &[&a.weights, &a.blob, &a.data])?;
+        crate::io::out_dir::check_file_out(out).context("--json")?;
     }
     let reference = ModelFile::open(&a.weights)?;
     let checked = ModelFile::open(&a.blob)?;
@@ -352,11 +354,11 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     }
     print_report(&report);
     if let Some(p) = &a.json {
-        std::fs::write(p, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("writing {}", p.display()))?;
+        crate::io::out_dir::write_file_atomic(p, (serde_json::to_string_pretty(&report)? + "\n").as_bytes())
+            .context("--json")?;
     }
     if !report.violations.is_empty() {
-        bail!("quant-check failed: {}", report.violations.join("; "));
+        return Err(super::GateFailure(format!("quant-check failed: {}", report.violations.join("; "))).into());
     }
     Ok(())
 }

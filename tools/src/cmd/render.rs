@@ -5,12 +5,15 @@
 //! ```text
 //! semradiff render DIR [--frame N]... [--all] [--out OUTDIR]
 //! ```
-//! Writes `OUTDIR/NNNNNN.png` (default `OUTDIR` = `DIR/render`).
+//! Writes `OUTDIR/NNNNNN.png` (default `OUTDIR` = `DIR/render`). Every
+//! `--frame` is checked first; the PNGs are staged in a hidden directory
+//! next to `OUTDIR` and moved in only when all of them were rendered.
 
 use crate::dataset::nn::Counts;
 use crate::dataset::{check::detection_points, Sequence};
+use crate::io::out_dir::{OutDir, Staging};
 use crate::render::{render_frame, RenderInfo};
-use anyhow::{Context, Result};
+use anyhow::{bail, Context, Result};
 use std::path::PathBuf;
 
 /// Arguments of `semradiff render`.
@@ -29,11 +32,13 @@ pub struct RenderArgs {
     pub out: Option<PathBuf>,
 }
 
-/// Runs `semradiff render`.
+/// Runs `semradiff render`: every `--frame` is checked before anything is
+/// written; the PNGs are rendered into a hidden staging directory and moved
+/// into `OUTDIR` only once all of them exist (PNGs of other frames already
+/// in `OUTDIR` are kept, those of the same frames replaced).
 pub fn run(args: &RenderArgs) -> Result<()> {
     let seq = Sequence::open_checked(&args.dir)?;
-    let out = args.out.clone().unwrap_or_else(|| args.dir.join("render"));
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let out_path = args.out.clone().unwrap_or_else(|| args.dir.join("render"));
     let frames: Vec<usize> = if args.all {
         (0..seq.len()).collect()
     } else if args.frames.is_empty() {
@@ -41,7 +46,16 @@ pub fn run(args: &RenderArgs) -> Result<()> {
     } else {
         args.frames.clone()
     };
+    if let Some(&i) = frames.iter().find(|&&i| i >= seq.len()) {
+        bail!("--frame {i}: {} holds frames 0..{} only", args.dir.display(), seq.len());
+    }
+    if frames.is_empty() {
+        bail!("{}: no frames to render", args.dir.display());
+    }
+    let out = OutDir::check_merge(&out_path, &[&args.dir])?;
+    let staging = Staging::create(&out)?;
     let sensor = seq.meta.preprocess().sensor;
+    let mut wrote = Vec::with_capacity(frames.len());
     for i in frames {
         let frame = seq.frame_checked(i, true)?;
         let det = detection_points(&sensor, &frame.cfar_flat);
@@ -61,9 +75,13 @@ pub fn run(args: &RenderArgs) -> Result<()> {
             ),
         };
         let img = render_frame(&frame, &info);
-        let path = out.join(format!("{i:06}.png"));
-        img.save(&path)?;
-        println!("wrote {} ({} x {})", path.display(), img.w, img.h);
+        let name = format!("{i:06}.png");
+        img.save(&staging.path.join(&name)).with_context(|| format!("frame {i}"))?;
+        wrote.push(format!("wrote {} ({} x {})", out_path.join(&name).display(), img.w, img.h));
+    }
+    staging.commit(&out)?;
+    for line in wrote {
+        println!("{line}");
     }
     Ok(())
 }

@@ -44,8 +44,8 @@ pub struct RunArgs {
     /// Output directory (must not exist or be empty unless --force).
     #[arg(long, value_name = "DIR")]
     pub out: PathBuf,
-    /// Worker threads (results are identical for any value).
-    #[arg(long, default_value_t = 1, value_parser = super::threads_arg)]
+    /// Worker threads: the available cores, at most 16 (results are identical for any value).
+    #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
     /// Only the first N frames.
     #[arg(long)]
@@ -218,13 +218,14 @@ pub fn run(a: &RunArgs) -> Result<()> {
         frames_per_second: frames as f64 / wall,
     };
     let text = serde_json::to_string_pretty(&summary)?;
-    std::fs::write(staging.path.join("run.json"), text + "\n").context("writing run.json")?;
+    crate::io::out_dir::write_file_atomic(&staging.path.join("run.json"), (text + "\n").as_bytes())
+        .context("writing run.json")?;
     staging.commit(&out)?;
     let mean_of = |f: fn(&FrameRecord) -> usize| records.iter().map(f).sum::<usize>() as f64 / records.len() as f64;
     println!(
-        "{frames} frames in {wall:.2} s ({:.2} frames/s), sampler {sampler}, {} thread(s), {} weights, arena {:.1} MiB",
+        "{frames} frames in {wall:.2} s ({:.2} frames/s), sampler {sampler}, {}, {} weights, arena {:.1} MiB",
         frames as f64 / wall,
-        a.threads,
+        super::threads_label(a.threads),
         precision.name(),
         plan.bytes() as f64 / 1048576.0
     );

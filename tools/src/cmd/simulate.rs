@@ -10,9 +10,12 @@
 //!
 //! The output is a pure function of the arguments except `--threads` and
 //! `--force`: the same seed gives identical bytes. Files are written into a
-//! hidden staging directory next to `DIR` and renamed to `DIR` at the end.
+//! hidden staging directory next to `DIR` and renamed to `DIR` at the end
+//! ([`crate::io::out_dir`]: `DIR` that is a file or a symbolic link is
+//! refused before anything runs, missing parents are created).
 
 use crate::dataset::{self, CubeDtype, FrameData, SequenceMeta};
+use crate::io::out_dir::{OutDir, Staging};
 use crate::io::sensor_json::PreprocessConfigJson;
 use crate::io::tum;
 use crate::sim::{scene::CLASS_NAMES, trajectory::RTK_NOISE, SimConfig, Simulator};
@@ -186,55 +189,31 @@ pub fn write_sequence(
 /// Runs `semradiff simulate`.
 pub fn run(args: &SimulateArgs) -> Result<()> {
     let cfg = args.config()?;
-    let threads =
-        args.threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())).clamp(1, 16);
-    let out = &args.out;
-    if out.exists() {
-        let empty = out.is_dir() && std::fs::read_dir(out)?.next().is_none();
-        if !empty && !args.force {
-            bail!("{} exists and is not empty (use --force to replace it)", out.display());
-        }
-    }
-    let parent = out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    let name = out.file_name().context("--out needs a directory name")?.to_string_lossy().to_string();
-    let staging = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if staging.exists() {
-        std::fs::remove_dir_all(&staging)?;
-    }
-    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
+    let threads = args.threads.unwrap_or_else(super::default_threads).clamp(1, 16);
+    // Refused up front, like every command writing a directory: a symbolic
+    // link, a file, a non-empty directory without --force.
+    let out = OutDir::check(&args.out, args.force, &[])?;
+    let staging = Staging::create(&out)?;
     let t0 = Instant::now();
-    let result = (|| {
-        let sim = Simulator::new(cfg)?;
-        println!(
-            "scene: {} objects, {} poles, {} wires; extent {:.0} x {:.0} m ({:.1} s)",
-            sim.scene.objects.len(),
-            sim.scene.poles.len(),
-            sim.scene.wires.len(),
-            sim.scene.extent[1] - sim.scene.extent[0],
-            sim.scene.extent[3] - sim.scene.extent[2],
-            t0.elapsed().as_secs_f64()
-        );
-        write_sequence(&sim, &staging, args.dtype, threads, true)
-    })();
-    match result {
-        Ok(times) => {
-            if out.exists() {
-                std::fs::remove_dir_all(out).with_context(|| format!("removing {}", out.display()))?;
-            }
-            std::fs::rename(&staging, out)
-                .with_context(|| format!("renaming {} to {}", staging.display(), out.display()))?;
-            let total = t0.elapsed().as_secs_f64();
-            let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
-            println!(
-                "wrote {} frames to {} in {total:.1} s ({mean:.2} s per frame, {threads} threads)",
-                times.len(),
-                out.display()
-            );
-            Ok(())
-        }
-        Err(e) => {
-            let _ = std::fs::remove_dir_all(&staging);
-            Err(e)
-        }
-    }
+    let sim = Simulator::new(cfg)?;
+    println!(
+        "scene: {} objects, {} poles, {} wires; extent {:.0} x {:.0} m ({:.1} s)",
+        sim.scene.objects.len(),
+        sim.scene.poles.len(),
+        sim.scene.wires.len(),
+        sim.scene.extent[1] - sim.scene.extent[0],
+        sim.scene.extent[3] - sim.scene.extent[2],
+        t0.elapsed().as_secs_f64()
+    );
+    let times = write_sequence(&sim, &staging.path, args.dtype, threads, true)?;
+    staging.commit(&out)?;
+    let total = t0.elapsed().as_secs_f64();
+    let mean = times.iter().sum::<f64>() / times.len().max(1) as f64;
+    println!(
+        "wrote {} frames to {} in {total:.1} s ({mean:.2} s per frame, {})",
+        times.len(),
+        args.out.display(),
+        super::threads_label(threads)
+    );
+    Ok(())
 }

@@ -110,6 +110,39 @@ pub fn markdown(rows: &[Row]) -> String {
     s
 }
 
+/// A terminal-width summary at 0.5 m (the full table is [`markdown`]): per
+/// method mIoU and per-class IoU, CD, IoU, precision and recall; one line
+/// per method, every line at most [`COMPACT_WIDTH`] characters for the
+/// table's own method names.
+pub fn compact(rows: &[Row]) -> String {
+    const FIRST: &str = "method (at 0.5 m, %)";
+    let w = rows.iter().map(|r| r.method.chars().count()).max().unwrap_or(0).max(FIRST.len());
+    let mut s = format!("{FIRST:<w$} {:>6}", "mIoU");
+    for name in &CLASS_NAMES[1..=CLASSES] {
+        s += &format!(" {name:>6}");
+    }
+    s += &format!(" {:>6} {:>6} {:>6} {:>6}\n", "CD (m)", "IoU", "prec.", "recall");
+    for r in rows {
+        let b = &r.at[1];
+        s += &format!("{:<w$} {:>6}", r.method, cell(b.miou, 1));
+        for c in 0..CLASSES {
+            s += &format!(" {:>6}", cell(b.per_class_iou[c], 1));
+        }
+        s += &format!(
+            " {:>6} {:>6} {:>6} {:>6}\n",
+            cell(b.cd, 3),
+            cell(b.iou, 1),
+            cell(b.precision, 1),
+            cell(b.recall, 1)
+        );
+    }
+    s
+}
+
+/// Widest line of [`compact`] for method names up to 31 characters (the
+/// longest the tables use, `Sem-RaDiff one-step (int8 blob)`).
+pub const COMPACT_WIDTH: usize = 100;
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,5 +173,30 @@ mod tests {
         assert!(md.starts_with("| Method | mIoU 0.25 |"));
         assert_eq!(md.lines().count(), 3);
         assert_eq!(md.lines().nth(2).unwrap().matches('|').count(), md.lines().next().unwrap().matches('|').count());
+    }
+
+    #[test]
+    fn the_compact_table_fits_a_terminal_and_holds_the_0_5_m_values() {
+        let gt = [[0.0f32, 0.0, 0.0], [1.0, 0.0, 0.0]];
+        let s = [0.25, 0.5].map(|tau| summarize(&[evaluate(&gt, &[1, 2], &gt, &[1, 2], tau)], true));
+        let rows: Vec<Row> = ["CFAR", "Stage I only (coarse voxels)", "Sem-RaDiff one-step (int8 blob)"]
+            .iter()
+            .map(|m| Row { method: m.to_string(), at: s.clone() })
+            .collect();
+        let t = compact(&rows);
+        assert_eq!(t.lines().count(), 4, "{t}");
+        assert!(t.lines().all(|l| l.chars().count() <= COMPACT_WIDTH), "{t}");
+        let head: Vec<&str> = t.lines().next().unwrap().split_whitespace().collect();
+        for col in ["mIoU", "ground", "tree", "pole", "wire", "CD", "IoU", "prec.", "recall"] {
+            assert!(head.contains(&col), "{col}: {t}");
+        }
+        // Perfect at 0.5 m: 100 % IoU, CD 0.
+        let last = t.lines().nth(3).unwrap();
+        assert!(
+            last.starts_with("Sem-RaDiff one-step (int8 blob)") && last.contains("100.0") && last.contains("0.000"),
+            "{t}"
+        );
+        // The full table has 19 value columns and does not fit.
+        assert!(markdown(&rows).lines().next().unwrap().chars().count() > COMPACT_WIDTH);
     }
 }

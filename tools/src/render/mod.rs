@@ -8,7 +8,7 @@ pub mod font;
 
 use crate::dataset::check::detection_points;
 use crate::dataset::{FrameData, CLASS_COLOURS};
-use anyhow::{Context, Result};
+use anyhow::Result;
 use semradiff_runtime::radar::{BinSpacing, SensorGeometry};
 use std::path::Path;
 
@@ -113,9 +113,9 @@ impl Canvas {
         Ok(out)
     }
 
-    /// Writes a PNG file.
+    /// Writes a PNG file (atomically: [`crate::io::out_dir::write_file_atomic`]).
     pub fn save(&self, path: &Path) -> Result<()> {
-        std::fs::write(path, self.png_bytes()?).with_context(|| format!("writing {}", path.display()))
+        crate::io::out_dir::write_file_atomic(path, &self.png_bytes()?)
     }
 }
 
