@@ -34,6 +34,7 @@ fn the_demo_writes_tables_points_and_renders() {
     assert!(std::fs::read_to_string(out.join("metrics.md")).unwrap().contains("| CFAR |"));
     assert!(stdout.contains("rendered frames 4 to 5") && stdout.contains("models/README.md"), "{stdout}");
     assert!(!stdout.contains("/../"), "printed paths are normalised: {stdout}");
+    assert!(!stdout.contains(".partial-"), "printed paths are the final ones: {stdout}");
     for f in ["metrics.md", "metrics.json", "demo.json", "sequence/sequence.json", "points/run.json"] {
         assert!(out.join(f).is_file(), "{f}");
     }

@@ -128,6 +128,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         no_noise: false,
         no_multipath: false,
         array: None,
+        shown_as: Some(a.out.join("sequence")),
     };
     super::simulate::run(&sim).context("simulating")?;
 
@@ -165,6 +166,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         force: false,
         quiet: true,
         int8_attention: false,
+        shown_as: Some(a.out.join("points")),
     })?;
 
     let seq = Sequence::open_checked(&seq_dir)?;

@@ -60,6 +60,10 @@ pub struct RunArgs {
     /// accurate; check it with `quant-check --int8-attention` first).
     #[arg(long)]
     pub int8_attention: bool,
+    /// The path to print for `--out` (a caller staging it, like `demo`,
+    /// names the final path rather than its hidden staging directory).
+    #[arg(skip)]
+    pub shown_as: Option<PathBuf>,
 }
 
 /// Nanoseconds since the first call (the runtime's tick clock).
@@ -240,7 +244,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         mean_of(|r| r.l),
         mean_of(|r| r.n)
     );
-    println!("wrote {} (NNNNNN.ply, NNNNNN.pcd, run.json)", a.out.display());
+    println!("wrote {} (NNNNNN.ply, NNNNNN.pcd, run.json)", a.shown_as.as_ref().unwrap_or(&a.out).display());
     Ok(())
 }
 

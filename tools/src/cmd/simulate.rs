@@ -63,6 +63,10 @@ pub struct SimulateArgs {
     /// Virtual array ROWSxCOLS (elevation x azimuth elements, lambda/2) [default: 16x24].
     #[arg(long, value_name = "ROWSxCOLS")]
     pub array: Option<String>,
+    /// The path to print for `--out` (a caller staging it, like `demo`,
+    /// names the final path rather than its hidden staging directory).
+    #[arg(skip)]
+    pub shown_as: Option<PathBuf>,
 }
 
 impl SimulateArgs {
@@ -212,7 +216,7 @@ pub fn run(args: &SimulateArgs) -> Result<()> {
     println!(
         "wrote {} frames to {} in {total:.1} s ({mean:.2} s per frame, {})",
         times.len(),
-        args.out.display(),
+        args.shown_as.as_ref().unwrap_or(&args.out).display(),
         super::threads_label(threads)
     );
     Ok(())
