@@ -138,7 +138,8 @@ fn check_reports_broken_directories() {
     let seq = Sequence::open(&dir).unwrap();
     let mut f = seq.frame(0).unwrap();
     f.lidar_label[0] = 9;
-    dataset::write_frame(&dir, 0, &f, CubeDtype::F32).unwrap();
+    // In the sequence's own cube dtype (another is a problem of its own).
+    dataset::write_frame(&dir, 0, &f, CubeDtype::F16).unwrap();
     std::fs::remove_file(dir.join("000001.safetensors")).unwrap();
     let rep = check::check(&dir, false).unwrap();
     assert_eq!(rep.frames_ok, 0);

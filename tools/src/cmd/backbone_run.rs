@@ -60,7 +60,11 @@ fn stage_key(stage: Stage) -> String {
 /// Runs the command.
 pub fn run(a: &BackboneRunArgs) -> Result<()> {
     crate::io::out_dir::refuse_inputs("--out", &a.out, &[&a.config, &a.weights, &a.input])?;
-    let text = std::fs::read_to_string(&a.config).with_context(|| format!("reading {}", a.config.display()))?;
+    let text = crate::io::read_to_string_bounded(
+        &a.config,
+        "a PTv3 JSON configuration",
+        crate::io::read_bounded::MAX_JSON_BYTES,
+    )?;
     let cfg =
         config_json::parse(&text).map_err(anyhow::Error::msg).with_context(|| format!("{}", a.config.display()))?;
     let weights = SafetensorsSource::open(&a.weights).map_err(anyhow::Error::msg)?;
@@ -80,16 +84,24 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
     if !counts.is_clean() {
         bail!("{} does not match the configuration:\n{}", a.weights.display(), issues.join("\n"));
     }
+    if let Some(bad) = crate::ptv3_io::first_non_finite(&weights) {
+        bail!("{}: {bad}", a.weights.display());
+    }
+    // Input errors name the file and the tensor.
+    let inp = a.input.display();
     let input = SafetensorsSource::open(&a.input).map_err(anyhow::Error::msg)?;
-    let coords = input.i32_rows3("grid_coord").map_err(anyhow::Error::msg).context("input")?;
-    let (feat, shape) = input.f32s("feat").map_err(anyhow::Error::msg).context("input")?;
-    ensure!(!coords.is_empty(), "input: `grid_coord` is empty");
+    let coords = input.i32_rows3("grid_coord").map_err(anyhow::Error::msg).with_context(|| format!("{inp}"))?;
+    let (feat, shape) = input.f32s("feat").map_err(anyhow::Error::msg).with_context(|| format!("{inp}"))?;
+    ensure!(!coords.is_empty(), "{inp}: `grid_coord` is empty");
     ensure!(
         shape == [coords.len(), cfg.in_channels],
-        "input: `feat` has shape {shape:?}, expected [{}, {}]",
+        "{inp}: `feat` has shape {shape:?}, expected [{}, {}]",
         coords.len(),
         cfg.in_channels
     );
+    if let Some(i) = feat.iter().position(|v| !v.is_finite()) {
+        bail!("{inp}: tensor `feat` holds {} at flat index {i}", feat[i]);
+    }
     ensure!(a.threads >= 1, "--threads must be at least 1");
     let limits = Limits { max_points: coords.len(), grid: None, threads: a.threads, precision: Precision::F32 };
     let plan = Backbone::plan(&cfg, &limits)?;
@@ -108,7 +120,7 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
     // The first stage whose output is not finite (overflowing inputs or
     // weights): reported instead of writing NaN tensors.
     let mut first_bad: Option<(String, usize)> = None;
-    backbone.forward_with_taps(&coords, &feat, &mut out, exec, &mut |t: &Tap<'_>| {
+    let forward = backbone.forward_with_taps(&coords, &feat, &mut out, exec, &mut |t: &Tap<'_>| {
         if first_bad.is_none() {
             if let Some(i) = t.feat.iter().position(|v| !v.is_finite()) {
                 first_bad = Some((stage_key(t.stage), i));
@@ -117,7 +129,8 @@ pub fn run(a: &BackboneRunArgs) -> Result<()> {
         let f: Vec<u8> = t.feat.iter().flat_map(|v| v.to_le_bytes()).collect();
         let g: Vec<u8> = t.grid_coord.iter().flatten().flat_map(|&v| (v as i32).to_le_bytes()).collect();
         taps.insert(stage_key(t.stage), (f, g, t.grid_coord.len(), t.channels));
-    })?;
+    });
+    forward.with_context(|| format!("running on {inp}"))?;
     if let Some((stage, i)) = first_bad {
         bail!("stage `{stage}` output holds NaN or infinity at flat index {i}: the inputs or weights overflow f32");
     }

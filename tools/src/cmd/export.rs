@@ -64,7 +64,8 @@ pub fn run(a: &ExportArgs) -> Result<()> {
     let src = SafetensorsSource::open(&a.weights).map_err(|e| anyhow!(e)).context("--weights")?;
     let parsed = match &a.config {
         Some(p) => {
-            let text = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let text =
+                crate::io::read_to_string_bounded(p, "a model configuration", crate::io::read_bounded::MAX_JSON_BYTES)?;
             config::parse(&text).map_err(|e| anyhow!("{}: {e}", p.display()))?
         }
         None => {

@@ -156,8 +156,22 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
     }
     let sensor = cfg.sensor;
     if let Some(t) = &meta.poses_true {
-        match crate::io::tum::read(&dir.join(t)) {
-            Ok(p) if p.len() == meta.frames => {}
+        let path = dir.join(t);
+        match crate::io::tum::read_bounded(&path, crate::io::tum::max_bytes_for(meta.frames)) {
+            Ok(p) if p.len() == meta.frames => {
+                // Line for line the recorded poses' times (NaN never passes).
+                if let Some(i) =
+                    (0..p.len()).find(|&i| seq.poses.get(i).is_some_and(|r| !super::same_time(r.0, p[i].0)))
+                {
+                    rep.errors.push(format!(
+                        "{t} line {}: timestamp {} differs from {}'s {}",
+                        i + 1,
+                        p[i].0,
+                        meta.poses,
+                        seq.poses[i].0
+                    ));
+                }
+            }
             Ok(p) => rep.errors.push(format!("{t}: {} poses for {} frames", p.len(), meta.frames)),
             Err(e) => rep.errors.push(format!("{e}")),
         }
@@ -186,11 +200,10 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
         if !ok {
             continue;
         }
-        if let Some((t, _)) = seq.poses.get(i) {
-            if (t - frame.timestamp).abs() > 1e-6 {
-                rep.errors.push(format!("frame {i}: timestamp {} differs from the pose's {t}", frame.timestamp));
-                continue;
-            }
+        let bad_times = seq.timestamp_problems(i, frame.timestamp);
+        if !bad_times.is_empty() {
+            rep.errors.extend(bad_times.into_iter().map(|e| format!("frame {i} ({}): {e}", meta.frame_files[i])));
+            continue;
         }
         rep.frames_ok += 1;
         for &l in &frame.lidar_label {
@@ -265,12 +278,19 @@ pub fn check(dir: &Path, stats: bool) -> Result<Report> {
     Ok(rep)
 }
 
-/// Per-frame structural checks.
+/// The first cube value that is not a finite non-negative power, naming
+/// the tensor and its flat index.
+pub(crate) fn cube_value_error(f: &FrameData) -> Option<String> {
+    let i = f.cube.iter().position(|v| !(v.is_finite() && *v >= 0.0))?;
+    Some(format!("tensor `cube` holds {} at flat index {i}, not a finite non-negative power", f.cube[i]))
+}
+
 /// The cube's shape when it is not the sensor's.
 pub(crate) fn shape_error(f: &FrameData, sensor: &SensorGeometry) -> Option<String> {
     (f.shape != sensor.shape()).then(|| format!("cube shape {:?}, expected {:?}", f.shape, sensor.shape()))
 }
 
+/// Per-frame structural checks.
 pub(crate) fn frame_errors(
     f: &FrameData,
     sensor: &SensorGeometry,
@@ -281,9 +301,7 @@ pub(crate) fn frame_errors(
         e.push(bad);
         return e;
     }
-    if let Some(i) = f.cube.iter().position(|v| !(v.is_finite() && *v >= 0.0)) {
-        e.push(format!("cube value {} at flat index {i} is not a finite non-negative power", f.cube[i]));
-    }
+    e.extend(cube_value_error(f));
     if let Some(i) = f.lidar_label.iter().position(|&l| !(1..=4).contains(&l)) {
         e.push(format!("lidar_label[{i}] = {} is not a class 1..=4", f.lidar_label[i]));
     }

@@ -15,6 +15,7 @@ pub mod build;
 pub mod check;
 pub mod nn;
 
+use crate::io::read_bounded::{read_file_bounded, read_to_string_bounded, MAX_SEQUENCE_JSON_BYTES};
 use crate::io::sensor_json::PreprocessConfigJson;
 use crate::io::tum;
 use crate::sim::{lidar::LidarModel, radar::RadarModel, scene::SceneParams, trajectory::TrajectoryParams};
@@ -101,11 +102,50 @@ pub struct SequenceMeta {
     pub frame_files: Vec<String>,
 }
 
+/// Bytes allowed for a frame file's safetensors header (five tensor entries
+/// and the `semradiff` metadata take well under a kilobyte).
+pub const FRAME_HEADER_ALLOWANCE: u64 = 1 << 20;
+
+/// Timestamps that agree within this many seconds (times `max(1, |t|)`) are equal.
+pub const TIMESTAMP_TOLERANCE_S: f64 = 1e-6;
+
 impl SequenceMeta {
     /// The runtime configuration (sensor, grid, CFAR).
     pub fn preprocess(&self) -> PreprocessConfig {
         PreprocessConfig::from(&self.config)
     }
+
+    /// The largest frame file the configuration implies:
+    /// [`FRAME_HEADER_ALLOWANCE`] + an f32 cube (`R E A` x 4 bytes) + at most
+    /// one detection per bin (`R E A` x 8) + at most one LiDAR point per
+    /// beam (`lines` x `floor(elevation span / el_step_deg) + 1` x 13 bytes),
+    /// never more than [`MAX_FRAME_BYTES`](crate::io::read_bounded::MAX_FRAME_BYTES).
+    pub fn max_frame_bytes(&self) -> u64 {
+        let max = crate::io::read_bounded::MAX_FRAME_BYTES;
+        let sensor = self.preprocess().sensor;
+        let bins = sensor.shape().iter().fold(1f64, |n, &d| n * d as f64);
+        let span = sensor.elevation.max_deg as f64 - sensor.elevation.min_deg as f64;
+        let per_line = (span / self.lidar.el_step_deg).floor();
+        if !(per_line.is_finite() && per_line >= 0.0) {
+            return max;
+        }
+        let points = self.lidar.lines as f64 * (per_line + 1.0);
+        let bytes = FRAME_HEADER_ALLOWANCE as f64 + bins * 12.0 + points * 13.0;
+        // `as` saturates; the minimum keeps the documented ceiling.
+        (bytes as u64).min(max)
+    }
+
+    /// The timestamp frame `i` has by the format: `i / rate_hz`.
+    pub fn expected_timestamp(&self, i: usize) -> f64 {
+        i as f64 / self.rate_hz
+    }
+}
+
+/// Whether `a` and `b` are the same time ([`TIMESTAMP_TOLERANCE_S`]); false
+/// when either is NaN or infinite (the comparison cannot pass vacuously).
+pub fn same_time(a: f64, b: f64) -> bool {
+    let tol = TIMESTAMP_TOLERANCE_S * a.abs().max(b.abs()).max(1.0);
+    a.is_finite() && b.is_finite() && (a - b).abs() <= tol
 }
 
 /// One frame's tensors.
@@ -184,16 +224,29 @@ fn f32s(view: &TensorView, name: &str) -> Result<Vec<f32>> {
     Ok(view.data().chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect())
 }
 
-/// The frame file's `semradiff` metadata (`{"frame": i, "timestamp": t}`).
-fn frame_meta(meta: &safetensors::tensor::Metadata) -> Option<serde_json::Value> {
-    let text = meta.metadata().as_ref()?.get("semradiff")?;
-    serde_json::from_str::<serde_json::Value>(text).ok()
+/// The frame file's `semradiff` metadata (`{"frame": i, "timestamp": t}`):
+/// `(i, t)`. Missing or malformed metadata, a frame number that is not a
+/// non-negative integer and a timestamp that is not a finite number are
+/// errors (a frame without a timestamp could not be checked against its pose).
+fn frame_meta(meta: &safetensors::tensor::Metadata) -> Result<(u64, f64)> {
+    let text = meta.metadata().as_ref().and_then(|m| m.get("semradiff")).ok_or_else(|| {
+        anyhow::anyhow!("no `semradiff` metadata (`{{\"frame\": i, \"timestamp\": t}}`) in the header")
+    })?;
+    let v: serde_json::Value =
+        serde_json::from_str(text).map_err(|e| anyhow::anyhow!("the `semradiff` metadata is not JSON: {e}"))?;
+    let frame = v["frame"].as_u64().ok_or_else(|| {
+        anyhow::anyhow!("the `semradiff` metadata's `frame` is {} (expected a non-negative integer)", v["frame"])
+    })?;
+    let t = v["timestamp"].as_f64().filter(|t| t.is_finite()).ok_or_else(|| {
+        anyhow::anyhow!("the `semradiff` metadata's `timestamp` is {} (expected a finite number)", v["timestamp"])
+    })?;
+    Ok((frame, t))
 }
 
 /// The frame number a frame file's metadata states, if it states one.
 pub fn frame_number(bytes: &[u8]) -> Option<u64> {
     let (_, meta) = SafeTensors::read_metadata(bytes).ok()?;
-    frame_meta(&meta)?["frame"].as_u64()
+    frame_meta(&meta).ok().map(|(i, _)| i)
 }
 
 /// Decodes safetensors bytes of a frame (checks names, dtypes and shapes).
@@ -222,7 +275,7 @@ pub fn decode_frame(bytes: &[u8]) -> Result<FrameData> {
     ensure!(f.shape().len() == 1 && p.shape() == f.shape(), "cfar_flat / cfar_power shapes differ");
     let cfar_flat = f.data().chunks_exact(4).map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]])).collect();
     let cfar_power = f32s(&p, "cfar_power")?;
-    let timestamp = frame_meta(&meta).and_then(|v| v["timestamp"].as_f64()).unwrap_or(f64::NAN);
+    let (_, timestamp) = frame_meta(&meta)?;
     Ok(FrameData {
         shape,
         cube: cube_values,
@@ -249,11 +302,11 @@ impl Sequence {
     /// Reads `DIR/sequence.json` and the poses.
     pub fn open(dir: &Path) -> Result<Sequence> {
         let path = dir.join("sequence.json");
-        let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+        let text = read_to_string_bounded(&path, "a sequence.json", MAX_SEQUENCE_JSON_BYTES)?;
         let meta: SequenceMeta = serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
         ensure!(meta.format == FORMAT, "{}: format `{}`, expected `{FORMAT}`", path.display(), meta.format);
         ensure!(meta.version == VERSION, "{}: version {}, this reader knows {VERSION}", path.display(), meta.version);
-        let poses = tum::read(&dir.join(&meta.poses))?;
+        let poses = tum::read_bounded(&dir.join(&meta.poses), tum::max_bytes_for(meta.frames))?;
         Ok(Sequence { dir: dir.to_path_buf(), meta, poses })
     }
 
@@ -261,12 +314,15 @@ impl Sequence {
     /// reason when the configuration itself is invalid (nothing else can be
     /// checked then), else every violated rule (one file and one pose per
     /// frame, `cube.shape` equal to the sensor's, a positive finite noise
-    /// power).
+    /// power, a positive finite `rate_hz`).
     pub fn problems(&self) -> std::result::Result<Vec<String>, String> {
         let m = &self.meta;
         let cfg = m.preprocess();
         cfg.validate().map_err(|e| format!("sequence.json: configuration: {e}"))?;
         let mut p = Vec::new();
+        if !(m.rate_hz.is_finite() && m.rate_hz > 0.0) {
+            p.push(format!("rate_hz {} is not a positive finite frame rate", m.rate_hz));
+        }
         if !(m.cube.noise_power.is_finite() && m.cube.noise_power > 0.0) {
             p.push(format!("cube.noise_power {} is not a positive finite power", m.cube.noise_power));
         }
@@ -304,16 +360,52 @@ impl Sequence {
         self.meta.frame_files.is_empty()
     }
 
-    /// Reads frame `i`.
+    /// Reads frame `i`: a regular file of at most
+    /// [`SequenceMeta::max_frame_bytes`], whose metadata states frame `i`
+    /// and a finite timestamp, and whose cube is stored as `cube.dtype` says.
     pub fn frame(&self, i: usize) -> Result<FrameData> {
         let name =
             self.meta.frame_files.get(i).with_context(|| format!("frame {i} beyond the {} frames", self.len()))?;
         let path = self.dir.join(name);
-        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
-        if let Some(k) = frame_number(&bytes).filter(|&k| k != i as u64) {
+        let bytes = read_file_bounded(&path, "a dataset frame file", self.meta.max_frame_bytes())?;
+        let (_, header) = SafeTensors::read_metadata(&bytes).with_context(|| format!("decoding {}", path.display()))?;
+        let (k, _) = frame_meta(&header).with_context(|| format!("decoding {}", path.display()))?;
+        if k != i as u64 {
             bail!("{}: its metadata says frame {k}, but it is listed as frame {i}", path.display());
         }
+        let stored = header.info("cube").map(|t| t.dtype);
+        let declared = match self.meta.cube.dtype {
+            CubeDtype::F32 => Dtype::F32,
+            CubeDtype::F16 => Dtype::F16,
+        };
+        if let Some(d) = stored.filter(|&d| d != declared) {
+            bail!(
+                "{}: tensor `cube` is stored as {d:?}, but sequence.json's cube.dtype is {:?}",
+                path.display(),
+                declared
+            );
+        }
         decode_frame(&bytes).with_context(|| format!("decoding {}", path.display()))
+    }
+
+    /// What is wrong with frame `i`'s timestamp `t`: it must be its pose
+    /// line's and the format's `i / rate_hz` (a duplicated or missing pose
+    /// line shifts every later pose). Comparisons are written so that a NaN
+    /// fails them.
+    pub fn timestamp_problems(&self, i: usize, t: f64) -> Vec<String> {
+        let mut p = Vec::new();
+        match self.poses.get(i) {
+            Some((tp, _)) if !same_time(*tp, t) => {
+                p.push(format!("timestamp {t} differs from its pose's {tp} ({} line {})", self.meta.poses, i + 1))
+            }
+            Some(_) => {}
+            None => p.push(format!("no pose for it in {} ({} poses)", self.meta.poses, self.poses.len())),
+        }
+        let want = self.meta.expected_timestamp(i);
+        if !same_time(want, t) {
+            p.push(format!("timestamp {t} is not frame {i} / rate_hz {} = {want} s", self.meta.rate_hz));
+        }
+        p
     }
 
     /// Reads frame `i` and checks it against the sequence before use: the
@@ -321,8 +413,9 @@ impl Sequence {
     /// duplicated or missing pose line would shift every later pose); with
     /// `truth`, also what `dataset check` requires of the ground truth and
     /// the CFAR detections (labels 1..=4, finite points inside the FOV,
-    /// strictly ascending in-range `cfar_flat`). The error names the frame,
-    /// its file and every problem.
+    /// strictly ascending in-range `cfar_flat`); without, the cube's values
+    /// still (finite, non-negative). The error names the frame, its file,
+    /// the tensor and index, and every problem.
     pub fn frame_checked(&self, i: usize, truth: bool) -> Result<FrameData> {
         let frame = self.frame(i)?;
         let sensor = self.meta.preprocess().sensor;
@@ -330,14 +423,9 @@ impl Sequence {
         let mut problems = if truth {
             check::frame_errors(&frame, &sensor, &sensor.fov())
         } else {
-            check::shape_error(&frame, &sensor).into_iter().collect()
+            check::shape_error(&frame, &sensor).into_iter().chain(check::cube_value_error(&frame)).collect()
         };
-        if let Some((t, _)) = self.poses.get(i) {
-            if (t - frame.timestamp).abs() > 1e-6 {
-                problems
-                    .push(format!("timestamp {} differs from its pose's {t} ({})", frame.timestamp, self.meta.poses));
-            }
-        }
+        problems.extend(self.timestamp_problems(i, frame.timestamp));
         ensure!(problems.is_empty(), "frame {i} ({}): {}", self.meta.frame_files[i], problems.join("; "));
         Ok(frame)
     }

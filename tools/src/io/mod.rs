@@ -10,15 +10,21 @@
 //! | [`sensor_json`] | JSON mirror of the runtime's `PreprocessConfig` |
 //! | [`out_dir`] | output directories written atomically (staging + rename) |
 //!
-//! Every error type names the file it is about.
+//! Every error type names the file it is about. Every input file is read
+//! through [`read_bounded`]: only regular files (a FIFO or device is refused
+//! without blocking), and at most a limit the format or configuration
+//! implies (`docs/limits.md`).
 
 pub mod cube;
 pub mod npy;
 pub mod out_dir;
 pub mod ply;
 pub mod raw;
+pub mod read_bounded;
 pub mod sensor_json;
 pub mod tum;
+
+pub use read_bounded::{read_file_bounded, read_to_string_bounded, ReadError};
 
 /// A dense array in C (row-major) order: `data.len()` is the product of `shape`.
 #[derive(Clone, Debug, PartialEq)]

@@ -365,11 +365,18 @@ pub fn encode<T: Element>(shape: &[usize], data: &[T]) -> Result<Vec<u8>, NpyErr
 }
 
 /// Reads and checks the header of the file at `path`, and checks that the
-/// file's length matches the shape, without reading the data.
+/// file's length matches the shape, without reading the data. Only a
+/// regular file is opened (a FIFO or device is refused without blocking),
+/// and only its header is read.
 pub fn read_header(path: &Path) -> Result<Header, NpyError> {
+    read_header_bounded(path, super::read_bounded::MAX_ARRAY_BYTES)
+}
+
+/// [`read_header`] for a file of at most `max_bytes` bytes.
+fn read_header_bounded(path: &Path, max_bytes: u64) -> Result<Header, NpyError> {
     let err = |kind| NpyError::new(path, kind);
-    let file = File::open(path).map_err(|e| err(NpyErrorKind::Io(e)))?;
-    let file_len = file.metadata().map_err(|e| err(NpyErrorKind::Io(e)))?.len();
+    let (file, file_len) = super::read_bounded::open_regular(path, "an .npy file", max_bytes)
+        .map_err(|e| err(NpyErrorKind::Io(e.into_io())))?;
     let mut prefix = Vec::with_capacity(12);
     let mut reader = std::io::BufReader::new(file);
     (&mut reader).take(12).read_to_end(&mut prefix).map_err(|e| err(NpyErrorKind::Io(e)))?;
@@ -389,9 +396,17 @@ pub fn read_header(path: &Path) -> Result<Header, NpyError> {
     Ok(header)
 }
 
-/// Reads the file at `path` as an array of `T`.
+/// Reads the file at `path` as an array of `T`. The header is checked
+/// first; then exactly the bytes it implies are read (at most
+/// [`MAX_ARRAY_BYTES`](super::read_bounded::MAX_ARRAY_BYTES)), so neither a
+/// FIFO nor an endless or growing file can exhaust memory.
 pub fn read<T: Element>(path: &Path) -> Result<Array<T>, NpyError> {
-    let bytes = std::fs::read(path).map_err(|e| NpyError::new(path, NpyErrorKind::Io(e)))?;
+    let max = super::read_bounded::MAX_ARRAY_BYTES;
+    let header = read_header_bounded(path, max)?;
+    // The file's length was checked against the header: read exactly it.
+    let expected = (header.data_offset as u64).saturating_add(header.data_bytes());
+    let bytes = super::read_bounded::read_file_bounded(path, "an .npy file of the shape its header states", expected)
+        .map_err(|e| NpyError::new(path, NpyErrorKind::Io(e.into_io())))?;
     decode(&bytes).map_err(|kind| NpyError::new(path, kind))
 }
 

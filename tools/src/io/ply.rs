@@ -278,7 +278,8 @@ impl PlyWriter {
 /// binary little endian; `float`/`int`/`uint`/`uchar` and their
 /// `float32`/`int32`/`uint32`/`uint8` spellings).
 pub fn read(path: &Path) -> Result<(PlyFormat, PlyWriter), PlyError> {
-    let bytes = std::fs::read(path).map_err(|e| at(path)(PlyErrorKind::Io(e)))?;
+    let bytes = super::read_bounded::read_file_bounded(path, "a PLY file", super::read_bounded::MAX_PLY_BYTES)
+        .map_err(|e| at(path)(PlyErrorKind::Io(e.into_io())))?;
     parse(&bytes).map_err(at(path))
 }
 

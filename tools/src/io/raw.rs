@@ -12,6 +12,7 @@
 //! `"f32"` and `order` `"C"`. For a spherical cube the shape is `[R, E, A]`
 //! (index order `[range][elevation][azimuth]`), the same as a `.npy` cube.
 
+use super::read_bounded::{open_regular, read_file_bounded, read_to_string_bounded, MAX_ARRAY_BYTES, MAX_JSON_BYTES};
 use super::{element_count, Array};
 use serde::{Deserialize, Serialize};
 use std::io::{BufWriter, Write};
@@ -108,12 +109,17 @@ pub fn parse_sidecar(text: &str) -> Result<Sidecar, RawErrorKind> {
 /// against it, without reading the data. Returns the shape.
 pub fn read_header(bin: &Path) -> Result<Vec<usize>, RawError> {
     let json = sidecar_path(bin);
-    let text = std::fs::read_to_string(&json).map_err(|e| match e.kind() {
-        std::io::ErrorKind::NotFound => err(bin, RawErrorKind::MissingSidecar(json.clone())),
-        _ => err(&json, RawErrorKind::Io(e)),
+    let text = read_to_string_bounded(&json, "a raw cube's JSON sidecar", MAX_JSON_BYTES).map_err(|e| {
+        let e = e.into_io();
+        match e.kind() {
+            std::io::ErrorKind::NotFound => err(bin, RawErrorKind::MissingSidecar(json.clone())),
+            _ => err(&json, RawErrorKind::Io(e)),
+        }
     })?;
     let sidecar = parse_sidecar(&text).map_err(|k| err(&json, k))?;
-    let got = std::fs::metadata(bin).map_err(|e| err(bin, RawErrorKind::Io(e)))?.len();
+    // Only a regular file's length is looked at (a FIFO is refused here, not read).
+    let (_, got) =
+        open_regular(bin, "a raw f32 array", MAX_ARRAY_BYTES).map_err(|e| err(bin, RawErrorKind::Io(e.into_io())))?;
     check_len(bin, &sidecar.shape, got)?;
     Ok(sidecar.shape)
 }
@@ -130,7 +136,10 @@ fn check_len(bin: &Path, shape: &[usize], got: u64) -> Result<(), RawError> {
 /// Reads the raw f32 array `bin` described by its sidecar.
 pub fn read_f32(bin: &Path) -> Result<Array<f32>, RawError> {
     let shape = read_header(bin)?;
-    let bytes = std::fs::read(bin).map_err(|e| err(bin, RawErrorKind::Io(e)))?;
+    // Exactly the bytes the sidecar implies (checked against the length above).
+    let expected = element_count(&shape).unwrap_or(usize::MAX) as u64 * 4;
+    let bytes = read_file_bounded(bin, "a raw f32 array of its sidecar's shape", expected)
+        .map_err(|e| err(bin, RawErrorKind::Io(e.into_io())))?;
     // The file may have changed since its length was checked.
     check_len(bin, &shape, bytes.len() as u64)?;
     let data = bytes.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();

@@ -23,7 +23,7 @@
 use semradiff_runtime::radar::config::{CfarConfig, CrossRangeCfar};
 use semradiff_runtime::radar::{AngleAxis, BinSpacing, CartesianGrid, PreprocessConfig, RangeAxis, SensorGeometry};
 use serde::{Deserialize, Serialize};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// The JSON form of [`PreprocessConfig`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -241,7 +241,12 @@ pub fn load_preprocess_config(arg: &str) -> Result<PreprocessConfig, ConfigError
         cfg.validate().map_err(|e| err(ConfigErrorKind::Invalid(e)))?;
         return Ok(cfg);
     }
-    let text = std::fs::read_to_string(arg).map_err(|e| err(ConfigErrorKind::Io(e)))?;
+    let text = super::read_bounded::read_to_string_bounded(
+        Path::new(arg),
+        "a sensor / pre-processing JSON file",
+        super::read_bounded::MAX_JSON_BYTES,
+    )
+    .map_err(|e| err(ConfigErrorKind::Io(e.into_io())))?;
     from_json_str(&text).map_err(err)
 }
 
@@ -328,5 +333,9 @@ mod tests {
         assert!(e.to_string().contains("sensor.json") && matches!(e.kind, ConfigErrorKind::Json(_)), "{e}");
         let e = load_preprocess_config("no-such-preset").unwrap_err();
         assert!(matches!(e.kind, ConfigErrorKind::Io(_)) && e.to_string().starts_with("no-such-preset: "), "{e}");
+        // A sensor file is small: a huge (sparse) one is refused unread, naming it and the limit.
+        std::fs::File::create(&path).unwrap().set_len(crate::io::read_bounded::MAX_JSON_BYTES + 1).unwrap();
+        let e = load_preprocess_config(path.to_str().unwrap()).unwrap_err().to_string();
+        assert!(e.contains("sensor.json") && e.contains("over the limit of 1048576 bytes"), "{e}");
     }
 }

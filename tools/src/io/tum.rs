@@ -10,6 +10,7 @@
 //! is an error, smaller deviations are renormalised. Every error names the
 //! file and the 1-based line.
 
+use super::read_bounded::{read_file_bounded, MAX_TUM_BYTES, MAX_TUM_LINE_BYTES, TUM_SLACK_BYTES};
 use semradiff_runtime::radar::Pose;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -103,12 +104,25 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Stamped>, ParseError> {
     Ok(out)
 }
 
-/// Reads the trajectory file at `path`.
+/// Reads the trajectory file at `path` (a regular file of at most
+/// [`MAX_TUM_BYTES`] bytes).
 pub fn read(path: &Path) -> Result<Vec<Stamped>, TumError> {
-    let bytes = std::fs::read(path).map_err(|e| TumError {
+    read_bounded(path, MAX_TUM_BYTES)
+}
+
+/// The most bytes a trajectory of `frames` poses may take:
+/// [`MAX_TUM_LINE_BYTES`] per pose plus [`TUM_SLACK_BYTES`] for comments,
+/// never more than [`MAX_TUM_BYTES`].
+pub fn max_bytes_for(frames: usize) -> u64 {
+    (frames as u64).saturating_mul(MAX_TUM_LINE_BYTES).saturating_add(TUM_SLACK_BYTES).min(MAX_TUM_BYTES)
+}
+
+/// [`read`] of a regular file of at most `max_bytes` bytes (see [`max_bytes_for`]).
+pub fn read_bounded(path: &Path, max_bytes: u64) -> Result<Vec<Stamped>, TumError> {
+    let bytes = read_file_bounded(path, "a TUM trajectory", max_bytes).map_err(|e| TumError {
         path: path.to_path_buf(),
         line: None,
-        kind: TumErrorKind::Io(e),
+        kind: TumErrorKind::Io(e.into_io()),
     })?;
     parse(&bytes).map_err(|e| TumError { path: path.to_path_buf(), line: Some(e.line), kind: e.kind })
 }
@@ -216,6 +230,15 @@ mod tests {
         assert!(e.to_string().starts_with(&format!("{}:2: ", path.display())), "{e}");
         let e = read(&dir.path().join("missing.tum")).unwrap_err();
         assert!(e.line.is_none() && e.to_string().contains("missing.tum"), "{e}");
+        // A file longer than its frame count allows is refused unread.
+        std::fs::write(&path, "0 0 0 0 0 0 0 1\n").unwrap();
+        assert_eq!(read_bounded(&path, max_bytes_for(1)).unwrap().len(), 1);
+        let f = std::fs::OpenOptions::new().write(true).open(&path).unwrap();
+        f.set_len(max_bytes_for(3) + 1).unwrap();
+        let e = read_bounded(&path, max_bytes_for(3)).unwrap_err();
+        assert!(e.line.is_none() && e.to_string().contains("poses.tum"), "{e}");
+        assert!(e.to_string().contains(&format!("over the limit of {} bytes", max_bytes_for(3))), "{e}");
+        assert_eq!(max_bytes_for(usize::MAX), MAX_TUM_BYTES);
     }
 
     #[test]

@@ -3,6 +3,7 @@
 //! configuration and a `WeightSource` (docs/model-format.md).
 
 use super::config::{self, ParsedConfig, METADATA_KEY};
+use crate::io::read_bounded::{read_file_bounded, MAX_MODEL_BYTES};
 use crate::ptv3_io::safetensors_source::SafetensorsSource;
 use anyhow::{anyhow, bail, Context, Result};
 use semradiff_quant::blob::{AlignedBytes, Blob, DType};
@@ -47,9 +48,11 @@ impl std::fmt::Debug for ModelFile {
 
 impl ModelFile {
     /// Opens `path`, detecting the container, and checks the configuration
-    /// and that every tensor belongs to `stage1.` or `stage2.`.
+    /// and that every tensor belongs to `stage1.` or `stage2.`. Only a
+    /// regular file of at most [`MAX_MODEL_BYTES`] is read (a FIFO or device
+    /// is refused without blocking).
     pub fn open(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+        let bytes = read_file_bounded(path, "a model file", MAX_MODEL_BYTES)?;
         Self::from_bytes(bytes).with_context(|| format!("model {}", path.display()))
     }
 
@@ -76,6 +79,16 @@ impl ModelFile {
         });
         if !stray.is_empty() {
             bail!("{} unknown tensor(s) outside `stage1.` / `stage2.`: {}", stray.len(), stray.join(", "));
+        }
+        // Values the runtime would refuse at load, named here (its error
+        // names no tensor): non-finite weights, negative int8 scales.
+        if let Source::Blob(b) = &file.source {
+            if let Some((name, row, s)) = b.bad_scale() {
+                bail!("tensor `{name}` holds the int8 scale {s} at row {row}: scales must be finite and non-negative");
+            }
+        }
+        if let Some(bad) = crate::ptv3_io::first_non_finite(&file) {
+            bail!("{bad}");
         }
         Ok(file)
     }
@@ -191,6 +204,14 @@ impl BlobSource {
     /// The configuration JSON text.
     pub fn config(&self) -> &str {
         &self.config
+    }
+
+    /// The first int8 scale that is not finite and non-negative: tensor, row, scale.
+    fn bad_scale(&self) -> Option<(&str, usize, f32)> {
+        self.entries.iter().find_map(|(n, e)| {
+            let row = e.scales.iter().position(|s| !(s.is_finite() && *s >= 0.0))?;
+            Some((n.as_str(), row, e.scales[row]))
+        })
     }
 
     fn dtype_counts(&self) -> [usize; 3] {
@@ -322,6 +343,21 @@ fn bytemuck_f32(v: &[f32]) -> Vec<u8> {
 /// them.
 pub fn explain_load_error(e: Error, cfg: &ModelConfig, src: &dyn WeightSource) -> anyhow::Error {
     use semradiff_runtime::ptv3::{LoadOptions, WeightReport};
+    if let Error::BadValue { what, .. } = e {
+        // The runtime names no tensor: find it.
+        let f16_max = half::f16::MAX.to_f32();
+        let found = if what.contains("f16 range") {
+            crate::ptv3_io::first_value(src, &|v| v.is_nan() || v.abs() > f16_max)
+        } else if what.starts_with("weight") {
+            crate::ptv3_io::first_value(src, &|v| !v.is_finite())
+        } else {
+            None
+        };
+        return match found {
+            Some((tensor, index, value)) => anyhow!("{e}: tensor `{tensor}` holds {value} at flat index {index}"),
+            None => e.into(),
+        };
+    }
     if !matches!(e, Error::WeightMismatch { .. }) {
         return e.into();
     }

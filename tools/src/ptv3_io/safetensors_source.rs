@@ -28,9 +28,11 @@ pub struct SafetensorsSource {
 }
 
 impl SafetensorsSource {
-    /// Reads and indexes `path`.
+    /// Reads and indexes `path`: a regular file of at most
+    /// [`MAX_MODEL_BYTES`](crate::io::read_bounded::MAX_MODEL_BYTES).
     pub fn open(path: &std::path::Path) -> Result<Self, String> {
-        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        use crate::io::read_bounded::{read_file_bounded, MAX_MODEL_BYTES};
+        let bytes = read_file_bounded(path, "a safetensors file", MAX_MODEL_BYTES).map_err(|e| e.to_string())?;
         Self::from_bytes(bytes).map_err(|e| format!("{}: {e}", path.display()))
     }
 
