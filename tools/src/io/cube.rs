@@ -151,6 +151,58 @@ mod tests {
         assert!(matches!(e, CubeError::SameStem { .. }) && e.to_string().contains("000002.bin"), "{e}");
     }
 
+    /// Runs `f` on a thread; fails if it takes more than 10 s (a blocked FIFO open).
+    #[cfg(unix)]
+    fn within_seconds<T: Send + 'static>(f: impl FnOnce() -> T + Send + 'static) -> T {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let _ = tx.send(f());
+        });
+        rx.recv_timeout(std::time::Duration::from_secs(10)).expect("blocked for more than 10 s")
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn fifos_and_oversized_cubes_are_refused_without_blocking_or_reading() {
+        let dir = tempfile::tempdir().unwrap();
+        let d = dir.path().to_path_buf();
+        let fifo = |p: &Path| assert!(std::process::Command::new("mkfifo").arg(p).status().unwrap().success());
+        // A FIFO as an .npy cube, as a raw .bin and as a raw cube's sidecar.
+        fifo(&d.join("000000.npy"));
+        fifo(&d.join("000001.bin"));
+        std::fs::write(d.join("000001.json"), r#"{"shape": [1, 2], "dtype": "f32", "order": "C"}"#).unwrap();
+        raw::write_f32(&d.join("000002.bin"), &[1, 2], &[3.0, 4.0]).unwrap();
+        std::fs::remove_file(d.join("000002.json")).unwrap();
+        fifo(&d.join("000002.json"));
+        let files = list(&d).unwrap();
+        let (shapes, loads) = within_seconds(move || {
+            let shapes: Vec<String> = files.iter().map(|f| f.shape().unwrap_err().to_string()).collect();
+            let loads: Vec<String> = files.iter().map(|f| f.load().unwrap_err().to_string()).collect();
+            (shapes, loads)
+        });
+        for (e, name) in shapes.iter().chain(&loads).zip(["000000.npy", "000001.bin", "000002.json"].iter().cycle()) {
+            assert!(e.contains(name) && e.contains("FIFO"), "{name}: {e}");
+        }
+        // An .npy whose header states more than the array limit: refused
+        // from its header and length, the (sparse) data never read.
+        let dir = tempfile::tempdir().unwrap();
+        let big = dir.path().join("big.npy");
+        let n = (crate::io::read_bounded::MAX_ARRAY_BYTES / 4 + 1) as usize;
+        let header = &npy::encode::<f32>(&[n, 0], &[]).unwrap();
+        let text = String::from_utf8_lossy(header).replace(&format!("({n}, 0)"), &format!("({n}, 1)"));
+        let mut bytes = text.into_bytes();
+        bytes.truncate(header.len());
+        std::fs::write(&big, &bytes).unwrap();
+        std::fs::OpenOptions::new()
+            .write(true)
+            .open(&big)
+            .unwrap()
+            .set_len(header.len() as u64 + 4 * n as u64)
+            .unwrap();
+        let e = npy::read::<f32>(&big).unwrap_err().to_string();
+        assert!(e.contains("big.npy") && e.contains("over the limit of 2147483648 bytes"), "{e}");
+    }
+
     #[test]
     fn empty_and_missing_directories() {
         let dir = tempfile::tempdir().unwrap();
