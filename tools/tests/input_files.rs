@@ -32,6 +32,7 @@ fn semradiff_bounded(args: &[&str]) -> Output {
     child.wait_with_output().unwrap()
 }
 
+#[cfg(unix)]
 fn mkfifo(path: &Path) {
     let st = Command::new("mkfifo").arg(path).status().expect("mkfifo");
     assert!(st.success(), "mkfifo {}", path.display());
@@ -91,6 +92,7 @@ fn edit_json(path: &Path, edit: &dyn Fn(&mut serde_json::Value)) {
     std::fs::write(path, v.to_string()).unwrap();
 }
 
+#[cfg(unix)]
 #[test]
 fn a_fifo_among_the_cubes_or_as_the_model_is_refused_without_blocking() {
     let dir = tempfile::tempdir().unwrap();
