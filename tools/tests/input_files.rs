@@ -303,6 +303,7 @@ fn nan_errors_name_the_file_the_tensor_and_the_index() {
     });
     let e = err(&common::semradiff(&["mem", "--model", p(&big_model), "--precision", "f16", "--measure"]));
     assert!(e.contains("f16 range") && e.contains(&format!("tensor `{first}` holds 1000000 at flat index 2")), "{e}");
+    assert!(e.contains(&format!("loading the model {}", big_model.display())), "the file is named: {e}");
     let e = err(&common::semradiff(&["run", "--model", p(&bad_model), "--data", p(&seq), "--out", p(&d.join("o"))]));
     assert!(
         e.contains("nan-model.safetensors") && e.contains(&format!("tensor `{first}` holds NaN at flat index 3")),

@@ -79,7 +79,15 @@ pub fn run(a: &MemArgs) -> Result<()> {
     let limits =
         ModelLimits { max_voxels: cfg.max_voxels(), threads: a.threads, max_edm_steps: a.max_edm_steps, precision };
     let plan = Pipeline::plan_breakdown(&cfg, &limits)?;
-    let measured = if a.measure { Some(measure(&cfg, &limits, &plan, file.as_ref())?) } else { None };
+    let measured = if a.measure {
+        let m = measure(&cfg, &limits, &plan, file.as_ref());
+        Some(match &a.model {
+            Some(p) => m.with_context(|| format!("loading the model {}", p.display()))?,
+            None => m?,
+        })
+    } else {
+        None
+    };
     if a.json {
         println!("{}", serde_json::to_string_pretty(&to_json(&plan, measured))?);
         return Ok(());
