@@ -13,8 +13,9 @@
 //!
 //! The reader ([`Blob::parse`]) validates everything before handing out a
 //! single view: the CRC-32 over the whole file (the CRC field itself counted
-//! as zero), every offset, size, dtype, rank and name, and that scales of int8
-//! tensors match their output channels.
+//! as zero), every offset, size, dtype, rank and name, that scales of int8
+//! tensors match their output channels, and that no two tensors share
+//! payload bytes.
 
 mod reader;
 #[cfg(feature = "std")]
@@ -138,6 +139,15 @@ pub enum BlobError {
         /// Index of the second one.
         tensor: u32,
     },
+    /// Two tensors' payload ranges (data or int8 scales) share bytes, so one
+    /// would silently alias the other; `other == tensor` when a tensor's own
+    /// data and scales overlap.
+    Overlap {
+        /// Index of the later tensor.
+        tensor: u32,
+        /// Index of the earlier tensor it overlaps.
+        other: u32,
+    },
     /// The blob's model configuration does not match what the caller expects.
     WrongConfig,
 }
@@ -162,6 +172,12 @@ impl fmt::Display for BlobError {
             BlobError::BadField { field, tensor: None } => write!(f, "blob header: invalid `{field}`"),
             BlobError::Misaligned => write!(f, "blob payload is not 64-byte aligned in memory"),
             BlobError::DuplicateName { tensor } => write!(f, "blob tensor #{tensor} repeats an earlier name"),
+            BlobError::Overlap { tensor, other } if tensor == other => {
+                write!(f, "blob tensor #{tensor}: its data and scales overlap in the payload")
+            }
+            BlobError::Overlap { tensor, other } => {
+                write!(f, "blob tensor #{tensor} overlaps tensor #{other} in the payload (data or scales)")
+            }
             BlobError::WrongConfig => write!(f, "blob model configuration does not match"),
         }
     }

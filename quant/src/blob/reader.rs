@@ -24,6 +24,13 @@ const fn pad8(n: usize) -> usize {
     (n + 7) & !7
 }
 
+/// True when two byte ranges of the payload share a byte (empty ranges
+/// share none). Compares addresses only: both are slices of one payload.
+fn overlap(a: &[u8], b: &[u8]) -> bool {
+    let (a0, b0) = (a.as_ptr() as usize, b.as_ptr() as usize);
+    !a.is_empty() && !b.is_empty() && a0 < b0 + b.len() && b0 < a0 + a.len()
+}
+
 /// One tensor of a blob, borrowing the blob's bytes.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Tensor<'a> {
@@ -164,12 +171,17 @@ impl<'a> Blob<'a> {
         let mut at = blob.table;
         for index in 0..tensor_count {
             let (t, next) = blob.entry(at, index)?;
-            // Names are unique (O(n^2) without allocation; at most MAX_TENSORS entries).
+            // Names are unique and no two tensors share payload bytes (data
+            // or scales): O(n^2) without allocation, at most MAX_TENSORS entries.
             let mut other = blob.table;
             for j in 0..index {
                 let (u, n) = blob.entry(other, j)?;
                 if u.name == t.name {
                     return Err(BlobError::DuplicateName { tensor: index });
+                }
+                let shared = [(t.data, u.data), (t.data, u.scales), (t.scales, u.data), (t.scales, u.scales)];
+                if shared.iter().any(|&(a, b)| overlap(a, b)) {
+                    return Err(BlobError::Overlap { tensor: index, other: j });
                 }
                 other = n;
             }
@@ -235,6 +247,9 @@ impl<'a> Blob<'a> {
                 });
                 if !finite {
                     return Err(bad("scales"));
+                }
+                if overlap(data, s) {
+                    return Err(BlobError::Overlap { tensor: index, other: index });
                 }
                 s
             }

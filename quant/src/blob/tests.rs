@@ -213,3 +213,76 @@ fn a_blob_written_from_the_format_page_in_python_parses() {
     w.add_i8("c.weight", &[2, 3], &[1, -127, 127, 0, 5, -5], &[0.5, 0.25]).unwrap();
     assert_eq!(w.finish(), include_bytes!("../../fuzz/seeds/small.srb").to_vec());
 }
+
+/// Byte offset of table entry `i` in `b` (walks the table as the format page says).
+fn entry_at(b: &[u8], i: usize) -> usize {
+    let config = u32::from_le_bytes(b[40..44].try_into().unwrap()) as usize;
+    let mut at = (HEADER_BYTES + config).next_multiple_of(8);
+    for _ in 0..i {
+        let name = u16::from_le_bytes([b[at], b[at + 1]]) as usize;
+        at = (at + ENTRY_BYTES + name).next_multiple_of(8);
+    }
+    at
+}
+
+/// Sets a u64 field of entry `i` (8: data_offset, 24: scale_offset) and recomputes the CRC.
+fn patch_entry(b: &[u8], i: usize, field: usize, value: u64) -> std::vec::Vec<u8> {
+    let mut b = b.to_vec();
+    let at = entry_at(&b, i) + field;
+    b[at..at + 8].copy_from_slice(&value.to_le_bytes());
+    recrc(&mut b);
+    b
+}
+
+fn field_u64(b: &[u8], i: usize, field: usize) -> u64 {
+    let at = entry_at(b, i) + field;
+    u64::from_le_bytes(b[at..at + 8].try_into().unwrap())
+}
+
+#[test]
+fn tensors_sharing_payload_bytes_are_refused() {
+    let parse = |b: &[u8]| Blob::parse(AlignedBytes::new(b).as_bytes()).map(|_| ());
+    let mut w = BlobWriter::new("{}");
+    w.add_f32("big", &[32], &[1.0; 32]).unwrap(); // 128 bytes: payload [0, 128)
+    w.add_f32("twin", &[32], &[2.0; 32]).unwrap(); // [128, 256)
+    w.add_f32("small", &[16], &[3.0; 16]).unwrap(); // [256, 320)
+    w.add_i8("q", &[2, 4], &[1, 2, 3, 4, 5, 6, 7, 8], &[0.5, 0.25]).unwrap(); // data [320, 328), scales [384, 392)
+    let b = w.finish();
+    assert_eq!(parse(&b), Ok(()));
+    assert_eq!(field_u64(&b, 1, 8), 128, "the layout this test patches");
+    // The same bytes (CRC recomputed, so only the new check can refuse it).
+    assert_eq!(parse(&patch_entry(&b, 1, 8, 0)), Err(BlobError::Overlap { tensor: 1, other: 0 }));
+    // Partly: the second half of `big`, and a later tensor into an earlier one.
+    assert_eq!(parse(&patch_entry(&b, 2, 8, 64)), Err(BlobError::Overlap { tensor: 2, other: 0 }));
+    assert_eq!(parse(&patch_entry(&b, 0, 8, 192)), Err(BlobError::Overlap { tensor: 1, other: 0 }));
+    // Data onto another tensor's scales, and scales onto another tensor's data
+    // (`twin` holds 2.0, a valid scale).
+    assert_eq!(parse(&patch_entry(&b, 2, 8, 384)), Err(BlobError::Overlap { tensor: 3, other: 2 }));
+    assert_eq!(parse(&patch_entry(&b, 3, 24, 128)), Err(BlobError::Overlap { tensor: 3, other: 1 }));
+}
+
+#[test]
+fn an_int8_tensor_whose_scales_are_its_data_is_refused() {
+    let parse = |b: &[u8]| Blob::parse(AlignedBytes::new(b).as_bytes()).map(|_| ());
+    let mut w = BlobWriter::new("{}");
+    // The data bytes 00 00 80 3f read as f32 are 1.0, a valid scale.
+    w.add_i8("q", &[1, 4], &[0, 0, -128, 63], &[0.5]).unwrap();
+    let b = w.finish();
+    assert_eq!(parse(&b), Ok(()));
+    let data = field_u64(&b, 0, 8);
+    assert_eq!(parse(&patch_entry(&b, 0, 24, data)), Err(BlobError::Overlap { tensor: 0, other: 0 }));
+}
+
+#[test]
+fn empty_tensors_share_no_bytes() {
+    // Zero-element tensors have empty ranges: the writer places them at the
+    // next tensor's offset, and the reader accepts that.
+    let mut w = BlobWriter::new("{}");
+    w.add_f32("empty", &[0, 3], &[]).unwrap();
+    w.add_f32("a", &[2], &[1.0, 2.0]).unwrap();
+    w.add_f32("also.empty", &[0], &[]).unwrap();
+    let b = w.finish();
+    assert_eq!(field_u64(&b, 0, 8), field_u64(&b, 1, 8));
+    let file = AlignedBytes::new(&b);
+    assert_eq!(Blob::parse(file.as_bytes()).unwrap().len(), 3);
+}
