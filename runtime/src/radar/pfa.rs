@@ -542,7 +542,6 @@ impl<'a> Pfa<'a> {
     pub fn accumulate(&mut self) -> Result<StageInput<'_>> {
         let newest = *self.ring.back().ok_or(Error::NoFrames)?;
         let grid = self.cfg.grid;
-        let vsize = grid.voxel_size();
         let fov = self.cfg.sensor.fov();
         let (p, d_cap) = (self.kept.len(), self.detected.len());
         let mut stats = PfaStats { frames: self.ring.len(), ..PfaStats::default() };
@@ -551,7 +550,7 @@ impl<'a> Pfa<'a> {
         for slot in self.ring.iter() {
             let _ = stats.points_per_frame.push(slot.points as u32);
             let t = transform_to(&newest, slot).unwrap_or(Transform::IDENTITY);
-            let align = Aligner { m: t.m, fov, grid, vsize };
+            let align = Aligner { m: t.m, fov, grid };
             // At most K <= MAX_FRAMES slots.
             let _ = frames.push(Frame { src: slot.region * p, len: slot.points, at: total, align });
             total += slot.points;
@@ -1088,7 +1087,6 @@ struct Aligner {
     m: [[f32; 4]; 3],
     fov: Fov,
     grid: CartesianGrid,
-    vsize: [f32; 3],
 }
 
 impl Aligner {
@@ -1096,7 +1094,7 @@ impl Aligner {
     #[inline(always)]
     fn key(&self, x: f32, y: f32, z: f32) -> u32 {
         let q = Transform { m: self.m }.apply([x, y, z]);
-        let key = self.grid.key_or(q, &self.vsize, OUTSIDE_GRID);
+        let key = self.grid.key_or(q, OUTSIDE_GRID);
         if self.fov.contains(q) {
             key
         } else {
@@ -1345,9 +1343,10 @@ mod avx2 {
 
     pub(super) struct Consts {
         m: [[__m256; 4]; 3],
-        min: [__m256; 3],
-        size: [__m256; 3],
-        dims: [__m256; 3],
+        min: [__m256d; 3],
+        extent: [__m256d; 3],
+        dims: [__m256d; 3],
+        dims_i: [__m256i; 3],
         dim_y: __m256i,
         dim_z: __m256i,
         r2_min: __m256,
@@ -1369,9 +1368,10 @@ mod avx2 {
             let (g, f) = (&a.grid, &a.fov);
             Consts {
                 m: a.m.map(|row| row.map(s)),
-                min: g.min.map(s),
-                size: a.vsize.map(s),
-                dims: g.dims.map(|d| s(d as f32)),
+                min: g.min.map(|v| _mm256_set1_pd(v as f64)),
+                extent: core::array::from_fn(|i| _mm256_set1_pd(g.max[i] as f64 - g.min[i] as f64)),
+                dims: g.dims.map(|d| _mm256_set1_pd(d as f64)),
+                dims_i: g.dims.map(|d| _mm256_set1_epi32(d as i32)),
                 dim_y: _mm256_set1_epi32(g.dims[1] as i32),
                 dim_z: _mm256_set1_epi32(g.dims[2] as i32),
                 r2_min: s(f.r2_min),
@@ -1397,18 +1397,26 @@ mod avx2 {
                 let m = &self.m[i];
                 add(add(add(mul(m[0], x), mul(m[1], y)), mul(m[2], z)), m[3])
             });
-            // CartesianGrid::key_or: v = (q - min) / size; ok = v >= 0 & v < dims.
-            let mut ok = _mm256_castsi256_ps(_mm256_set1_epi32(-1));
+            // CartesianGrid::key_or: v = ((q - min) * dims) / extent in f64
+            // (4 lanes per half); ok = v >= 0 & v < dims, tested as
+            // 0 <= floor(v) < dims on the i32 lanes: the same for every v
+            // (NaN and |v| >= 2^31 convert to i32::MIN, outside), and in
+            // range floor(v) is `v as i32`.
+            let mut ok = _mm256_set1_epi32(-1);
             let mut idx = [_mm256_setzero_si256(); 3];
             for i in 0..3 {
-                let v = _mm256_div_ps(_mm256_sub_ps(q[i], self.min[i]), self.size[i]);
-                let inside = _mm256_and_ps(
-                    _mm256_cmp_ps::<_CMP_GE_OQ>(v, _mm256_setzero_ps()),
-                    _mm256_cmp_ps::<_CMP_LT_OQ>(v, self.dims[i]),
+                let floor = |w: __m128| {
+                    let t = _mm256_mul_pd(_mm256_sub_pd(_mm256_cvtps_pd(w), self.min[i]), self.dims[i]);
+                    _mm256_cvttpd_epi32(_mm256_floor_pd(_mm256_div_pd(t, self.extent[i])))
+                };
+                let (lo, hi) = (_mm256_castps256_ps128(q[i]), _mm256_extractf128_ps::<1>(q[i]));
+                let v = _mm256_set_m128i(floor(hi), floor(lo));
+                let inside = _mm256_and_si256(
+                    _mm256_cmpgt_epi32(v, _mm256_set1_epi32(-1)),
+                    _mm256_cmpgt_epi32(self.dims_i[i], v),
                 );
-                ok = _mm256_and_ps(ok, inside);
-                // In range (the only lanes kept) truncation equals `v as i32`.
-                idx[i] = _mm256_cvttps_epi32(v);
+                ok = _mm256_and_si256(ok, inside);
+                idx[i] = v;
             }
             let key = _mm256_add_epi32(
                 _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(idx[0], self.dim_y), idx[1]), self.dim_z),
@@ -1417,7 +1425,7 @@ mod avx2 {
             let key = _mm256_castps_si256(_mm256_blendv_ps(
                 _mm256_castsi256_ps(self.outside_grid),
                 _mm256_castsi256_ps(key),
-                ok,
+                _mm256_castsi256_ps(ok),
             ));
             // Fov::contains.
             let [x, y, z] = q;
@@ -1522,9 +1530,9 @@ mod avx512 {
 
     pub(super) struct Consts {
         m: [[__m512; 4]; 3],
-        min: [__m512; 3],
-        size: [__m512; 3],
-        dims: [__m512; 3],
+        min: [__m512d; 3],
+        extent: [__m512d; 3],
+        dims: [__m512d; 3],
         dim_y: __m512i,
         dim_z: __m512i,
         r2_min: __m512,
@@ -1546,9 +1554,9 @@ mod avx512 {
             let (g, f) = (&a.grid, &a.fov);
             Consts {
                 m: a.m.map(|row| row.map(s)),
-                min: g.min.map(s),
-                size: a.vsize.map(s),
-                dims: g.dims.map(|d| s(d as f32)),
+                min: g.min.map(|v| _mm512_set1_pd(v as f64)),
+                extent: core::array::from_fn(|i| _mm512_set1_pd(g.max[i] as f64 - g.min[i] as f64)),
+                dims: g.dims.map(|d| _mm512_set1_pd(d as f64)),
                 dim_y: _mm512_set1_epi32(g.dims[1] as i32),
                 dim_z: _mm512_set1_epi32(g.dims[2] as i32),
                 r2_min: s(f.r2_min),
@@ -1575,15 +1583,23 @@ mod avx512 {
                 let m = &self.m[i];
                 add(add(add(mul(m[0], x), mul(m[1], y)), mul(m[2], z)), m[3])
             });
-            // CartesianGrid::key_or: v = (q - min) / size; ok = v >= 0 & v < dims.
+            // CartesianGrid::key_or: v = ((q - min) * dims) / extent in f64
+            // (8 lanes per half); ok = v >= 0 & v < dims.
             let mut ok: __mmask16 = 0xffff;
             let mut idx = [_mm512_setzero_si512(); 3];
             for i in 0..3 {
-                let v = _mm512_div_ps(_mm512_sub_ps(q[i], self.min[i]), self.size[i]);
-                ok &= _mm512_cmp_ps_mask::<_CMP_GE_OQ>(v, _mm512_setzero_ps())
-                    & _mm512_cmp_ps_mask::<_CMP_LT_OQ>(v, self.dims[i]);
-                // In range (the only lanes kept) truncation equals `v as i32`.
-                idx[i] = _mm512_cvttps_epi32(v);
+                let half = |w: __m256| {
+                    let t = _mm512_mul_pd(_mm512_sub_pd(_mm512_cvtps_pd(w), self.min[i]), self.dims[i]);
+                    let v = _mm512_div_pd(t, self.extent[i]);
+                    let inside = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(v, _mm512_setzero_pd())
+                        & _mm512_cmp_pd_mask::<_CMP_LT_OQ>(v, self.dims[i]);
+                    // In range (the only lanes kept) truncation equals `v as i32`.
+                    (inside, _mm512_cvttpd_epi32(v))
+                };
+                let lo = half(_mm512_castps512_ps256(q[i]));
+                let hi = half(_mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(q[i]))));
+                ok &= lo.0 as __mmask16 | (hi.0 as __mmask16) << 8;
+                idx[i] = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo.1), hi.1);
             }
             let key = _mm512_add_epi32(
                 _mm512_mullo_epi32(_mm512_add_epi32(_mm512_mullo_epi32(idx[0], self.dim_y), idx[1]), self.dim_z),
@@ -1683,6 +1699,56 @@ mod tests {
             assert_eq!(out.power, &[100.0]);
             assert_eq!(out.stats.voxels, 1);
             assert_eq!(out.stats.points_per_frame.as_slice(), &[1]);
+        });
+    }
+
+    #[test]
+    fn paper_boresight_column_lands_above_its_voxel_edge() {
+        // Azimuth bin 88 of the paper sensor is centred at exactly 0 rad, so
+        // its points have y = 0: the edge between y-voxels 74 and 75 of the
+        // paper grid (-20 + 75 * 40 / 150). The exact rule puts them in 75;
+        // dividing by the f32 voxel size (0.26666668 > 4/15) gave 74.
+        let cfg = PreprocessConfig::paper();
+        let s = cfg.sensor;
+        assert_eq!(s.azimuth.centre_rad(88), 0.0);
+        let mut cube = vec![0.0f32; s.bins()];
+        let mut placed = 0usize;
+        for r in (0..s.range.bins).step_by(5) {
+            for e in (0..s.elevation.bins).step_by(3) {
+                placed += 1;
+                cube[flat(&cfg, r, e, 88)] = placed as f32;
+                // The neighbour column (y < 0), off the edge.
+                cube[flat(&cfg, r, e, 87)] = 0.5 * placed as f32;
+            }
+        }
+        with_pfa(&cfg, |pfa| {
+            pfa.push_frame(&cube, &Pose::IDENTITY).unwrap();
+            let slot = *pfa.ring.back().unwrap();
+            let at = slot.region * pfa.kept.len();
+            assert_eq!(slot.points, 2 * placed);
+            // The independent rule (integer floor) on the ring's own points.
+            let (grid, fov) = (cfg.grid, cfg.sensor.fov());
+            let mut want: StdVec<[u32; 3]> = StdVec::new();
+            let mut on_edge = 0;
+            for i in at..at + slot.points {
+                let q = [pfa.xs[i], pfa.ys[i], pfa.zs[i]];
+                on_edge += usize::from(q[1] == 0.0);
+                let idx: Option<StdVec<u32>> = (0..3)
+                    .map(|a| crate::radar::sensor::tests::exact_index(q[a], grid.min[a], grid.max[a], grid.dims[a]))
+                    .collect();
+                if let (true, Some(v)) = (fov.contains_reference(q), idx) {
+                    want.push([v[0], v[1], v[2]]);
+                }
+            }
+            assert_eq!(on_edge, placed, "the bin-88 column is exactly y = 0");
+            want.sort_by_key(|v| grid.flat(*v));
+            want.dedup();
+            let out = pfa.accumulate().unwrap();
+            assert_eq!(out.voxel_index, want.as_slice());
+            // y = 0 is voxel 75; bin 87 (y < 0) lies below it.
+            let column = out.voxel_index.iter().filter(|v| v[1] == 75).count();
+            assert!(column > 100, "{column} boresight voxels");
+            assert!(out.voxel_index.iter().all(|v| v[1] <= 75));
         });
     }
 
@@ -1874,7 +1940,6 @@ mod tests {
     fn reference(pfa: &Pfa<'_>) -> (Snapshot, [usize; 6]) {
         let newest = *pfa.ring.back().unwrap();
         let (grid, fov) = (pfa.cfg.grid, pfa.cfg.sensor.fov());
-        let vsize = grid.voxel_size();
         let (p, d) = (pfa.kept.len(), pfa.detected.len());
         let (mut pairs, mut dropped_fov, mut dropped_grid) = (StdVec::new(), 0, 0);
         let transform = |slot: &Slot| (slot.region != newest.region).then(|| Pose::relative(&newest.pose, &slot.pose));
@@ -1884,7 +1949,7 @@ mod tests {
                 let q = t.apply([pfa.xs[i], pfa.ys[i], pfa.zs[i]]);
                 if !fov.contains_reference(q) {
                     dropped_fov += 1;
-                } else if let Some(v) = grid.voxel_of(q, &vsize) {
+                } else if let Some(v) = grid.voxel_of(q) {
                     pairs.push(Bin { flat: grid.flat(v), power: pfa.ps[i] });
                 } else {
                     dropped_grid += 1;
@@ -1920,7 +1985,7 @@ mod tests {
                 detections += 1;
                 let q = [pfa.det_x[i], pfa.det_y[i], pfa.det_z[i]];
                 let xyz = t.map_or(q, |t| t.apply(q));
-                let hit = if fov.contains_reference(xyz) { grid.voxel_of(xyz, &vsize) } else { None }
+                let hit = if fov.contains_reference(xyz) { grid.voxel_of(xyz) } else { None }
                     .and_then(|v| keys.binary_search(&grid.flat(v)).ok());
                 match hit {
                     Some(j) => rpc[j] = 1.0,
@@ -2087,7 +2152,7 @@ mod tests {
             (x >> 11) as f64 / (1u64 << 53) as f64
         };
         for case in 0..40 {
-            let mut cfg = PreprocessConfig::paper();
+            let mut cfg = if case % 8 < 6 { PreprocessConfig::paper() } else { PreprocessConfig::tiny() };
             if case % 2 == 1 {
                 cfg.sensor.elevation.min_deg = 5.0 + 10.0 * next() as f32;
                 cfg.sensor.elevation.max_deg = 40.0;
@@ -2098,7 +2163,9 @@ mod tests {
             }
             let (grid, fov) = (cfg.grid, cfg.sensor.fov());
             let pose = yaw(next() * 40.0 - 20.0, [next() * 4.0 - 2.0, next() - 0.5, next() - 0.5]);
-            let align = Aligner { m: Pose::relative(&Pose::IDENTITY, &pose).m, fov, grid, vsize: grid.voxel_size() };
+            // Every third case unmoved, so that the edge points below stay on their edges.
+            let m = if case % 3 == 0 { Transform::IDENTITY.m } else { Pose::relative(&Pose::IDENTITY, &pose).m };
+            let align = Aligner { m, fov, grid };
             let n = 1 + (next() * 3000.0) as usize;
             let mut pts: StdVec<[f32; 3]> = (0..n)
                 .map(|_| [(next() * 48.0 - 4.0) as f32, (next() * 50.0 - 25.0) as f32, (next() * 40.0 - 25.0) as f32])
@@ -2106,6 +2173,20 @@ mod tests {
             // Exact edges: grid corners and voxel boundaries.
             for (i, p) in pts.iter_mut().enumerate().take(n / 10) {
                 *p = [grid.min[0] + (i % 3) as f32 * 0.24, grid.max[1], grid.min[2] + 0.3 * (i % 2) as f32];
+            }
+            // The f32 nearest to voxel edges of every axis (exact where the
+            // edge is an f32, e.g. y = 0 on the paper grid), one axis at a time
+            // or all three.
+            for (i, p) in pts.iter_mut().enumerate().skip(n / 10).take(n / 4) {
+                let edge = |a: usize| {
+                    let (lo, hi, d) = (grid.min[a] as f64, grid.max[a] as f64, grid.dims[a]);
+                    let k = (i * (2 * a + 7) + case) % (d + 1);
+                    (lo + k as f64 * (hi - lo) / d as f64) as f32
+                };
+                match i % 4 {
+                    3 => *p = core::array::from_fn(edge),
+                    a => p[a] = edge(a),
+                }
             }
             let (xs, ys, zs): (StdVec<f32>, StdVec<f32>, StdVec<f32>) = (
                 pts.iter().map(|p| p[0]).collect(),
@@ -2127,7 +2208,7 @@ mod tests {
                 .filter_map(|i| {
                     let q = Transform { m: align.m }.apply(pts[i]);
                     fov.contains_reference(q)
-                        .then(|| grid.voxel_of(q, &align.vsize))
+                        .then(|| grid.voxel_of(q))
                         .flatten()
                         .map(|v| Bin { flat: grid.flat(v), power: ps[i] })
                 })

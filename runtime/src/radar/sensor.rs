@@ -284,30 +284,41 @@ impl CartesianGrid {
         self.dims[0] * self.dims[1] * self.dims[2]
     }
 
-    /// Edge lengths of one voxel, metres.
+    /// Edge lengths of one voxel, metres (f32, rounded: for sizes and
+    /// centres only; the voxel index never divides by them, see
+    /// [`CartesianGrid::key_or`]).
     pub fn voxel_size(&self) -> [f32; 3] {
         core::array::from_fn(|i| (self.max[i] - self.min[i]) / self.dims[i] as f32)
     }
 
-    /// Voxel index `floor((p - min) / voxel_size)` or `None` outside the grid.
+    /// Voxel index `floor((p - min) dims / (max - min))` per axis, or `None`
+    /// outside the grid; see [`CartesianGrid::key_or`] for the exact rule.
     #[inline]
-    pub fn voxel_of(&self, p: [f32; 3], voxel_size: &[f32; 3]) -> Option<[u32; 3]> {
-        let key = self.key_or(p, voxel_size, u32::MAX);
+    pub fn voxel_of(&self, p: [f32; 3]) -> Option<[u32; 3]> {
+        let key = self.key_or(p, u32::MAX);
         (key != u32::MAX).then(|| self.unflat(key))
     }
 
     /// Flat key of the voxel holding `p` (see [`CartesianGrid::voxel_of`]), or
     /// `outside` when p is outside the grid (or NaN). Branch-free, so loops
     /// over many points vectorise; `outside` must not be a valid key.
+    ///
+    /// The rule (docs/preprocessing.md "Voxel index"): per axis
+    /// `v = ((p - min) * dims) / (max - min)` in f64, with `p`, `min` and
+    /// `max` the exact f32 values widened, and the voxel is `floor(v)` when
+    /// `0 <= v < dims`. Never a division by the rounded f32 voxel size: a
+    /// point exactly on the edge `min + k (max - min) / dims` gets index `k`
+    /// (the f32 size 0.26666668 of the paper grid put y = 0 in voxel 74).
     #[inline(always)]
-    pub fn key_or(&self, p: [f32; 3], voxel_size: &[f32; 3], outside: u32) -> u32 {
+    pub fn key_or(&self, p: [f32; 3], outside: u32) -> u32 {
         let mut ok = true;
         let mut idx = [0u32; 3];
         for i in 0..3 {
-            let v = (p[i] - self.min[i]) / voxel_size[i];
+            let (lo, n) = (self.min[i] as f64, self.dims[i] as f64);
+            let v = (p[i] as f64 - lo) * n / (self.max[i] as f64 - lo);
             // Also false for NaN. For v >= 0 truncation is floor.
-            ok &= (v >= 0.0) & (v < self.dims[i] as f32);
-            // i32 conversion vectorises on every SIMD level; in range it is exact.
+            ok &= (v >= 0.0) & (v < n);
+            // In range the i32 conversion is exact (and it saturates outside).
             idx[i] = v as i32 as u32;
         }
         let key = idx[0]
@@ -425,7 +436,8 @@ fn bad(field: &'static str, reason: &'static str) -> Error {
 }
 
 #[cfg(test)]
-mod tests {
+pub(super) mod tests {
+    extern crate std;
     use super::*;
 
     #[test]
@@ -541,12 +553,143 @@ mod tests {
     #[test]
     fn voxel_index_and_key() {
         let g = CartesianGrid::paper();
-        let s = g.voxel_size();
-        assert_eq!(g.voxel_of([4.0, -20.0, -20.0], &s), Some([0, 0, 0]));
-        assert_eq!(g.voxel_of([4.25, -19.7, -19.65], &s), Some([1, 1, 1]));
-        assert_eq!(g.voxel_of([40.0, 0.0, 0.0], &s), None);
-        assert_eq!(g.voxel_of([10.0, 0.0, 10.5], &s), None);
+        assert_eq!(g.voxel_of([4.0, -20.0, -20.0]), Some([0, 0, 0]));
+        assert_eq!(g.voxel_of([4.25, -19.7, -19.65]), Some([1, 1, 1]));
+        assert_eq!(g.voxel_of([40.0, 0.0, 0.0]), None);
+        assert_eq!(g.voxel_of([10.0, 0.0, 10.5]), None);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, f32::MAX, -f32::MAX] {
+            assert_eq!(g.voxel_of([bad, 0.0, 0.0]), None);
+            assert_eq!(g.voxel_of([10.0, bad, 0.0]), None);
+            assert_eq!(g.voxel_of([10.0, 0.0, bad]), None);
+        }
         let idx = [149, 3, 99];
         assert_eq!(g.unflat(g.flat(idx)), idx);
+    }
+
+    /// The exact index of coordinate `p` on axis `[lo, hi)` with `n` voxels,
+    /// `floor((p - lo) n / (hi - lo))`, in integers, independent of the f64
+    /// code. Every f32 of magnitude >= 2^-40 (and 0) is a multiple of 2^-63
+    /// (asserted), so the values scaled by 2^64 are exact i128s.
+    pub(in crate::radar) fn exact_index(p: f32, lo: f32, hi: f32, n: usize) -> Option<u32> {
+        let fixed = |v: f32| {
+            let s = v as f64 * 18_446_744_073_709_551_616.0;
+            assert!(s.fract() == 0.0 && s.abs() < 1e30, "{v} is not a multiple of 2^-63 below 2^35");
+            s as i128
+        };
+        let num = (fixed(p) - fixed(lo)) * n as i128;
+        let k = num.div_euclid(fixed(hi) - fixed(lo));
+        (0..n as i128).contains(&k).then_some(k as u32)
+    }
+
+    /// Below this magnitude (nonzero) a coordinate may be rounded in
+    /// `p - min` (the documented tolerance); the tests keep clear of it.
+    pub(in crate::radar) const TINY: f32 = 1.0 / (1 << 20) as f32;
+
+    /// The voxel edges `min + k (max - min) / dims` of `axis` that are f32
+    /// values exactly (k = dims is the upper limit).
+    fn exact_edges(g: &CartesianGrid, axis: usize) -> std::vec::Vec<(u32, f32)> {
+        let (lo, hi, n) = (g.min[axis] as f64, g.max[axis] as f64, g.dims[axis]);
+        (0..=n)
+            .filter_map(|k| {
+                let e = (lo + k as f64 * (hi - lo) / n as f64) as f32;
+                // Exact iff (e - lo) n == k (hi - lo); both sides are exact in f64 here.
+                ((e as f64 - lo) * n as f64 == k as f64 * (hi - lo)).then_some((k as u32, e))
+            })
+            .collect()
+    }
+
+    /// `g.voxel_of` on `axis` at coordinate `v` (the other axes at the grid's middle).
+    fn index_on_axis(g: &CartesianGrid, axis: usize, v: f32) -> Option<u32> {
+        let mut p = g.voxel_centre([g.dims[0] as u32 / 2, g.dims[1] as u32 / 2, g.dims[2] as u32 / 2]);
+        p[axis] = v;
+        g.voxel_of(p).map(|idx| idx[axis])
+    }
+
+    /// Checks every exact edge of every axis of `g` and the f32 values
+    /// around every edge (exact or not) against [`exact_index`]; returns the
+    /// number of exact edges per axis.
+    fn check_edges(g: &CartesianGrid) -> [usize; 3] {
+        core::array::from_fn(|axis| {
+            let (lo, hi, n) = (g.min[axis], g.max[axis], g.dims[axis]);
+            let edges = exact_edges(g, axis);
+            for &(k, e) in &edges {
+                let want = (k < n as u32).then_some(k);
+                assert_eq!(index_on_axis(g, axis, e), want, "axis {axis}: exact edge {k} at {e}");
+                assert_eq!(exact_index(e, lo, hi, n), want);
+            }
+            for k in 0..=n {
+                let e = (lo as f64 + k as f64 * (hi as f64 - lo as f64) / n as f64) as f32;
+                let mut v = e;
+                for _ in 0..3 {
+                    v = v.next_down();
+                }
+                for _ in 0..7 {
+                    // Tiny nonzero coordinates are the documented tolerance.
+                    if v == 0.0 || v.abs() >= TINY {
+                        assert_eq!(
+                            index_on_axis(g, axis, v),
+                            exact_index(v, lo, hi, n),
+                            "axis {axis}: {v} near edge {k}"
+                        );
+                    }
+                    v = v.next_up();
+                }
+            }
+            edges.len()
+        })
+    }
+
+    #[test]
+    fn exact_voxel_edges_get_the_upper_voxel_on_both_presets() {
+        // Paper: 36/150, 40/150 and 30/100 m voxels; the exact edges are every
+        // 25th, 15th and 5th (x = 10, y = 0, z = -18.5 are edges 25, 75, 5).
+        let paper = CartesianGrid::paper();
+        assert_eq!(check_edges(&paper), [7, 11, 21]);
+        assert_eq!(paper.voxel_of([10.0, 0.0, -18.5]), Some([25, 75, 5]));
+        // The boresight column y = 0: voxel 75 (the f32 size 0.26666668 gave 74).
+        for x in [4.5f32, 12.3, 39.9] {
+            assert_eq!(paper.voxel_of([x, 0.0, 0.1]).map(|v| v[1]), Some(75));
+            assert_eq!(paper.voxel_of([x, -0.0, 0.1]).map(|v| v[1]), Some(75));
+            assert_eq!(paper.voxel_of([x, -1e-6, 0.1]).map(|v| v[1]), Some(74));
+        }
+        // Tiny: 36/64, 40/64, 30/32 m voxels are exact binary fractions, every edge is exact.
+        let tiny = CartesianGrid::tiny();
+        assert_eq!(check_edges(&tiny), [65, 65, 33]);
+        assert_eq!(tiny.voxel_of([4.5625, 0.0, -19.0625]), Some([1, 32, 1]));
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn voxel_index_is_the_exact_floor(
+            dims in proptest::array::uniform3(1usize..400),
+            lo in proptest::array::uniform3(-6400i32..6400),
+            span in proptest::array::uniform3(1i32..6400),
+            t in proptest::array::uniform3(-0.1f64..1.1),
+        ) {
+            // min / max multiples of 1/64 m in [-100, 200): any dims, exact
+            // edges or not; points anywhere around the grid and on its edges.
+            let g = CartesianGrid {
+                dims,
+                min: lo.map(|v| v as f32 / 64.0),
+                max: core::array::from_fn(|i| (lo[i] + span[i]) as f32 / 64.0),
+            };
+            g.validate().unwrap();
+            let p: [f32; 3] = core::array::from_fn(|i| {
+                let v = (g.min[i] as f64 + t[i] * (g.max[i] as f64 - g.min[i] as f64)) as f32;
+                if v.abs() < TINY { 0.0 } else { v }
+            });
+            let want: Option<[u32; 3]> = (0..3)
+                .map(|i| exact_index(p[i], g.min[i], g.max[i], g.dims[i]))
+                .collect::<Option<std::vec::Vec<u32>>>()
+                .map(|v| [v[0], v[1], v[2]]);
+            proptest::prop_assert_eq!(g.voxel_of(p), want);
+            for (axis, &n) in dims.iter().enumerate() {
+                for (k, e) in exact_edges(&g, axis) {
+                    if e == 0.0 || e.abs() >= TINY {
+                        proptest::prop_assert_eq!(index_on_axis(&g, axis, e), (k < n as u32).then_some(k));
+                    }
+                }
+            }
+        }
     }
 }

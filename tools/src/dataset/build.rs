@@ -88,11 +88,10 @@ impl TargetParams {
 /// the points inside. Points outside the grid (or labelled 0) are ignored.
 /// Returns the map and the number of points that fell inside the grid.
 pub fn label_volume(grid: &CartesianGrid, xyz: &[[f32; 3]], label: &[u8]) -> (HashMap<u32, u8>, usize) {
-    let vsize = grid.voxel_size();
     let mut vol = HashMap::with_capacity(xyz.len());
     let mut inside = 0;
     for (p, &l) in xyz.iter().zip(label) {
-        let key = grid.key_or(*p, &vsize, u32::MAX);
+        let key = grid.key_or(*p, u32::MAX);
         if key == u32::MAX || l == 0 {
             continue;
         }
