@@ -61,11 +61,21 @@ fn exports_round_trip_and_stay_within_their_bounds() {
         let a = r["final_label_agreement"].as_f64().unwrap();
         assert!(a >= min_agree, "{dtype}: {a}");
         assert!(r["stage1_label_agreement"].as_f64().unwrap() >= min_agree, "{dtype}: {r}");
+        let mut checked = 0;
         for l in r["layers"].as_array().unwrap() {
             let sq = l["sqnr_db"].as_f64().unwrap_or(f64::INFINITY);
-            assert!(sq >= min_sqnr, "{dtype}: {l}");
-            assert!(l["unmatched_rows"].as_u64() == Some(0) || l["name"].as_str().unwrap().starts_with("stage2"));
+            let matched = l["unmatched_rows"].as_u64() == Some(0);
+            assert!(matched || l["name"].as_str().unwrap().starts_with("stage2"), "{dtype}: {l}");
+            // A Stage I decision that flips under quantization gives Stage II
+            // another point set in that frame (other neighbourhoods for every
+            // row), so the per-layer SQNR of such a layer is no quantization
+            // measure; the label agreements above bound those layers' effect.
+            if matched {
+                assert!(sq >= min_sqnr, "{dtype}: {l}");
+                checked += 1;
+            }
         }
+        assert!(checked >= 6, "{dtype}: every Stage I layer is SQNR-checked ({checked})");
         assert_eq!(r["layers"].as_array().unwrap().len(), 12, "6 stages per network");
         agreement.push(a);
         let size = std::fs::metadata(&blob).unwrap().len();
@@ -254,4 +264,63 @@ fn outputs_never_replace_an_input_or_leave_a_partial_file() {
     let names: Vec<String> =
         std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
     assert!(names.iter().all(|n| !n.contains("partial")), "{names:?}");
+}
+
+/// Stage I with another pooling stride than Stage II (each stage valid on
+/// its own, weight shapes unchanged): the stages disagree in levels. Every
+/// command refuses the file, naming it and the field, and `export` writes
+/// nothing (it used to write a blob every consumer then refused).
+#[test]
+fn a_stage_pair_that_differs_in_levels_is_refused_naming_file_and_field() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = semradiff_runtime::semradiff::model::ModelConfig::preset("tiny").unwrap();
+    let gen = semradiff_tools::model_io::generated::GeneratedWeights::for_model(&good, 3).unwrap();
+    let tensors: Vec<_> = gen.shapes().map(|(n, s)| (n.to_string(), s.to_vec(), gen.values(n).unwrap())).collect();
+    let mut bad = good.clone();
+    bad.stage1.stride[0] *= 2;
+    assert!(bad.stage1.validate().is_ok() && bad.stage2.validate().is_ok(), "each stage is valid alone");
+    let st = dir.path().join("mismatch.safetensors");
+    semradiff_tools::model_io::file::write_safetensors(&st, &bad, "tiny", &[], &tensors).unwrap();
+    // The same configuration in a blob (written directly: export refuses it).
+    let json = semradiff_tools::model_io::config::to_json(&bad, "tiny");
+    let mut w = semradiff_quant::blob::BlobWriter::new(&json);
+    for (n, s, v) in &tensors {
+        w.add_f32(n, s, v).unwrap();
+    }
+    let srb = dir.path().join("mismatch.srb");
+    std::fs::write(&srb, w.finish()).unwrap();
+    let config = dir.path().join("mismatch.json");
+    std::fs::write(&config, &json).unwrap();
+    // And a good file with the bad configuration given by --config.
+    let fine = dir.path().join("fine.safetensors");
+    semradiff_tools::model_io::file::write_safetensors(&fine, &good, "tiny", &[], &tensors).unwrap();
+
+    let names_both = |e: &str, file: &Path| {
+        assert!(e.contains(p(file)), "the file is named: {e}");
+        assert!(e.contains("stage2.stride") && e.contains("stage1.stride"), "the field is named: {e}");
+    };
+    let out = dir.path().join("out.srb");
+    let e = err(&semradiff(&["export", "--weights", p(&st), "--dtype", "f32", "--out", p(&out)]));
+    names_both(&e, &st);
+    let e = err(&semradiff(&[
+        "export",
+        "--weights",
+        p(&fine),
+        "--config",
+        p(&config),
+        "--dtype",
+        "int8",
+        "--out",
+        p(&out),
+    ]));
+    names_both(&e, &config);
+    assert!(!out.exists(), "no blob is written");
+    for model in [&st, &srb] {
+        names_both(&err(&semradiff(&["mem", "--model", p(model)])), model);
+        let data = dir.path().join("no-sequence-needed");
+        let run_out = dir.path().join("run");
+        names_both(&err(&semradiff(&["run", "--model", p(model), "--data", p(&data), "--out", p(&run_out)])), model);
+    }
+    // The good pair passes the same commands' model check.
+    ok(&semradiff(&["export", "--weights", p(&fine), "--dtype", "f32", "--out", p(&out)]));
 }

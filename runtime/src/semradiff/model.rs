@@ -116,6 +116,19 @@ impl ModelConfig {
         if self.stage2.emb_channels == 0 {
             return bad("stage2.sigma_embed", "Stage II needs a sigma embedding");
         }
+        // The pair shares one level structure and its buffers
+        // (`Backbone::new_pair`): the same pooling, number of orders and
+        // encoder widths, checked here so that every reader of a model file
+        // names the field (the pair planner's own check cannot).
+        if self.stage1.stride != self.stage2.stride {
+            return bad("stage2.stride", "must equal stage1.stride (both stages run on the same levels)");
+        }
+        if self.stage1.order.len() != self.stage2.order.len() {
+            return bad("stage2.order", "must have as many orders as stage1.order (both stages share the levels)");
+        }
+        if self.stage1.enc_channels != self.stage2.enc_channels {
+            return bad("stage2.enc_channels", "must equal stage1.enc_channels (both stages share the level buffers)");
+        }
         Ok(())
     }
 
@@ -688,5 +701,35 @@ impl Denoiser for Stage2Net<'_, '_> {
         })?;
         self.evaluation += 1;
         self.backbone.head(HeadKind::Out, hidden, out, self.exec)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Each stage valid on its own, the pair not: refused by `validate`
+    /// with the differing field (the pair planner only said "backbone pair").
+    #[test]
+    fn a_stage_pair_that_differs_in_levels_names_the_field() {
+        for preset in ["tiny", "ours-m"] {
+            let good = ModelConfig::preset(preset).unwrap();
+            good.validate().unwrap();
+            let field = |f: &dyn Fn(&mut ModelConfig)| {
+                let mut c = good.clone();
+                f(&mut c);
+                c.stage1.validate().unwrap();
+                match c.validate() {
+                    Err(Error::BadConfig { field, .. }) => field,
+                    other => panic!("{preset}: {other:?}"),
+                }
+            };
+            assert_eq!(field(&|c| c.stage1.stride[0] *= 2), "stage2.stride");
+            assert_eq!(field(&|c| c.stage2.stride[0] *= 2), "stage2.stride");
+            assert_eq!(field(&|c| c.stage1.enc_channels[1] *= 2), "stage2.enc_channels");
+            if good.stage1.order.len() > 1 {
+                assert_eq!(field(&|c| _ = c.stage1.order.pop()), "stage2.order");
+            }
+        }
     }
 }
