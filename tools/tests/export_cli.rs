@@ -342,6 +342,7 @@ fn a_failed_gate_has_its_own_exit_code() {
     let o = qc(&d("m.srb"), &["--min-label-agreement", "0"]);
     ok(&o);
     assert_eq!(o.status.code(), Some(0));
+}
 
 /// Stage I with another pooling stride than Stage II (each stage valid on
 /// its own, weight shapes unchanged): the stages disagree in levels. Every
