@@ -76,6 +76,8 @@ fn exports_round_trip_and_stay_within_their_bounds() {
             }
         }
         assert!(checked >= 6, "{dtype}: every Stage I layer is SQNR-checked ({checked})");
+        // Folded f32 flips nothing: all 12 layers, Stage II included, are checked.
+        assert!(dtype != "f32" || checked == 12, "f32: only {checked} of 12 layers matched");
         assert_eq!(r["layers"].as_array().unwrap().len(), 12, "6 stages per network");
         agreement.push(a);
         let size = std::fs::metadata(&blob).unwrap().len();

@@ -625,10 +625,7 @@ mod tests {
             let q = vec![x; d];
             let k = vec![x; len * d];
             let v: Vec<f32> = (0..len * d).map(|i| (i % 7) as f32 - 3.0).collect();
-            for isa in crate::kernels::int8::runnable_i8(
-                "int8 attention",
-                &[IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::NeonDot],
-            ) {
+            for isa in crate::kernels::int8::runnable_i8("int8 attention", &IsaI8::ALL) {
                 for block in [false, true] {
                     let out = run_as(isa, &q, &k, &v, len, d, 0.25, block);
                     assert!(out.iter().all(|o| o.is_finite()), "x {x} {isa:?} block {block}: {out:?}");
@@ -687,10 +684,7 @@ mod tests {
         assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()));
         let k0 = k.clone();
         k[17] = f32::INFINITY;
-        for isa in crate::kernels::int8::runnable_i8(
-            "int8 attention",
-            &[IsaI8::Generic, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::NeonDot],
-        ) {
+        for isa in crate::kernels::int8::runnable_i8("int8 attention", &IsaI8::ALL) {
             assert!(run(isa, &q, &k, &v, len, d, scale).iter().all(|x| x.is_nan()));
             assert!(run_as(isa, &q, &k, &v, len, d, scale, true).iter().all(|x| x.is_nan()));
             let out = run_as(isa, &qn, &k0, &v, len, d, scale, true);

@@ -129,6 +129,8 @@ pub fn force_generic(on: bool) {
 /// Limits the kernels of the whole process to `cap` and narrower: with
 /// `Some(Isa::Avx2)` an AVX-512 machine runs the AVX2 kernels (f32 and
 /// int8), with `Some(Isa::Generic)` every machine runs the portable ones.
+/// The int8 kernels of an `Avx512` cap are the machine's best of that class
+/// (AVX-512 VNNI, or AMX where the CPU has it: AMX is not a level above).
 /// A cap of another architecture (NEON on x86_64, AVX2 on aarch64) or one
 /// the CPU lacks leaves the best kernels the CPU has up to that rank, so
 /// [`isa`] always names kernels that can run. `None` lifts the limit.

@@ -2042,6 +2042,7 @@ mod tests {
     #[test]
     fn mark_detections_paths_agree() {
         if !std::is_x86_feature_detected!("popcnt") {
+            crate::kernels::report_not_run("mark_detections_paths_agree", "popcnt");
             return;
         }
         let keys: StdVec<u32> = (0..3000u32).map(|i| i * 7 + (i % 5)).collect();
@@ -2069,6 +2070,7 @@ mod tests {
     #[test]
     fn simd_bin_centres_match_scalar() {
         if !std::is_x86_feature_detected!("avx512f") {
+            crate::kernels::report_not_run("simd_bin_centres_match_scalar", "avx512f");
             return;
         }
         for a_bins in [2usize, 3, 177] {
@@ -2106,6 +2108,7 @@ mod tests {
     #[test]
     fn simd_intensity_matches_scalar() {
         if !std::is_x86_feature_detected!("avx2") {
+            crate::kernels::report_not_run("simd_intensity_matches_scalar", "avx2");
             return;
         }
         let mut xs: StdVec<f32> = (0x0080_0000u32..0x7f80_0000).step_by(257).map(f32::from_bits).collect();
@@ -2188,6 +2191,14 @@ mod tests {
                     a => p[a] = edge(a),
                 }
             }
+            // Non-finite, huge and subnormal coordinates on the last points
+            // (a valid sensor never makes them, but every kernel must still
+            // give the scalar answer: outside, or the same voxel).
+            let odd = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 3e38, -3e38, 1e-40, -0.0];
+            let tail = (n / 3).min(27);
+            for (j, p) in pts.iter_mut().rev().take(tail).enumerate() {
+                p[j % 3] = odd[j % odd.len()];
+            }
             let (xs, ys, zs): (StdVec<f32>, StdVec<f32>, StdVec<f32>) = (
                 pts.iter().map(|p| p[0]).collect(),
                 pts.iter().map(|p| p[1]).collect(),
@@ -2228,6 +2239,8 @@ mod tests {
                 let mut k2 = vec![0u32; n];
                 unsafe { align_keys_avx2(&align, &xs, &ys, &zs, &mut k2) };
                 assert_eq!(k2, keys);
+            } else {
+                crate::kernels::report_not_run("alignment_kernels_agree", "avx2 alignment");
             }
             #[cfg(target_arch = "x86_64")]
             if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("popcnt") {
@@ -2236,6 +2249,8 @@ mod tests {
                     align_points_avx512(&align, &xs, &ys, &zs, &ps, o, &split, c, &mut spare.clone())
                 });
                 assert_eq!(avx512, scalar, "case {case}");
+            } else {
+                crate::kernels::report_not_run("alignment_kernels_agree", "avx512 alignment");
             }
         }
     }

@@ -1288,6 +1288,8 @@ mod tests {
                 if !want_bad {
                     assert_eq!((avx2.0, avx2.1), (portable.0.clone(), portable.1.clone()), "case {case}");
                 }
+            } else {
+                crate::kernels::report_not_run("select collect_chunk", "avx2");
             }
         }
     }

@@ -4,7 +4,10 @@
 //! detections' precision / recall against the ground truth at 0.25 m and
 //! 0.5 m (the paper's metric definitions, plus the conventional recall).
 //! Exits with code 3 ([`super::exit_code::GATE_FAILED`]) when any check
-//! fails, 1 when the directory cannot be read at all. `semradiff dataset build` writes
+//! fails, a frame file that cannot be read (missing, not a regular file,
+//! over its size limit) included: that is a problem of the dataset, listed
+//! with the others. 1 when the check cannot start: the directory or its
+//! `sequence.json` cannot be read. `semradiff dataset build` writes
 //! the training samples (`crate::dataset::build`).
 
 use crate::dataset::check;

@@ -106,7 +106,9 @@ pub struct SequenceMeta {
 /// and the `semradiff` metadata take well under a kilobyte).
 pub const FRAME_HEADER_ALLOWANCE: u64 = 1 << 20;
 
-/// Timestamps that agree within this many seconds (times `max(1, |t|)`) are equal.
+/// Timestamps that agree within this many seconds (plus `1e-12 |t|`, the
+/// rounding of a printed f64) are equal: far below any frame period, also
+/// for epoch-sized times (1.7e9 s: 1.7 ms).
 pub const TIMESTAMP_TOLERANCE_S: f64 = 1e-6;
 
 impl SequenceMeta {
@@ -144,7 +146,7 @@ impl SequenceMeta {
 /// Whether `a` and `b` are the same time ([`TIMESTAMP_TOLERANCE_S`]); false
 /// when either is NaN or infinite (the comparison cannot pass vacuously).
 pub fn same_time(a: f64, b: f64) -> bool {
-    let tol = TIMESTAMP_TOLERANCE_S * a.abs().max(b.abs()).max(1.0);
+    let tol = TIMESTAMP_TOLERANCE_S + 1e-12 * a.abs().max(b.abs());
     a.is_finite() && b.is_finite() && (a - b).abs() <= tol
 }
 
@@ -449,4 +451,21 @@ pub fn write_meta(dir: &Path, meta: &SequenceMeta) -> Result<()> {
     let path = dir.join("sequence.json");
     let text = serde_json::to_string_pretty(meta)?;
     std::fs::write(&path, text + "\n").with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::same_time;
+
+    #[test]
+    fn same_time_cannot_pass_vacuously_and_stays_tight_at_epoch_times() {
+        assert!(same_time(0.4, 2.0 / 5.0) && same_time(12.0, 12.0 + 5e-7));
+        for bad in [f64::NAN, f64::INFINITY, f64::NEG_INFINITY] {
+            assert!(!same_time(bad, 1.0) && !same_time(1.0, bad) && !same_time(bad, bad));
+        }
+        // A pose one frame off (0.2 s at 5 Hz) never matches, at any time.
+        for t in [0.0, 1e3, 1e6, 1.7e9] {
+            assert!(same_time(t, t) && !same_time(t, t + 0.2) && !same_time(t + 0.01, t), "t = {t}");
+        }
+    }
 }

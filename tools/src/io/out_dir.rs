@@ -182,13 +182,16 @@ fn hidden_name(name: &str, tag: &str, n: usize) -> String {
     format!(".{name}.{tag}-{}-{n}", std::process::id())
 }
 
-/// The PID of a hidden `.NAME.TAG-PID-N` (or `.NAME.TAG-PID`, the name
-/// older versions used) entry; `None` for any other name.
+/// The PID of a hidden `.NAME.TAG-PID-N` entry (or `.NAME.partial-PID`,
+/// the one name older versions used, for the `partial` tag only); `None`
+/// for any other name, so a user's `.NAME.old-2019` is never taken for a
+/// leftover.
 fn hidden_pid(entry: &str, name: &str, tag: &str) -> Option<u32> {
     let rest = entry.strip_prefix('.')?.strip_prefix(name)?.strip_prefix('.')?.strip_prefix(tag)?.strip_prefix('-')?;
     let (pid, n) = match rest.split_once('-') {
         Some((pid, n)) => (pid, Some(n)),
-        None => (rest, None),
+        None if tag == STAGING_TAG => (rest, None),
+        None => return None,
     };
     let digits = |s: &str| !s.is_empty() && s.bytes().all(|b| b.is_ascii_digit());
     if !digits(pid) || n.is_some_and(|n| !digits(n)) {
@@ -216,6 +219,23 @@ pub fn process_alive(pid: u32) -> bool {
     // a process with this (positive) id exists. It touches no memory.
     let r = unsafe { kill(p, 0) };
     r == 0 || std::io::Error::last_os_error().raw_os_error() != Some(ESRCH)
+}
+
+/// Whether this process's effective user owns the entry `m`.
+#[cfg(unix)]
+fn owned_by_me(m: &std::fs::Metadata) -> bool {
+    use std::os::unix::fs::MetadataExt;
+    extern "C" {
+        fn geteuid() -> u32;
+    }
+    // SAFETY: geteuid(2) takes no arguments, cannot fail and touches no memory.
+    m.uid() == unsafe { geteuid() }
+}
+
+/// Off Unix nothing is removed automatically (see [`process_alive`]).
+#[cfg(not(unix))]
+fn owned_by_me(_m: &std::fs::Metadata) -> bool {
+    false
 }
 
 /// Whether process `pid` may be alive: off Unix this cannot be checked, so
@@ -247,6 +267,9 @@ fn remove_stale(parent: &Path, name: &str, tags: &[&str]) {
             }
             let path = parent.join(&entry);
             let r = match std::fs::symlink_metadata(&path) {
+                // Only entries of this user: another account's run (or
+                // file) is never removed, whatever its PID says.
+                Ok(m) if !owned_by_me(&m) => continue,
                 Ok(m) if m.is_dir() => std::fs::remove_dir_all(&path),
                 Ok(_) => std::fs::remove_file(&path),
                 Err(_) => continue,
@@ -397,7 +420,15 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
         remove_created(&created);
         bail!("cannot find a free temporary file name for {} in {}", name, parent.display());
     };
-    let written = file.write_all(bytes).and_then(|()| file.flush());
+    // A file replaced keeps its permissions (a 0600 output stays 0600);
+    // the data reaches the disk before the rename publishes it, so a crash
+    // leaves the old file or the whole new one, never an empty one.
+    let keep_mode = std::fs::symlink_metadata(path).ok().filter(|m| m.is_file()).map(|m| m.permissions());
+    let written = file
+        .write_all(bytes)
+        .and_then(|()| file.flush())
+        .and_then(|()| keep_mode.map_or(Ok(()), |mode| file.set_permissions(mode)))
+        .and_then(|()| file.sync_all());
     drop(file);
     let r = written
         .with_context(|| format!("writing {}", tmp.display()))
@@ -409,7 +440,7 @@ pub fn write_file_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     r
 }
 
-#[cfg(test)]
+#[cfg(all(test, unix))]
 mod tests {
     use super::*;
 
@@ -496,6 +527,10 @@ mod tests {
             format!(".seq.old-{dead}-3"),
             format!(".seq2.partial-{dead}-0"),
             format!(".seq.partial-x{dead}-0"),
+            // A user's backups that only look like the other tags' names
+            // without their `-N`: never leftovers.
+            ".seq.old-2019".to_string(),
+            ".seq.tmp-42".to_string(),
         ] {
             std::fs::create_dir(tmp.path().join(n)).unwrap();
         }
@@ -512,6 +547,8 @@ mod tests {
             format!(".seq.partial-{live}-0"),
             format!(".seq.partial-x{dead}-0"),
             format!(".seq2.partial-{dead}-0"),
+            ".seq.old-2019".to_string(),
+            ".seq.tmp-42".to_string(),
             mine,
         ];
         want.sort();
@@ -526,11 +563,25 @@ mod tests {
             format!(".seq.partial-{live}-0"),
             format!(".seq.partial-x{dead}-0"),
             format!(".seq2.partial-{dead}-0"),
+            ".seq.old-2019".to_string(),
+            ".seq.tmp-42".to_string(),
             "f.bin".to_string(),
             "seq".to_string(),
         ];
         want.sort();
         assert_eq!(names(tmp.path()), want);
+    }
+
+    #[test]
+    fn a_replaced_file_keeps_its_permissions() {
+        use std::os::unix::fs::PermissionsExt;
+        let tmp = tempfile::tempdir().unwrap();
+        let f = tmp.path().join("secret.json");
+        std::fs::write(&f, b"old").unwrap();
+        std::fs::set_permissions(&f, std::fs::Permissions::from_mode(0o600)).unwrap();
+        write_file_atomic(&f, b"new").unwrap();
+        assert_eq!(std::fs::read(&f).unwrap(), b"new");
+        assert_eq!(std::fs::metadata(&f).unwrap().permissions().mode() & 0o777, 0o600);
     }
 
     #[test]

@@ -151,10 +151,27 @@ pub fn open_regular(path: &Path, what: &str, max_bytes: u64) -> Result<(File, u6
     };
     // Before opening: opening a FIFO blocks until a writer appears.
     check(&std::fs::metadata(path).map_err(|e| fail(ReadErrorKind::Io(e)))?)?;
-    let file = File::open(path).map_err(|e| fail(ReadErrorKind::Io(e)))?;
-    // The path may have been replaced in between: check what was opened.
+    let file = open_nonblocking(path).map_err(|e| fail(ReadErrorKind::Io(e)))?;
+    // The path may have been replaced in between: check what was opened
+    // (a FIFO swapped in is opened without blocking, then refused here).
     let len = check(&file.metadata().map_err(|e| fail(ReadErrorKind::Io(e)))?)?;
     Ok((file, len))
+}
+
+/// Opens `path` read-only. On Linux with `O_NONBLOCK`, so that even a path
+/// replaced by a FIFO after the check cannot block the open; the flag does
+/// nothing to the reads of a regular file.
+fn open_nonblocking(path: &Path) -> std::io::Result<File> {
+    let mut opts = std::fs::OpenOptions::new();
+    opts.read(true);
+    #[cfg(target_os = "linux")]
+    {
+        use std::os::unix::fs::OpenOptionsExt;
+        /// `O_NONBLOCK` on Linux (x86_64 and aarch64 alike).
+        const O_NONBLOCK: i32 = 0o4000;
+        opts.custom_flags(O_NONBLOCK);
+    }
+    opts.open(path)
 }
 
 /// Reads the regular file `path` whole, refusing anything that is not a
@@ -254,5 +271,13 @@ mod tests {
         assert!(e.to_string().contains("000001.npy") && e.to_string().contains("not a regular file"), "{e}");
         let path = fifo.clone();
         assert!(within_seconds(move || open_regular(&path, "x", 10).is_err()));
+        // A FIFO swapped in after the path check: the open itself does not
+        // block either, and what was opened is then refused.
+        #[cfg(target_os = "linux")]
+        {
+            let path = fifo.clone();
+            let ft = within_seconds(move || open_nonblocking(&path).unwrap().metadata().unwrap().file_type());
+            assert!(!ft.is_file());
+        }
     }
 }

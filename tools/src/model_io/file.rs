@@ -84,7 +84,7 @@ impl ModelFile {
         // names no tensor): non-finite weights, negative int8 scales.
         if let Source::Blob(b) = &file.source {
             if let Some((name, row, s)) = b.bad_scale() {
-                bail!("tensor `{name}` holds the int8 scale {s} at row {row}: scales must be finite and non-negative");
+                bail!("tensor `{name}` holds the int8 scale {s} at row {row}: scales must be finite and positive");
             }
         }
         if let Some(bad) = crate::ptv3_io::first_non_finite(&file) {
@@ -206,10 +206,11 @@ impl BlobSource {
         &self.config
     }
 
-    /// The first int8 scale that is not finite and non-negative: tensor, row, scale.
+    /// The first int8 scale that is not finite and positive (the blob reader
+    /// already refuses one; checked again for the error's tensor and row).
     fn bad_scale(&self) -> Option<(&str, usize, f32)> {
         self.entries.iter().find_map(|(n, e)| {
-            let row = e.scales.iter().position(|s| !(s.is_finite() && *s >= 0.0))?;
+            let row = e.scales.iter().position(|s| !(s.is_finite() && *s > 0.0))?;
             Some((n.as_str(), row, e.scales[row]))
         })
     }
