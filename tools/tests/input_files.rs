@@ -103,33 +103,27 @@ fn a_fifo_among_the_cubes_or_as_the_model_is_refused_without_blocking() {
     semradiff_tools::io::npy::write(&d.join("cubes/000000.npy"), &[r, e, a], &vec![1.0f32; r * e * a]).unwrap();
     mkfifo(&d.join("cubes/000001.npy"));
     std::fs::write(d.join("poses.tum"), "0 0 0 0 0 0 0 1\n0.2 0 0 0 0 0 0 1\n").unwrap();
-    let o = semradiff_bounded(&[
-        "preprocess",
-        "--sensor",
-        "tiny",
-        "--cubes",
-        p(&d.join("cubes")),
-        "--poses",
-        p(&d.join("poses.tum")),
-        "--out",
-        p(&d.join("out")),
-    ]);
+    let (cubes, out) = (d.join("cubes"), d.join("out"));
+    let preprocess = |poses: &Path| {
+        semradiff_bounded(&[
+            "preprocess",
+            "--sensor",
+            "tiny",
+            "--cubes",
+            p(&cubes),
+            "--poses",
+            p(poses),
+            "--out",
+            p(&out),
+        ])
+    };
+    let o = preprocess(&d.join("poses.tum"));
     let e = err(&o);
     assert!(e.contains("000001.npy") && e.contains("FIFO") && e.contains("not a regular file"), "{e}");
     assert!(!d.join("out").exists());
     // A FIFO as the poses, the sensor file and the model.
     mkfifo(&d.join("poses.fifo"));
-    let o = semradiff_bounded(&[
-        "preprocess",
-        "--sensor",
-        "tiny",
-        "--cubes",
-        p(&d.join("cubes")),
-        "--poses",
-        p(&d.join("poses.fifo")),
-        "--out",
-        p(&d.join("out")),
-    ]);
+    let o = preprocess(&d.join("poses.fifo"));
     let e = err(&o);
     assert!(e.contains("poses.fifo") && e.contains("FIFO"), "{e}");
     mkfifo(&d.join("sensor.json"));

@@ -176,34 +176,19 @@ fn run_creates_missing_parents_and_defaults_to_the_available_cores() {
     ok(&semradiff(&["init-model", "--preset", "tiny", "--out", p(&d("m.safetensors"))]));
     ok(&semradiff(&["simulate", "--preset", "tiny", "--frames", "2", "--seed", "1", "--out", p(&d("data/seq01"))]));
     // The README's `--out out/run01` with no `out/` yet.
-    let text = ok(&semradiff(&[
-        "run",
-        "--model",
-        p(&d("m.safetensors")),
-        "--data",
-        p(&d("data/seq01")),
-        "--quiet",
-        "--out",
-        p(&d("out/run01")),
-    ]));
-    let run: serde_json::Value =
+    let (model, data) = (d("m.safetensors"), d("data/seq01"));
+    let run = |out: &str, extra: &[&str]| {
+        let args = ["run", "--model", p(&model), "--data", p(&data), "--quiet", "--out", out];
+        ok(&semradiff(&[&args[..], extra].concat()))
+    };
+    let text = run(p(&d("out/run01")), &[]);
+    let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(d("out/run01/run.json")).unwrap()).unwrap();
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get()).clamp(1, 16);
-    assert_eq!(run["threads"], cores, "the default of every command that runs work");
+    assert_eq!(report["threads"], cores, "the default of every command that runs work");
     let want = if cores == 1 { "1 thread," } else { " threads," };
     assert!(text.contains(want), "{text}");
-    let text = ok(&semradiff(&[
-        "run",
-        "--model",
-        p(&d("m.safetensors")),
-        "--data",
-        p(&d("data/seq01")),
-        "--quiet",
-        "--threads",
-        "1",
-        "--out",
-        p(&d("out/run02")),
-    ]));
+    let text = run(p(&d("out/run02")), &["--threads", "1"]);
     assert!(text.contains(", 1 thread,"), "{text}");
     assert!(ok(&semradiff(&["mem", "--preset", "tiny"])).contains(", 1 thread,"));
 }
