@@ -625,7 +625,7 @@ mod tests {
             let q = vec![x; d];
             let k = vec![x; len * d];
             let v: Vec<f32> = (0..len * d).map(|i| (i % 7) as f32 - 3.0).collect();
-            for isa in crate::kernels::int8::runnable_i8("int8 attention", &IsaI8::ALL) {
+            for isa in crate::kernels::runnable_i8("int8 attention", &IsaI8::ALL) {
                 for block in [false, true] {
                     let out = run_as(isa, &q, &k, &v, len, d, 0.25, block);
                     assert!(out.iter().all(|o| o.is_finite()), "x {x} {isa:?} block {block}: {out:?}");
@@ -640,7 +640,7 @@ mod tests {
             let (q, k, v) = data(len, d, 37, (len * 31 + d) as u64, 2.0);
             let scale = 1.0 / (d as f32).sqrt();
             let want = run(IsaI8::Generic, &q, &k, &v, len, d, scale);
-            for isa in crate::kernels::int8::runnable_i8(
+            for isa in crate::kernels::runnable_i8(
                 "int8 attention",
                 &[IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::Neon, IsaI8::NeonDot],
             ) {
@@ -684,7 +684,7 @@ mod tests {
         assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()));
         let k0 = k.clone();
         k[17] = f32::INFINITY;
-        for isa in crate::kernels::int8::runnable_i8("int8 attention", &IsaI8::ALL) {
+        for isa in crate::kernels::runnable_i8("int8 attention", &IsaI8::ALL) {
             assert!(run(isa, &q, &k, &v, len, d, scale).iter().all(|x| x.is_nan()));
             assert!(run_as(isa, &q, &k, &v, len, d, scale, true).iter().all(|x| x.is_nan()));
             let out = run_as(isa, &qn, &k0, &v, len, d, scale, true);

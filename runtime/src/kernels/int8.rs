@@ -52,7 +52,7 @@
 //!
 //! Nothing here allocates; wrong lengths are [`Error`]s, never panics.
 
-use super::{isa, Isa};
+use super::{available_i8, isa_i8, IsaI8};
 use crate::error::{BadValue, Error, Result};
 
 /// Output columns per packed panel.
@@ -80,136 +80,6 @@ pub const fn gemm_i8_scratch_len(k: usize) -> usize {
     MR_MAX_I8 * k.div_ceil(16) * 16
 }
 
-/// Instruction set an int8 kernel runs on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum IsaI8 {
-    /// Portable Rust (the reference).
-    Generic,
-    /// x86_64 AVX2 (`vpmaddubsw` with the sign trick).
-    Avx2,
-    /// x86_64 AVX-512F + BW + VNNI (`vpdpbusd`).
-    Avx512Vnni,
-    /// aarch64 Advanced SIMD (`smull` / `smlal` / `sadalp`).
-    Neon,
-    /// aarch64 Advanced SIMD with the dot-product extension (`sdot`).
-    NeonDot,
-    /// x86_64 AMX-INT8 (`tdpbssd` tiles, 32 x 32 blocks) for reductions that
-    /// are a multiple of 64 and at least 128, the VNNI tile for the others (std on Linux:
-    /// the process asks the kernel for the AMX state once).
-    Amx,
-}
-
-impl IsaI8 {
-    /// Every instruction set, in order of preference from the last.
-    pub const ALL: [IsaI8; 6] =
-        [IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Neon, IsaI8::NeonDot, IsaI8::Amx];
-}
-
-/// The instruction set the int8 kernels use now: the best this CPU runs (run
-/// time probe with `std`, compile-time target features without). Follows
-/// the f32 kernels' [`super::limit_isa`] cap: generic f32 means generic
-/// int8, AVX2 f32 (on an AVX-512 machine too) means AVX2 int8.
-pub fn isa_i8() -> IsaI8 {
-    match isa() {
-        Isa::Generic => IsaI8::Generic,
-        Isa::Avx2 => match detect() {
-            IsaI8::Generic => IsaI8::Generic,
-            _ => IsaI8::Avx2,
-        },
-        Isa::Avx512 | Isa::Neon => detect(),
-    }
-}
-
-#[cfg(all(target_arch = "x86_64", feature = "std"))]
-fn detect() -> IsaI8 {
-    if !std::is_x86_feature_detected!("avx2") {
-        IsaI8::Generic
-    } else if std::is_x86_feature_detected!("avx512f")
-        && std::is_x86_feature_detected!("avx512bw")
-        && std::is_x86_feature_detected!("avx512vnni")
-    {
-        if super::int8_amx::available() {
-            IsaI8::Amx
-        } else {
-            IsaI8::Avx512Vnni
-        }
-    } else {
-        IsaI8::Avx2
-    }
-}
-
-#[cfg(all(target_arch = "x86_64", not(feature = "std")))]
-fn detect() -> IsaI8 {
-    if !cfg!(target_feature = "avx2") {
-        IsaI8::Generic
-    } else if cfg!(all(target_feature = "avx512f", target_feature = "avx512bw", target_feature = "avx512vnni")) {
-        IsaI8::Avx512Vnni
-    } else {
-        IsaI8::Avx2
-    }
-}
-
-#[cfg(all(target_arch = "aarch64", feature = "std"))]
-fn detect() -> IsaI8 {
-    if !std::arch::is_aarch64_feature_detected!("neon") {
-        IsaI8::Generic
-    } else if std::arch::is_aarch64_feature_detected!("dotprod") {
-        IsaI8::NeonDot
-    } else {
-        IsaI8::Neon
-    }
-}
-
-#[cfg(all(target_arch = "aarch64", not(feature = "std")))]
-fn detect() -> IsaI8 {
-    if !cfg!(target_feature = "neon") {
-        IsaI8::Generic
-    } else if cfg!(target_feature = "dotprod") {
-        IsaI8::NeonDot
-    } else {
-        IsaI8::Neon
-    }
-}
-
-#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-fn detect() -> IsaI8 {
-    IsaI8::Generic
-}
-
-/// Whether this machine runs `isa` now (the generic path always runs).
-pub fn available_i8(isa: IsaI8) -> bool {
-    let have = isa_i8();
-    match isa {
-        IsaI8::Generic => true,
-        IsaI8::Avx2 => matches!(have, IsaI8::Avx2 | IsaI8::Avx512Vnni | IsaI8::Amx),
-        IsaI8::Avx512Vnni => matches!(have, IsaI8::Avx512Vnni | IsaI8::Amx),
-        IsaI8::Amx => have == IsaI8::Amx,
-        IsaI8::Neon => matches!(have, IsaI8::Neon | IsaI8::NeonDot),
-        IsaI8::NeonDot => have == IsaI8::NeonDot,
-    }
-}
-
-/// Test support: those of `list` this machine runs now; each other one is
-/// reported on stderr as not run (see [`super::runnable_isas`]).
-#[cfg(feature = "std")]
-#[doc(hidden)]
-pub fn runnable_i8(test: &str, list: &[IsaI8]) -> std::vec::Vec<IsaI8> {
-    let mut out = std::vec::Vec::new();
-    for &i in list {
-        let built = match i {
-            IsaI8::Generic => true,
-            IsaI8::Avx2 | IsaI8::Avx512Vnni | IsaI8::Amx => cfg!(target_arch = "x86_64"),
-            IsaI8::Neon | IsaI8::NeonDot => cfg!(target_arch = "aarch64"),
-        };
-        if available_i8(i) {
-            out.push(i);
-        } else if built {
-            super::report_not_run(test, &std::format!("{i:?} int8"));
-        }
-    }
-    out
-}
-
 /// `want` if this machine runs it, else the generic kernels.
 pub(crate) fn usable(want: IsaI8) -> IsaI8 {
     if available_i8(want) {
@@ -225,18 +95,9 @@ pub(crate) fn usable_attn(want: IsaI8) -> IsaI8 {
     match usable(want) {
         IsaI8::Amx => IsaI8::Avx512Vnni,
         IsaI8::Neon => IsaI8::Generic,
-        // Its AVX2 kernels use FMA, which the int8 GEMM's AVX2 path does not.
-        IsaI8::Avx2 if !has_fma() => IsaI8::Generic,
+        // Its AVX2 kernels use FMA: every set with AVX2 int8 has FMA.
         isa => isa,
     }
-}
-
-/// Whether the CPU has FMA (x86_64; run-time detection with std).
-fn has_fma() -> bool {
-    #[cfg(all(target_arch = "x86_64", feature = "std"))]
-    return std::is_x86_feature_detected!("fma");
-    #[cfg(not(all(target_arch = "x86_64", feature = "std")))]
-    return cfg!(target_feature = "fma");
 }
 
 /// A packed int8 weight matrix (see the module docs for the layout).
@@ -877,7 +738,7 @@ mod tests {
     }
 
     fn paths() -> Vec<IsaI8> {
-        runnable_i8("int8 kernels", &IsaI8::ALL)
+        crate::kernels::runnable_i8("int8 kernels", &IsaI8::ALL)
     }
 
     fn same_bits(a: &[f32], b: &[f32]) -> bool {
@@ -988,7 +849,7 @@ mod tests {
         // The tests below compare every path this machine runs; make sure the
         // probe does not silently fall back to the generic kernels.
         #[cfg(target_arch = "x86_64")]
-        if super::super::isa() != Isa::Generic {
+        if super::super::isa() != super::super::Isa::Generic {
             let vnni = std::is_x86_feature_detected!("avx512f")
                 && std::is_x86_feature_detected!("avx512bw")
                 && std::is_x86_feature_detected!("avx512vnni");
@@ -996,7 +857,7 @@ mod tests {
             assert_eq!(available_i8(IsaI8::Avx512Vnni), vnni && std::is_x86_feature_detected!("avx2"));
         }
         #[cfg(target_arch = "aarch64")]
-        if super::super::isa() != Isa::Generic {
+        if super::super::isa() != super::super::Isa::Generic {
             assert!(available_i8(IsaI8::Neon));
             assert_eq!(available_i8(IsaI8::NeonDot), std::arch::is_aarch64_feature_detected!("dotprod"));
         }

@@ -165,36 +165,18 @@ pub(crate) unsafe fn values_tiles(codes: &[i8], vp: &[i8], lp: usize, acc: &mut 
     }
 }
 
-/// Whether this CPU has AMX-TILE and AMX-INT8 (CPUID leaf 7, EDX bits 24
-/// and 25) and the OS lets this process use them (asked once, then cached).
-#[cfg(all(feature = "std", target_os = "linux"))]
-pub(crate) fn available() -> bool {
-    use core::sync::atomic::{AtomicU8, Ordering};
-    static STATE: AtomicU8 = AtomicU8::new(0); // 0 unknown, 1 no, 2 yes
-    match STATE.load(Ordering::Relaxed) {
-        1 => false,
-        2 => true,
-        _ => {
-            // CPUID leaf 7 exists on every CPU with AVX-512 (checked first).
-            let edx = __cpuid_count(7, 0).edx;
-            let ok = edx & (1 << 24) != 0 && edx & (1 << 25) != 0 && request_permission();
-            STATE.store(if ok { 2 } else { 1 }, Ordering::Relaxed);
-            ok
-        }
-    }
-}
-
-/// Off Linux (no way to ask for the tile state here): never. Without std
-/// the int8 kernels are chosen at compile time and AMX is never one.
-#[cfg(all(feature = "std", not(target_os = "linux")))]
-pub(crate) fn available() -> bool {
+/// Asks Linux for this process's AMX tile state (called once by the CPU
+/// probe, `cpu.rs`, when CPUID reports AMX-TILE and AMX-INT8). Off Linux, or
+/// without std, there is no way to ask: never.
+#[cfg(not(all(feature = "std", target_os = "linux")))]
+pub(crate) fn request_permission() -> bool {
     false
 }
 
 /// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: Linux >= 5.16
 /// enables the AMX tile data state for the whole process; true on success.
 #[cfg(all(feature = "std", target_os = "linux"))]
-fn request_permission() -> bool {
+pub(crate) fn request_permission() -> bool {
     const SYS_ARCH_PRCTL: usize = 158;
     const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
     const XFEATURE_XTILEDATA: usize = 18;

@@ -23,11 +23,14 @@
 
 pub mod activation;
 pub mod attn_i8;
+pub mod cpu;
 pub mod gemm;
 pub mod generic;
 pub mod int8;
 pub mod parallel;
+pub mod prep;
 pub mod softmax;
+pub mod table;
 
 #[cfg(target_arch = "aarch64")]
 mod aarch64;
@@ -48,226 +51,21 @@ mod x86_64;
 
 pub use gemm::{gemm, gemm_ex, gemm_ex_raw, gemm_on, gemm_scratch_len, Epilogue, MatA, Panels, Shape};
 pub use int8::{
-    available_i8, gemm_i8, gemm_i8_on, gemm_i8_quantized, gemm_i8_scratch_len, isa_i8, pack_weights_i8, packed_i8_len,
-    quantize_rows, quantize_weights, EpilogueI8, IsaI8, PackedI8,
+    gemm_i8, gemm_i8_on, gemm_i8_quantized, gemm_i8_scratch_len, pack_weights_i8, packed_i8_len, quantize_rows,
+    quantize_weights, EpilogueI8, PackedI8,
 };
 #[cfg(feature = "std")]
 pub use parallel::ThreadPool;
 pub use parallel::{Executor, PerWorker, Serial, SharedMut, Slots, TaskErrors};
-
-use core::sync::atomic::{AtomicU8, Ordering};
+pub use table::{
+    available, available_i8, best_set, force_generic, isa, isa_i8, kernel_set, kernels, limit_isa, Isa, IsaI8,
+    KernelSet, Kernels,
+};
+#[cfg(feature = "std")]
+pub use table::{report_not_run, runnable_i8, runnable_isas, runnable_tables};
 
 /// Panel width of packed matrices (rows of `W` per panel).
 pub const NR: usize = 16;
-
-/// Instruction set a kernel runs on.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Isa {
-    /// Portable Rust, no intrinsics (the reference).
-    Generic,
-    /// x86_64 AVX2 + FMA (+ F16C, which every AVX2 CPU has, for f16 weights).
-    Avx2,
-    /// x86_64 AVX-512F.
-    Avx512,
-    /// aarch64 Advanced SIMD.
-    Neon,
-}
-
-static CAP: AtomicU8 = AtomicU8::new(CAP_NONE);
-static DETECTED: AtomicU8 = AtomicU8::new(0);
-
-/// [`CAP`] when no limit is set.
-const CAP_NONE: u8 = u8::MAX;
-
-impl Isa {
-    /// Every instruction set, portable first.
-    pub const ALL: [Isa; 4] = [Isa::Generic, Isa::Avx2, Isa::Avx512, Isa::Neon];
-
-    /// Rank within its architecture: 0 portable, higher is wider (x86_64:
-    /// AVX2 1, AVX-512 2; aarch64: NEON 1).
-    const fn rank(self) -> u8 {
-        match self {
-            Isa::Generic => 0,
-            Isa::Avx2 | Isa::Neon => 1,
-            Isa::Avx512 => 2,
-        }
-    }
-
-    /// Whether this build holds kernels for it (the portable ones always;
-    /// AVX2 / AVX-512 on x86_64, NEON on aarch64).
-    pub const fn built(self) -> bool {
-        match self {
-            Isa::Generic => true,
-            Isa::Avx2 | Isa::Avx512 => cfg!(target_arch = "x86_64"),
-            Isa::Neon => cfg!(target_arch = "aarch64"),
-        }
-    }
-
-    /// Parses a name as written by `Debug` in lower case (`generic`,
-    /// `avx2`, `avx512`, `neon`); `None` for anything else.
-    pub fn from_name(name: &str) -> Option<Isa> {
-        Isa::ALL.into_iter().find(|i| i.name().eq_ignore_ascii_case(name))
-    }
-
-    /// The lower-case name ([`Isa::from_name`] reads it back).
-    pub const fn name(self) -> &'static str {
-        match self {
-            Isa::Generic => "generic",
-            Isa::Avx2 => "avx2",
-            Isa::Avx512 => "avx512",
-            Isa::Neon => "neon",
-        }
-    }
-}
-
-/// Forces (or stops forcing) the generic kernels for the whole process:
-/// `limit_isa(Some(Isa::Generic))` / `limit_isa(None)`.
-pub fn force_generic(on: bool) {
-    limit_isa(if on { Some(Isa::Generic) } else { None });
-}
-
-/// Limits the kernels of the whole process to `cap` and narrower: with
-/// `Some(Isa::Avx2)` an AVX-512 machine runs the AVX2 kernels (f32 and
-/// int8), with `Some(Isa::Generic)` every machine runs the portable ones.
-/// The int8 kernels of an `Avx512` cap are the machine's best of that class
-/// (AVX-512 VNNI, or AMX where the CPU has it: AMX is not a level above).
-/// A cap of another architecture (NEON on x86_64, AVX2 on aarch64) or one
-/// the CPU lacks leaves the best kernels the CPU has up to that rank, so
-/// [`isa`] always names kernels that can run. `None` lifts the limit.
-pub fn limit_isa(cap: Option<Isa>) {
-    let code = match cap {
-        None => CAP_NONE,
-        Some(i) => i.rank(),
-    };
-    CAP.store(code, Ordering::Relaxed);
-}
-
-/// The instruction set the kernels use now: the CPU's best, within the
-/// [`limit_isa`] cap.
-pub fn isa() -> Isa {
-    let found = detected();
-    let cap = CAP.load(Ordering::Relaxed);
-    if found.rank() <= cap {
-        return found;
-    }
-    // Only x86_64 has two ranks above the portable code.
-    match (found, cap) {
-        (Isa::Avx512, 1) => Isa::Avx2,
-        _ => Isa::Generic,
-    }
-}
-
-/// Whether this machine runs `want` now (within the [`limit_isa`] cap).
-pub fn available(want: Isa) -> bool {
-    let have = isa();
-    match want {
-        Isa::Generic => true,
-        Isa::Avx2 => matches!(have, Isa::Avx2 | Isa::Avx512),
-        Isa::Avx512 | Isa::Neon => have == want,
-    }
-}
-
-/// Test support: the instruction sets of [`Isa::ALL`] this machine runs now.
-/// Each one it cannot run is reported on stderr as not run (written past
-/// the test harness's capture, so it shows in every log): a test that could
-/// not exercise a kernel says so instead of passing on the portable code.
-#[cfg(feature = "std")]
-#[doc(hidden)]
-pub fn runnable_isas(test: &str) -> std::vec::Vec<Isa> {
-    let mut out = std::vec::Vec::new();
-    for i in Isa::ALL {
-        if available(i) {
-            out.push(i);
-        } else if i.built() {
-            report_not_run(test, i.name());
-        }
-    }
-    out
-}
-
-/// Writes "TEST: NOT RUN on this CPU: the KERNELS kernels" to stderr once
-/// per (test, kernels) pair.
-#[cfg(feature = "std")]
-#[doc(hidden)]
-pub fn report_not_run(test: &str, kernels: &str) {
-    use std::io::Write;
-    static SEEN: std::sync::Mutex<std::vec::Vec<std::string::String>> = std::sync::Mutex::new(std::vec::Vec::new());
-    let key = std::format!("{test}: NOT RUN on this CPU: the {kernels} kernels");
-    let mut seen = SEEN.lock().unwrap_or_else(|e| e.into_inner());
-    if !seen.contains(&key) {
-        let _ = writeln!(std::io::stderr(), "{key}");
-        seen.push(key);
-    }
-}
-
-/// The CPU's best instruction set, probed once.
-fn detected() -> Isa {
-    match DETECTED.load(Ordering::Relaxed) {
-        1 => Isa::Generic,
-        2 => Isa::Avx2,
-        3 => Isa::Avx512,
-        4 => Isa::Neon,
-        _ => {
-            let found = detect();
-            let code = match found {
-                Isa::Generic => 1,
-                Isa::Avx2 => 2,
-                Isa::Avx512 => 3,
-                Isa::Neon => 4,
-            };
-            DETECTED.store(code, Ordering::Relaxed);
-            found
-        }
-    }
-}
-
-#[cfg(all(target_arch = "x86_64", feature = "std"))]
-fn detect() -> Isa {
-    if std::is_x86_feature_detected!("avx512f") {
-        Isa::Avx512
-    } else if std::is_x86_feature_detected!("avx2")
-        && std::is_x86_feature_detected!("fma")
-        && std::is_x86_feature_detected!("f16c")
-    {
-        Isa::Avx2
-    } else {
-        Isa::Generic
-    }
-}
-
-#[cfg(all(target_arch = "x86_64", not(feature = "std")))]
-fn detect() -> Isa {
-    if cfg!(target_feature = "avx512f") {
-        Isa::Avx512
-    } else if cfg!(all(target_feature = "avx2", target_feature = "fma", target_feature = "f16c")) {
-        Isa::Avx2
-    } else {
-        Isa::Generic
-    }
-}
-
-#[cfg(all(target_arch = "aarch64", feature = "std"))]
-fn detect() -> Isa {
-    if std::arch::is_aarch64_feature_detected!("neon") {
-        Isa::Neon
-    } else {
-        Isa::Generic
-    }
-}
-
-#[cfg(all(target_arch = "aarch64", not(feature = "std")))]
-fn detect() -> Isa {
-    if cfg!(target_feature = "neon") {
-        Isa::Neon
-    } else {
-        Isa::Generic
-    }
-}
-
-#[cfg(not(any(target_arch = "x86_64", target_arch = "aarch64")))]
-fn detect() -> Isa {
-    Isa::Generic
-}
 
 /// Storage type of packed float weights: `f32`, or `half::f16` (IEEE
 /// binary16, widened exactly to f32 where a tile loads it).
