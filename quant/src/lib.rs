@@ -27,27 +27,27 @@ pub fn quantize(x: f32, scale: f32) -> i8 {
     (r as i32).clamp(-127, 127) as i8
 }
 
-/// Quantizes one weight row (one output channel) the way the runtime's
-/// int8 kernels quantize at load time (`kernels::int8::quantize_weights`):
-/// `max = max |x|`, `scale = max / 127`, `q = round_half_even(clamp(x *
-/// (127 / max), -127, 127))`, so a blob's int8 weights equal what the
-/// runtime would compute from the f32 values. Returns the scale; a row with
-/// `max < 2^-100` (all zero) gets `q = 0` and scale 1 (blobs need positive
-/// scales; the dequantized row is zero either way). Rows must be finite.
+/// Quantizes one weight row (one output channel) with the runtime's int8
+/// quantizer (`kernels::int8::quantize_rows`, the one implementation of the
+/// rule, on the kernel table's instruction set: every set gives the portable
+/// bits), so a blob's int8 weights equal what the runtime computes from the
+/// f32 values at load time: `max = max |x|`, `scale = max / 127`, `q =
+/// round_half_even(clamp(x * (127 / max), -127, 127))`. `out` holds
+/// `row.len()` codes. Returns the scale; a row with `max < 2^-100` (all
+/// zero), a non-finite row or an `out` of another length gets `q = 0` and
+/// scale 1 (blobs need positive scales; the dequantized row is zero either
+/// way). Rows must be finite (the exporter refuses others before).
 pub fn quantize_row_symmetric(row: &[f32], out: &mut [i8]) -> f32 {
-    const TINY: f32 = 7.888_609e-31; // 2^-100
-    const MAGIC: f32 = 12_582_912.0; // 1.5 * 2^23: adding and subtracting rounds half to even
-    let max = row.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    if max.is_nan() || max < TINY {
+    let k = row.len();
+    let mut scale = [0.0f32];
+    let done =
+        out.len() == k && semradiff_runtime::kernels::int8::quantize_rows(1, row, k, k, out, k, &mut scale).is_ok();
+    if done && scale[0] > 0.0 && scale[0].is_finite() {
+        scale[0]
+    } else {
         out.iter_mut().for_each(|q| *q = 0);
-        return 1.0;
+        1.0
     }
-    let inv = 127.0 / max;
-    for (q, &x) in out.iter_mut().zip(row) {
-        let v = (x * inv).clamp(-127.0, 127.0);
-        *q = ((v + MAGIC) - MAGIC) as i32 as i8;
-    }
-    max / 127.0
 }
 
 #[cfg(test)]
@@ -79,5 +79,31 @@ mod tests {
         let mut z = [5i8; 3];
         assert_eq!(quantize_row_symmetric(&[0.0; 3], &mut z), 1.0);
         assert_eq!(z, [0; 3]);
+        // Not finite, or `out` of another length: zeros and scale 1, no panic.
+        let mut z = [5i8; 2];
+        assert_eq!(quantize_row_symmetric(&[f32::NAN, 1.0], &mut z), 1.0);
+        assert_eq!(z, [0; 2]);
+        let mut z = [5i8; 2];
+        assert_eq!(quantize_row_symmetric(&[1.0; 3], &mut z), 1.0);
+        assert_eq!(z, [0; 2]);
+    }
+
+    /// The blob's codes are the runtime's load-time codes: quantizing a
+    /// weight row here and packing the codes gives the bytes (and scale)
+    /// `kernels::int8::quantize_weights` packs from the f32 row, on every
+    /// kernel set this CPU runs (the runtime's quantizer dispatches).
+    #[test]
+    fn row_quantization_is_the_runtimes_load_time_quantization() {
+        use semradiff_runtime::kernels::int8::{pack_weights_i8, packed_i8_len, quantize_weights};
+        let k = 37;
+        let row: std::vec::Vec<f32> = (0..k).map(|i| ((i * 7919) % 97) as f32 / 13.0 - 3.3).collect();
+        let mut q = std::vec![0i8; k];
+        let s = quantize_row_symmetric(&row, &mut q);
+        let (mut a, mut b) = (std::vec![0i8; packed_i8_len(1, k)], std::vec![0i8; packed_i8_len(1, k)]);
+        let mut s_load = [0.0f32];
+        quantize_weights(&row, 1, k, k, &mut a, &mut s_load).unwrap();
+        pack_weights_i8(&q, 1, k, k, &mut b).unwrap();
+        assert_eq!(a, b, "codes");
+        assert_eq!(s.to_bits(), s_load[0].to_bits(), "scale");
     }
 }

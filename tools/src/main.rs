@@ -1,13 +1,26 @@
 //! The `semradiff` command line; see `semradiff --help`.
 
-use clap::Parser;
+use clap::{CommandFactory, FromArgMatches};
 use semradiff_tools::cmd::{self, Cli};
 use std::process::ExitCode;
 
 fn main() -> ExitCode {
     restore_sigpipe();
-    // A usage error exits with cmd::exit_code::USAGE (clap's own 2).
-    let cli = Cli::parse();
+    // The kernel cap first, so that `--version` names the kernels the
+    // command would run.
+    if let Err(e) = cmd::limit_kernels_from_env() {
+        eprintln!("error: {e:#}");
+        return ExitCode::from(cmd::exit_code_of(&e));
+    }
+    // A usage error exits with cmd::exit_code::USAGE (clap's own 2). The
+    // version text is built at run time (the kernel set is probed); leaked
+    // once, as clap keeps a `&'static str`.
+    let version: &'static str = Box::leak(cmd::version_text().into_boxed_str());
+    let matches = Cli::command().version(version).get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
     match cmd::run(&cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

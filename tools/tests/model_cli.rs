@@ -192,3 +192,31 @@ fn run_creates_missing_parents_and_defaults_to_the_available_cores() {
     assert!(text.contains(", 1 thread,"), "{text}");
     assert!(ok(&semradiff(&["mem", "--preset", "tiny"])).contains(", 1 thread,"));
 }
+
+/// `--version` and `mem` name the kernel set the table chose and the CPU
+/// features it saw; `SEMRADIFF_ISA=generic` moves both to the portable set.
+#[test]
+fn version_and_mem_print_the_kernel_set() {
+    use semradiff_runtime::kernels::{self, cpu};
+    let best = kernels::kernel_set().name();
+    let v = ok(&semradiff(&["--version"]));
+    assert!(v.starts_with(&format!("semradiff {}\n", env!("CARGO_PKG_VERSION"))), "{v}");
+    assert!(v.contains(&format!("kernels: {best} (cpu: ")), "{v}");
+    let found = cpu::features();
+    for (f, name) in cpu::Features::NAMED {
+        assert_eq!(v.contains(&format!(" {name}")), found.has(f), "feature {name} in {v}");
+    }
+    let generic = |args: &[&str]| {
+        let o = std::process::Command::new(env!("CARGO_BIN_EXE_semradiff"))
+            .args(args)
+            .env("SEMRADIFF_ISA", "generic")
+            .output()
+            .unwrap();
+        ok(&o)
+    };
+    assert!(generic(&["--version"]).contains("kernels: generic (cpu: "), "generic cap not shown");
+    let mem = ok(&semradiff(&["mem", "--preset", "tiny"]));
+    assert!(mem.contains(&format!("kernels: {best} (cpu: ")), "{mem}");
+    let json: serde_json::Value = serde_json::from_str(&generic(&["mem", "--preset", "tiny", "--json"])).unwrap();
+    assert_eq!(json["kernels"], "generic", "{json}");
+}

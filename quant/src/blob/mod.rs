@@ -18,10 +18,14 @@
 //! payload bytes.
 
 mod reader;
+mod weights;
 #[cfg(feature = "std")]
 mod writer;
 
 pub use reader::{Blob, Tensor, Tensors};
+#[cfg(feature = "std")]
+pub use weights::OwnedBlob;
+pub use weights::{precision_of, BlobWeights, DTypeCounts};
 #[cfg(feature = "std")]
 pub use writer::{AlignedBytes, BlobWriter};
 

@@ -93,6 +93,9 @@ pub struct Blob<'a> {
 }
 
 impl<'a> Blob<'a> {
+    /// A blob without configuration or tensors.
+    pub const EMPTY: Blob<'static> = Blob { bytes: &[], config: "", tensor_count: 0, table: 0, payload: &[] };
+
     /// Validates `bytes` completely and returns a view; no allocation.
     /// Memory alignment of the payload is checked too: load the file into a
     /// 64-byte-aligned buffer (any `include_bytes!` wrapped in an aligned
@@ -191,6 +194,20 @@ impl<'a> Blob<'a> {
             return Err(bad("header_bytes"));
         }
         Ok(blob)
+    }
+
+    /// Where this view lies in the bytes it was parsed from (no lifetime), so
+    /// that an owner of those bytes can hand out the view again without
+    /// re-validating them ([`BlobIndex::view`]).
+    pub(crate) fn index(&self) -> BlobIndex {
+        let base = self.bytes.as_ptr() as usize;
+        BlobIndex {
+            header_end: self.bytes.len(),
+            config: (self.config.as_ptr() as usize - base, self.config.len()),
+            tensor_count: self.tensor_count,
+            table: self.table,
+            payload: self.payload.as_ptr() as usize - base,
+        }
     }
 
     /// Reads entry `index` at table offset `at`; returns it and the next offset.
@@ -301,6 +318,33 @@ impl<'a> Blob<'a> {
     /// The tensor called `name` (linear scan of the table).
     pub fn tensor(&self, name: &str) -> Option<Tensor<'a>> {
         self.tensors().find(|t| t.name == name)
+    }
+}
+
+/// A validated blob's layout as byte offsets ([`Blob::index`]).
+#[derive(Clone, Copy, Debug)]
+pub(crate) struct BlobIndex {
+    header_end: usize,
+    config: (usize, usize),
+    tensor_count: u32,
+    table: usize,
+    payload: usize,
+}
+
+impl BlobIndex {
+    /// The view over `bytes`, which must be the bytes [`Blob::parse`]
+    /// validated when this index was taken (an owner that never changes
+    /// them keeps that promise); `None` if they plainly are not.
+    pub(crate) fn view<'a>(&self, bytes: &'a [u8]) -> Option<Blob<'a>> {
+        let (c0, clen) = self.config;
+        let config = core::str::from_utf8(bytes.get(c0..c0.checked_add(clen)?)?).ok()?;
+        Some(Blob {
+            bytes: bytes.get(..self.header_end)?,
+            config,
+            tensor_count: self.tensor_count,
+            table: self.table,
+            payload: bytes.get(self.payload..)?,
+        })
     }
 }
 

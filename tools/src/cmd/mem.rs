@@ -107,6 +107,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
         super::threads_label(a.threads),
         precision.name()
     );
+    println!("{}", super::kernels_line());
     println!("{:<44}{}", "pre-processing (ring of K frames, CFAR)", mib(plan.preprocess));
     let stage = |label: &str, b: &PlanBreakdown| {
         println!("{label:<44}{}", mib(b.total()));
@@ -229,5 +230,7 @@ fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
         "total": p.total(),
         "measured_high_water": m.map(|m| m.high_water),
         "measured_peak_rss": m.and_then(|m| m.peak_rss),
+        "kernels": semradiff_runtime::kernels::kernel_set().name(),
+        "kernels_line": super::kernels_line(),
     })
 }

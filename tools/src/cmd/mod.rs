@@ -154,6 +154,24 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
 /// AVX2 kernels on an AVX-512 machine, `generic` the portable ones.
 pub const ISA_ENV: &str = "SEMRADIFF_ISA";
 
+/// The kernel set the runtime's kernel table chose for this process (after
+/// [`ISA_ENV`]) and the CPU features its probe saw, as one line:
+/// `kernels: avx2 (cpu: avx2 fma f16c popcnt)`; `cpu: none` when the probe
+/// found no feature the table uses. `semradiff --version` and `mem` print it.
+pub fn kernels_line() -> String {
+    use semradiff_runtime::kernels::{self, cpu};
+    let found = cpu::features();
+    let names: Vec<&str> = cpu::Features::NAMED.iter().filter(|(f, _)| found.has(*f)).map(|(_, n)| *n).collect();
+    let cpu = if names.is_empty() { "none".to_string() } else { names.join(" ") };
+    format!("kernels: {} (cpu: {cpu})", kernels::kernel_set().name())
+}
+
+/// The `--version` text: the package version, then [`kernels_line`] on the
+/// next line (clap prints `semradiff <this>`).
+pub fn version_text() -> String {
+    format!("{}\n{}", env!("CARGO_PKG_VERSION"), kernels_line())
+}
+
 /// Applies [`ISA_ENV`] when set: an unknown name, or kernels this CPU (or
 /// build) cannot run, is an error rather than a silent fallback.
 pub fn limit_kernels_from_env() -> anyhow::Result<()> {

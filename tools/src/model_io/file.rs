@@ -6,16 +6,15 @@ use super::config::{self, ParsedConfig, METADATA_KEY};
 use crate::io::read_bounded::{read_file_bounded, MAX_MODEL_BYTES};
 use crate::ptv3_io::safetensors_source::SafetensorsSource;
 use anyhow::{anyhow, bail, Context, Result};
-use semradiff_quant::blob::{AlignedBytes, Blob, DType};
+use semradiff_quant::blob::{OwnedBlob, MAGIC};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
 use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
 use semradiff_runtime::Error;
-use std::collections::BTreeMap;
 use std::path::Path;
 
 /// The blob magic (docs/blob-format.md).
-pub const BLOB_MAGIC: &[u8; 8] = b"SRDBLOB\0";
+pub const BLOB_MAGIC: &[u8; 8] = &MAGIC;
 
 /// Which container a model file is.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,7 +36,7 @@ pub struct ModelFile {
 
 enum Source {
     Safetensors(SafetensorsSource),
-    Blob(BlobSource),
+    Blob(OwnedBlob),
 }
 
 impl std::fmt::Debug for ModelFile {
@@ -59,8 +58,8 @@ impl ModelFile {
     /// [`ModelFile::open`] on a file image.
     pub fn from_bytes(bytes: Vec<u8>) -> Result<Self> {
         let file = if bytes.starts_with(BLOB_MAGIC) {
-            let source = BlobSource::new(&bytes)?;
-            let parsed = config::parse(source.config()).map_err(|e| anyhow!("blob configuration: {e}"))?;
+            let source = OwnedBlob::new(&bytes).map_err(|e| anyhow!("invalid blob: {e}"))?;
+            let parsed = config::parse(source.blob().config()).map_err(|e| anyhow!("blob configuration: {e}"))?;
             ModelFile { kind: ModelKind::Blob, parsed, source: Source::Blob(source) }
         } else {
             let st =
@@ -81,12 +80,8 @@ impl ModelFile {
             bail!("{} unknown tensor(s) outside `stage1.` / `stage2.`: {}", stray.len(), stray.join(", "));
         }
         // Values the runtime would refuse at load, named here (its error
-        // names no tensor): non-finite weights, negative int8 scales.
-        if let Source::Blob(b) = &file.source {
-            if let Some((name, row, s)) = b.bad_scale() {
-                bail!("tensor `{name}` holds the int8 scale {s} at row {row}: scales must be finite and positive");
-            }
-        }
+        // names no tensor): non-finite weights (the blob reader already
+        // refuses int8 scales that are not finite and positive).
         if let Some(bad) = crate::ptv3_io::first_non_finite(&file) {
             bail!("{bad}");
         }
@@ -101,20 +96,18 @@ impl ModelFile {
     /// The blob's dtypes count (f32, f16, i8 tensors), or `None` for safetensors.
     pub fn blob_dtypes(&self) -> Option<[usize; 3]> {
         match &self.source {
-            Source::Blob(b) => Some(b.dtype_counts()),
+            Source::Blob(b) => Some(b.weights().dtype_counts()),
             Source::Safetensors(_) => None,
         }
     }
 
-    /// The precision this file runs in by default: [`Precision::Int8`] for a
-    /// blob holding int8 tensors (an `--dtype int8` export),
-    /// [`Precision::F16`] for one holding f16 tensors (`--dtype f16`: the
-    /// matrices stay packed halves in the arena), else f32.
+    /// The precision this file runs in by default: a blob's
+    /// ([`semradiff_quant::blob::precision_of`] its dtypes, the rule the
+    /// firmware uses too), f32 for safetensors.
     pub fn precision(&self) -> Precision {
-        match self.blob_dtypes() {
-            Some([_, _, i8]) if i8 > 0 => Precision::Int8,
-            Some([_, f16, _]) if f16 > 0 => Precision::F16,
-            _ => Precision::F32,
+        match &self.source {
+            Source::Blob(b) => b.weights().precision(),
+            Source::Safetensors(_) => Precision::F32,
         }
     }
 
@@ -138,162 +131,29 @@ impl WeightSource for ModelFile {
     fn dims(&self, name: &str) -> Option<Dims> {
         match &self.source {
             Source::Safetensors(s) => s.dims(name),
-            Source::Blob(b) => b.dims(name),
+            Source::Blob(b) => b.weights().dims(name),
         }
     }
 
     fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
         match &self.source {
             Source::Safetensors(s) => s.read(name, out),
-            Source::Blob(b) => b.read(name, out),
+            Source::Blob(b) => b.weights().read(name, out),
         }
     }
 
     fn visit_names(&self, f: &mut dyn FnMut(&str)) {
         match &self.source {
             Source::Safetensors(s) => s.visit_names(f),
-            Source::Blob(b) => b.visit_names(f),
+            Source::Blob(b) => b.weights().visit_names(f),
         }
     }
 
     fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> Result<bool, Error> {
         match &self.source {
             Source::Safetensors(_) => Ok(false),
-            Source::Blob(b) => b.read_i8(name, q, scales),
+            Source::Blob(b) => b.weights().read_i8(name, q, scales),
         }
-    }
-}
-
-/// One tensor of a validated blob, located in the aligned copy.
-#[derive(Clone, Debug)]
-struct BlobEntry {
-    dtype: DType,
-    shape: Vec<usize>,
-    data: std::ops::Range<usize>,
-    scales: Vec<f32>,
-}
-
-/// A blob as a `WeightSource`: validated once (CRC, table) on open; f16
-/// values are widened and int8 values dequantized (`q * scale[row]`) on read.
-pub struct BlobSource {
-    bytes: AlignedBytes,
-    config: String,
-    entries: BTreeMap<String, BlobEntry>,
-}
-
-impl BlobSource {
-    /// Copies `bytes` into aligned memory and validates it.
-    pub fn new(bytes: &[u8]) -> Result<Self> {
-        let aligned = AlignedBytes::new(bytes);
-        let blob = Blob::parse(aligned.as_bytes()).map_err(|e| anyhow!("invalid blob: {e}"))?;
-        let base = aligned.as_bytes().as_ptr() as usize;
-        let mut entries = BTreeMap::new();
-        for t in blob.tensors() {
-            let start = t.data.as_ptr() as usize - base;
-            let scales = t.scales().map(|s| s.to_vec()).unwrap_or_default();
-            let shape = t.shape().iter().map(|&d| d as usize).collect();
-            entries.insert(
-                t.name.to_string(),
-                BlobEntry { dtype: t.dtype, shape, data: start..start + t.data.len(), scales },
-            );
-        }
-        let config = blob.config().to_string();
-        Ok(BlobSource { bytes: aligned, config, entries })
-    }
-
-    /// The configuration JSON text.
-    pub fn config(&self) -> &str {
-        &self.config
-    }
-
-    /// The first int8 scale that is not finite and positive (the blob reader
-    /// already refuses one; checked again for the error's tensor and row).
-    fn bad_scale(&self) -> Option<(&str, usize, f32)> {
-        self.entries.iter().find_map(|(n, e)| {
-            let row = e.scales.iter().position(|s| !(s.is_finite() && *s > 0.0))?;
-            Some((n.as_str(), row, e.scales[row]))
-        })
-    }
-
-    fn dtype_counts(&self) -> [usize; 3] {
-        let mut c = [0; 3];
-        for e in self.entries.values() {
-            match e.dtype {
-                DType::F32 => c[0] += 1,
-                DType::F16 => c[1] += 1,
-                DType::I8 => c[2] += 1,
-                _ => {}
-            }
-        }
-        c
-    }
-}
-
-impl WeightSource for BlobSource {
-    fn dims(&self, name: &str) -> Option<Dims> {
-        self.entries.get(name).map(|e| Dims::new(&e.shape))
-    }
-
-    fn read(&self, name: &str, out: &mut [f32]) -> Result<(), Error> {
-        let e = self.entries.get(name).ok_or(Error::WeightRead { reason: "no such tensor" })?;
-        let numel: usize = e.shape.iter().product();
-        if out.len() != numel {
-            return Err(Error::WeightRead { reason: "element count differs from the request" });
-        }
-        let data = &self.bytes.as_bytes()[e.data.clone()];
-        match e.dtype {
-            DType::F32 => {
-                for (o, b) in out.iter_mut().zip(data.chunks_exact(4)) {
-                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                }
-            }
-            DType::F16 => {
-                for (o, b) in out.iter_mut().zip(data.chunks_exact(2)) {
-                    *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
-                }
-            }
-            DType::I8 => {
-                let rows = e.shape.first().copied().unwrap_or(1).max(1);
-                let per_row = numel / rows;
-                if e.scales.len() != rows || per_row * rows != numel {
-                    return Err(Error::WeightRead { reason: "int8 tensor without one scale per row" });
-                }
-                for (r, (o, q)) in out.chunks_mut(per_row.max(1)).zip(data.chunks(per_row.max(1))).enumerate() {
-                    let s = e.scales[r];
-                    for (o, &q) in o.iter_mut().zip(q) {
-                        *o = (q as i8) as f32 * s;
-                    }
-                }
-            }
-            _ => return Err(Error::WeightRead { reason: "only f32, f16 and int8 weight tensors are supported" }),
-        }
-        Ok(())
-    }
-
-    fn visit_names(&self, f: &mut dyn FnMut(&str)) {
-        for n in self.entries.keys() {
-            f(n);
-        }
-    }
-
-    /// int8 tensors as stored: the data bytes (i8, row-major in the
-    /// PyTorch / spconv 2 shape) and one scale per `shape[0]` row.
-    fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> Result<bool, Error> {
-        let e = self.entries.get(name).ok_or(Error::WeightRead { reason: "no such tensor" })?;
-        if e.dtype != DType::I8 {
-            return Ok(false);
-        }
-        let numel: usize = e.shape.iter().product();
-        let rows = e.shape.first().copied().unwrap_or(1);
-        if q.len() != numel || scales.len() != rows || e.scales.len() != rows {
-            return Err(Error::WeightRead { reason: "int8 element or scale count differs from the request" });
-        }
-        let data = &self.bytes.as_bytes()[e.data.clone()];
-        for (o, &b) in q.iter_mut().zip(data) {
-            *o = b as i8;
-        }
-        scales.copy_from_slice(&e.scales);
-        Ok(true)
     }
 }
 
