@@ -19,8 +19,14 @@ use semradiff_tools::model_io::ModelFile;
 use semradiff_tools::sim::{SimConfig, Simulator};
 use std::collections::HashMap;
 
-/// The int8 blob `semradiff export --dtype int8` writes for these weights.
+/// The int8 blob `semradiff export --dtype int8` writes for these weights
+/// (BatchNorm folded, the default).
 fn int8_blob(cfg: &ModelConfig, w: &GeneratedWeights) -> ModelFile {
+    int8_export(cfg, w, true)
+}
+
+/// The int8 blob of these weights, with or without folding BatchNorm.
+fn int8_export(cfg: &ModelConfig, w: &GeneratedWeights, fold_batch_norm: bool) -> ModelFile {
     use safetensors::tensor::{Dtype, TensorView};
     let data: Vec<(String, Vec<usize>, Vec<u8>)> = w
         .shapes()
@@ -31,7 +37,7 @@ fn int8_blob(cfg: &ModelConfig, w: &GeneratedWeights) -> ModelFile {
     let st = SafetensorsSource::from_bytes(safetensors::serialize(views, None).unwrap()).unwrap();
     let opts = ExportOptions {
         dtype: ExportDtype::Int8,
-        fold_batch_norm: true,
+        fold_batch_norm,
         stage1_prefix: "stage1.".into(),
         stage2_prefix: "stage2.".into(),
         preset: "tiny".into(),
@@ -137,4 +143,26 @@ fn int8_pipeline_runs_the_simulated_sequence_within_its_plan() {
     let agree = 100.0 * same as f64 / shared.max(1) as f64;
     println!("pipeline: {} / {} points, {shared} shared, {agree:.2} % same label", labels[0].len(), labels[1].len());
     assert!(agree >= 97.0 && shared * 10 >= labels[0].len() * 9, "agreement {agree:.2} %, shared {shared}");
+}
+
+/// One `keeps_f32` rule for the exporter and the runtime: without BatchNorm
+/// folding (an f32 blob then computes what the safetensors file computes),
+/// the int8 export holds in int8 exactly the layers the runtime quantizes at
+/// load in `Precision::Int8`, with the same codes and scales (one
+/// quantizer), so both give the same bits. With the exporter quantizing the
+/// sigma-embedding MLP that the runtime keeps f32, they did not.
+#[test]
+fn int8_blob_and_int8_at_load_give_the_same_bits() {
+    let g = model_golden();
+    let w = GeneratedWeights::for_model(&g.cfg, 7).unwrap();
+    let blob = int8_export(&g.cfg, &w, false);
+    let at_load = infer(&g, &w, Precision::Int8, &Serial);
+    let from_blob = infer(&g, &blob, Precision::Int8, &Serial);
+    assert_eq!(at_load.labels1, from_blob.labels1);
+    assert_eq!(at_load.kept, from_blob.kept);
+    assert_eq!(
+        at_load.x0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        from_blob.x0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+        "Stage II output bits"
+    );
 }

@@ -55,10 +55,14 @@ pub enum LowSpan {
     F16(Span),
 }
 
-/// Modules that stay f32 in [`Precision::Int8`], as an int8 export keeps
-/// them (tools `keeps_f32_in_int8`): the stem conv (it sees the raw inputs
-/// and Stage II's noisy `x`), the output heads, and the sigma-embedding MLP
-/// (one row per forward, nothing to gain).
+/// Modules that stay f32 in [`Precision::Int8`]; the one rule, also the
+/// int8 exporter's (tools `model_io::export`, on a tensor's module path, so
+/// an int8 blob and an f32 model run in int8 quantize the same layers): the
+/// stem conv (it sees the raw inputs and Stage II's noisy `x`), the output
+/// heads (`*_head`, they produce the logits) and the sigma-embedding MLP
+/// (`sigma_embed.mlp.{0,2}`: it conditions every Stage II block on the noise
+/// level, runs on one row per forward, so int8 saves no time, and holds
+/// `E T + T T` values, a few KiB).
 pub fn keeps_f32(module: &str) -> bool {
     module.contains("embedding.stem.conv") || module.ends_with("_head") || module.contains("sigma_embed.")
 }

@@ -23,7 +23,7 @@ use anyhow::{anyhow, bail, Result};
 use semradiff_quant::blob::BlobWriter;
 use semradiff_quant::quantize_row_symmetric;
 use semradiff_runtime::ptv3::weights::{check_weights, visit_expected, WeightSource};
-use semradiff_runtime::ptv3::{LoadOptions, Ptv3Config};
+use semradiff_runtime::ptv3::{layout, LoadOptions, Ptv3Config};
 use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
 use std::collections::BTreeMap;
 
@@ -230,12 +230,12 @@ fn is_matrix(name: &str, shape: &[usize]) -> bool {
     name.ends_with(".weight") && (shape.len() == 2 || shape.len() == 5)
 }
 
-/// The first and last layers of each network (the stem conv, which sees the
-/// raw inputs and Stage II's noisy `x`, and the output heads) stay f32 in an
-/// int8 export: they are under 1 % of the weights and carry most of the
-/// quantization error otherwise (docs/decisions.md).
-fn keeps_f32_in_int8(name: &str) -> bool {
-    name.contains("embedding.stem.conv") || name.contains("_head.")
+/// Whether the weight matrix `name` stays f32 in an int8 export: the
+/// runtime's rule for `Precision::Int8` ([`layout::keeps_f32`] of the
+/// tensor's module: the stem conv, the heads, the sigma-embedding MLP), so
+/// an int8 blob and an f32 model run in int8 hold the same layers in int8.
+fn keeps_f32(name: &str) -> bool {
+    layout::keeps_f32(name.strip_suffix(".weight").unwrap_or(name))
 }
 
 /// Exports `src` (configuration `cfg`) to a blob.
@@ -275,7 +275,7 @@ pub fn export(src: &SafetensorsSource, cfg: &ModelConfig, opts: &ExportOptions) 
                 w.add_f16_bits(name, shape, &bits).map_err(|e| anyhow!("{name}: {e}"))?;
                 ("f16", 2 * v.len(), err)
             }
-            ExportDtype::Int8 if is_matrix(name, shape) && !keeps_f32_in_int8(name) => {
+            ExportDtype::Int8 if is_matrix(name, shape) && !keeps_f32(name) => {
                 let rows = shape[0];
                 let per = v.len() / rows;
                 let mut q = vec![0i8; v.len()];
@@ -312,6 +312,28 @@ pub fn export(src: &SafetensorsSource, cfg: &ModelConfig, opts: &ExportOptions) 
 mod tests {
     use super::*;
     use semradiff_runtime::nn::norm::BN_EPS;
+
+    /// The exporter keeps exactly the modules the runtime keeps f32 in
+    /// `Precision::Int8`: the stem conv, the heads and the sigma MLP.
+    #[test]
+    fn int8_export_keeps_the_runtimes_f32_modules() {
+        for name in [
+            "stage1.backbone.embedding.stem.conv.weight",
+            "stage1.sem_head.weight",
+            "stage2.out_head.weight",
+            "stage2.sigma_embed.mlp.0.weight",
+            "stage2.sigma_embed.mlp.2.weight",
+        ] {
+            assert!(keeps_f32(name), "{name} stays f32");
+        }
+        for name in [
+            "stage2.backbone.enc.enc0.block0.attn.qkv.weight",
+            "stage2.backbone.enc.enc0.block0.emb_proj.weight",
+            "stage1.backbone.enc.enc1.down.proj.weight",
+        ] {
+            assert!(!keeps_f32(name), "{name} is int8");
+        }
+    }
 
     #[test]
     fn spconv1_layout_is_transposed() {
