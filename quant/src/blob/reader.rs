@@ -198,7 +198,8 @@ impl<'a> Blob<'a> {
 
     /// Where this view lies in the bytes it was parsed from (no lifetime), so
     /// that an owner of those bytes can hand out the view again without
-    /// re-validating them ([`BlobIndex::view`]).
+    /// re-validating them ([`BlobIndex::view`]; `OwnedBlob`, std).
+    #[cfg(feature = "std")]
     pub(crate) fn index(&self) -> BlobIndex {
         let base = self.bytes.as_ptr() as usize;
         BlobIndex {
@@ -322,6 +323,7 @@ impl<'a> Blob<'a> {
 }
 
 /// A validated blob's layout as byte offsets ([`Blob::index`]).
+#[cfg(feature = "std")]
 #[derive(Clone, Copy, Debug)]
 pub(crate) struct BlobIndex {
     header_end: usize,
@@ -331,6 +333,7 @@ pub(crate) struct BlobIndex {
     payload: usize,
 }
 
+#[cfg(feature = "std")]
 impl BlobIndex {
     /// The view over `bytes`, which must be the bytes [`Blob::parse`]
     /// validated when this index was taken (an owner that never changes

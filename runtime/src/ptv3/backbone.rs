@@ -1,8 +1,9 @@
 //! The PTv3 backbone: exact arena plan, checkpoint loading, forward pass.
 //!
-//! Everything is carved in [`Backbone::new`] from the caller's arena in the
-//! order [`Backbone::plan`] counts it, so `plan(cfg, limits).bytes()` equals
-//! the arena's high-water mark exactly; [`Backbone::forward`] never carves
+//! Every buffer is listed once (`work::Work::carve`, the weight regions in
+//! `work::weights_plan`): [`Backbone::new`] runs the list on the caller's
+//! arena and [`Backbone::plan`] on a counting `carve::Carver`, so
+//! `plan(cfg, limits).bytes()` equals the arena's high-water mark exactly; [`Backbone::forward`] never carves
 //! and never allocates. Per level `s` the plan holds `caps[s]` points
 //! ([`Limits::level_capacities`]).
 //!
@@ -17,24 +18,24 @@
 //! see `layout::keeps_f32` for what stays f32). The plan counts both regions
 //! and the i8 scratch exactly; f32 results do not depend on the int8 code.
 
-use super::block::{self, Ctx};
-use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
-use super::layout::{self, Layout, LowSpan, ModelW};
+use super::block::{self, BlockIo, Ctx};
+use super::carve::Carver;
+use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config};
+use super::layout::{self, Layout, ModelW};
 use super::timing::{Op, OpTimes, Timer};
+use super::views::{bn, conv_weights, linear};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
+use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Level, Work};
 use crate::arena::{Arena, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
-use crate::kernels::{gemm_scratch_len, PackedI8, PackedMatrix};
 use crate::kernels::{Executor, PerWorker, SharedMut};
 use crate::nn::activation::gelu_inplace;
-use crate::nn::linear::{gemm_any, par_rows, Linear, Weights, ROWS};
+use crate::nn::linear::{gemm_any, par_rows, ROWS};
 use crate::nn::norm::batch_norm_inplace;
 use crate::nn::pooling::{self, Bn, LevelCodes, PooledLevel, Unpool};
-use crate::sparse::coord_table::CoordTable;
-use crate::sparse::kernel_map::{lex_sort, KernelMap, LexNeighbors};
+use crate::sparse::kernel_map::{lex_sort, LexNeighbors};
 use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
-use crate::sparse::subm_conv::{self, ConvData, ConvWeights};
-use heapless::Vec;
+use crate::sparse::subm_conv;
 
 /// A voxel coordinate the backbone accepts (`[u32; 3]`, or `[i32; 3]` with
 /// negative values rejected).
@@ -87,121 +88,13 @@ pub struct Tap<'t> {
     pub channels: usize,
 }
 
-/// Everything the plan and the constructor size from `(cfg, limits)`.
-struct Sizes {
-    caps: Vec<usize, MAX_STAGES>,
-    orders: usize,
-    threads: usize,
-    layout: Layout,
-    work: usize,
-    y: usize,
-    fs: usize,
-    us: usize,
-    /// Per-worker i8 scratch bytes (int8 GEMMs; 0 in f32).
-    is: usize,
-    /// The cpe convolutions' quantized input (int8: `work` bytes and the
-    /// largest level's row count of scales; 0 in f32).
-    cq: usize,
-    cqs: usize,
-    /// Sigma-embedding floats: sinusoid (E), hidden (T), emb (T), SiLU(emb)
-    /// (T), one block's projection (max C).
-    emb: usize,
-}
-
-fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
-    cfg.validate()?;
-    // Points are indexed by u32 everywhere (orders, kernel maps).
-    if limits.max_points == 0 || limits.max_points > u32::MAX as usize {
-        return Err(Error::BadConfig { field: "max_points", reason: "must be 1..=2^32 - 1" });
-    }
-    if limits.threads == 0 || limits.threads > MAX_THREADS {
-        return Err(Error::BadConfig { field: "threads", reason: "must be 1..=MAX_THREADS" });
-    }
-    // With the configuration's bounds (MAX_CHANNELS, MAX_PATCH) every size
-    // product below fits a 64-bit usize; a 32-bit target checks the largest
-    // ones first (points x widest row, widest conv, patch scratch per worker).
-    if usize::BITS < 64 {
-        let widest = cfg.widest() as u128;
-        let patch = cfg.enc_patch_size.iter().chain(cfg.dec_patch_size.iter()).copied().max().unwrap_or(1) as u128;
-        let envelope = [
-            limits.max_points as u128 * widest * 64,
-            125 * widest * widest * 8,
-            (patch * (patch + 16 * widest) * 16 + 125 * widest * 16) * limits.threads as u128,
-        ];
-        if envelope.iter().any(|&b| b > usize::MAX as u128) {
-            return Err(Error::CapacityExceeded { what: "plan sizes (points x channels)", capacity: usize::MAX });
-        }
-    }
-    let mut layout = Layout::new(limits.precision);
-    layout::visit(cfg, &mut layout)?;
-    if layout.cursor > u32::MAX as usize || layout.i8_cursor > u32::MAX as usize {
-        return Err(Error::CapacityExceeded { what: "weights", capacity: u32::MAX as usize });
-    }
-    let int8 = limits.precision.int8_weights();
-    let int8_core = limits.precision == Precision::Int8Attention;
-    // i8 scratch: the int8 GEMM's quantized row block for the longest
-    // reduction of any int8 layer (block convs, linears, qkv, pooling).
-    let mut is = 0usize;
-    let mut need_i8 = |len: usize| {
-        if int8 {
-            is = is.max(len);
-        }
-    };
-    let caps = limits.level_capacities(cfg);
-    let s_count = cfg.stages();
-    let last = s_count - 1;
-    let mut work = 0;
-    let mut y = layout.staging;
-    let mut fs = subm_conv::scratch_f32(5, cfg.in_channels, cfg.enc_channels[0]);
-    let mut blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
-        *y = (*y).max(cap * c);
-        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap), int8, int8_core));
-        need_i8(block::scratch_i8_len(c, h, cfg.hidden(c), cfg.emb_channels, p.min(cap), int8_core));
-    };
-    for s in 0..s_count {
-        work = work.max(caps[s] * cfg.enc_channels[s]);
-        blocks(&mut fs, &mut y, caps[s], cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s]);
-    }
-    for s in 0..last {
-        let d = cfg.dec_channels[s];
-        work = work.max(caps[s] * d);
-        y = y.max(caps[s + 1] * d);
-        blocks(&mut fs, &mut y, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
-    }
-    for s in 1..s_count {
-        fs = fs.max(pooling::pool_scratch_len(cfg.enc_channels[s - 1], cfg.enc_channels[s]));
-        need_i8(pooling::pool_scratch_i8_len(cfg.enc_channels[s - 1]));
-    }
-    for s in 0..last {
-        fs = fs.max(pooling::unpool_scratch_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
-        need_i8(pooling::unpool_scratch_i8_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
-    }
-    let c0 = cfg.out_channels();
-    for h in &cfg.heads {
-        fs = fs.max(subm_conv::scratch_f32(3, c0, h.channels));
-    }
-    let mut emb = 0;
-    if cfg.emb_channels > 0 {
-        let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
-        let cmax = cfg.enc_channels.iter().chain(cfg.dec_channels.iter()).copied().max().unwrap_or(0);
-        emb = e + 3 * t + cmax;
-        fs = fs.max(gemm_scratch_len(e.max(t)));
-    }
-    let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
-    let (cq, cqs) = if int8 { (work, caps.iter().copied().max().unwrap_or(0)) } else { (0, 0) };
-    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, is, cq, cqs, emb })
-}
-
-/// One resolution level's buffers.
-struct Level<'a> {
-    coords: &'a mut [[u32; 3]],
-    /// Argsort of order `k` at `orders[k cap ..]`.
-    orders: &'a mut [u32],
-    kmap: KernelMap<'a>,
-    /// Cluster (in the next level) of each point; empty for the last level.
-    cluster_of: &'a mut [u32],
-    cap: usize,
-    n: usize,
+/// A forward's input: `grid_coord` (N distinct voxels), `feat` (N x
+/// in_channels) and Stage II's `c_noise` (`Some` exactly with a sigma
+/// embedding).
+struct Input<'i, C> {
+    grid_coord: &'i [C],
+    feat: &'i [f32],
+    c_noise: Option<f32>,
 }
 
 /// The error of a backbone whose working buffers are lent to its pair.
@@ -222,188 +115,28 @@ pub struct Backbone<'a> {
     ready: usize,
 }
 
-/// The working buffers of a forward pass (everything but the weights): level
-/// structure, features, scratch. Two backbones that never run at the same
-/// time can share one ([`Backbone::new_pair`], [`Backbone::swap_work`]).
-struct Work<'a> {
-    levels: Vec<Level<'a>, MAX_STAGES>,
-    skip: Vec<&'a mut [f32], MAX_STAGES>,
-    work_a: &'a mut [f32],
-    work_b: &'a mut [f32],
-    y: &'a mut [f32],
-    codes: [&'a mut [u64]; 2],
-    keys: &'a mut [Keyed],
-    keys_tmp: &'a mut [Keyed],
-    starts: &'a mut [u32],
-    table: CoordTable<'a>,
-    lex_keys: &'a mut [u64],
-    lex: &'a mut [u32],
-    fscratch: &'a mut [f32],
-    uscratch: &'a mut [u32],
-    iscratch: &'a mut [i8],
-    emb: &'a mut [f32],
-    /// A cpe convolution's input rows quantized once (int8) and their scales.
-    conv_q: &'a mut [i8],
-    conv_qs: &'a mut [f32],
-}
-
-impl<'a> Work<'a> {
-    /// No buffers (a backbone whose working memory is lent out).
-    fn empty() -> Self {
-        Work {
-            levels: Vec::new(),
-            skip: Vec::new(),
-            work_a: &mut [],
-            work_b: &mut [],
-            y: &mut [],
-            codes: [&mut [], &mut []],
-            keys: &mut [],
-            keys_tmp: &mut [],
-            starts: &mut [],
-            table: CoordTable::empty(),
-            lex_keys: &mut [],
-            lex: &mut [],
-            fscratch: &mut [],
-            uscratch: &mut [],
-            iscratch: &mut [],
-            conv_q: &mut [],
-            conv_qs: &mut [],
-            emb: &mut [],
-        }
-    }
-
-    /// Carves the buffers for `z` in [`work_plan`]'s order.
-    fn carve(cfg: &Ptv3Config, z: &Sizes, arena: &mut Arena<'a>) -> Result<Self> {
-        let s_count = cfg.stages();
-        let mc = z.caps[0];
-        let k = z.orders;
-        let mut levels: Vec<Level<'a>, MAX_STAGES> = Vec::new();
-        for (s, &cap) in z.caps.iter().enumerate() {
-            let coords = arena.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
-            let orders = arena.alloc::<u32>("ptv3.level.orders", k * cap)?;
-            let kmap = KernelMap::new(cap, 3, arena)?;
-            let cluster_of = arena.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
-            let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
-        }
-        let codes = [arena.alloc::<u64>("ptv3.codes", k * mc)?, arena.alloc::<u64>("ptv3.codes", k * mc)?];
-        let keys = arena.alloc::<Keyed>("ptv3.sort", mc)?;
-        let keys_tmp = arena.alloc::<Keyed>("ptv3.sort", mc)?;
-        let starts = arena.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
-        let table = CoordTable::new(mc, arena)?;
-        let lex_keys = arena.alloc::<u64>("ptv3.lex_keys", mc)?;
-        let lex = arena.alloc::<u32>("ptv3.lex", mc)?;
-        let mut skip: Vec<&'a mut [f32], MAX_STAGES> = Vec::new();
-        for s in 0..s_count - 1 {
-            let _ = skip.push(arena.alloc::<f32>("ptv3.skip", z.caps[s] * cfg.enc_channels[s])?);
-        }
-        let work_a = arena.alloc::<f32>("ptv3.work", z.work)?;
-        let work_b = arena.alloc::<f32>("ptv3.work", z.work)?;
-        let y = arena.alloc::<f32>("ptv3.y", z.y)?;
-        let emb = arena.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
-        let conv_q = arena.alloc::<i8>("ptv3.conv_q", z.cq)?;
-        let conv_qs = arena.alloc::<f32>("ptv3.conv_q_scales", z.cqs)?;
-        let fscratch = arena.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
-        let uscratch = arena.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
-        let iscratch = arena.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        Ok(Work {
-            levels,
-            skip,
-            work_a,
-            work_b,
-            y,
-            codes,
-            keys,
-            keys_tmp,
-            starts,
-            table,
-            lex_keys,
-            lex,
-            fscratch,
-            uscratch,
-            iscratch,
-            emb,
-            conv_q,
-            conv_qs,
-        })
-    }
+/// Where one backbone's weights go while loading: its f32 region, its
+/// byte region (int8 codes or f16 halves) and the staging area of raw
+/// tensors (the working buffer `y`, sized for it).
+struct LoadTarget<'t> {
+    weights: &'t mut [f32],
+    weights_i8: &'t mut [i8],
+    staging: &'t mut [f32],
 }
 
 /// Checks nothing (the caller ran `check_weights`); packs every tensor of
-/// `cfg` from `src` into `weights` / `weights_i8`, staging raw tensors in
-/// `staging`; writes the layer table into `out`.
-#[allow(clippy::too_many_arguments)]
+/// `cfg` from `src` into `to`; writes the layer table into `out`.
 fn load(
     cfg: &Ptv3Config,
     limits: &Limits,
     src: &dyn WeightSource,
     opts: LoadOptions<'_>,
-    weights: &mut [f32],
-    weights_i8: &mut [i8],
-    staging: &mut [f32],
+    to: LoadTarget<'_>,
     out: &mut ModelW,
 ) -> Result<()> {
+    let LoadTarget { weights, weights_i8, staging } = to;
     let mut sink = LoadSink { src, opts, weights, weights_i8, staging, layout: Layout::new(limits.precision) };
     layout::walk_into(cfg, &mut sink, Some(out))
-}
-
-/// Bytes of [`Work::carve`] by part: (structure, features, scratch).
-fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> (usize, usize, usize) {
-    let s_count = cfg.stages();
-    let mc = z.caps[0];
-    let k = z.orders;
-    let mut st = Plan::new();
-    for (s, &cap) in z.caps.iter().enumerate() {
-        st.add::<[u32; 3]>(cap).add::<u32>(k * cap).add_plan(KernelMap::plan(cap, 3));
-        st.add::<u32>(if s + 1 < s_count { cap } else { 0 });
-    }
-    st.add::<u64>(k * mc).add::<u64>(k * mc).add::<Keyed>(mc).add::<Keyed>(mc).add::<u32>(mc + 1);
-    st.add_plan(CoordTable::plan(mc));
-    st.add::<u64>(mc).add::<u32>(mc);
-    let mut fe = Plan::new();
-    for s in 0..s_count - 1 {
-        fe.add::<f32>(z.caps[s] * cfg.enc_channels[s]);
-    }
-    fe.add::<f32>(z.work).add::<f32>(z.work).add::<f32>(z.y).add::<f32>(z.emb);
-    fe.add::<i8>(z.cq).add::<f32>(z.cqs);
-    let mut sc = Plan::new();
-    sc.add::<f32>(z.fs * z.threads).add::<u32>(z.us * z.threads).add::<i8>(z.is * z.threads);
-    (st.bytes(), fe.bytes(), sc.bytes())
-}
-
-/// Arena name of the byte region of packed int8 / f16 matrices.
-fn byte_region(p: Precision) -> &'static str {
-    match p {
-        Precision::F16 => "ptv3.weights_f16",
-        Precision::F32 | Precision::Int8 | Precision::Int8Attention => "ptv3.weights_i8",
-    }
-}
-
-/// Bytes of the two weight regions of `z` and of the layer table.
-fn weights_plan(z: &Sizes) -> usize {
-    let mut w = Plan::new();
-    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor).add::<ModelW>(1);
-    w.bytes()
-}
-
-/// Working-buffer sizes that serve both `a` and `b` (each buffer the larger
-/// of the two; the weight layout stays `a`'s). The two configurations must
-/// have the same levels (capacities, orders, encoder widths).
-fn union_sizes(mut a: Sizes, b: &Sizes, ca: &Ptv3Config, cb: &Ptv3Config) -> Result<Sizes> {
-    if a.caps != b.caps || a.orders != b.orders || ca.enc_channels != cb.enc_channels {
-        return Err(Error::BadConfig {
-            field: "backbone pair",
-            reason: "the two modules differ in levels, orders or encoder channels",
-        });
-    }
-    a.work = a.work.max(b.work);
-    a.y = a.y.max(b.y);
-    a.fs = a.fs.max(b.fs);
-    a.us = a.us.max(b.us);
-    a.is = a.is.max(b.is);
-    a.cq = a.cq.max(b.cq);
-    a.cqs = a.cqs.max(b.cqs);
-    a.emb = a.emb.max(b.emb);
-    Ok(a)
 }
 
 impl core::fmt::Debug for Backbone<'_> {
@@ -444,7 +177,7 @@ impl<'a> Backbone<'a> {
     /// Arena bytes of a backbone for `cfg` and `limits`, by purpose.
     pub fn plan_breakdown(cfg: &Ptv3Config, limits: &Limits) -> Result<PlanBreakdown> {
         let z = sizes(cfg, limits)?;
-        let (structure, features, scratch) = work_plan(cfg, &z);
+        let (structure, features, scratch) = work_plan(cfg, &z)?;
         Ok(PlanBreakdown { weights: weights_plan(&z), structure, features, scratch })
     }
 
@@ -455,7 +188,7 @@ impl<'a> Backbone<'a> {
         let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
         let wb = weights_plan(&zb);
         let u = union_sizes(za, &zb, a, b)?;
-        let (structure, features, scratch) = work_plan(a, &u);
+        let (structure, features, scratch) = work_plan(a, &u)?;
         Ok([
             PlanBreakdown { weights: weights_plan(&u), structure, features, scratch },
             PlanBreakdown { weights: wb, structure: 0, features: 0, scratch: 0 },
@@ -493,10 +226,11 @@ impl<'a> Backbone<'a> {
         }
         let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
         let weights_i8 = arena.alloc::<i8>(byte_region(limits.precision), z.layout.i8_cursor)?;
-        let work = Work::carve(cfg, &z, arena)?;
+        let work = Work::carve(cfg, &z, &mut Carver::arena(arena))?;
         // The `y` buffer doubles as the staging area of raw tensors.
         let model = arena.place("ptv3.layers", ModelW::default())?;
-        load(cfg, limits, src, opts, &mut *weights, &mut *weights_i8, &mut *work.y, model)?;
+        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.y };
+        load(cfg, limits, src, opts, to, model)?;
         let model: &'a ModelW = model;
         let weights: &'a [f32] = weights;
         let weights_i8: &'a [i8] = weights_i8;
@@ -528,14 +262,16 @@ impl<'a> Backbone<'a> {
         let u = union_sizes(za, &zb, a, b)?;
         let wa = arena.alloc::<f32>("ptv3.weights", u.layout.cursor)?;
         let wa_i8 = arena.alloc::<i8>(byte_region(limits.precision), u.layout.i8_cursor)?;
-        let work = Work::carve(a, &u, arena)?;
+        let work = Work::carve(a, &u, &mut Carver::arena(arena))?;
         let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
         let wb_i8 = arena.alloc::<i8>(byte_region(limits.precision), b_i8_cursor)?;
         // Both loads stage raw tensors in the shared `y` (sized for both).
         let model_a = arena.place("ptv3.layers", ModelW::default())?;
-        load(a, limits, src, opts_a, &mut *wa, &mut *wa_i8, &mut *work.y, model_a)?;
+        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.y };
+        load(a, limits, src, opts_a, to, model_a)?;
         let model_b = arena.place("ptv3.layers", ModelW::default())?;
-        load(b, limits, src, opts_b, &mut *wb, &mut *wb_i8, &mut *work.y, model_b)?;
+        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.y };
+        load(b, limits, src, opts_b, to, model_b)?;
         let (model_a, model_b): (&'a ModelW, &'a ModelW) = (model_a, model_b);
         let first = Backbone {
             cfg: a.clone(),
@@ -599,7 +335,7 @@ impl<'a> Backbone<'a> {
         exec: &dyn Executor,
         tap: &mut dyn FnMut(&Tap<'_>),
     ) -> Result<()> {
-        self.forward_full(grid_coord, feat, None, out, exec, tap, None).map(|_| ())
+        self.forward_full(Input { grid_coord, feat, c_noise: None }, out, exec, tap, None).map(|_| ())
     }
 
     /// [`Backbone::forward`] of a Stage II module: every block adds the
@@ -614,7 +350,7 @@ impl<'a> Backbone<'a> {
         out: &mut [f32],
         exec: &dyn Executor,
     ) -> Result<()> {
-        self.forward_full(grid_coord, feat, c_noise, out, exec, &mut |_| {}, None).map(|_| ())
+        self.forward_full(Input { grid_coord, feat, c_noise }, out, exec, &mut |_| {}, None).map(|_| ())
     }
 
     /// [`Backbone::forward_noise`] calling `tap` after every stage.
@@ -627,7 +363,7 @@ impl<'a> Backbone<'a> {
         exec: &dyn Executor,
         tap: &mut dyn FnMut(&Tap<'_>),
     ) -> Result<()> {
-        self.forward_full(grid_coord, feat, c_noise, out, exec, tap, None).map(|_| ())
+        self.forward_full(Input { grid_coord, feat, c_noise }, out, exec, tap, None).map(|_| ())
     }
 
     /// Applies head `kind` (a SubMConv3d k3 on the voxels of the last
@@ -672,20 +408,20 @@ impl<'a> Backbone<'a> {
         exec: &dyn Executor,
         clock: fn() -> u64,
     ) -> Result<OpTimes> {
-        self.forward_full(grid_coord, feat, None, out, exec, &mut |_| {}, Some(clock))
+        self.forward_full(Input { grid_coord, feat, c_noise: None }, out, exec, &mut |_| {}, Some(clock))
     }
 
-    #[allow(clippy::too_many_arguments)]
+    /// Every public forward: checks `input`, stores the level-0
+    /// coordinates, computes the sigma embedding and runs the network.
     fn forward_full<C: GridCoord>(
         &mut self,
-        grid_coord: &[C],
-        feat: &[f32],
-        c_noise: Option<f32>,
+        input: Input<'_, C>,
         out: &mut [f32],
         exec: &dyn Executor,
         tap: &mut dyn FnMut(&Tap<'_>),
         clock: Option<fn() -> u64>,
     ) -> Result<OpTimes> {
+        let Input { grid_coord, feat, c_noise } = input;
         let n = grid_coord.len();
         let cfg = &self.cfg;
         let (cin, cout) = (cfg.in_channels, cfg.out_channels());
@@ -750,53 +486,24 @@ impl<'a> Backbone<'a> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-/// Sorts `k` orders of `n` codes (`codes[k mc ..]`) into `orders[k cap ..]`.
-fn sort_orders(
-    codes: &[u64],
-    mc: usize,
-    k: usize,
+/// The serialization codes of one level: order `o`'s `n` codes at
+/// `codes[o stride ..]`, `bits` significant bits each.
+struct LevelCodesOf<'c> {
+    codes: &'c [u64],
+    stride: usize,
+    orders: usize,
     n: usize,
     bits: u32,
-    lv: &mut Level<'_>,
-    keys: &mut [Keyed],
-    tmp: &mut [Keyed],
-) -> Result<()> {
-    for o in 0..k {
-        sort_by_code(&codes[o * mc..o * mc + n], bits, keys, tmp, &mut lv.orders[o * lv.cap..o * lv.cap + n])?;
+}
+
+/// Sorts every order's codes of `c` into `lv.orders[o cap ..]` (`keys`,
+/// `tmp`: the sort's two key buffers).
+fn sort_orders(c: &LevelCodesOf<'_>, lv: &mut Level<'_>, keys: &mut [Keyed], tmp: &mut [Keyed]) -> Result<()> {
+    for o in 0..c.orders {
+        let codes = &c.codes[o * c.stride..o * c.stride + c.n];
+        sort_by_code(codes, c.bits, keys, tmp, &mut lv.orders[o * lv.cap..o * lv.cap + c.n])?;
     }
     Ok(())
-}
-
-fn bn<'w>(w: &'w [f32], n: &layout::NormW) -> Bn<'w> {
-    Bn { scale: n.a.of(w), shift: n.b.of(w) }
-}
-
-/// An f16 span of the byte region as halves (spans start 64-byte aligned
-/// and hold whole halves; anything else gives an empty slice, which the
-/// kernels' length checks then report).
-pub(crate) fn halves<'w>(wi: &'w [i8], h: &layout::Span) -> &'w [half::f16] {
-    bytemuck::try_cast_slice(h.of(wi)).unwrap_or(&[])
-}
-
-/// The weights of layer `l` (f32 region `w`, byte region `wi`: int8 or f16).
-pub(crate) fn linear<'w>(w: &'w [f32], wi: &'w [i8], l: &layout::LinW) -> Linear<'w> {
-    let m = match l.q {
-        Some(LowSpan::I8(q)) => Weights::I8(PackedI8 { data: q.of(wi), scales: l.w.of(w), n: l.out, k: l.inp }),
-        Some(LowSpan::F16(h)) => Weights::F16(PackedMatrix { data: halves(wi, &h), n: l.out, k: l.inp }),
-        None => Weights::F32(PackedMatrix { data: l.w.of(w), n: l.out, k: l.inp }),
-    };
-    Linear { w: m, bias: l.b.map(|b| b.of(w)) }
-}
-
-/// The weights of conv `c`.
-pub(crate) fn conv_weights<'w>(w: &'w [f32], wi: &'w [i8], c: &layout::ConvW) -> ConvWeights<'w> {
-    let packed = match c.q {
-        Some(LowSpan::I8(q)) => ConvData::I8 { q: q.of(wi), scales: c.w.of(w) },
-        Some(LowSpan::F16(h)) => ConvData::F16(halves(wi, &h)),
-        None => ConvData::F32(c.w.of(w)),
-    };
-    ConvWeights { packed, bias: c.b.map(|b| b.of(w)), k: c.k, cin: c.cin, cout: c.cout }
 }
 
 /// Rows of `x` (`c` wide): BN then GELU, in parallel.
@@ -821,7 +528,7 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let (sin, rest) = bb.work.emb.split_at_mut(e);
     let (hidden, rest) = rest.split_at_mut(t);
     let (emb, rest) = rest.split_at_mut(t);
-    crate::semradiff::sigma_embed::sinusoidal(c_noise, sin)?;
+    super::sigma_embed::sinusoidal(c_noise, sin)?;
     let m0 = linear(w, wi, &l0);
     gemm_any(1, sin, e, &m0.w, hidden, t, m0.bias, false, scratch, iscratch)?;
     crate::nn::activation::silu_inplace(hidden);
@@ -833,12 +540,11 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     Ok(())
 }
 
-/// `emb_proj(SiLU(emb))` of block `b` into the tail of `emb` (None without one).
-#[allow(clippy::too_many_arguments)]
+/// `emb_proj(SiLU(emb))` of block `b` into the tail of `emb` (None without
+/// one); the weights are `ctx`'s regions.
 fn block_embedding<'e>(
+    ctx: &Ctx<'_>,
     cfg: &Ptv3Config,
-    w: &[f32],
-    wi: &[i8],
     b: &layout::BlockW,
     emb: &'e mut [f32],
     scratch: &mut [f32],
@@ -848,7 +554,7 @@ fn block_embedding<'e>(
     let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
     let (head, tail) = emb.split_at_mut(e + 3 * t);
     let silu = &head[e + 2 * t..];
-    let l = linear(w, wi, &p);
+    let l = linear(ctx.w, ctx.wi, &p);
     let out = &mut tail[..p.out];
     gemm_any(1, silu, t, &l.w, out, p.out, l.bias, false, scratch, iscratch)?;
     Ok(Some(&*out))
@@ -922,7 +628,8 @@ fn run(
             }
         });
     }
-    sort_orders(codes[0], mc, k, n0, 3 * depth, &mut levels[0], keys, keys_tmp)?;
+    let level0 = LevelCodesOf { codes: codes[0], stride: mc, orders: k, n: n0, bits: 3 * depth };
+    sort_orders(&level0, &mut levels[0], keys, keys_tmp)?;
     timer.lap(Op::Structure);
 
     // Embedding.
@@ -968,7 +675,8 @@ fn run(
             let m = pooling::pool_structure(&fine, p, &mut pooled)?;
             depth -= p;
             lv.n = m;
-            sort_orders(dst_codes, mc, k, m, 3 * depth, lv, keys, keys_tmp)?;
+            let pooled_codes = LevelCodesOf { codes: dst_codes, stride: mc, orders: k, n: m, bits: 3 * depth };
+            sort_orders(&pooled_codes, lv, keys, keys_tmp)?;
             timer.lap(Op::Structure);
             let down = model.down[s].ok_or(Error::BadConfig { field: "stride", reason: "missing pooling" })?;
             let (xs_prev, xs_rest) = skip.split_at_mut(s);
@@ -1002,9 +710,20 @@ fn run(
         for b in &model.blocks[b0..b1] {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
-            let cq = (&mut conv_q[..], &mut conv_qs[..]);
-            block::run(&ctx, b, x, y, work_b, false, e, n, &lv.kmap, order, cq, timer)?;
+            let e = block_embedding(&ctx, cfg, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
+            let conv_q = (&mut conv_q[..], &mut conv_qs[..]);
+            let io = BlockIo {
+                x: &mut *x,
+                y: &mut y[..],
+                h: &mut *work_b,
+                conv_from_h: false,
+                emb: e,
+                n,
+                nb: &lv.kmap,
+                order,
+                conv_q,
+            };
+            block::run(&ctx, b, io, timer)?;
         }
         tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
     }
@@ -1043,9 +762,21 @@ fn run(
         for (i, b) in model.blocks[b0..b1].iter().enumerate() {
             let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
             // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(cfg, w, wi, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
-            let cq = (&mut conv_q[..], &mut conv_qs[..]);
-            block::run(&ctx, b, work_b, y, work_a, keep && i == 0, e, n, &lv.kmap, order, cq, timer)?;
+            let e = block_embedding(&ctx, cfg, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
+            let conv_q = (&mut conv_q[..], &mut conv_qs[..]);
+            let conv_from_h = keep && i == 0;
+            let io = BlockIo {
+                x: &mut *work_b,
+                y: &mut y[..],
+                h: &mut *work_a,
+                conv_from_h,
+                emb: e,
+                n,
+                nb: &lv.kmap,
+                order,
+                conv_q,
+            };
+            block::run(&ctx, b, io, timer)?;
         }
         tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &work_b[..n * d], channels: d });
         core::mem::swap(&mut work_a, &mut work_b);

@@ -82,28 +82,35 @@ fn add_to_rows(rows: &mut [f32], e: &[f32]) {
     }
 }
 
-/// Runs block `b` on `x` (`n x C`). With `conv_from_h` the cpe convolution
-/// reads `h` instead of `x` (Pointcept's first decoder block); `order` is the
-/// argsort of the block's serialization order. `emb` (C values, Stage II's
-/// `emb_proj(SiLU(emb))`) is first added to every row of `x` and of the
-/// convolution's input (docs/model-format.md). `conv_q` holds the int8 cpe
-/// convolution's input quantized once per row (`n x C` bytes, `n` scales;
-/// unused in f32).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn run(
-    ctx: &Ctx<'_>,
-    b: &BlockW,
-    x: &mut [f32],
-    y: &mut [f32],
-    h: &mut [f32],
-    conv_from_h: bool,
-    emb: Option<&[f32]>,
-    n: usize,
-    nb: &dyn Neighbors,
-    order: &[u32],
-    conv_q: (&mut [i8], &mut [f32]),
-    timer: &mut Timer,
-) -> Result<()> {
+/// One block's inputs and buffers for [`run`] (C = the block's channels).
+pub(crate) struct BlockIo<'b> {
+    /// Features `n x C`, updated in place.
+    pub x: &'b mut [f32],
+    /// The conv and attention outputs (`n x C`).
+    pub y: &'b mut [f32],
+    /// The LayerNorm-ed attention input (`n x C`); on entry the conv input
+    /// when `conv_from_h`.
+    pub h: &'b mut [f32],
+    /// The cpe convolution reads `h` instead of `x` (Pointcept's first
+    /// decoder block).
+    pub conv_from_h: bool,
+    /// Stage II's `emb_proj(SiLU(emb))` (C values), first added to every row
+    /// of `x` and of the convolution's input (docs/model-format.md).
+    pub emb: Option<&'b [f32]>,
+    /// Points.
+    pub n: usize,
+    /// The level's neighbours (kernel map).
+    pub nb: &'b dyn Neighbors,
+    /// Argsort of the block's serialization order (`n`).
+    pub order: &'b [u32],
+    /// The int8 cpe convolution's input quantized once per row (`n x C`
+    /// bytes, `n` scales; unused in f32).
+    pub conv_q: (&'b mut [i8], &'b mut [f32]),
+}
+
+/// Runs block `b` on `io.x` (see [`BlockIo`] for the buffers).
+pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer) -> Result<()> {
+    let BlockIo { x, y, h, conv_from_h, emb, n, nb, order, conv_q } = io;
     let (w, wi) = (ctx.w, ctx.wi);
     let c = b.channels;
     let (x, y, h) = (&mut x[..n * c], &mut y[..n * c], &mut h[..n * c]);
@@ -114,12 +121,12 @@ pub(crate) fn run(
         }
     }
     // 1. Conditional positional encoding.
-    let conv = super::backbone::conv_weights(w, wi, &b.cpe_conv);
+    let conv = super::views::conv_weights(w, wi, &b.cpe_conv);
     let conv_in: &[f32] = if conv_from_h { h } else { x };
     let (cq, cqs) = conv_q;
     subm_conv::subm_conv_prequantized(conv_in, cq, cqs, nb, &conv, y, ctx.exec, ctx.fs, ctx.is, ctx.us)?;
     timer.lap(Op::Conv);
-    let cpe = super::backbone::linear(w, wi, &b.cpe_lin);
+    let cpe = super::views::linear(w, wi, &b.cpe_lin);
     let (lnw, lnb) = (b.cpe_ln.a.of(w), b.cpe_ln.b.of(w));
     {
         let xs = SharedMut::new(x);
@@ -143,7 +150,7 @@ pub(crate) fn run(
     let (n1w, n1b) = (b.norm1.a.of(w), b.norm1.b.of(w));
     let qkv = match b.qkv.q {
         Some(LowSpan::I8(q)) => QkvData::I8 { q: q.of(wi), scales: b.qkv.w.of(w) },
-        Some(LowSpan::F16(h)) => QkvData::F16(super::backbone::halves(wi, &h)),
+        Some(LowSpan::F16(h)) => QkvData::F16(super::views::halves(wi, &h)),
         None => QkvData::F32(b.qkv.w.of(w)),
     };
     let core = if ctx.int8_core { Core::Int8 } else { Core::F32 };
@@ -151,7 +158,7 @@ pub(crate) fn run(
         AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale, core };
     let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };
     attention::attention(ctx.exec, x, n, norm, order, b.patch, &aw, y, ctx.fs, ctx.is)?;
-    let proj = super::backbone::linear(w, wi, &b.proj);
+    let proj = super::views::linear(w, wi, &b.proj);
     {
         let xs = SharedMut::new(&mut *x);
         let y: &[f32] = y;
@@ -170,8 +177,8 @@ pub(crate) fn run(
     timer.lap(Op::Attention);
     // 3. MLP.
     let (n2w, n2b) = (b.norm2.a.of(w), b.norm2.b.of(w));
-    let fc1 = super::backbone::linear(w, wi, &b.fc1);
-    let fc2 = super::backbone::linear(w, wi, &b.fc2);
+    let fc1 = super::views::linear(w, wi, &b.fc1);
+    let fc2 = super::views::linear(w, wi, &b.fc2);
     let hidden = b.fc1.out;
     let xs = SharedMut::new(x);
     let pre = ctx.pre_norm;

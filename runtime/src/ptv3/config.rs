@@ -140,7 +140,6 @@ fn list<T: Copy, const N: usize>(v: &[T]) -> Vec<T, N> {
 const ALL_ORDERS: [Order; 4] = [Order::Z, Order::ZTrans, Order::Hilbert, Order::HilbertTrans];
 
 impl Ptv3Config {
-    #[allow(clippy::too_many_arguments)]
     fn preset(
         enc_depths: &[usize],
         enc_channels: &[usize],

@@ -3,10 +3,14 @@
 
 pub mod backbone;
 mod block;
+pub(crate) mod carve;
 pub mod config;
 pub mod layout;
+pub mod sigma_embed;
 pub mod timing;
+mod views;
 pub mod weights;
+mod work;
 
 pub use backbone::{Backbone, GridCoord, PlanBreakdown, Stage, Tap};
 pub use config::{DecoderCpe, Head, HeadKind, Limits, Precision, Ptv3Config};

@@ -21,6 +21,7 @@ use crate::error::{check_finite, Error, Result};
 use crate::kernels::Executor;
 use crate::nn::activation::sigmoid;
 use crate::ptv3::backbone::{PlanBreakdown, Tap};
+use crate::ptv3::carve::Carver;
 use crate::ptv3::weights::{LoadOptions, WeightSource};
 use crate::ptv3::{Backbone, HeadKind, Limits, Precision, Ptv3Config};
 use crate::radar::{CartesianGrid, PreprocessConfig};
@@ -305,13 +306,50 @@ impl core::fmt::Debug for Model<'_> {
     }
 }
 
-/// Buffer lengths (elements) of the stage buffers, in carve order.
-fn stage_lengths(cfg: &ModelConfig, lim: &ModelLimits) -> [usize; 9] {
-    let (m, s) = (lim.max_voxels, cfg.classes);
-    let c0 = cfg.stage1.out_channels().max(cfg.stage2.out_channels());
-    // feat1, hidden, struct_mask, logits, keep, condition, feat2, x0 (f32 / u32);
-    // labels (u8) is planned separately.
-    [2 * m, m * c0, m, m * s, m, 2 * m, m * (s + 2), m * s, m]
+/// The buffers between and around the two stages, listed once
+/// ([`StageBuffers::carve`]); M = `max_voxels`, S = classes, C0 the wider
+/// backbone output.
+struct StageBuffers<'a> {
+    /// Stage I input features `[I_c, I_p]` (M x 2).
+    feat1: &'a mut [f32],
+    /// A backbone's output features (M x C0).
+    hidden: &'a mut [f32],
+    /// Structural mask (M).
+    struct_mask: &'a mut [f32],
+    /// Semantic logits (M x S).
+    logits: &'a mut [f32],
+    /// Argmax labels (M).
+    labels: &'a mut [u8],
+    /// Kept voxel indices (M).
+    keep: &'a mut [u32],
+    /// Kept voxel coordinates (M).
+    coords: &'a mut [[u32; 3]],
+    /// Condition C (M x 2).
+    condition: &'a mut [f32],
+    /// Stage II input features `[x, C]` (M x (S + 2)).
+    feat2: &'a mut [f32],
+    /// Stage II output (M x S).
+    x0: &'a mut [f32],
+}
+
+impl<'a> StageBuffers<'a> {
+    /// Carves (or, on a planning [`Carver`], counts) the stage buffers.
+    fn carve(cfg: &ModelConfig, lim: &ModelLimits, c: &mut Carver<'_, 'a>) -> Result<Self> {
+        let (m, s) = (lim.max_voxels, cfg.classes);
+        let c0 = cfg.stage1.out_channels().max(cfg.stage2.out_channels());
+        Ok(StageBuffers {
+            feat1: c.alloc::<f32>("model.feat1", 2 * m)?,
+            hidden: c.alloc::<f32>("model.hidden", m * c0)?,
+            struct_mask: c.alloc::<f32>("model.struct_mask", m)?,
+            logits: c.alloc::<f32>("model.sem_logits", m * s)?,
+            labels: c.alloc::<u8>("model.labels", m)?,
+            keep: c.alloc::<u32>("model.keep", m)?,
+            coords: c.alloc::<[u32; 3]>("model.coords", m)?,
+            condition: c.alloc::<f32>("model.condition", 2 * m)?,
+            feat2: c.alloc::<f32>("model.feat2", m * (s + 2))?,
+            x0: c.alloc::<f32>("model.x0", m * s)?,
+        })
+    }
 }
 
 impl<'a> Model<'a> {
@@ -320,17 +358,15 @@ impl<'a> Model<'a> {
         cfg.validate()?;
         check_limits(limits)?;
         let bl = limits.backbone(&cfg.preprocess.grid);
-        let [feat1, hidden, sm, logits, keep, cond, feat2, x0, labels] = stage_lengths(cfg, limits);
-        let mut b = Plan::new();
-        b.add::<f32>(feat1).add::<f32>(hidden).add::<f32>(sm).add::<f32>(logits).add::<u8>(labels);
-        b.add::<u32>(keep).add::<[u32; 3]>(limits.max_voxels).add::<f32>(cond).add::<f32>(feat2).add::<f32>(x0);
+        let mut b = Carver::plan();
+        StageBuffers::carve(cfg, limits, &mut b)?;
         let mut out = Plan::new();
         out.add::<SemanticPoint>(limits.max_voxels);
         let [stage1, stage2] = Backbone::plan_pair(&cfg.stage1, &cfg.stage2, &bl)?;
         Ok(ModelPlan {
             stage1,
             stage2,
-            stage_buffers: b.bytes(),
+            stage_buffers: b.total(),
             sampler: Sampler::plan(limits.max_voxels, cfg.classes, limits.max_edm_steps).bytes(),
             output: out.bytes(),
         })
@@ -355,18 +391,9 @@ impl<'a> Model<'a> {
         // the other): Stage I holds it, Stage II borrows it while sampling.
         let (stage1, stage2) =
             Backbone::new_pair(&cfg.stage1, &cfg.stage2, &bl, src, opts(STAGE1_PREFIX), opts(STAGE2_PREFIX), arena)?;
-        let [feat1, hidden, sm, logits, keep, cond, feat2, x0, labels] = stage_lengths(cfg, limits);
+        let StageBuffers { feat1, hidden, struct_mask, logits, labels, keep, coords, condition, feat2, x0 } =
+            StageBuffers::carve(cfg, limits, &mut Carver::arena(arena))?;
         let m = limits.max_voxels;
-        let feat1 = arena.alloc::<f32>("model.feat1", feat1)?;
-        let hidden = arena.alloc::<f32>("model.hidden", hidden)?;
-        let struct_mask = arena.alloc::<f32>("model.struct_mask", sm)?;
-        let logits = arena.alloc::<f32>("model.sem_logits", logits)?;
-        let labels = arena.alloc::<u8>("model.labels", labels)?;
-        let keep = arena.alloc::<u32>("model.keep", keep)?;
-        let coords = arena.alloc::<[u32; 3]>("model.coords", m)?;
-        let condition = arena.alloc::<f32>("model.condition", cond)?;
-        let feat2 = arena.alloc::<f32>("model.feat2", feat2)?;
-        let x0 = arena.alloc::<f32>("model.x0", x0)?;
         let sampler = Sampler::new(m, cfg.classes, limits.max_edm_steps, arena)?;
         let points = arena.alloc::<SemanticPoint>("model.points", m)?;
         Ok(Model {

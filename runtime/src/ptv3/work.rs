@@ -1,0 +1,293 @@
+//! The backbone's working memory, planned and carved from one description:
+//! [`sizes`] derives every buffer length from `(cfg, limits)` once,
+//! [`Work::carve`] lists the buffers once (run on the arena by the
+//! constructor, on a counting [`Carver`] by the planner, [`work_plan`]), and
+//! [`weights_plan`] counts the two weight regions and the layer table.
+
+use super::block;
+use super::carve::{Carver, Part};
+use super::config::{Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
+use super::layout::{self, Layout, ModelW};
+use crate::arena::Plan;
+use crate::error::{Error, Result};
+use crate::kernels::gemm_scratch_len;
+use crate::nn::pooling;
+use crate::sparse::coord_table::CoordTable;
+use crate::sparse::kernel_map::KernelMap;
+use crate::sparse::serialize::Keyed;
+use crate::sparse::subm_conv;
+use heapless::Vec;
+
+/// Everything the plan and the constructor size from `(cfg, limits)`.
+pub(super) struct Sizes {
+    pub(super) caps: Vec<usize, MAX_STAGES>,
+    pub(super) orders: usize,
+    pub(super) threads: usize,
+    pub(super) layout: Layout,
+    pub(super) work: usize,
+    pub(super) y: usize,
+    pub(super) fs: usize,
+    pub(super) us: usize,
+    /// Per-worker i8 scratch bytes (int8 GEMMs; 0 in f32).
+    pub(super) is: usize,
+    /// The cpe convolutions' quantized input (int8: `work` bytes and the
+    /// largest level's row count of scales; 0 in f32).
+    pub(super) cq: usize,
+    pub(super) cqs: usize,
+    /// Sigma-embedding floats: sinusoid (E), hidden (T), emb (T), SiLU(emb)
+    /// (T), one block's projection (max C).
+    pub(super) emb: usize,
+}
+
+pub(super) fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
+    cfg.validate()?;
+    // Points are indexed by u32 everywhere (orders, kernel maps).
+    if limits.max_points == 0 || limits.max_points > u32::MAX as usize {
+        return Err(Error::BadConfig { field: "max_points", reason: "must be 1..=2^32 - 1" });
+    }
+    if limits.threads == 0 || limits.threads > MAX_THREADS {
+        return Err(Error::BadConfig { field: "threads", reason: "must be 1..=MAX_THREADS" });
+    }
+    // With the configuration's bounds (MAX_CHANNELS, MAX_PATCH) every size
+    // product below fits a 64-bit usize; a 32-bit target checks the largest
+    // ones first (points x widest row, widest conv, patch scratch per worker).
+    if usize::BITS < 64 {
+        let widest = cfg.widest() as u128;
+        let patch = cfg.enc_patch_size.iter().chain(cfg.dec_patch_size.iter()).copied().max().unwrap_or(1) as u128;
+        let envelope = [
+            limits.max_points as u128 * widest * 64,
+            125 * widest * widest * 8,
+            (patch * (patch + 16 * widest) * 16 + 125 * widest * 16) * limits.threads as u128,
+        ];
+        if envelope.iter().any(|&b| b > usize::MAX as u128) {
+            return Err(Error::CapacityExceeded { what: "plan sizes (points x channels)", capacity: usize::MAX });
+        }
+    }
+    let mut layout = Layout::new(limits.precision);
+    layout::visit(cfg, &mut layout)?;
+    if layout.cursor > u32::MAX as usize || layout.i8_cursor > u32::MAX as usize {
+        return Err(Error::CapacityExceeded { what: "weights", capacity: u32::MAX as usize });
+    }
+    let int8 = limits.precision.int8_weights();
+    let int8_core = limits.precision == Precision::Int8Attention;
+    // i8 scratch: the int8 GEMM's quantized row block for the longest
+    // reduction of any int8 layer (block convs, linears, qkv, pooling).
+    let mut is = 0usize;
+    let mut need_i8 = |len: usize| {
+        if int8 {
+            is = is.max(len);
+        }
+    };
+    let caps = limits.level_capacities(cfg);
+    let s_count = cfg.stages();
+    let last = s_count - 1;
+    let mut work = 0;
+    let mut y = layout.staging;
+    let mut fs = subm_conv::scratch_f32(5, cfg.in_channels, cfg.enc_channels[0]);
+    let mut blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
+        *y = (*y).max(cap * c);
+        *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap), int8, int8_core));
+        need_i8(block::scratch_i8_len(c, h, cfg.hidden(c), cfg.emb_channels, p.min(cap), int8_core));
+    };
+    for s in 0..s_count {
+        work = work.max(caps[s] * cfg.enc_channels[s]);
+        blocks(&mut fs, &mut y, caps[s], cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s]);
+    }
+    for s in 0..last {
+        let d = cfg.dec_channels[s];
+        work = work.max(caps[s] * d);
+        y = y.max(caps[s + 1] * d);
+        blocks(&mut fs, &mut y, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
+    }
+    for s in 1..s_count {
+        fs = fs.max(pooling::pool_scratch_len(cfg.enc_channels[s - 1], cfg.enc_channels[s]));
+        need_i8(pooling::pool_scratch_i8_len(cfg.enc_channels[s - 1]));
+    }
+    for s in 0..last {
+        fs = fs.max(pooling::unpool_scratch_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
+        need_i8(pooling::unpool_scratch_i8_len(cfg.dec_in_channels(s), cfg.enc_channels[s]));
+    }
+    let c0 = cfg.out_channels();
+    for h in &cfg.heads {
+        fs = fs.max(subm_conv::scratch_f32(3, c0, h.channels));
+    }
+    let mut emb = 0;
+    if cfg.emb_channels > 0 {
+        let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
+        let cmax = cfg.enc_channels.iter().chain(cfg.dec_channels.iter()).copied().max().unwrap_or(0);
+        emb = e + 3 * t + cmax;
+        fs = fs.max(gemm_scratch_len(e.max(t)));
+    }
+    let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
+    let (cq, cqs) = if int8 { (work, caps.iter().copied().max().unwrap_or(0)) } else { (0, 0) };
+    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, is, cq, cqs, emb })
+}
+
+/// One resolution level's buffers.
+pub(super) struct Level<'a> {
+    pub(super) coords: &'a mut [[u32; 3]],
+    /// Argsort of order `k` at `orders[k cap ..]`.
+    pub(super) orders: &'a mut [u32],
+    pub(super) kmap: KernelMap<'a>,
+    /// Cluster (in the next level) of each point; empty for the last level.
+    pub(super) cluster_of: &'a mut [u32],
+    pub(super) cap: usize,
+    pub(super) n: usize,
+}
+
+/// The working buffers of a forward pass (everything but the weights): level
+/// structure, features, scratch. Two backbones that never run at the same
+/// time can share one ([`Backbone::new_pair`], [`Backbone::swap_work`]).
+pub(super) struct Work<'a> {
+    pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
+    pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
+    pub(super) work_a: &'a mut [f32],
+    pub(super) work_b: &'a mut [f32],
+    pub(super) y: &'a mut [f32],
+    pub(super) codes: [&'a mut [u64]; 2],
+    pub(super) keys: &'a mut [Keyed],
+    pub(super) keys_tmp: &'a mut [Keyed],
+    pub(super) starts: &'a mut [u32],
+    pub(super) table: CoordTable<'a>,
+    pub(super) lex_keys: &'a mut [u64],
+    pub(super) lex: &'a mut [u32],
+    pub(super) fscratch: &'a mut [f32],
+    pub(super) uscratch: &'a mut [u32],
+    pub(super) iscratch: &'a mut [i8],
+    pub(super) emb: &'a mut [f32],
+    /// A cpe convolution's input rows quantized once (int8) and their scales.
+    pub(super) conv_q: &'a mut [i8],
+    pub(super) conv_qs: &'a mut [f32],
+}
+
+impl<'a> Work<'a> {
+    /// No buffers (a backbone whose working memory is lent out).
+    pub(super) fn empty() -> Self {
+        Work {
+            levels: Vec::new(),
+            skip: Vec::new(),
+            work_a: &mut [],
+            work_b: &mut [],
+            y: &mut [],
+            codes: [&mut [], &mut []],
+            keys: &mut [],
+            keys_tmp: &mut [],
+            starts: &mut [],
+            table: CoordTable::empty(),
+            lex_keys: &mut [],
+            lex: &mut [],
+            fscratch: &mut [],
+            uscratch: &mut [],
+            iscratch: &mut [],
+            conv_q: &mut [],
+            conv_qs: &mut [],
+            emb: &mut [],
+        }
+    }
+
+    /// The working buffers for `z`, listed once: carved from the arena by
+    /// [`Carver::arena`], only counted (by part, for [`work_plan`]) by
+    /// [`Carver::plan`], which hands out empty buffers and no levels.
+    pub(super) fn carve(cfg: &Ptv3Config, z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<Self> {
+        let s_count = cfg.stages();
+        let mc = z.caps[0];
+        let k = z.orders;
+        c.part(Part::Structure);
+        let mut levels: Vec<Level<'a>, MAX_STAGES> = Vec::new();
+        for (s, &cap) in z.caps.iter().enumerate() {
+            let coords = c.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
+            let orders = c.alloc::<u32>("ptv3.level.orders", k * cap)?;
+            let kmap = c.kernel_map(cap, 3)?;
+            let cluster_of = c.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
+            if let Some(kmap) = kmap {
+                let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
+            }
+        }
+        let codes = [c.alloc::<u64>("ptv3.codes", k * mc)?, c.alloc::<u64>("ptv3.codes", k * mc)?];
+        let keys = c.alloc::<Keyed>("ptv3.sort", mc)?;
+        let keys_tmp = c.alloc::<Keyed>("ptv3.sort", mc)?;
+        let starts = c.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
+        let table = c.coord_table(mc)?;
+        let lex_keys = c.alloc::<u64>("ptv3.lex_keys", mc)?;
+        let lex = c.alloc::<u32>("ptv3.lex", mc)?;
+        c.part(Part::Features);
+        let mut skip: Vec<&'a mut [f32], MAX_STAGES> = Vec::new();
+        for s in 0..s_count - 1 {
+            let _ = skip.push(c.alloc::<f32>("ptv3.skip", z.caps[s] * cfg.enc_channels[s])?);
+        }
+        let work_a = c.alloc::<f32>("ptv3.work", z.work)?;
+        let work_b = c.alloc::<f32>("ptv3.work", z.work)?;
+        let y = c.alloc::<f32>("ptv3.y", z.y)?;
+        let emb = c.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
+        let conv_q = c.alloc::<i8>("ptv3.conv_q", z.cq)?;
+        let conv_qs = c.alloc::<f32>("ptv3.conv_q_scales", z.cqs)?;
+        c.part(Part::Scratch);
+        let fscratch = c.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
+        let uscratch = c.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
+        let iscratch = c.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
+        Ok(Work {
+            levels,
+            skip,
+            work_a,
+            work_b,
+            y,
+            codes,
+            keys,
+            keys_tmp,
+            starts,
+            table,
+            lex_keys,
+            lex,
+            fscratch,
+            uscratch,
+            iscratch,
+            emb,
+            conv_q,
+            conv_qs,
+        })
+    }
+}
+
+/// Bytes of [`Work::carve`] by part: (structure, features, scratch), from
+/// the same description run on a counting [`Carver`].
+pub(super) fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> Result<(usize, usize, usize)> {
+    let mut c = Carver::plan();
+    Work::carve(cfg, z, &mut c)?;
+    Ok((c.bytes(Part::Structure), c.bytes(Part::Features), c.bytes(Part::Scratch)))
+}
+
+/// Arena name of the byte region of packed int8 / f16 matrices.
+pub(super) fn byte_region(p: Precision) -> &'static str {
+    match p {
+        Precision::F16 => "ptv3.weights_f16",
+        Precision::F32 | Precision::Int8 | Precision::Int8Attention => "ptv3.weights_i8",
+    }
+}
+
+/// Bytes of the two weight regions of `z` and of the layer table.
+pub(super) fn weights_plan(z: &Sizes) -> usize {
+    let mut w = Plan::new();
+    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor).add::<ModelW>(1);
+    w.bytes()
+}
+
+/// Working-buffer sizes that serve both `a` and `b` (each buffer the larger
+/// of the two; the weight layout stays `a`'s). The two configurations must
+/// have the same levels (capacities, orders, encoder widths).
+pub(super) fn union_sizes(mut a: Sizes, b: &Sizes, ca: &Ptv3Config, cb: &Ptv3Config) -> Result<Sizes> {
+    if a.caps != b.caps || a.orders != b.orders || ca.enc_channels != cb.enc_channels {
+        return Err(Error::BadConfig {
+            field: "backbone pair",
+            reason: "the two modules differ in levels, orders or encoder channels",
+        });
+    }
+    a.work = a.work.max(b.work);
+    a.y = a.y.max(b.y);
+    a.fs = a.fs.max(b.fs);
+    a.us = a.us.max(b.us);
+    a.is = a.is.max(b.is);
+    a.cq = a.cq.max(b.cq);
+    a.cqs = a.cqs.max(b.cqs);
+    a.emb = a.emb.max(b.emb);
+    Ok(a)
+}
