@@ -10,27 +10,20 @@
 //! `SEMRADIFF_BM_MODEL` (default `model.srb`) names the blob under
 //! `assets/` that the firmware embeds, e.g. `model-int8.srb`.
 
-use semradiff_quant::blob::{AlignedBytes, Blob, DType};
+use semradiff_quant::blob::{AlignedBytes, Blob, BlobWeights};
 use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::semradiff::model::{ModelConfig, ModelLimits};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
 use std::path::Path;
 
-/// The precision of the blob at `path` (`precision_of` in src/lib.rs: int8
-/// tensors -> int8, else f16 tensors -> f16, else f32); f32 when the file is
+/// The precision of the blob at `path` (`semradiff_quant::blob::precision_of`,
+/// the rule the firmware and `semradiff run` use); f32 when the file is
 /// absent (a host build without assets: the arena is then not used).
 fn blob_precision(path: &Path) -> Precision {
     let Ok(bytes) = std::fs::read(path) else { return Precision::F32 };
     let aligned = AlignedBytes::new(&bytes);
     let blob = Blob::parse(aligned.as_bytes()).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-    let has = |d: DType| blob.tensors().any(|t| t.dtype == d);
-    if has(DType::I8) {
-        Precision::Int8
-    } else if has(DType::F16) {
-        Precision::F16
-    } else {
-        Precision::F32
-    }
+    BlobWeights::new(blob).precision()
 }
 
 fn main() {

@@ -5,12 +5,13 @@
 //! build (`src/bin/host.rs`, x86_64 with std) run the same code on the same
 //! bytes:
 //!
-//! - [`BlobWeights`]: the runtime's [`WeightSource`] over a zero-copy
+//! - [`BlobWeights`] (`semradiff_quant::blob`, the one blob adapter, also
+//!   behind `semradiff run`): the runtime's `WeightSource` over a zero-copy
 //!   [`Blob`] (f32 as is, f16 widened exactly, int8 codes and scales as
 //!   stored);
 //! - [`run`]: checks the blob, plans and carves the arena for the blob's
 //!   precision ([`precision_of`]: an int8 blob on the int8 kernels, an f16
-//!   blob on the f16-weight kernels, as `semradiff run` does), loads both
+//!   blob on the f16-weight kernels, the rule `semradiff run` uses), loads both
 //!   stages, pushes the K frames, infers once (one-step consistency, seed 1,
 //!   [`Serial`]) and returns a [`Report`];
 //! - [`Report::write`]: the lines both builds print, the `digest` line first
@@ -25,9 +26,9 @@
 
 use core::fmt;
 
-use semradiff_quant::blob::{Blob, BlobError, DType};
+pub use semradiff_quant::blob::{precision_of, BlobWeights};
+use semradiff_quant::blob::{Blob, BlobError};
 use semradiff_runtime::kernels::Serial;
-use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
 use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{InferOptions, ModelConfig, ModelLimits, SemanticPoint};
@@ -96,21 +97,9 @@ impl fmt::Display for FwError {
     }
 }
 
-/// The precision a blob runs in, from its tensors per stored dtype
-/// `[f32, f16, int8]` ([`BlobWeights::dtype_counts`]): int8 tensors make it
-/// [`Precision::Int8`], else f16 tensors [`Precision::F16`], else f32 (the
-/// rule of `semradiff run`).
-pub fn precision_of(dtype_counts: [usize; 3]) -> Precision {
-    match dtype_counts {
-        [_, _, i8] if i8 > 0 => Precision::Int8,
-        [_, f16, _] if f16 > 0 => Precision::F16,
-        _ => Precision::F32,
-    }
-}
-
 /// The precision of the blob in `bytes` (parsed and checked).
 pub fn blob_precision(bytes: &[u8]) -> Result<Precision, FwError> {
-    Ok(precision_of(BlobWeights::new(Blob::parse(bytes)?).dtype_counts()))
+    Ok(BlobWeights::new(Blob::parse(bytes)?).precision())
 }
 
 /// The configuration and arena limits the firmware runs with: the `tiny`
@@ -162,117 +151,6 @@ pub fn check_config(blob: &Blob<'_>) -> Result<(), FwError> {
 
 fn contains(hay: &str, needle: &str) -> bool {
     hay.as_bytes().windows(needle.len()).any(|w| w == needle.as_bytes())
-}
-
-/// The runtime's [`WeightSource`] over a validated blob, zero copy: tensors
-/// are read straight from the blob's bytes (flash / `.rodata`).
-///
-/// - f32: as stored;
-/// - f16: widened with `half` (exact; in [`Precision::F16`] the loader
-///   rounds them back to the same halves and keeps them packed);
-/// - int8 (symmetric, per output channel): [`WeightSource::read_i8`] hands
-///   the stored codes and scales to the loader as they are (the int8
-///   kernels run them); [`WeightSource::read`] gives `q * scale[row]`,
-///   `row` the index along `shape[0]`, for any other use.
-#[derive(Clone, Copy, Debug)]
-pub struct BlobWeights<'a> {
-    blob: Blob<'a>,
-}
-
-impl<'a> BlobWeights<'a> {
-    /// Over a parsed blob.
-    pub fn new(blob: Blob<'a>) -> Self {
-        BlobWeights { blob }
-    }
-
-    /// Tensors per stored dtype: `[f32, f16, int8]`.
-    pub fn dtype_counts(&self) -> [usize; 3] {
-        let mut c = [0; 3];
-        for t in self.blob.tensors() {
-            match t.dtype {
-                DType::F32 => c[0] += 1,
-                DType::F16 => c[1] += 1,
-                DType::I8 => c[2] += 1,
-                _ => {}
-            }
-        }
-        c
-    }
-}
-
-fn read_err(reason: &'static str) -> semradiff_runtime::Error {
-    semradiff_runtime::Error::WeightRead { reason }
-}
-
-impl WeightSource for BlobWeights<'_> {
-    fn dims(&self, name: &str) -> Option<Dims> {
-        let t = self.blob.tensor(name)?;
-        let mut d = [0usize; semradiff_quant::blob::MAX_RANK];
-        let shape = t.shape();
-        for (o, &s) in d.iter_mut().zip(shape) {
-            *o = s as usize;
-        }
-        Some(Dims::new(&d[..shape.len()]))
-    }
-
-    fn read(&self, name: &str, out: &mut [f32]) -> semradiff_runtime::Result<()> {
-        let t = self.blob.tensor(name).ok_or(read_err("no such tensor"))?;
-        let numel = t.numel();
-        if out.len() != numel {
-            return Err(read_err("element count differs from the request"));
-        }
-        match t.dtype {
-            DType::F32 => {
-                for (o, b) in out.iter_mut().zip(t.data.chunks_exact(4)) {
-                    *o = f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
-                }
-            }
-            DType::F16 => {
-                for (o, b) in out.iter_mut().zip(t.data.chunks_exact(2)) {
-                    *o = half::f16::from_le_bytes([b[0], b[1]]).to_f32();
-                }
-            }
-            DType::I8 => {
-                let scales = t.scales().ok_or(read_err("int8 tensor without scales"))?;
-                let rows = t.shape().first().map_or(1, |&r| r as usize);
-                if rows == 0 || scales.len() != rows || !numel.is_multiple_of(rows) {
-                    return Err(read_err("int8 tensor without one scale per row"));
-                }
-                let per_row = numel / rows;
-                if per_row > 0 {
-                    for ((o, q), &s) in out.chunks_exact_mut(per_row).zip(t.data.chunks_exact(per_row)).zip(scales) {
-                        for (o, &q) in o.iter_mut().zip(q) {
-                            *o = f32::from(q as i8) * s;
-                        }
-                    }
-                }
-            }
-            _ => return Err(read_err("only f32, f16 and int8 weight tensors are supported")),
-        }
-        Ok(())
-    }
-
-    fn visit_names(&self, f: &mut dyn FnMut(&str)) {
-        for t in self.blob.tensors() {
-            f(t.name);
-        }
-    }
-
-    fn read_i8(&self, name: &str, q: &mut [i8], scales: &mut [f32]) -> semradiff_runtime::Result<bool> {
-        let t = self.blob.tensor(name).ok_or(read_err("no such tensor"))?;
-        if t.dtype != DType::I8 {
-            return Ok(false);
-        }
-        let stored = t.scales().ok_or(read_err("int8 tensor without scales"))?;
-        if q.len() != t.numel() || t.data.len() != q.len() || stored.len() != scales.len() {
-            return Err(read_err("int8 tensor sizes differ from the request"));
-        }
-        for (o, &b) in q.iter_mut().zip(t.data) {
-            *o = b as i8;
-        }
-        scales.copy_from_slice(stored);
-        Ok(true)
-    }
 }
 
 /// 64-bit FNV-1a.
@@ -373,8 +251,9 @@ pub struct Report {
     pub dtypes: [usize; 3],
     /// The precision the model ran in ([`precision_of`] the dtypes).
     pub precision: Precision,
-    /// The kernel ISA the run used (`Generic`, `Neon`, `Avx512`...).
-    pub isa: semradiff_runtime::kernels::Isa,
+    /// The kernel set the table chose for the run (`generic`, `neon`,
+    /// `avx2`...).
+    pub kernels: semradiff_runtime::kernels::KernelSet,
     /// Clock ticks per second (0 without a clock).
     pub ticks_per_s: u64,
     /// FNV-1a of the input bytes: blob, cubes, poses.
@@ -404,14 +283,14 @@ impl Report {
         )?;
         writeln!(
             w,
-            "arena planned={} used={} | weights f32={} f16={} int8={} | precision {} | kernels {:?}",
+            "arena planned={} used={} | weights f32={} f16={} int8={} | precision {} | kernels {}",
             self.arena_planned,
             self.arena_used,
             self.dtypes[0],
             self.dtypes[1],
             self.dtypes[2],
             self.precision.name(),
-            self.isa
+            self.kernels.name()
         )?;
         let (p, m) = (&self.plan, &self.plan.model);
         let part = |b: &semradiff_runtime::ptv3::backbone::PlanBreakdown| {
@@ -480,7 +359,7 @@ pub fn run(
     let blob = Blob::parse(assets.blob)?;
     check_config(&blob)?;
     let weights = BlobWeights::new(blob);
-    let (cfg, limits) = config(precision_of(weights.dtype_counts()));
+    let (cfg, limits) = config(weights.precision());
     let need = Pipeline::arena_bytes(&cfg, &limits)?;
     if arena.len() < need {
         return Err(FwError::ArenaTooSmall { have: arena.len(), need });
@@ -528,7 +407,7 @@ pub fn run(
         arena_used: arena.high_water(),
         dtypes: weights.dtype_counts(),
         precision: limits.precision,
-        isa: semradiff_runtime::kernels::isa(),
+        kernels: semradiff_runtime::kernels::kernel_set(),
         ticks_per_s: clock.map_or(0, |c| c.ticks_per_s),
         inputs_fnv: [fnv_bytes(assets.blob), fnv_bytes(assets.cubes), fnv_bytes(assets.poses)],
     })
