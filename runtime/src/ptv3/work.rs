@@ -137,7 +137,7 @@ pub(super) struct Level<'a> {
 
 /// The working buffers of a forward pass (everything but the weights): level
 /// structure, features, scratch. Two backbones that never run at the same
-/// time can share one ([`Backbone::new_pair`], [`Backbone::swap_work`]).
+/// time can share one (`Backbone::new_pair`, `Backbone::swap_work`).
 pub(super) struct Work<'a> {
     pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
     pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
