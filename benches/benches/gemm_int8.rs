@@ -13,9 +13,8 @@
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use semradiff_benches::uniform as data;
 use semradiff_runtime::kernels::{
-    available_i8, gemm, gemm_i8_on, gemm_i8_scratch_len, gemm_on, gemm_scratch_len, isa, isa_i8, pack_nk,
-    packed_i8_len, packed_len, quantize_rows, quantize_weights, Epilogue, EpilogueI8, Isa, IsaI8, PackedI8,
-    PackedMatrix,
+    gemm, gemm_i8_on, gemm_i8_scratch_len, gemm_on, gemm_scratch_len, isa, isa_i8, pack_nk, packed_i8_len, packed_len,
+    quantize_rows, quantize_weights, Epilogue, EpilogueI8, Isa, IsaI8, KernelSet, Kernels, PackedI8, PackedMatrix,
 };
 
 const M: usize = 1024;
@@ -25,11 +24,15 @@ fn bench_gemm_int8(c: &mut Criterion) {
     let mut group = c.benchmark_group("gemm_int8");
     group.sample_size(20);
     println!("f32 isa {:?}, int8 isa {:?}", isa(), isa_i8());
-    let int8_paths: Vec<IsaI8> =
-        [IsaI8::Amx, IsaI8::Avx512Vnni, IsaI8::Avx2, IsaI8::NeonDot, IsaI8::Neon, IsaI8::Generic]
-            .into_iter()
-            .filter(|&i| available_i8(i) && (i != IsaI8::Generic || isa_i8() == IsaI8::Generic))
-            .collect();
+    // One table per int8 path this machine runs, best first; the portable
+    // one only where it is the best.
+    let mut int8_paths: Vec<(IsaI8, &'static Kernels)> = Vec::new();
+    for set in KernelSet::ALL.into_iter().rev().filter(|s| s.runs_here()) {
+        let path = set.isa_i8();
+        if !int8_paths.iter().any(|&(p, _)| p == path) && (path != IsaI8::Generic || isa_i8() == IsaI8::Generic) {
+            int8_paths.push((path, set.table()));
+        }
+    }
     for (k, n) in SHAPES {
         let a = data(M * k, 1 + k as u64);
         let w = data(n * k, 2 + n as u64);
@@ -50,7 +53,9 @@ fn bench_gemm_int8(c: &mut Criterion) {
             // The f32 baseline of the int8 AVX2 path (machines without AVX-512).
             let mut c2 = vec![0.0f32; M * n];
             group.bench_function(format!("{k}x{n}/f32_Avx2"), |b| {
-                b.iter(|| gemm_on(Isa::Avx2, M, &a, k, &pm, &mut c2, n, epi, &mut scratch).expect("f32 gemm"))
+                b.iter(|| {
+                    gemm_on(KernelSet::Avx2.table(), M, &a, k, &pm, &mut c2, n, epi, &mut scratch).expect("f32 gemm")
+                })
             });
         }
 
@@ -60,9 +65,9 @@ fn bench_gemm_int8(c: &mut Criterion) {
         let wq = PackedI8 { data: &packed_i8, scales: &scales, n, k };
         let mut scratch_i8 = vec![0i8; gemm_i8_scratch_len(k)];
         let epi8 = EpilogueI8 { bias: Some(&bias), accumulate: false };
-        for &path in &int8_paths {
+        for &(path, table) in &int8_paths {
             group.bench_function(format!("{k}x{n}/int8_{path:?}"), |b| {
-                b.iter(|| gemm_i8_on(path, M, &a, k, &wq, &mut c_i8, n, epi8, &mut scratch_i8).expect("int8 gemm"))
+                b.iter(|| gemm_i8_on(table, M, &a, k, &wq, &mut c_i8, n, epi8, &mut scratch_i8).expect("int8 gemm"))
             });
         }
         // Sanity: the int8 result tracks the f32 one (relative to the row scale).

@@ -6,11 +6,12 @@
 //! error of the portable ones (2e-7 relative for exp, 1e-6 absolute for
 //! GELU, bit for bit for LayerNorm, whose vector code is the same Rust).
 //!
-//! One test in its own binary: it caps the process's kernels with
-//! `limit_isa`, which no concurrent test may see.
+//! The conformance pattern: every test runs its body on the table of each
+//! kernel set this CPU runs ([`kernels::runnable_tables`], the others
+//! reported as not run) against the portable table, through the same
+//! entries the runtime calls.
 
-use semradiff_runtime::kernels::{self, activation, softmax, Isa};
-use semradiff_runtime::nn::norm::layer_norm_inplace;
+use semradiff_runtime::kernels::{self, activation, norm, softmax, KernelSet, Kernels};
 
 /// Values a score, a pre-activation or a feature can take at the edges of f32.
 fn extremes() -> Vec<f32> {
@@ -47,7 +48,7 @@ fn extremes() -> Vec<f32> {
 
 /// `got` and `want` agree: NaN where the other is NaN, equal infinities and
 /// zeros-or-tiny alike, finite values within `rel` relative (or `abs`).
-fn agree(what: &str, isa: Isa, input: &[f32], got: &[f32], want: &[f32], rel: f32, abs: f32) {
+fn agree(what: &str, kern: &Kernels, input: &[f32], got: &[f32], want: &[f32], rel: f32, abs: f32) {
     assert_eq!(got.len(), want.len());
     for (i, (&g, &w)) in got.iter().zip(want).enumerate() {
         let ok = if w.is_nan() || g.is_nan() {
@@ -57,11 +58,11 @@ fn agree(what: &str, isa: Isa, input: &[f32], got: &[f32], want: &[f32], rel: f3
         } else {
             (g - w).abs() <= abs.max(rel * w.abs())
         };
-        assert!(ok, "{what} on {isa:?}: element {i} (input {}): got {g}, portable {w}", input[i]);
+        assert!(ok, "{what} on {:?}: element {i} (input {}): got {g}, portable {w}", kern.set, input[i]);
     }
 }
 
-fn run_exp_rows(isa: Isa) {
+fn run_exp_rows(kern: &Kernels) {
     let base = extremes();
     // Rows of several shapes: the extremes as the row maximum, as
     // ordinary members, alone, and a finite row whose spread (2e31) is far
@@ -79,14 +80,14 @@ fn run_exp_rows(isa: Isa) {
     for row in &rows {
         let mut got = row.clone();
         let mut want = row.clone();
-        let s_got = softmax::exp_shift_sum_on(isa, &mut got);
-        let s_want = softmax::exp_shift_sum_on(Isa::Generic, &mut want);
-        agree("exp_shift_sum", isa, row, &got, &want, 2e-7, 1.3e-38);
-        agree("exp_shift_sum (sum)", isa, row, &[s_got], &[s_want], 1e-6, 1.3e-38);
+        let s_got = softmax::exp_shift_sum_on(kern, &mut got);
+        let s_want = softmax::exp_shift_sum_on(KernelSet::Generic.table(), &mut want);
+        agree("exp_shift_sum", kern, row, &got, &want, 2e-7, 1.3e-38);
+        agree("exp_shift_sum (sum)", kern, row, &[s_got], &[s_want], 1e-6, 1.3e-38);
     }
 }
 
-fn run_exp_cols(isa: Isa) {
+fn run_exp_cols(kern: &Kernels) {
     let base = extremes();
     let cols = 32;
     for rows in [1usize, 3, 17] {
@@ -103,10 +104,10 @@ fn run_exp_cols(isa: Isa) {
                 .collect();
             let (mut got, mut want) = (st.clone(), st.clone());
             let (mut s_got, mut s_want) = (vec![0.0; cols], vec![0.0; cols]);
-            assert!(softmax::exp_shift_sum_cols_on(isa, &mut got, rows, cols, &mut s_got));
-            assert!(softmax::exp_shift_sum_cols_on(Isa::Generic, &mut want, rows, cols, &mut s_want));
-            agree("exp_shift_sum_cols", isa, &st, &got, &want, 2e-7, 1.3e-38);
-            agree("exp_shift_sum_cols (sums)", isa, &s_want, &s_got, &s_want, 1e-6, 1.3e-38);
+            assert!(softmax::exp_shift_sum_cols_on(kern, &mut got, rows, cols, &mut s_got));
+            assert!(softmax::exp_shift_sum_cols_on(KernelSet::Generic.table(), &mut want, rows, cols, &mut s_want));
+            agree("exp_shift_sum_cols", kern, &st, &got, &want, 2e-7, 1.3e-38);
+            agree("exp_shift_sum_cols (sums)", kern, &s_want, &s_got, &s_want, 1e-6, 1.3e-38);
         }
     }
     // Finite scores 2e31 apart in one column (qk_scale = 1e30).
@@ -117,33 +118,38 @@ fn run_exp_cols(isa: Isa) {
     }
     let (mut got, mut want) = (st.clone(), st.clone());
     let (mut s_got, mut s_want) = (vec![0.0; cols], vec![0.0; cols]);
-    assert!(softmax::exp_shift_sum_cols_on(isa, &mut got, 2, cols, &mut s_got));
-    assert!(softmax::exp_shift_sum_cols_on(Isa::Generic, &mut want, 2, cols, &mut s_want));
-    agree("exp_shift_sum_cols, spread 2e31", isa, &st, &got, &want, 2e-7, 1.3e-38);
+    assert!(softmax::exp_shift_sum_cols_on(kern, &mut got, 2, cols, &mut s_got));
+    assert!(softmax::exp_shift_sum_cols_on(KernelSet::Generic.table(), &mut want, 2, cols, &mut s_want));
+    agree("exp_shift_sum_cols, spread 2e31", kern, &st, &got, &want, 2e-7, 1.3e-38);
     // One-hot: 1 at the maximum, 0 below (or AVX2 / NEON's documented
     // 1.2e-38 floor for inputs under -87.3).
-    assert!(got[..cols].iter().all(|&e| e == 1.0) && got[cols..].iter().all(|&e| e < 1.3e-38), "{isa:?}: {got:?}");
+    assert!(
+        got[..cols].iter().all(|&e| e == 1.0) && got[cols..].iter().all(|&e| e < 1.3e-38),
+        "{:?}: {got:?}",
+        kern.set
+    );
 }
 
-fn run_gelu(isa: Isa) {
+fn run_gelu(kern: &Kernels) {
     let xs = extremes();
     let mut got = xs.clone();
-    activation::gelu_inplace_on(isa, &mut got);
-    let want: Vec<f32> = xs.iter().map(|&x| semradiff_runtime::nn::activation::gelu(x)).collect();
+    activation::gelu_inplace_on(kern, &mut got);
+    let want: Vec<f32> = xs.iter().map(|&x| activation::gelu(x)).collect();
     // GELU(x) is x itself from x = 6 on; the 1e-6 absolute bound of the
     // kernels is relative there.
-    agree("gelu", isa, &xs, &got, &want, 1e-6, 1e-6);
+    agree("gelu", kern, &xs, &got, &want, 1e-6, 1e-6);
 }
 
-/// LayerNorm through the public entry with the kernels capped at `isa`.
-fn run_layer_norm(isa: Isa, portable: &[(Vec<f32>, Vec<f32>)]) {
-    for (input, want) in portable {
-        let c = 24;
-        let (w, b) = weights(c);
-        let mut got = input.clone();
-        layer_norm_inplace(&mut got, c, &w, &b);
-        let same = got.iter().zip(want).all(|(g, w)| g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()));
-        assert!(same, "layer_norm on {isa:?}: {got:?} vs portable {want:?}");
+/// LayerNorm with the kernels of `kern`, bit for bit against the portable table.
+fn run_layer_norm(kern: &Kernels) {
+    let c = 24;
+    let (w, b) = weights(c);
+    for input in layer_norm_cases() {
+        let (mut got, mut want) = (input.clone(), input);
+        norm::layer_norm_inplace_on(kern, &mut got, c, &w, &b);
+        norm::layer_norm_inplace_on(KernelSet::Generic.table(), &mut want, c, &w, &b);
+        let same = got.iter().zip(&want).all(|(g, w)| g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()));
+        assert!(same, "layer_norm on {:?}: {got:?} vs portable {want:?}", kern.set);
     }
 }
 
@@ -168,30 +174,29 @@ fn layer_norm_cases() -> Vec<Vec<f32>> {
 }
 
 #[test]
-fn every_simd_path_agrees_with_the_portable_kernels_on_extreme_values() {
-    let isas = kernels::runnable_isas("extreme values");
-    // LayerNorm: the portable result first (capped at generic), then every
-    // available ISA through the same public entry.
-    kernels::limit_isa(Some(Isa::Generic));
-    let c = 24;
-    let (w, b) = weights(c);
-    let portable: Vec<(Vec<f32>, Vec<f32>)> = layer_norm_cases()
-        .into_iter()
-        .map(|input| {
-            let mut out = input.clone();
-            layer_norm_inplace(&mut out, c, &w, &b);
-            (input, out)
-        })
-        .collect();
-    kernels::limit_isa(None);
-    for &isa in &isas {
-        run_exp_rows(isa);
-        run_exp_cols(isa);
-        run_gelu(isa);
-        kernels::limit_isa(Some(isa));
-        assert_eq!(kernels::isa(), isa, "limit_isa({isa:?})");
-        run_layer_norm(isa, &portable);
-        kernels::limit_isa(None);
+fn softmax_rows_agree_with_the_portable_kernels_on_extreme_values() {
+    for kern in kernels::runnable_tables("extreme values: softmax rows") {
+        run_exp_rows(kern);
     }
-    eprintln!("extreme values checked on {isas:?}");
+}
+
+#[test]
+fn softmax_columns_agree_with_the_portable_kernels_on_extreme_values() {
+    for kern in kernels::runnable_tables("extreme values: softmax columns") {
+        run_exp_cols(kern);
+    }
+}
+
+#[test]
+fn gelu_agrees_with_the_portable_kernels_on_extreme_values() {
+    for kern in kernels::runnable_tables("extreme values: gelu") {
+        run_gelu(kern);
+    }
+}
+
+#[test]
+fn layer_norm_gives_the_portable_bits_on_extreme_values() {
+    for kern in kernels::runnable_tables("extreme values: layer norm") {
+        run_layer_norm(kern);
+    }
 }

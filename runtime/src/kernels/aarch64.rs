@@ -1,8 +1,13 @@
 //! aarch64 Advanced SIMD (NEON) kernels: the GEMM tile and the softmax exponential.
 
-use super::gemm::Tile;
+use super::tile::{Shape, Tile, Tiles};
 use super::{PanelElem, NR};
 use core::arch::aarch64::*;
+
+/// The NEON sets' tile choice (their `gemm` table entry): 6 x 16 everywhere.
+pub(crate) fn tiles_neon<E: PanelElem>(_shape: Shape, _n: usize, _gather: bool, _trans: bool) -> Tiles<E> {
+    Tiles { mr: 6, np: 1, wide: tile_neon::<6, E>, one: tile_neon::<6, E>, direct: false }
+}
 
 /// NEON tile: `MR` rows x one panel of 16 columns (four q registers per
 /// row; f16 panels widened by `fcvtl` / `fcvtl2`).

@@ -46,9 +46,154 @@
 //!   the VNNI kernel's unsigned-operand correction);
 //! * values `[lp / 4][dv / 16][16 channels][4 keys]` i8.
 
-use super::int8::{q1, row_q, RowQ};
-use super::IsaI8;
+use super::int8::QuantizeFn;
+use super::int8_quant::{q1, quantize_row_generic, row_q, RowQ, MAGIC};
+use super::Kernels;
 use crate::error::{Error, Result};
+
+/// Step 4: the scores of all `scores.len()` keys (a multiple of 16) from
+/// the query `qq` and the keys `kp` (`d4` groups of 4 channels; `corr`: the
+/// VNNI key corrections, read by that kernel only); returns the maximum
+/// over the first `full` keys.
+///
+/// # Safety
+/// The slices have the padded lengths of the module docs.
+pub(crate) type ScoresFn =
+    unsafe fn(qq: &[i8], kp: &[i8], corr: &[i32], d4: usize, scores: &mut [i32], full: usize) -> i32;
+/// Step 5: the weights of the first `lp` scores (a multiple of 16) into
+/// `codes`, given `c = qs log2 e` and the maximum `mx`; returns their sum.
+///
+/// # Safety
+/// As [`ScoresFn`].
+pub(crate) type WeightsFn = unsafe fn(scores: &[i32], c: f32, mx: i32, codes: &mut [i8], lp: usize) -> i32;
+/// Step 6's sums `acc[j] = sum_key codes[key] vq[key][j]` over `lp` keys for
+/// `16 v16` channels.
+///
+/// # Safety
+/// As [`ScoresFn`].
+pub(crate) type ValuesFn = unsafe fn(codes: &[i8], vp: &[i8], lp: usize, v16: usize, acc: &mut [i32]);
+/// Step 3 for head width 16 in one pass: `(q, qk_scale, ks, qq) -> qs`.
+///
+/// # Safety
+/// `q`, `ks`, `qq` hold at least 16 elements.
+pub(crate) type Query16Fn = unsafe fn(q: &[f32], qk_scale: f32, ks: &[f32], qq: &mut [i8]) -> f32;
+/// The packing for head width 16: `(k, v, ld, len, kinv, vinv, kp, vp)`.
+///
+/// # Safety
+/// `k`, `v` hold `len` rows of 16 floats `ld` apart, `kinv`, `vinv` 16
+/// floats, `kp` and `vp` at least `ceil(len / 4) 64` zeroed bytes.
+pub(crate) type Pack16Fn =
+    unsafe fn(k: &[f32], v: &[f32], ld: usize, len: usize, kinv: &[f32], vinv: &[f32], kp: &mut [i8], vp: &mut [i8]);
+/// Step 6's sums for 16 queries at once on AMX tiles (head width 16):
+/// `(codes, vp, lp, acc)`.
+///
+/// # Safety
+/// `codes` 16 x `lp` bytes, `vp` `lp / 4` rows of 64 bytes, `acc` 16 x 16
+/// words, `lp` a multiple of 64.
+pub(crate) type BlockValuesFn = unsafe fn(codes: &[i8], vp: &[i8], lp: usize, acc: &mut [i32]);
+
+/// The int8 attention entries of the kernel table. The AMX table's are the
+/// VNNI ones plus `block_values`; the plain NEON table's are the portable
+/// ones (no kernel of its own).
+#[derive(Clone, Copy, Debug)]
+pub struct AttnI8Kernels {
+    /// Step 3's row quantizer (with `offset` for VNNI).
+    pub(crate) quantize: QuantizeFn,
+    /// The query and the key scores are offset by 128 (VNNI's unsigned
+    /// operand; the keys' corrections are then filled).
+    pub(crate) offset: bool,
+    pub(crate) scores: ScoresFn,
+    pub(crate) weights: WeightsFn,
+    pub(crate) values: ValuesFn,
+    /// Step 3 for head width 16, where a kernel has it.
+    pub(crate) query16: Option<Query16Fn>,
+    /// The packing for head width 16 (keys and values `ld` apart), where a
+    /// kernel has it.
+    pub(crate) pack16: Option<Pack16Fn>,
+    /// `P V` of a query block on AMX tiles (head width 16), where present.
+    pub(crate) block_values: Option<BlockValuesFn>,
+}
+
+/// The portable entries.
+pub(crate) const PORTABLE: AttnI8Kernels = AttnI8Kernels {
+    quantize: quantize_row_generic,
+    offset: false,
+    scores: scores_generic,
+    weights: weights_generic,
+    values: values_generic,
+    query16: None,
+    pack16: None,
+    block_values: None,
+};
+
+/// Installs the AVX2 (+ FMA) kernels.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_avx2(k: &mut AttnI8Kernels) {
+    use super::attn_i8_x86 as x;
+    // SAFETY (every entry below): installed only in tables of sets that
+    // require AVX2 + FMA, handed out only where the CPU runs the set; the
+    // slice contract is the entry type's.
+    unsafe fn scores(qq: &[i8], kp: &[i8], _corr: &[i32], d4: usize, scores: &mut [i32], full: usize) -> i32 {
+        // SAFETY: see above.
+        unsafe { x::scores_avx2(qq, kp, d4, scores, full) }
+    }
+    k.quantize = super::int8::quantize_avx2;
+    k.scores = scores;
+    k.weights = x::weights_avx2;
+    k.values = x::values_avx2;
+}
+
+/// Installs the AVX-512 VNNI kernels.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_avx512_vnni(k: &mut AttnI8Kernels) {
+    use super::attn_i8_x86 as x;
+    // SAFETY (every entry below): installed only in tables of sets that
+    // require AVX-512F + BW + VNNI, handed out only where the CPU runs the
+    // set; the slice contract is the entry type's.
+    unsafe fn query16(q: &[f32], qk_scale: f32, ks: &[f32], qq: &mut [i8]) -> f32 {
+        // SAFETY: see above.
+        unsafe { x::query16_avx512(q, qk_scale, ks, qq, true) }
+    }
+    k.quantize = super::int8::quantize_avx512;
+    k.offset = true;
+    k.scores = x::scores_avx512;
+    k.weights = x::weights_avx512;
+    k.values = x::values_avx512;
+    k.query16 = Some(query16);
+    k.pack16 = Some(x::pack16_avx512);
+}
+
+/// Installs the AMX `P V` of a query block.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_amx(k: &mut AttnI8Kernels) {
+    unsafe fn block_values(codes: &[i8], vp: &[i8], lp: usize, acc: &mut [i32]) {
+        // SAFETY: installed only in the AMX table, handed out only where the
+        // CPU has AMX and the OS allows it; the tiles are configured for
+        // this call; the slice contract is the entry type's.
+        unsafe {
+            let _tiles = super::int8_amx::TileScope::new();
+            super::int8_amx::values_tiles(codes, vp, lp, acc);
+        }
+    }
+    k.block_values = Some(block_values);
+}
+
+/// Installs the dot-product kernels (the plain NEON set has none).
+#[cfg(target_arch = "aarch64")]
+pub(crate) const fn fill_neon_dot(k: &mut AttnI8Kernels) {
+    use super::attn_i8_neon as a;
+    // SAFETY (every entry below): installed only in tables of sets that
+    // require NEON + dotprod, handed out only where the CPU runs the set;
+    // the slice contract is the entry type's.
+    unsafe fn scores(qq: &[i8], kp: &[i8], _corr: &[i32], d4: usize, scores: &mut [i32], full: usize) -> i32 {
+        // SAFETY: see above.
+        unsafe { a::scores_dot(qq, kp, d4, scores, full) }
+    }
+    k.quantize = super::int8::quantize_neon;
+    k.scores = scores;
+    k.weights = a::weights_neon;
+    k.values = a::values_dot;
+}
 
 /// Coefficients (constant term first) of the cubic for `127 * 2^f` on
 /// `f` in `[-0.5, 0.5]` (weighted least squares, max relative error 7.5e-5).
@@ -104,10 +249,9 @@ pub struct Kv<'s> {
     vs: &'s mut [f32],
     acc: &'s mut [i32],
     u: &'s mut [f32],
-    /// The path `attend` runs (`usable_attn` of the caller's choice).
-    isa: IsaI8,
+    /// The kernels `attend` runs (the caller's table's).
+    kern: AttnI8Kernels,
     /// `attend_block` runs `P V` on AMX tiles (head width 16).
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
     amx: bool,
     /// Keys or values held NaN / infinity: every output is NaN.
     non_finite: bool,
@@ -137,7 +281,7 @@ fn extent(rows: usize, ld: usize, width: usize) -> Option<usize> {
     if rows == 0 {
         Some(0)
     } else {
-        super::int8::extent(rows, ld, width)
+        super::int8_quant::extent(rows, ld, width)
     }
 }
 
@@ -167,9 +311,10 @@ fn channel_scales(rows: &Rows<'_>, len: usize, d: usize, scales: &mut [f32], inv
 }
 
 /// Quantizes and packs keys `k` and values `v` (`len x d` each) into the
-/// scratch (`bytes`: [`scratch_bytes`], `words`: [`scratch_words`]).
+/// scratch (`bytes`: [`scratch_bytes`], `words`: [`scratch_words`]), for
+/// the kernels of table `kern` (usually [`super::kernels()`]).
 pub fn pack_kv<'s>(
-    isa: IsaI8,
+    kern: &Kernels,
     k: Rows<'_>,
     v: Rows<'_>,
     len: usize,
@@ -215,22 +360,17 @@ pub fn pack_kv<'s>(
     // Quantize row by row (`inv = 0`: a zero or non-finite channel gives 0)
     // and scatter into the packed layouts.
     let vinv: &[f32] = bytemuck::cast_slice(&acc[..d]);
-    let amx = d == 16 && super::int8::usable(isa) == IsaI8::Amx;
-    let isa = super::int8::usable_attn(isa);
-    let vector = cfg!(target_arch = "x86_64") && d == 16 && isa == IsaI8::Avx512Vnni && k.ld == v.ld;
-    if vector {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512 is usable; the rows were checked above, `kp` and
-        // `vp` hold `lp 16 >= ceil(len / 4) 64` bytes.
-        unsafe {
-            super::attn_i8_x86::pack16_avx512(k.data, v.data, k.ld, len, u, vinv, kp, vp)
-        };
-    } else {
-        pack_rows(&k, &v, len, d, u, vinv, kp, vp);
+    let kern = kern.attn_i8;
+    let amx = d == 16 && kern.block_values.is_some();
+    match kern.pack16 {
+        // SAFETY: the rows were checked above, `kp` and `vp` (zeroed) hold
+        // `lp 16 >= ceil(len / 4) 64` bytes, `u` and `vinv` 16 floats.
+        Some(pack16) if d == 16 && k.ld == v.ld => unsafe { pack16(k.data, v.data, k.ld, len, u, vinv, kp, vp) },
+        _ => pack_rows(&k, &v, len, d, u, vinv, kp, vp),
     }
     // The VNNI correction of every key: 128 times the sum of its bytes
     // (only that kernel reads it).
-    if isa == IsaI8::Avx512Vnni {
+    if kern.offset {
         for (key, c) in corr.iter_mut().enumerate() {
             let (kb, l) = (key / 16, key % 16);
             let sum: i32 =
@@ -238,7 +378,7 @@ pub fn pack_kv<'s>(
             *c = 128 * sum;
         }
     }
-    Ok(Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, isa, amx, non_finite })
+    Ok(Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, kern, amx, non_finite })
 }
 
 /// The portable packing: rows of `k` and `v` quantized with the channel
@@ -296,22 +436,11 @@ impl Kv<'_> {
             o[..d].fill(f32::NAN);
             return Ok(());
         }
-        let z = self.weights_row(self.isa, qs, 0);
+        let z = self.weights_row(qs, 0);
         let (dv, lp) = (padded(self.len, d).1, padded(self.len, d).2);
         let (codes, acc) = (&self.codes[..lp], &mut self.acc[..dv]);
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `usable_attn` returned AVX-512 VNNI, so the CPU has it;
-            // the slices have the padded lengths of the module docs.
-            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::values_avx512(codes, self.vp, lp, dv / 16, acc) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above, for AVX2.
-            IsaI8::Avx2 => unsafe { super::attn_i8_x86::values_avx2(codes, self.vp, lp, dv / 16, acc) },
-            #[cfg(target_arch = "aarch64")]
-            // SAFETY: as above, for NEON with the dot-product extension.
-            IsaI8::NeonDot => unsafe { super::attn_i8_neon::values_dot(codes, self.vp, lp, dv / 16, acc) },
-            _ => values_generic(codes, self.vp, lp, dv / 16, acc),
-        }
+        // SAFETY: the slices have the padded lengths of the module docs.
+        unsafe { (self.kern.values)(codes, self.vp, lp, dv / 16, acc) };
         self.output(0, z, &mut o[..d]);
         Ok(())
     }
@@ -321,17 +450,14 @@ impl Kv<'_> {
     /// a non-finite row).
     fn quantize_query(&mut self, q: &[f32], qk_scale: f32) -> f32 {
         let d = self.d;
-        match self.isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: the path is usable (AVX-512 VNNI); 16 values each.
-            IsaI8::Avx512Vnni if d == 16 => unsafe {
-                super::attn_i8_x86::query16_avx512(q, qk_scale, self.ks, self.qq, true)
-            },
-            isa => {
+        match self.kern.query16 {
+            // SAFETY: `q` (checked by the callers), `ks` and `qq` hold 16 values.
+            Some(query16) if d == 16 => unsafe { query16(q, qk_scale, self.ks, self.qq) },
+            _ => {
                 for ((u, &x), &k) in self.u.iter_mut().zip(&q[..d]).zip(&self.ks[..d]) {
                     *u = (x * qk_scale) * k;
                 }
-                super::int8::quantize_row(isa, &self.u[..d], &mut self.qq[..d], isa == IsaI8::Avx512Vnni)
+                (self.kern.quantize)(&self.u[..d], &mut self.qq[..d], self.kern.offset)
             }
         }
     }
@@ -354,11 +480,8 @@ impl Kv<'_> {
         if m > BLOCK || ld < d || q.len() < need || o.len() < m * d {
             return Err(Error::ShapeMismatch { what: "attention.int8.block", expected: need.max(m * d), got: q.len() });
         }
-        #[cfg(target_arch = "x86_64")]
-        if self.amx && !self.non_finite {
-            // SAFETY: `amx` is set only where the AMX path is usable and
-            // d == 16; the scratch has the block lengths of `scratch_*`.
-            unsafe { self.block_amx(q, ld, m, qk_scale, o) };
+        if let Some(block_values) = self.kern.block_values.filter(|_| self.amx && !self.non_finite) {
+            self.block_tiles(block_values, q, ld, m, qk_scale, o);
             return Ok(());
         }
         for i in 0..m {
@@ -371,11 +494,16 @@ impl Kv<'_> {
     /// the weights into row `i` of the block's weights, then one `tdpbssd`
     /// per 64 keys for all `BLOCK` queries. (Scores on AMX tiles too were
     /// slower: a block's 16 score rows, 64 KiB, leave L1.)
-    ///
-    /// # Safety
-    /// AMX-INT8 and AVX-512 VNNI usable, `d == 16`, shapes checked by the caller.
-    #[cfg(target_arch = "x86_64")]
-    unsafe fn block_amx(&mut self, q: &[f32], ld: usize, m: usize, qk_scale: f32, o: &mut [f32]) {
+    /// Head width 16 (`amx`), shapes checked by the caller.
+    fn block_tiles(
+        &mut self,
+        block_values: BlockValuesFn,
+        q: &[f32],
+        ld: usize,
+        m: usize,
+        qk_scale: f32,
+        o: &mut [f32],
+    ) {
         let lp = padded(self.len, 16).2;
         let mut qs = [f32::NAN; BLOCK];
         let mut z = [1i32; BLOCK];
@@ -386,15 +514,12 @@ impl Kv<'_> {
             if i >= m || qs[i].is_nan() {
                 self.codes[i * lp..(i + 1) * lp].fill(0);
             } else {
-                z[i] = self.weights_row(IsaI8::Avx512Vnni, qs[i], i);
+                z[i] = self.weights_row(qs[i], i);
             }
         }
-        // SAFETY: AMX is usable (the caller); `codes` BLOCK rows of `lp`
-        // bytes, `vp` `lp / 4` rows of 64 bytes (v16 = 1), `acc` BLOCK x 16 words.
-        unsafe {
-            let _tiles = super::int8_amx::TileScope::new();
-            super::int8_amx::values_tiles(self.codes, self.vp, lp, self.acc);
-        }
+        // SAFETY: `codes` BLOCK rows of `lp` bytes, `vp` `lp / 4` rows of
+        // 64 bytes (v16 = 1), `acc` BLOCK x 16 words, `lp` a multiple of 64.
+        unsafe { block_values(self.codes, self.vp, lp, self.acc) };
         for i in 0..m {
             let out = &mut o[i * 16..(i + 1) * 16];
             if qs[i].is_nan() {
@@ -405,9 +530,9 @@ impl Kv<'_> {
         }
     }
 
-    /// Steps 4-5 for the quantized query in `qq` (scale `qs`) on a usable
-    /// `isa`: its weights into row `row` of `codes`; returns their sum `z`.
-    fn weights_row(&mut self, isa: IsaI8, qs: f32, row: usize) -> i32 {
+    /// Steps 4-5 for the quantized query in `qq` (scale `qs`): its weights
+    /// into row `row` of `codes`; returns their sum `z`.
+    fn weights_row(&mut self, qs: f32, row: usize) -> i32 {
         let (dp, dv, lp) = padded(self.len, self.d);
         // `qq` holds `dv >= dp` bytes (zero past `d`): NEON reads it 16 at a time.
         let (len, d4) = (self.len, dp / 4);
@@ -415,35 +540,12 @@ impl Kv<'_> {
         let (qq, kp, scores) = (&self.qq[..dv], &self.kp[..lp * dp], &mut self.scores[..lp]);
         let codes = &mut self.codes[row * lp..(row + 1) * lp];
         // Scores; the kernels return the maximum over the first `full` keys.
-        let mx = match isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: `usable_attn` returned AVX-512 VNNI, so the CPU has it;
-            // the slices have the padded lengths of the module docs.
-            IsaI8::Avx512Vnni => unsafe {
-                super::attn_i8_x86::scores_avx512(qq, kp, &self.corr[..lp], d4, scores, full)
-            },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above, for AVX2.
-            IsaI8::Avx2 => unsafe { super::attn_i8_x86::scores_avx2(qq, kp, d4, scores, full) },
-            #[cfg(target_arch = "aarch64")]
-            // SAFETY: as above, for NEON with the dot-product extension.
-            IsaI8::NeonDot => unsafe { super::attn_i8_neon::scores_dot(qq, kp, d4, scores, full) },
-            _ => scores_generic(qq, kp, d4, scores, full),
-        };
+        // SAFETY: the slices have the padded lengths of the module docs.
+        let mx = unsafe { (self.kern.scores)(qq, kp, &self.corr[..lp], d4, scores, full) };
         let mx = mx.max(tail_max(scores, full, len));
         let c = qs * LOG2E;
-        let z = match isa {
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            IsaI8::Avx512Vnni => unsafe { super::attn_i8_x86::weights_avx512(scores, c, mx, codes, lp) },
-            #[cfg(target_arch = "x86_64")]
-            // SAFETY: as above.
-            IsaI8::Avx2 => unsafe { super::attn_i8_x86::weights_avx2(scores, c, mx, codes, lp) },
-            #[cfg(target_arch = "aarch64")]
-            // SAFETY: as above.
-            IsaI8::NeonDot => unsafe { super::attn_i8_neon::weights_neon(scores, c, mx, codes, lp) },
-            _ => weights_generic(scores, c, mx, codes, lp),
-        };
+        // SAFETY: as above.
+        let z = unsafe { (self.kern.weights)(scores, c, mx, codes, lp) };
         z - zero_tail(codes, len)
     }
 }
@@ -486,17 +588,17 @@ pub(crate) fn floor(mx: i32) -> i32 {
 pub(crate) fn weight(s: i32, c: f32, mx: i32) -> i8 {
     let e = s.max(floor(mx)) - mx;
     let t = ((e as f32) * c).max(T_MIN);
-    let n = (t + super::int8::MAGIC) - super::int8::MAGIC;
+    let n = (t + MAGIC) - MAGIC;
     let f = t - n;
     let p = libm::fmaf(libm::fmaf(libm::fmaf(POLY[3], f, POLY[2]), f, POLY[1]), f, POLY[0]);
     // n is an integer in [-9, 0]: 2^n from its exponent bits, exact.
     let y = p * f32::from_bits(((n as i32 + 127) as u32) << 23);
-    ((y + super::int8::MAGIC) - super::int8::MAGIC) as i32 as i8
+    ((y + MAGIC) - MAGIC) as i32 as i8
 }
 
 /// Scores of all `scores.len()` keys (`d4` groups of 4 channels); returns
 /// the maximum over the first `full` keys.
-pub(crate) fn scores_generic(qq: &[i8], kp: &[i8], d4: usize, scores: &mut [i32], full: usize) -> i32 {
+pub(crate) fn scores_generic(qq: &[i8], kp: &[i8], _corr: &[i32], d4: usize, scores: &mut [i32], full: usize) -> i32 {
     let mut mx = i32::MIN;
     for (key, out) in scores.iter_mut().enumerate() {
         let (kb, l) = (key / 16, key % 16);
@@ -536,6 +638,7 @@ pub(crate) fn values_generic(codes: &[i8], vp: &[i8], lp: usize, v16: usize, acc
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::KernelSet;
     use std::vec::Vec;
 
     fn rnd(seed: &mut u64) -> f32 {
@@ -563,18 +666,27 @@ mod tests {
         out
     }
 
-    fn run(isa: IsaI8, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32) -> Vec<f32> {
-        run_as(isa, q, k, v, len, d, scale, false)
+    fn run(kern: &Kernels, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32) -> Vec<f32> {
+        run_as(kern, q, k, v, len, d, scale, false)
     }
 
     /// One query at a time, or (`block`) in blocks of up to [`BLOCK`].
     #[allow(clippy::too_many_arguments)]
-    fn run_as(isa: IsaI8, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32, block: bool) -> Vec<f32> {
+    fn run_as(
+        kern: &Kernels,
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        len: usize,
+        d: usize,
+        scale: f32,
+        block: bool,
+    ) -> Vec<f32> {
         let mut bytes = vec![0i8; scratch_bytes(len, d)];
         let mut words = vec![0.0f32; scratch_words(len, d)];
         let (kr, vr) = (Rows { data: k, ld: d }, Rows { data: v, ld: d });
-        let mut kv = pack_kv(isa, kr, vr, len, d, &mut bytes, &mut words).unwrap();
-        assert_eq!(kv.amx, isa == IsaI8::Amx && d == 16 && super::super::available_i8(IsaI8::Amx));
+        let mut kv = pack_kv(kern, kr, vr, len, d, &mut bytes, &mut words).unwrap();
+        assert_eq!(kv.amx, kern.set == KernelSet::Amx && d == 16);
         let mut out = vec![0.0f32; q.len()];
         if block {
             for (qb, ob) in q.chunks(BLOCK * d).zip(out.chunks_mut(BLOCK * d)) {
@@ -625,10 +737,10 @@ mod tests {
             let q = vec![x; d];
             let k = vec![x; len * d];
             let v: Vec<f32> = (0..len * d).map(|i| (i % 7) as f32 - 3.0).collect();
-            for isa in crate::kernels::runnable_i8("int8 attention", &IsaI8::ALL) {
+            for kern in crate::kernels::runnable_tables("int8 attention") {
                 for block in [false, true] {
-                    let out = run_as(isa, &q, &k, &v, len, d, 0.25, block);
-                    assert!(out.iter().all(|o| o.is_finite()), "x {x} {isa:?} block {block}: {out:?}");
+                    let out = run_as(kern, &q, &k, &v, len, d, 0.25, block);
+                    assert!(out.iter().all(|o| o.is_finite()), "x {x} {:?} block {block}: {out:?}", kern.set);
                 }
             }
         }
@@ -639,15 +751,12 @@ mod tests {
         for (len, d) in [(1usize, 16usize), (7, 16), (16, 16), (100, 16), (1024, 16), (37, 5), (64, 32), (33, 20)] {
             let (q, k, v) = data(len, d, 37, (len * 31 + d) as u64, 2.0);
             let scale = 1.0 / (d as f32).sqrt();
-            let want = run(IsaI8::Generic, &q, &k, &v, len, d, scale);
-            for isa in crate::kernels::runnable_i8(
-                "int8 attention",
-                &[IsaI8::Generic, IsaI8::Avx2, IsaI8::Avx512Vnni, IsaI8::Amx, IsaI8::Neon, IsaI8::NeonDot],
-            ) {
+            let want = run(KernelSet::Generic.table(), &q, &k, &v, len, d, scale);
+            for kern in crate::kernels::runnable_tables("int8 attention") {
                 for block in [false, true] {
-                    let got = run_as(isa, &q, &k, &v, len, d, scale, block);
+                    let got = run_as(kern, &q, &k, &v, len, d, scale, block);
                     let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
-                    assert!(same, "{isa:?} block {block} len {len} d {d}");
+                    assert!(same, "{:?} block {block} len {len} d {d}", kern.set);
                 }
             }
         }
@@ -660,7 +769,7 @@ mod tests {
         for (len, d, spread) in [(1024usize, 16usize, 1.0f32), (1024, 16, 3.0), (300, 32, 2.0), (5, 16, 1.0)] {
             let (q, k, v) = data(len, d, 16, (len + d) as u64 * 7, spread);
             let scale = 1.0 / (d as f32).sqrt();
-            let got = run(IsaI8::Generic, &q, &k, &v, len, d, scale);
+            let got = run(KernelSet::Generic.table(), &q, &k, &v, len, d, scale);
             let want = reference(&q, &k, &v, len, d, scale);
             let (mut num, mut den) = (0.0f64, 0.0f64);
             for (g, w) in got.iter().zip(&want) {
@@ -680,15 +789,15 @@ mod tests {
         let scale = 0.25;
         let mut qn = q.clone();
         qn[3] = f32::NAN;
-        let out = run(IsaI8::Generic, &qn, &k, &v, len, d, scale);
+        let out = run(KernelSet::Generic.table(), &qn, &k, &v, len, d, scale);
         assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()));
         let k0 = k.clone();
         k[17] = f32::INFINITY;
-        for isa in crate::kernels::runnable_i8("int8 attention", &IsaI8::ALL) {
-            assert!(run(isa, &q, &k, &v, len, d, scale).iter().all(|x| x.is_nan()));
-            assert!(run_as(isa, &q, &k, &v, len, d, scale, true).iter().all(|x| x.is_nan()));
-            let out = run_as(isa, &qn, &k0, &v, len, d, scale, true);
-            assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()), "{isa:?}");
+        for kern in crate::kernels::runnable_tables("int8 attention") {
+            assert!(run(kern, &q, &k, &v, len, d, scale).iter().all(|x| x.is_nan()));
+            assert!(run_as(kern, &q, &k, &v, len, d, scale, true).iter().all(|x| x.is_nan()));
+            let out = run_as(kern, &qn, &k0, &v, len, d, scale, true);
+            assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()), "{:?}", kern.set);
         }
     }
 
@@ -696,14 +805,14 @@ mod tests {
     fn one_key_returns_its_value_and_zero_rows_work() {
         let d = 16;
         let (q, k, v) = data(1, d, 1, 9, 1.0);
-        let out = run(IsaI8::Generic, &q, &k, &v, 1, d, 0.25);
+        let out = run(KernelSet::Generic.table(), &q, &k, &v, 1, d, 0.25);
         for (o, x) in out.iter().zip(&v) {
             assert!((o - x).abs() <= 1.0 / 254.0 + 1e-6, "{o} vs {x}");
         }
         // All-zero keys: uniform weights, output = the mean value (quantized).
         let zeros = vec![0.0f32; 8 * d];
         let (q, _, v) = data(8, d, 1, 11, 1.0);
-        let out = run(IsaI8::Avx512Vnni, &q, &zeros, &v, 8, d, 0.25);
+        let out = run(KernelSet::Avx512Vnni.table(), &q, &zeros, &v, 8, d, 0.25);
         for j in 0..d {
             let mean: f32 = (0..8).map(|i| v[i * d + j]).sum::<f32>() / 8.0;
             assert!((out[j] - mean).abs() < 0.01, "{} vs {mean}", out[j]);
@@ -716,12 +825,12 @@ mod tests {
         let mut words = vec![0.0f32; scratch_words(16, 16)];
         let x = vec![0.0f32; 16 * 16];
         let r = Rows { data: &x, ld: 16 };
-        assert!(pack_kv(IsaI8::Generic, r, r, 0, 16, &mut bytes, &mut words).is_err());
-        assert!(pack_kv(IsaI8::Generic, r, r, 17, 16, &mut bytes, &mut words).is_err());
-        assert!(pack_kv(IsaI8::Generic, r, r, 16, 16, &mut bytes[..10], &mut words).is_err());
+        assert!(pack_kv(KernelSet::Generic.table(), r, r, 0, 16, &mut bytes, &mut words).is_err());
+        assert!(pack_kv(KernelSet::Generic.table(), r, r, 17, 16, &mut bytes, &mut words).is_err());
+        assert!(pack_kv(KernelSet::Generic.table(), r, r, 16, 16, &mut bytes[..10], &mut words).is_err());
         let wide = Rows { data: &x, ld: 1 << 62 };
-        assert!(pack_kv(IsaI8::Generic, wide, r, 3, 16, &mut bytes, &mut words).is_err());
-        let mut kv = pack_kv(IsaI8::Generic, r, r, 16, 16, &mut bytes, &mut words).unwrap();
+        assert!(pack_kv(KernelSet::Generic.table(), wide, r, 3, 16, &mut bytes, &mut words).is_err());
+        let mut kv = pack_kv(KernelSet::Generic.table(), r, r, 16, 16, &mut bytes, &mut words).unwrap();
         let mut o = [0.0f32; 4];
         assert!(kv.attend(&x[..16], 1.0, &mut o).is_err());
         let mut ob = [0.0f32; 3 * 16];

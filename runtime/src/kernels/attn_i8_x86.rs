@@ -10,7 +10,7 @@
 //! `acc`: `16 v16`; `scores.len()` and `lp` multiples of 16).
 
 use super::attn_i8::{floor, POLY, T_MIN};
-use super::int8::{row_q, RowQ};
+use super::int8_quant::{row_q, RowQ};
 use core::arch::x86_64::*;
 
 /// Step 3 for head width 16 in registers: `u = (q qk_scale) ks` quantized

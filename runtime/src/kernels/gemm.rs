@@ -8,13 +8,50 @@
 //! -> GEMM -> scatter-add) and the attention (`S^T = K Q^T`, `O = P V / sum`)
 //! are single calls without copies.
 //!
-//! The AVX-512 tiles read `A` in place; the other tiles pack `MR` rows of `A`
-//! into `[k][MR]` (zero padded) first. Single-threaded: callers split rows
-//! into tasks. Tile choice depends only on the shapes, never on the thread
-//! count.
+//! The tiles come from the kernel table ([`GemmKernels`], one tile chooser
+//! per panel element type; the tile ABI is in [`super::tile`]). The AVX-512
+//! tiles read `A` in place; the other tiles pack `MR` rows of `A` into
+//! `[k][MR]` (zero padded) first. Single-threaded: callers split rows into
+//! tasks. Tile choice depends only on the shapes, never on the thread count.
 
-use super::{isa, Isa, PackedMatrix, PanelElem, NR};
+pub use super::tile::Shape;
+use super::tile::{Tile, TileChooser, Tiles};
+use super::{kernels, Kernels, PackedMatrix, PanelElem, NR};
 use crate::error::{Error, Result};
+
+/// The f32 GEMM entries of the kernel table: the tile chooser for f32
+/// panels and the one for IEEE-half panels (every tile widens half exactly,
+/// so both give the same bits for the same values).
+#[derive(Clone, Copy, Debug)]
+pub struct GemmKernels {
+    pub(crate) f32: TileChooser<f32>,
+    pub(crate) f16: TileChooser<half::f16>,
+}
+
+/// The portable entries (4 x 16 tiles).
+pub(crate) const PORTABLE: GemmKernels =
+    GemmKernels { f32: super::generic::tiles::<f32>, f16: super::generic::tiles::<half::f16> };
+
+/// Installs the AVX2 + FMA + F16C tiles.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_avx2(k: &mut GemmKernels) {
+    k.f32 = super::x86_64::tiles_avx2::<f32>;
+    k.f16 = super::x86_64::tiles_avx2::<half::f16>;
+}
+
+/// Installs the AVX-512F tiles (shape-dependent, measured choices).
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_avx512(k: &mut GemmKernels) {
+    k.f32 = super::x86_64::tiles_avx512::<f32>;
+    k.f16 = super::x86_64::tiles_avx512::<half::f16>;
+}
+
+/// Installs the NEON tiles.
+#[cfg(target_arch = "aarch64")]
+pub(crate) const fn fill_neon(k: &mut GemmKernels) {
+    k.f32 = super::aarch64::tiles_neon::<f32>;
+    k.f16 = super::aarch64::tiles_neon::<half::f16>;
+}
 
 /// What happens after the product: `C = (A W^T + bias) [+ C_old]`, and
 /// where its rows go.
@@ -73,94 +110,12 @@ impl<'a, E: PanelElem> PackedMatrix<'a, E> {
     }
 }
 
-/// Tile family: `Tall` for the usual many-rows products, `Short` for
-/// products with few rows (`m <= 16`) and many columns (attention's `V^T S^T`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Shape {
-    /// Default tiles.
-    Tall,
-    /// Few rows, wide output.
-    Short,
-}
-
 /// Largest row tile of any packing kernel (sizes the `A` packing scratch).
 pub const MR_MAX: usize = 8;
 
 /// Scratch floats [`gemm`] needs for reduction length `k`.
 pub const fn gemm_scratch_len(k: usize) -> usize {
     MR_MAX * k
-}
-
-/// Raw arguments of one tile call: rows `[0, mr)` of the packed `A` block
-/// times `NP` panels (elements `E`) starting at `bp`, writing `nc` columns of `C`.
-pub(crate) struct Tile<E = f32> {
-    pub k: usize,
-    /// A at the tile's first row; element `(i, p)` at `ap + i a_rs + p a_cs`
-    /// (a packed `[k][MR]` block has `a_rs = 1`, `a_cs = MR`).
-    pub ap: *const f32,
-    /// Distance between rows of A (read by the in-place tiles only).
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub a_rs: usize,
-    /// Distance between reduction steps of A.
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub a_cs: usize,
-    /// Gathered A rows (`ap` is then the storage base), or null.
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub a_idx: *const u32,
-    /// First weight panel.
-    pub bp: *const E,
-    /// Distance between reduction steps in a panel.
-    pub brow: usize,
-    /// Distance between panels (read by multi-panel tiles only).
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub bpanel: usize,
-    /// C at the tile's top-left element (the storage base when `c_idx` is set).
-    pub c: *mut f32,
-    pub ldc: usize,
-    /// Scattered C rows, or null.
-    pub c_idx: *const u32,
-    /// Valid rows (`<= MR`).
-    pub mr: usize,
-    /// Valid columns (`<= NP * NR`).
-    pub nc: usize,
-    /// Bias at the tile's first column, or null.
-    pub bias: *const f32,
-    /// Per-row scale of the tile's rows, or null.
-    pub row_scale: *const f32,
-    pub accumulate: bool,
-}
-
-/// A tile kernel. Safety: every pointer in `Tile` covers what it describes.
-pub(crate) type TileFn<E> = unsafe fn(&Tile<E>);
-
-impl<E> Tile<E> {
-    /// Start of output row `i < mr`.
-    ///
-    /// # Safety
-    /// `i < mr`; the tile's C description is valid.
-    #[inline(always)]
-    pub(crate) unsafe fn c_row(&self, i: usize) -> *mut f32 {
-        // SAFETY: the driver built c / c_idx for rows < mr.
-        unsafe {
-            let r = if self.c_idx.is_null() { i } else { *self.c_idx.add(i) as usize };
-            self.c.add(r * self.ldc)
-        }
-    }
-
-    /// Start of A row `i` (rows past `mr` repeat the last valid row).
-    ///
-    /// # Safety
-    /// `mr >= 1`; the tile's A description is valid.
-    #[inline(always)]
-    #[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
-    pub(crate) unsafe fn a_row(&self, i: usize) -> *const f32 {
-        let i = i.min(self.mr.max(1) - 1);
-        // SAFETY: the driver built ap / a_idx for rows < mr.
-        unsafe {
-            let r = if self.a_idx.is_null() { i } else { *self.a_idx.add(i) as usize };
-            self.ap.add(r * self.a_rs)
-        }
-    }
 }
 
 /// `C = A W^T (+ bias) (+ C)` for `m` rows with a packed weight matrix; `a`
@@ -179,13 +134,14 @@ pub fn gemm<E: PanelElem>(
     scratch: &mut [f32],
 ) -> Result<()> {
     let a = MatA { data: a, ld: lda, trans: false, rows: None };
-    gemm_ex(isa(), Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
+    gemm_ex(kernels(), Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
 }
 
-/// [`gemm`] on a chosen instruction set (generic when `isa` is not available).
+/// [`gemm`] with the tiles of a chosen table (e.g. one of
+/// [`super::runnable_tables`], or `KernelSet::Avx2.table()`).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_on<E: PanelElem>(
-    isa: Isa,
+    kern: &Kernels,
     m: usize,
     a: &[f32],
     lda: usize,
@@ -196,13 +152,14 @@ pub fn gemm_on<E: PanelElem>(
     scratch: &mut [f32],
 ) -> Result<()> {
     let a = MatA { data: a, ld: lda, trans: false, rows: None };
-    gemm_ex(isa, Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
+    gemm_ex(kern, Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
 }
 
-/// The general entry: any [`MatA`], any [`Panels`] view, a tile family.
+/// The general entry: any [`MatA`], any [`Panels`] view, a tile family,
+/// the tiles of table `kern` (usually [`kernels()`]).
 #[allow(clippy::too_many_arguments)]
 pub fn gemm_ex<E: PanelElem>(
-    isa: Isa,
+    kern: &Kernels,
     shape: Shape,
     m: usize,
     a: MatA<'_>,
@@ -213,7 +170,7 @@ pub fn gemm_ex<E: PanelElem>(
     scratch: &mut [f32],
 ) -> Result<()> {
     // SAFETY: `c` is an exclusive borrow of `c.len()` floats.
-    unsafe { gemm_ex_raw(isa, shape, m, a, w, c.as_mut_ptr(), c.len(), ldc, epi, scratch) }
+    unsafe { gemm_ex_raw(kern, shape, m, a, w, c.as_mut_ptr(), c.len(), ldc, epi, scratch) }
 }
 
 /// [`gemm_ex`] writing through a raw `C` of `c_len` floats, for tasks that
@@ -225,7 +182,7 @@ pub fn gemm_ex<E: PanelElem>(
 /// columns `0 .. n` at stride `ldc`) while it runs.
 #[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm_ex_raw<E: PanelElem>(
-    isa: Isa,
+    kern: &Kernels,
     shape: Shape,
     m: usize,
     a: MatA<'_>,
@@ -260,7 +217,7 @@ pub unsafe fn gemm_ex_raw<E: PanelElem>(
     if let Some(b) = epi.bias {
         check("gemm.bias", b.len(), n, true)?;
     }
-    let t = select::<E>(usable(isa), shape, n, a.rows.is_some(), a.trans);
+    let t = E::tiles(&kern.gemm)(shape, n, a.rows.is_some(), a.trans);
     // SAFETY: the checks above bound every access; the caller guarantees
     // exclusivity of the written elements.
     unsafe { drive(m, a, &w, c, ldc, epi, scratch, t) };
@@ -281,109 +238,6 @@ fn check(what: &'static str, got: usize, expected: usize, stride_ok: bool) -> Re
         return Err(Error::ShapeMismatch { what, expected, got });
     }
     Ok(())
-}
-
-/// `want` if this machine runs it, else the generic kernels.
-fn usable(want: Isa) -> Isa {
-    if want == Isa::Generic || want == isa() || (want == Isa::Avx2 && isa() == Isa::Avx512) {
-        want
-    } else {
-        Isa::Generic
-    }
-}
-
-/// A tile family on one ISA: row tile, panels per wide call, wide tile, one-panel tile.
-struct Tiles<E> {
-    mr: usize,
-    np: usize,
-    wide: TileFn<E>,
-    one: TileFn<E>,
-    /// The tiles read A in place (any strides); otherwise A is packed first.
-    direct: bool,
-}
-
-fn select<E: PanelElem>(isa: Isa, shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles<E> {
-    let _ = (shape, n, gather, trans);
-    match isa {
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx512 => {
-            use super::x86_64::tile_avx512 as t;
-            // Measured on an AVX-512 Xeon (kernels bench): 12 x 32 for most
-            // products, 8 x 48 for the per-head qkv (n = 48), 6 x 64 for the
-            // few-row attention product; gathered rows (one pointer register
-            // each) use 8-row tiles.
-            if gather {
-                if n == 3 * NR {
-                    Tiles {
-                        mr: 8,
-                        np: 3,
-                        wide: t::<8, 3, true, false, E>,
-                        one: t::<8, 1, true, false, E>,
-                        direct: true,
-                    }
-                } else {
-                    Tiles {
-                        mr: 8,
-                        np: 2,
-                        wide: t::<8, 2, true, false, E>,
-                        one: t::<8, 1, true, false, E>,
-                        direct: true,
-                    }
-                }
-            } else if trans {
-                if n <= NR {
-                    Tiles {
-                        mr: 16,
-                        np: 1,
-                        wide: t::<16, 1, false, true, E>,
-                        one: t::<16, 1, false, true, E>,
-                        direct: true,
-                    }
-                } else {
-                    Tiles {
-                        mr: 6,
-                        np: 4,
-                        wide: t::<6, 4, false, true, E>,
-                        one: t::<6, 1, false, true, E>,
-                        direct: true,
-                    }
-                }
-            } else if shape == Shape::Short && n > NR {
-                Tiles { mr: 6, np: 4, wide: t::<6, 4, false, false, E>, one: t::<6, 1, false, false, E>, direct: true }
-            } else if n <= NR {
-                Tiles {
-                    mr: 12,
-                    np: 1,
-                    wide: t::<12, 1, false, false, E>,
-                    one: t::<12, 1, false, false, E>,
-                    direct: true,
-                }
-            } else if n == 3 * NR {
-                Tiles { mr: 8, np: 3, wide: t::<8, 3, false, false, E>, one: t::<8, 1, false, false, E>, direct: true }
-            } else {
-                Tiles {
-                    mr: 12,
-                    np: 2,
-                    wide: t::<12, 2, false, false, E>,
-                    one: t::<12, 1, false, false, E>,
-                    direct: true,
-                }
-            }
-        }
-        #[cfg(target_arch = "x86_64")]
-        Isa::Avx2 => {
-            use super::x86_64::tile_avx2 as t;
-            Tiles { mr: 6, np: 1, wide: t::<6, E>, one: t::<6, E>, direct: false }
-        }
-        #[cfg(target_arch = "aarch64")]
-        Isa::Neon => {
-            use super::aarch64::tile_neon as t;
-            Tiles { mr: 6, np: 1, wide: t::<6, E>, one: t::<6, E>, direct: false }
-        }
-        _ => {
-            Tiles { mr: 4, np: 1, wide: super::generic::tile::<4, E>, one: super::generic::tile::<4, E>, direct: false }
-        }
-    }
 }
 
 /// # Safety
@@ -518,11 +372,19 @@ mod tests {
     }
 
     fn run(m: usize, n: usize, k: usize, seed: u32, with_bias: bool, acc: bool) -> (Vec<f32>, Vec<f32>) {
-        run_on(isa(), m, n, k, seed, with_bias, acc)
+        run_on(kernels(), m, n, k, seed, with_bias, acc)
     }
 
     #[allow(clippy::too_many_arguments)]
-    fn run_on(isa: Isa, m: usize, n: usize, k: usize, seed: u32, with_bias: bool, acc: bool) -> (Vec<f32>, Vec<f32>) {
+    fn run_on(
+        kern: &Kernels,
+        m: usize,
+        n: usize,
+        k: usize,
+        seed: u32,
+        with_bias: bool,
+        acc: bool,
+    ) -> (Vec<f32>, Vec<f32>) {
         let mut x = seed.wrapping_mul(2654435761) | 1;
         let mut rnd = move || {
             x ^= x << 13;
@@ -540,7 +402,7 @@ mod tests {
         let mut c = c0.clone();
         let mut scratch = vec![0.0; gemm_scratch_len(k)];
         let epi = Epilogue { bias: with_bias.then_some(&bias[..]), accumulate: acc, c_rows: None, row_scale: None };
-        gemm_on(isa, m, &a, k, &pm, &mut c, n, epi, &mut scratch).unwrap();
+        gemm_on(kern, m, &a, k, &pm, &mut c, n, epi, &mut scratch).unwrap();
         let want = naive(m, n, k, &a, &w, with_bias.then_some(&bias[..]), acc.then_some(&c0[..]));
         (c, want)
     }
@@ -594,13 +456,13 @@ mod tests {
                 }
             }
             let w = Panels { data: &b, n, k, row_stride: n, panel_stride: NR };
-            for isa in crate::kernels::runnable_isas("gemm") {
+            for kern in crate::kernels::runnable_tables("gemm") {
                 for shape in [Shape::Tall, Shape::Short] {
                     let mut c = vec![0.0; m * n];
                     let mut s = vec![0.0; gemm_scratch_len(k)];
                     let a = MatA { data: &at, ld: m, trans: true, rows: None };
-                    gemm_ex(isa, shape, m, a, w, &mut c, n, Epilogue::default(), &mut s).unwrap();
-                    assert!(close(&c, &want, k), "{isa:?} {shape:?} {m}x{n}x{k}");
+                    gemm_ex(kern, shape, m, a, w, &mut c, n, Epilogue::default(), &mut s).unwrap();
+                    assert!(close(&c, &want, k), "{:?} {shape:?} {m}x{n}x{k}", kern.set);
                 }
             }
         }
@@ -617,12 +479,12 @@ mod tests {
         let a_rows: Vec<u32> = (0..m as u32).map(|i| (i * 13 + 5) % rows_a as u32).collect();
         let c_rows: Vec<u32> = (0..m as u32).map(|i| (i * 17 + 3) % 31 * 2).collect(); // distinct, < 62
         let c0: Vec<f32> = (0..62 * n).map(|i| (i % 5) as f32).collect();
-        for isa in crate::kernels::runnable_isas("gemm") {
+        for kern in crate::kernels::runnable_tables("gemm") {
             let mut c = c0.clone();
             let mut s = vec![0.0; gemm_scratch_len(k)];
             let am = MatA { data: &a, ld: k, trans: false, rows: Some(&a_rows) };
             let epi = Epilogue { bias: None, accumulate: true, c_rows: Some(&c_rows), row_scale: None };
-            gemm_ex(isa, Shape::Tall, m, am, pm.panels(), &mut c, n, epi, &mut s).unwrap();
+            gemm_ex(kern, Shape::Tall, m, am, pm.panels(), &mut c, n, epi, &mut s).unwrap();
             let mut want = c0.clone();
             for i in 0..m {
                 for j in 0..n {
@@ -630,7 +492,7 @@ mod tests {
                     want[c_rows[i] as usize * n + j] += dot;
                 }
             }
-            assert!(close(&c, &want, k), "{isa:?}");
+            assert!(close(&c, &want, k), "{:?}", kern.set);
         }
         // Row scale (softmax normalisation), with a transposed A and a 16-lane
         // panel view whose rows are wider than n (attention's P V).
@@ -639,20 +501,22 @@ mod tests {
         let v: Vec<f32> = (0..len * 3 * d + NR).map(|i| ((i * 5 % 11) as f32 - 5.0) / 3.0).collect();
         let scale: Vec<f32> = (0..mq).map(|i| 1.0 / (i as f32 + 1.5)).collect();
         let rows: Vec<u32> = (0..mq as u32).map(|i| (i * 7) % 29).collect();
-        for isa in crate::kernels::runnable_isas("gemm") {
+        for kern in crate::kernels::runnable_tables("gemm") {
             let mut out = vec![0.0f32; 29 * 24];
             let a = MatA { data: &st, ld: 32, trans: true, rows: None };
             let w = Panels { data: &v[2 * d..], n: d, k: len, row_stride: 3 * d, panel_stride: NR };
             let epi = Epilogue { bias: None, accumulate: false, c_rows: Some(&rows), row_scale: Some(&scale) };
             let mut s = vec![0.0; gemm_scratch_len(len)];
             // SAFETY: `out` is exclusively borrowed for the call.
-            unsafe { gemm_ex_raw(isa, Shape::Tall, mq, a, w, out.as_mut_ptr().add(8), out.len() - 8, 24, epi, &mut s) }
-                .unwrap();
+            unsafe {
+                gemm_ex_raw(kern, Shape::Tall, mq, a, w, out.as_mut_ptr().add(8), out.len() - 8, 24, epi, &mut s)
+            }
+            .unwrap();
             for q in 0..mq {
                 for j in 0..d {
                     let dot = (0..len).fold(0.0f32, |acc, p| acc + st[p * 32 + q] * v[p * 3 * d + 2 * d + j]);
                     let got = out[rows[q] as usize * 24 + 8 + j];
-                    assert!((got - dot * scale[q]).abs() < 1e-4, "{isa:?} q {q} j {j}");
+                    assert!((got - dot * scale[q]).abs() < 1e-4, "{:?} q {q} j {j}", kern.set);
                 }
             }
         }
@@ -661,7 +525,7 @@ mod tests {
         let am = MatA { data: &a, ld: k, trans: false, rows: Some(&bad) };
         let mut c = vec![0.0; n];
         let mut s = vec![0.0; gemm_scratch_len(k)];
-        assert!(gemm_ex(isa(), Shape::Tall, 1, am, pm.panels(), &mut c, n, Epilogue::default(), &mut s).is_err());
+        assert!(gemm_ex(kernels(), Shape::Tall, 1, am, pm.panels(), &mut c, n, Epilogue::default(), &mut s).is_err());
     }
 
     #[test]
@@ -707,7 +571,7 @@ mod tests {
                 r.dedup();
                 r.len() == m
             };
-            for isa in crate::kernels::runnable_isas("gemm") {
+            for kern in crate::kernels::runnable_tables("gemm") {
                 let run_with = |p: Panels<'_, f32>, q: Panels<'_, f16>| {
                     let am = MatA { data: &a, ld: k, trans: false, rows: gather.then_some(&a_rows[..]) };
                     let epi = Epilogue {
@@ -719,20 +583,24 @@ mod tests {
                     let c0: Vec<f32> = (0..m * n).map(|i| (i % 5) as f32 - 2.0).collect();
                     let (mut c1, mut c2) = (c0.clone(), c0);
                     let mut s = vec![0.0; gemm_scratch_len(k)];
-                    gemm_ex(isa, Shape::Tall, m, am, p, &mut c1, n, epi, &mut s).unwrap();
-                    gemm_ex(isa, Shape::Tall, m, am, q, &mut c2, n, epi, &mut s).unwrap();
+                    gemm_ex(kern, Shape::Tall, m, am, p, &mut c1, n, epi, &mut s).unwrap();
+                    gemm_ex(kern, Shape::Tall, m, am, q, &mut c2, n, epi, &mut s).unwrap();
                     (c1, c2)
                 };
                 let pm32 = PackedMatrix { data: &p32[..], n, k };
                 let pm16 = PackedMatrix { data: &p16[..], n, k };
                 let (c32, c16) = run_with(pm32.panels(), pm16.panels());
-                assert!(c32.iter().zip(&c16).all(|(x, y)| x.to_bits() == y.to_bits()), "{isa:?} {m}x{n}x{k} {gather}");
+                assert!(
+                    c32.iter().zip(&c16).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "{:?} {m}x{n}x{k} {gather}",
+                    kern.set
+                );
                 if !gather {
                     let mut c = vec![0.0; m * n];
                     let mut s = vec![0.0; gemm_scratch_len(k)];
-                    gemm_on(isa, m, &a, k, &pm16, &mut c, n, Epilogue::default(), &mut s).unwrap();
+                    gemm_on(kern, m, &a, k, &pm16, &mut c, n, Epilogue::default(), &mut s).unwrap();
                     let want = naive(m, n, k, &a, &wh, None, None);
-                    assert!(close(&c, &want, k), "{isa:?} {m}x{n}x{k} vs oracle");
+                    assert!(close(&c, &want, k), "{:?} {m}x{n}x{k} vs oracle", kern.set);
                 }
             }
         }
@@ -752,7 +620,7 @@ mod tests {
         fn simd_matches_generic_oracle(m in 1usize..70, n in 1usize..70, k in 0usize..70, seed in 0u32..1000, b: bool, acc: bool) {
             let (got, want) = run(m, n, k, seed, b, acc);
             prop_assert!(close(&got, &want, k));
-            for other in [Isa::Generic, Isa::Avx2] {
+            for other in crate::kernels::runnable_tables("gemm proptest") {
                 let (g2, _) = run_on(other, m, n, k, seed, b, acc);
                 prop_assert!(close(&g2, &want, k));
             }

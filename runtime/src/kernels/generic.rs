@@ -1,8 +1,13 @@
 //! Portable kernels: the reference every SIMD kernel is tested against, and
 //! the path on targets without one (e.g. Cortex-M).
 
-use super::gemm::Tile;
+use super::tile::{Shape, Tile, Tiles};
 use super::{PanelElem, NR};
+
+/// The portable tile choice (the generic `gemm` table entry): 4 x 16.
+pub(crate) fn tiles<E: PanelElem>(_shape: Shape, _n: usize, _gather: bool, _trans: bool) -> Tiles<E> {
+    Tiles { mr: 4, np: 1, wide: tile::<4, E>, one: tile::<4, E>, direct: false }
+}
 
 /// Generic GEMM tile: `MR` rows x one panel of [`NR`] columns.
 ///

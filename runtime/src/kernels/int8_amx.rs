@@ -11,7 +11,8 @@
 //! loaded once per GEMM call ([`TileScope`]) and released at its end. Linux
 //! makes a process ask for the AMX state first ([`request_permission`]).
 
-use super::int8::{TileI8, NR_I8};
+use super::int8_quant::NR_I8;
+use super::int8_tile::{TileI8, TilesI8};
 use super::int8_x86::epilogue_512;
 use core::arch::asm;
 use core::arch::x86_64::*;
@@ -22,6 +23,18 @@ pub(crate) const TILE_ROWS: usize = 16;
 pub(crate) const TILE_K: usize = 64;
 /// Rows per AMX GEMM tile call (two row tiles).
 pub(crate) const MR_AMX: usize = 2 * TILE_ROWS;
+
+/// The AMX set's int8 tile family (its `int8.gemm` entry): 32 x 32 AMX
+/// tiles for reductions that are a multiple of 64 and at least 128; the
+/// VNNI tiles for the others (whole tiles only, and below 128 steps the
+/// VNNI tile is faster: kernels bench, the tile store and the f32 epilogue
+/// outweigh one tile product).
+pub(crate) fn tiles_amx(k: usize) -> TilesI8 {
+    if !k.is_multiple_of(64) || k < 128 {
+        return super::int8_x86::tiles_vnni(k);
+    }
+    TilesI8 { mr: MR_AMX, abs: false, np: 2, wide: tile_amx::<2>, one: tile_amx::<1>, offset: false, amx: true }
+}
 
 /// The 64-byte tile configuration: palette 1, all eight tiles 16 rows x 64 bytes.
 #[repr(C, align(64))]

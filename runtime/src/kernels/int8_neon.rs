@@ -9,9 +9,20 @@
 //! only after `is_aarch64_feature_detected!("dotprod")` (or with the target
 //! feature enabled at compile time on `no_std`).
 
-use super::int8::{row_q, RowQ, TileI8};
+use super::int8_quant::{row_q, RowQ};
+use super::int8_tile::{TileI8, TilesI8};
 use core::arch::aarch64::*;
 use core::arch::asm;
+
+/// The NEON set's int8 tile family (its `int8.gemm` entry): 2 x 16.
+pub(crate) fn tiles_neon(_k: usize) -> TilesI8 {
+    TilesI8 { mr: 2, abs: false, np: 1, wide: tile_neon, one: tile_neon, offset: false, amx: false }
+}
+
+/// The dot-product set's int8 tile family: 4 x 16 (`sdot`).
+pub(crate) fn tiles_dot(_k: usize) -> TilesI8 {
+    TilesI8 { mr: 4, abs: false, np: 1, wide: tile_dot, one: tile_dot, offset: false, amx: false }
+}
 
 /// Quantizes one row (see `int8::quantize_row`; no VNNI offset here): the
 /// integer maximum of `bits(|x|)`, the shared row rule, then
@@ -83,7 +94,7 @@ unsafe fn quantize_neon(row: &[f32], inv: f32, out: &mut [i8]) {
         i += 16;
     }
     for (q, &x) in out[full..n].iter_mut().zip(&row[full..n]) {
-        *q = super::int8::q1(x, inv);
+        *q = super::int8_quant::q1(x, inv);
     }
 }
 

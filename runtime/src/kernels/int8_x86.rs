@@ -7,8 +7,20 @@
 //! exact, and the f32 epilogue runs the reference operations in the reference
 //! order (`(acc * a_scale) * w_scale`, `+ bias`, `C +`; no FMA).
 
-use super::int8::{row_q, RowQ, TileI8, NR_I8};
+use super::int8_quant::{row_q, RowQ, NR_I8};
+use super::int8_tile::{TileI8, TilesI8};
 use core::arch::x86_64::*;
+
+/// The AVX2 set's int8 tile family (its `int8.gemm` entry): 4 x 16, the
+/// block rows holding `q` then `|q|`.
+pub(crate) fn tiles_avx2(_k: usize) -> TilesI8 {
+    TilesI8 { mr: 4, abs: true, np: 1, wide: tile_avx2::<4>, one: tile_avx2::<4>, offset: false, amx: false }
+}
+
+/// The AVX-512 VNNI sets' int8 tile family: 12 x 32 (`q + 128` rows).
+pub(crate) fn tiles_vnni(_k: usize) -> TilesI8 {
+    TilesI8 { mr: 12, abs: false, np: 2, wide: tile_vnni::<12, 2>, one: tile_vnni::<12, 1>, offset: true, amx: false }
+}
 
 /// Quantizes one row (see `int8::quantize_row`): the integer maximum of
 /// `bits(|x|)`, the shared row rule, then [`quantize_avx2`].
@@ -167,7 +179,7 @@ unsafe fn quantize_avx2(row: &[f32], inv: f32, out: &mut [i8], off: i8) {
         i += 32;
     }
     for (q, &x) in out[full..n].iter_mut().zip(&row[full..n]) {
-        *q = super::int8::q1(x, inv) ^ off;
+        *q = super::int8_quant::q1(x, inv) ^ off;
     }
 }
 

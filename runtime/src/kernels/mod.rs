@@ -27,10 +27,14 @@ pub mod cpu;
 pub mod gemm;
 pub mod generic;
 pub mod int8;
+mod int8_quant;
+mod int8_tile;
+pub mod norm;
 pub mod parallel;
 pub mod prep;
 pub mod softmax;
 pub mod table;
+mod tile;
 
 #[cfg(target_arch = "aarch64")]
 mod aarch64;
@@ -79,9 +83,26 @@ pub trait PanelElem: bytemuck::Pod + Default + Send + Sync + sealed::Sealed {
 }
 
 mod sealed {
-    pub trait Sealed {}
-    impl Sealed for f32 {}
-    impl Sealed for half::f16 {}
+    use super::gemm::GemmKernels;
+    use super::tile::TileChooser;
+
+    pub trait Sealed: Sized {
+        /// The table's tile chooser for panels of this element type.
+        #[allow(private_interfaces)]
+        fn tiles(k: &GemmKernels) -> TileChooser<Self>;
+    }
+    impl Sealed for f32 {
+        #[allow(private_interfaces)]
+        fn tiles(k: &GemmKernels) -> TileChooser<f32> {
+            k.f32
+        }
+    }
+    impl Sealed for half::f16 {
+        #[allow(private_interfaces)]
+        fn tiles(k: &GemmKernels) -> TileChooser<half::f16> {
+            k.f16
+        }
+    }
 }
 
 impl PanelElem for f32 {

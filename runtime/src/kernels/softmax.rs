@@ -5,31 +5,101 @@
 //! below 2e-7 against libm, tested below); inputs below -87.34 give 1.2e-38
 //! instead of a subnormal, which cannot change a softmax whose sum is >= 1.
 
-use super::{isa, Isa};
+use super::{kernels, Kernels};
+
+/// The softmax entries of the kernel table.
+#[derive(Clone, Copy, Debug)]
+pub struct SoftmaxKernels {
+    /// `row <- exp(row - max(row))`, returns the sum; `row` non-empty.
+    pub(crate) exp_shift_sum: fn(row: &mut [f32]) -> f32,
+    /// Column numerators of a `[st.len() / cols x cols]` block into `sums`
+    /// (`cols` floats); `cols` a multiple of 16 (a wrong shape does nothing).
+    pub(crate) exp_cols: fn(st: &mut [f32], cols: usize, sums: &mut [f32]),
+}
+
+/// The portable entries (libm's exp).
+pub(crate) const PORTABLE: SoftmaxKernels = SoftmaxKernels { exp_shift_sum: generic, exp_cols: generic_cols };
+
+/// Whether the column kernels' shape contract holds.
+fn cols_ok(st: &[f32], cols: usize, sums: &[f32]) -> bool {
+    cols.is_multiple_of(16) && sums.len() == cols && (cols == 0 || st.len().is_multiple_of(cols))
+}
+
+/// Installs the AVX2 + FMA polynomial exponential.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_avx2(k: &mut SoftmaxKernels) {
+    fn row(row: &mut [f32]) -> f32 {
+        if row.is_empty() {
+            return 0.0;
+        }
+        // SAFETY: installed only in tables of sets that require AVX2 + FMA,
+        // handed out only where the CPU runs the set.
+        unsafe { super::x86_64::exp_shift_sum_avx2(row) }
+    }
+    fn cols(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+        if cols_ok(st, cols, sums) && cols > 0 {
+            // SAFETY: as `row`; the shape contract was checked.
+            unsafe { super::x86_64::exp_cols_avx2(st, cols, sums) }
+        }
+    }
+    k.exp_shift_sum = row;
+    k.exp_cols = cols;
+}
+
+/// Installs the AVX-512F polynomial exponential.
+#[cfg(target_arch = "x86_64")]
+pub(crate) const fn fill_avx512(k: &mut SoftmaxKernels) {
+    fn row(row: &mut [f32]) -> f32 {
+        if row.is_empty() {
+            return 0.0;
+        }
+        // SAFETY: installed only in tables of sets that require AVX-512F,
+        // handed out only where the CPU runs the set.
+        unsafe { super::x86_64::exp_shift_sum_avx512(row) }
+    }
+    fn cols(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+        if cols_ok(st, cols, sums) && cols > 0 {
+            // SAFETY: as `row`; the shape contract was checked.
+            unsafe { super::x86_64::exp_cols_avx512(st, cols, sums) }
+        }
+    }
+    k.exp_shift_sum = row;
+    k.exp_cols = cols;
+}
+
+/// Installs the NEON polynomial exponential.
+#[cfg(target_arch = "aarch64")]
+pub(crate) const fn fill_neon(k: &mut SoftmaxKernels) {
+    fn row(row: &mut [f32]) -> f32 {
+        if row.is_empty() {
+            return 0.0;
+        }
+        // SAFETY: installed only in tables of sets that require NEON,
+        // handed out only where the CPU runs the set.
+        unsafe { super::aarch64::exp_shift_sum_neon(row) }
+    }
+    fn cols(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+        if cols_ok(st, cols, sums) && cols > 0 {
+            // SAFETY: as `row`; the shape contract was checked.
+            unsafe { super::aarch64::exp_cols_neon(st, cols, sums) }
+        }
+    }
+    k.exp_shift_sum = row;
+    k.exp_cols = cols;
+}
 
 /// `row <- exp(row - max(row))`; returns the sum of the new values
 /// (lane-parallel, in a fixed order). An empty row returns 0.
 pub fn exp_shift_sum(row: &mut [f32]) -> f32 {
-    exp_shift_sum_on(isa(), row)
+    exp_shift_sum_on(kernels(), row)
 }
 
-/// [`exp_shift_sum`] on a chosen instruction set (generic when unavailable).
-pub fn exp_shift_sum_on(want: Isa, row: &mut [f32]) -> f32 {
+/// [`exp_shift_sum`] with the kernel of table `kern`.
+pub fn exp_shift_sum_on(kern: &Kernels, row: &mut [f32]) -> f32 {
     if row.is_empty() {
         return 0.0;
     }
-    match (want, isa()) {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the probe found AVX-512F.
-        (Isa::Avx512, Isa::Avx512) => unsafe { super::x86_64::exp_shift_sum_avx512(row) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512 machines have AVX2+FMA as well; the probe found one of them.
-        (Isa::Avx2, Isa::Avx2 | Isa::Avx512) => unsafe { super::x86_64::exp_shift_sum_avx2(row) },
-        #[cfg(target_arch = "aarch64")]
-        // SAFETY: the probe found NEON.
-        (Isa::Neon, Isa::Neon) => unsafe { super::aarch64::exp_shift_sum_neon(row) },
-        _ => generic(row),
-    }
+    (kern.softmax.exp_shift_sum)(row)
 }
 
 /// Column softmax numerators of a row-major `[rows x cols]` block `st`
@@ -38,31 +108,22 @@ pub fn exp_shift_sum_on(want: Isa, row: &mut [f32]) -> f32 {
 /// (summed over rows in order). `cols` must be a multiple of 16 and
 /// `sums.len() == cols`; otherwise nothing happens and `false` is returned.
 pub fn exp_shift_sum_cols(st: &mut [f32], rows: usize, cols: usize, sums: &mut [f32]) -> bool {
-    exp_shift_sum_cols_on(isa(), st, rows, cols, sums)
+    exp_shift_sum_cols_on(kernels(), st, rows, cols, sums)
 }
 
-/// [`exp_shift_sum_cols`] on a chosen instruction set (generic when unavailable).
-pub fn exp_shift_sum_cols_on(want: Isa, st: &mut [f32], rows: usize, cols: usize, sums: &mut [f32]) -> bool {
+/// [`exp_shift_sum_cols`] with the kernel of table `kern`.
+pub fn exp_shift_sum_cols_on(kern: &Kernels, st: &mut [f32], rows: usize, cols: usize, sums: &mut [f32]) -> bool {
     if !cols.is_multiple_of(16) || sums.len() != cols || st.len() < rows * cols {
         return false;
     }
-    let st = &mut st[..rows * cols];
-    match (want, isa()) {
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: the probe found AVX-512F; shapes checked above.
-        (Isa::Avx512, Isa::Avx512) => unsafe { super::x86_64::exp_cols_avx512(st, cols, sums) },
-        #[cfg(target_arch = "x86_64")]
-        // SAFETY: AVX-512 machines have AVX2+FMA as well; shapes checked above.
-        (Isa::Avx2, Isa::Avx2 | Isa::Avx512) => unsafe { super::x86_64::exp_cols_avx2(st, cols, sums) },
-        #[cfg(target_arch = "aarch64")]
-        // SAFETY: the probe found NEON; shapes checked above.
-        (Isa::Neon, Isa::Neon) => unsafe { super::aarch64::exp_cols_neon(st, cols, sums) },
-        _ => generic_cols(st, cols, sums),
-    }
+    (kern.softmax.exp_cols)(&mut st[..rows * cols], cols, sums);
     true
 }
 
 fn generic_cols(st: &mut [f32], cols: usize, sums: &mut [f32]) {
+    if !cols_ok(st, cols, sums) || cols == 0 {
+        return;
+    }
     let mut maxes = [f32::NEG_INFINITY; 16];
     for j0 in (0..cols).step_by(16) {
         maxes.fill(f32::NEG_INFINITY);
@@ -97,15 +158,17 @@ fn generic(row: &mut [f32]) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::kernels::KernelSet;
 
     #[test]
     fn every_path_matches_libm() {
         // -90 .. 0 in fine steps, shifted by a max of 0.
         let base: std::vec::Vec<f32> = (0..=90_000).map(|i| -(i as f32) / 1000.0).collect();
-        for want in crate::kernels::runnable_isas("softmax") {
+        for kern in crate::kernels::runnable_tables("softmax") {
+            let want = kern.set;
             for len in [1usize, 7, 16, 33, base.len()] {
                 let mut row = base[..len].to_vec();
-                let sum = exp_shift_sum_on(want, &mut row);
+                let sum = exp_shift_sum_on(kern, &mut row);
                 let mut ref_sum = 0.0f64;
                 for (x, y) in base[..len].iter().zip(&row) {
                     let r = libm::exp(*x as f64);
@@ -122,25 +185,22 @@ mod tests {
     fn column_softmax_matches_rows() {
         let (rows, cols) = (37, 48);
         let st: std::vec::Vec<f32> = (0..rows * cols).map(|i| ((i * 7919 % 1000) as f32 - 500.0) / 60.0).collect();
-        let mut simd: std::vec::Vec<(Isa, std::vec::Vec<f32>, std::vec::Vec<f32>)> = std::vec::Vec::new();
-        for want in crate::kernels::runnable_isas("softmax") {
+        let generic = KernelSet::Generic.table();
+        let mut simd: std::vec::Vec<(KernelSet, std::vec::Vec<f32>, std::vec::Vec<f32>)> = std::vec::Vec::new();
+        for kern in crate::kernels::runnable_tables("softmax") {
+            let want = kern.set;
             let mut got = st.clone();
             let mut sums = vec![0.0; cols];
-            assert!(exp_shift_sum_cols_on(want, &mut got, rows, cols, &mut sums));
+            assert!(exp_shift_sum_cols_on(kern, &mut got, rows, cols, &mut sums));
             for j in 0..cols {
                 let mut col: std::vec::Vec<f32> = (0..rows).map(|p| st[p * cols + j]).collect();
-                let s = exp_shift_sum_on(Isa::Generic, &mut col);
+                let s = exp_shift_sum_on(generic, &mut col);
                 assert!((s - sums[j]).abs() <= 1e-5 * s, "{want:?} col {j}");
                 for p in 0..rows {
                     assert!((col[p] - got[p * cols + j]).abs() <= 2e-7 * col[p].max(1e-30), "{want:?}");
                 }
             }
-            let ran = match want {
-                Isa::Generic => false,
-                Isa::Avx2 => matches!(isa(), Isa::Avx2 | Isa::Avx512),
-                _ => isa() == want,
-            };
-            if ran {
+            if want != KernelSet::Generic {
                 simd.push((want, got, sums));
             }
         }

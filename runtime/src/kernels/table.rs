@@ -14,8 +14,14 @@
 //! add (or reuse) the entry in that family's table struct, and set the
 //! entry in the family's `fill_*` for the set that first has it.
 
+use super::activation::{self, ActivationKernels};
+use super::attn_i8::{self, AttnI8Kernels};
 use super::cpu::{self, Features};
+use super::gemm::{self, GemmKernels};
+use super::int8::{self, Int8Kernels};
+use super::norm::{self, NormKernels};
 use super::prep::{self, PrepKernels};
+use super::softmax::{self, SoftmaxKernels};
 use core::sync::atomic::{AtomicU8, Ordering};
 
 /// Instruction-set class of the float kernels (what [`limit_isa`] caps).
@@ -205,8 +211,23 @@ impl KernelSet {
         }
     }
 
-    /// This set's table (the portable table for a set this build lacks).
+    /// This set's table where this CPU runs the set ([`KernelSet::runs_here`]),
+    /// else the portable table: a table handed out is always safe to call,
+    /// so a caller that picks a set (tests, benches) cannot reach kernels
+    /// the CPU lacks.
     pub fn table(self) -> &'static Kernels {
+        if self.runs_here() {
+            self.built_table()
+        } else {
+            &GENERIC
+        }
+    }
+
+    /// This set's table, runnable here or not (the portable table for a set
+    /// this build lacks); only handed out by [`KernelSet::table`] and
+    /// [`kernels`] where the CPU runs it. Crate tests read its choices
+    /// (e.g. which tile family an entry picks) without calling a kernel.
+    pub(crate) fn built_table(self) -> &'static Kernels {
         match self {
             #[cfg(target_arch = "x86_64")]
             KernelSet::Avx2 => &AVX2,
@@ -236,10 +257,31 @@ pub struct Kernels {
     pub set: KernelSet,
     /// The radar pre-processing passes (alignment, voxelisation, selection).
     pub prep: PrepKernels,
+    /// The f32 / f16 GEMM tiles.
+    pub gemm: GemmKernels,
+    /// The softmax exponentials.
+    pub softmax: SoftmaxKernels,
+    /// GELU.
+    pub activation: ActivationKernels,
+    /// LayerNorm / BatchNorm row passes.
+    pub norm: NormKernels,
+    /// The int8 GEMM tiles and the row quantizer.
+    pub int8: Int8Kernels,
+    /// The int8 attention core.
+    pub attn_i8: AttnI8Kernels,
 }
 
 /// The portable table: every entry the reference kernel.
-const PORTABLE: Kernels = Kernels { set: KernelSet::Generic, prep: prep::PORTABLE };
+const PORTABLE: Kernels = Kernels {
+    set: KernelSet::Generic,
+    prep: prep::PORTABLE,
+    gemm: gemm::PORTABLE,
+    softmax: softmax::PORTABLE,
+    activation: activation::PORTABLE,
+    norm: norm::PORTABLE,
+    int8: int8::PORTABLE,
+    attn_i8: attn_i8::PORTABLE,
+};
 
 static GENERIC: Kernels = PORTABLE;
 
@@ -248,6 +290,11 @@ static AVX2: Kernels = {
     let mut k = PORTABLE;
     k.set = KernelSet::Avx2;
     prep::fill_avx2(&mut k.prep);
+    gemm::fill_avx2(&mut k.gemm);
+    softmax::fill_avx2(&mut k.softmax);
+    activation::fill_avx2(&mut k.activation);
+    int8::fill_avx2(&mut k.int8);
+    attn_i8::fill_avx2(&mut k.attn_i8);
     k
 };
 
@@ -256,6 +303,10 @@ static AVX512: Kernels = {
     let mut k = AVX2;
     k.set = KernelSet::Avx512;
     prep::fill_avx512(&mut k.prep);
+    gemm::fill_avx512(&mut k.gemm);
+    softmax::fill_avx512(&mut k.softmax);
+    activation::fill_avx512(&mut k.activation);
+    norm::fill_avx512(&mut k.norm);
     k
 };
 
@@ -263,6 +314,8 @@ static AVX512: Kernels = {
 static AVX512_VNNI: Kernels = {
     let mut k = AVX512;
     k.set = KernelSet::Avx512Vnni;
+    int8::fill_avx512_vnni(&mut k.int8);
+    attn_i8::fill_avx512_vnni(&mut k.attn_i8);
     k
 };
 
@@ -270,6 +323,8 @@ static AVX512_VNNI: Kernels = {
 static AMX: Kernels = {
     let mut k = AVX512_VNNI;
     k.set = KernelSet::Amx;
+    int8::fill_amx(&mut k.int8);
+    attn_i8::fill_amx(&mut k.attn_i8);
     k
 };
 
@@ -278,6 +333,9 @@ static NEON: Kernels = {
     let mut k = PORTABLE;
     k.set = KernelSet::Neon;
     prep::fill_neon(&mut k.prep);
+    gemm::fill_neon(&mut k.gemm);
+    softmax::fill_neon(&mut k.softmax);
+    int8::fill_neon(&mut k.int8);
     k
 };
 
@@ -285,6 +343,8 @@ static NEON: Kernels = {
 static NEON_DOT: Kernels = {
     let mut k = NEON;
     k.set = KernelSet::NeonDot;
+    int8::fill_neon_dot(&mut k.int8);
+    attn_i8::fill_neon_dot(&mut k.attn_i8);
     k
 };
 
@@ -318,7 +378,8 @@ pub fn kernel_set() -> KernelSet {
 /// The table every op dispatches through (see the module docs).
 #[inline]
 pub fn kernels() -> &'static Kernels {
-    kernel_set().table()
+    // `kernel_set` only names sets this CPU runs.
+    kernel_set().built_table()
 }
 
 /// Forces (or stops forcing) the generic kernels for the whole process:
@@ -383,7 +444,7 @@ pub fn runnable_tables(test: &str) -> std::vec::Vec<&'static Kernels> {
     let mut out = std::vec::Vec::new();
     for s in KernelSet::ALL {
         if s.runs_here() {
-            out.push(s.table());
+            out.push(s.built_table());
         } else if s.built() {
             report_not_run(test, s.name());
         }
@@ -448,10 +509,18 @@ mod tests {
     fn each_table_names_its_set() {
         for s in KernelSet::ALL {
             if s.built() {
-                assert_eq!(s.table().set, s, "{s:?}");
+                assert_eq!(s.built_table().set, s, "{s:?}");
             } else {
-                assert_eq!(s.table().set, KernelSet::Generic, "{s:?}");
+                assert_eq!(s.built_table().set, KernelSet::Generic, "{s:?}");
             }
+        }
+    }
+
+    #[test]
+    fn a_set_the_cpu_cannot_run_hands_out_the_portable_table() {
+        for s in KernelSet::ALL {
+            let want = if s.runs_here() { s } else { KernelSet::Generic };
+            assert_eq!(s.table().set, want, "{s:?}");
         }
     }
 

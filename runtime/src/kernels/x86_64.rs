@@ -1,11 +1,47 @@
 //! x86_64 kernels: AVX-512F and AVX2+FMA GEMM tiles and the softmax exponential.
 //!
-//! Selected by [`super::isa`] after a CPU probe; tested against the generic
-//! kernels (`gemm.rs`, `softmax.rs` tests).
+//! Installed in the AVX2 and AVX-512 rows of the kernel table
+//! (`fill_avx2` / `fill_avx512` of each op family); tested against the
+//! generic kernels per table (the families' conformance tests).
 
-use super::gemm::Tile;
+use super::tile::{Shape, Tile, Tiles};
 use super::{PanelElem, NR};
 use core::arch::x86_64::*;
+
+/// The AVX-512 sets' tile choice (their `gemm` table entry).
+pub(crate) fn tiles_avx512<E: PanelElem>(shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles<E> {
+    use self::tile_avx512 as t;
+    // Measured on an AVX-512 Xeon (kernels bench): 12 x 32 for most
+    // products, 8 x 48 for the per-head qkv (n = 48), 6 x 64 for the
+    // few-row attention product; gathered rows (one pointer register
+    // each) use 8-row tiles.
+    if gather {
+        if n == 3 * NR {
+            Tiles { mr: 8, np: 3, wide: t::<8, 3, true, false, E>, one: t::<8, 1, true, false, E>, direct: true }
+        } else {
+            Tiles { mr: 8, np: 2, wide: t::<8, 2, true, false, E>, one: t::<8, 1, true, false, E>, direct: true }
+        }
+    } else if trans {
+        if n <= NR {
+            Tiles { mr: 16, np: 1, wide: t::<16, 1, false, true, E>, one: t::<16, 1, false, true, E>, direct: true }
+        } else {
+            Tiles { mr: 6, np: 4, wide: t::<6, 4, false, true, E>, one: t::<6, 1, false, true, E>, direct: true }
+        }
+    } else if shape == Shape::Short && n > NR {
+        Tiles { mr: 6, np: 4, wide: t::<6, 4, false, false, E>, one: t::<6, 1, false, false, E>, direct: true }
+    } else if n <= NR {
+        Tiles { mr: 12, np: 1, wide: t::<12, 1, false, false, E>, one: t::<12, 1, false, false, E>, direct: true }
+    } else if n == 3 * NR {
+        Tiles { mr: 8, np: 3, wide: t::<8, 3, false, false, E>, one: t::<8, 1, false, false, E>, direct: true }
+    } else {
+        Tiles { mr: 12, np: 2, wide: t::<12, 2, false, false, E>, one: t::<12, 1, false, false, E>, direct: true }
+    }
+}
+
+/// The AVX2 set's tile choice (its `gemm` table entry): 6 x 16 everywhere.
+pub(crate) fn tiles_avx2<E: PanelElem>(_shape: Shape, _n: usize, _gather: bool, _trans: bool) -> Tiles<E> {
+    Tiles { mr: 6, np: 1, wide: tile_avx2::<6, E>, one: tile_avx2::<6, E>, direct: false }
+}
 
 /// AVX-512 tile: `MR` rows x `NP` panels of 16 columns, one zmm per panel
 /// row (f16 panels widened by `vcvtph2ps` as they load).

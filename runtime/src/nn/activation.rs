@@ -3,17 +3,9 @@
 
 use crate::math;
 
-/// Exact-erf GELU of one value.
-#[inline]
-pub fn gelu(x: f32) -> f32 {
-    x * 0.5 * (1.0 + math::erf(x * core::f32::consts::FRAC_1_SQRT_2))
-}
-
-/// GELU applied in place to every element (vectorised where the CPU allows,
-/// see [`crate::kernels::activation`]).
-pub fn gelu_inplace(x: &mut [f32]) {
-    crate::kernels::activation::gelu_inplace(x)
-}
+/// Exact-erf GELU of one value, and of every element in place (through the
+/// kernel table): defined in [`crate::kernels::activation`], the layer below.
+pub use crate::kernels::activation::{gelu, gelu_inplace};
 
 /// SiLU (swish) of one value, `x / (1 + exp(-x))` (PyTorch's CPU formula).
 #[inline]

@@ -371,7 +371,7 @@ fn head_block<'w, E: kernels::PanelElem>(
 /// inside the GEMM.
 #[allow(clippy::too_many_arguments)]
 fn qkv_float<E: kernels::PanelElem>(
-    isa: kernels::Isa,
+    kern: &kernels::Kernels,
     len: usize,
     x: &[f32],
     rows: &[u32],
@@ -384,9 +384,9 @@ fn qkv_float<E: kernels::PanelElem>(
     let (c, ld) = (wh.k, wh.n);
     if xs.is_empty() {
         let a = MatA { data: x, ld: c, trans: false, rows: Some(rows) };
-        gemm_ex(isa, Shape::Tall, len, a, wh.panels(), qkv, ld, epi, gs)
+        gemm_ex(kern, Shape::Tall, len, a, wh.panels(), qkv, ld, epi, gs)
     } else {
-        kernels::gemm(len, xs, c, wh, qkv, ld, epi, gs)
+        kernels::gemm_on(kern, len, xs, c, wh, qkv, ld, epi, gs)
     }
 }
 
@@ -421,7 +421,7 @@ fn patch_heads(
     let (inv, s) = s.split_at_mut(mq);
     let (sums, gs) = s.split_at_mut(mq);
     let bias = w.qkv_bias.map(|b| &b[hs.start * 3 * d..hs.end * 3 * d]);
-    let isa = kernels::isa();
+    let kern = kernels::kernels();
     let epi = Epilogue { bias, accumulate: false, c_rows: None, row_scale: None };
     if !xs.is_empty() {
         for (i, row) in xs.chunks_exact_mut(c).enumerate() {
@@ -442,11 +442,11 @@ fn patch_heads(
         }
         QkvData::F32(packed) => {
             let wh = head_block(packed, &hs, d, c);
-            qkv_float(isa, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
+            qkv_float(kern, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
         }
         QkvData::F16(packed) => {
             let wh = head_block(packed, &hs, d, c);
-            qkv_float(isa, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
+            qkv_float(kern, len, x, &order[start..start + len], xs, &wh, &mut qkv[..len * ld], epi, gs)?;
         }
     }
     if w.core == Core::Int8 {
@@ -478,7 +478,7 @@ fn patch_heads(
             }
             let q_panels = Panels { data: &qp[..mp * d], n: mp, k: d, row_stride: NR, panel_stride: NR * d };
             let keys = MatA { data: &qkv_h[d..], ld, trans: false, rows: None };
-            gemm_ex(isa, Shape::Tall, len, keys, q_panels, &mut st[..len * mp], mp, Epilogue::default(), gs)?;
+            gemm_ex(kern, Shape::Tall, len, keys, q_panels, &mut st[..len * mp], mp, Epilogue::default(), gs)?;
             if !kernels::softmax::exp_shift_sum_cols(&mut st[..len * mp], len, mp, &mut sums[..mp]) {
                 return Err(Error::ShapeMismatch { what: "attention.softmax", expected: mp, got: sums.len() });
             }
@@ -496,7 +496,7 @@ fn patch_heads(
             // h D .. h D + D (its heads), so concurrent tasks touch disjoint floats.
             unsafe {
                 let base = out.as_ptr().add(h * d);
-                kernels::gemm_ex_raw(isa, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
+                kernels::gemm_ex_raw(kern, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
             }
             q0 += m;
         }
@@ -523,14 +523,14 @@ fn int8_core(
     is: &mut [i8],
 ) -> Result<()> {
     let len = rows.len();
-    let isa = kernels::isa_i8();
+    let kern = kernels::kernels();
     let (words, s) = s.split_at_mut(attn_i8::scratch_words(len, d));
     let ob = &mut s[..attn_i8::BLOCK * d];
     for (i, h) in hs.enumerate() {
         let qkv_h = &qkv[i * 3 * d..];
         let k = attn_i8::Rows { data: &qkv_h[d..], ld };
         let v = attn_i8::Rows { data: &qkv_h[2 * d..], ld };
-        let mut kv = attn_i8::pack_kv(isa, k, v, len, d, is, words)?;
+        let mut kv = attn_i8::pack_kv(kern, k, v, len, d, is, words)?;
         let mut q0 = lo;
         while q0 < hi {
             let m = attn_i8::BLOCK.min(hi - q0);

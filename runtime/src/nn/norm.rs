@@ -10,162 +10,11 @@
 use crate::error::{BadValue, Error, Result};
 use crate::math;
 
-/// LayerNorm epsilon (PyTorch default).
-pub const LN_EPS: f32 = 1e-5;
+/// LayerNorm (in place, through the kernel table) and its epsilon (PyTorch
+/// default); folded BatchNorm applied in place.
+pub use crate::kernels::norm::{batch_norm_inplace, layer_norm_inplace, LN_EPS};
 /// BatchNorm epsilon (Pointcept's `BatchNorm1d(eps=1e-3)`).
 pub const BN_EPS: f32 = 1e-3;
-
-/// Compiles `$body` (an `#[inline(always)]` fn) a second time with AVX-512
-/// enabled and picks it at run time. The Rust code is the same, so the bits
-/// are the same (no FMA contraction; the lane sums have a fixed order).
-macro_rules! multiversion {
-    ($(#[$m:meta])* $vis:vis fn $name:ident($($a:ident: $t:ty),*) => $body:ident) => {
-        #[allow(clippy::too_many_arguments)]
-        $(#[$m])*
-        $vis fn $name($($a: $t),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f")]
-                fn wide($($a: $t),*) {
-                    $body($($a),*)
-                }
-                if crate::kernels::isa() == crate::kernels::Isa::Avx512 {
-                    // SAFETY: the probe found AVX-512F.
-                    return unsafe { wide($($a),*) };
-                }
-            }
-            $body($($a),*)
-        }
-    };
-}
-
-/// Rows per LayerNorm batch (statistics, then `1/sqrt`, then normalisation).
-const LN_BATCH: usize = 16;
-
-/// LayerNorm of every row of `x` (`c` channels each), in place.
-///
-/// The vector passes (row statistics, normalisation) are multiversioned;
-/// the per-row `1 / sqrt(var + eps)` runs in baseline code between them, as
-/// libm's `sqrtf` is a legacy-SSE instruction that would stall inside AVX
-/// code.
-pub fn layer_norm_inplace(x: &mut [f32], c: usize, w: &[f32], b: &[f32]) {
-    if c == 0 {
-        return;
-    }
-    let mut mean = [0.0f32; LN_BATCH];
-    let mut scale = [0.0f32; LN_BATCH];
-    for rows in x.chunks_mut(LN_BATCH * c) {
-        let n = rows.len() / c;
-        row_stats(rows, c, &mut mean, &mut scale);
-        for v in scale[..n].iter_mut() {
-            *v = 1.0 / math::sqrt(*v + LN_EPS);
-        }
-        normalize_rows(rows, c, &mean, &scale, w, b);
-    }
-}
-
-multiversion! {
-    /// Mean and biased variance of each row of `rows` (at most [`LN_BATCH`]).
-    fn row_stats(rows: &[f32], c: usize, mean: &mut [f32; LN_BATCH], var: &mut [f32; LN_BATCH]) => row_stats_body
-}
-
-#[inline(always)]
-fn row_stats_body(rows: &[f32], c: usize, mean: &mut [f32; LN_BATCH], var: &mut [f32; LN_BATCH]) {
-    let n = rows.len() / c;
-    let mut r = 0;
-    // Four rows at a time: four independent chains, each in the order of
-    // `lane_sum`, so the bits equal the one-row code.
-    while r + 4 <= n {
-        let quad = &rows[r * c..(r + 4) * c];
-        let mu = lane_sum4(quad, c, &[0.0; 4], |x, _| x);
-        let mu = [mu[0] / c as f32, mu[1] / c as f32, mu[2] / c as f32, mu[3] / c as f32];
-        let va = lane_sum4(quad, c, &mu, |x, m| (x - m) * (x - m));
-        for q in 0..4 {
-            mean[r + q] = mu[q];
-            var[r + q] = va[q] / c as f32;
-        }
-        r += 4;
-    }
-    for ((row, m), v) in rows[r * c..].chunks_exact(c).zip(mean[r..].iter_mut()).zip(var[r..].iter_mut()) {
-        let mu = lane_sum(row, |x| x) / c as f32;
-        *m = mu;
-        *v = lane_sum(row, |x| (x - mu) * (x - mu)) / c as f32;
-    }
-}
-
-/// [`lane_sum`] of four consecutive rows of `c` values at once (`f(x, p[q])`).
-#[inline(always)]
-fn lane_sum4(quad: &[f32], c: usize, p: &[f32; 4], f: impl Fn(f32, f32) -> f32) -> [f32; 4] {
-    let mut acc = [[0.0f32; 16]; 4];
-    let full = c / 16 * 16;
-    for j in (0..full).step_by(16) {
-        for (q, a) in acc.iter_mut().enumerate() {
-            let row = &quad[q * c + j..q * c + j + 16];
-            for (l, &x) in a.iter_mut().zip(row) {
-                *l += f(x, p[q]);
-            }
-        }
-    }
-    for (q, a) in acc.iter_mut().enumerate() {
-        for (l, &x) in a.iter_mut().zip(&quad[q * c + full..q * c + c]) {
-            *l += f(x, p[q]);
-        }
-    }
-    let mut out = [0.0f32; 4];
-    for (o, a) in out.iter_mut().zip(&acc) {
-        for &v in a {
-            *o += v;
-        }
-    }
-    out
-}
-
-multiversion! {
-    /// `row = (row - mean) * scale * w + b` for each row of `rows`.
-    fn normalize_rows(rows: &mut [f32], c: usize, mean: &[f32; LN_BATCH], scale: &[f32; LN_BATCH], w: &[f32], b: &[f32]) => normalize_body
-}
-
-#[inline(always)]
-fn normalize_body(rows: &mut [f32], c: usize, mean: &[f32; LN_BATCH], scale: &[f32; LN_BATCH], w: &[f32], b: &[f32]) {
-    for ((row, &m), &r) in rows.chunks_exact_mut(c).zip(mean).zip(scale) {
-        for ((v, &g), &bb) in row.iter_mut().zip(w).zip(b) {
-            *v = (*v - m) * r * g + bb;
-        }
-    }
-}
-
-/// The plain (single-version) LayerNorm, the reference for the tests.
-#[cfg(test)]
-fn layer_norm_body(x: &mut [f32], c: usize, w: &[f32], b: &[f32]) {
-    for row in x.chunks_exact_mut(c) {
-        let mean = lane_sum(row, |v| v) / c as f32;
-        let var = lane_sum(row, |v| (v - mean) * (v - mean)) / c as f32;
-        let rstd = 1.0 / math::sqrt(var + LN_EPS);
-        for ((v, &g), &bb) in row.iter_mut().zip(w).zip(b) {
-            *v = (*v - mean) * rstd * g + bb;
-        }
-    }
-}
-
-/// Sum of `f(v)` over `row` in 16 interleaved partial sums (a fixed order).
-#[inline(always)]
-fn lane_sum(row: &[f32], f: impl Fn(f32) -> f32) -> f32 {
-    let mut acc = [0.0f32; 16];
-    let mut chunks = row.chunks_exact(16);
-    for ch in &mut chunks {
-        for (a, &v) in acc.iter_mut().zip(ch) {
-            *a += f(v);
-        }
-    }
-    for (a, &v) in acc.iter_mut().zip(chunks.remainder()) {
-        *a += f(v);
-    }
-    let mut s = 0.0f32;
-    for a in acc {
-        s += a;
-    }
-    s
-}
 
 /// LayerNorm of `src` rows into `dst` rows.
 pub fn layer_norm(src: &[f32], dst: &mut [f32], c: usize, w: &[f32], b: &[f32]) {
@@ -200,23 +49,6 @@ pub fn fold_batch_norm(weight: &mut [f32], bias: &mut [f32], mean: &[f32], var: 
     Ok(())
 }
 
-multiversion! {
-    /// Applies folded BatchNorm to every row, in place.
-    pub fn batch_norm_inplace(x: &mut [f32], c: usize, scale: &[f32], shift: &[f32]) => batch_norm_body
-}
-
-#[inline(always)]
-fn batch_norm_body(x: &mut [f32], c: usize, scale: &[f32], shift: &[f32]) {
-    if c == 0 {
-        return;
-    }
-    for row in x.chunks_exact_mut(c) {
-        for ((v, &s), &t) in row.iter_mut().zip(scale).zip(shift) {
-            *v = *v * s + t;
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -236,23 +68,6 @@ mod tests {
                 let want = (xr[j] as f64 - m) / (var + 1e-5).sqrt() * w[j] as f64 + b[j] as f64;
                 assert!((yr[j] as f64 - want).abs() < 2e-5, "{} vs {want}", yr[j]);
             }
-        }
-    }
-
-    #[test]
-    fn wide_and_baseline_builds_give_the_same_bits() {
-        for c in [5usize, 16, 37, 64, 256] {
-            let x: std::vec::Vec<f32> = (0..c * 7).map(|i| ((i * 7919 % 211) as f32 - 100.0) / 9.0).collect();
-            let w: std::vec::Vec<f32> = (0..c).map(|i| 0.5 + i as f32 / 40.0).collect();
-            let b: std::vec::Vec<f32> = (0..c).map(|i| i as f32 / 100.0 - 0.2).collect();
-            let (mut a, mut z) = (x.clone(), x.clone());
-            layer_norm_inplace(&mut a, c, &w, &b);
-            layer_norm_body(&mut z, c, &w, &b);
-            assert!(a.iter().zip(&z).all(|(p, q)| p.to_bits() == q.to_bits()));
-            let (mut a, mut z) = (x.clone(), x);
-            batch_norm_inplace(&mut a, c, &w, &b);
-            batch_norm_body(&mut z, c, &w, &b);
-            assert!(a.iter().zip(&z).all(|(p, q)| p.to_bits() == q.to_bits()));
         }
     }
 

@@ -343,7 +343,7 @@ fn gemm_into<E: kernels::PanelElem>(
     // SAFETY: every row in `epi.c_rows` is a point of the calling task, and
     // tasks hold disjoint points, so no other thread writes these rows.
     unsafe {
-        kernels::gemm_ex_raw(kernels::isa(), Shape::Tall, m, a, w.panels(), out.as_ptr(), out.len(), cout, epi, gs)
+        kernels::gemm_ex_raw(kernels::kernels(), Shape::Tall, m, a, w.panels(), out.as_ptr(), out.len(), cout, epi, gs)
     }
 }
 

@@ -1,0 +1,277 @@
+//! The int8 scheme: symmetric quantization (weights per output channel,
+//! activations dynamically per row) and the packed weight layout, for the
+//! int8 GEMM `C [m x n] (=|+=) dequant(Q(A) W_q^T) + bias` ([`super::int8`]).
+//!
+//! # Scheme
+//!
+//! * Weights `W [n x k]` (PyTorch `[out, in]`): row `j` gets the scale
+//!   `w_scale[j] = max_p |W[j][p]| / 127` and `w_q[j][p] = Q(W[j][p] * (127 / max))`
+//!   in `[-127, 127]` ([`quantize_weights`]); already quantized weights (from a
+//!   weight blob) are packed with [`pack_weights_i8`]. `-128` is never used.
+//! * Activations: every row of `A [m x k]` is quantized the same way with its
+//!   own scale `a_scale[i] = max_p |A[i][p]| / 127`, on the fly, per row block,
+//!   into the caller's scratch ([`quantize_rows`] exposes the same function).
+//! * `Q(x)` rounds to nearest, **ties to even**, after clamping to
+//!   `[-127, 127]`: `q = rne(clamp(x * inv, -127, 127))` with `inv = 127 / max`
+//!   computed once per row. The scalar code rounds with the `1.5 * 2^23` magic
+//!   constant (exact for `|x| <= 2^22`), the SIMD code with `cvtps2dq` (x86,
+//!   default MXCSR) and `fcvtns` (aarch64); all three are IEEE round to nearest
+//!   even, so every path gives the same `q`.
+//! * Rows (of `A` or `W`) whose largest magnitude is below `2^-100`
+//!   (including all-zero rows) get scale 0 and all-zero `q`: such an `A` row
+//!   outputs `bias` (or `C + bias`), such a `W` row a `bias` column. A row of
+//!   `A` holding NaN or +-infinity quantizes to zeros with scale NaN, so its
+//!   whole output row is NaN (non-finite weights are an error) (the f32 GEMM would give NaN / infinity there too); no
+//!   path panics or reads uninitialised data on such input. (The row maximum is
+//!   taken on the integer bit patterns of `|a|`, which orders NaN above
+//!   infinity above every finite value, identically in every path.)
+//! * The reduction is exact in i32 (`k <= K_MAX_I8 = 2^17`, so
+//!   `|sum| <= 127 * 127 * 2^17 < 2^31`). The f32 epilogue is, in this order
+//!   and without fused multiply-adds, in every path:
+//!   `v = (acc as f32 * a_scale[i]) * w_scale[j]`; `v = v + bias[j]` (if a
+//!   bias is given); `C[i][j] = C[i][j] + v` when accumulating, else `v`.
+//!   Hence all paths (generic, AVX2, AVX-512 VNNI, AMX, NEON, NEON dotprod) are
+//!   bit-exact with each other.
+//!
+//! # Packed weight layout
+//!
+//! Columns of the result (rows of `W`) are grouped in panels of [`NR_I8`] = 16,
+//! the reduction in groups of 4 ([`KG_I8`]); `k4 = ceil(k / 4)`. Panel `jp`
+//! occupies `panel_bytes(k) = 64 k4 + 64` bytes starting at `jp panel_bytes(k)`:
+//!
+//! ```text
+//! [ k4 blocks of 64 bytes: block p4 byte 4 jj + r = w_q[16 jp + jj][4 p4 + r] ]
+//! [ 16 x i32 (native endian): sum_p w_q[16 jp + jj][p]                       ]
+//! ```
+//!
+//! Pad columns (`j >= n`) and pad reduction steps (`p >= k`) are zero. One
+//! 64-byte block is one zmm (16 columns x 4 steps, `vpdpbusd`), two ymm
+//! (`vpmaddubsw`) or four q registers (`sdot`, `smull`); the column sums
+//! undo the `+128` offset of the VNNI path, whose unsigned operand is
+//! `q + 128`. [`packed_i8_len`] gives the byte count, so callers can plan
+//! arena bytes before packing. Weight scales are a separate `n`-float slice.
+//!
+//! Nothing here allocates; wrong lengths are [`Error`]s, never panics.
+
+use super::kernels;
+use crate::error::{BadValue, Error, Result};
+
+/// Output columns per packed panel.
+pub const NR_I8: usize = 16;
+/// Reduction steps per packed group.
+pub const KG_I8: usize = 4;
+/// Largest supported reduction length: keeps every i32 sum exact.
+pub const K_MAX_I8: usize = 1 << 17;
+/// Bytes of one packed panel (16 columns) for reduction length `k`.
+pub const fn panel_bytes(k: usize) -> usize {
+    k.div_ceil(KG_I8) * KG_I8 * NR_I8 + NR_I8 * 4
+}
+
+/// Bytes (`i8` elements) a packed `n x k` int8 weight matrix occupies.
+pub const fn packed_i8_len(n: usize, k: usize) -> usize {
+    n.div_ceil(NR_I8) * panel_bytes(k)
+}
+
+// ------------------------------------------------------------ quantization
+
+/// Bits of `2^-100`: rows whose largest magnitude is below quantize to zero
+/// (keeps `127 / max` finite and `max / 127` normal).
+const TINY_BITS: u32 = 0x0d80_0000;
+/// Bits of +infinity: maxima at or above it (infinity, NaN) are non-finite.
+const INF_BITS: u32 = 0x7f80_0000;
+/// `1.5 * 2^23`: adding and subtracting it rounds `|x| <= 2^22` to an
+/// integer, ties to even (IEEE default rounding).
+pub(crate) const MAGIC: f32 = 12_582_912.0;
+
+/// How a row quantizes, from the bits of its largest magnitude.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub(crate) enum RowQ {
+    /// All `q = 0`, scale 0.
+    Zero,
+    /// All `q = 0`, scale NaN (the row holds NaN or infinity).
+    NonFinite,
+    /// `q = rne(clamp(x inv))`; `scale = max / 127`, `inv = 127 / max`.
+    Scaled { scale: f32, inv: f32 },
+}
+
+#[inline]
+pub(crate) fn row_q(max_bits: u32) -> RowQ {
+    if max_bits >= INF_BITS {
+        RowQ::NonFinite
+    } else if max_bits < TINY_BITS {
+        RowQ::Zero
+    } else {
+        let max = f32::from_bits(max_bits);
+        RowQ::Scaled { scale: max / 127.0, inv: 127.0 / max }
+    }
+}
+
+/// Largest `bits(|x|)` of a row (integer maximum: exact, order-free).
+pub(crate) fn max_abs_bits(row: &[f32]) -> u32 {
+    row.iter().fold(0u32, |m, v| m.max(v.to_bits() & 0x7fff_ffff))
+}
+
+/// One quantized value: `rne(clamp(x inv, -127, 127))` (`x inv` finite).
+#[inline(always)]
+pub(crate) fn q1(x: f32, inv: f32) -> i8 {
+    let v = (x * inv).clamp(-127.0, 127.0);
+    ((v + MAGIC) - MAGIC) as i32 as i8
+}
+
+/// Quantizes `row` into `out` (same length) with the portable code;
+/// returns the row scale. With `offset`, stores `q ^ 0x80` (= `q + 128` as
+/// u8, the VNNI kernel's unsigned operand). Every table's `quantize` entry
+/// gives these bits.
+pub(crate) fn quantize_row_generic(row: &[f32], out: &mut [i8], offset: bool) -> f32 {
+    let off = if offset { i8::MIN } else { 0 };
+    match row_q(max_abs_bits(row)) {
+        RowQ::Zero => {
+            out.fill(off);
+            0.0
+        }
+        RowQ::NonFinite => {
+            out.fill(off);
+            f32::NAN
+        }
+        RowQ::Scaled { scale, inv } => {
+            for (q, &x) in out.iter_mut().zip(row) {
+                *q = q1(x, inv) ^ off;
+            }
+            scale
+        }
+    }
+}
+
+/// `rows * ld` style extent `(rows - 1) ld + width` without overflow.
+pub(crate) fn extent(rows: usize, ld: usize, width: usize) -> Option<usize> {
+    rows.checked_sub(1)?.checked_mul(ld)?.checked_add(width)
+}
+
+pub(crate) fn check(what: &'static str, got: usize, expected: Option<usize>, stride_ok: bool) -> Result<()> {
+    match expected {
+        Some(e) if got >= e && stride_ok => Ok(()),
+        _ => Err(Error::ShapeMismatch { what, expected: expected.unwrap_or(usize::MAX), got }),
+    }
+}
+
+pub(crate) fn check_k(k: usize) -> Result<()> {
+    if k > K_MAX_I8 {
+        return Err(Error::BadConfig { field: "int8.k", reason: "reduction length above K_MAX_I8 = 131072" });
+    }
+    Ok(())
+}
+
+/// Quantizes `m` rows of `A` (row `i` at `a[i lda..]`, `k` values) per row:
+/// row `i` goes to `q[i ldq..i ldq + k]`, its scale to `scales[i]` (see the
+/// module docs for the rule; non-finite rows give zeros and scale NaN).
+#[allow(clippy::too_many_arguments)]
+pub fn quantize_rows(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    k: usize,
+    q: &mut [i8],
+    ldq: usize,
+    scales: &mut [f32],
+) -> Result<()> {
+    if m == 0 {
+        return Ok(());
+    }
+    check("int8.scales", scales.len(), Some(m), true)?;
+    if k == 0 {
+        scales[..m].fill(0.0);
+        return Ok(());
+    }
+    check("int8.a", a.len(), extent(m, lda, k), lda >= k)?;
+    check("int8.q", q.len(), extent(m, ldq, k), ldq >= k)?;
+    let quantize = kernels().int8.quantize;
+    for (i, s) in scales[..m].iter_mut().enumerate() {
+        *s = quantize(&a[i * lda..i * lda + k], &mut q[i * ldq..i * ldq + k], false);
+    }
+    Ok(())
+}
+
+// ------------------------------------------------------------ weight packing
+
+/// Writes row `j` (values `row(p)`, `p < k`) of a packed matrix and its sum.
+fn pack_row(out: &mut [i8], j: usize, k: usize, row: impl Fn(usize) -> i8) {
+    let pb = panel_bytes(k);
+    let panel = &mut out[(j / NR_I8) * pb..(j / NR_I8 + 1) * pb];
+    let jj = j % NR_I8;
+    let mut sum = 0i32;
+    for p in 0..k {
+        let v = row(p);
+        sum += v as i32;
+        panel[(p / KG_I8) * KG_I8 * NR_I8 + jj * KG_I8 + p % KG_I8] = v;
+    }
+    let s0 = pb - NR_I8 * 4 + jj * 4;
+    for (d, b) in panel[s0..s0 + 4].iter_mut().zip(sum.to_ne_bytes()) {
+        *d = b as i8;
+    }
+}
+
+/// Quantizes `W [n x k]` (row `j` at `w[j ldw..]`, f32) per output row and
+/// packs it: `packed` holds [`packed_i8_len`]`(n, k)` bytes, `scales` `n`
+/// floats. Pad entries become zero. NaN or infinity in `W` is an error.
+pub fn quantize_weights(
+    w: &[f32],
+    n: usize,
+    k: usize,
+    ldw: usize,
+    packed: &mut [i8],
+    scales: &mut [f32],
+) -> Result<()> {
+    check_k(k)?;
+    check("int8.packed", packed.len(), Some(packed_i8_len(n, k)), true)?;
+    check("int8.w_scales", scales.len(), Some(n), true)?;
+    if n == 0 {
+        return Ok(());
+    }
+    if k > 0 {
+        check("int8.w", w.len(), extent(n, ldw, k), ldw >= k)?;
+    }
+    packed[..packed_i8_len(n, k)].fill(0);
+    for j in 0..n {
+        let row = if k == 0 { &[][..] } else { &w[j * ldw..j * ldw + k] };
+        let inv = match row_q(max_abs_bits(row)) {
+            RowQ::NonFinite => {
+                let p = row.iter().position(|v| !v.is_finite()).unwrap_or(0);
+                let kind = if row[p].is_nan() { BadValue::NaN } else { BadValue::Infinite };
+                return Err(Error::BadValue { what: "int8.w", index: j * ldw + p, kind });
+            }
+            RowQ::Zero => {
+                scales[j] = 0.0;
+                0.0
+            }
+            RowQ::Scaled { scale, inv } => {
+                scales[j] = scale;
+                inv
+            }
+        };
+        pack_row(packed, j, k, |p| q1(row[p], inv));
+    }
+    Ok(())
+}
+
+/// Packs already quantized weights `w_q [n x k]` (row `j` at `w_q[j ldw..]`,
+/// values in `[-127, 127]`; e.g. from a weight blob) into `packed`
+/// ([`packed_i8_len`]`(n, k)` bytes). `-128` is an error (the kernels rely on
+/// the symmetric range).
+pub fn pack_weights_i8(w_q: &[i8], n: usize, k: usize, ldw: usize, packed: &mut [i8]) -> Result<()> {
+    check_k(k)?;
+    check("int8.packed", packed.len(), Some(packed_i8_len(n, k)), true)?;
+    if n == 0 {
+        return Ok(());
+    }
+    if k > 0 {
+        check("int8.w_q", w_q.len(), extent(n, ldw, k), ldw >= k)?;
+        if (0..n).any(|j| w_q[j * ldw..j * ldw + k].contains(&i8::MIN)) {
+            return Err(Error::BadConfig { field: "int8.w_q", reason: "-128 is outside the symmetric range" });
+        }
+    }
+    packed[..packed_i8_len(n, k)].fill(0);
+    for j in 0..n {
+        pack_row(packed, j, k, |p| w_q[j * ldw + p]);
+    }
+    Ok(())
+}
