@@ -9,7 +9,7 @@
 //! are single calls without copies.
 //!
 //! The tiles come from the kernel table ([`GemmKernels`], one tile chooser
-//! per panel element type; the tile ABI is in [`super::tile`]). The AVX-512
+//! per panel element type; the tile ABI is in `tile.rs`). The AVX-512
 //! tiles read `A` in place; the other tiles pack `MR` rows of `A` into
 //! `[k][MR]` (zero padded) first. Single-threaded: callers split rows into
 //! tasks. Tile choice depends only on the shapes, never on the thread count.

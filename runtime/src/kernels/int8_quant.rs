@@ -1,57 +1,6 @@
-//! The int8 scheme: symmetric quantization (weights per output channel,
-//! activations dynamically per row) and the packed weight layout, for the
-//! int8 GEMM `C [m x n] (=|+=) dequant(Q(A) W_q^T) + bias` ([`super::int8`]).
-//!
-//! # Scheme
-//!
-//! * Weights `W [n x k]` (PyTorch `[out, in]`): row `j` gets the scale
-//!   `w_scale[j] = max_p |W[j][p]| / 127` and `w_q[j][p] = Q(W[j][p] * (127 / max))`
-//!   in `[-127, 127]` ([`quantize_weights`]); already quantized weights (from a
-//!   weight blob) are packed with [`pack_weights_i8`]. `-128` is never used.
-//! * Activations: every row of `A [m x k]` is quantized the same way with its
-//!   own scale `a_scale[i] = max_p |A[i][p]| / 127`, on the fly, per row block,
-//!   into the caller's scratch ([`quantize_rows`] exposes the same function).
-//! * `Q(x)` rounds to nearest, **ties to even**, after clamping to
-//!   `[-127, 127]`: `q = rne(clamp(x * inv, -127, 127))` with `inv = 127 / max`
-//!   computed once per row. The scalar code rounds with the `1.5 * 2^23` magic
-//!   constant (exact for `|x| <= 2^22`), the SIMD code with `cvtps2dq` (x86,
-//!   default MXCSR) and `fcvtns` (aarch64); all three are IEEE round to nearest
-//!   even, so every path gives the same `q`.
-//! * Rows (of `A` or `W`) whose largest magnitude is below `2^-100`
-//!   (including all-zero rows) get scale 0 and all-zero `q`: such an `A` row
-//!   outputs `bias` (or `C + bias`), such a `W` row a `bias` column. A row of
-//!   `A` holding NaN or +-infinity quantizes to zeros with scale NaN, so its
-//!   whole output row is NaN (non-finite weights are an error) (the f32 GEMM would give NaN / infinity there too); no
-//!   path panics or reads uninitialised data on such input. (The row maximum is
-//!   taken on the integer bit patterns of `|a|`, which orders NaN above
-//!   infinity above every finite value, identically in every path.)
-//! * The reduction is exact in i32 (`k <= K_MAX_I8 = 2^17`, so
-//!   `|sum| <= 127 * 127 * 2^17 < 2^31`). The f32 epilogue is, in this order
-//!   and without fused multiply-adds, in every path:
-//!   `v = (acc as f32 * a_scale[i]) * w_scale[j]`; `v = v + bias[j]` (if a
-//!   bias is given); `C[i][j] = C[i][j] + v` when accumulating, else `v`.
-//!   Hence all paths (generic, AVX2, AVX-512 VNNI, AMX, NEON, NEON dotprod) are
-//!   bit-exact with each other.
-//!
-//! # Packed weight layout
-//!
-//! Columns of the result (rows of `W`) are grouped in panels of [`NR_I8`] = 16,
-//! the reduction in groups of 4 ([`KG_I8`]); `k4 = ceil(k / 4)`. Panel `jp`
-//! occupies `panel_bytes(k) = 64 k4 + 64` bytes starting at `jp panel_bytes(k)`:
-//!
-//! ```text
-//! [ k4 blocks of 64 bytes: block p4 byte 4 jj + r = w_q[16 jp + jj][4 p4 + r] ]
-//! [ 16 x i32 (native endian): sum_p w_q[16 jp + jj][p]                       ]
-//! ```
-//!
-//! Pad columns (`j >= n`) and pad reduction steps (`p >= k`) are zero. One
-//! 64-byte block is one zmm (16 columns x 4 steps, `vpdpbusd`), two ymm
-//! (`vpmaddubsw`) or four q registers (`sdot`, `smull`); the column sums
-//! undo the `+128` offset of the VNNI path, whose unsigned operand is
-//! `q + 128`. [`packed_i8_len`] gives the byte count, so callers can plan
-//! arena bytes before packing. Weight scales are a separate `n`-float slice.
-//!
-//! Nothing here allocates; wrong lengths are [`Error`]s, never panics.
+//! The int8 scheme's quantizers and weight packing (the rules and the
+//! packed layout are documented on [`super::int8`]): per-row symmetric
+//! quantization, the weights' per-output-channel quantization and packing.
 
 use super::kernels;
 use crate::error::{BadValue, Error, Result};

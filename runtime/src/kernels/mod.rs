@@ -1,14 +1,19 @@
-//! Compute kernels: one f32 GEMM entry ([`gemm()`] / [`gemm_ex`]), the softmax
-//! exponentials ([`softmax`]), exact-erf GELU ([`activation`]) and the
-//! executor ([`parallel`]).
+//! Compute kernels: one f32 GEMM entry ([`gemm()`] / [`gemm_ex`]), the int8
+//! GEMM ([`int8`]) and attention core ([`attn_i8`]), the softmax
+//! exponentials ([`softmax`]), exact-erf GELU ([`activation`]), the
+//! normalisation passes ([`norm`]) and the executor ([`parallel`]).
 //!
-//! Kernel table (tract style): a portable generic tile is always there and is
-//! the oracle; per-architecture tiles (AVX2+FMA, AVX-512F on x86_64, NEON on
-//! aarch64) override it after a CPU probe (run time with `std`, compile-time
-//! target features without). [`limit_isa`] caps the choice for the whole
-//! process (e.g. AVX2 on an AVX-512 machine; [`force_generic`] is the portable
-//! cap), to compare paths; the tools read it from `SEMRADIFF_ISA`. The radar
-//! pre-processing still probes on its own (x86_64 only) and ignores the cap. Every tile computes each output element as one sequential
+//! Every op dispatches through the kernel table ([`table`], tract style):
+//! each op family's portable kernels are always there and are the oracle;
+//! the per-architecture kernels (AVX2+FMA, AVX-512F, AVX-512 VNNI, AMX on
+//! x86_64; NEON, NEON dotprod on aarch64) overwrite their entries in the
+//! tables of the sets that have them, and [`kernels()`] hands out the table
+//! of the CPU's best set ([`cpu`] is the one probe). [`limit_isa`] caps the
+//! choice for the whole process (e.g. AVX2 on an AVX-512 machine;
+//! [`force_generic`] is the portable cap), to compare paths; the tools read
+//! it from `SEMRADIFF_ISA`. Each op's `_on` form takes a table (tests and
+//! benches pick one from [`runnable_tables`] or [`KernelSet::table`]). Every
+//! tile computes each output element as one sequential
 //! sum over `k` (plus bias, plus the old value when accumulating), so results
 //! do not depend on where a row sits in a tile, on the tiling of the caller or
 //! on the thread count.
