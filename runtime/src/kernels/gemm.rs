@@ -133,8 +133,7 @@ pub fn gemm<E: PanelElem>(
     epi: Epilogue<'_>,
     scratch: &mut [f32],
 ) -> Result<()> {
-    let a = MatA { data: a, ld: lda, trans: false, rows: None };
-    gemm_ex(kernels(), Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
+    gemm_on(kernels(), m, a, lda, w, c, ldc, epi, scratch)
 }
 
 /// [`gemm`] with the tiles of a chosen table (e.g. one of
@@ -152,25 +151,38 @@ pub fn gemm_on<E: PanelElem>(
     scratch: &mut [f32],
 ) -> Result<()> {
     let a = MatA { data: a, ld: lda, trans: false, rows: None };
-    gemm_ex(kern, Shape::Tall, m, a, w.panels(), c, ldc, epi, scratch)
+    let p = Product { m, a, w: w.panels(), epi, shape: Shape::Tall };
+    gemm_ex(kern, p, c, ldc, scratch)
 }
 
-/// The general entry: any [`MatA`], any [`Panels`] view, a tile family,
-/// the tiles of table `kern` (usually [`kernels()`]).
-#[allow(clippy::too_many_arguments)]
+/// One product `C = A W^T (+ bias) (+ C)` of `m` rows: everything of a
+/// GEMM call but the output and the scratch.
+#[derive(Clone, Copy, Debug)]
+pub struct Product<'a, E: PanelElem = f32> {
+    /// Rows of `A` (and of the result).
+    pub m: usize,
+    /// The left operand `A [m x k]`.
+    pub a: MatA<'a>,
+    /// The right operand `W [n x k]` as panels (f32 or f16).
+    pub w: Panels<'a, E>,
+    /// Bias, accumulation, scattered or scaled rows.
+    pub epi: Epilogue<'a>,
+    /// Tile family ([`Shape::Tall`] unless few rows and a wide output).
+    pub shape: Shape,
+}
+
+/// The general entry: any [`MatA`], any [`Panels`] view, a tile family
+/// (all in `p`), the tiles of table `kern` (usually [`kernels()`]); `c`
+/// row `i` of the result at `i ldc` (or `c_rows[i] ldc`).
 pub fn gemm_ex<E: PanelElem>(
     kern: &Kernels,
-    shape: Shape,
-    m: usize,
-    a: MatA<'_>,
-    w: Panels<'_, E>,
+    p: Product<'_, E>,
     c: &mut [f32],
     ldc: usize,
-    epi: Epilogue<'_>,
     scratch: &mut [f32],
 ) -> Result<()> {
     // SAFETY: `c` is an exclusive borrow of `c.len()` floats.
-    unsafe { gemm_ex_raw(kern, shape, m, a, w, c.as_mut_ptr(), c.len(), ldc, epi, scratch) }
+    unsafe { gemm_ex_raw(kern, p, c.as_mut_ptr(), c.len(), ldc, scratch) }
 }
 
 /// [`gemm_ex`] writing through a raw `C` of `c_len` floats, for tasks that
@@ -180,19 +192,15 @@ pub fn gemm_ex<E: PanelElem>(
 /// `c .. c + c_len` must be valid for reads and writes, and no other thread
 /// may access the elements this call writes (rows `c_rows[i]` or `i`,
 /// columns `0 .. n` at stride `ldc`) while it runs.
-#[allow(clippy::too_many_arguments)]
 pub unsafe fn gemm_ex_raw<E: PanelElem>(
     kern: &Kernels,
-    shape: Shape,
-    m: usize,
-    a: MatA<'_>,
-    w: Panels<'_, E>,
+    p: Product<'_, E>,
     c: *mut f32,
     c_len: usize,
     ldc: usize,
-    epi: Epilogue<'_>,
     scratch: &mut [f32],
 ) -> Result<()> {
+    let Product { m, a, w, epi, shape } = p;
     let (n, k) = (w.n, w.k);
     if m == 0 || n == 0 {
         return Ok(());
@@ -220,7 +228,7 @@ pub unsafe fn gemm_ex_raw<E: PanelElem>(
     let t = E::tiles(&kern.gemm)(shape, n, a.rows.is_some(), a.trans);
     // SAFETY: the checks above bound every access; the caller guarantees
     // exclusivity of the written elements.
-    unsafe { drive(m, a, &w, c, ldc, epi, scratch, t) };
+    unsafe { drive(p, c, ldc, scratch, t) };
     Ok(())
 }
 
@@ -243,17 +251,8 @@ fn check(what: &'static str, got: usize, expected: usize, stride_ok: bool) -> Re
 /// # Safety
 /// `c` covers every element the shapes address (checked by `gemm_ex_raw`)
 /// and is not written by anyone else meanwhile.
-#[allow(clippy::too_many_arguments)]
-unsafe fn drive<E: PanelElem>(
-    m: usize,
-    a: MatA<'_>,
-    w: &Panels<'_, E>,
-    c: *mut f32,
-    ldc: usize,
-    epi: Epilogue<'_>,
-    scratch: &mut [f32],
-    t: Tiles<E>,
-) {
+unsafe fn drive<E: PanelElem>(p: Product<'_, E>, c: *mut f32, ldc: usize, scratch: &mut [f32], t: Tiles<E>) {
+    let Product { m, a, w, epi, .. } = p;
     let (n, k) = (w.n, w.k);
     let panels = n.div_ceil(NR);
     let ap = &mut scratch[..if t.direct { 0 } else { t.mr * k }];
@@ -461,7 +460,7 @@ mod tests {
                     let mut c = vec![0.0; m * n];
                     let mut s = vec![0.0; gemm_scratch_len(k)];
                     let a = MatA { data: &at, ld: m, trans: true, rows: None };
-                    gemm_ex(kern, shape, m, a, w, &mut c, n, Epilogue::default(), &mut s).unwrap();
+                    gemm_ex(kern, Product { m, a, w, epi: Epilogue::default(), shape }, &mut c, n, &mut s).unwrap();
                     assert!(close(&c, &want, k), "{:?} {shape:?} {m}x{n}x{k}", kern.set);
                 }
             }
@@ -484,7 +483,7 @@ mod tests {
             let mut s = vec![0.0; gemm_scratch_len(k)];
             let am = MatA { data: &a, ld: k, trans: false, rows: Some(&a_rows) };
             let epi = Epilogue { bias: None, accumulate: true, c_rows: Some(&c_rows), row_scale: None };
-            gemm_ex(kern, Shape::Tall, m, am, pm.panels(), &mut c, n, epi, &mut s).unwrap();
+            gemm_ex(kern, Product { m, a: am, w: pm.panels(), epi, shape: Shape::Tall }, &mut c, n, &mut s).unwrap();
             let mut want = c0.clone();
             for i in 0..m {
                 for j in 0..n {
@@ -507,11 +506,9 @@ mod tests {
             let w = Panels { data: &v[2 * d..], n: d, k: len, row_stride: 3 * d, panel_stride: NR };
             let epi = Epilogue { bias: None, accumulate: false, c_rows: Some(&rows), row_scale: Some(&scale) };
             let mut s = vec![0.0; gemm_scratch_len(len)];
+            let p = Product { m: mq, a, w, epi, shape: Shape::Tall };
             // SAFETY: `out` is exclusively borrowed for the call.
-            unsafe {
-                gemm_ex_raw(kern, Shape::Tall, mq, a, w, out.as_mut_ptr().add(8), out.len() - 8, 24, epi, &mut s)
-            }
-            .unwrap();
+            unsafe { gemm_ex_raw(kern, p, out.as_mut_ptr().add(8), out.len() - 8, 24, &mut s) }.unwrap();
             for q in 0..mq {
                 for j in 0..d {
                     let dot = (0..len).fold(0.0f32, |acc, p| acc + st[p * 32 + q] * v[p * 3 * d + 2 * d + j]);
@@ -525,7 +522,8 @@ mod tests {
         let am = MatA { data: &a, ld: k, trans: false, rows: Some(&bad) };
         let mut c = vec![0.0; n];
         let mut s = vec![0.0; gemm_scratch_len(k)];
-        assert!(gemm_ex(kernels(), Shape::Tall, 1, am, pm.panels(), &mut c, n, Epilogue::default(), &mut s).is_err());
+        let p = Product { m: 1, a: am, w: pm.panels(), epi: Epilogue::default(), shape: Shape::Tall };
+        assert!(gemm_ex(kernels(), p, &mut c, n, &mut s).is_err());
     }
 
     #[test]
@@ -583,8 +581,8 @@ mod tests {
                     let c0: Vec<f32> = (0..m * n).map(|i| (i % 5) as f32 - 2.0).collect();
                     let (mut c1, mut c2) = (c0.clone(), c0);
                     let mut s = vec![0.0; gemm_scratch_len(k)];
-                    gemm_ex(kern, Shape::Tall, m, am, p, &mut c1, n, epi, &mut s).unwrap();
-                    gemm_ex(kern, Shape::Tall, m, am, q, &mut c2, n, epi, &mut s).unwrap();
+                    gemm_ex(kern, Product { m, a: am, w: p, epi, shape: Shape::Tall }, &mut c1, n, &mut s).unwrap();
+                    gemm_ex(kern, Product { m, a: am, w: q, epi, shape: Shape::Tall }, &mut c2, n, &mut s).unwrap();
                     (c1, c2)
                 };
                 let pm32 = PackedMatrix { data: &p32[..], n, k };

@@ -33,7 +33,7 @@
 use crate::error::{Error, Result};
 use crate::kernels::{
     self, attn_i8, gemm_ex, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA,
-    PackedI8, Panels, PerWorker, Shape, SharedMut, NR,
+    PackedI8, Panels, PerWorker, Product, Shape, SharedMut, NR,
 };
 
 /// Queries per score block.
@@ -384,7 +384,7 @@ fn qkv_float<E: kernels::PanelElem>(
     let (c, ld) = (wh.k, wh.n);
     if xs.is_empty() {
         let a = MatA { data: x, ld: c, trans: false, rows: Some(rows) };
-        gemm_ex(kern, Shape::Tall, len, a, wh.panels(), qkv, ld, epi, gs)
+        gemm_ex(kern, Product { m: len, a, w: wh.panels(), epi, shape: Shape::Tall }, qkv, ld, gs)
     } else {
         kernels::gemm_on(kern, len, xs, c, wh, qkv, ld, epi, gs)
     }
@@ -478,7 +478,8 @@ fn patch_heads(
             }
             let q_panels = Panels { data: &qp[..mp * d], n: mp, k: d, row_stride: NR, panel_stride: NR * d };
             let keys = MatA { data: &qkv_h[d..], ld, trans: false, rows: None };
-            gemm_ex(kern, Shape::Tall, len, keys, q_panels, &mut st[..len * mp], mp, Epilogue::default(), gs)?;
+            let p = Product { m: len, a: keys, w: q_panels, epi: Epilogue::default(), shape: Shape::Tall };
+            gemm_ex(kern, p, &mut st[..len * mp], mp, gs)?;
             if !kernels::softmax::exp_shift_sum_cols(&mut st[..len * mp], len, mp, &mut sums[..mp]) {
                 return Err(Error::ShapeMismatch { what: "attention.softmax", expected: mp, got: sums.len() });
             }
@@ -496,7 +497,8 @@ fn patch_heads(
             // h D .. h D + D (its heads), so concurrent tasks touch disjoint floats.
             unsafe {
                 let base = out.as_ptr().add(h * d);
-                kernels::gemm_ex_raw(kern, Shape::Tall, m, p_t, v, base, out.len() - h * d, c, epi, gs)?;
+                let p = Product { m, a: p_t, w: v, epi, shape: Shape::Tall };
+                kernels::gemm_ex_raw(kern, p, base, out.len() - h * d, c, gs)?;
             }
             q0 += m;
         }

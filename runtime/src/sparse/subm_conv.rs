@@ -29,7 +29,7 @@ use super::kernel_map::{Neighbors, NONE};
 use crate::error::{Error, Result};
 use crate::kernels::{
     self, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA, PackedI8, PackedMatrix,
-    PerWorker, Shape, SharedMut,
+    PerWorker, Product, Shape, SharedMut,
 };
 
 /// Output points per task.
@@ -343,7 +343,8 @@ fn gemm_into<E: kernels::PanelElem>(
     // SAFETY: every row in `epi.c_rows` is a point of the calling task, and
     // tasks hold disjoint points, so no other thread writes these rows.
     unsafe {
-        kernels::gemm_ex_raw(kernels::kernels(), Shape::Tall, m, a, w.panels(), out.as_ptr(), out.len(), cout, epi, gs)
+        let p = Product { m, a, w: w.panels(), epi, shape: Shape::Tall };
+        kernels::gemm_ex_raw(kernels::kernels(), p, out.as_ptr(), out.len(), cout, gs)
     }
 }
 
