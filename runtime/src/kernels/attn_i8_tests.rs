@@ -192,3 +192,29 @@ fn bad_shapes_are_errors() {
     assert!(kv.attend_block(&x, 1 << 62, 3, 1.0, &mut ob).is_err());
     assert!(kv.attend_block(&x, 16, 17, 1.0, &mut ob).is_err());
 }
+
+#[test]
+fn each_table_holds_its_attention_kernels() {
+    // What each set's table encodes (reading an entry runs no kernel, so
+    // every built set is checked, runnable here or not): (set, VNNI offset,
+    // head-16 query kernel, head-16 packing, AMX block P V). AMX has no
+    // attention kernel of its own beyond the block P V (VNNI otherwise);
+    // plain NEON has none (portable).
+    let mut want = vec![(KernelSet::Generic, false, false, false, false)];
+    if cfg!(target_arch = "x86_64") {
+        want.extend([
+            (KernelSet::Avx2, false, false, false, false),
+            (KernelSet::Avx512, false, false, false, false),
+            (KernelSet::Avx512Vnni, true, true, true, false),
+            (KernelSet::Amx, true, true, true, true),
+        ]);
+    }
+    if cfg!(target_arch = "aarch64") {
+        want.extend([(KernelSet::Neon, false, false, false, false), (KernelSet::NeonDot, false, false, false, false)]);
+    }
+    for (set, offset, query16, pack16, block) in want {
+        let a = set.built_table().attn_i8;
+        let got = (a.offset, a.query16.is_some(), a.pack16.is_some(), a.block_values.is_some());
+        assert_eq!(got, (offset, query16, pack16, block), "{set:?}");
+    }
+}

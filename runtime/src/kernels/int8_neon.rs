@@ -1,13 +1,13 @@
 //! aarch64 int8 kernels: activation quantization, the NEON tile (`smull` /
 //! `smlal` / `sadalp`) and the dot-product tile (`sdot`). Bit-exact with the
-//! generic path (`int8.rs` tests, run under qemu-aarch64 whose default CPU
+//! generic path (`int8_tests.rs`, run under qemu-aarch64 whose default CPU
 //! has dotprod).
 //!
 //! The `vdot*` intrinsics are unstable up to (at least) Rust 1.95
 //! (`stdarch_neon_dotprod`), so the dot-product tile issues `sdot` through
-//! `asm!` inside a `#[target_feature(enable = "dotprod")]` function, called
-//! only after `is_aarch64_feature_detected!("dotprod")` (or with the target
-//! feature enabled at compile time on `no_std`).
+//! `asm!` inside a `#[target_feature(enable = "dotprod")]` function,
+//! installed only in the NEON dotprod table (which the CPU probe, `cpu.rs`,
+//! hands out only where the CPU has dotprod).
 
 use super::int8_quant::{row_q, RowQ};
 use super::int8_tile::{TileI8, TilesI8};

@@ -1,9 +1,9 @@
 //! x86_64 int8 kernels: activation quantization (AVX2), the AVX2 tile
 //! (`vpmaddubsw` with the sign trick) and the AVX-512 VNNI tile (`vpdpbusd`
-//! with the `+128` offset). Bit-exact with the generic path (`int8.rs` tests).
+//! with the `+128` offset). Bit-exact with the generic path (`int8_tests.rs`).
 //!
 //! Every tile reads the quantized row block row-major (row `i` at
-//! `a + i lda`) and the packed weights as documented in `int8.rs`; the i32 accumulators are
+//! `a + i lda`) and the packed weights as documented on `int8.rs`; the i32 accumulators are
 //! exact, and the f32 epilogue runs the reference operations in the reference
 //! order (`(acc * a_scale) * w_scale`, `+ bias`, `C +`; no FMA).
 
