@@ -112,8 +112,7 @@ pub(crate) fn check_k(k: usize) -> Result<()> {
 
 /// Quantizes `m` rows of `A` (row `i` at `a[i lda..]`, `k` values) per row:
 /// row `i` goes to `q[i ldq..i ldq + k]`, its scale to `scales[i]` (see the
-/// module docs for the rule; non-finite rows give zeros and scale NaN).
-#[allow(clippy::too_many_arguments)]
+/// rule on [`super::int8`]; non-finite rows give zeros and scale NaN).
 pub fn quantize_rows(
     m: usize,
     a: &[f32],
