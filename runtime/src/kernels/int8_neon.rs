@@ -1,17 +1,28 @@
 //! aarch64 int8 kernels: activation quantization, the NEON tile (`smull` /
 //! `smlal` / `sadalp`) and the dot-product tile (`sdot`). Bit-exact with the
-//! generic path (`int8.rs` tests, run under qemu-aarch64 whose default CPU
+//! generic path (`int8_tests.rs`, run under qemu-aarch64 whose default CPU
 //! has dotprod).
 //!
 //! The `vdot*` intrinsics are unstable up to (at least) Rust 1.95
 //! (`stdarch_neon_dotprod`), so the dot-product tile issues `sdot` through
-//! `asm!` inside a `#[target_feature(enable = "dotprod")]` function, called
-//! only after `is_aarch64_feature_detected!("dotprod")` (or with the target
-//! feature enabled at compile time on `no_std`).
+//! `asm!` inside a `#[target_feature(enable = "dotprod")]` function,
+//! installed only in the NEON dotprod table (which the CPU probe, `cpu.rs`,
+//! hands out only where the CPU has dotprod).
 
-use super::int8::{row_q, RowQ, TileI8};
+use super::int8_quant::{row_q, RowQ};
+use super::int8_tile::{TileI8, TilesI8};
 use core::arch::aarch64::*;
 use core::arch::asm;
+
+/// The NEON set's int8 tile family (its `int8.gemm` entry): 2 x 16.
+pub(crate) fn tiles_neon(_k: usize) -> TilesI8 {
+    TilesI8 { mr: 2, abs: false, np: 1, wide: tile_neon, one: tile_neon, offset: false, amx: false }
+}
+
+/// The dot-product set's int8 tile family: 4 x 16 (`sdot`).
+pub(crate) fn tiles_dot(_k: usize) -> TilesI8 {
+    TilesI8 { mr: 4, abs: false, np: 1, wide: tile_dot, one: tile_dot, offset: false, amx: false }
+}
 
 /// Quantizes one row (see `int8::quantize_row`; no VNNI offset here): the
 /// integer maximum of `bits(|x|)`, the shared row rule, then
@@ -83,7 +94,7 @@ unsafe fn quantize_neon(row: &[f32], inv: f32, out: &mut [i8]) {
         i += 16;
     }
     for (q, &x) in out[full..n].iter_mut().zip(&row[full..n]) {
-        *q = super::int8::q1(x, inv);
+        *q = super::int8_quant::q1(x, inv);
     }
 }
 
