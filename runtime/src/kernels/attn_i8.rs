@@ -46,8 +46,10 @@
 //!   the VNNI kernel's unsigned-operand correction);
 //! * values `[lp / 4][dv / 16][16 channels][4 keys]` i8.
 
+use super::attn_i8_weight::weight;
+pub use super::attn_i8_weight::{POLY, T_MIN};
 use super::int8::QuantizeFn;
-use super::int8_quant::{q1, quantize_row_generic, row_q, RowQ, MAGIC};
+use super::int8_quant::{q1, quantize_row_generic, row_q, RowQ};
 use super::Kernels;
 use crate::error::{Error, Result};
 
@@ -195,14 +197,8 @@ pub(crate) const fn fill_neon_dot(k: &mut AttnI8Kernels) {
     k.values = a::values_dot;
 }
 
-/// Coefficients (constant term first) of the cubic for `127 * 2^f` on
-/// `f` in `[-0.5, 0.5]` (weighted least squares, max relative error 7.5e-5).
-pub const POLY: [f32; 4] = [126.990_87, 88.044_14, 30.811_615, 7.006_801_6];
 /// `log2(e)` in f32.
 const LOG2E: f32 = core::f32::consts::LOG2_E;
-/// Lower clamp of the base-2 exponent: `127 * 2^-9 < 0.5`, so weights of
-/// scores at least 9 octaves below the maximum are exactly 0.
-pub const T_MIN: f32 = -9.0;
 /// Longest patch (keys) the exact i32 sums allow (`127 * 127 * 2^17 < 2^31`).
 pub const MAX_KEYS: usize = 1 << 17;
 /// Widest head the exact i32 sums allow.
@@ -573,27 +569,6 @@ fn zero_tail(codes: &mut [i8], len: usize) -> i32 {
         *w = 0;
     }
     sum
-}
-
-/// `mx - 2^30`, saturating: the lowest score [`weight`] distinguishes
-/// (lower ones, and the padded keys' `i32::MIN`, count as this far below).
-#[inline]
-pub(crate) fn floor(mx: i32) -> i32 {
-    mx.saturating_sub(1 << 30)
-}
-
-/// Step 5 for one score, given `c` and the maximum `mx` (the reference
-/// every SIMD path matches): the 7-bit softmax weight.
-#[inline]
-pub(crate) fn weight(s: i32, c: f32, mx: i32) -> i8 {
-    let e = s.max(floor(mx)) - mx;
-    let t = ((e as f32) * c).max(T_MIN);
-    let n = (t + MAGIC) - MAGIC;
-    let f = t - n;
-    let p = libm::fmaf(libm::fmaf(libm::fmaf(POLY[3], f, POLY[2]), f, POLY[1]), f, POLY[0]);
-    // n is an integer in [-9, 0]: 2^n from its exponent bits, exact.
-    let y = p * f32::from_bits(((n as i32 + 127) as u32) << 23);
-    ((y + MAGIC) - MAGIC) as i32 as i8
 }
 
 /// Scores of all `scores.len()` keys (`d4` groups of 4 channels); returns

@@ -10,7 +10,7 @@
 //! `lp`, `vp`: `lp 16 v16` bytes, `acc`: `16 v16`; `scores.len()` and `lp`
 //! multiples of 16).
 
-use super::attn_i8::{floor, POLY, T_MIN};
+use super::attn_i8_weight::{floor, POLY, T_MIN};
 use core::arch::aarch64::*;
 use core::arch::asm;
 

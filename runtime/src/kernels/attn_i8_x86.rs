@@ -9,7 +9,7 @@
 //! bytes, `corr` and `codes`: `scores.len()`, `vp`: `lp 16 v16` bytes,
 //! `acc`: `16 v16`; `scores.len()` and `lp` multiples of 16).
 
-use super::attn_i8::{floor, POLY, T_MIN};
+use super::attn_i8_weight::{floor, POLY, T_MIN};
 use super::int8_quant::{row_q, RowQ};
 use core::arch::x86_64::*;
 

@@ -130,7 +130,7 @@ fn probe() -> Features {
         if bit(l7.ecx, 11) {
             f = f.with(Features::AVX512VNNI);
         }
-        if bit(l7.edx, 24) && bit(l7.edx, 25) && super::int8_amx::request_permission() {
+        if bit(l7.edx, 24) && bit(l7.edx, 25) && request_permission() {
             f = f.with(Features::AMX_INT8);
         }
     }
@@ -148,6 +148,39 @@ fn xgetbv0() -> u64 {
         core::arch::asm!("xgetbv", in("ecx") 0u32, out("eax") lo, out("edx") hi, options(nomem, nostack, preserves_flags));
     }
     (u64::from(hi) << 32) | u64::from(lo)
+}
+
+/// Asks Linux for this process's AMX tile state (called once by the CPU
+/// probe, `cpu.rs`, when CPUID reports AMX-TILE and AMX-INT8). Off Linux, or
+/// without std, there is no way to ask: never.
+#[cfg(all(target_arch = "x86_64", not(all(feature = "std", target_os = "linux"))))]
+fn request_permission() -> bool {
+    false
+}
+
+/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: Linux >= 5.16
+/// enables the AMX tile data state for the whole process; true on success.
+#[cfg(all(target_arch = "x86_64", feature = "std", target_os = "linux"))]
+fn request_permission() -> bool {
+    const SYS_ARCH_PRCTL: usize = 158;
+    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
+    const XFEATURE_XTILEDATA: usize = 18;
+    let ret: isize;
+    // SAFETY: a plain Linux x86_64 system call (number in rax, arguments in
+    // rdi, rsi; rcx and r11 clobbered by `syscall`); it only changes the
+    // process's permitted xsave features and returns 0 or -errno.
+    unsafe {
+        core::arch::asm!(
+            "syscall",
+            inlateout("rax") SYS_ARCH_PRCTL as isize => ret,
+            in("rdi") ARCH_REQ_XCOMP_PERM,
+            in("rsi") XFEATURE_XTILEDATA,
+            lateout("rcx") _,
+            lateout("r11") _,
+            options(nostack),
+        );
+    }
+    ret == 0
 }
 
 #[cfg(all(target_arch = "aarch64", feature = "std"))]

@@ -56,12 +56,39 @@
 //! are [`Error`]s, never panics.
 
 use super::int8_quant::{check, check_k, extent, quantize_row_generic};
-pub use super::int8_quant::{
-    pack_weights_i8, packed_i8_len, panel_bytes, quantize_rows, quantize_weights, KG_I8, K_MAX_I8, NR_I8,
-};
+pub use super::int8_quant::{pack_weights_i8, packed_i8_len, panel_bytes, quantize_weights, KG_I8, K_MAX_I8, NR_I8};
 use super::int8_tile::{tiles_generic, TileI8, TilesI8Chooser};
 use super::{kernels, Kernels};
 use crate::error::{Error, Result};
+
+/// Quantizes `m` rows of `A` (row `i` at `a[i lda..]`, `k` values) per row:
+/// row `i` goes to `q[i ldq..i ldq + k]`, its scale to `scales[i]` (see the
+/// rule on [`super::int8`]; non-finite rows give zeros and scale NaN).
+pub fn quantize_rows(
+    m: usize,
+    a: &[f32],
+    lda: usize,
+    k: usize,
+    q: &mut [i8],
+    ldq: usize,
+    scales: &mut [f32],
+) -> Result<()> {
+    if m == 0 {
+        return Ok(());
+    }
+    check("int8.scales", scales.len(), Some(m), true)?;
+    if k == 0 {
+        scales[..m].fill(0.0);
+        return Ok(());
+    }
+    check("int8.a", a.len(), extent(m, lda, k), lda >= k)?;
+    check("int8.q", q.len(), extent(m, ldq, k), ldq >= k)?;
+    let quantize = kernels().int8.quantize;
+    for (i, s) in scales[..m].iter_mut().enumerate() {
+        *s = quantize(&a[i * lda..i * lda + k], &mut q[i * ldq..i * ldq + k], false);
+    }
+    Ok(())
+}
 
 /// Quantizes one row into `out` (`row.len()` values written); returns its
 /// scale; `offset`: store `q + 128` (VNNI's unsigned operand, see the module docs).

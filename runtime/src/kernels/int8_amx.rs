@@ -177,36 +177,3 @@ pub(crate) unsafe fn values_tiles(codes: &[i8], vp: &[i8], lp: usize, acc: &mut 
         asm!("tilestored [{c} + {s64}*1], tmm1", c = in(reg) acc.as_mut_ptr(), s64 = in(reg) 64usize, options(nostack));
     }
 }
-
-/// Asks Linux for this process's AMX tile state (called once by the CPU
-/// probe, `cpu.rs`, when CPUID reports AMX-TILE and AMX-INT8). Off Linux, or
-/// without std, there is no way to ask: never.
-#[cfg(not(all(feature = "std", target_os = "linux")))]
-pub(crate) fn request_permission() -> bool {
-    false
-}
-
-/// `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`: Linux >= 5.16
-/// enables the AMX tile data state for the whole process; true on success.
-#[cfg(all(feature = "std", target_os = "linux"))]
-pub(crate) fn request_permission() -> bool {
-    const SYS_ARCH_PRCTL: usize = 158;
-    const ARCH_REQ_XCOMP_PERM: usize = 0x1023;
-    const XFEATURE_XTILEDATA: usize = 18;
-    let ret: isize;
-    // SAFETY: a plain Linux x86_64 system call (number in rax, arguments in
-    // rdi, rsi; rcx and r11 clobbered by `syscall`); it only changes the
-    // process's permitted xsave features and returns 0 or -errno.
-    unsafe {
-        asm!(
-            "syscall",
-            inlateout("rax") SYS_ARCH_PRCTL as isize => ret,
-            in("rdi") ARCH_REQ_XCOMP_PERM,
-            in("rsi") XFEATURE_XTILEDATA,
-            lateout("rcx") _,
-            lateout("r11") _,
-            options(nostack),
-        );
-    }
-    ret == 0
-}

@@ -2,7 +2,6 @@
 //! packed layout are documented on [`super::int8`]): per-row symmetric
 //! quantization, the weights' per-output-channel quantization and packing.
 
-use super::kernels;
 use crate::error::{BadValue, Error, Result};
 
 /// Output columns per packed panel.
@@ -106,35 +105,6 @@ pub(crate) fn check(what: &'static str, got: usize, expected: Option<usize>, str
 pub(crate) fn check_k(k: usize) -> Result<()> {
     if k > K_MAX_I8 {
         return Err(Error::BadConfig { field: "int8.k", reason: "reduction length above K_MAX_I8 = 131072" });
-    }
-    Ok(())
-}
-
-/// Quantizes `m` rows of `A` (row `i` at `a[i lda..]`, `k` values) per row:
-/// row `i` goes to `q[i ldq..i ldq + k]`, its scale to `scales[i]` (see the
-/// rule on [`super::int8`]; non-finite rows give zeros and scale NaN).
-pub fn quantize_rows(
-    m: usize,
-    a: &[f32],
-    lda: usize,
-    k: usize,
-    q: &mut [i8],
-    ldq: usize,
-    scales: &mut [f32],
-) -> Result<()> {
-    if m == 0 {
-        return Ok(());
-    }
-    check("int8.scales", scales.len(), Some(m), true)?;
-    if k == 0 {
-        scales[..m].fill(0.0);
-        return Ok(());
-    }
-    check("int8.a", a.len(), extent(m, lda, k), lda >= k)?;
-    check("int8.q", q.len(), extent(m, ldq, k), ldq >= k)?;
-    let quantize = kernels().int8.quantize;
-    for (i, s) in scales[..m].iter_mut().enumerate() {
-        *s = quantize(&a[i * lda..i * lda + k], &mut q[i * ldq..i * ldq + k], false);
     }
     Ok(())
 }

@@ -28,6 +28,7 @@
 
 pub mod activation;
 pub mod attn_i8;
+mod attn_i8_weight;
 pub mod cpu;
 pub mod gemm;
 pub mod generic;
