@@ -9,7 +9,7 @@
 //! Used only for reductions that are a multiple of 64 (whole tiles) and at
 //! least 128 long (the driver sends other shapes to the VNNI tile). The tile configuration is
 //! loaded once per GEMM call ([`TileScope`]) and released at its end. Linux
-//! makes a process ask for the AMX state first ([`request_permission`]).
+//! makes a process ask for the AMX state first (`cpu.rs`, once, in the probe).
 
 use super::int8_quant::NR_I8;
 use super::int8_tile::{TileI8, TilesI8};
@@ -59,7 +59,7 @@ pub(crate) struct TileScope(());
 impl TileScope {
     /// # Safety
     /// AMX-TILE must be available and, on Linux, permitted for this process
-    /// ([`request_permission`] returned true).
+    /// (the probe in `cpu.rs` got the permission).
     pub(crate) unsafe fn new() -> TileScope {
         // SAFETY: the caller's contract; CONFIG is a valid palette-1
         // configuration, 64-byte aligned.
