@@ -80,9 +80,8 @@ fn a_point_target_survives_the_whole_chain_at_its_voxel() {
     assert_eq!(out.voxel_index.len(), cfg.voxels_kept().min(out.stats.nonempty_voxels));
 }
 
-#[test]
-fn paper_preset_is_bit_identical_on_one_and_two_threads() {
-    let cfg = PreprocessConfig::paper();
+/// Three paper-preset frames of exponential noise, with their poses.
+fn paper_frames(cfg: &PreprocessConfig) -> (Vec<Vec<f32>>, Vec<Pose>) {
     let n = cfg.sensor.bins();
     let mut x = 99u64;
     let mut u = move || {
@@ -93,6 +92,50 @@ fn paper_preset_is_bit_identical_on_one_and_two_threads() {
     };
     let cubes: Vec<Vec<f32>> = (0..3).map(|_| (0..n).map(|_| (-u().ln()) as f32).collect()).collect();
     let poses: Vec<Pose> = (0..3).map(|i| Pose::from_translation([i as f64 * 0.7, 0.1, 0.0])).collect();
+    (cubes, poses)
+}
+
+/// `limit_isa(Some(Isa::Generic))` reaches the pre-processing: the table the
+/// process dispatches through then holds the portable kernels, and the
+/// Stage I input keeps its bits. (The other tests of this binary compare
+/// runs within themselves only, so a concurrent cap cannot fail them.)
+#[test]
+fn the_generic_cap_reaches_the_preprocessing_and_keeps_its_bits() {
+    use semradiff_runtime::kernels::{self, prep::portable, Isa, KernelSet};
+    let cfg = PreprocessConfig::paper();
+    let (cubes, poses) = paper_frames(&cfg);
+    let plan = Pfa::plan(&cfg).unwrap();
+    let run = || {
+        let mut buf = vec![0u8; plan.bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut pfa = Pfa::new(&cfg, &mut arena).unwrap();
+        for (c, p) in cubes.iter().zip(&poses) {
+            pfa.push_frame(c, p).unwrap();
+        }
+        let out = pfa.accumulate().unwrap();
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        (out.voxel_index.to_vec(), bits(out.power), bits(out.intensity), bits(out.rpc), out.stats)
+    };
+    let best = run();
+    let set = kernels::kernel_set();
+    kernels::limit_isa(Some(Isa::Generic));
+    let prep = kernels::kernels().prep;
+    let capped = (kernels::kernel_set(), prep.align_points as *const () as usize);
+    let generic = run();
+    kernels::limit_isa(None);
+    assert_eq!(capped, (KernelSet::Generic, portable::align_points as *const () as usize));
+    assert_eq!(prep.collect_candidates as *const () as usize, portable::collect_candidates as *const () as usize);
+    assert_eq!(prep.intensity as *const () as usize, portable::intensity as *const () as usize);
+    if set == KernelSet::Generic {
+        kernels::report_not_run("the_generic_cap_reaches_the_preprocessing", "SIMD (the CPU's best set is generic)");
+    }
+    assert_eq!(generic, best, "generic vs {set:?}");
+}
+
+#[test]
+fn paper_preset_is_bit_identical_on_one_and_two_threads() {
+    let cfg = PreprocessConfig::paper();
+    let (cubes, poses) = paper_frames(&cfg);
     let plan = Pfa::plan(&cfg).unwrap();
     let run = |threads: usize| {
         let mut buf = vec![0u8; plan.bytes_unaligned()];

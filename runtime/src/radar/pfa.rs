@@ -25,11 +25,12 @@
 //! docs/preprocessing.md, which the tests keep as the reference):
 //!
 //! * Alignment, FOV and grid tests and the voxel key are one branch-free
-//!   kernel per point (AVX-512F or AVX2 when the CPU has it, the same IEEE
-//!   operations in the same order otherwise); points outside are dropped as
-//!   they are found. The ring commit (bin -> xyz, AVX-512F) and `ln` for I_c
-//!   (libm's `logf` on 8 lanes, AVX2) are vectorised the same way: every SIMD
-//!   path gives the portable code's bits.
+//!   kernel per point; points outside are dropped as they are found. It,
+//!   the ring commit (bin -> xyz), `ln` for I_c, the detection lookup and
+//!   the top-q streaming pass are entries of the kernel table
+//!   (`kernels().prep`, see `kernels::prep`: AVX2 / AVX-512F / NEON where
+//!   the CPU runs them, within `limit_isa`): every SIMD entry gives the
+//!   portable kernel's bits.
 //! * Step 3 needs no full sort: the aligned points, in ring order, are cut
 //!   into contiguous *streams* (`LANES` per thread); each stream is scattered
 //!   stably into buckets of the key's high bits ([`select::KeySplit`]); then
@@ -51,15 +52,14 @@ use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
 use super::pose::{Pose, Transform};
 use super::select::{self, Bin, DenseBlock, KeySplit, Threshold, TopKScratch, TOP_BUCKETS};
-use super::sensor::{CartesianGrid, DivU32, Fov};
+use super::sensor::DivU32;
 use crate::arena::{Arena, Plan};
 use crate::error::{Error, Result};
+use crate::kernels::kernels;
+use crate::kernels::prep::geometry::Aligner;
+use crate::kernels::prep::{BinTables, Points, PointsMut, Staging};
 use crate::math;
 use heapless::{Deque, Vec};
-
-/// Key pass markers (never valid voxel keys: grids have < 2^32 - 2 voxels).
-const OUTSIDE_FOV: u32 = u32::MAX;
-const OUTSIDE_GRID: u32 = u32::MAX - 1;
 
 /// Threads [`Pfa::accumulate`] uses at most (its per-thread scratch is
 /// planned for this many); 1 without `std`.
@@ -148,66 +148,15 @@ struct Tables<'a> {
 }
 
 impl Tables<'_> {
-    /// `commit`'s bin -> (x, y, z, power) on 16 bins at a time with AVX-512F
-    /// (the exact multiply-high division of [`DivU32`] on 64-bit lanes, table
-    /// gathers, the same f32 products); returns how many bins it did (whole
-    /// vectors; 0 when A = 1), the caller does the rest. Bins must be below
-    /// R*E*A (indices are clamped to the tables, so any input stays in bounds).
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    #[target_feature(enable = "avx512f")]
-    fn to_xyz_avx512(&self, bins: &[Bin], xs: &mut [f32], ys: &mut [f32], zs: &mut [f32], ps: &mut [f32]) -> usize {
-        use core::arch::x86_64::*;
-        let (d, m) = (self.div_a.divisor(), self.div_a.multiplier());
-        let (rows, az) = (self.r_cos_el.len().min(self.r_sin_el.len()), self.cos_az.len().min(self.sin_az.len()));
-        if d < 2 || rows == 0 || az == 0 || rows > i32::MAX as usize || az > i32::MAX as usize {
-            return 0;
+    /// The tables as the bin -> xyz kernels read them.
+    fn view(&self) -> BinTables<'_> {
+        BinTables {
+            r_cos_el: self.r_cos_el,
+            r_sin_el: self.r_sin_el,
+            cos_az: self.cos_az,
+            sin_az: self.sin_az,
+            div_a: self.div_a,
         }
-        let n = bins.len().min(xs.len()).min(ys.len()).min(zs.len()).min(ps.len());
-        let (chunks, _) = bins[..n].as_chunks::<16>();
-        let even = _mm512_setr_epi32(0, 2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26, 28, 30);
-        let odd = _mm512_setr_epi32(1, 3, 5, 7, 9, 11, 13, 15, 17, 19, 21, 23, 25, 27, 29, 31);
-        let (m_lo, m_hi) = (_mm512_set1_epi64((m & 0xffff_ffff) as i64), _mm512_set1_epi64((m >> 32) as i64));
-        let dv = _mm512_set1_epi32(d as i32);
-        let (row_max, az_max) = (_mm512_set1_epi32(rows as i32 - 1), _mm512_set1_epi32(az as i32 - 1));
-        // floor(n / d) = (M n) >> 64 on the 64-bit lanes holding n in their
-        // low half: M n = m_hi n 2^32 + m_lo n, and m_hi n + (m_lo n >> 32)
-        // < 2^64, so ((m_lo n >> 32) + m_hi n) >> 32 is exact.
-        let div = |v: __m512i| {
-            let lo = _mm512_srli_epi64::<32>(_mm512_mul_epu32(v, m_lo));
-            _mm512_srli_epi64::<32>(_mm512_add_epi64(lo, _mm512_mul_epu32(v, m_hi)))
-        };
-        for (i, c) in chunks.iter().enumerate() {
-            // SAFETY: `c` is 16 contiguous bins = two 64-byte vectors
-            // (unaligned loads).
-            let (v0, v1) = unsafe {
-                let p = c.as_ptr().cast::<__m512i>();
-                (_mm512_loadu_si512(p), _mm512_loadu_si512(p.add(1)))
-            };
-            let flat = _mm512_permutex2var_epi32(v0, even, v1);
-            let power = _mm512_permutex2var_epi32(v0, odd, v1);
-            // Quotients of the even lanes in the low halves, of the odd lanes
-            // (shifted down first) moved up into the high halves.
-            let q_even = div(flat);
-            let q_odd = div(_mm512_srli_epi64::<32>(flat));
-            let q = _mm512_mask_blend_epi32(0xaaaa, q_even, _mm512_slli_epi64::<32>(q_odd));
-            let a = _mm512_sub_epi32(flat, _mm512_mullo_epi32(q, dv));
-            let (q, a) = (_mm512_min_epu32(q, row_max), _mm512_min_epu32(a, az_max));
-            let j = i * 16;
-            // SAFETY: q < rows and a < az after the clamps, so every gathered
-            // 4-byte lane lies inside its table; j + 16 <= n, the length of
-            // all four outputs (unaligned 64-byte stores).
-            unsafe {
-                let rc = _mm512_i32gather_ps::<4>(q, self.r_cos_el.as_ptr());
-                let rs = _mm512_i32gather_ps::<4>(q, self.r_sin_el.as_ptr());
-                let ca = _mm512_i32gather_ps::<4>(a, self.cos_az.as_ptr());
-                let sa = _mm512_i32gather_ps::<4>(a, self.sin_az.as_ptr());
-                _mm512_storeu_ps(xs.as_mut_ptr().add(j), _mm512_mul_ps(rc, ca));
-                _mm512_storeu_ps(ys.as_mut_ptr().add(j), _mm512_mul_ps(rc, sa));
-                _mm512_storeu_ps(zs.as_mut_ptr().add(j), rs);
-                _mm512_storeu_si512(ps.as_mut_ptr().add(j).cast(), power);
-            }
-        }
-        chunks.len() * 16
     }
 }
 
@@ -496,42 +445,20 @@ impl<'a> Pfa<'a> {
         let p = self.kept.len();
         // Detections per ring region (`self.detected` may be lent out here).
         let d = self.cfg.cfar.max_detections;
-        let t = &self.tables;
-        #[inline(always)]
-        fn to_xyz(t: &Tables<'_>, flat: u32) -> [f32; 3] {
-            let (re, a) = t.div_a.div_rem(flat);
-            let (re, a) = (re as usize, a as usize);
-            let rc = t.r_cos_el[re];
-            [rc * t.cos_az[a], rc * t.sin_az[a], t.r_sin_el[re]]
-        }
+        let t = self.tables.view();
         let range = region * p..region * p + kept;
-        let (xs, ys, zs, ps) = (
-            &mut self.xs[range.clone()],
-            &mut self.ys[range.clone()],
-            &mut self.zs[range.clone()],
-            &mut self.ps[range],
-        );
-        let bins = &self.kept[..kept];
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        let done = if std::is_x86_feature_detected!("avx512f") {
-            // SAFETY: the CPU supports AVX-512F (checked just above), the only
-            // requirement of this `#[target_feature]` function.
-            unsafe { t.to_xyz_avx512(bins, xs, ys, zs, ps) }
-        } else {
-            0
+        let out = PointsMut {
+            x: &mut self.xs[range.clone()],
+            y: &mut self.ys[range.clone()],
+            z: &mut self.zs[range.clone()],
+            power: &mut self.ps[range],
         };
-        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
-        let done = 0;
-        let rest = bins.iter().zip(xs.iter_mut().zip(ys.iter_mut())).zip(zs.iter_mut().zip(ps.iter_mut())).skip(done);
-        for ((b, (x, y)), (z, p)) in rest {
-            [*x, *y, *z] = to_xyz(t, b.flat);
-            *p = b.power;
-        }
+        (kernels().prep.bins_to_xyz)(&t, &self.kept[..kept], out);
         let detections = detections.min(d);
         let range = region * d..region * d + detections;
         let (xs, ys, zs) = (&mut self.det_x[range.clone()], &mut self.det_y[range.clone()], &mut self.det_z[range]);
         for (i, flat) in detections_iter.take(detections).enumerate() {
-            [xs[i], ys[i], zs[i]] = to_xyz(t, flat);
+            [xs[i], ys[i], zs[i]] = t.xyz(flat);
         }
         let slot = Slot { region, pose: *pose, points: kept, detections };
         // The ring holds at most K <= MAX_FRAMES slots and one was freed above if full.
@@ -550,7 +477,7 @@ impl<'a> Pfa<'a> {
         for slot in self.ring.iter() {
             let _ = stats.points_per_frame.push(slot.points as u32);
             let t = transform_to(&newest, slot).unwrap_or(Transform::IDENTITY);
-            let align = Aligner { m: t.m, fov, grid };
+            let align = Aligner { m: t.m, fov, grid: grid.into() };
             // At most K <= MAX_FRAMES slots.
             let _ = frames.push(Frame { src: slot.region * p, len: slot.points, at: total, align });
             total += slot.points;
@@ -668,7 +595,7 @@ impl<'a> Pfa<'a> {
                 for (slot, f) in ring.iter().zip(frames) {
                     let r = slot.region * d_cap..slot.region * d_cap + slot.detections;
                     let keys = &mut det_keys[*n..*n + slot.detections];
-                    align_keys(&f.align, &det_x[r.clone()], &det_y[r.clone()], &det_z[r], keys);
+                    (kernels().prep.align_keys)(&f.align, &det_x[r.clone()], &det_y[r.clone()], &det_z[r], keys);
                     *n += slot.detections;
                 }
             };
@@ -704,7 +631,7 @@ impl<'a> Pfa<'a> {
             || norm.run(keys, power, vi, ic),
             || {
                 rpc.fill(0.0);
-                *h = mark_detections(keys, det_keys, bits, rank, rpc);
+                *h = (kernels().prep.mark_detections)(keys, det_keys, bits, rank, rpc);
             },
         );
         stats.detections_dropped = n - hits;
@@ -821,17 +748,10 @@ fn align_and_scatter(
             }
             let r = f.src + (a - f.at)..f.src + (b - f.at);
             let dst = &mut staged[w..w + (b - a)];
-            let (kept, dropped) = align_points(
-                &f.align,
-                &src.xs[r.clone()],
-                &src.ys[r.clone()],
-                &src.zs[r.clone()],
-                &src.ps[r],
-                dst,
-                split,
-                counts,
-                bytemuck::cast_slice_mut::<Bin, u32>(&mut *tmp),
-            );
+            let points =
+                Points { x: &src.xs[r.clone()], y: &src.ys[r.clone()], z: &src.zs[r.clone()], power: &src.ps[r] };
+            let staging = Staging { bins: dst, split, counts, spare: bytemuck::cast_slice_mut::<Bin, u32>(&mut *tmp) };
+            let (kept, dropped) = (kernels().prep.align_points)(&f.align, points, staging);
             w += kept;
             out.dropped[0] += dropped[0];
             out.dropped[1] += dropped[1];
@@ -890,47 +810,7 @@ impl Norm {
             ic.fill(1.0);
             return;
         }
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if std::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU supports AVX2 (checked just above), the only
-            // requirement of this `#[target_feature]` function.
-            return unsafe { self.intensity_avx2(power, ic) };
-        }
-        self.intensity_scalar(power, ic);
-    }
-
-    /// `I_c` of every power (`spread` only).
-    #[inline(always)]
-    fn intensity_scalar(&self, power: &[f32], ic: &mut [f32]) {
-        for (&p, c) in power.iter().zip(ic.iter_mut()) {
-            *c = (math::ln(p) - self.ln_lo) / (self.ln_hi - self.ln_lo);
-        }
-    }
-
-    /// [`Norm::intensity_scalar`] with AVX2: libm's `logf` on 8 lanes
-    /// ([`avx2::ln`], the same f32 operations in the same order), so the
-    /// same bits; vectors holding a zero, subnormal, negative or non-finite
-    /// power (never the case for kept sums, which are positive) go to the
-    /// scalar code.
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    #[target_feature(enable = "avx2")]
-    fn intensity_avx2(&self, power: &[f32], ic: &mut [f32]) {
-        use core::arch::x86_64::*;
-        let n = power.len().min(ic.len());
-        let (power, ic) = (&power[..n], &mut ic[..n]);
-        let (pc, pr) = power.as_chunks::<8>();
-        let (cc, cr) = ic.as_chunks_mut::<8>();
-        let (lo, spread) = (_mm256_set1_ps(self.ln_lo), _mm256_set1_ps(self.ln_hi - self.ln_lo));
-        for (pv, cv) in pc.iter().zip(cc.iter_mut()) {
-            // SAFETY: each chunk is 8 contiguous f32 (unaligned 32-byte load).
-            let x = unsafe { _mm256_loadu_ps(pv.as_ptr()) };
-            match avx2::ln(x) {
-                // SAFETY: 8 contiguous f32 (unaligned 32-byte store).
-                Some(l) => unsafe { _mm256_storeu_ps(cv.as_mut_ptr(), _mm256_div_ps(_mm256_sub_ps(l, lo), spread)) },
-                None => self.intensity_scalar(pv, cv),
-            }
-        }
-        self.intensity_scalar(pr, cr);
+        (kernels().prep.intensity)(power, self.ln_lo, self.ln_hi, ic);
     }
 }
 
@@ -1011,637 +891,6 @@ fn min_max(power: &[f32]) -> (f32, f32) {
         hi[i] = hi[i].max(p);
     }
     (lo.iter().fold(f32::MAX, |a, &b| a.min(b)), hi.iter().fold(0.0, |a, &b| a.max(b)))
-}
-
-/// Sets `rpc[i] = 1.0` for every kept voxel `keys[i]` (ascending) that holds
-/// one of `detections` (voxel keys or outside markers); returns how many
-/// detections hit a kept voxel. `rpc` has one spare slot at the end, which
-/// the misses write. A bitmap over all voxels (`bits`, one spare zero word at
-/// the end, left all zero) with per-word prefix counts (`rank`) turns each
-/// lookup into one load, a popcount and one store, without branches.
-fn mark_detections(keys: &[u32], detections: &[u32], bits: &mut [u64], rank: &mut [u32], rpc: &mut [f32]) -> usize {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("popcnt") {
-        // SAFETY: the CPU supports POPCNT (checked just above), the only
-        // requirement of this `#[target_feature]` function.
-        return unsafe { mark_detections_popcnt(keys, detections, bits, rank, rpc) };
-    }
-    mark_detections_portable(keys, detections, bits, rank, rpc)
-}
-
-/// [`mark_detections`] compiled with the POPCNT instruction (same results).
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "popcnt")]
-fn mark_detections_popcnt(
-    keys: &[u32],
-    detections: &[u32],
-    bits: &mut [u64],
-    rank: &mut [u32],
-    rpc: &mut [f32],
-) -> usize {
-    mark_detections_portable(keys, detections, bits, rank, rpc)
-}
-
-#[inline(always)]
-fn mark_detections_portable(
-    keys: &[u32],
-    detections: &[u32],
-    bits: &mut [u64],
-    rank: &mut [u32],
-    rpc: &mut [f32],
-) -> usize {
-    let words = bits.len();
-    if keys.is_empty() || words == 0 {
-        return 0;
-    }
-    for &k in keys {
-        bits[(k >> 6) as usize] |= 1 << (k & 63);
-    }
-    let mut sum = 0u32;
-    for (r, &w) in rank.iter_mut().zip(bits.iter()) {
-        *r = sum;
-        sum += w.count_ones();
-    }
-    // Keys beyond the grid (outside markers) read the spare zero word.
-    let spare = ((words - 1) * 64) as u32;
-    let miss = keys.len().min(rpc.len() - 1);
-    let mut hits = 0usize;
-    for &d in detections {
-        let d = d.min(spare);
-        let (w, b) = ((d >> 6) as usize, d & 63);
-        let word = bits[w];
-        let hit = (word >> b) & 1 == 1;
-        let i = (rank[w] + (word & ((1u64 << b) - 1)).count_ones()) as usize;
-        rpc[if hit { i } else { miss }] = 1.0;
-        hits += hit as usize;
-    }
-    for &k in keys {
-        bits[(k >> 6) as usize] = 0;
-    }
-    hits
-}
-
-/// A frame's alignment into the newest frame plus the FOV and grid tests.
-#[derive(Clone, Copy)]
-struct Aligner {
-    m: [[f32; 4]; 3],
-    fov: Fov,
-    grid: CartesianGrid,
-}
-
-impl Aligner {
-    /// Voxel key of a point in its own frame, or an outside marker.
-    #[inline(always)]
-    fn key(&self, x: f32, y: f32, z: f32) -> u32 {
-        let q = Transform { m: self.m }.apply([x, y, z]);
-        let key = self.grid.key_or(q, OUTSIDE_GRID);
-        if self.fov.contains(q) {
-            key
-        } else {
-            OUTSIDE_FOV
-        }
-    }
-}
-
-/// Aligns points into `(key, power)` bins, keeping only those inside the FOV
-/// and the grid (in order) and counting them per bucket into `counts`;
-/// returns `(kept, [dropped_fov, dropped_grid])`. `out` must be at least as
-/// long as the inputs. Dispatches to AVX2 code when the CPU has it (the same
-/// IEEE operations in the same order, so the same bits).
-#[allow(clippy::too_many_arguments)]
-fn align_points(
-    a: &Aligner,
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    p: &[f32],
-    out: &mut [Bin],
-    split: &KeySplit,
-    counts: &mut [u32],
-    spare: &mut [u32],
-) -> (usize, [usize; 2]) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("popcnt") {
-        // SAFETY: the CPU supports AVX-512F and POPCNT (checked just above),
-        // the only requirement of this `#[target_feature]` function.
-        return unsafe { align_points_avx512(a, x, y, z, p, out, split, counts, spare) };
-    }
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
-        // SAFETY: the CPU supports AVX2 and POPCNT (checked just above), the
-        // only requirement of this `#[target_feature]` function.
-        return unsafe { align_points_avx2(a, x, y, z, p, out, split, counts, spare) };
-    }
-    let _ = spare;
-    align_points_scalar(a, x, y, z, p, out, split, counts)
-}
-
-#[allow(clippy::too_many_arguments)]
-fn align_points_scalar(
-    a: &Aligner,
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    p: &[f32],
-    out: &mut [Bin],
-    split: &KeySplit,
-    counts: &mut [u32],
-) -> (usize, [usize; 2]) {
-    let mut w = 0;
-    let mut dropped = [0usize; 2];
-    for (((&x, &y), &z), &p) in x.iter().zip(y).zip(z).zip(p).take(out.len()) {
-        let k = a.key(x, y, z);
-        dropped[0] += (k == OUTSIDE_FOV) as usize;
-        dropped[1] += (k == OUTSIDE_GRID) as usize;
-        if k < OUTSIDE_GRID {
-            out[w] = Bin { flat: k, power: p };
-            counts[split.bucket(k)] += 1;
-            w += 1;
-        }
-    }
-    (w, dropped)
-}
-
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2,popcnt")]
-#[allow(clippy::too_many_arguments)]
-fn align_points_avx2(
-    a: &Aligner,
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    p: &[f32],
-    out: &mut [Bin],
-    split: &KeySplit,
-    counts: &mut [u32],
-    spare: &mut [u32],
-) -> (usize, [usize; 2]) {
-    use core::arch::x86_64::*;
-    let n = out.len().min(x.len()).min(y.len()).min(z.len()).min(p.len());
-    let (x, y, z, p) = (&x[..n], &y[..n], &z[..n], &p[..n]);
-    let c = avx2::Consts::new(a);
-    let (xc, xr) = x.as_chunks::<8>();
-    let (yc, _) = y.as_chunks::<8>();
-    let (zc, _) = z.as_chunks::<8>();
-    let (pc, _) = p.as_chunks::<8>();
-    let (mut fov_out, mut grid_out) = (_mm256_setzero_si256(), _mm256_setzero_si256());
-    let mut w = 0usize;
-    for (((xv, yv), zv), pv) in xc.iter().zip(yc).zip(zc).zip(pc) {
-        // SAFETY: each input chunk is 8 contiguous f32 (unaligned 32-byte loads).
-        let (xv, yv, zv, pw) = unsafe {
-            (
-                _mm256_loadu_ps(xv.as_ptr()),
-                _mm256_loadu_ps(yv.as_ptr()),
-                _mm256_loadu_ps(zv.as_ptr()),
-                _mm256_loadu_si256(pv.as_ptr().cast()),
-            )
-        };
-        let k = c.key(xv, yv, zv);
-        let (is_fov, is_grid) = (_mm256_cmpeq_epi32(k, c.outside_fov), _mm256_cmpeq_epi32(k, c.outside_grid));
-        fov_out = _mm256_sub_epi32(fov_out, is_fov);
-        grid_out = _mm256_sub_epi32(grid_out, is_grid);
-        let outside = _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_or_si256(is_fov, is_grid))) as usize;
-        let inside = !outside & 0xff;
-        // Left-pack the inside lanes, interleave (key, power), store 8 bins.
-        let perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(select::PACK[inside] as i64));
-        let (kp, pp) = (_mm256_permutevar8x32_epi32(k, perm), _mm256_permutevar8x32_epi32(pw, perm));
-        let (lo, hi) = (_mm256_unpacklo_epi32(kp, pp), _mm256_unpackhi_epi32(kp, pp));
-        // SAFETY: w never exceeds the number of points before this chunk and
-        // the chunk ends at or before n <= out.len(), so out[w..w + 8] is in
-        // bounds (64 bytes, unaligned stores). Lanes past the popcount are
-        // overwritten later or lie beyond the returned count.
-        unsafe {
-            let dst = out.as_mut_ptr().add(w).cast::<__m256i>();
-            _mm256_storeu_si256(dst, _mm256_permute2x128_si256::<0x20>(lo, hi));
-            _mm256_storeu_si256(dst.add(1), _mm256_permute2x128_si256::<0x31>(lo, hi));
-        }
-        w += inside.count_ones() as usize;
-    }
-    let mut dropped = [avx2::sum_lanes(fov_out), avx2::sum_lanes(grid_out)];
-    let done = n - xr.len();
-    // Bucket counts of the kept points (the tail counts its own).
-    select::count_buckets_split(split, &out[..w], counts, spare);
-    let (kept, d) =
-        align_points_scalar(a, &x[done..], &y[done..], &z[done..], &p[done..], &mut out[w..], split, counts);
-    dropped[0] += d[0];
-    dropped[1] += d[1];
-    (w + kept, dropped)
-}
-
-/// [`align_points_avx2`] on 16 lanes with AVX-512F: the same kernel
-/// ([`avx512::Consts::key`], the same IEEE operations in the same order), the
-/// inside lanes left-packed with `vpcompressd` into registers.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx512f,popcnt")]
-#[allow(clippy::too_many_arguments)]
-fn align_points_avx512(
-    a: &Aligner,
-    x: &[f32],
-    y: &[f32],
-    z: &[f32],
-    p: &[f32],
-    out: &mut [Bin],
-    split: &KeySplit,
-    counts: &mut [u32],
-    spare: &mut [u32],
-) -> (usize, [usize; 2]) {
-    use core::arch::x86_64::*;
-    let n = out.len().min(x.len()).min(y.len()).min(z.len()).min(p.len());
-    let (x, y, z, p) = (&x[..n], &y[..n], &z[..n], &p[..n]);
-    let c = avx512::Consts::new(a);
-    let (xc, xr) = x.as_chunks::<16>();
-    let (yc, _) = y.as_chunks::<16>();
-    let (zc, _) = z.as_chunks::<16>();
-    let (pc, _) = p.as_chunks::<16>();
-    // Bin i of the 16 packed keys / powers -> (key, power) pairs in order.
-    let lo_idx = _mm512_setr_epi32(0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
-    let hi_idx = _mm512_setr_epi32(8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
-    let (mut fov_out, mut grid_out) = (0usize, 0usize);
-    let mut w = 0usize;
-    for (((xv, yv), zv), pv) in xc.iter().zip(yc).zip(zc).zip(pc) {
-        // SAFETY: each input chunk is 16 contiguous f32 (unaligned 64-byte loads).
-        let (xv, yv, zv, pw) = unsafe {
-            (
-                _mm512_loadu_ps(xv.as_ptr()),
-                _mm512_loadu_ps(yv.as_ptr()),
-                _mm512_loadu_ps(zv.as_ptr()),
-                _mm512_loadu_si512(pv.as_ptr().cast()),
-            )
-        };
-        let k = c.key(xv, yv, zv);
-        let is_fov = _mm512_cmpeq_epi32_mask(k, c.outside_fov);
-        let is_grid = _mm512_cmpeq_epi32_mask(k, c.outside_grid);
-        fov_out += is_fov.count_ones() as usize;
-        grid_out += is_grid.count_ones() as usize;
-        let inside = !(is_fov | is_grid);
-        let (kp, pp) = (_mm512_maskz_compress_epi32(inside, k), _mm512_maskz_compress_epi32(inside, pw));
-        // SAFETY: w never exceeds the number of points before this chunk and
-        // the chunk ends at or before n <= out.len(), so out[w..w + 16] is in
-        // bounds (128 bytes, unaligned stores). Lanes past the popcount are
-        // overwritten later or lie beyond the returned count.
-        unsafe {
-            let dst = out.as_mut_ptr().add(w).cast::<__m512i>();
-            _mm512_storeu_si512(dst, _mm512_permutex2var_epi32(kp, lo_idx, pp));
-            _mm512_storeu_si512(dst.add(1), _mm512_permutex2var_epi32(kp, hi_idx, pp));
-        }
-        w += inside.count_ones() as usize;
-    }
-    let mut dropped = [fov_out, grid_out];
-    let done = n - xr.len();
-    // Bucket counts of the kept points (the tail counts its own).
-    select::count_buckets_split(split, &out[..w], counts, spare);
-    let (kept, d) =
-        align_points_scalar(a, &x[done..], &y[done..], &z[done..], &p[done..], &mut out[w..], split, counts);
-    dropped[0] += d[0];
-    dropped[1] += d[1];
-    (w + kept, dropped)
-}
-
-/// Aligns points into voxel keys (outside markers included).
-fn align_keys(a: &Aligner, x: &[f32], y: &[f32], z: &[f32], out: &mut [u32]) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") {
-        // SAFETY: the CPU supports AVX2 (checked just above), the only
-        // requirement of this `#[target_feature]` function.
-        return unsafe { align_keys_avx2(a, x, y, z, out) };
-    }
-    align_keys_scalar(a, x, y, z, out)
-}
-
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2")]
-fn align_keys_avx2(a: &Aligner, x: &[f32], y: &[f32], z: &[f32], out: &mut [u32]) {
-    use core::arch::x86_64::*;
-    let n = out.len().min(x.len()).min(y.len()).min(z.len());
-    let (x, y, z, out) = (&x[..n], &y[..n], &z[..n], &mut out[..n]);
-    let c = avx2::Consts::new(a);
-    let (xc, xr) = x.as_chunks::<8>();
-    let (yc, _) = y.as_chunks::<8>();
-    let (zc, _) = z.as_chunks::<8>();
-    let (oc, orest) = out.as_chunks_mut::<8>();
-    for (((xv, yv), zv), ov) in xc.iter().zip(yc).zip(zc).zip(oc.iter_mut()) {
-        // SAFETY: each chunk is 8 contiguous 4-byte lanes (unaligned 32-byte load / store).
-        unsafe {
-            let k = c.key(_mm256_loadu_ps(xv.as_ptr()), _mm256_loadu_ps(yv.as_ptr()), _mm256_loadu_ps(zv.as_ptr()));
-            _mm256_storeu_si256(ov.as_mut_ptr().cast::<__m256i>(), k);
-        }
-    }
-    let done = n - xr.len();
-    for (i, o) in orest.iter_mut().enumerate() {
-        let j = done + i;
-        *o = a.key(x[j], y[j], z[j]);
-    }
-}
-
-/// The alignment kernel on 8 points at a time: the operations of
-/// [`Aligner::key`] (`Transform::apply`, `CartesianGrid::key_or`,
-/// `Fov::contains`) one for one, in the same order, so the same bits.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-mod avx2 {
-    use super::{Aligner, OUTSIDE_FOV, OUTSIDE_GRID};
-    use core::arch::x86_64::*;
-
-    pub(super) struct Consts {
-        m: [[__m256; 4]; 3],
-        min: [__m256d; 3],
-        extent: [__m256d; 3],
-        dims: [__m256d; 3],
-        dims_i: [__m256i; 3],
-        dim_y: __m256i,
-        dim_z: __m256i,
-        r2_min: __m256,
-        r2_max: __m256,
-        tan_az_min: __m256,
-        tan_az_max: __m256,
-        tan_el_min: __m256,
-        tan_el_max: __m256,
-        el_min_below: bool,
-        el_max_above: bool,
-        pub(super) outside_fov: __m256i,
-        pub(super) outside_grid: __m256i,
-    }
-
-    impl Consts {
-        #[target_feature(enable = "avx2")]
-        pub(super) fn new(a: &Aligner) -> Consts {
-            let s = |v: f32| _mm256_set1_ps(v);
-            let (g, f) = (&a.grid, &a.fov);
-            Consts {
-                m: a.m.map(|row| row.map(s)),
-                min: g.min.map(|v| _mm256_set1_pd(v as f64)),
-                extent: core::array::from_fn(|i| _mm256_set1_pd(g.max[i] as f64 - g.min[i] as f64)),
-                dims: g.dims.map(|d| _mm256_set1_pd(d as f64)),
-                dims_i: g.dims.map(|d| _mm256_set1_epi32(d as i32)),
-                dim_y: _mm256_set1_epi32(g.dims[1] as i32),
-                dim_z: _mm256_set1_epi32(g.dims[2] as i32),
-                r2_min: s(f.r2_min),
-                r2_max: s(f.r2_max),
-                tan_az_min: s(f.tan_az_min),
-                tan_az_max: s(f.tan_az_max),
-                tan_el_min: s(f.tan_el_min),
-                tan_el_max: s(f.tan_el_max),
-                el_min_below: f.el_min_below,
-                el_max_above: f.el_max_above,
-                outside_fov: _mm256_set1_epi32(OUTSIDE_FOV as i32),
-                outside_grid: _mm256_set1_epi32(OUTSIDE_GRID as i32),
-            }
-        }
-
-        /// Keys of 8 points (same results as `Aligner::key` lane by lane).
-        #[inline]
-        #[target_feature(enable = "avx2")]
-        pub(super) fn key(&self, x: __m256, y: __m256, z: __m256) -> __m256i {
-            let (add, mul) = (_mm256_add_ps, _mm256_mul_ps);
-            // Transform::apply: ((m0 x + m1 y) + m2 z) + m3.
-            let q: [__m256; 3] = core::array::from_fn(|i| {
-                let m = &self.m[i];
-                add(add(add(mul(m[0], x), mul(m[1], y)), mul(m[2], z)), m[3])
-            });
-            // CartesianGrid::key_or: v = ((q - min) * dims) / extent in f64
-            // (4 lanes per half); ok = v >= 0 & v < dims, tested as
-            // 0 <= floor(v) < dims on the i32 lanes: the same for every v
-            // (NaN and |v| >= 2^31 convert to i32::MIN, outside), and in
-            // range floor(v) is `v as i32`.
-            let mut ok = _mm256_set1_epi32(-1);
-            let mut idx = [_mm256_setzero_si256(); 3];
-            for i in 0..3 {
-                let floor = |w: __m128| {
-                    let t = _mm256_mul_pd(_mm256_sub_pd(_mm256_cvtps_pd(w), self.min[i]), self.dims[i]);
-                    _mm256_cvttpd_epi32(_mm256_floor_pd(_mm256_div_pd(t, self.extent[i])))
-                };
-                let (lo, hi) = (_mm256_castps256_ps128(q[i]), _mm256_extractf128_ps::<1>(q[i]));
-                let v = _mm256_set_m128i(floor(hi), floor(lo));
-                let inside = _mm256_and_si256(
-                    _mm256_cmpgt_epi32(v, _mm256_set1_epi32(-1)),
-                    _mm256_cmpgt_epi32(self.dims_i[i], v),
-                );
-                ok = _mm256_and_si256(ok, inside);
-                idx[i] = v;
-            }
-            let key = _mm256_add_epi32(
-                _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(idx[0], self.dim_y), idx[1]), self.dim_z),
-                idx[2],
-            );
-            let key = _mm256_castps_si256(_mm256_blendv_ps(
-                _mm256_castsi256_ps(self.outside_grid),
-                _mm256_castsi256_ps(key),
-                _mm256_castsi256_ps(ok),
-            ));
-            // Fov::contains.
-            let [x, y, z] = q;
-            let rho2 = add(mul(x, x), mul(y, y));
-            let r2 = add(rho2, mul(z, z));
-            let z2 = mul(z, z);
-            let zero = _mm256_setzero_ps();
-            let and = _mm256_and_ps;
-            let or = _mm256_or_ps;
-            let range_ok = and(
-                and(_mm256_cmp_ps::<_CMP_GE_OQ>(r2, self.r2_min), _mm256_cmp_ps::<_CMP_LE_OQ>(r2, self.r2_max)),
-                _mm256_cmp_ps::<_CMP_GT_OQ>(x, zero),
-            );
-            let az_ok = and(
-                _mm256_cmp_ps::<_CMP_GE_OQ>(y, mul(self.tan_az_min, x)),
-                _mm256_cmp_ps::<_CMP_LE_OQ>(y, mul(self.tan_az_max, x)),
-            );
-            let lo2 = mul(mul(self.tan_el_min, self.tan_el_min), rho2);
-            let z_up = _mm256_cmp_ps::<_CMP_GE_OQ>(z, zero);
-            let lo_ok = if self.el_min_below {
-                or(z_up, _mm256_cmp_ps::<_CMP_LE_OQ>(z2, lo2))
-            } else {
-                and(z_up, _mm256_cmp_ps::<_CMP_GE_OQ>(z2, lo2))
-            };
-            let hi2 = mul(mul(self.tan_el_max, self.tan_el_max), rho2);
-            let z_down = _mm256_cmp_ps::<_CMP_LE_OQ>(z, zero);
-            let hi_ok = if self.el_max_above {
-                or(z_down, _mm256_cmp_ps::<_CMP_LE_OQ>(z2, hi2))
-            } else {
-                and(z_down, _mm256_cmp_ps::<_CMP_GE_OQ>(z2, hi2))
-            };
-            let inside = and(and(range_ok, az_ok), and(lo_ok, hi_ok));
-            _mm256_castps_si256(_mm256_blendv_ps(
-                _mm256_castsi256_ps(self.outside_fov),
-                _mm256_castsi256_ps(key),
-                inside,
-            ))
-        }
-    }
-
-    /// libm's `logf` (FreeBSD `e_logf.c`) on 8 lanes, the same f32
-    /// operations in the same order, for normal positive finite inputs
-    /// (`None` when a lane is not: zero, subnormal, negative, inf or NaN).
-    /// `x = 1` needs no special case: the general formula gives `+0.0` too.
-    #[inline]
-    #[target_feature(enable = "avx2")]
-    pub(super) fn ln(x: __m256) -> Option<__m256> {
-        // libm's constants, by their bits.
-        const LN2_HI: f32 = f32::from_bits(0x3f31_7180);
-        const LN2_LO: f32 = f32::from_bits(0x3717_f7d1);
-        const LG1: f32 = f32::from_bits(0x3f2a_aaaa);
-        const LG2: f32 = f32::from_bits(0x3ecc_ce13);
-        const LG3: f32 = f32::from_bits(0x3e91_e9ee);
-        const LG4: f32 = f32::from_bits(0x3e78_9e26);
-        let s = _mm256_set1_ps;
-        let (add, sub, mul) = (_mm256_add_ps, _mm256_sub_ps, _mm256_mul_ps);
-        let ix = _mm256_castps_si256(x);
-        // Normal: 0x0080_0000 <= bits < 0x7f80_0000 (as i32; negatives fail).
-        let normal = _mm256_and_si256(
-            _mm256_cmpgt_epi32(ix, _mm256_set1_epi32(0x007f_ffff)),
-            _mm256_cmpgt_epi32(_mm256_set1_epi32(0x7f80_0000), ix),
-        );
-        if _mm256_movemask_ps(_mm256_castsi256_ps(normal)) != 0xff {
-            return None;
-        }
-        // Reduce x into [sqrt(2)/2, sqrt(2)].
-        let ix = _mm256_add_epi32(ix, _mm256_set1_epi32(0x3f80_0000 - 0x3f35_04f3));
-        let k = _mm256_sub_epi32(_mm256_srli_epi32::<23>(ix), _mm256_set1_epi32(0x7f));
-        let ix = _mm256_add_epi32(_mm256_and_si256(ix, _mm256_set1_epi32(0x007f_ffff)), _mm256_set1_epi32(0x3f35_04f3));
-        let x = _mm256_castsi256_ps(ix);
-        let f = sub(x, s(1.0));
-        let sv = _mm256_div_ps(f, add(s(2.0), f));
-        let z = mul(sv, sv);
-        let w = mul(z, z);
-        let t1 = mul(w, add(s(LG2), mul(w, s(LG4))));
-        let t2 = mul(z, add(s(LG1), mul(w, s(LG3))));
-        let r = add(t2, t1);
-        let hfsq = mul(mul(s(0.5), f), f);
-        let dk = _mm256_cvtepi32_ps(k);
-        // s * (hfsq + r) + dk * LN2_LO - hfsq + f + dk * LN2_HI, left to right.
-        let acc = add(mul(sv, add(hfsq, r)), mul(dk, s(LN2_LO)));
-        Some(add(add(sub(acc, hfsq), f), mul(dk, s(LN2_HI))))
-    }
-
-    /// Sum of the 8 lanes (counts).
-    #[target_feature(enable = "avx2")]
-    pub(super) fn sum_lanes(v: __m256i) -> usize {
-        let s = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-        let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b01_00_11_10>(s));
-        let s = _mm_add_epi32(s, _mm_shuffle_epi32::<0b10_11_00_01>(s));
-        _mm_cvtsi128_si32(s) as u32 as usize
-    }
-}
-
-/// The alignment kernel on 16 points at a time with AVX-512F: the
-/// operations of [`avx2::Consts::key`] one for one (comparisons give masks
-/// instead of lane masks), so the same bits.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-mod avx512 {
-    use super::{Aligner, OUTSIDE_FOV, OUTSIDE_GRID};
-    use core::arch::x86_64::*;
-
-    pub(super) struct Consts {
-        m: [[__m512; 4]; 3],
-        min: [__m512d; 3],
-        extent: [__m512d; 3],
-        dims: [__m512d; 3],
-        dim_y: __m512i,
-        dim_z: __m512i,
-        r2_min: __m512,
-        r2_max: __m512,
-        tan_az_min: __m512,
-        tan_az_max: __m512,
-        lo2_coef: __m512,
-        hi2_coef: __m512,
-        el_min_below: bool,
-        el_max_above: bool,
-        pub(super) outside_fov: __m512i,
-        pub(super) outside_grid: __m512i,
-    }
-
-    impl Consts {
-        #[target_feature(enable = "avx512f")]
-        pub(super) fn new(a: &Aligner) -> Consts {
-            let s = |v: f32| _mm512_set1_ps(v);
-            let (g, f) = (&a.grid, &a.fov);
-            Consts {
-                m: a.m.map(|row| row.map(s)),
-                min: g.min.map(|v| _mm512_set1_pd(v as f64)),
-                extent: core::array::from_fn(|i| _mm512_set1_pd(g.max[i] as f64 - g.min[i] as f64)),
-                dims: g.dims.map(|d| _mm512_set1_pd(d as f64)),
-                dim_y: _mm512_set1_epi32(g.dims[1] as i32),
-                dim_z: _mm512_set1_epi32(g.dims[2] as i32),
-                r2_min: s(f.r2_min),
-                r2_max: s(f.r2_max),
-                tan_az_min: s(f.tan_az_min),
-                tan_az_max: s(f.tan_az_max),
-                // tan * tan, the first product of `lo2` / `hi2` (a constant).
-                lo2_coef: s(f.tan_el_min * f.tan_el_min),
-                hi2_coef: s(f.tan_el_max * f.tan_el_max),
-                el_min_below: f.el_min_below,
-                el_max_above: f.el_max_above,
-                outside_fov: _mm512_set1_epi32(OUTSIDE_FOV as i32),
-                outside_grid: _mm512_set1_epi32(OUTSIDE_GRID as i32),
-            }
-        }
-
-        /// Keys of 16 points (same results as `Aligner::key` lane by lane).
-        #[inline]
-        #[target_feature(enable = "avx512f")]
-        pub(super) fn key(&self, x: __m512, y: __m512, z: __m512) -> __m512i {
-            let (add, mul) = (_mm512_add_ps, _mm512_mul_ps);
-            // Transform::apply: ((m0 x + m1 y) + m2 z) + m3.
-            let q: [__m512; 3] = core::array::from_fn(|i| {
-                let m = &self.m[i];
-                add(add(add(mul(m[0], x), mul(m[1], y)), mul(m[2], z)), m[3])
-            });
-            // CartesianGrid::key_or: v = ((q - min) * dims) / extent in f64
-            // (8 lanes per half); ok = v >= 0 & v < dims.
-            let mut ok: __mmask16 = 0xffff;
-            let mut idx = [_mm512_setzero_si512(); 3];
-            for i in 0..3 {
-                let half = |w: __m256| {
-                    let t = _mm512_mul_pd(_mm512_sub_pd(_mm512_cvtps_pd(w), self.min[i]), self.dims[i]);
-                    let v = _mm512_div_pd(t, self.extent[i]);
-                    let inside = _mm512_cmp_pd_mask::<_CMP_GE_OQ>(v, _mm512_setzero_pd())
-                        & _mm512_cmp_pd_mask::<_CMP_LT_OQ>(v, self.dims[i]);
-                    // In range (the only lanes kept) truncation equals `v as i32`.
-                    (inside, _mm512_cvttpd_epi32(v))
-                };
-                let lo = half(_mm512_castps512_ps256(q[i]));
-                let hi = half(_mm256_castpd_ps(_mm512_extractf64x4_pd::<1>(_mm512_castps_pd(q[i]))));
-                ok &= lo.0 as __mmask16 | (hi.0 as __mmask16) << 8;
-                idx[i] = _mm512_inserti64x4::<1>(_mm512_castsi256_si512(lo.1), hi.1);
-            }
-            let key = _mm512_add_epi32(
-                _mm512_mullo_epi32(_mm512_add_epi32(_mm512_mullo_epi32(idx[0], self.dim_y), idx[1]), self.dim_z),
-                idx[2],
-            );
-            // Fov::contains.
-            let [x, y, z] = q;
-            let rho2 = add(mul(x, x), mul(y, y));
-            let r2 = add(rho2, mul(z, z));
-            let z2 = mul(z, z);
-            let zero = _mm512_setzero_ps();
-            let range_ok = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(r2, self.r2_min)
-                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(r2, self.r2_max)
-                & _mm512_cmp_ps_mask::<_CMP_GT_OQ>(x, zero);
-            let az_ok = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(y, mul(self.tan_az_min, x))
-                & _mm512_cmp_ps_mask::<_CMP_LE_OQ>(y, mul(self.tan_az_max, x));
-            let lo2 = mul(self.lo2_coef, rho2);
-            let z_up = _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z, zero);
-            let lo_ok = if self.el_min_below {
-                z_up | _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z2, lo2)
-            } else {
-                z_up & _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z2, lo2)
-            };
-            let hi2 = mul(self.hi2_coef, rho2);
-            let z_down = _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z, zero);
-            let hi_ok = if self.el_max_above {
-                z_down | _mm512_cmp_ps_mask::<_CMP_LE_OQ>(z2, hi2)
-            } else {
-                z_down & _mm512_cmp_ps_mask::<_CMP_GE_OQ>(z2, hi2)
-            };
-            let inside = range_ok & az_ok & lo_ok & hi_ok;
-            let key = _mm512_mask_blend_epi32(ok, self.outside_grid, key);
-            _mm512_mask_blend_epi32(inside, self.outside_fov, key)
-        }
-    }
-}
-
-#[inline(always)]
-fn align_keys_scalar(a: &Aligner, x: &[f32], y: &[f32], z: &[f32], out: &mut [u32]) {
-    for (((&x, &y), &z), o) in x.iter().zip(y).zip(z).zip(out.iter_mut()) {
-        *o = a.key(x, y, z);
-    }
 }
 
 #[cfg(test)]
@@ -2035,224 +1284,6 @@ mod tests {
                 assert_eq!(got, centre(flat).map(f32::to_bits));
             }
         });
-    }
-
-    /// The POPCNT build of `mark_detections` equals the portable one.
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    #[test]
-    fn mark_detections_paths_agree() {
-        if !std::is_x86_feature_detected!("popcnt") {
-            crate::kernels::report_not_run("mark_detections_paths_agree", "popcnt");
-            return;
-        }
-        let keys: StdVec<u32> = (0..3000u32).map(|i| i * 7 + (i % 5)).collect();
-        let dets: StdVec<u32> = (0..5000u32).map(|i| (i * 13) % 23_000).chain([OUTSIDE_FOV, OUTSIDE_GRID]).collect();
-        let words = 23_000usize.div_ceil(64) + 1;
-        let run = |popcnt: bool| {
-            let (mut bits, mut rank, mut rpc) = (vec![0u64; words], vec![0u32; words], vec![0.0f32; keys.len() + 1]);
-            let hits = if popcnt {
-                // SAFETY (test): POPCNT checked above.
-                unsafe { mark_detections_popcnt(&keys, &dets, &mut bits, &mut rank, &mut rpc) }
-            } else {
-                mark_detections_portable(&keys, &dets, &mut bits, &mut rank, &mut rpc)
-            };
-            assert!(bits.iter().all(|&w| w == 0));
-            (hits, rpc.iter().map(|v| v.to_bits()).collect::<StdVec<_>>())
-        };
-        let want = run(false);
-        assert!(want.0 > 0);
-        assert_eq!(run(true), want);
-    }
-
-    /// The AVX-512 bin -> xyz kernel of `commit` gives the scalar bits for
-    /// every bin of several sensors (A = 2, 3, 177) in random order.
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    #[test]
-    fn simd_bin_centres_match_scalar() {
-        if !std::is_x86_feature_detected!("avx512f") {
-            crate::kernels::report_not_run("simd_bin_centres_match_scalar", "avx512f");
-            return;
-        }
-        for a_bins in [2usize, 3, 177] {
-            let mut cfg = PreprocessConfig::tiny();
-            cfg.sensor.azimuth.bins = a_bins;
-            with_pfa(&cfg, |pfa| {
-                let t = &pfa.tables;
-                let n = cfg.sensor.bins();
-                let bins: StdVec<Bin> =
-                    (0..n + 13).map(|i| Bin { flat: ((i * 7919 + 3) % n) as u32, power: i as f32 + 0.25 }).collect();
-                let (mut x, mut y, mut z, mut p) =
-                    (vec![0.0f32; n + 13], vec![0.0; n + 13], vec![0.0; n + 13], vec![0.0; n + 13]);
-                // SAFETY (test): AVX-512F checked above.
-                let done = unsafe { t.to_xyz_avx512(&bins, &mut x, &mut y, &mut z, &mut p) };
-                assert_eq!(done, (n + 13) / 16 * 16);
-                for (i, b) in bins[..done].iter().enumerate() {
-                    let (re, a) = t.div_a.div_rem(b.flat);
-                    let (re, a) = (re as usize, a as usize);
-                    let want = [t.r_cos_el[re] * t.cos_az[a], t.r_cos_el[re] * t.sin_az[a], t.r_sin_el[re], b.power];
-                    assert_eq!(
-                        [x[i], y[i], z[i], p[i]].map(f32::to_bits),
-                        want.map(f32::to_bits),
-                        "A {a_bins} bin {}",
-                        b.flat
-                    );
-                }
-            });
-        }
-    }
-
-    /// The vectorised `ln` gives libm's bits on every normal positive float
-    /// tried (a stride over all of them plus the edges), and the intensity
-    /// kernel falls back to the scalar code on the other inputs.
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    #[test]
-    fn simd_intensity_matches_scalar() {
-        if !std::is_x86_feature_detected!("avx2") {
-            crate::kernels::report_not_run("simd_intensity_matches_scalar", "avx2");
-            return;
-        }
-        let mut xs: StdVec<f32> = (0x0080_0000u32..0x7f80_0000).step_by(257).map(f32::from_bits).collect();
-        xs.extend([1.0, f32::MIN_POSITIVE, f32::MAX, 0.5, 2.0, core::f32::consts::SQRT_2, 0.70710677]);
-        xs.extend((0..64).map(|i| f32::from_bits(0x3f35_04f3 + i - 32)));
-        for chunk in xs.chunks(8) {
-            let mut v = [1.0f32; 8];
-            v[..chunk.len()].copy_from_slice(chunk);
-            // SAFETY (test): AVX2 checked above; 8 f32 loads / stores.
-            let got = unsafe {
-                let l = avx2::ln(core::arch::x86_64::_mm256_loadu_ps(v.as_ptr())).unwrap();
-                let mut o = [0.0f32; 8];
-                core::arch::x86_64::_mm256_storeu_ps(o.as_mut_ptr(), l);
-                o
-            };
-            for (g, x) in got.iter().zip(v) {
-                assert_eq!(g.to_bits(), math::ln(x).to_bits(), "ln({x:e})");
-            }
-        }
-        let div = DivU32::new(7);
-        let norm = Norm { grid_z: div, grid_y: div, ln_lo: math::ln(0.25), ln_hi: math::ln(9.0e6), spread: true };
-        let mut power: StdVec<f32> = xs.iter().copied().step_by(97).collect();
-        power.extend([0.0, 1e-40, -1.0, f32::INFINITY, f32::NAN, 3.0, 4.0, 5.0, 6.0]);
-        let mut want = vec![0.0f32; power.len()];
-        norm.intensity_scalar(&power, &mut want);
-        let mut got = vec![0.0f32; power.len()];
-        // SAFETY (test): AVX2 checked above.
-        unsafe { norm.intensity_avx2(&power, &mut got) };
-        assert_eq!(
-            got.iter().map(|v| v.to_bits()).collect::<StdVec<_>>(),
-            want.iter().map(|v| v.to_bits()).collect::<StdVec<_>>()
-        );
-    }
-
-    /// The vectorised alignment kernels give the scalar kernel's keys, drops and
-    /// counts, on random points around (and exactly on) the FOV and grid edges.
-    #[test]
-    fn alignment_kernels_agree() {
-        let mut x = 7u64;
-        let mut next = move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 11) as f64 / (1u64 << 53) as f64
-        };
-        for case in 0..40 {
-            let mut cfg = if case % 8 < 6 { PreprocessConfig::paper() } else { PreprocessConfig::tiny() };
-            if case % 2 == 1 {
-                cfg.sensor.elevation.min_deg = 5.0 + 10.0 * next() as f32;
-                cfg.sensor.elevation.max_deg = 40.0;
-            }
-            if case % 4 == 2 {
-                cfg.sensor.elevation.min_deg = -60.0;
-                cfg.sensor.elevation.max_deg = -10.0;
-            }
-            let (grid, fov) = (cfg.grid, cfg.sensor.fov());
-            let pose = yaw(next() * 40.0 - 20.0, [next() * 4.0 - 2.0, next() - 0.5, next() - 0.5]);
-            // Every third case unmoved, so that the edge points below stay on their edges.
-            let m = if case % 3 == 0 { Transform::IDENTITY.m } else { Pose::relative(&Pose::IDENTITY, &pose).m };
-            let align = Aligner { m, fov, grid };
-            let n = 1 + (next() * 3000.0) as usize;
-            let mut pts: StdVec<[f32; 3]> = (0..n)
-                .map(|_| [(next() * 48.0 - 4.0) as f32, (next() * 50.0 - 25.0) as f32, (next() * 40.0 - 25.0) as f32])
-                .collect();
-            // Exact edges: grid corners and voxel boundaries.
-            for (i, p) in pts.iter_mut().enumerate().take(n / 10) {
-                *p = [grid.min[0] + (i % 3) as f32 * 0.24, grid.max[1], grid.min[2] + 0.3 * (i % 2) as f32];
-            }
-            // The f32 nearest to voxel edges of every axis (exact where the
-            // edge is an f32, e.g. y = 0 on the paper grid), one axis at a time
-            // or all three.
-            for (i, p) in pts.iter_mut().enumerate().skip(n / 10).take(n / 4) {
-                let edge = |a: usize| {
-                    let (lo, hi, d) = (grid.min[a] as f64, grid.max[a] as f64, grid.dims[a]);
-                    let k = (i * (2 * a + 7) + case) % (d + 1);
-                    (lo + k as f64 * (hi - lo) / d as f64) as f32
-                };
-                match i % 4 {
-                    3 => *p = core::array::from_fn(edge),
-                    a => p[a] = edge(a),
-                }
-            }
-            // Non-finite, huge and subnormal coordinates on the last points
-            // (a valid sensor never makes them, but every kernel must still
-            // give the scalar answer: outside, or the same voxel).
-            let odd = [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e30, -1e30, 3e38, -3e38, 1e-40, -0.0];
-            let tail = (n / 3).min(27);
-            for (j, p) in pts.iter_mut().rev().take(tail).enumerate() {
-                p[j % 3] = odd[j % odd.len()];
-            }
-            let (xs, ys, zs): (StdVec<f32>, StdVec<f32>, StdVec<f32>) = (
-                pts.iter().map(|p| p[0]).collect(),
-                pts.iter().map(|p| p[1]).collect(),
-                pts.iter().map(|p| p[2]).collect(),
-            );
-            let ps: StdVec<f32> = (0..n).map(|i| i as f32 + 0.5).collect();
-            let split = KeySplit::new(grid.voxels());
-            type Kernel<'k> = &'k dyn Fn(&mut [Bin], &mut [u32]) -> (usize, [usize; 2]);
-            let run = |f: Kernel<'_>| {
-                let (mut out, mut counts) = (vec![Bin::default(); n], vec![0u32; split.buckets + 1]);
-                let (kept, dropped) = f(&mut out, &mut counts);
-                out.truncate(kept);
-                (out, counts, dropped)
-            };
-            let scalar = run(&|o, c| align_points_scalar(&align, &xs, &ys, &zs, &ps, o, &split, c));
-            // The scalar kernel is the documented per-point computation.
-            let want: StdVec<Bin> = (0..n)
-                .filter_map(|i| {
-                    let q = Transform { m: align.m }.apply(pts[i]);
-                    fov.contains_reference(q)
-                        .then(|| grid.voxel_of(q))
-                        .flatten()
-                        .map(|v| Bin { flat: grid.flat(v), power: ps[i] })
-                })
-                .collect();
-            assert_eq!(scalar.0, want, "case {case}");
-            let mut keys = vec![0u32; n];
-            align_keys(&align, &xs, &ys, &zs, &mut keys);
-            let valid: StdVec<u32> = keys.iter().copied().filter(|&k| k < OUTSIDE_GRID).collect();
-            assert_eq!(valid, want.iter().map(|b| b.flat).collect::<StdVec<_>>());
-            #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
-                let spare = vec![7u32; 3 * (split.buckets + 1)];
-                let avx2 = run(&|o, c| unsafe {
-                    align_points_avx2(&align, &xs, &ys, &zs, &ps, o, &split, c, &mut spare.clone())
-                });
-                assert_eq!(avx2, scalar, "case {case}");
-                let mut k2 = vec![0u32; n];
-                unsafe { align_keys_avx2(&align, &xs, &ys, &zs, &mut k2) };
-                assert_eq!(k2, keys);
-            } else {
-                crate::kernels::report_not_run("alignment_kernels_agree", "avx2 alignment");
-            }
-            #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx512f") && std::is_x86_feature_detected!("popcnt") {
-                let spare = vec![7u32; 3 * (split.buckets + 1)];
-                let avx512 = run(&|o, c| unsafe {
-                    align_points_avx512(&align, &xs, &ys, &zs, &ps, o, &split, c, &mut spare.clone())
-                });
-                assert_eq!(avx512, scalar, "case {case}");
-            } else {
-                crate::kernels::report_not_run("alignment_kernels_agree", "avx512 alignment");
-            }
-        }
     }
 
     proptest! {

@@ -2,6 +2,7 @@
 //! that align a past frame's points with the current frame.
 
 use crate::error::{Error, Result};
+pub use crate::kernels::prep::geometry::Transform;
 use crate::math;
 
 /// Accepted deviation of a quaternion's norm from 1 before it is a bad input.
@@ -100,17 +101,7 @@ impl Pose {
     }
 }
 
-/// A rigid transform in f32 for per-point work: `p' = m[..][0..3] p + m[..][3]`.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Transform {
-    /// Row-major 3 x 4 matrix `[R | t]`.
-    pub m: [[f32; 4]; 3],
-}
-
 impl Transform {
-    /// The identity.
-    pub const IDENTITY: Transform = Transform { m: [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]] };
-
     /// Rounds a pose to f32.
     pub fn from_pose(p: &Pose) -> Transform {
         let m = core::array::from_fn(|i| {
@@ -118,13 +109,6 @@ impl Transform {
             [r[0] as f32, r[1] as f32, r[2] as f32, p.translation[i] as f32]
         });
         Transform { m }
-    }
-
-    /// Applies the transform to a point (metres).
-    #[inline]
-    pub fn apply(&self, p: [f32; 3]) -> [f32; 3] {
-        let m = &self.m;
-        core::array::from_fn(|i| m[i][0] * p[0] + m[i][1] * p[1] + m[i][2] * p[2] + m[i][3])
     }
 }
 

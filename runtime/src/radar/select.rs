@@ -11,9 +11,10 @@
 //!   estimate misses, the exact radix select runs on the whole cube. Either
 //!   way the kept set is exact: the k largest powers, ties broken by lower
 //!   flat index, zero-power bins never kept, output in ascending flat index.
-//!   The streaming pass (the one read of the cold cube) compares 32 bins at a
-//!   time as integers and, with AVX2, left-packs the candidates with a table
-//!   permutation without any data-dependent branch, prefetching ahead.
+//!   The streaming pass (the one read of the cold cube) is the kernel table's
+//!   `prep.collect_candidates` (AVX2: 32 bins at a time compared as integers,
+//!   left-packed with a table permutation and prefetched ahead; NEON: 16 at a
+//!   time; the portable kernel's candidates on every path).
 //! * [`KeySplit`], [`scatter_by_bucket`], [`sum_bucket`]: stable summation of
 //!   powers by key without a full sort. Keys are scattered (stably) into
 //!   buckets of their high bits; each bucket is then summed in a dense block
@@ -23,6 +24,9 @@
 //! * [`radix_sort_by_key`]: stable LSD radix sort of [`Bin`]s by key.
 
 use crate::error::{check_non_negative, Result};
+use crate::kernels::kernels;
+pub use crate::kernels::prep::bucket::{count_buckets, count_buckets_split, KeySplit};
+pub use crate::kernels::prep::geometry::Bin;
 
 /// Order-preserving integer image of a non-negative power (`-0.0` ranks as 0).
 #[inline]
@@ -36,7 +40,7 @@ pub fn rank(power: f32) -> u32 {
 }
 
 /// Ranks at or above this are NaN, infinite or negative.
-const BAD_RANK: u32 = 0x7f80_0000;
+const BAD_RANK: u32 = crate::kernels::prep::portable::BAD_BITS;
 
 /// The first radix-select pass buckets ranks by `rank >> TOP_SHIFT`.
 pub const TOP_SHIFT: u32 = 21;
@@ -149,16 +153,6 @@ fn walk_down(hist: &[u32], need: &mut usize, above: &mut usize) -> u32 {
         digit -= 1;
     }
     digit as u32
-}
-
-/// A kept cube bin: flat index and power.
-#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C)]
-pub struct Bin {
-    /// Flat cube index `(r E + e) A + a`.
-    pub flat: u32,
-    /// Linear power.
-    pub power: f32,
 }
 
 /// Scratch sizes for [`top_k_bins`] with `k` kept of `n` bins.
@@ -303,182 +297,11 @@ fn collect_at_least(
         return collect_parallel(cube, est, flats, powers, threads);
     }
     let _ = threads;
-    let (count, bad) = collect_chunk(cube, 0, est, flats, powers);
+    let (count, bad) = (kernels().prep.collect_candidates)(cube, 0, est, flats, powers);
     if bad {
         check_non_negative("cube", cube)?;
     }
     Ok(count)
-}
-
-/// One chunk of the streaming pass: `(Some(count) | None on overflow, saw a
-/// bad value)`. When a bad value was seen the candidates are meaningless (the
-/// caller reports the error). Dispatches to AVX2 code when the CPU has it;
-/// both paths collect the same candidates.
-fn collect_chunk(chunk: &[f32], base: usize, est: u32, flats: &mut [u32], powers: &mut [u32]) -> (Option<usize>, bool) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
-        // SAFETY: the CPU supports AVX2 and POPCNT (checked just above), the
-        // only requirement of this `#[target_feature]` function.
-        return unsafe { collect_chunk_avx2(chunk, base, est, flats, powers) };
-    }
-    collect_chunk_portable(chunk, base, est, flats, powers)
-}
-
-/// Portable streaming pass. Signed comparison of the raw bits against `est`
-/// is the rank comparison for every valid power (negative values and `-0.0`
-/// compare below). Bad values are found by two running maxima: signed
-/// (NaN / +inf have bits >= 0x7f80_0000) and unsigned (any negative value
-/// other than `-0.0` has bits > 0x8000_0000).
-fn collect_chunk_portable(
-    chunk: &[f32],
-    base: usize,
-    est: u32,
-    flats: &mut [u32],
-    powers: &mut [u32],
-) -> (Option<usize>, bool) {
-    const BLOCK: usize = 16;
-    let cap = flats.len().min(powers.len());
-    let thr = est as i32;
-    let (mut smax, mut umax) = ([i32::MIN; BLOCK], [0u32; BLOCK]);
-    let mut count = 0usize;
-    let (blocks, tail) = chunk.as_chunks::<BLOCK>();
-    for (b, block) in blocks.iter().enumerate() {
-        let mut any = false;
-        for (i, &p) in block.iter().enumerate() {
-            let v = p.to_bits();
-            any |= v as i32 >= thr;
-            smax[i] = smax[i].max(v as i32);
-            umax[i] = umax[i].max(v);
-        }
-        if !any {
-            continue;
-        }
-        let start = base + b * BLOCK;
-        for (i, &p) in block.iter().enumerate() {
-            let v = p.to_bits();
-            if v as i32 >= thr {
-                if count == cap {
-                    return (None, false);
-                }
-                (flats[count], powers[count]) = ((start + i) as u32, v);
-                count += 1;
-            }
-        }
-    }
-    let start = base + chunk.len() - tail.len();
-    for (i, &p) in tail.iter().enumerate() {
-        let v = p.to_bits();
-        smax[0] = smax[0].max(v as i32);
-        umax[0] = umax[0].max(v);
-        if v as i32 >= thr {
-            if count == cap {
-                return (None, false);
-            }
-            (flats[count], powers[count]) = ((start + i) as u32, v);
-            count += 1;
-        }
-    }
-    let bad = smax.iter().any(|&m| m >= BAD_RANK as i32) | umax.iter().any(|&m| m > 0x8000_0000);
-    (Some(count), bad)
-}
-
-/// Byte lists of the set bits of every 8-bit mask, ascending (left-pack
-/// permutations for [`collect_chunk_avx2`]).
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-pub(crate) static PACK: [u64; 256] = {
-    let mut t = [0u64; 256];
-    let mut m = 0;
-    while m < 256 {
-        let (mut v, mut k, mut i) = (0u64, 0, 0);
-        while i < 8 {
-            if m & (1 << i) != 0 {
-                v |= (i as u64) << (8 * k);
-                k += 1;
-            }
-            i += 1;
-        }
-        t[m] = v;
-        m += 1;
-    }
-    t
-};
-
-/// Prefetch distances of the streaming pass into L1 and L2, bytes
-/// (measured on the bench machine: 2 KiB and 16 KiB beat one distance).
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-const PREFETCH_L1: usize = 2048;
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-const PREFETCH_L2: usize = 16384;
-
-/// [`collect_chunk_portable`] with AVX2: blocks of 32 bins are compared as
-/// integers; every 8-lane group of a block with a candidate is left-packed
-/// with a table permutation and stored whole, advancing by its popcount, so
-/// there is no branch per candidate; the cube is prefetched ahead.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2,popcnt")]
-fn collect_chunk_avx2(
-    chunk: &[f32],
-    base: usize,
-    est: u32,
-    flats: &mut [u32],
-    powers: &mut [u32],
-) -> (Option<usize>, bool) {
-    use core::arch::x86_64::*;
-    const BLOCK: usize = 32;
-    let cap = flats.len().min(powers.len());
-    // v >= est  <=>  v > est - 1 (1 <= est < BAD_RANK, so no overflow).
-    let thr = _mm256_set1_epi32(est as i32 - 1);
-    let mut smax = _mm256_set1_epi32(i32::MIN);
-    let mut umax = _mm256_setzero_si256();
-    let mut count = 0usize;
-    let (blocks, tail) = chunk.as_chunks::<BLOCK>();
-    for (b, block) in blocks.iter().enumerate() {
-        let p = block.as_ptr().cast::<__m256i>();
-        // Prefetch hint only (never faults, even past the end of the slice).
-        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH_L1));
-        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH_L1 + 64));
-        _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>().wrapping_add(PREFETCH_L2));
-        _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>().wrapping_add(PREFETCH_L2 + 64));
-        // SAFETY: `block` is 32 contiguous f32 = four 32-byte vectors, read
-        // with unaligned loads; every bit pattern is a valid integer lane.
-        let v = unsafe {
-            [
-                _mm256_loadu_si256(p),
-                _mm256_loadu_si256(p.add(1)),
-                _mm256_loadu_si256(p.add(2)),
-                _mm256_loadu_si256(p.add(3)),
-            ]
-        };
-        smax = _mm256_max_epi32(smax, _mm256_max_epi32(_mm256_max_epi32(v[0], v[1]), _mm256_max_epi32(v[2], v[3])));
-        umax = _mm256_max_epu32(umax, _mm256_max_epu32(_mm256_max_epu32(v[0], v[1]), _mm256_max_epu32(v[2], v[3])));
-        let m = v.map(|x| _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(x, thr))) as usize);
-        if count + BLOCK > cap {
-            // Too close to the end for whole-vector stores: the exact path runs.
-            return (None, false);
-        }
-        // Flat indices fit u32 (bins < 2^32); lanes hold them as wrapping i32.
-        let start = (base + b * BLOCK) as u32;
-        for g in 0..4 {
-            let perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(PACK[m[g]] as i64));
-            let vals = _mm256_permutevar8x32_epi32(v[g], perm);
-            let idx = _mm256_add_epi32(_mm256_set1_epi32(start.wrapping_add(8 * g as u32) as i32), perm);
-            // SAFETY: count + 8 <= count + 32 <= cap, the length of both
-            // slices; unaligned 32-byte stores. Lanes past the popcount are
-            // overwritten by the next group or lie beyond the final count.
-            unsafe {
-                _mm256_storeu_si256(powers.as_mut_ptr().add(count).cast::<__m256i>(), vals);
-                _mm256_storeu_si256(flats.as_mut_ptr().add(count).cast::<__m256i>(), idx);
-            }
-            count += m[g].count_ones() as usize;
-        }
-    }
-    // NaN / +inf: signed max >= 0x7f80_0000; negative non-zero: unsigned max > 0x8000_0000.
-    let pos_bad = _mm256_cmpgt_epi32(smax, _mm256_set1_epi32(BAD_RANK as i32 - 1));
-    let neg_bad = _mm256_cmpgt_epi32(_mm256_xor_si256(umax, _mm256_set1_epi32(i32::MIN)), _mm256_setzero_si256());
-    let bad = _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_or_si256(pos_bad, neg_bad))) != 0;
-    let start = base + chunk.len() - tail.len();
-    let (rest, tail_bad) = collect_chunk_portable(tail, start, est, &mut flats[count..], &mut powers[count..]);
-    (rest.map(|r| count + r), bad | tail_bad)
 }
 
 /// A few persistent helper threads (std) for the parallel passes, with
@@ -710,7 +533,7 @@ fn collect_parallel(
         pool::run(jobs.len(), |t| {
             let job = jobs[t].lock().unwrap_or_else(|e| e.into_inner()).take();
             if let Some(((chunk, (f, p)), slot)) = job {
-                *slot = collect_chunk(chunk, t * chunk_len, est, f, p);
+                *slot = (kernels().prep.collect_candidates)(chunk, t * chunk_len, est, f, p);
             }
         });
     }
@@ -729,56 +552,6 @@ fn collect_parallel(
     Ok(Some(total))
 }
 
-/// How keys `0..keys` are split for [`scatter_by_bucket`] / [`sum_bucket`]:
-/// bucket `key >> low_bits` (ascending buckets hold ascending keys), and the
-/// low bits index a dense block of `2^low_bits` sums (2^11 when the key range
-/// allows, so a block's sums stay in L1; at most 2^14 buckets).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct KeySplit {
-    /// Bits of a key below its bucket.
-    pub low_bits: u32,
-    /// Buckets of valid keys. [`KeySplit::bucket`] maps every larger key
-    /// (e.g. an "outside" marker) to this value, one extra bucket.
-    pub buckets: usize,
-    /// Valid keys are `0..keys`.
-    pub keys: usize,
-}
-
-impl KeySplit {
-    /// The split for keys `0..keys`.
-    pub fn new(keys: usize) -> Self {
-        let max = keys.saturating_sub(1).min(u32::MAX as usize) as u32;
-        let key_bits = u32::BITS - max.leading_zeros();
-        let low_bits = key_bits.min(11).max(key_bits.saturating_sub(14));
-        KeySplit { low_bits, buckets: (max >> low_bits) as usize + 1, keys: keys.max(1) }
-    }
-
-    /// Sums in one dense block (`2^low_bits`).
-    pub const fn block(&self) -> usize {
-        1 << self.low_bits
-    }
-
-    /// `u64` mark words per block.
-    pub const fn mark_words(&self) -> usize {
-        self.block().div_ceil(64)
-    }
-
-    /// `u64` summary words per block (one bit per mark word).
-    pub const fn summary_words(&self) -> usize {
-        self.mark_words().div_ceil(64)
-    }
-
-    /// Bucket of `key`; `buckets` for keys beyond the valid range.
-    #[inline(always)]
-    pub fn bucket(&self, key: u32) -> usize {
-        if (key as usize) < self.keys {
-            (key >> self.low_bits) as usize
-        } else {
-            self.buckets
-        }
-    }
-}
-
 /// Turns bucket counts into exclusive offsets starting at `start` (in place);
 /// returns the end.
 pub fn exclusive_offsets(counts: &mut [u32], start: u32) -> u32 {
@@ -787,41 +560,6 @@ pub fn exclusive_offsets(counts: &mut [u32], start: u32) -> u32 {
         (*c, sum) = (sum, sum + *c);
     }
     sum
-}
-
-/// Counts `bins` per bucket into `counts` (`split.buckets + 1` long, added to).
-pub fn count_buckets(split: &KeySplit, bins: &[Bin], counts: &mut [u32]) {
-    for b in bins {
-        counts[split.bucket(b.flat)] += 1;
-    }
-}
-
-/// [`count_buckets`] with `spare` as three more count arrays: bins
-/// alternate between the four, so consecutive bins of one bucket do not wait
-/// for each other's increment; the four are then added into `counts`. `spare`
-/// is scratch (any content on entry); shorter than `3 * (split.buckets + 1)`
-/// means one array. The counts are the same either way.
-pub fn count_buckets_split(split: &KeySplit, bins: &[Bin], counts: &mut [u32], spare: &mut [u32]) {
-    let nb = counts.len();
-    if spare.len() < 3 * nb || bins.len() < 4 * nb {
-        count_buckets(split, bins, counts);
-        return;
-    }
-    let spare = &mut spare[..3 * nb];
-    spare.fill(0);
-    let (c1, rest) = spare.split_at_mut(nb);
-    let (c2, c3) = rest.split_at_mut(nb);
-    let (quads, tail) = bins.as_chunks::<4>();
-    for q in quads {
-        counts[split.bucket(q[0].flat)] += 1;
-        c1[split.bucket(q[1].flat)] += 1;
-        c2[split.bucket(q[2].flat)] += 1;
-        c3[split.bucket(q[3].flat)] += 1;
-    }
-    count_buckets(split, tail, counts);
-    for (((c, a), b), d) in counts.iter_mut().zip(c1.iter()).zip(c2.iter()).zip(c3.iter()) {
-        *c += a + b + d;
-    }
 }
 
 /// Stable scatter: every bin goes to `out[offsets[bucket]]`, which then
@@ -1237,61 +975,6 @@ mod tests {
         let (got, _) = sums_bucketed(&bins, 8192, 2);
         assert_eq!(got, sums_reference(&bins));
         assert_eq!(got[1], Bin { flat: 5, power: f32::MAX });
-    }
-
-    #[test]
-    fn collect_paths_agree() {
-        let mut x = 99u64;
-        let mut next = move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            x
-        };
-        for case in 0..60 {
-            let n = 1 + (next() % 5000) as usize;
-            let mut cube: std::vec::Vec<f32> = (0..n).map(|_| (next() % 1000) as f32 * 0.25).collect();
-            // Specials: -0.0, zeros, and (in some cases) one bad value anywhere.
-            for _ in 0..5 {
-                let i = (next() % n as u64) as usize;
-                cube[i] = -0.0;
-            }
-            if case % 3 == 0 {
-                let i = (next() % n as u64) as usize;
-                cube[i] = [f32::NAN, -1.0, f32::INFINITY, f32::NEG_INFINITY, -f32::NAN][case % 5];
-            }
-            let est = 1 + (next() % 0x4480_0000) as u32;
-            let base = (next() % 1000) as usize;
-            let cap = n + 64;
-            type Collect = fn(&[f32], usize, u32, &mut [u32], &mut [u32]) -> (Option<usize>, bool);
-            let run = |f: Collect| {
-                let (mut flats, mut powers) = (vec![0u32; cap], vec![0u32; cap]);
-                let (count, bad) = f(&cube, base, est, &mut flats, &mut powers);
-                let count = count.unwrap();
-                flats.truncate(count);
-                powers.truncate(count);
-                (flats, powers, bad)
-            };
-            let portable = run(collect_chunk_portable);
-            let want_bad = cube.iter().any(|v| !(*v >= 0.0 && v.is_finite()));
-            assert_eq!(portable.2, want_bad, "case {case}");
-            if !want_bad {
-                let thr = est as i32;
-                let want: std::vec::Vec<u32> =
-                    (0..n).filter(|&i| cube[i].to_bits() as i32 >= thr).map(|i| (base + i) as u32).collect();
-                assert_eq!(portable.0, want, "case {case}");
-            }
-            #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
-                let avx2 = run(|c, b, e, f, p| unsafe { collect_chunk_avx2(c, b, e, f, p) });
-                assert_eq!(avx2.2, portable.2, "case {case}");
-                if !want_bad {
-                    assert_eq!((avx2.0, avx2.1), (portable.0.clone(), portable.1.clone()), "case {case}");
-                }
-            } else {
-                crate::kernels::report_not_run("select collect_chunk", "avx2");
-            }
-        }
     }
 
     #[test]
