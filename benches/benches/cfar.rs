@@ -2,6 +2,7 @@
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use semradiff_benches::synthetic_cube;
+use semradiff_runtime::kernels::ThreadPool;
 use semradiff_runtime::radar::cfar::Cfar;
 use semradiff_runtime::radar::select::Bin;
 use semradiff_runtime::radar::PreprocessConfig;
@@ -17,8 +18,9 @@ fn bench_cfar(c: &mut Criterion) {
     let mut group = c.benchmark_group("cfar");
     group.sample_size(30);
     for threads in [1usize, 2] {
+        let pool = ThreadPool::new(threads).expect("pool");
         group.bench_function(format!("paper_{threads}thread"), |b| {
-            b.iter(|| cfar.detect(&cube, &mut out, threads).expect("detect").kept)
+            b.iter(|| cfar.detect(&cube, &mut out, &pool).expect("detect").kept)
         });
     }
     group.finish();

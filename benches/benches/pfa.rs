@@ -8,6 +8,7 @@
 
 use criterion::{criterion_group, criterion_main, BatchSize, Criterion};
 use semradiff_benches::{flight_pose, synthetic_cube};
+use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::radar::cfar::Cfar;
 use semradiff_runtime::radar::pfa::Pfa;
 use semradiff_runtime::radar::select::Bin;
@@ -28,7 +29,7 @@ fn bench_pfa(c: &mut Criterion) {
         cubes
             .iter()
             .map(|cube| {
-                let s = cfar.detect(cube, &mut out, 1).expect("detect");
+                let s = cfar.detect(cube, &mut out, &Serial).expect("detect");
                 out[..s.kept].iter().map(|b| b.flat).collect()
             })
             .collect()
@@ -42,18 +43,18 @@ fn bench_pfa(c: &mut Criterion) {
     let mut group = c.benchmark_group("pfa");
     group.sample_size(30);
     for threads in [1usize, 2] {
-        pfa.set_threads(threads);
+        let pool = ThreadPool::new(threads).expect("pool");
         pfa.reset();
         for i in 0..cfg.frames - 1 {
-            pfa.push_frame_with_detections(&cubes[i], &poses[i], &detections[i]).expect("push");
+            pfa.push_frame_with_detections_on(&cubes[i], &poses[i], &detections[i], &pool).expect("push");
         }
         let mut i = 0usize;
         group.bench_function(format!("incremental_{threads}thread"), |b| {
             b.iter(|| {
                 let f = i % FRAMES;
                 i += 1;
-                pfa.push_frame_with_detections(&cubes[f], &poses[f], &detections[f]).expect("push");
-                pfa.accumulate().expect("accumulate").stats.voxels
+                pfa.push_frame_with_detections_on(&cubes[f], &poses[f], &detections[f], &pool).expect("push");
+                pfa.accumulate_on(&pool).expect("accumulate").stats.voxels
             })
         });
     }
@@ -72,7 +73,6 @@ fn bench_pfa(c: &mut Criterion) {
             lanes.iter().sum::<f32>()
         })
     });
-    pfa.set_threads(1);
     let mut i = 0usize;
     group.bench_function("naive_recompute_1thread", |b| {
         b.iter_batched(

@@ -62,11 +62,11 @@ fn bench_pipeline(c: &mut Criterion) {
             mib(parts.model.weights())
         );
         for (cube, pose) in &frames {
-            pipe.push_frame(cube, pose).expect("push");
+            pipe.push_frame_on(cube, pose, exec).expect("push");
         }
         let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns) };
         let t0 = now_ns();
-        pipe.push_frame(&frames[0].0, &frames[0].1).expect("push");
+        pipe.push_frame_on(&frames[0].0, &frames[0].1, exec).expect("push");
         let push = now_ns() - t0;
         let s = pipe.infer(&opts, exec).expect("infer");
         println!(
@@ -97,7 +97,7 @@ fn bench_pipeline(c: &mut Criterion) {
             b.iter(|| {
                 let (cube, pose) = &frames[k % frames.len()];
                 k += 1;
-                pipe.push_frame(cube, pose).expect("push");
+                pipe.push_frame_on(cube, pose, exec).expect("push");
                 pipe.infer(&InferOptions { seed: 1, sampler: None, clock: None }, exec).expect("infer").model.n
             })
         });

@@ -1,7 +1,8 @@
 //! Zero heap allocations (and no thread spawned) after `Pipeline::new`:
 //! pushing the frames of a simulated `tiny` sequence through the
-//! pre-processing ring (parallel top-q filter and CA-CFAR on two threads) and
-//! inferring both stages on a two-worker pool, from the very first frame (a
+//! pre-processing ring (top-q filter and CA-CFAR on the executor) and
+//! inferring both stages on it, on a two-worker pool and serially, from the
+//! very first frame (a
 //! counting global allocator; one test per binary so no other test allocates
 //! meanwhile).
 
@@ -33,7 +34,7 @@ fn frames_and_inference_never_allocate_after_new() {
         let (stats, allocs) = allocations_during(|| {
             let mut result = Ok(());
             for (cube, pose) in cubes.iter().zip(&sim.poses) {
-                result = result.and_then(|_| pipe.push_frame(cube, pose).map(|_| ()));
+                result = result.and_then(|_| pipe.push_frame_on(cube, pose, exec).map(|_| ()));
             }
             result.and_then(|_| pipe.infer(&opts, exec))
         });

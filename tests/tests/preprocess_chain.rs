@@ -1,6 +1,7 @@
 //! End to end through the public pre-processing API: raw ADC -> FFT front end
 //! -> cube -> CFAR + PFA -> Stage I input, on the `tiny` and `paper` presets.
 
+use semradiff_runtime::kernels::ThreadPool;
 use semradiff_runtime::radar::fft::{add_point_target, FftFrontEnd, FrontEndConfig, Window};
 use semradiff_runtime::radar::pfa::Pfa;
 use semradiff_runtime::radar::{Pose, PreprocessConfig};
@@ -141,11 +142,11 @@ fn paper_preset_is_bit_identical_on_one_and_two_threads() {
         let mut buf = vec![0u8; plan.bytes_unaligned()];
         let mut arena = Arena::new(&mut buf);
         let mut pfa = Pfa::new(&cfg, &mut arena).unwrap();
-        pfa.set_threads(threads);
+        let pool = ThreadPool::new(threads).unwrap();
         for (c, p) in cubes.iter().zip(&poses) {
-            pfa.push_frame(c, p).unwrap();
+            pfa.push_frame_on(c, p, &pool).unwrap();
         }
-        let out = pfa.accumulate().unwrap();
+        let out = pfa.accumulate_on(&pool).unwrap();
         assert_eq!(out.voxel_index.len(), cfg.voxels_kept());
         let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         (out.voxel_index.to_vec(), bits(out.power), bits(out.intensity), bits(out.rpc))

@@ -213,6 +213,71 @@ impl<'s, T> Slots<'s, T> {
     }
 }
 
+/// A value that the one task of its index takes (see [`run_each`]).
+struct TakeOnce<T>(UnsafeCell<Option<T>>);
+
+// SAFETY: slot `i` is only touched by task `i`, which the `Executor`
+// contract runs exactly once, and by `run_each` before / after the run.
+unsafe impl<T: Send> Sync for TakeOnce<T> {}
+
+impl<T> TakeOnce<T> {
+    /// # Safety
+    /// At most one thread calls this at a time (one task per index).
+    unsafe fn take(&self) -> Option<T> {
+        // SAFETY: the caller guarantees exclusive access.
+        unsafe { (*self.0.get()).take() }
+    }
+}
+
+/// Runs `work(item, result)` for every item with its result slot (in
+/// pairs, the shorter of the two counts), as the tasks of one run on
+/// `exec`: in parallel when it has several workers, in order on the caller
+/// otherwise. Never allocates (`N` is the item capacity).
+pub fn run_each<I: Send, R: Send, const N: usize>(
+    exec: &dyn Executor,
+    items: heapless::Vec<I, N>,
+    results: &mut [R],
+    work: impl Fn(I, &mut R) + Sync,
+) {
+    if exec.workers() <= 1 || items.len() <= 1 {
+        for (item, slot) in items.into_iter().zip(results.iter_mut()) {
+            work(item, slot);
+        }
+        return;
+    }
+    let jobs: heapless::Vec<TakeOnce<(I, &mut R)>, N> =
+        items.into_iter().zip(results.iter_mut()).map(|job| TakeOnce(UnsafeCell::new(Some(job)))).collect();
+    exec.run(jobs.len(), &|i, _| {
+        // SAFETY: task i is the only one reading slot i.
+        if let Some((item, slot)) = jobs.get(i).and_then(|j| unsafe { j.take() }) {
+            work(item, slot);
+        }
+    });
+}
+
+/// Runs `a` and `b` as two tasks of one run on `exec` (in parallel when it
+/// has several workers and `parallel` is set; `a` then `b` otherwise).
+pub fn join(exec: &dyn Executor, parallel: bool, a: impl FnOnce() + Send, b: impl FnOnce() + Send) {
+    if !parallel || exec.workers() <= 1 {
+        a();
+        b();
+        return;
+    }
+    let (a, b) = (TakeOnce(UnsafeCell::new(Some(a))), TakeOnce(UnsafeCell::new(Some(b))));
+    exec.run(2, &|i, _| {
+        // SAFETY: task 0 is the only one taking `b`, task 1 the only one taking `a`.
+        unsafe {
+            if i == 0 {
+                if let Some(b) = b.take() {
+                    b();
+                }
+            } else if let Some(a) = a.take() {
+                a();
+            }
+        }
+    });
+}
+
 #[cfg(feature = "std")]
 pub use pool::ThreadPool;
 

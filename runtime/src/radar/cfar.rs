@@ -26,14 +26,16 @@
 //! Results go to a detection bitmask (1 bit per bin, scratch). If more than
 //! `max_detections` cells pass, the strongest are kept by an exact radix
 //! select ([`Threshold`]) over the mask, ties by lower flat index. Output is
-//! in ascending flat index. With `threads > 1` (feature `std`), columns are
-//! split in groups of 64 between threads; every cell's arithmetic is the
+//! in ascending flat index. On an executor with several workers, columns
+//! are split in groups of 64 between its tasks; every cell's arithmetic is the
 //! same as with one thread, so results are bit-identical.
 
 use super::config::{CrossRangeCfar, PreprocessConfig};
 use super::select::{rank, Bin, Threshold};
 use crate::arena::{Arena, Plan};
 use crate::error::{check_non_negative, Error, Result};
+use crate::kernels::parallel::run_each;
+use crate::kernels::Executor;
 use crate::math;
 
 /// Re-sum a window when a removed value exceeds this multiple of what remains.
@@ -120,10 +122,10 @@ impl<'a> Cfar<'a> {
     /// Runs CFAR on `cube` (R*E*A linear power, flat `(r E + e) A + a`).
     /// Writes the kept detections (at most `max_detections`; the strongest,
     /// ties by lower flat index) to `out[..kept]` in ascending flat index;
-    /// `out.len()` must be at least `max_detections`. `threads` > 1 splits the
-    /// work (std only) with bit-identical results. Errors: `ShapeMismatch`
+    /// `out.len()` must be at least `max_detections`. An `exec` with several
+    /// workers splits the work (column groups) with bit-identical results. Errors: `ShapeMismatch`
     /// (`"cube"`, `"cfar output"`), `BadValue` (`"cube"`: NaN, infinite, negative).
-    pub fn detect(&mut self, cube: &[f32], out: &mut [Bin], threads: usize) -> Result<CfarStats> {
+    pub fn detect(&mut self, cube: &[f32], out: &mut [Bin], exec: &dyn Executor) -> Result<CfarStats> {
         let [r, e, a] = self.pass.shape;
         let bins = r * e * a;
         if cube.len() != bins {
@@ -136,7 +138,7 @@ impl<'a> Cfar<'a> {
         if cube.iter().fold(0, |m, &p| rank(p).max(m)) >= 0x7f80_0000 {
             check_non_negative("cube", cube)?;
         }
-        let detections = self.run(cube, threads);
+        let detections = self.run(cube, exec);
         let mask: &[u64] = self.mask;
         let kept = if detections <= self.max_detections {
             emit(mask, self.pass.shape, cube, out, |_| true)
@@ -170,30 +172,22 @@ impl<'a> Cfar<'a> {
     }
 
     /// Fills the mask; returns the number of detections.
-    fn run(&mut self, cube: &[f32], threads: usize) -> usize {
+    fn run(&mut self, cube: &[f32], exec: &dyn Executor) -> usize {
         let pass = self.pass;
         let groups = self.sums.len().div_ceil(64);
-        #[cfg(feature = "std")]
-        if threads > 1 && groups > 1 {
-            let per = groups.div_ceil(threads.min(16));
+        let parts = exec.workers().min(16);
+        if parts > 1 && groups > 1 {
+            let per = groups.div_ceil(parts);
             let rows = pass.shape[0];
             let mut counts = [0usize; 16];
-            {
-                // At most `threads.min(16)` chunks; each job is taken once.
-                let chunks = self.sums.chunks_mut(64 * per).zip(self.mask.chunks_mut(rows * per));
-                let jobs: heapless::Vec<_, 16> =
-                    chunks.zip(counts.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
-                // The persistent helpers (started by `set_threads`): no thread
-                // is spawned per frame.
-                super::select::pool::run(jobs.len(), |i| {
-                    if let Some(((sums, mask), slot)) = jobs[i].lock().unwrap_or_else(|e| e.into_inner()).take() {
-                        *slot = pass.range_chunk(cube, i * 64 * per, sums, mask);
-                    }
-                });
-            }
+            // At most `parts` chunks of `per` column groups, one task each.
+            let chunks = self.sums.chunks_mut(64 * per).zip(self.mask.chunks_mut(rows * per));
+            let items: heapless::Vec<_, 16> = chunks.enumerate().collect();
+            run_each(exec, items, &mut counts, |(i, (sums, mask)), slot| {
+                *slot = pass.range_chunk(cube, i * 64 * per, sums, mask);
+            });
             return counts.iter().sum();
         }
-        let _ = (threads, groups);
         pass.range_chunk(cube, 0, self.sums, self.mask)
     }
 }
@@ -445,7 +439,7 @@ mod tests {
         let mut arena = Arena::new(&mut buf);
         let mut cfar = Cfar::new(cfg, &mut arena).unwrap();
         let mut out = vec![Bin::default(); cfg.cfar.max_detections + 3];
-        let stats = cfar.detect(cube, &mut out, threads).unwrap();
+        let stats = cfar.detect(cube, &mut out, &crate::kernels::ThreadPool::new(threads).unwrap()).unwrap();
         assert!(out[stats.kept..].iter().all(|b| *b == Bin::default()));
         out.truncate(stats.kept);
         (out, stats)
@@ -630,17 +624,17 @@ mod tests {
         let mut out = vec![Bin::default(); 4];
         let mut cube = vec![1.0f32; 64];
         let shape = |what, expected, got| Err(Error::ShapeMismatch { what, expected, got });
-        assert_eq!(cfar.detect(&cube[..63], &mut out, 1), shape("cube", 64, 63));
-        assert_eq!(cfar.detect(&cube, &mut out[..3], 1), shape("cfar output", 4, 3));
+        assert_eq!(cfar.detect(&cube[..63], &mut out, &crate::kernels::Serial), shape("cube", 64, 63));
+        assert_eq!(cfar.detect(&cube, &mut out[..3], &crate::kernels::Serial), shape("cfar output", 4, 3));
         for (v, kind) in
             [(f32::NAN, BadValue::NaN), (f32::NEG_INFINITY, BadValue::Infinite), (-1e-3, BadValue::Negative)]
         {
             cube[41] = v;
             let err = Error::BadValue { what: "cube", index: 41, kind };
-            assert_eq!(cfar.detect(&cube, &mut out, 2), Err(err));
+            assert_eq!(cfar.detect(&cube, &mut out, &crate::kernels::ThreadPool::new(2).unwrap()), Err(err));
         }
         cube[41] = -0.0;
-        assert_eq!(cfar.detect(&cube, &mut out, 1), Ok(CfarStats::default()));
+        assert_eq!(cfar.detect(&cube, &mut out, &crate::kernels::Serial), Ok(CfarStats::default()));
         // Configuration and arena errors.
         let mut bad = cfg;
         bad.cfar.pfa = 0.0;

@@ -43,10 +43,12 @@
 //!   largest turns out lower, the buckets are summed again writing all.
 //! * I_p: a bitmap of the kept voxels with per-word prefix counts turns each
 //!   detection into one lookup.
-//! * With [`Pfa::set_threads`] > 1 (std), the cube pass, the alignment,
-//!   the summation and the tail are split over persistent helper threads with
-//!   work-stealing joins (`select::pool`): a helper that is not scheduled in
-//!   time costs nothing, its share runs on the caller.
+//! * On an [`Executor`] with several workers ([`Pfa::push_frame_on`],
+//!   [`Pfa::accumulate_on`]), the cube pass, the CFAR, the alignment, the
+//!   summation and the tail are split into tasks of that executor (whose
+//!   boundaries depend on the sizes and the worker count only, never on who
+//!   runs them); no thread is created here. The plain methods run on the
+//!   calling thread ([`Serial`]).
 
 use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
@@ -55,9 +57,10 @@ use super::select::{self, Bin, DenseBlock, KeySplit, Threshold, TopKScratch, TOP
 use super::sensor::DivU32;
 use crate::arena::{Arena, Plan};
 use crate::error::{Error, Result};
-use crate::kernels::kernels;
+use crate::kernels::parallel::{join, run_each};
 use crate::kernels::prep::geometry::Aligner;
 use crate::kernels::prep::{BinTables, Points, PointsMut, Staging};
+use crate::kernels::{kernels, Executor, Serial};
 use crate::math;
 use heapless::{Deque, Vec};
 
@@ -198,7 +201,6 @@ impl Layout {
 /// The parallel frame accumulator; all memory comes from one arena.
 pub struct Pfa<'a> {
     cfg: PreprocessConfig,
-    threads: usize,
     tables: Tables<'a>,
     ring: Deque<Slot, MAX_FRAMES>,
     /// Filtered points of the ring, structure of arrays (x, y, z metres in
@@ -317,7 +319,6 @@ impl<'a> Pfa<'a> {
         }
         let pfa = Pfa {
             cfg: *cfg,
-            threads: 1,
             tables,
             ring: Deque::new(),
             xs: arena.alloc("pfa.ring_points", k * p)?,
@@ -360,16 +361,6 @@ impl<'a> Pfa<'a> {
         &self.cfg
     }
 
-    /// Worker threads for the per-cube passes and the accumulation (std
-    /// only; 1 = no threads). Results are bit-identical for every value.
-    /// With std the `threads - 1` persistent helper threads start here, so
-    /// frames pushed afterwards spawn and allocate nothing.
-    pub fn set_threads(&mut self, threads: usize) {
-        self.threads = threads.clamp(1, 16);
-        #[cfg(feature = "std")]
-        super::select::pool::start(self.threads - 1);
-    }
-
     /// Frames currently in the ring (<= K).
     pub fn frames(&self) -> usize {
         self.ring.len()
@@ -384,9 +375,15 @@ impl<'a> Pfa<'a> {
     /// `pose` (world_from_radar) and runs the configured CFAR on it. The cube
     /// is only borrowed. On error the ring is unchanged.
     pub fn push_frame(&mut self, cube: &[f32], pose: &Pose) -> Result<FrameStats> {
+        self.push_frame_on(cube, pose, &Serial)
+    }
+
+    /// [`Pfa::push_frame`] with the top-q pass and the CFAR split into tasks
+    /// of `exec` (the same results for every executor).
+    pub fn push_frame_on(&mut self, cube: &[f32], pose: &Pose, exec: &dyn Executor) -> Result<FrameStats> {
         self.check_frame(cube, pose)?;
-        let kept = self.filter(cube)?;
-        let cfar = self.cfar.detect(cube, self.detected, self.threads)?;
+        let kept = self.filter(cube, exec)?;
+        let cfar = self.cfar.detect(cube, self.detected, exec)?;
         let detected = core::mem::take(&mut self.detected);
         self.commit(pose, kept, detected[..cfar.kept].iter().map(|b| b.flat));
         self.detected = detected;
@@ -397,6 +394,17 @@ impl<'a> Pfa<'a> {
     /// the radar's own processor): `detections` are flat cube bin indices,
     /// at most `cfar.max_detections`, each `< R*E*A`.
     pub fn push_frame_with_detections(&mut self, cube: &[f32], pose: &Pose, detections: &[u32]) -> Result<FrameStats> {
+        self.push_frame_with_detections_on(cube, pose, detections, &Serial)
+    }
+
+    /// [`Pfa::push_frame_with_detections`] with the top-q pass on `exec`.
+    pub fn push_frame_with_detections_on(
+        &mut self,
+        cube: &[f32],
+        pose: &Pose,
+        detections: &[u32],
+        exec: &dyn Executor,
+    ) -> Result<FrameStats> {
         self.check_frame(cube, pose)?;
         let cap = self.detected.len();
         if detections.len() > cap {
@@ -411,7 +419,7 @@ impl<'a> Pfa<'a> {
                 limit: bins,
             });
         }
-        let kept = self.filter(cube)?;
+        let kept = self.filter(cube, exec)?;
         self.commit(pose, kept, detections.iter().copied());
         Ok(FrameStats { points: kept, detections_found: detections.len(), detections_kept: detections.len() })
     }
@@ -425,9 +433,9 @@ impl<'a> Pfa<'a> {
     }
 
     /// Top-q filter into `self.kept`; validates every power.
-    fn filter(&mut self, cube: &[f32]) -> Result<usize> {
+    fn filter(&mut self, cube: &[f32], exec: &dyn Executor) -> Result<usize> {
         let p = self.kept.len();
-        select::top_k_bins(cube, p, self.samples, self.candidates, self.kept, self.threads)
+        select::top_k_bins(cube, p, self.samples, self.candidates, self.kept, exec)
     }
 
     /// Stores `self.kept[..kept]` and the `detections` (flat bins, at most
@@ -467,6 +475,12 @@ impl<'a> Pfa<'a> {
 
     /// Accumulates the ring into the Stage I input (steps 2-7 of the spec).
     pub fn accumulate(&mut self) -> Result<StageInput<'_>> {
+        self.accumulate_on(&Serial)
+    }
+
+    /// [`Pfa::accumulate`] split into tasks of `exec` (at most 8 parts, and
+    /// only with enough ring points per part); the same bits for every executor.
+    pub fn accumulate_on(&mut self, exec: &dyn Executor) -> Result<StageInput<'_>> {
         let newest = *self.ring.back().ok_or(Error::NoFrames)?;
         let grid = self.cfg.grid;
         let fov = self.cfg.sensor.fov();
@@ -482,7 +496,7 @@ impl<'a> Pfa<'a> {
             let _ = frames.push(Frame { src: slot.region * p, len: slot.points, at: total, align });
             total += slot.points;
         }
-        let threads = self.threads.min(ACC_THREADS).min(total / MIN_POINTS_PER_THREAD).max(1);
+        let threads = exec.workers().min(ACC_THREADS).min(total / MIN_POINTS_PER_THREAD).max(1);
         let split = self.split;
         let nb = split.buckets + 1;
 
@@ -496,7 +510,7 @@ impl<'a> Pfa<'a> {
             let _ = items.push((t * per, staged, tmp, offsets));
         }
         let mut streamed = [Streamed::default(); ACC_THREADS];
-        fork_join(items, &mut streamed, |(lo, staged, tmp, offsets), out| {
+        run_each(exec, items, &mut streamed, |(lo, staged, tmp, offsets), out| {
             *out = align_and_scatter(&src, &split, lo, staged, tmp, offsets);
         });
         let used = total.div_ceil(per);
@@ -557,7 +571,7 @@ impl<'a> Pfa<'a> {
             }
             // Per thread: sums written, distinct voxels, first-pass rank histogram.
             let mut sums = [(0usize, 0usize, [0u32; TOP_BUCKETS]); ACC_THREADS];
-            fork_join(items, &mut sums, |(buckets, out, mut block), (count, distinct, top)| {
+            run_each(exec, items, &mut sums, |(buckets, out, mut block), (count, distinct, top)| {
                 for b in buckets {
                     let parts = (0..streams).map(|q| &tmp[bucket_start(q, b) as usize..offsets[q * nb + b] as usize]);
                     let (w, u) = select::sum_bucket(&split, b, parts, &mut block, min_rank, &mut out[*count..], top);
@@ -603,7 +617,7 @@ impl<'a> Pfa<'a> {
             let (keys, power) = (&mut *self.keys, &mut *self.power);
             let m = &mut m;
             let guess = &mut self.top_guess;
-            join2(threads > 1, detection_keys, || {
+            join(exec, threads > 1, detection_keys, || {
                 let value;
                 (*m, value) = top_m(candidates, ties, keys, power, &top);
                 // 80 % of the M-th largest sum (0 when fewer than M are positive).
@@ -626,7 +640,8 @@ impl<'a> Pfa<'a> {
         let (bits, rank) = (&mut *self.kept_bits, &mut *self.kept_rank);
         let mut hits = 0usize;
         let h = &mut hits;
-        join2(
+        join(
+            exec,
             threads > 1,
             || norm.run(keys, power, vi, ic),
             || {
@@ -648,15 +663,20 @@ impl<'a> Pfa<'a> {
     /// (oldest first, at most K) and accumulates. Same output as the
     /// incremental path; used by the tests and as the bench baseline.
     pub fn recompute(&mut self, cubes: &[&[f32]], poses: &[Pose]) -> Result<StageInput<'_>> {
+        self.recompute_on(cubes, poses, &Serial)
+    }
+
+    /// [`Pfa::recompute`] on `exec`.
+    pub fn recompute_on(&mut self, cubes: &[&[f32]], poses: &[Pose], exec: &dyn Executor) -> Result<StageInput<'_>> {
         if cubes.len() != poses.len() {
             return Err(Error::ShapeMismatch { what: "poses", expected: cubes.len(), got: poses.len() });
         }
         self.reset();
         let skip = cubes.len().saturating_sub(self.cfg.frames);
         for (cube, pose) in cubes.iter().zip(poses).skip(skip) {
-            self.push_frame(cube, pose)?;
+            self.push_frame_on(cube, pose, exec)?;
         }
-        self.accumulate()
+        self.accumulate_on(exec)
     }
 }
 
@@ -664,27 +684,6 @@ impl<'a> Pfa<'a> {
 /// identity transform reproduces them bit for bit).
 fn transform_to(newest: &Slot, slot: &Slot) -> Option<Transform> {
     (slot.region != newest.region).then(|| Pose::relative(&newest.pose, &slot.pose))
-}
-
-/// Runs `work` on every item with its result slot: item 0 on the calling
-/// thread, the others on helper threads when they are free in time (std;
-/// in order without). See `select::pool`.
-fn fork_join<I: Send, R: Send>(items: Vec<I, ACC_THREADS>, results: &mut [R], work: impl Fn(I, &mut R) + Sync) {
-    #[cfg(feature = "std")]
-    if items.len() > 1 {
-        let jobs: Vec<_, ACC_THREADS> =
-            items.into_iter().zip(results.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
-        select::pool::run(jobs.len(), |i| {
-            let job = jobs[i].lock().unwrap_or_else(|e| e.into_inner()).take();
-            if let Some((item, slot)) = job {
-                work(item, slot);
-            }
-        });
-        return;
-    }
-    for (item, slot) in items.into_iter().zip(results.iter_mut()) {
-        work(item, slot);
-    }
 }
 
 /// One ring frame in the concatenated ring order.
@@ -850,28 +849,6 @@ fn top_m(
         m += keep as usize;
     }
     (m, t.value)
-}
-
-/// Runs `a` on a helper thread (std, when `parallel` and a helper is free
-/// in time) while the caller runs `b`; in sequence otherwise.
-fn join2(parallel: bool, a: impl FnOnce() + Send, b: impl FnOnce() + Send) {
-    #[cfg(feature = "std")]
-    if parallel {
-        let (a, b) = (std::sync::Mutex::new(Some(a)), std::sync::Mutex::new(Some(b)));
-        select::pool::run(2, |i| {
-            if i == 0 {
-                if let Some(b) = b.lock().unwrap_or_else(|e| e.into_inner()).take() {
-                    b();
-                }
-            } else if let Some(a) = a.lock().unwrap_or_else(|e| e.into_inner()).take() {
-                a();
-            }
-        });
-        return;
-    }
-    let _ = parallel;
-    a();
-    b();
 }
 
 /// `(min, max)` of positive powers (`(f32::MAX, 0.0)` when empty); eight
@@ -1094,9 +1071,9 @@ mod tests {
         let cube = vec![0.0f32; cfg.sensor.bins()];
         with_pfa(&cfg, |pfa| {
             for threads in [1, 2] {
-                pfa.set_threads(threads);
-                pfa.push_frame_with_detections(&cube, &Pose::IDENTITY, &[3, 7]).unwrap();
-                let out = pfa.accumulate().unwrap();
+                let pool = crate::kernels::ThreadPool::new(threads).unwrap();
+                pfa.push_frame_with_detections_on(&cube, &Pose::IDENTITY, &[3, 7], &pool).unwrap();
+                let out = pfa.accumulate_on(&pool).unwrap();
                 assert!(out.voxel_index.is_empty() && out.intensity.is_empty() && out.rpc.is_empty());
                 assert_eq!((out.stats.voxels, out.stats.nonempty_voxels), (0, 0));
                 assert_eq!(out.stats.detections, out.stats.detections_dropped);
@@ -1171,13 +1148,13 @@ mod tests {
             let mut arena_b = Arena::new(&mut buf_b);
             let mut ring = Pfa::new(&cfg, &mut arena_a).unwrap();
             let mut fresh = Pfa::new(&cfg, &mut arena_b).unwrap();
-            fresh.set_threads(2);
+            let pool = crate::kernels::ThreadPool::new(2).unwrap();
             for (c, p) in cubes.iter().zip(&poses) {
                 ring.push_frame(c, p).unwrap();
             }
             let a = snapshot(&ring.accumulate().unwrap());
             let refs: StdVec<&[f32]> = cubes.iter().map(|c| c.as_slice()).collect();
-            let b = snapshot(&fresh.recompute(&refs, &poses).unwrap());
+            let b = snapshot(&fresh.recompute_on(&refs, &poses, &pool).unwrap());
             prop_assert!(!a.0.is_empty());
             prop_assert_eq!(a, b);
         }
@@ -1311,7 +1288,7 @@ mod tests {
             let mut buf = vec![0u8; plan.bytes_unaligned()];
             let mut arena = Arena::new(&mut buf);
             let mut pfa = Pfa::new(&cfg, &mut arena).unwrap();
-            pfa.set_threads(threads);
+            let pool = crate::kernels::ThreadPool::new(threads).unwrap();
             // Detections kept per pushed frame, to check what the ring stored.
             let mut kept_dets: StdVec<usize> = StdVec::new();
             for i in 0..frames {
@@ -1325,15 +1302,15 @@ mod tests {
                 let u = |v: u64| (v % 10_000) as f64 / 10_000.0;
                 let pose = yaw(u(next()) * 10.0 - 5.0, [i as f64 * 0.9 + u(next()), u(next()) - 0.5, u(next()) * 0.3]);
                 let fs = if cfar {
-                    pfa.push_frame(&cube, &pose).unwrap()
+                    pfa.push_frame_on(&cube, &pose, &pool).unwrap()
                 } else {
                     let dets: StdVec<u32> = (0..(next() % 300)).map(|_| (next() % n as u64) as u32).collect();
-                    pfa.push_frame_with_detections(&cube, &pose, &dets).unwrap()
+                    pfa.push_frame_with_detections_on(&cube, &pose, &dets, &pool).unwrap()
                 };
                 kept_dets.push(fs.detections_kept);
                 if i + 1 == frames || next() % 2 == 0 {
                     let (want, want_counts) = reference(&pfa);
-                    let out = pfa.accumulate().unwrap();
+                    let out = pfa.accumulate_on(&pool).unwrap();
                     let ring_dets: usize = kept_dets.iter().rev().take(k).sum();
                     prop_assert_eq!(out.stats.detections, ring_dets);
                     prop_assert_eq!(counts(&out.stats), want_counts);

@@ -24,9 +24,10 @@
 //! * [`radix_sort_by_key`]: stable LSD radix sort of [`Bin`]s by key.
 
 use crate::error::{check_non_negative, Result};
-use crate::kernels::kernels;
+use crate::kernels::parallel::run_each;
 pub use crate::kernels::prep::bucket::{count_buckets, count_buckets_split, KeySplit};
 pub use crate::kernels::prep::geometry::Bin;
+use crate::kernels::{kernels, Executor};
 
 /// Order-preserving integer image of a non-negative power (`-0.0` ranks as 0).
 #[inline]
@@ -173,8 +174,9 @@ impl TopKScratch {
 
 /// Top-k filter of a cube: writes the kept bins, in ascending flat index,
 /// to `out[..kept]` and returns `kept`. `samples` and `candidates` are scratch
-/// of the sizes given by [`TopKScratch::for_sizes`]; `threads` > 1 splits the
-/// streaming pass (std only) without changing the result. A NaN, infinite or
+/// of the sizes given by [`TopKScratch::for_sizes`]; an `exec` with several
+/// workers splits the
+/// streaming pass without changing the result. A NaN, infinite or
 /// negative power is an error naming its flat index.
 pub fn top_k_bins(
     cube: &[f32],
@@ -182,11 +184,11 @@ pub fn top_k_bins(
     samples: &mut [u32],
     candidates: &mut [Bin],
     out: &mut [Bin],
-    threads: usize,
+    exec: &dyn Executor,
 ) -> Result<usize> {
     let n = cube.len();
     let k = k.min(n).min(out.len());
-    if let Some(kept) = sampled_top_k(cube, k, samples, candidates, out, threads)? {
+    if let Some(kept) = sampled_top_k(cube, k, samples, candidates, out, exec)? {
         return Ok(kept);
     }
     check_non_negative("cube", cube)?;
@@ -209,7 +211,7 @@ fn sampled_top_k(
     samples: &mut [u32],
     candidates: &mut [Bin],
     out: &mut [Bin],
-    threads: usize,
+    exec: &dyn Executor,
 ) -> Result<Option<usize>> {
     let n = cube.len();
     let s = samples.len().min(n);
@@ -236,7 +238,7 @@ fn sampled_top_k(
     // Candidates as structure of arrays: flat indices, then power bits.
     let cap = candidates.len();
     let (flats, powers) = bytemuck::cast_slice_mut::<Bin, u32>(candidates).split_at_mut(cap);
-    let Some(count) = collect_at_least(cube, est, flats, powers, threads)? else {
+    let Some(count) = collect_at_least(cube, est, flats, powers, exec)? else {
         return Ok(None);
     };
     if count < k {
@@ -290,13 +292,12 @@ fn collect_at_least(
     est: u32,
     flats: &mut [u32],
     powers: &mut [u32],
-    threads: usize,
+    exec: &dyn Executor,
 ) -> Result<Option<usize>> {
-    #[cfg(feature = "std")]
-    if threads > 1 && cube.len() >= 65_536 {
-        return collect_parallel(cube, est, flats, powers, threads);
+    let parts = exec.workers();
+    if parts > 1 && cube.len() >= 65_536 {
+        return collect_parallel(cube, est, flats, powers, parts, exec);
     }
-    let _ = threads;
     let (count, bad) = (kernels().prep.collect_candidates)(cube, 0, est, flats, powers);
     if bad {
         check_non_negative("cube", cube)?;
@@ -304,244 +305,33 @@ fn collect_at_least(
     Ok(count)
 }
 
-/// A few persistent helper threads (std) for the parallel passes, with
-/// work-stealing joins: the caller posts jobs to idle helpers, runs its own
-/// share, then takes back every job no helper has started and runs it itself.
-/// So a loaded machine (no free core for a helper) never makes the caller
-/// wait for a thread to be scheduled, and no thread is spawned per frame.
-/// Results never depend on who ran a job.
-#[cfg(feature = "std")]
-pub(crate) mod pool {
-    use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
-    use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
-    use std::sync::{Condvar, Mutex, MutexGuard, OnceLock};
-
-    /// Helpers at most (threads - 1 of `set_threads`' limit).
-    const HELPERS: usize = 15;
-    /// Polls of a helper waiting for its next job (and of a caller waiting
-    /// for a helper) before it sleeps: a few microseconds, so a helper that
-    /// shares a core with its caller does not steal much of its time.
-    const SPIN: u32 = 200;
-
-    /// A job: `call(data, index)`; `data` points to the caller's closure.
-    #[derive(Clone, Copy)]
-    struct Job {
-        data: *const (),
-        call: unsafe fn(*const (), usize),
-        index: usize,
-    }
-
-    // SAFETY: a Job is only handed from `run` to one helper, and `run` does
-    // not return while that helper may still use it (see `run`); the closure
-    // behind `data` is `Sync`.
-    unsafe impl Send for Job {}
-
-    type Payload = Box<dyn std::any::Any + Send>;
-
-    enum State {
-        Idle,
-        Posted(Job),
-        Running,
-        Done(Option<Payload>),
-    }
-
-    const IDLE: u8 = 0;
-    const POSTED: u8 = 1;
-    const DONE: u8 = 2;
-
-    struct Helper {
-        /// Reserved by one caller at a time.
-        busy: AtomicBool,
-        /// The thread is running (spawned lazily; false if spawning failed).
-        alive: AtomicBool,
-        started: std::sync::Once,
-        state: Mutex<State>,
-        /// Lock-free hint of `state` for spinning.
-        flag: AtomicU8,
-        wake: Condvar,
-        done: Condvar,
-    }
-
-    fn lock(m: &Mutex<State>) -> MutexGuard<'_, State> {
-        // A job panicking cannot poison the state (it runs unlocked).
-        m.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    fn helpers() -> &'static [Helper; HELPERS] {
-        static POOL: OnceLock<[Helper; HELPERS]> = OnceLock::new();
-        POOL.get_or_init(|| {
-            core::array::from_fn(|_| Helper {
-                busy: AtomicBool::new(false),
-                alive: AtomicBool::new(false),
-                started: std::sync::Once::new(),
-                state: Mutex::new(State::Idle),
-                flag: AtomicU8::new(IDLE),
-                wake: Condvar::new(),
-                done: Condvar::new(),
-            })
-        })
-    }
-
-    fn helper_loop(h: &'static Helper) {
-        loop {
-            let mut spins = 0;
-            while h.flag.load(Ordering::Acquire) != POSTED && spins < SPIN {
-                std::hint::spin_loop();
-                spins += 1;
-            }
-            let job = {
-                let mut st = lock(&h.state);
-                loop {
-                    if let State::Posted(job) = *st {
-                        *st = State::Running;
-                        h.flag.store(IDLE, Ordering::Release);
-                        break job;
-                    }
-                    st = h.wake.wait(st).unwrap_or_else(|e| e.into_inner());
-                }
-            };
-            // SAFETY: `run` keeps the closure alive until this job is Done.
-            let result = catch_unwind(AssertUnwindSafe(|| unsafe { (job.call)(job.data, job.index) }));
-            *lock(&h.state) = State::Done(result.err());
-            h.flag.store(DONE, Ordering::Release);
-            h.done.notify_one();
-        }
-    }
-
-    /// A free helper, reserved (its thread started on first use).
-    fn reserve() -> Option<&'static Helper> {
-        for h in helpers().iter() {
-            if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
-                spawn_once(h);
-                if h.alive.load(Ordering::Acquire) {
-                    return Some(h);
-                }
-                h.busy.store(false, Ordering::Release);
-                return None;
-            }
-        }
-        None
-    }
-
-    /// Starts the threads of the first `count` helpers now (at most
-    /// [`HELPERS`]), so that the first parallel pass does not spawn (and
-    /// allocate) on the caller's hot path. Helpers still start on first use
-    /// when several callers need more at once.
-    pub(crate) fn start(count: usize) {
-        for h in helpers().iter().take(count) {
-            spawn_once(h);
-        }
-    }
-
-    /// Starts `h`'s thread unless it was started (or failed to start) before.
-    fn spawn_once(h: &'static Helper) {
-        h.started.call_once(|| {
-            let spawned = std::thread::Builder::new().name("semradiff-pfa".into()).spawn(move || helper_loop(h));
-            h.alive.store(spawned.is_ok(), Ordering::Release);
-        });
-    }
-
-    unsafe fn call<F: Fn(usize) + Sync>(data: *const (), index: usize) {
-        // SAFETY: `data` is the `&F` that `run` posted and keeps alive.
-        let f = unsafe { &*data.cast::<F>() };
-        f(index);
-    }
-
-    /// Runs `f(0)`, ..., `f(n - 1)`: 0 on the caller, the others on helpers
-    /// when they pick them up in time, else on the caller too. Returns when
-    /// all are done; a panic in any of them is resumed here.
-    pub(crate) fn run<F: Fn(usize) + Sync>(n: usize, f: F) {
-        let mut posted: heapless::Vec<(usize, &'static Helper), HELPERS> = heapless::Vec::new();
-        let mut inline: heapless::Vec<usize, HELPERS> = heapless::Vec::new();
-        for index in 1..n.min(HELPERS + 1) {
-            match reserve() {
-                Some(h) => {
-                    let job = Job { data: (&f as *const F).cast(), call: call::<F>, index };
-                    *lock(&h.state) = State::Posted(job);
-                    h.flag.store(POSTED, Ordering::Release);
-                    h.wake.notify_one();
-                    // Capacity HELPERS >= n - 1.
-                    let _ = posted.push((index, h));
-                }
-                None => {
-                    let _ = inline.push(index);
-                }
-            }
-        }
-        let mut panic: Option<Payload> = None;
-        let guarded = |index: usize| catch_unwind(AssertUnwindSafe(|| f(index))).err();
-        for index in core::iter::once(0).chain(inline.iter().copied()) {
-            if let Some(p) = guarded(index) {
-                panic.get_or_insert(p);
-            }
-        }
-        for &(index, h) in &posted {
-            let mut st = lock(&h.state);
-            if matches!(*st, State::Posted(_)) {
-                // Not started: take it back and run it here.
-                *st = State::Idle;
-                h.flag.store(IDLE, Ordering::Release);
-                drop(st);
-                if let Some(p) = guarded(index) {
-                    panic.get_or_insert(p);
-                }
-            } else {
-                drop(st);
-                let mut spins = 0;
-                while h.flag.load(Ordering::Acquire) != DONE && spins < SPIN {
-                    std::hint::spin_loop();
-                    spins += 1;
-                }
-                let mut st = lock(&h.state);
-                while !matches!(*st, State::Done(_)) {
-                    st = h.done.wait(st).unwrap_or_else(|e| e.into_inner());
-                }
-                if let State::Done(Some(p)) = core::mem::replace(&mut *st, State::Idle) {
-                    panic.get_or_insert(p);
-                }
-                h.flag.store(IDLE, Ordering::Release);
-            }
-            h.busy.store(false, Ordering::Release);
-        }
-        for index in HELPERS + 1..n {
-            if let Some(p) = guarded(index) {
-                panic.get_or_insert(p);
-            }
-        }
-        if let Some(p) = panic {
-            resume_unwind(p);
-        }
-    }
-}
-
-#[cfg(feature = "std")]
+/// [`collect_at_least`] over `parts` (2..=16) chunks of the cube, one task
+/// each on `exec`, each collecting into its own share of `flats` / `powers`;
+/// the shares are then compacted in chunk order (the same list as one pass).
 fn collect_parallel(
     cube: &[f32],
     est: u32,
     flats: &mut [u32],
     powers: &mut [u32],
-    threads: usize,
+    parts: usize,
+    exec: &dyn Executor,
 ) -> Result<Option<usize>> {
-    let threads = threads.min(16);
-    let chunk_len = cube.len().div_ceil(threads);
-    let cap = flats.len().min(powers.len()) / threads;
+    let parts = parts.clamp(1, 16);
+    let chunk_len = cube.len().div_ceil(parts);
+    let cap = flats.len().min(powers.len()) / parts;
     let mut results = [(Some(0usize), false); 16];
     {
-        let parts = cube.chunks(chunk_len).zip(flats.chunks_mut(cap).zip(powers.chunks_mut(cap)));
-        let jobs: heapless::Vec<_, 16> =
-            parts.zip(results.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
-        pool::run(jobs.len(), |t| {
-            let job = jobs[t].lock().unwrap_or_else(|e| e.into_inner()).take();
-            if let Some(((chunk, (f, p)), slot)) = job {
-                *slot = (kernels().prep.collect_candidates)(chunk, t * chunk_len, est, f, p);
-            }
+        let chunks = cube.chunks(chunk_len).zip(flats.chunks_mut(cap).zip(powers.chunks_mut(cap)));
+        let items: heapless::Vec<_, 16> = chunks.enumerate().collect();
+        run_each(exec, items, &mut results, |(t, (chunk, (f, p))), slot| {
+            *slot = (kernels().prep.collect_candidates)(chunk, t * chunk_len, est, f, p);
         });
     }
     let used = cube.len().div_ceil(chunk_len);
     if results[..used].iter().any(|r| r.1) {
         check_non_negative("cube", cube)?;
     }
-    // Compact the per-thread segments into one list, in chunk order.
+    // Compact the per-task segments into one list, in chunk order.
     let mut total = 0usize;
     for (t, r) in results[..used].iter().enumerate() {
         let Some(c) = r.0 else { return Ok(None) };
@@ -718,7 +508,9 @@ mod tests {
         let mut samples = vec![0u32; s.samples];
         let mut cand = vec![Bin::default(); s.candidates];
         let mut out = vec![Bin::default(); k];
-        let kept = top_k_bins(cube, k, &mut samples, &mut cand, &mut out, threads).unwrap();
+        let kept =
+            top_k_bins(cube, k, &mut samples, &mut cand, &mut out, &crate::kernels::ThreadPool::new(threads).unwrap())
+                .unwrap();
         out.truncate(kept);
         out
     }
@@ -741,12 +533,13 @@ mod tests {
         let (mut a, mut b, mut c) =
             (vec![0; s.samples], vec![Bin::default(); s.candidates], vec![Bin::default(); 2000]);
         for threads in [1, 2] {
-            let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, threads).unwrap_err();
+            let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, &crate::kernels::ThreadPool::new(threads).unwrap())
+                .unwrap_err();
             assert!(matches!(e, crate::Error::BadValue { index: 77_777, .. }), "{e:?}");
         }
         cube[77_777] = -1.0;
         cube[5] = f32::INFINITY;
-        let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, 1).unwrap_err();
+        let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, &crate::kernels::Serial).unwrap_err();
         assert!(matches!(e, crate::Error::BadValue { index: 5, kind: crate::error::BadValue::Infinite, .. }));
     }
 
@@ -993,7 +786,8 @@ mod tests {
         let (mut a, mut b, mut c) =
             (vec![0; s.samples], vec![Bin::default(); s.candidates], vec![Bin::default(); 3000]);
         for threads in [1, 2, 3] {
-            let e = top_k_bins(&cube, 3000, &mut a, &mut b, &mut c, threads).unwrap_err();
+            let e = top_k_bins(&cube, 3000, &mut a, &mut b, &mut c, &crate::kernels::ThreadPool::new(threads).unwrap())
+                .unwrap_err();
             assert!(matches!(e, crate::Error::BadValue { index, .. } if index == last), "{e:?}");
         }
     }

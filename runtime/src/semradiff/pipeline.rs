@@ -86,17 +86,22 @@ impl<'a> Pipeline<'a> {
                 reason: "a pipeline needs room for M = voxels_kept() voxels",
             });
         }
-        let mut pfa = Pfa::new(&cfg.preprocess, arena)?;
-        pfa.set_threads(limits.threads);
+        let pfa = Pfa::new(&cfg.preprocess, arena)?;
         let model = Model::new(cfg, limits, src, arena)?;
         Ok(Pipeline { pfa, model })
     }
 
     /// Filters a new radar cube (`R x E x A` linear powers) taken at `pose`
     /// (world_from_radar) into the ring and runs CFAR on it. The cube is only
-    /// borrowed; on error the ring is unchanged.
+    /// borrowed; on error the ring is unchanged. Runs on the calling thread.
     pub fn push_frame(&mut self, cube: &[f32], pose: &Pose) -> Result<FrameStats> {
         self.pfa.push_frame(cube, pose)
+    }
+
+    /// [`Pipeline::push_frame`] with the top-q pass and the CFAR split into
+    /// tasks of `exec` (the same results; no other thread is used).
+    pub fn push_frame_on(&mut self, cube: &[f32], pose: &Pose, exec: &dyn Executor) -> Result<FrameStats> {
+        self.pfa.push_frame_on(cube, pose, exec)
     }
 
     /// Forgets every frame (e.g. after a gap in the stream).
@@ -114,7 +119,7 @@ impl<'a> Pipeline<'a> {
     pub fn infer(&mut self, opts: &InferOptions<'_>, exec: &dyn Executor) -> Result<PipelineStats> {
         let tick = || opts.clock.map_or(0, |c| c());
         let t0 = tick();
-        let input = self.pfa.accumulate()?;
+        let input = self.pfa.accumulate_on(exec)?;
         let preprocess_ticks = tick().wrapping_sub(t0);
         let preprocess = input.stats.clone();
         let model = self.model.infer(input.voxel_index, input.intensity, input.rpc, opts, exec)?;

@@ -89,7 +89,7 @@ fn run(arena: &mut Arena<'_>, out: &mut [i8]) -> Result<usize> {
     if plan.bytes() != arena.high_water() {
         return Ok(ERR_RUNTIME);
     }
-    let kept = top_k_bins(&CUBE[..bins], k, samples, candidates, kept_bins, 1)?;
+    let kept = top_k_bins(&CUBE[..bins], k, samples, candidates, kept_bins, &semradiff_runtime::kernels::Serial)?;
     let kept_bins = &kept_bins[..kept];
 
     // Every kept bin's centre lies inside the field of view (libm trigonometry).

@@ -35,6 +35,7 @@ use crate::io::ply::{Column, PlyFormat, PlyWriter};
 use crate::io::sensor_json::{self, PreprocessConfigJson};
 use crate::io::tum;
 use anyhow::{anyhow, bail, Context, Result};
+use semradiff_runtime::kernels::ThreadPool;
 use semradiff_runtime::radar::pfa::{FrameStats, Pfa, StageInput};
 use semradiff_runtime::radar::{CartesianGrid, PreprocessConfig};
 use semradiff_runtime::{Arena, Error as RuntimeError};
@@ -142,7 +143,7 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
     let mut buffer = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buffer);
     let mut pfa = Pfa::new(&cfg, &mut arena).context("setting up the pre-processing")?;
-    pfa.set_threads(threads);
+    let pool = ThreadPool::new(threads).context("starting the worker threads")?;
     let format = match args.ply {
         PlyEncoding::Binary => PlyFormat::BinaryLittleEndian,
         PlyEncoding::Ascii => PlyFormat::Ascii,
@@ -151,8 +152,9 @@ pub fn run(args: &PreprocessArgs) -> Result<()> {
     for (i, (c, (timestamp, pose))) in cubes.iter().zip(&poses).enumerate() {
         let cube = c.load().with_context(|| format!("frame {i}"))?;
         check_shape(&cube.shape, want).with_context(|| frame_at(i, c))?;
-        let frame = pfa.push_frame(&cube.data, pose).map_err(|e| explain(e, &cfg)).with_context(|| frame_at(i, c))?;
-        let input = pfa.accumulate().with_context(|| frame_at(i, c))?;
+        let frame =
+            pfa.push_frame_on(&cube.data, pose, &pool).map_err(|e| explain(e, &cfg)).with_context(|| frame_at(i, c))?;
+        let input = pfa.accumulate_on(&pool).with_context(|| frame_at(i, c))?;
         write_frame(&staging.path, i, &cfg.grid, &input, format).with_context(|| frame_at(i, c))?;
         let record = record(i, c, *timestamp, &frame, &input);
         println!(

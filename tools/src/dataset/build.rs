@@ -28,6 +28,7 @@ use crate::io::out_dir::{OutDir, Staging};
 use crate::io::sensor_json::PreprocessConfigJson;
 use anyhow::{bail, ensure, Context, Result};
 use safetensors::tensor::{Dtype, TensorView};
+use semradiff_runtime::kernels::ThreadPool;
 use semradiff_runtime::radar::pfa::Pfa;
 use semradiff_runtime::radar::sensor::CartesianGrid;
 use semradiff_runtime::radar::PreprocessConfig;
@@ -289,7 +290,7 @@ pub fn build_into(
     let mut buffer = crate::io::arena_buffer(plan.bytes_unaligned())?;
     let mut arena = Arena::new(&mut buffer);
     let mut pfa = Pfa::new(&cfg, &mut arena).context("setting up the pre-processing")?;
-    pfa.set_threads(threads.max(1));
+    let pool = ThreadPool::new(threads.max(1)).context("starting the worker threads")?;
     let mut summary = Summary {
         format: FORMAT,
         version: VERSION,
@@ -309,8 +310,8 @@ pub fn build_into(
     for i in 0..seq.len() {
         let frame = seq.frame_checked(i, true)?;
         let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
-        pfa.push_frame(&frame.cube, pose).with_context(|| format!("frame {i}"))?;
-        let input = pfa.accumulate().with_context(|| format!("frame {i}"))?;
+        pfa.push_frame_on(&frame.cube, pose, &pool).with_context(|| format!("frame {i}"))?;
+        let input = pfa.accumulate_on(&pool).with_context(|| format!("frame {i}"))?;
         let (vol, in_grid) = label_volume(&grid, &frame.lidar_xyz, &frame.lidar_label);
         let t = targets(&grid, input.voxel_index, &vol, params);
         let sample = Sample {

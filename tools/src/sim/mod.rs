@@ -27,6 +27,7 @@ pub mod scene;
 pub mod trajectory;
 
 use anyhow::{bail, Context, Result};
+use semradiff_runtime::kernels::ThreadPool;
 use semradiff_runtime::radar::cfar::Cfar;
 use semradiff_runtime::radar::select::Bin;
 use semradiff_runtime::radar::{Pose, PreprocessConfig};
@@ -159,7 +160,8 @@ pub fn run_cfar(cfg: &PreprocessConfig, cube: &[f32], threads: usize) -> Result<
     let mut arena = Arena::new(&mut buffer);
     let mut cfar = Cfar::new(cfg, &mut arena).map_err(|e| anyhow::anyhow!("CFAR setup: {e}"))?;
     let mut out = vec![Bin::default(); cfg.cfar.max_detections];
-    let stats = cfar.detect(cube, &mut out, threads.max(1)).map_err(|e| anyhow::anyhow!("CFAR: {e}"))?;
+    let pool = ThreadPool::new(threads.max(1)).context("starting the CFAR threads")?;
+    let stats = cfar.detect(cube, &mut out, &pool).map_err(|e| anyhow::anyhow!("CFAR: {e}"))?;
     out.truncate(stats.kept);
     Ok((out, stats.detections))
 }
