@@ -30,6 +30,7 @@
 //! are split in groups of 64 between its tasks; every cell's arithmetic is the
 //! same as with one thread, so results are bit-identical.
 
+use super::carve::{Carve, Planner};
 use super::config::{CrossRangeCfar, PreprocessConfig};
 use super::select::{rank, Bin, Threshold};
 use crate::arena::{Arena, Plan};
@@ -91,29 +92,33 @@ fn table_len(train: usize, len: usize) -> usize {
 
 impl<'a> Cfar<'a> {
     /// Exact arena bytes [`Cfar::new`] carves: E*A f64 sums, R * ceil(E*A / 64)
-    /// u64 mask words and two small f64 threshold tables.
+    /// u64 mask words and two small f64 threshold tables ([`Cfar::carve`]
+    /// counted, not carved).
     pub fn plan(cfg: &PreprocessConfig) -> Plan {
-        let [r, e, a] = cfg.sensor.shape();
-        let c = &cfg.cfar;
-        let mut plan = Plan::new();
-        plan.add::<f64>(e.saturating_mul(a))
-            .add::<u64>(e.saturating_mul(a).div_ceil(64).saturating_mul(r))
-            .add::<f64>(table_len(c.train, r))
-            .add::<f64>(c.cross_range.map_or(0, |x| table_len(x.train, a)));
-        plan
+        let mut planner = Planner::default();
+        // The planner never fails (it only adds sizes, saturating).
+        let _ = Self::carve(cfg, &mut planner);
+        planner.0
     }
 
     /// Validates `cfg` and carves the scratch ([`Cfar::plan`] bytes) from `arena`.
     pub fn new(cfg: &PreprocessConfig, arena: &mut Arena<'a>) -> Result<Self> {
         cfg.validate()?;
+        Self::carve(cfg, arena)
+    }
+
+    /// The one list of CFAR's buffers (planned by [`Cfar::plan`], carved by
+    /// [`Cfar::new`]); fills the threshold tables it carves.
+    pub(crate) fn carve(cfg: &PreprocessConfig, from: &mut impl Carve<'a>) -> Result<Self> {
         let shape = cfg.sensor.shape();
         let [r, e, a] = shape;
         let c = &cfg.cfar;
-        let sums = arena.alloc::<f64>("cfar.sums", e * a)?;
-        let mask = arena.alloc::<u64>("cfar.mask", (e * a).div_ceil(64) * r)?;
-        let scale = table(arena.alloc("cfar.range_alpha", table_len(c.train, r))?, c.pfa);
+        let cells = e.saturating_mul(a);
+        let sums = from.take::<f64>("cfar.sums", cells)?;
+        let mask = from.take::<u64>("cfar.mask", cells.div_ceil(64).saturating_mul(r))?;
+        let scale = table(from.take("cfar.range_alpha", table_len(c.train, r))?, c.pfa);
         let cross_len = c.cross_range.map_or(0, |x| table_len(x.train, a));
-        let cross_scale = table(arena.alloc("cfar.cross_alpha", cross_len)?, c.pfa);
+        let cross_scale = table(from.take("cfar.cross_alpha", cross_len)?, c.pfa);
         let cross = c.cross_range.map(|CrossRangeCfar { guard, train }| (guard, train, cross_scale));
         let pass = Pass { shape, guard: c.guard, train: c.train, scale, cross };
         Ok(Cfar { pass, max_detections: c.max_detections, sums, mask })

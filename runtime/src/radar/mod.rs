@@ -1,5 +1,6 @@
 //! Radar pre-processing: sensor geometry, poses, top-q selection, CFAR,
 
+mod carve;
 pub mod cfar;
 pub mod config;
 #[cfg(feature = "fft")]

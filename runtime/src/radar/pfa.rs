@@ -50,6 +50,7 @@
 //!   runs them); no thread is created here. The plain methods run on the
 //!   calling thread ([`Serial`]).
 
+use super::carve::{Carve, Planner};
 use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
 use super::pose::{Pose, Transform};
@@ -163,7 +164,7 @@ impl Tables<'_> {
     }
 }
 
-/// Sizes derived from a configuration (shared by [`Pfa::plan`] and [`Pfa::new`]).
+/// Sizes derived from a configuration (for [`Pfa::carve`]).
 struct Layout {
     k: usize,
     p: usize,
@@ -245,64 +246,19 @@ pub struct Pfa<'a> {
 }
 
 impl<'a> Pfa<'a> {
-    /// Exact arena bytes [`Pfa::new`] carves for `cfg` (validates it first).
+    /// Exact arena bytes [`Pfa::new`] carves for `cfg` (validates it first):
+    /// [`Pfa::carve`] counted, not carved.
     pub fn plan(cfg: &PreprocessConfig) -> Result<Plan> {
-        let s = &cfg.sensor;
-        let l = Layout::of(cfg)?;
-        let (k, p, d, m) = (l.k, l.p, l.d, l.m);
-        let streams = ACC_THREADS * LANES;
-        let mut plan = Plan::new();
-        plan.add::<f32>(s.range.bins * s.elevation.bins)
-            .add::<f32>(s.range.bins * s.elevation.bins)
-            .add::<f32>(s.azimuth.bins)
-            .add::<f32>(s.azimuth.bins)
-            .add::<f32>(k * p)
-            .add::<f32>(k * p)
-            .add::<f32>(k * p)
-            .add::<f32>(k * p)
-            .add::<f32>(k * d)
-            .add::<f32>(k * d)
-            .add::<f32>(k * d)
-            .add::<u32>(k * d)
-            .add::<u32>(l.scratch.samples)
-            .add::<Bin>(l.scratch.candidates)
-            .add::<Bin>(p)
-            .add::<Bin>(d)
-            .add_plan(Cfar::plan(cfg))
-            .add::<Bin>(k * p)
-            .add::<Bin>(k * p)
-            .add::<u32>(streams * (l.split.buckets + 1))
-            .add::<f32>(ACC_THREADS * l.split.block())
-            .add::<u64>(ACC_THREADS * l.split.mark_words())
-            .add::<u64>(ACC_THREADS * l.split.summary_words())
-            .add::<u64>(l.bitmap_words)
-            .add::<u32>(l.bitmap_words)
-            .add::<u32>(m)
-            .add::<[u32; 3]>(m)
-            .add::<f32>(m)
-            .add::<f32>(m)
-            .add::<f32>(m + 1);
-        Ok(plan)
+        let mut planner = Planner::default();
+        Self::carve(cfg, &mut planner)?;
+        Ok(planner.0)
     }
 
     /// Carves every buffer from `arena` (see [`Pfa::plan`]) and fills the tables.
     pub fn new(cfg: &PreprocessConfig, arena: &mut Arena<'a>) -> Result<Self> {
+        let mut pfa = Self::carve(cfg, arena)?;
         let s = &cfg.sensor;
-        let l = Layout::of(cfg)?;
-        let (k, p, d, m) = (l.k, l.p, l.d, l.m);
-        let streams = ACC_THREADS * LANES;
-        let g = &cfg.grid;
-        // Bin and voxel counts fit u32 (checked by `validate`).
-        let rows = s.range.bins * s.elevation.bins;
-        let tables = Tables {
-            r_cos_el: arena.alloc("pfa.range_elevation_table", rows)?,
-            r_sin_el: arena.alloc("pfa.range_elevation_table", rows)?,
-            cos_az: arena.alloc("pfa.azimuth_table", s.azimuth.bins)?,
-            sin_az: arena.alloc("pfa.azimuth_table", s.azimuth.bins)?,
-            div_a: DivU32::new(s.azimuth.bins as u32),
-            div_z: DivU32::new(g.dims[2] as u32),
-            div_y: DivU32::new(g.dims[1] as u32),
-        };
+        let tables = &mut pfa.tables;
         for e in 0..s.elevation.bins {
             let el = s.elevation.centre_rad(e);
             let (cos_el, sin_el) = (math::f64::cos(el) as f32, math::f64::sin(el) as f32);
@@ -317,43 +273,64 @@ impl<'a> Pfa<'a> {
             tables.cos_az[a] = math::f64::cos(az) as f32;
             tables.sin_az[a] = math::f64::sin(az) as f32;
         }
-        let pfa = Pfa {
-            cfg: *cfg,
-            tables,
-            ring: Deque::new(),
-            xs: arena.alloc("pfa.ring_points", k * p)?,
-            ys: arena.alloc("pfa.ring_points", k * p)?,
-            zs: arena.alloc("pfa.ring_points", k * p)?,
-            ps: arena.alloc("pfa.ring_points", k * p)?,
-            det_x: arena.alloc("pfa.ring_detections", k * d)?,
-            det_y: arena.alloc("pfa.ring_detections", k * d)?,
-            det_z: arena.alloc("pfa.ring_detections", k * d)?,
-            det_keys: arena.alloc("pfa.detection_keys", k * d)?,
-            samples: arena.alloc("pfa.filter_samples", l.scratch.samples)?,
-            candidates: arena.alloc("pfa.filter_candidates", l.scratch.candidates)?,
-            kept: arena.alloc("pfa.filter_kept", p)?,
-            detected: arena.alloc("pfa.cfar_detections", d)?,
-            cfar: Cfar::new(cfg, arena)?,
-            pairs: arena.alloc("pfa.voxel_pairs", k * p)?,
-            tmp: arena.alloc("pfa.sort_scratch", k * p)?,
-            split: l.split,
-            offsets: arena.alloc("pfa.bucket_offsets", streams * (l.split.buckets + 1))?,
-            top_guess: 0,
-            dense: arena.alloc("pfa.dense_sums", ACC_THREADS * l.split.block())?,
-            marks: arena.alloc("pfa.dense_marks", ACC_THREADS * l.split.mark_words())?,
-            summary: arena.alloc("pfa.dense_marks", ACC_THREADS * l.split.summary_words())?,
-            kept_bits: arena.alloc("pfa.voxel_lookup", l.bitmap_words)?,
-            kept_rank: arena.alloc("pfa.voxel_lookup", l.bitmap_words)?,
-            keys: arena.alloc("pfa.voxel_keys", m)?,
-            voxel_index: arena.alloc("pfa.voxel_index", m)?,
-            power: arena.alloc("pfa.power", m)?,
-            intensity: arena.alloc("pfa.intensity", m)?,
-            // One spare slot: the target of detections that miss (see `mark_detections`).
-            rpc: arena.alloc("pfa.rpc", m + 1)?,
-        };
         // Dense blocks start (and are always left) at -0.0: see `select::sum_bucket`.
         pfa.dense.fill(-0.0);
         Ok(pfa)
+    }
+
+    /// The one list of the accumulator's buffers, in carve order (validates
+    /// `cfg`): [`Pfa::plan`] runs it on a planner, [`Pfa::new`] on the arena.
+    fn carve(cfg: &PreprocessConfig, from: &mut impl Carve<'a>) -> Result<Self> {
+        let s = &cfg.sensor;
+        let l = Layout::of(cfg)?;
+        let (k, p, d, m) = (l.k, l.p, l.d, l.m);
+        let streams = ACC_THREADS * LANES;
+        let g = &cfg.grid;
+        // Bin and voxel counts fit u32 (checked by `validate`).
+        let rows = s.range.bins * s.elevation.bins;
+        let tables = Tables {
+            r_cos_el: from.take("pfa.range_elevation_table", rows)?,
+            r_sin_el: from.take("pfa.range_elevation_table", rows)?,
+            cos_az: from.take("pfa.azimuth_table", s.azimuth.bins)?,
+            sin_az: from.take("pfa.azimuth_table", s.azimuth.bins)?,
+            div_a: DivU32::new(s.azimuth.bins as u32),
+            div_z: DivU32::new(g.dims[2] as u32),
+            div_y: DivU32::new(g.dims[1] as u32),
+        };
+        Ok(Pfa {
+            cfg: *cfg,
+            tables,
+            ring: Deque::new(),
+            xs: from.take("pfa.ring_points", k * p)?,
+            ys: from.take("pfa.ring_points", k * p)?,
+            zs: from.take("pfa.ring_points", k * p)?,
+            ps: from.take("pfa.ring_points", k * p)?,
+            det_x: from.take("pfa.ring_detections", k * d)?,
+            det_y: from.take("pfa.ring_detections", k * d)?,
+            det_z: from.take("pfa.ring_detections", k * d)?,
+            det_keys: from.take("pfa.detection_keys", k * d)?,
+            samples: from.take("pfa.filter_samples", l.scratch.samples)?,
+            candidates: from.take("pfa.filter_candidates", l.scratch.candidates)?,
+            kept: from.take("pfa.filter_kept", p)?,
+            detected: from.take("pfa.cfar_detections", d)?,
+            cfar: Cfar::carve(cfg, from)?,
+            pairs: from.take("pfa.voxel_pairs", k * p)?,
+            tmp: from.take("pfa.sort_scratch", k * p)?,
+            split: l.split,
+            offsets: from.take("pfa.bucket_offsets", streams * (l.split.buckets + 1))?,
+            top_guess: 0,
+            dense: from.take("pfa.dense_sums", ACC_THREADS * l.split.block())?,
+            marks: from.take("pfa.dense_marks", ACC_THREADS * l.split.mark_words())?,
+            summary: from.take("pfa.dense_marks", ACC_THREADS * l.split.summary_words())?,
+            kept_bits: from.take("pfa.voxel_lookup", l.bitmap_words)?,
+            kept_rank: from.take("pfa.voxel_lookup", l.bitmap_words)?,
+            keys: from.take("pfa.voxel_keys", m)?,
+            voxel_index: from.take("pfa.voxel_index", m)?,
+            power: from.take("pfa.power", m)?,
+            intensity: from.take("pfa.intensity", m)?,
+            // One spare slot: the target of detections that miss (see `mark_detections`).
+            rpc: from.take("pfa.rpc", m + 1)?,
+        })
     }
 
     /// The configuration this accumulator was built for.
@@ -1099,6 +1076,31 @@ mod tests {
             assert!(matches!(e, Error::OutOfRange { what: "detections", index: 0, .. }));
             assert_eq!(pfa.frames(), 0);
         });
+    }
+
+    /// The planner and the carver walk the same list: the planned bytes are
+    /// the arena's high water (and the CFAR's part is `Cfar::plan`) on
+    /// presets, a cross-range CFAR, one frame and an odd grid.
+    #[test]
+    fn planned_bytes_are_the_carved_bytes() {
+        use crate::radar::config::CrossRangeCfar;
+        let mut cross = PreprocessConfig::tiny();
+        cross.cfar.cross_range = Some(CrossRangeCfar { guard: 1, train: 3 });
+        let mut one = PreprocessConfig::tiny();
+        one.frames = 1;
+        one.grid.dims = [7, 5, 3];
+        for cfg in [PreprocessConfig::tiny(), PreprocessConfig::paper(), cross, one, small()] {
+            let plan = Pfa::plan(&cfg).unwrap();
+            let mut buf = vec![0u8; plan.bytes_unaligned()];
+            let mut arena = Arena::new(&mut buf);
+            Pfa::new(&cfg, &mut arena).unwrap();
+            assert_eq!(arena.high_water(), plan.bytes(), "{cfg:?}");
+            let cfar = Cfar::plan(&cfg);
+            let mut buf = vec![0u8; cfar.bytes_unaligned()];
+            let mut arena = Arena::new(&mut buf);
+            Cfar::new(&cfg, &mut arena).unwrap();
+            assert_eq!(arena.high_water(), cfar.bytes(), "{cfg:?}");
+        }
     }
 
     #[test]
