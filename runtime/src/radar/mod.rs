@@ -1,9 +1,11 @@
 //! Radar pre-processing: sensor geometry, poses, top-q selection, CFAR,
 
+mod carve;
 pub mod cfar;
 pub mod config;
 #[cfg(feature = "fft")]
 pub mod fft;
+mod key_sum;
 pub mod pfa;
 pub mod pose;
 pub mod select;

@@ -11,9 +11,10 @@
 //!   estimate misses, the exact radix select runs on the whole cube. Either
 //!   way the kept set is exact: the k largest powers, ties broken by lower
 //!   flat index, zero-power bins never kept, output in ascending flat index.
-//!   The streaming pass (the one read of the cold cube) compares 32 bins at a
-//!   time as integers and, with AVX2, left-packs the candidates with a table
-//!   permutation without any data-dependent branch, prefetching ahead.
+//!   The streaming pass (the one read of the cold cube) is the kernel table's
+//!   `prep.collect_candidates` (AVX2: 32 bins at a time compared as integers,
+//!   left-packed with a table permutation and prefetched ahead; NEON: 16 at a
+//!   time; the portable kernel's candidates on every path).
 //! * [`KeySplit`], [`scatter_by_bucket`], [`sum_bucket`]: stable summation of
 //!   powers by key without a full sort. Keys are scattered (stably) into
 //!   buckets of their high bits; each bucket is then summed in a dense block
@@ -22,7 +23,12 @@
 //!   run-length sums in sorted order (the contract of the accumulation).
 //! * [`radix_sort_by_key`]: stable LSD radix sort of [`Bin`]s by key.
 
+pub use super::key_sum::{exclusive_offsets, radix_sort_by_key, scatter_by_bucket, sum_bucket, DenseBlock};
 use crate::error::{check_non_negative, Result};
+use crate::kernels::parallel::run_each;
+pub use crate::kernels::prep::bucket::{count_buckets, count_buckets_split, KeySplit};
+pub use crate::kernels::prep::geometry::Bin;
+use crate::kernels::{kernels, Executor};
 
 /// Order-preserving integer image of a non-negative power (`-0.0` ranks as 0).
 #[inline]
@@ -36,7 +42,7 @@ pub fn rank(power: f32) -> u32 {
 }
 
 /// Ranks at or above this are NaN, infinite or negative.
-const BAD_RANK: u32 = 0x7f80_0000;
+const BAD_RANK: u32 = crate::kernels::prep::portable::BAD_BITS;
 
 /// The first radix-select pass buckets ranks by `rank >> TOP_SHIFT`.
 pub const TOP_SHIFT: u32 = 21;
@@ -151,16 +157,6 @@ fn walk_down(hist: &[u32], need: &mut usize, above: &mut usize) -> u32 {
     digit as u32
 }
 
-/// A kept cube bin: flat index and power.
-#[derive(Clone, Copy, Debug, Default, PartialEq, bytemuck::Pod, bytemuck::Zeroable)]
-#[repr(C)]
-pub struct Bin {
-    /// Flat cube index `(r E + e) A + a`.
-    pub flat: u32,
-    /// Linear power.
-    pub power: f32,
-}
-
 /// Scratch sizes for [`top_k_bins`] with `k` kept of `n` bins.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct TopKScratch {
@@ -179,8 +175,9 @@ impl TopKScratch {
 
 /// Top-k filter of a cube: writes the kept bins, in ascending flat index,
 /// to `out[..kept]` and returns `kept`. `samples` and `candidates` are scratch
-/// of the sizes given by [`TopKScratch::for_sizes`]; `threads` > 1 splits the
-/// streaming pass (std only) without changing the result. A NaN, infinite or
+/// of the sizes given by [`TopKScratch::for_sizes`]; an `exec` with several
+/// workers splits the
+/// streaming pass without changing the result. A NaN, infinite or
 /// negative power is an error naming its flat index.
 pub fn top_k_bins(
     cube: &[f32],
@@ -188,11 +185,11 @@ pub fn top_k_bins(
     samples: &mut [u32],
     candidates: &mut [Bin],
     out: &mut [Bin],
-    threads: usize,
+    exec: &dyn Executor,
 ) -> Result<usize> {
     let n = cube.len();
     let k = k.min(n).min(out.len());
-    if let Some(kept) = sampled_top_k(cube, k, samples, candidates, out, threads)? {
+    if let Some(kept) = sampled_top_k(cube, k, samples, candidates, out, exec)? {
         return Ok(kept);
     }
     check_non_negative("cube", cube)?;
@@ -215,7 +212,7 @@ fn sampled_top_k(
     samples: &mut [u32],
     candidates: &mut [Bin],
     out: &mut [Bin],
-    threads: usize,
+    exec: &dyn Executor,
 ) -> Result<Option<usize>> {
     let n = cube.len();
     let s = samples.len().min(n);
@@ -242,7 +239,7 @@ fn sampled_top_k(
     // Candidates as structure of arrays: flat indices, then power bits.
     let cap = candidates.len();
     let (flats, powers) = bytemuck::cast_slice_mut::<Bin, u32>(candidates).split_at_mut(cap);
-    let Some(count) = collect_at_least(cube, est, flats, powers, threads)? else {
+    let Some(count) = collect_at_least(cube, est, flats, powers, exec)? else {
         return Ok(None);
     };
     if count < k {
@@ -296,429 +293,46 @@ fn collect_at_least(
     est: u32,
     flats: &mut [u32],
     powers: &mut [u32],
-    threads: usize,
+    exec: &dyn Executor,
 ) -> Result<Option<usize>> {
-    #[cfg(feature = "std")]
-    if threads > 1 && cube.len() >= 65_536 {
-        return collect_parallel(cube, est, flats, powers, threads);
+    let parts = exec.workers();
+    if parts > 1 && cube.len() >= 65_536 {
+        return collect_parallel(cube, est, flats, powers, parts, exec);
     }
-    let _ = threads;
-    let (count, bad) = collect_chunk(cube, 0, est, flats, powers);
+    let (count, bad) = (kernels().prep.collect_candidates)(cube, 0, est, flats, powers);
     if bad {
         check_non_negative("cube", cube)?;
     }
     Ok(count)
 }
 
-/// One chunk of the streaming pass: `(Some(count) | None on overflow, saw a
-/// bad value)`. When a bad value was seen the candidates are meaningless (the
-/// caller reports the error). Dispatches to AVX2 code when the CPU has it;
-/// both paths collect the same candidates.
-fn collect_chunk(chunk: &[f32], base: usize, est: u32, flats: &mut [u32], powers: &mut [u32]) -> (Option<usize>, bool) {
-    #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
-        // SAFETY: the CPU supports AVX2 and POPCNT (checked just above), the
-        // only requirement of this `#[target_feature]` function.
-        return unsafe { collect_chunk_avx2(chunk, base, est, flats, powers) };
-    }
-    collect_chunk_portable(chunk, base, est, flats, powers)
-}
-
-/// Portable streaming pass. Signed comparison of the raw bits against `est`
-/// is the rank comparison for every valid power (negative values and `-0.0`
-/// compare below). Bad values are found by two running maxima: signed
-/// (NaN / +inf have bits >= 0x7f80_0000) and unsigned (any negative value
-/// other than `-0.0` has bits > 0x8000_0000).
-fn collect_chunk_portable(
-    chunk: &[f32],
-    base: usize,
-    est: u32,
-    flats: &mut [u32],
-    powers: &mut [u32],
-) -> (Option<usize>, bool) {
-    const BLOCK: usize = 16;
-    let cap = flats.len().min(powers.len());
-    let thr = est as i32;
-    let (mut smax, mut umax) = ([i32::MIN; BLOCK], [0u32; BLOCK]);
-    let mut count = 0usize;
-    let (blocks, tail) = chunk.as_chunks::<BLOCK>();
-    for (b, block) in blocks.iter().enumerate() {
-        let mut any = false;
-        for (i, &p) in block.iter().enumerate() {
-            let v = p.to_bits();
-            any |= v as i32 >= thr;
-            smax[i] = smax[i].max(v as i32);
-            umax[i] = umax[i].max(v);
-        }
-        if !any {
-            continue;
-        }
-        let start = base + b * BLOCK;
-        for (i, &p) in block.iter().enumerate() {
-            let v = p.to_bits();
-            if v as i32 >= thr {
-                if count == cap {
-                    return (None, false);
-                }
-                (flats[count], powers[count]) = ((start + i) as u32, v);
-                count += 1;
-            }
-        }
-    }
-    let start = base + chunk.len() - tail.len();
-    for (i, &p) in tail.iter().enumerate() {
-        let v = p.to_bits();
-        smax[0] = smax[0].max(v as i32);
-        umax[0] = umax[0].max(v);
-        if v as i32 >= thr {
-            if count == cap {
-                return (None, false);
-            }
-            (flats[count], powers[count]) = ((start + i) as u32, v);
-            count += 1;
-        }
-    }
-    let bad = smax.iter().any(|&m| m >= BAD_RANK as i32) | umax.iter().any(|&m| m > 0x8000_0000);
-    (Some(count), bad)
-}
-
-/// Byte lists of the set bits of every 8-bit mask, ascending (left-pack
-/// permutations for [`collect_chunk_avx2`]).
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-pub(crate) static PACK: [u64; 256] = {
-    let mut t = [0u64; 256];
-    let mut m = 0;
-    while m < 256 {
-        let (mut v, mut k, mut i) = (0u64, 0, 0);
-        while i < 8 {
-            if m & (1 << i) != 0 {
-                v |= (i as u64) << (8 * k);
-                k += 1;
-            }
-            i += 1;
-        }
-        t[m] = v;
-        m += 1;
-    }
-    t
-};
-
-/// Prefetch distances of the streaming pass into L1 and L2, bytes
-/// (measured on the bench machine: 2 KiB and 16 KiB beat one distance).
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-const PREFETCH_L1: usize = 2048;
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-const PREFETCH_L2: usize = 16384;
-
-/// [`collect_chunk_portable`] with AVX2: blocks of 32 bins are compared as
-/// integers; every 8-lane group of a block with a candidate is left-packed
-/// with a table permutation and stored whole, advancing by its popcount, so
-/// there is no branch per candidate; the cube is prefetched ahead.
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[target_feature(enable = "avx2,popcnt")]
-fn collect_chunk_avx2(
-    chunk: &[f32],
-    base: usize,
-    est: u32,
-    flats: &mut [u32],
-    powers: &mut [u32],
-) -> (Option<usize>, bool) {
-    use core::arch::x86_64::*;
-    const BLOCK: usize = 32;
-    let cap = flats.len().min(powers.len());
-    // v >= est  <=>  v > est - 1 (1 <= est < BAD_RANK, so no overflow).
-    let thr = _mm256_set1_epi32(est as i32 - 1);
-    let mut smax = _mm256_set1_epi32(i32::MIN);
-    let mut umax = _mm256_setzero_si256();
-    let mut count = 0usize;
-    let (blocks, tail) = chunk.as_chunks::<BLOCK>();
-    for (b, block) in blocks.iter().enumerate() {
-        let p = block.as_ptr().cast::<__m256i>();
-        // Prefetch hint only (never faults, even past the end of the slice).
-        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH_L1));
-        _mm_prefetch::<_MM_HINT_T0>(p.cast::<i8>().wrapping_add(PREFETCH_L1 + 64));
-        _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>().wrapping_add(PREFETCH_L2));
-        _mm_prefetch::<_MM_HINT_T1>(p.cast::<i8>().wrapping_add(PREFETCH_L2 + 64));
-        // SAFETY: `block` is 32 contiguous f32 = four 32-byte vectors, read
-        // with unaligned loads; every bit pattern is a valid integer lane.
-        let v = unsafe {
-            [
-                _mm256_loadu_si256(p),
-                _mm256_loadu_si256(p.add(1)),
-                _mm256_loadu_si256(p.add(2)),
-                _mm256_loadu_si256(p.add(3)),
-            ]
-        };
-        smax = _mm256_max_epi32(smax, _mm256_max_epi32(_mm256_max_epi32(v[0], v[1]), _mm256_max_epi32(v[2], v[3])));
-        umax = _mm256_max_epu32(umax, _mm256_max_epu32(_mm256_max_epu32(v[0], v[1]), _mm256_max_epu32(v[2], v[3])));
-        let m = v.map(|x| _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_cmpgt_epi32(x, thr))) as usize);
-        if count + BLOCK > cap {
-            // Too close to the end for whole-vector stores: the exact path runs.
-            return (None, false);
-        }
-        // Flat indices fit u32 (bins < 2^32); lanes hold them as wrapping i32.
-        let start = (base + b * BLOCK) as u32;
-        for g in 0..4 {
-            let perm = _mm256_cvtepu8_epi32(_mm_cvtsi64_si128(PACK[m[g]] as i64));
-            let vals = _mm256_permutevar8x32_epi32(v[g], perm);
-            let idx = _mm256_add_epi32(_mm256_set1_epi32(start.wrapping_add(8 * g as u32) as i32), perm);
-            // SAFETY: count + 8 <= count + 32 <= cap, the length of both
-            // slices; unaligned 32-byte stores. Lanes past the popcount are
-            // overwritten by the next group or lie beyond the final count.
-            unsafe {
-                _mm256_storeu_si256(powers.as_mut_ptr().add(count).cast::<__m256i>(), vals);
-                _mm256_storeu_si256(flats.as_mut_ptr().add(count).cast::<__m256i>(), idx);
-            }
-            count += m[g].count_ones() as usize;
-        }
-    }
-    // NaN / +inf: signed max >= 0x7f80_0000; negative non-zero: unsigned max > 0x8000_0000.
-    let pos_bad = _mm256_cmpgt_epi32(smax, _mm256_set1_epi32(BAD_RANK as i32 - 1));
-    let neg_bad = _mm256_cmpgt_epi32(_mm256_xor_si256(umax, _mm256_set1_epi32(i32::MIN)), _mm256_setzero_si256());
-    let bad = _mm256_movemask_ps(_mm256_castsi256_ps(_mm256_or_si256(pos_bad, neg_bad))) != 0;
-    let start = base + chunk.len() - tail.len();
-    let (rest, tail_bad) = collect_chunk_portable(tail, start, est, &mut flats[count..], &mut powers[count..]);
-    (rest.map(|r| count + r), bad | tail_bad)
-}
-
-/// A few persistent helper threads (std) for the parallel passes, with
-/// work-stealing joins: the caller posts jobs to idle helpers, runs its own
-/// share, then takes back every job no helper has started and runs it itself.
-/// So a loaded machine (no free core for a helper) never makes the caller
-/// wait for a thread to be scheduled, and no thread is spawned per frame.
-/// Results never depend on who ran a job.
-#[cfg(feature = "std")]
-pub(crate) mod pool {
-    use std::panic::{catch_unwind, resume_unwind, AssertUnwindSafe};
-    use std::sync::atomic::{AtomicBool, AtomicU8, Ordering};
-    use std::sync::{Condvar, Mutex, MutexGuard, OnceLock};
-
-    /// Helpers at most (threads - 1 of `set_threads`' limit).
-    const HELPERS: usize = 15;
-    /// Polls of a helper waiting for its next job (and of a caller waiting
-    /// for a helper) before it sleeps: a few microseconds, so a helper that
-    /// shares a core with its caller does not steal much of its time.
-    const SPIN: u32 = 200;
-
-    /// A job: `call(data, index)`; `data` points to the caller's closure.
-    #[derive(Clone, Copy)]
-    struct Job {
-        data: *const (),
-        call: unsafe fn(*const (), usize),
-        index: usize,
-    }
-
-    // SAFETY: a Job is only handed from `run` to one helper, and `run` does
-    // not return while that helper may still use it (see `run`); the closure
-    // behind `data` is `Sync`.
-    unsafe impl Send for Job {}
-
-    type Payload = Box<dyn std::any::Any + Send>;
-
-    enum State {
-        Idle,
-        Posted(Job),
-        Running,
-        Done(Option<Payload>),
-    }
-
-    const IDLE: u8 = 0;
-    const POSTED: u8 = 1;
-    const DONE: u8 = 2;
-
-    struct Helper {
-        /// Reserved by one caller at a time.
-        busy: AtomicBool,
-        /// The thread is running (spawned lazily; false if spawning failed).
-        alive: AtomicBool,
-        started: std::sync::Once,
-        state: Mutex<State>,
-        /// Lock-free hint of `state` for spinning.
-        flag: AtomicU8,
-        wake: Condvar,
-        done: Condvar,
-    }
-
-    fn lock(m: &Mutex<State>) -> MutexGuard<'_, State> {
-        // A job panicking cannot poison the state (it runs unlocked).
-        m.lock().unwrap_or_else(|e| e.into_inner())
-    }
-
-    fn helpers() -> &'static [Helper; HELPERS] {
-        static POOL: OnceLock<[Helper; HELPERS]> = OnceLock::new();
-        POOL.get_or_init(|| {
-            core::array::from_fn(|_| Helper {
-                busy: AtomicBool::new(false),
-                alive: AtomicBool::new(false),
-                started: std::sync::Once::new(),
-                state: Mutex::new(State::Idle),
-                flag: AtomicU8::new(IDLE),
-                wake: Condvar::new(),
-                done: Condvar::new(),
-            })
-        })
-    }
-
-    fn helper_loop(h: &'static Helper) {
-        loop {
-            let mut spins = 0;
-            while h.flag.load(Ordering::Acquire) != POSTED && spins < SPIN {
-                std::hint::spin_loop();
-                spins += 1;
-            }
-            let job = {
-                let mut st = lock(&h.state);
-                loop {
-                    if let State::Posted(job) = *st {
-                        *st = State::Running;
-                        h.flag.store(IDLE, Ordering::Release);
-                        break job;
-                    }
-                    st = h.wake.wait(st).unwrap_or_else(|e| e.into_inner());
-                }
-            };
-            // SAFETY: `run` keeps the closure alive until this job is Done.
-            let result = catch_unwind(AssertUnwindSafe(|| unsafe { (job.call)(job.data, job.index) }));
-            *lock(&h.state) = State::Done(result.err());
-            h.flag.store(DONE, Ordering::Release);
-            h.done.notify_one();
-        }
-    }
-
-    /// A free helper, reserved (its thread started on first use).
-    fn reserve() -> Option<&'static Helper> {
-        for h in helpers().iter() {
-            if h.busy.compare_exchange(false, true, Ordering::Acquire, Ordering::Relaxed).is_ok() {
-                spawn_once(h);
-                if h.alive.load(Ordering::Acquire) {
-                    return Some(h);
-                }
-                h.busy.store(false, Ordering::Release);
-                return None;
-            }
-        }
-        None
-    }
-
-    /// Starts the threads of the first `count` helpers now (at most
-    /// [`HELPERS`]), so that the first parallel pass does not spawn (and
-    /// allocate) on the caller's hot path. Helpers still start on first use
-    /// when several callers need more at once.
-    pub(crate) fn start(count: usize) {
-        for h in helpers().iter().take(count) {
-            spawn_once(h);
-        }
-    }
-
-    /// Starts `h`'s thread unless it was started (or failed to start) before.
-    fn spawn_once(h: &'static Helper) {
-        h.started.call_once(|| {
-            let spawned = std::thread::Builder::new().name("semradiff-pfa".into()).spawn(move || helper_loop(h));
-            h.alive.store(spawned.is_ok(), Ordering::Release);
-        });
-    }
-
-    unsafe fn call<F: Fn(usize) + Sync>(data: *const (), index: usize) {
-        // SAFETY: `data` is the `&F` that `run` posted and keeps alive.
-        let f = unsafe { &*data.cast::<F>() };
-        f(index);
-    }
-
-    /// Runs `f(0)`, ..., `f(n - 1)`: 0 on the caller, the others on helpers
-    /// when they pick them up in time, else on the caller too. Returns when
-    /// all are done; a panic in any of them is resumed here.
-    pub(crate) fn run<F: Fn(usize) + Sync>(n: usize, f: F) {
-        let mut posted: heapless::Vec<(usize, &'static Helper), HELPERS> = heapless::Vec::new();
-        let mut inline: heapless::Vec<usize, HELPERS> = heapless::Vec::new();
-        for index in 1..n.min(HELPERS + 1) {
-            match reserve() {
-                Some(h) => {
-                    let job = Job { data: (&f as *const F).cast(), call: call::<F>, index };
-                    *lock(&h.state) = State::Posted(job);
-                    h.flag.store(POSTED, Ordering::Release);
-                    h.wake.notify_one();
-                    // Capacity HELPERS >= n - 1.
-                    let _ = posted.push((index, h));
-                }
-                None => {
-                    let _ = inline.push(index);
-                }
-            }
-        }
-        let mut panic: Option<Payload> = None;
-        let guarded = |index: usize| catch_unwind(AssertUnwindSafe(|| f(index))).err();
-        for index in core::iter::once(0).chain(inline.iter().copied()) {
-            if let Some(p) = guarded(index) {
-                panic.get_or_insert(p);
-            }
-        }
-        for &(index, h) in &posted {
-            let mut st = lock(&h.state);
-            if matches!(*st, State::Posted(_)) {
-                // Not started: take it back and run it here.
-                *st = State::Idle;
-                h.flag.store(IDLE, Ordering::Release);
-                drop(st);
-                if let Some(p) = guarded(index) {
-                    panic.get_or_insert(p);
-                }
-            } else {
-                drop(st);
-                let mut spins = 0;
-                while h.flag.load(Ordering::Acquire) != DONE && spins < SPIN {
-                    std::hint::spin_loop();
-                    spins += 1;
-                }
-                let mut st = lock(&h.state);
-                while !matches!(*st, State::Done(_)) {
-                    st = h.done.wait(st).unwrap_or_else(|e| e.into_inner());
-                }
-                if let State::Done(Some(p)) = core::mem::replace(&mut *st, State::Idle) {
-                    panic.get_or_insert(p);
-                }
-                h.flag.store(IDLE, Ordering::Release);
-            }
-            h.busy.store(false, Ordering::Release);
-        }
-        for index in HELPERS + 1..n {
-            if let Some(p) = guarded(index) {
-                panic.get_or_insert(p);
-            }
-        }
-        if let Some(p) = panic {
-            resume_unwind(p);
-        }
-    }
-}
-
-#[cfg(feature = "std")]
+/// [`collect_at_least`] over `parts` (2..=16) chunks of the cube, one task
+/// each on `exec`, each collecting into its own share of `flats` / `powers`;
+/// the shares are then compacted in chunk order (the same list as one pass).
 fn collect_parallel(
     cube: &[f32],
     est: u32,
     flats: &mut [u32],
     powers: &mut [u32],
-    threads: usize,
+    parts: usize,
+    exec: &dyn Executor,
 ) -> Result<Option<usize>> {
-    let threads = threads.min(16);
-    let chunk_len = cube.len().div_ceil(threads);
-    let cap = flats.len().min(powers.len()) / threads;
+    let parts = parts.clamp(1, 16);
+    let chunk_len = cube.len().div_ceil(parts);
+    let cap = flats.len().min(powers.len()) / parts;
     let mut results = [(Some(0usize), false); 16];
     {
-        let parts = cube.chunks(chunk_len).zip(flats.chunks_mut(cap).zip(powers.chunks_mut(cap)));
-        let jobs: heapless::Vec<_, 16> =
-            parts.zip(results.iter_mut()).map(|job| std::sync::Mutex::new(Some(job))).collect();
-        pool::run(jobs.len(), |t| {
-            let job = jobs[t].lock().unwrap_or_else(|e| e.into_inner()).take();
-            if let Some(((chunk, (f, p)), slot)) = job {
-                *slot = collect_chunk(chunk, t * chunk_len, est, f, p);
-            }
+        let chunks = cube.chunks(chunk_len).zip(flats.chunks_mut(cap).zip(powers.chunks_mut(cap)));
+        let items: heapless::Vec<_, 16> = chunks.enumerate().collect();
+        run_each(exec, items, &mut results, |(t, (chunk, (f, p))), slot| {
+            *slot = (kernels().prep.collect_candidates)(chunk, t * chunk_len, est, f, p);
         });
     }
     let used = cube.len().div_ceil(chunk_len);
     if results[..used].iter().any(|r| r.1) {
         check_non_negative("cube", cube)?;
     }
-    // Compact the per-thread segments into one list, in chunk order.
+    // Compact the per-task segments into one list, in chunk order.
     let mut total = 0usize;
     for (t, r) in results[..used].iter().enumerate() {
         let Some(c) = r.0 else { return Ok(None) };
@@ -727,235 +341,6 @@ fn collect_parallel(
         total += c;
     }
     Ok(Some(total))
-}
-
-/// How keys `0..keys` are split for [`scatter_by_bucket`] / [`sum_bucket`]:
-/// bucket `key >> low_bits` (ascending buckets hold ascending keys), and the
-/// low bits index a dense block of `2^low_bits` sums (2^11 when the key range
-/// allows, so a block's sums stay in L1; at most 2^14 buckets).
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub struct KeySplit {
-    /// Bits of a key below its bucket.
-    pub low_bits: u32,
-    /// Buckets of valid keys. [`KeySplit::bucket`] maps every larger key
-    /// (e.g. an "outside" marker) to this value, one extra bucket.
-    pub buckets: usize,
-    /// Valid keys are `0..keys`.
-    pub keys: usize,
-}
-
-impl KeySplit {
-    /// The split for keys `0..keys`.
-    pub fn new(keys: usize) -> Self {
-        let max = keys.saturating_sub(1).min(u32::MAX as usize) as u32;
-        let key_bits = u32::BITS - max.leading_zeros();
-        let low_bits = key_bits.min(11).max(key_bits.saturating_sub(14));
-        KeySplit { low_bits, buckets: (max >> low_bits) as usize + 1, keys: keys.max(1) }
-    }
-
-    /// Sums in one dense block (`2^low_bits`).
-    pub const fn block(&self) -> usize {
-        1 << self.low_bits
-    }
-
-    /// `u64` mark words per block.
-    pub const fn mark_words(&self) -> usize {
-        self.block().div_ceil(64)
-    }
-
-    /// `u64` summary words per block (one bit per mark word).
-    pub const fn summary_words(&self) -> usize {
-        self.mark_words().div_ceil(64)
-    }
-
-    /// Bucket of `key`; `buckets` for keys beyond the valid range.
-    #[inline(always)]
-    pub fn bucket(&self, key: u32) -> usize {
-        if (key as usize) < self.keys {
-            (key >> self.low_bits) as usize
-        } else {
-            self.buckets
-        }
-    }
-}
-
-/// Turns bucket counts into exclusive offsets starting at `start` (in place);
-/// returns the end.
-pub fn exclusive_offsets(counts: &mut [u32], start: u32) -> u32 {
-    let mut sum = start;
-    for c in counts.iter_mut() {
-        (*c, sum) = (sum, sum + *c);
-    }
-    sum
-}
-
-/// Counts `bins` per bucket into `counts` (`split.buckets + 1` long, added to).
-pub fn count_buckets(split: &KeySplit, bins: &[Bin], counts: &mut [u32]) {
-    for b in bins {
-        counts[split.bucket(b.flat)] += 1;
-    }
-}
-
-/// [`count_buckets`] with `spare` as three more count arrays: bins
-/// alternate between the four, so consecutive bins of one bucket do not wait
-/// for each other's increment; the four are then added into `counts`. `spare`
-/// is scratch (any content on entry); shorter than `3 * (split.buckets + 1)`
-/// means one array. The counts are the same either way.
-pub fn count_buckets_split(split: &KeySplit, bins: &[Bin], counts: &mut [u32], spare: &mut [u32]) {
-    let nb = counts.len();
-    if spare.len() < 3 * nb || bins.len() < 4 * nb {
-        count_buckets(split, bins, counts);
-        return;
-    }
-    let spare = &mut spare[..3 * nb];
-    spare.fill(0);
-    let (c1, rest) = spare.split_at_mut(nb);
-    let (c2, c3) = rest.split_at_mut(nb);
-    let (quads, tail) = bins.as_chunks::<4>();
-    for q in quads {
-        counts[split.bucket(q[0].flat)] += 1;
-        c1[split.bucket(q[1].flat)] += 1;
-        c2[split.bucket(q[2].flat)] += 1;
-        c3[split.bucket(q[3].flat)] += 1;
-    }
-    count_buckets(split, tail, counts);
-    for (((c, a), b), d) in counts.iter_mut().zip(c1.iter()).zip(c2.iter()).zip(c3.iter()) {
-        *c += a + b + d;
-    }
-}
-
-/// Stable scatter: every bin goes to `out[offsets[bucket]]`, which then
-/// advances. `offsets` (`split.buckets + 1` long) come from
-/// [`exclusive_offsets`]; afterwards `offsets[b]` is the end of bucket b.
-/// Keys beyond the valid range go to the extra bucket like any other.
-pub fn scatter_by_bucket(split: &KeySplit, bins: &[Bin], offsets: &mut [u32], out: &mut [Bin]) {
-    for &b in bins {
-        let o = &mut offsets[split.bucket(b.flat)];
-        out[*o as usize] = b;
-        *o += 1;
-    }
-}
-
-/// Scratch of [`sum_bucket`] for one thread: a dense block of sums (all
-/// `-0.0` between calls) and its two-level occupancy bitmap (all 0).
-pub struct DenseBlock<'s> {
-    /// `split.block()` sums, `-0.0` when unused.
-    pub sums: &'s mut [f32],
-    /// `split.mark_words()` bits, one per sum.
-    pub marks: &'s mut [u64],
-    /// `split.summary_words()` bits, one per mark word.
-    pub summary: &'s mut [u64],
-}
-
-impl DenseBlock<'_> {
-    /// Puts the scratch into its between-calls state.
-    pub fn clear(&mut self) {
-        self.sums.fill(-0.0);
-        self.marks.fill(0);
-        self.summary.fill(0);
-    }
-}
-
-/// Sums the powers of equal keys of bucket `bucket`, visiting `parts` in
-/// order and each part in order, and writes one bin per distinct key whose
-/// sum has `rank >= min_rank`, in ascending key order, to `out`; returns
-/// `(written, distinct keys)`. `top` counts the written sums by
-/// `rank >> TOP_SHIFT`. Sums saturate at `f32::MAX`.
-///
-/// For finite powers the sums have the same bits as a stable sort by key
-/// followed by `sum = first; sum = (sum + next).min(f32::MAX)` along each run:
-/// a block sum starts at `-0.0`, and `-0.0 + p == p` for every p.
-pub fn sum_bucket<'p>(
-    split: &KeySplit,
-    bucket: usize,
-    parts: impl Iterator<Item = &'p [Bin]>,
-    dense: &mut DenseBlock<'_>,
-    min_rank: u32,
-    out: &mut [Bin],
-    top: &mut [u32; TOP_BUCKETS],
-) -> (usize, usize) {
-    let low = (split.block() - 1) as u32;
-    let sums = &mut *dense.sums;
-    let marks = &mut *dense.marks;
-    let summary = &mut *dense.summary;
-    if let [word] = summary {
-        // One summary word (blocks of at most 4096): keep it in a register.
-        let mut acc = *word;
-        for part in parts {
-            for b in part {
-                let j = (b.flat & low) as usize;
-                sums[j] = (sums[j] + b.power).min(f32::MAX);
-                marks[j >> 6] |= 1 << (j & 63);
-                acc |= 1 << ((j >> 6) & 63);
-            }
-        }
-        *word = acc;
-    } else {
-        for part in parts {
-            for b in part {
-                let j = (b.flat & low) as usize;
-                sums[j] = (sums[j] + b.power).min(f32::MAX);
-                marks[j >> 6] |= 1 << (j & 63);
-                summary[j >> 12] |= 1 << ((j >> 6) & 63);
-            }
-        }
-    }
-    let base = (bucket as u32) << split.low_bits;
-    let (mut count, mut distinct) = (0usize, 0usize);
-    for (s, word) in summary.iter_mut().enumerate() {
-        let mut words = core::mem::take(word);
-        while words != 0 {
-            let w = s * 64 + words.trailing_zeros() as usize;
-            words &= words - 1;
-            let mut bits = core::mem::take(&mut marks[w]);
-            while bits != 0 {
-                let j = w * 64 + bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                let sum = core::mem::replace(&mut sums[j], -0.0);
-                let r = rank(sum);
-                let wanted = (r >= min_rank) as usize;
-                // Written always (out has room for every distinct key), kept if wanted.
-                out[count] = Bin { flat: base | j as u32, power: sum };
-                count += wanted;
-                top[(r >> TOP_SHIFT) as usize] += wanted as u32;
-                distinct += 1;
-            }
-        }
-    }
-    (count, distinct)
-}
-
-/// Stable LSD radix sort of bins by `.flat` (keys below `2^key_bits`), using
-/// `tmp` (at least as long) as scratch. The result is in `bins`.
-pub fn radix_sort_by_key(bins: &mut [Bin], tmp: &mut [Bin], key_bits: u32) {
-    const DIGIT: u32 = 11;
-    const BUCKETS: usize = 1 << DIGIT;
-    let n = bins.len();
-    let tmp = &mut tmp[..n];
-    let passes = key_bits.div_ceil(DIGIT).max(1);
-    let mut in_bins = true;
-    let mut count = [0usize; BUCKETS];
-    for pass in 0..passes {
-        let shift = pass * DIGIT;
-        let (src, dst): (&[Bin], &mut [Bin]) = if in_bins { (bins, tmp) } else { (tmp, bins) };
-        count.fill(0);
-        for b in src.iter() {
-            count[((b.flat >> shift) as usize) & (BUCKETS - 1)] += 1;
-        }
-        let mut sum = 0;
-        for c in count.iter_mut() {
-            (*c, sum) = (sum, sum + *c);
-        }
-        for b in src.iter() {
-            let d = ((b.flat >> shift) as usize) & (BUCKETS - 1);
-            dst[count[d]] = *b;
-            count[d] += 1;
-        }
-        in_bins = !in_bins;
-    }
-    if !in_bins {
-        bins.copy_from_slice(tmp);
-    }
 }
 
 #[cfg(test)]
@@ -980,7 +365,9 @@ mod tests {
         let mut samples = vec![0u32; s.samples];
         let mut cand = vec![Bin::default(); s.candidates];
         let mut out = vec![Bin::default(); k];
-        let kept = top_k_bins(cube, k, &mut samples, &mut cand, &mut out, threads).unwrap();
+        let kept =
+            top_k_bins(cube, k, &mut samples, &mut cand, &mut out, &crate::kernels::ThreadPool::new(threads).unwrap())
+                .unwrap();
         out.truncate(kept);
         out
     }
@@ -1003,12 +390,13 @@ mod tests {
         let (mut a, mut b, mut c) =
             (vec![0; s.samples], vec![Bin::default(); s.candidates], vec![Bin::default(); 2000]);
         for threads in [1, 2] {
-            let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, threads).unwrap_err();
+            let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, &crate::kernels::ThreadPool::new(threads).unwrap())
+                .unwrap_err();
             assert!(matches!(e, crate::Error::BadValue { index: 77_777, .. }), "{e:?}");
         }
         cube[77_777] = -1.0;
         cube[5] = f32::INFINITY;
-        let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, 1).unwrap_err();
+        let e = top_k_bins(&cube, 2000, &mut a, &mut b, &mut c, &crate::kernels::Serial).unwrap_err();
         assert!(matches!(e, crate::Error::BadValue { index: 5, kind: crate::error::BadValue::Infinite, .. }));
     }
 
@@ -1240,61 +628,6 @@ mod tests {
     }
 
     #[test]
-    fn collect_paths_agree() {
-        let mut x = 99u64;
-        let mut next = move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            x
-        };
-        for case in 0..60 {
-            let n = 1 + (next() % 5000) as usize;
-            let mut cube: std::vec::Vec<f32> = (0..n).map(|_| (next() % 1000) as f32 * 0.25).collect();
-            // Specials: -0.0, zeros, and (in some cases) one bad value anywhere.
-            for _ in 0..5 {
-                let i = (next() % n as u64) as usize;
-                cube[i] = -0.0;
-            }
-            if case % 3 == 0 {
-                let i = (next() % n as u64) as usize;
-                cube[i] = [f32::NAN, -1.0, f32::INFINITY, f32::NEG_INFINITY, -f32::NAN][case % 5];
-            }
-            let est = 1 + (next() % 0x4480_0000) as u32;
-            let base = (next() % 1000) as usize;
-            let cap = n + 64;
-            type Collect = fn(&[f32], usize, u32, &mut [u32], &mut [u32]) -> (Option<usize>, bool);
-            let run = |f: Collect| {
-                let (mut flats, mut powers) = (vec![0u32; cap], vec![0u32; cap]);
-                let (count, bad) = f(&cube, base, est, &mut flats, &mut powers);
-                let count = count.unwrap();
-                flats.truncate(count);
-                powers.truncate(count);
-                (flats, powers, bad)
-            };
-            let portable = run(collect_chunk_portable);
-            let want_bad = cube.iter().any(|v| !(*v >= 0.0 && v.is_finite()));
-            assert_eq!(portable.2, want_bad, "case {case}");
-            if !want_bad {
-                let thr = est as i32;
-                let want: std::vec::Vec<u32> =
-                    (0..n).filter(|&i| cube[i].to_bits() as i32 >= thr).map(|i| (base + i) as u32).collect();
-                assert_eq!(portable.0, want, "case {case}");
-            }
-            #[cfg(target_arch = "x86_64")]
-            if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("popcnt") {
-                let avx2 = run(|c, b, e, f, p| unsafe { collect_chunk_avx2(c, b, e, f, p) });
-                assert_eq!(avx2.2, portable.2, "case {case}");
-                if !want_bad {
-                    assert_eq!((avx2.0, avx2.1), (portable.0.clone(), portable.1.clone()), "case {case}");
-                }
-            } else {
-                crate::kernels::report_not_run("select collect_chunk", "avx2");
-            }
-        }
-    }
-
-    #[test]
     fn negative_zero_and_tail_values() {
         // -0.0 is valid and never kept; bad values are found in the tail too.
         let mut cube = vec![-0.0f32; 70_001];
@@ -1310,7 +643,8 @@ mod tests {
         let (mut a, mut b, mut c) =
             (vec![0; s.samples], vec![Bin::default(); s.candidates], vec![Bin::default(); 3000]);
         for threads in [1, 2, 3] {
-            let e = top_k_bins(&cube, 3000, &mut a, &mut b, &mut c, threads).unwrap_err();
+            let e = top_k_bins(&cube, 3000, &mut a, &mut b, &mut c, &crate::kernels::ThreadPool::new(threads).unwrap())
+                .unwrap_err();
             assert!(matches!(e, crate::Error::BadValue { index, .. } if index == last), "{e:?}");
         }
     }
