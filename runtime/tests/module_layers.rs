@@ -46,7 +46,7 @@ fn read_tree(dir: &Path, prefix: &str, out: &mut Sources) {
                 (true, _) => name,
                 (false, _) => format!("{prefix}::{name}"),
             };
-            out.insert(module, strip(&std::fs::read_to_string(&p).unwrap()));
+            out.insert(module, std::fs::read_to_string(&p).unwrap());
         }
     }
 }
@@ -217,9 +217,44 @@ fn resolve(src: &Sources, re: &BTreeMap<(String, String), String>, path: &[Strin
     Some(m)
 }
 
+/// Child modules declared under a `#[cfg(test)]`-like attribute
+/// (`#[cfg(all(test, ..))] #[path = ".."] mod name;`): test code.
+fn test_only(raw: &Sources) -> BTreeSet<String> {
+    let mut out = BTreeSet::new();
+    for (m, code) in raw {
+        let lines: Vec<&str> = code.lines().map(str::trim).collect();
+        for (i, l) in lines.iter().enumerate() {
+            if !(l.starts_with("#[cfg(") && l.contains("test")) {
+                continue;
+            }
+            // `#[path = "x.rs"]` names a file beside this one (in the
+            // module's own folder for a mod.rs).
+            let attrs = lines[i + 1..].iter().take_while(|l| l.starts_with("#["));
+            let path = attrs.filter_map(|a| a.strip_prefix("#[path = \"")?.strip_suffix(".rs\"]")).next();
+            if let Some(file) = path {
+                let is_dir = raw.keys().any(|k| k.starts_with(&format!("{m}::")));
+                let dir = if is_dir { m.as_str() } else { m.rsplit_once("::").map_or("", |(d, _)| d) };
+                out.insert(if dir.is_empty() { file.to_string() } else { format!("{dir}::{file}") });
+                continue;
+            }
+            let decl = lines[i + 1..].iter().find(|l| !l.starts_with("#["));
+            if let Some(name) = decl.and_then(|d| d.strip_prefix("mod ")).and_then(|d| d.strip_suffix(';')) {
+                out.insert(if m.is_empty() { name.to_string() } else { format!("{m}::{name}") });
+            }
+        }
+    }
+    out
+}
+
 fn graph() -> BTreeMap<String, BTreeSet<String>> {
-    let mut src = Sources::new();
-    read_tree(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src"), "", &mut src);
+    let mut raw = Sources::new();
+    read_tree(&Path::new(env!("CARGO_MANIFEST_DIR")).join("src"), "", &mut raw);
+    let tests = test_only(&raw);
+    let src: Sources = raw
+        .iter()
+        .filter(|(m, _)| !tests.iter().any(|t| *m == t || m.starts_with(&format!("{t}::"))))
+        .map(|(m, code)| (m.clone(), strip(code)))
+        .collect();
     let re = reexports(&src);
     let mut g = BTreeMap::new();
     for (m, code) in &src {
@@ -360,4 +395,8 @@ fn the_reader_sees_the_known_edges() {
     assert!(has("ptv3::backbone", "sparse::subm_conv"), "{:?}", g.get("ptv3::backbone"));
     assert!(has("semradiff::pipeline", "radar::pfa"), "{:?}", g.get("semradiff::pipeline"));
     assert!(g.len() > 40, "{} modules", g.len());
+    // Test files (declared under `#[cfg(test)]`, with or without `#[path]`) are not nodes.
+    for t in ["kernels::int8_tests", "kernels::prep::conformance", "radar::pfa::tests"] {
+        assert!(!g.contains_key(t), "{t} counted as runtime code");
+    }
 }

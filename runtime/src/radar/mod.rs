@@ -5,7 +5,7 @@ pub mod cfar;
 pub mod config;
 #[cfg(feature = "fft")]
 pub mod fft;
-mod key_sum;
+pub mod key_sum;
 pub mod pfa;
 pub mod pose;
 pub mod select;

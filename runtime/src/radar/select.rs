@@ -23,7 +23,6 @@
 //!   run-length sums in sorted order (the contract of the accumulation).
 //! * [`radix_sort_by_key`]: stable LSD radix sort of [`Bin`]s by key.
 
-pub use super::key_sum::{exclusive_offsets, radix_sort_by_key, scatter_by_bucket, sum_bucket, DenseBlock};
 use crate::error::{check_non_negative, Result};
 use crate::kernels::parallel::run_each;
 pub use crate::kernels::prep::bucket::{count_buckets, count_buckets_split, KeySplit};
@@ -347,6 +346,7 @@ fn collect_parallel(
 mod tests {
     extern crate std;
     use super::*;
+    use crate::radar::key_sum::*;
     use proptest::prelude::*;
     use std::vec;
 

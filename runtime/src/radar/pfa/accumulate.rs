@@ -106,7 +106,7 @@ impl Pfa<'_> {
             run_each(exec, items, &mut sums, |(buckets, out, mut block), (count, distinct, top)| {
                 for b in buckets {
                     let parts = (0..streams).map(|q| &tmp[bucket_start(q, b) as usize..offsets[q * nb + b] as usize]);
-                    let (w, u) = select::sum_bucket(&split, b, parts, &mut block, min_rank, &mut out[*count..], top);
+                    let (w, u) = key_sum::sum_bucket(&split, b, parts, &mut block, min_rank, &mut out[*count..], top);
                     *count += w;
                     *distinct += u;
                 }
@@ -272,7 +272,7 @@ fn align_and_scatter(
     let mut lanes: [&[Bin]; LANES] = [&[]; LANES];
     let mut offs: [&mut [u32]; LANES] = Default::default();
     for (l, (off, slot)) in offsets.chunks_mut(nb).zip(offs.iter_mut()).enumerate() {
-        select::exclusive_offsets(off, out.starts[l]);
+        key_sum::exclusive_offsets(off, out.starts[l]);
         lanes[l] = &staged[out.starts[l] as usize..ends[l]];
         *slot = off;
     }
@@ -288,7 +288,7 @@ fn align_and_scatter(
         }
     }
     for l in 0..LANES {
-        select::scatter_by_bucket(split, &lanes[l][common..], offs[l], tmp);
+        key_sum::scatter_by_bucket(split, &lanes[l][common..], offs[l], tmp);
     }
     // Local positions -> ring-order positions.
     for o in offsets.iter_mut() {

@@ -35,7 +35,7 @@
 //!   into contiguous *streams* (`LANES` per thread); each stream is scattered
 //!   stably into buckets of the key's high bits ([`select::KeySplit`]); then
 //!   every bucket is summed in a dense block indexed by the key's low bits,
-//!   visiting the streams in order ([`select::sum_bucket`]). Within a voxel
+//!   visiting the streams in order ([`key_sum::sum_bucket`](super::key_sum::sum_bucket)). Within a voxel
 //!   this is exactly ring order, whatever the number of threads or streams.
 //! * Step 4 selects by radix digits of the sums' ranks: the first digit's
 //!   histogram is built while summing, and only sums at or above a guessed
@@ -55,8 +55,9 @@ mod accumulate;
 use super::carve::{Carve, Planner};
 use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
+use super::key_sum::{self, DenseBlock};
 use super::pose::{Pose, Transform};
-use super::select::{self, Bin, DenseBlock, KeySplit, Threshold, TopKScratch, TOP_BUCKETS};
+use super::select::{self, Bin, KeySplit, Threshold, TopKScratch, TOP_BUCKETS};
 use super::sensor::DivU32;
 use crate::arena::{Arena, Plan};
 use crate::error::{Error, Result};
@@ -275,7 +276,7 @@ impl<'a> Pfa<'a> {
             tables.cos_az[a] = math::f64::cos(az) as f32;
             tables.sin_az[a] = math::f64::sin(az) as f32;
         }
-        // Dense blocks start (and are always left) at -0.0: see `select::sum_bucket`.
+        // Dense blocks start (and are always left) at -0.0: see `key_sum::sum_bucket`.
         pfa.dense.fill(-0.0);
         Ok(pfa)
     }
