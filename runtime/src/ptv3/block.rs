@@ -124,7 +124,9 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
     let conv = super::views::conv_weights(w, wi, &b.cpe_conv);
     let conv_in: &[f32] = if conv_from_h { h } else { x };
     let (cq, cqs) = conv_q;
-    subm_conv::subm_conv_prequantized(conv_in, cq, cqs, nb, &conv, y, ctx.exec, ctx.fs, ctx.is, ctx.us)?;
+    let pre = subm_conv::Prequantized { q: cq, scales: cqs };
+    let scratch = subm_conv::Scratch { f32s: ctx.fs, i8s: ctx.is, u32s: ctx.us };
+    subm_conv::subm_conv_prequantized(conv_in, pre, nb, &conv, y, ctx.exec, scratch)?;
     timer.lap(Op::Conv);
     let cpe = super::views::linear(w, wi, &b.cpe_lin);
     let (lnw, lnb) = (b.cpe_ln.a.of(w), b.cpe_ln.b.of(w));

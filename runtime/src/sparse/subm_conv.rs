@@ -172,6 +172,46 @@ pub const fn scratch_u32(k: usize) -> usize {
     ROWS * k * k * k + 3 * ROWS
 }
 
+/// The per-worker scratch of a conv: [`scratch_f32`] (int8 weights:
+/// [`scratch_f32_int8`]) floats, [`scratch_i8`] bytes (int8 weights only;
+/// may be empty for f32 weights) and [`scratch_u32`] u32s per worker.
+#[derive(Clone, Copy)]
+pub struct Scratch<'s, 'a> {
+    /// f32 scratch per worker.
+    pub f32s: &'s PerWorker<'a, f32>,
+    /// i8 scratch per worker.
+    pub i8s: &'s PerWorker<'a, i8>,
+    /// u32 scratch per worker.
+    pub u32s: &'s PerWorker<'a, u32>,
+}
+
+/// The input quantized once for [`subm_conv_prequantized`]: `q` receives
+/// `n x cin` bytes, `scales` `n` row scales.
+pub struct Prequantized<'a> {
+    /// Quantized rows (`n x cin` bytes).
+    pub q: &'a mut [i8],
+    /// Row scales (`n` floats).
+    pub scales: &'a mut [f32],
+}
+
+/// An int8 packed conv weight ([`pack_i8`] bytes) and its `cout` scales.
+#[derive(Clone, Copy)]
+struct PackedConvI8<'a> {
+    q: &'a [i8],
+    scales: &'a [f32],
+}
+
+/// One task's chunk: the input, neighbours, weights, the chunk's points
+/// (which own their output rows) and the shared output.
+#[derive(Clone, Copy)]
+struct Chunk<'c> {
+    x: &'c [f32],
+    nb: &'c dyn Neighbors,
+    w: &'c ConvWeights<'c>,
+    pts: &'c [u32],
+    out: &'c SharedMut<'c, f32>,
+}
+
 /// `out [n x cout] = conv(x [n x cin])` over the neighbour structure `nb`,
 /// visiting the points in `nb`'s preferred order (output rows scattered).
 /// Scratch: per worker [`scratch_f32`] floats (int8 weights:
@@ -188,36 +228,31 @@ pub fn subm_conv(
     is: &PerWorker<'_, i8>,
     us: &PerWorker<'_, u32>,
 ) -> Result<()> {
-    conv(x, None, nb, w, out, exec, fs, is, us)
+    conv(x, None, nb, w, out, exec, Scratch { f32s: fs, i8s: is, u32s: us })
 }
 
 /// [`subm_conv`] with int8 weights and the input quantized once: every
-/// row of `x` is quantized per row into `xq` (`n x cin` bytes) and `xs`
-/// (`n` scales) first, then each offset copies its neighbours' quantized
+/// row of `x` is quantized per row into `pre` (`n x cin` bytes and `n`
+/// scales) first, then each offset copies its neighbours' quantized
 /// rows instead of re-quantizing their f32 rows. The same bits as
 /// [`subm_conv`] (a row always quantizes to the same bytes and scale),
 /// with one quantization per point instead of one per (point, offset).
-/// f32 weights ignore `xq` / `xs` and run [`subm_conv`].
-#[allow(clippy::too_many_arguments)]
+/// f32 weights ignore `pre` and run [`subm_conv`].
 pub fn subm_conv_prequantized(
     x: &[f32],
-    xq: &mut [i8],
-    xs: &mut [f32],
+    pre: Prequantized<'_>,
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
     out: &mut [f32],
     exec: &dyn Executor,
-    fs: &PerWorker<'_, f32>,
-    is: &PerWorker<'_, i8>,
-    us: &PerWorker<'_, u32>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
-    conv(x, Some((xq, xs)), nb, w, out, exec, fs, is, us)
+    conv(x, Some((pre.q, pre.scales)), nb, w, out, exec, scratch)
 }
 
 /// The shared body: everything is checked first; with `pre` and int8
 /// weights the input is then quantized into it once and the offsets gather
 /// the quantized rows (f32 weights ignore `pre`).
-#[allow(clippy::too_many_arguments)]
 fn conv(
     x: &[f32],
     pre: Option<(&mut [i8], &mut [f32])>,
@@ -225,10 +260,9 @@ fn conv(
     w: &ConvWeights<'_>,
     out: &mut [f32],
     exec: &dyn Executor,
-    fs: &PerWorker<'_, f32>,
-    is: &PerWorker<'_, i8>,
-    us: &PerWorker<'_, u32>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
+    let Scratch { f32s: fs, i8s: is, u32s: us } = scratch;
     let (k, cin, cout) = (w.k, w.cin, w.cout);
     super::kernel_map::check_kernel(k)?;
     let n = nb.points();
@@ -293,12 +327,13 @@ fn conv(
         let pts = &pts[..rows];
         // The points of this task (a run of a permutation, by the
         // `Neighbors` contract) own their output rows.
+        let ch = Chunk { x, nb, w, pts, out: &shared };
         let r = match (w.packed, uses_im2col(k, cin)) {
-            (ConvData::F32(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
-            (ConvData::F32(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
-            (ConvData::F16(p), true) => chunk_im2col(x, nb, w, p, pts, &shared, f, u),
-            (ConvData::F16(p), false) => chunk_offsets(x, nb, w, p, pts, &shared, f, u),
-            (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(x, pre, nb, w, q, scales, pts, &shared, f, i, u),
+            (ConvData::F32(p), true) => chunk_im2col(&ch, p, f, u),
+            (ConvData::F32(p), false) => chunk_offsets(&ch, p, f, u),
+            (ConvData::F16(p), true) => chunk_im2col(&ch, p, f, u),
+            (ConvData::F16(p), false) => chunk_offsets(&ch, p, f, u),
+            (ConvData::I8 { q, scales }, _) => chunk_offsets_i8(&ch, pre, PackedConvI8 { q, scales }, f, i, u),
         };
         if let Err(e) = r {
             errors.report(t, e);
@@ -330,7 +365,6 @@ fn quantize_input(x: &[f32], n: usize, cin: usize, xq: &mut [i8], xs: &mut [f32]
 }
 
 /// One GEMM into the shared output, rows `epi.c_rows`.
-#[allow(clippy::too_many_arguments)]
 fn gemm_into<E: kernels::PanelElem>(
     m: usize,
     a: MatA<'_>,
@@ -395,17 +429,10 @@ fn check_neighbours(nbrs: &[u32], pts: &[u32], n: usize) -> Result<()> {
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn chunk_im2col<E: kernels::PanelElem>(
-    x: &[f32],
-    nb: &dyn Neighbors,
-    w: &ConvWeights<'_>,
-    packed: &[E],
-    pts: &[u32],
-    out: &SharedMut<'_, f32>,
-    f: &mut [f32],
-    u: &mut [u32],
-) -> Result<()> {
+/// The im2col path for one chunk: gather every offset of each point into
+/// one row of `f`, then one GEMM with the packed weight `packed`.
+fn chunk_im2col<E: kernels::PanelElem>(ch: &Chunk<'_>, packed: &[E], f: &mut [f32], u: &mut [u32]) -> Result<()> {
+    let Chunk { x, nb, w, pts, out } = *ch;
     let (k, cin, cout) = (w.k, w.cin, w.cout);
     let width = k * k * k * cin;
     let rows = pts.len();
@@ -478,20 +505,16 @@ fn chunk_neighbors<'u>(nb: &dyn Neighbors, k: usize, pts: &[u32], u: &'u mut [u3
 /// With `pre` (the input's quantized rows and scales, `n x cin` bytes and
 /// `n` floats) the neighbours' bytes and scales are gathered instead of
 /// their f32 rows, and multiplied as they are.
-#[allow(clippy::too_many_arguments)]
 fn chunk_offsets_i8(
-    x: &[f32],
+    ch: &Chunk<'_>,
     pre: Option<(&[i8], &[f32])>,
-    nb: &dyn Neighbors,
-    w: &ConvWeights<'_>,
-    q: &[i8],
-    scales: &[f32],
-    pts: &[u32],
-    out: &SharedMut<'_, f32>,
+    packed: PackedConvI8<'_>,
     f: &mut [f32],
     is: &mut [i8],
     u: &mut [u32],
 ) -> Result<()> {
+    let Chunk { x, nb, w, pts, out } = *ch;
+    let PackedConvI8 { q, scales } = packed;
     let (cin, cout) = (w.cin, w.cout);
     let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u)?;
     let (g, f) = f.split_at_mut(ROWS * cin);
@@ -543,17 +566,10 @@ fn add_bias(out: &SharedMut<'_, f32>, bias: Option<&[f32]>, pts: &[u32], cout: u
     }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn chunk_offsets<E: kernels::PanelElem>(
-    x: &[f32],
-    nb: &dyn Neighbors,
-    w: &ConvWeights<'_>,
-    packed: &[E],
-    pts: &[u32],
-    out: &SharedMut<'_, f32>,
-    gs: &mut [f32],
-    u: &mut [u32],
-) -> Result<()> {
+/// The per-offset path for one chunk with f32 / f16 weights: one GEMM per
+/// offset (centre first as a write, the others accumulating), bias last.
+fn chunk_offsets<E: kernels::PanelElem>(ch: &Chunk<'_>, packed: &[E], gs: &mut [f32], u: &mut [u32]) -> Result<()> {
+    let Chunk { x, nb, w, pts, out } = *ch;
     let (cin, cout) = (w.cin, w.cout);
     let (k3, center, nbrs, src, dst) = chunk_neighbors(nb, w.k, pts, u)?;
     let per = kernels::packed_len(cout, cin);
@@ -581,348 +597,5 @@ fn chunk_offsets<E: kernels::PanelElem>(
 }
 
 #[cfg(test)]
-mod tests {
-    use super::super::coord_table::CoordTable;
-    use super::super::kernel_map::{lex_sort, KernelMap, LexNeighbors, TableNeighbors};
-    use super::super::serialize::Keyed;
-    use super::*;
-    use crate::arena::Arena;
-    use crate::kernels::Serial;
-    use std::vec::Vec;
-
-    fn rnd(seed: &mut u64) -> f32 {
-        *seed ^= *seed << 13;
-        *seed ^= *seed >> 7;
-        *seed ^= *seed << 17;
-        ((*seed >> 40) % 2001) as f32 / 1000.0 - 1.0
-    }
-
-    /// Dense 3-D convolution over a box, read at the active sites only.
-    /// Dense weight D[co][ci][a][b][c] = W[co, a, b, c, ci] (spconv 2 layout),
-    /// cross-correlation with padding k/2: out[p] = sum D[.., a, b, c] in[p + (a, b, c) - k/2].
-    #[allow(clippy::too_many_arguments)]
-    fn dense_reference(
-        coords: &[[u32; 3]],
-        x: &[f32],
-        w2: &[f32],
-        bias: Option<&[f32]>,
-        k: usize,
-        cin: usize,
-        cout: usize,
-    ) -> Vec<f32> {
-        let dims = [12usize, 11, 10];
-        let mut grid = vec![0.0f32; dims[0] * dims[1] * dims[2] * cin];
-        let at = |p: [i64; 3]| -> Option<usize> {
-            if (0..3).all(|a| p[a] >= 0 && (p[a] as usize) < dims[a]) {
-                Some(((p[0] as usize * dims[1] + p[1] as usize) * dims[2] + p[2] as usize) * cin)
-            } else {
-                None
-            }
-        };
-        for (i, c) in coords.iter().enumerate() {
-            let g = at([c[0] as i64, c[1] as i64, c[2] as i64]).unwrap();
-            grid[g..g + cin].copy_from_slice(&x[i * cin..(i + 1) * cin]);
-        }
-        let h = (k / 2) as i64;
-        let mut out = vec![0.0f32; coords.len() * cout];
-        for (i, c) in coords.iter().enumerate() {
-            for co in 0..cout {
-                let mut s = 0.0f64;
-                for a in 0..k {
-                    for b in 0..k {
-                        for l in 0..k {
-                            let p =
-                                [c[0] as i64 + a as i64 - h, c[1] as i64 + b as i64 - h, c[2] as i64 + l as i64 - h];
-                            if let Some(g) = at(p) {
-                                for ci in 0..cin {
-                                    let wv = w2[(((co * k + a) * k + b) * k + l) * cin + ci];
-                                    s += wv as f64 * grid[g + ci] as f64;
-                                }
-                            }
-                        }
-                    }
-                }
-                out[i * cout + co] = (s + bias.map_or(0.0, |b| b[co] as f64)) as f32;
-            }
-        }
-        out
-    }
-
-    #[allow(clippy::too_many_arguments)]
-    fn run_conv(
-        coords: &[[u32; 3]],
-        x: &[f32],
-        w2: &[f32],
-        layout: ConvLayout,
-        bias: Option<&[f32]>,
-        k: usize,
-        cin: usize,
-        cout: usize,
-        mode: usize,
-    ) -> Vec<f32> {
-        run_conv_p(coords, x, w2, layout, bias, k, cin, cout, mode, false)
-    }
-
-    /// [`run_conv`] with the weight quantized to int8 (spconv 2 input only) when `int8`.
-    #[allow(clippy::too_many_arguments)]
-    fn run_conv_p(
-        coords: &[[u32; 3]],
-        x: &[f32],
-        w2: &[f32],
-        layout: ConvLayout,
-        bias: Option<&[f32]>,
-        k: usize,
-        cin: usize,
-        cout: usize,
-        mode: usize,
-        int8: bool,
-    ) -> Vec<f32> {
-        let n = coords.len();
-        let mut buf = vec![0u8; (CoordTable::plan(n).bytes() + KernelMap::plan(n, k).bytes()) + 64];
-        let mut arena = Arena::new(&mut buf);
-        let mut table = CoordTable::new(n, &mut arena).unwrap();
-        table.build("c", coords).unwrap();
-        let mut packed = vec![0.0; packed_len(k, cin, cout)];
-        pack(w2, layout, k, cin, cout, &mut packed);
-        let width = k * k * k * cin;
-        let (mut q, mut scales) = (vec![0i8; width * cout], vec![0.0f32; cout]);
-        let mut packed_q = vec![0i8; packed_i8_len(k, cin, cout)];
-        if int8 {
-            assert_eq!(layout, ConvLayout::Spconv2);
-            kernels::quantize_rows(cout, w2, width, width, &mut q, width, &mut scales).unwrap();
-            pack_i8(&q, k, cin, cout, &mut packed_q).unwrap();
-        }
-        let data = if int8 { ConvData::I8 { q: &packed_q, scales: &scales } } else { ConvData::F32(&packed) };
-        let w = ConvWeights { packed: data, bias, k, cin, cout };
-        let mut f = vec![0.0; scratch_f32(k, cin, cout).max(scratch_f32_int8(k, cin, cout))];
-        let mut i = vec![0i8; if int8 { scratch_i8(k, cin) } else { 0 }];
-        let mut u = vec![0u32; scratch_u32(k)];
-        let (fs, is, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut i, 1), PerWorker::new(&mut u, 1));
-        let mut out = vec![f32::NAN; n * cout];
-        let (mut keys, mut lex) = (vec![0u64; n], vec![0u32; n]);
-        let (mut a, mut b) = (vec![Keyed::default(); n], vec![Keyed::default(); n]);
-        lex_sort(coords, &mut keys, &mut lex, &mut a, &mut b).unwrap();
-        let merge = LexNeighbors::new(coords, &lex, &keys, k).unwrap();
-        let hash = TableNeighbors { table: &table, coords, k };
-        match mode {
-            0 => subm_conv(x, &hash, &w, &mut out, &Serial, &fs, &is, &us).unwrap(),
-            1 => subm_conv(x, &merge, &w, &mut out, &Serial, &fs, &is, &us).unwrap(),
-            _ => {
-                let mut map = KernelMap::new(n, k, &mut arena).unwrap();
-                if mode == 2 {
-                    map.build(coords, &table, &Serial).unwrap();
-                } else {
-                    map.build_from(&merge, &Serial).unwrap();
-                }
-                subm_conv(x, &map, &w, &mut out, &Serial, &fs, &is, &us).unwrap();
-            }
-        }
-        out
-    }
-
-    fn to_spconv1(w2: &[f32], k: usize, cin: usize, cout: usize) -> Vec<f32> {
-        let k3 = k * k * k;
-        let mut w1 = vec![0.0; w2.len()];
-        for co in 0..cout {
-            for o in 0..k3 {
-                for ci in 0..cin {
-                    w1[(o * cin + ci) * cout + co] = w2[(co * k3 + o) * cin + ci];
-                }
-            }
-        }
-        w1
-    }
-
-    /// The sites of a `dims` box whose `rnd` draw falls below `below`, in
-    /// x, y, z order.
-    fn random_box(seed: &mut u64, dims: [u32; 3], below: f32) -> Vec<[u32; 3]> {
-        let mut coords = Vec::new();
-        for x in 0..dims[0] {
-            for y in 0..dims[1] {
-                for z in 0..dims[2] {
-                    if rnd(seed) < below {
-                        coords.push([x, y, z]);
-                    }
-                }
-            }
-        }
-        coords
-    }
-
-    #[test]
-    fn neighbours_of_other_points_and_bad_kernels_are_errors() {
-        // A table of 40 points handed over with the first 10 of them: its
-        // neighbours index past `x`; both conv paths (im2col for small cin,
-        // per offset for large) refuse instead of reading out of bounds.
-        let mut seed = 7u64;
-        let coords = random_box(&mut seed, [6, 6, 6], 0.0);
-        let n = coords.len();
-        assert!(n > 40);
-        let mut buf = vec![0u8; CoordTable::plan(n).bytes() + 64];
-        let mut arena = Arena::new(&mut buf);
-        let mut table = CoordTable::new(n, &mut arena).unwrap();
-        table.build("c", &coords).unwrap();
-        for (k, cin, cout) in [(3usize, 2usize, 4usize), (3, 64, 8), (2, 2, 4)] {
-            let packed = vec![0.0f32; packed_len(k, cin, cout)];
-            let w = ConvWeights { packed: ConvData::F32(&packed), bias: None, k, cin, cout };
-            let mut f = vec![0.0; scratch_f32(k, cin, cout)];
-            let mut u = vec![0u32; scratch_u32(k)];
-            let (fs, is, us) = (PerWorker::new(&mut f, 1), PerWorker::new(&mut [], 1), PerWorker::new(&mut u, 1));
-            let few = &coords[..10];
-            let hash = TableNeighbors { table: &table, coords: few, k };
-            let (x, mut out) = (vec![1.0f32; 10 * cin], vec![0.0f32; 10 * cout]);
-            let r = subm_conv(&x, &hash, &w, &mut out, &Serial, &fs, &is, &us);
-            if k == 2 {
-                assert!(matches!(r, Err(Error::BadConfig { field: "kernel size", .. })), "{r:?}");
-            } else {
-                assert!(matches!(r, Err(Error::OutOfRange { what: "subm_conv neighbour", limit: 10, .. })), "{r:?}");
-            }
-        }
-    }
-
-    #[test]
-    fn matches_dense_conv_on_active_sites() {
-        let mut seed = 0x1234_5678u64;
-        // ~35 % of a 12 x 11 x 10 box active.
-        let mut coords = random_box(&mut seed, [12, 11, 10], -0.3);
-        // Shuffle so input order is not spatial.
-        for i in (1..coords.len()).rev() {
-            let j = ((rnd(&mut seed) + 1.0) * 0.5 * i as f32) as usize % (i + 1);
-            coords.swap(i, j);
-        }
-        for &(k, cin, cout, with_bias) in &[
-            (3usize, 3usize, 5usize, true),
-            (3, 24, 17, true),
-            (3, 20, 70, true),
-            (5, 2, 16, false),
-            (5, 7, 9, true),
-            (1, 20, 33, true),
-        ] {
-            let x: Vec<f32> = (0..coords.len() * cin).map(|_| rnd(&mut seed)).collect();
-            let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
-            let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
-            let bias = with_bias.then_some(&b[..]);
-            let want = dense_reference(&coords, &x, &w2, bias, k, cin, cout);
-            let w1 = to_spconv1(&w2, k, cin, cout);
-            let mut bits: Option<Vec<u32>> = None;
-            for mode in 0..4 {
-                for (w, layout) in [(&w2, ConvLayout::Spconv2), (&w1, ConvLayout::Spconv1)] {
-                    let got = run_conv(&coords, &x, w, layout, bias, k, cin, cout, mode);
-                    let err = got.iter().zip(&want).map(|(g, w)| (g - w).abs() / w.abs().max(1.0)).fold(0.0, f32::max);
-                    assert!(err < 2e-5, "k {k} cin {cin} cout {cout} mode {mode} {layout:?}: err {err}");
-                    // Visiting order and neighbour source never change the bits.
-                    let b: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
-                    assert_eq!(bits.get_or_insert_with(|| b.clone()), &b);
-                }
-            }
-        }
-    }
-
-    #[test]
-    fn int8_weights_approximate_the_dense_conv() {
-        let mut seed = 0x0bad_5eedu64;
-        let coords = random_box(&mut seed, [12, 11, 10], -0.4);
-        // Shapes the f32 path runs as im2col (27 x 3 <= 512, 125 x 7) and per offset.
-        for &(k, cin, cout) in &[(3usize, 3usize, 5usize), (3, 24, 17), (3, 20, 70), (5, 7, 9)] {
-            let x: Vec<f32> = (0..coords.len() * cin).map(|_| rnd(&mut seed)).collect();
-            let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
-            let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
-            let want = dense_reference(&coords, &x, &w2, Some(&b), k, cin, cout);
-            let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-            let mut bits: Option<Vec<u32>> = None;
-            for mode in 0..4 {
-                let got = run_conv_p(&coords, &x, &w2, ConvLayout::Spconv2, Some(&b), k, cin, cout, mode, true);
-                let (mut err, mut e2, mut s2) = (0.0f32, 0.0f64, 0.0f64);
-                for (g, w) in got.iter().zip(&want) {
-                    err = err.max((g - w).abs());
-                    e2 += ((g - w) as f64).powi(2);
-                    s2 += (*w as f64).powi(2);
-                }
-                let sqnr = 10.0 * (s2 / e2.max(1e-30)).log10();
-                assert!(err < 0.03 * scale && sqnr > 30.0, "k {k} cin {cin} cout {cout} mode {mode}: {err} {sqnr} dB");
-                let b: Vec<u32> = got.iter().map(|v| v.to_bits()).collect();
-                assert_eq!(bits.get_or_insert_with(|| b.clone()), &b, "int8 bits depend on the neighbour source");
-            }
-        }
-    }
-
-    #[test]
-    fn prequantized_input_gives_the_same_bits() {
-        let mut seed = 0x5eed_0fc0_u64;
-        let coords = random_box(&mut seed, [14, 12, 10], -0.3);
-        let n = coords.len();
-        // Several row blocks, a partial last one, two workers.
-        assert!(n > 2 * ROWS && !n.is_multiple_of(ROWS), "{n} points");
-        for &(k, cin, cout) in &[(3usize, 24usize, 17usize), (3, 32, 32), (5, 7, 9), (3, 1, 4), (3, 0, 5)] {
-            let mut x: Vec<f32> = (0..n * cin).map(|_| rnd(&mut seed)).collect();
-            // An all-zero row and a NaN row quantize like every other path.
-            if cin > 0 {
-                x[..cin].fill(0.0);
-                x[cin] = f32::NAN;
-            }
-            let w2: Vec<f32> = (0..cout * k * k * k * cin).map(|_| rnd(&mut seed)).collect();
-            let b: Vec<f32> = (0..cout).map(|_| rnd(&mut seed)).collect();
-            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
-            let want = run_conv_p(&coords, &x, &w2, ConvLayout::Spconv2, Some(&b), k, cin, cout, 2, true);
-            let got = run_conv_pre(&coords, &x, &w2, Some(&b), k, cin, cout, n).unwrap();
-            assert_eq!(bits(&got), bits(&want), "k {k} cin {cin} cout {cout}");
-        }
-        // Short quantization buffers are typed errors.
-        let (k, cin, cout) = (3, 8, 8);
-        let x = vec![0.5f32; n * cin];
-        let w2 = vec![0.25f32; cout * 27 * cin];
-        let r = run_conv_pre(&coords, &x, &w2, None, k, cin, cout, n - 1);
-        assert!(matches!(r, Err(Error::ShapeMismatch { what: "subm_conv.x_scales", .. })), "{r:?}");
-    }
-
-    /// The int8 conv through [`subm_conv_prequantized`] with `scales_len`
-    /// input scales (kernel map from the hash table).
-    #[allow(clippy::too_many_arguments)]
-    fn run_conv_pre(
-        coords: &[[u32; 3]],
-        x: &[f32],
-        w2: &[f32],
-        bias: Option<&[f32]>,
-        k: usize,
-        cin: usize,
-        cout: usize,
-        scales_len: usize,
-    ) -> Result<Vec<f32>> {
-        let n = coords.len();
-        let mut buf = vec![0u8; (CoordTable::plan(n).bytes() + KernelMap::plan(n, k).bytes()) + 64];
-        let mut arena = Arena::new(&mut buf);
-        let mut table = CoordTable::new(n, &mut arena).unwrap();
-        table.build("c", coords).unwrap();
-        let width = k * k * k * cin;
-        let (mut q, mut scales) = (vec![0i8; width * cout], vec![0.0f32; cout]);
-        let mut packed_q = vec![0i8; packed_i8_len(k, cin, cout)];
-        kernels::quantize_rows(cout, w2, width, width, &mut q, width, &mut scales).unwrap();
-        pack_i8(&q, k, cin, cout, &mut packed_q).unwrap();
-        let w = ConvWeights { packed: ConvData::I8 { q: &packed_q, scales: &scales }, bias, k, cin, cout };
-        const WORKERS: usize = 2;
-        let mut f = vec![0.0; scratch_f32_int8(k, cin, cout) * WORKERS];
-        let mut i = vec![0i8; scratch_i8(k, cin) * WORKERS];
-        let mut u = vec![0u32; scratch_u32(k) * WORKERS];
-        let fs = PerWorker::new(&mut f, WORKERS);
-        let (is, us) = (PerWorker::new(&mut i, WORKERS), PerWorker::new(&mut u, WORKERS));
-        let mut map = KernelMap::new(n, k, &mut arena).unwrap();
-        map.build(coords, &table, &Serial).unwrap();
-        let (mut xq, mut xs) = (vec![0i8; n * cin], vec![0.0f32; scales_len]);
-        let mut out = vec![f32::NAN; n * cout];
-        let pool = crate::kernels::ThreadPool::new(WORKERS).unwrap();
-        subm_conv_prequantized(x, &mut xq, &mut xs, &map, &w, &mut out, &pool, &fs, &is, &us)?;
-        Ok(out)
-    }
-
-    #[test]
-    fn one_hot_example_of_the_spec() {
-        // One-hot input at (11, 20, 30), single weight at [0, 2, 1, 1, 0] (k = 3):
-        // output only at (10, 20, 30).
-        let coords = [[11u32, 20, 30], [10, 20, 30], [12, 20, 30], [11, 21, 30]];
-        let x = [1.0f32, 0.0, 0.0, 0.0];
-        let mut w2 = vec![0.0f32; 27];
-        w2[(2 * 3 + 1) * 3 + 1] = 1.0;
-        let got = run_conv(&coords, &x, &w2, ConvLayout::Spconv2, None, 3, 1, 1, 3);
-        assert_eq!(got, vec![0.0, 1.0, 0.0, 0.0]);
-    }
-}
+#[path = "subm_conv_tests.rs"]
+mod tests;
