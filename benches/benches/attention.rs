@@ -17,8 +17,9 @@ use semradiff_benches::uniform as data;
 use semradiff_runtime::kernels::{quantize_rows, Executor, PerWorker, Serial, ThreadPool};
 use semradiff_runtime::nn::attention::{
     attention_with_group, head_group, pack_qkv, pack_qkv_i8, patch_count, qkv_packed_i8_len, qkv_packed_len,
-    scratch_i8_len, scratch_len, AttentionWeights, Core, QkvData,
+    scratch_i8_len, scratch_len, AttentionInput, AttentionWeights, Core, QkvData,
 };
+use semradiff_runtime::nn::linear::Scratch;
 
 /// (name, points, channels, heads) of ours-m's attention levels at N = 45 000.
 const LEVELS: [(&str, usize, usize, usize); 3] =
@@ -66,10 +67,9 @@ fn bench_attention(c: &mut Criterion) {
                     group.bench_function(format!("{name}/{prec}/{threads}thread/{label}"), |bch| {
                         bch.iter(|| {
                             let norm = Some((&gamma[..], &beta[..]));
-                            attention_with_group(
-                                exec, &x, n, norm, &order, PATCH, &aw, &mut out, &scratch, &iscratch, grouping,
-                            )
-                            .expect("attention")
+                            let input = AttentionInput { x: &x, n, norm, order: &order, patch: PATCH };
+                            let s = Scratch { f32s: &scratch, i8s: &iscratch };
+                            attention_with_group(exec, input, &aw, &mut out, s, grouping).expect("attention")
                         })
                     });
                 }

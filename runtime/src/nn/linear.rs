@@ -96,6 +96,18 @@ impl Linear<'_> {
     }
 }
 
+/// Per-worker scratch of a row-parallel layer: f32 scratch for f32 / f16
+/// weights and i8 scratch for int8 weights, each `stride()` elements per
+/// worker (the sizes each layer's `*_scratch_len` / `*_scratch_i8_len`
+/// give; the unused one may be empty).
+#[derive(Clone, Copy)]
+pub struct Scratch<'s, 'a> {
+    /// f32 scratch per worker.
+    pub f32s: &'s PerWorker<'a, f32>,
+    /// i8 scratch per worker.
+    pub i8s: &'s PerWorker<'a, i8>,
+}
+
 /// Runs `f(r0, m, worker)` for every chunk `r0 .. r0 + m` of `chunk` rows out
 /// of `rows`, one task per chunk; returns the error of the first failing
 /// chunk (the same for any thread count).
@@ -127,8 +139,7 @@ pub const fn scratch_i8_len(inputs: usize) -> usize {
 }
 
 /// `y[rows x out] (=|+=) x[rows x in] W^T + b` over all `rows`, in parallel.
-/// `iscratch` is used (and checked) only for int8 weights.
-#[allow(clippy::too_many_arguments)]
+/// `scratch.i8s` is used (and checked) only for int8 weights.
 pub fn linear_rows(
     exec: &dyn Executor,
     x: &[f32],
@@ -136,9 +147,9 @@ pub fn linear_rows(
     layer: &Linear<'_>,
     y: &mut [f32],
     accumulate: bool,
-    scratch: &PerWorker<'_, f32>,
-    iscratch: &PerWorker<'_, i8>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
+    let Scratch { f32s: scratch, i8s: iscratch } = scratch;
     let (k, n) = (layer.inputs(), layer.outputs());
     let i8_short = layer.w.is_i8() && iscratch.stride() < scratch_i8_len(k);
     if x.len() < rows * k || y.len() < rows * n || scratch.stride() < scratch_len(k) || i8_short {

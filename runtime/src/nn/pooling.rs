@@ -11,7 +11,7 @@
 //! Unpooling: `parent = GELU(BN_skip(Linear_skip(skip))) + GELU(BN(Linear(x)))[cluster]`.
 
 use super::activation::gelu_inplace;
-use super::linear::{gemm_any, par_rows, Linear, ROWS};
+use super::linear::{gemm_any, par_rows, Linear, Scratch, ROWS};
 use super::norm::batch_norm_inplace;
 use crate::error::{Error, Result};
 use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
@@ -182,24 +182,44 @@ pub struct Unpool<'a> {
     pub bn_skip: Bn<'a>,
 }
 
+/// Rows of a feature matrix: `rows x channels` floats, row-major (the
+/// channels are the consuming layer's inputs).
+#[derive(Clone, Copy, Debug)]
+pub struct Rows<'a> {
+    /// `rows x channels` floats.
+    pub data: &'a [f32],
+    /// Rows (points).
+    pub rows: usize,
+}
+
+/// The outputs of [`unpool`]: `out` (`n x cout`), the coarse branch `b`
+/// (`m x cout`, computed there) and, when given, the skip branch `a`
+/// (`n x cout`).
+pub struct UnpoolOut<'a> {
+    /// `n x cout` floats: `a[i] + b[cluster_of[i]]`.
+    pub out: &'a mut [f32],
+    /// `m x cout` floats: receives `b`.
+    pub b_buf: &'a mut [f32],
+    /// `n x cout` floats: receives `a` when given.
+    pub keep_a: Option<&'a mut [f32]>,
+}
+
 /// `out[i] = a[i] + b[cluster_of[i]]` with `a = GELU(BN_skip(Linear_skip(skip)))`
-/// (`n` rows) and `b = GELU(BN(Linear(coarse)))` (`m` rows, computed into
-/// `b_buf`). When `keep_a` is given, `a` is also stored there.
-#[allow(clippy::too_many_arguments)]
+/// (`n = skip.rows` rows) and `b = GELU(BN(Linear(coarse)))` (`m =
+/// coarse.rows` rows, computed into `b_buf`). When `keep_a` is given, `a`
+/// is also stored there.
 pub fn unpool(
     exec: &dyn Executor,
-    coarse: &[f32],
-    m: usize,
-    skip: &[f32],
-    n: usize,
+    coarse: Rows<'_>,
+    skip: Rows<'_>,
     cluster_of: &[u32],
     layer: &Unpool<'_>,
-    out: &mut [f32],
-    b_buf: &mut [f32],
-    keep_a: Option<&mut [f32]>,
-    scratch: &PerWorker<'_, f32>,
-    iscratch: &PerWorker<'_, i8>,
+    outs: UnpoolOut<'_>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
+    let (Rows { data: coarse, rows: m }, Rows { data: skip, rows: n }) = (coarse, skip);
+    let UnpoolOut { out, b_buf, keep_a } = outs;
+    let Scratch { f32s: scratch, i8s: iscratch } = scratch;
     unpool_coarse(exec, coarse, m, layer, b_buf, scratch, iscratch)?;
     let cout = layer.proj.outputs();
     let b: &[f32] = b_buf;
@@ -399,21 +419,10 @@ mod tests {
         let mut bbuf = vec![0.0; m * cout];
         let mut keep = vec![0.0; n * cout];
         let mut s = vec![0.0; unpool_scratch_len(cin, cskip)];
-        unpool(
-            &Serial,
-            &coarse,
-            m,
-            &skip,
-            n,
-            &cluster,
-            &layer,
-            &mut out,
-            &mut bbuf,
-            Some(&mut keep),
-            &PerWorker::new(&mut s, 1),
-            &PerWorker::new(&mut [], 1),
-        )
-        .unwrap();
+        let outs = UnpoolOut { out: &mut out, b_buf: &mut bbuf, keep_a: Some(&mut keep) };
+        let scratch = Scratch { f32s: &PerWorker::new(&mut s, 1), i8s: &PerWorker::new(&mut [], 1) };
+        let (coarse_rows, skip_rows) = (Rows { data: &coarse, rows: m }, Rows { data: &skip, rows: n });
+        unpool(&Serial, coarse_rows, skip_rows, &cluster, &layer, outs, scratch).unwrap();
         for i in 0..n {
             for o in 0..cout {
                 let a: f32 = (0..cskip).map(|k| skip[i * cskip + k] * wb[o * cskip + k]).sum();

@@ -19,7 +19,7 @@ use crate::error::Result;
 use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
 use crate::nn::activation::gelu_inplace;
 use crate::nn::attention::{self, AttentionWeights, Core, QkvData};
-use crate::nn::linear::{gemm_any, par_rows, ROWS};
+use crate::nn::linear::{gemm_any, par_rows, Scratch, ROWS};
 use crate::nn::norm::layer_norm_inplace;
 use crate::sparse::kernel_map::Neighbors;
 use crate::sparse::subm_conv;
@@ -159,7 +159,8 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
     let aw =
         AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale, core };
     let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };
-    attention::attention(ctx.exec, x, n, norm, order, b.patch, &aw, y, ctx.fs, ctx.is)?;
+    let input = attention::AttentionInput { x, n, norm, order, patch: b.patch };
+    attention::attention(ctx.exec, input, &aw, y, Scratch { f32s: ctx.fs, i8s: ctx.is })?;
     let proj = super::views::linear(w, wi, &b.proj);
     {
         let xs = SharedMut::new(&mut *x);
