@@ -10,7 +10,8 @@
 //! Forward (ptv3.md, "Network"): serialization of the input voxels ->
 //! embedding (SubMConv k5 -> BN -> GELU) -> encoder stages (pooling, blocks)
 //! -> decoder stages (unpooling, blocks) -> `N x out_channels` in input
-//! order. A tap callback sees every stage's features and coordinates.
+//! order. A tap callback sees every stage's features and coordinates. The
+//! steps, one function each in the order they run, are in `forward.rs`.
 //!
 //! [`Limits::precision`] selects the weight storage: f32 everywhere, or
 //! [`Precision::Int8`] (packed int8 block layers with per-channel scales in
@@ -18,23 +19,19 @@
 //! see `layout::keeps_f32` for what stays f32). The plan counts both regions
 //! and the i8 scratch exactly; f32 results do not depend on the int8 code.
 
-use super::block::{self, BlockIo, Ctx};
 use super::carve::Carver;
-use super::config::{DecoderCpe, HeadKind, Limits, Precision, Ptv3Config};
+use super::config::{HeadKind, Limits, Ptv3Config};
+use super::forward::{self, Io, Network};
+pub use super::forward::{Stage, Tap};
 use super::layout::{self, Layout, ModelW};
-use super::timing::{Op, OpTimes, Timer};
-use super::views::{bn, conv_weights, linear};
+use super::timing::{OpTimes, Timer};
+use super::views::{conv_weights, linear};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
-use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Level, Work};
+use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Work};
 use crate::arena::{Arena, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
-use crate::kernels::{Executor, PerWorker, SharedMut};
-use crate::nn::activation::gelu_inplace;
-use crate::nn::linear::{gemm_any, par_rows, ROWS};
-use crate::nn::norm::batch_norm_inplace;
-use crate::nn::pooling::{self, Bn, LevelCodes, PooledLevel, Unpool};
-use crate::sparse::kernel_map::{lex_sort, LexNeighbors};
-use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
+use crate::kernels::{Executor, PerWorker};
+use crate::nn::linear::gemm_any;
 use crate::sparse::subm_conv;
 
 /// A voxel coordinate the backbone accepts (`[u32; 3]`, or `[i32; 3]` with
@@ -59,33 +56,6 @@ impl GridCoord for [i32; 3] {
             None => Ok([self[0] as u32, self[1] as u32, self[2] as u32]),
         }
     }
-}
-
-/// Which stage a [`Tap`] shows.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-#[cfg_attr(feature = "defmt", derive(defmt::Format))]
-pub enum Stage {
-    /// After the embedding (level 0).
-    Embedding,
-    /// After encoder stage `s` (its last block).
-    Encoder(usize),
-    /// After decoder stage `s`.
-    Decoder(usize),
-}
-
-/// A stage output: `grid_coord.len()` rows of `channels` features, rows in
-/// the level's order (input order at level 0, ascending shifted order-0
-/// code for pooled levels).
-#[derive(Clone, Copy, Debug)]
-pub struct Tap<'t> {
-    /// The stage.
-    pub stage: Stage,
-    /// Voxel coordinates of the level (pooled: `coord >> shift`).
-    pub grid_coord: &'t [[u32; 3]],
-    /// `grid_coord.len() x channels` features.
-    pub feat: &'t [f32],
-    /// Feature width.
-    pub channels: usize,
 }
 
 /// A forward's input: `grid_coord` (N distinct voxels), `feat` (N x
@@ -480,42 +450,12 @@ impl<'a> Backbone<'a> {
         if let Some(c) = c_noise {
             sigma_embedding(self, c)?;
         }
-        run(self, feat, out, exec, tap, &mut timer)?;
+        let Backbone { cfg, limits, model, weights, weights_i8, work, .. } = self;
+        let net = Network { cfg, limits, model, w: weights, wi: weights_i8 };
+        forward::run(&net, work, Io { feat, out, exec, tap, timer: &mut timer })?;
         self.ready = n;
         Ok(timer.times)
     }
-}
-
-/// The serialization codes of one level: order `o`'s `n` codes at
-/// `codes[o stride ..]`, `bits` significant bits each.
-struct LevelCodesOf<'c> {
-    codes: &'c [u64],
-    stride: usize,
-    orders: usize,
-    n: usize,
-    bits: u32,
-}
-
-/// Sorts every order's codes of `c` into `lv.orders[o cap ..]` (`keys`,
-/// `tmp`: the sort's two key buffers).
-fn sort_orders(c: &LevelCodesOf<'_>, lv: &mut Level<'_>, keys: &mut [Keyed], tmp: &mut [Keyed]) -> Result<()> {
-    for o in 0..c.orders {
-        let codes = &c.codes[o * c.stride..o * c.stride + c.n];
-        sort_by_code(codes, c.bits, keys, tmp, &mut lv.orders[o * lv.cap..o * lv.cap + c.n])?;
-    }
-    Ok(())
-}
-
-/// Rows of `x` (`c` wide): BN then GELU, in parallel.
-fn bn_gelu(exec: &dyn Executor, x: &mut [f32], rows: usize, c: usize, b: &Bn<'_>) -> Result<()> {
-    let xs = SharedMut::new(&mut x[..rows * c]);
-    par_rows(exec, rows, ROWS, &|r0, m, _| {
-        // SAFETY: rows r0..r0+m belong to this task.
-        let xr = unsafe { xs.part(r0 * c, m * c) };
-        batch_norm_inplace(xr, c, b.scale, b.shift);
-        gelu_inplace(xr);
-        Ok(())
-    })
 }
 
 /// Fills `bb.emb[E + 2T .. E + 3T]` with `SiLU(mlp.2(SiLU(mlp.0(sinusoid(c_noise)))))`.
@@ -537,251 +477,5 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let silu = &mut rest[..t];
     silu.copy_from_slice(emb);
     crate::nn::activation::silu_inplace(silu);
-    Ok(())
-}
-
-/// `emb_proj(SiLU(emb))` of block `b` into the tail of `emb` (None without
-/// one); the weights are `ctx`'s regions.
-fn block_embedding<'e>(
-    ctx: &Ctx<'_>,
-    cfg: &Ptv3Config,
-    b: &layout::BlockW,
-    emb: &'e mut [f32],
-    scratch: &mut [f32],
-    iscratch: &mut [i8],
-) -> Result<Option<&'e [f32]>> {
-    let Some(p) = b.emb_proj else { return Ok(None) };
-    let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
-    let (head, tail) = emb.split_at_mut(e + 3 * t);
-    let silu = &head[e + 2 * t..];
-    let l = linear(ctx.w, ctx.wi, &p);
-    let out = &mut tail[..p.out];
-    gemm_any(1, silu, t, &l.w, out, p.out, l.bias, false, scratch, iscratch)?;
-    Ok(Some(&*out))
-}
-
-/// The forward pass proper (inputs validated, level-0 coordinates stored).
-fn run(
-    bb: &mut Backbone<'_>,
-    feat: &[f32],
-    out: &mut [f32],
-    exec: &dyn Executor,
-    tap: &mut dyn FnMut(&Tap<'_>),
-    timer: &mut Timer,
-) -> Result<()> {
-    let Backbone {
-        cfg,
-        limits,
-        model,
-        weights,
-        weights_i8,
-        work:
-            Work {
-                levels,
-                skip,
-                work_a,
-                work_b,
-                y,
-                codes,
-                keys,
-                keys_tmp,
-                starts,
-                table,
-                lex_keys,
-                lex,
-                fscratch,
-                uscratch,
-                iscratch,
-                emb,
-                conv_q,
-                conv_qs,
-            },
-        ready: _,
-    } = bb;
-    let w: &[f32] = weights;
-    let wi: &[i8] = weights_i8;
-    let s_count = cfg.stages();
-    let k = cfg.order.len();
-    let mc = levels[0].cap;
-    let fs = PerWorker::new(&mut fscratch[..], limits.threads);
-    let us = PerWorker::new(&mut uscratch[..], limits.threads);
-    let is = PerWorker::new(&mut iscratch[..], limits.threads);
-    let int8_core = limits.precision == Precision::Int8Attention;
-    let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm, int8_core };
-    let mut work_a: &mut [f32] = work_a;
-    let mut work_b: &mut [f32] = work_b;
-
-    // Serialization of level 0.
-    let n0 = levels[0].n;
-    let mut depth = depth_of(&levels[0].coords[..n0])?;
-    table.build("grid_coord", &levels[0].coords[..n0])?;
-    let mut cur = 0usize;
-    {
-        let coords = &levels[0].coords[..n0];
-        let dst = SharedMut::new(&mut codes[0][..]);
-        let orders = &cfg.order;
-        exec.run(k, &|o, _| {
-            // SAFETY: order o alone writes codes[o mc .. o mc + n0].
-            let d = unsafe { dst.part(o * mc, n0) };
-            for (v, &c) in d.iter_mut().zip(coords) {
-                *v = orders[o].code(c, depth);
-            }
-        });
-    }
-    let level0 = LevelCodesOf { codes: codes[0], stride: mc, orders: k, n: n0, bits: 3 * depth };
-    sort_orders(&level0, &mut levels[0], keys, keys_tmp)?;
-    timer.lap(Op::Structure);
-
-    // Embedding.
-    let c0 = cfg.enc_channels[0];
-    {
-        let x0: &mut [f32] = if s_count > 1 { &mut skip[0][..] } else { &mut work_a[..] };
-        lex_sort(&levels[0].coords[..n0], lex_keys, lex, keys, keys_tmp)?;
-        let nb = LexNeighbors::new(&levels[0].coords[..n0], &lex[..n0], &lex_keys[..n0], 5)?;
-        let stem = conv_weights(w, wi, &model.stem);
-        subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], exec, &fs, &is, &us)?;
-        bn_gelu(exec, x0, n0, c0, &bn(w, &model.stem_bn))?;
-        timer.lap(Op::Embedding);
-        tap(&Tap { stage: Stage::Embedding, grid_coord: &levels[0].coords[..n0], feat: &x0[..n0 * c0], channels: c0 });
-    }
-
-    // Encoder.
-    for s in 0..s_count {
-        let c = cfg.enc_channels[s];
-        if s > 0 {
-            let p = cfg.pool_shift(s);
-            let p = if p > depth { 0 } else { p };
-            let (fine_lv, rest) = levels.split_at_mut(s);
-            let fine_lv = &mut fine_lv[s - 1];
-            let lv = &mut rest[0];
-            let nf = fine_lv.n;
-            let (ca, cb) = codes.split_at_mut(1);
-            let (src_codes, dst_codes) = if cur == 0 { (&*ca[0], &mut *cb[0]) } else { (&*cb[0], &mut *ca[0]) };
-            let fine = LevelCodes {
-                codes: src_codes,
-                stride: mc,
-                orders: k,
-                n: nf,
-                order0: &fine_lv.orders[..nf],
-                coords: &fine_lv.coords[..nf],
-            };
-            let mut pooled = PooledLevel {
-                cluster_of: &mut fine_lv.cluster_of[..],
-                starts: &mut starts[..],
-                coords: &mut lv.coords[..],
-                codes: dst_codes,
-                stride: mc,
-            };
-            let m = pooling::pool_structure(&fine, p, &mut pooled)?;
-            depth -= p;
-            lv.n = m;
-            let pooled_codes = LevelCodesOf { codes: dst_codes, stride: mc, orders: k, n: m, bits: 3 * depth };
-            sort_orders(&pooled_codes, lv, keys, keys_tmp)?;
-            timer.lap(Op::Structure);
-            let down = model.down[s].ok_or(Error::BadConfig { field: "stride", reason: "missing pooling" })?;
-            let (xs_prev, xs_rest) = skip.split_at_mut(s);
-            let x_prev: &[f32] = &xs_prev[s - 1][..];
-            let x: &mut [f32] = if s + 1 < s_count { &mut xs_rest[0][..] } else { &mut work_a[..] };
-            pooling::pool_features(
-                exec,
-                x_prev,
-                &fine,
-                starts,
-                m,
-                &linear(w, wi, &down.proj),
-                &bn(w, &down.bn),
-                &mut x[..m * c],
-                &fs,
-                &is,
-            )?;
-            timer.lap(Op::Pooling);
-            cur = 1 - cur;
-        }
-        let lv = &mut levels[s];
-        let n = lv.n;
-        if s > 0 {
-            lex_sort(&lv.coords[..n], lex_keys, lex, keys, keys_tmp)?;
-        }
-        let nb3 = LexNeighbors::new(&lv.coords[..n], &lex[..n], &lex_keys[..n], 3)?;
-        lv.kmap.build_from(&nb3, exec)?;
-        timer.lap(Op::Structure);
-        let x: &mut [f32] = if s + 1 < s_count { &mut skip[s][..] } else { &mut work_a[..] };
-        let (b0, b1) = model.enc_blocks[s];
-        for b in &model.blocks[b0..b1] {
-            let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
-            // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(&ctx, cfg, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
-            let conv_q = (&mut conv_q[..], &mut conv_qs[..]);
-            let io = BlockIo {
-                x: &mut *x,
-                y: &mut y[..],
-                h: &mut *work_b,
-                conv_from_h: false,
-                emb: e,
-                n,
-                nb: &lv.kmap,
-                order,
-                conv_q,
-            };
-            block::run(&ctx, b, io, timer)?;
-        }
-        tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
-    }
-
-    // Decoder: work_a holds the coarser level's features.
-    for s in (0..s_count - 1).rev() {
-        let d = cfg.dec_channels[s];
-        let up = model.up[s];
-        let layer = Unpool {
-            proj: linear(w, wi, &up.proj),
-            bn: bn(w, &up.bn),
-            proj_skip: linear(w, wi, &up.skip),
-            bn_skip: bn(w, &up.skip_bn),
-        };
-        let m = levels[s + 1].n;
-        let lv = &levels[s];
-        let n = lv.n;
-        pooling::unpool_coarse(exec, &work_a[..], m, &layer, &mut y[..], &fs, &is)?;
-        let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
-        let keep_a = if keep { Some(&mut work_a[..n * d]) } else { None };
-        pooling::unpool_parent(
-            exec,
-            &skip[s][..],
-            n,
-            &lv.cluster_of[..n],
-            &layer,
-            &y[..m * d],
-            m,
-            &mut work_b[..n * d],
-            keep_a,
-            &fs,
-            &is,
-        )?;
-        timer.lap(Op::Unpooling);
-        let (b0, b1) = model.dec_blocks[s];
-        for (i, b) in model.blocks[b0..b1].iter().enumerate() {
-            let order = &lv.orders[b.order * lv.cap..b.order * lv.cap + n];
-            // SAFETY: no parallel task runs between blocks; slot 0 is ours.
-            let e = block_embedding(&ctx, cfg, b, emb, unsafe { fs.slots().slot(0) }, unsafe { is.slots().slot(0) })?;
-            let conv_q = (&mut conv_q[..], &mut conv_qs[..]);
-            let conv_from_h = keep && i == 0;
-            let io = BlockIo {
-                x: &mut *work_b,
-                y: &mut y[..],
-                h: &mut *work_a,
-                conv_from_h,
-                emb: e,
-                n,
-                nb: &lv.kmap,
-                order,
-                conv_q,
-            };
-            block::run(&ctx, b, io, timer)?;
-        }
-        tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &work_b[..n * d], channels: d });
-        core::mem::swap(&mut work_a, &mut work_b);
-    }
-    let cout = cfg.out_channels();
-    out.copy_from_slice(&work_a[..n0 * cout]);
     Ok(())
 }

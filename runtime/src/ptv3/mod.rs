@@ -5,6 +5,7 @@ pub mod backbone;
 mod block;
 pub(crate) mod carve;
 pub mod config;
+mod forward;
 pub mod layout;
 pub mod sigma_embed;
 pub mod timing;

@@ -1,0 +1,477 @@
+//! The backbone's forward pass proper, one function per step in the order
+//! they run (ptv3.md, "Network"):
+//!
+//! ```text
+//! serialize_level0                      codes + per-order sort of level 0
+//! embed                                 SubMConv k5 -> BN -> GELU
+//! encoder_stage(s), s = 0 .. S          pool_level (s > 0), neighbours, blocks
+//! decoder_stage(s), s = S - 2 .. 0      unpooling, blocks
+//! out <- work_a                         N x out_channels, input order
+//! ```
+//!
+//! Shapes: level `s` holds `n_s = levels[s].n` points (`n_0 = N`, the
+//! input), `C_s = enc_channels[s]` encoder and `D_s = dec_channels[s]`
+//! decoder channels, feature rows in the level's order. Encoder stage `s`
+//! writes its features into `skip[s]` (the skip connection), the last one
+//! (`s = S - 1`) into `work_a`; each decoder stage reads the coarser features
+//! from `work_a` and leaves its own there (`work_a` / `work_b` swap).
+
+use super::block::{self, BlockIo, Ctx};
+use super::config::{DecoderCpe, Limits, Precision, Ptv3Config};
+use super::layout::{self, ModelW};
+use super::timing::{Op, Timer};
+use super::views::{bn, conv_weights, linear};
+use super::work::{Level, Work};
+use crate::error::{Error, Result};
+use crate::kernels::{Executor, PerWorker, SharedMut};
+use crate::nn::activation::gelu_inplace;
+use crate::nn::linear::{gemm_any, par_rows, ROWS};
+use crate::nn::norm::batch_norm_inplace;
+use crate::nn::pooling::{self, Bn, LevelCodes, PooledLevel, Unpool};
+use crate::sparse::coord_table::CoordTable;
+use crate::sparse::kernel_map::{lex_sort, LexNeighbors};
+use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
+use crate::sparse::subm_conv;
+
+/// Which stage a [`Tap`] shows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Stage {
+    /// After the embedding (level 0).
+    Embedding,
+    /// After encoder stage `s` (its last block).
+    Encoder(usize),
+    /// After decoder stage `s`.
+    Decoder(usize),
+}
+
+/// A stage output: `grid_coord.len()` rows of `channels` features, rows in
+/// the level's order (input order at level 0, ascending shifted order-0
+/// code for pooled levels).
+#[derive(Clone, Copy, Debug)]
+pub struct Tap<'t> {
+    /// The stage.
+    pub stage: Stage,
+    /// Voxel coordinates of the level (pooled: `coord >> shift`).
+    pub grid_coord: &'t [[u32; 3]],
+    /// `grid_coord.len() x channels` features.
+    pub feat: &'t [f32],
+    /// Feature width.
+    pub channels: usize,
+}
+
+/// What a forward reads besides its input: configuration, limits, the
+/// layer table and the weight regions (f32, and int8 codes or f16 halves).
+pub(super) struct Network<'r> {
+    pub cfg: &'r Ptv3Config,
+    pub limits: &'r Limits,
+    pub model: &'r ModelW,
+    pub w: &'r [f32],
+    pub wi: &'r [i8],
+}
+
+/// A forward's input, output and observers: `feat` (`N x in_channels`),
+/// `out` (`N x out_channels`), both in input order; `tap` sees every
+/// stage, `timer` every operation.
+pub(super) struct Io<'r> {
+    pub feat: &'r [f32],
+    pub out: &'r mut [f32],
+    pub exec: &'r dyn Executor,
+    pub tap: &'r mut dyn FnMut(&Tap<'_>),
+    pub timer: &'r mut Timer,
+}
+
+/// What every step reads: the configuration, the layer table and the
+/// execution context (executor, weight regions, per-worker scratch).
+struct Net<'r> {
+    cfg: &'r Ptv3Config,
+    model: &'r ModelW,
+    ctx: Ctx<'r>,
+}
+
+/// The buffers the steps write (the fields of `Work` other than the
+/// per-worker scratch, which `Net::ctx` lends).
+struct Bufs<'r, 'a> {
+    /// Per level: coordinates, per-order orderings, kernel map, clusters.
+    levels: &'r mut [Level<'a>],
+    /// Encoder stage `s`'s output (`n_s x C_s`) for `s < S - 1`.
+    skip: &'r mut [&'a mut [f32]],
+    /// The last encoder stage's output, then each decoder stage's.
+    work_a: &'r mut [f32],
+    /// The second working buffer (blocks' `h`, decoder output).
+    work_b: &'r mut [f32],
+    /// The blocks' and the unpooling's third working buffer.
+    y: &'r mut [f32],
+    /// Serialization codes of the current level (one of the two, see
+    /// [`Cursor::cur`]) and of the level being pooled into.
+    codes: &'r mut [&'a mut [u64]; 2],
+    keys: &'r mut [Keyed],
+    keys_tmp: &'r mut [Keyed],
+    /// Cluster starts of the pooling (`m + 1` entries).
+    starts: &'r mut [u32],
+    /// The coordinate hash table of level 0 (duplicate check).
+    table: &'r mut CoordTable<'a>,
+    lex_keys: &'r mut [u64],
+    lex: &'r mut [u32],
+    /// Sigma embedding (`E + 3T`) and the current block's projection.
+    emb: &'r mut [f32],
+    /// The int8 convolution's quantized input and its scales.
+    conv_q: &'r mut [i8],
+    conv_qs: &'r mut [f32],
+}
+
+/// What the encoder carries from one level to the next.
+struct Cursor {
+    /// Bits per axis of the current level's serialization codes.
+    depth: u32,
+    /// Which of `Bufs::codes` holds the current level's codes.
+    cur: usize,
+}
+
+/// The forward pass proper (inputs validated, level-0 coordinates in
+/// `work.levels[0]`, sigma embedding in `work.emb`) of `net` on `work`.
+pub(super) fn run(net: &Network<'_>, work: &mut Work<'_>, io: Io<'_>) -> Result<()> {
+    let Network { cfg, limits, model, w, wi } = *net;
+    let Io { feat, out, exec, tap, timer } = io;
+    let Work {
+        levels,
+        skip,
+        work_a,
+        work_b,
+        y,
+        codes,
+        keys,
+        keys_tmp,
+        starts,
+        table,
+        lex_keys,
+        lex,
+        fscratch,
+        uscratch,
+        iscratch,
+        emb,
+        conv_q,
+        conv_qs,
+    } = work;
+    let fs = PerWorker::new(&mut fscratch[..], limits.threads);
+    let us = PerWorker::new(&mut uscratch[..], limits.threads);
+    let is = PerWorker::new(&mut iscratch[..], limits.threads);
+    let int8_core = limits.precision == Precision::Int8Attention;
+    let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm, int8_core };
+    let net = Net { cfg, model, ctx };
+    let mut bufs = Bufs {
+        levels,
+        skip,
+        work_a,
+        work_b,
+        y,
+        codes,
+        keys,
+        keys_tmp,
+        starts,
+        table,
+        lex_keys,
+        lex,
+        emb,
+        conv_q,
+        conv_qs,
+    };
+
+    let mut cursor = Cursor { depth: serialize_level0(&net, &mut bufs)?, cur: 0 };
+    timer.lap(Op::Structure);
+    embed(&net, &mut bufs, feat, timer, tap)?;
+    for s in 0..cfg.stages() {
+        encoder_stage(&net, &mut bufs, &mut cursor, s, timer, tap)?;
+    }
+    for s in (0..cfg.stages() - 1).rev() {
+        decoder_stage(&net, &mut bufs, s, timer, tap)?;
+    }
+    let n0 = bufs.levels[0].n;
+    out.copy_from_slice(&bufs.work_a[..n0 * cfg.out_channels()]);
+    Ok(())
+}
+
+/// Level 0's serialization: checks the `n_0` coordinates for duplicates
+/// (`table`), writes order `o`'s codes into `codes[0][o cap .. o cap + n_0]`
+/// and sorts them into `levels[0].orders[o cap ..]`. Returns the codes'
+/// depth (bits per axis).
+fn serialize_level0(net: &Net<'_>, b: &mut Bufs<'_, '_>) -> Result<u32> {
+    let lv = &mut b.levels[0];
+    let (n0, cap, k) = (lv.n, lv.cap, net.cfg.order.len());
+    let coords = &lv.coords[..n0];
+    let depth = depth_of(coords)?;
+    b.table.build("grid_coord", coords)?;
+    let dst = SharedMut::new(&mut b.codes[0][..]);
+    let orders = &net.cfg.order;
+    net.ctx.exec.run(k, &|o, _| {
+        // SAFETY: order o alone writes codes[o cap .. o cap + n0].
+        let d = unsafe { dst.part(o * cap, n0) };
+        for (v, &c) in d.iter_mut().zip(coords) {
+            *v = orders[o].code(c, depth);
+        }
+    });
+    let level0 = LevelCodesOf { codes: &*b.codes[0], stride: cap, orders: k, n: n0, bits: 3 * depth };
+    sort_orders(&level0, lv, b.keys, b.keys_tmp)?;
+    Ok(depth)
+}
+
+/// The embedding: lex-sorts level 0 (`lex`, `lex_keys`), then
+/// SubMConv k5 of `feat` (`n_0 x in_channels`) -> BN -> GELU into encoder
+/// stage 0's output (`n_0 x C_0`, `skip[0]`, or `work_a` with one stage).
+fn embed(
+    net: &Net<'_>,
+    b: &mut Bufs<'_, '_>,
+    feat: &[f32],
+    timer: &mut Timer,
+    tap: &mut dyn FnMut(&Tap<'_>),
+) -> Result<()> {
+    let (cfg, ctx) = (net.cfg, &net.ctx);
+    let c0 = cfg.enc_channels[0];
+    let lv = &b.levels[0];
+    let n0 = lv.n;
+    let x0 = stage_output(b.skip, b.work_a, 0, cfg.stages());
+    lex_sort(&lv.coords[..n0], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
+    let nb = LexNeighbors::new(&lv.coords[..n0], &b.lex[..n0], &b.lex_keys[..n0], 5)?;
+    let stem = conv_weights(ctx.w, ctx.wi, &net.model.stem);
+    subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], ctx.exec, ctx.fs, ctx.is, ctx.us)?;
+    bn_gelu(ctx.exec, x0, n0, c0, &bn(ctx.w, &net.model.stem_bn))?;
+    timer.lap(Op::Embedding);
+    tap(&Tap { stage: Stage::Embedding, grid_coord: &lv.coords[..n0], feat: &x0[..n0 * c0], channels: c0 });
+    Ok(())
+}
+
+/// Encoder stage `s`: pools level `s - 1` into level `s` (`s > 0`, see
+/// [`pool_level`]), builds level `s`'s k3 kernel map (`levels[s].kmap`),
+/// then runs the stage's blocks in place on its output (`n_s x C_s`,
+/// `skip[s]` or `work_a` for the last stage; `work_b`, `y` as scratch).
+fn encoder_stage(
+    net: &Net<'_>,
+    b: &mut Bufs<'_, '_>,
+    cursor: &mut Cursor,
+    s: usize,
+    timer: &mut Timer,
+    tap: &mut dyn FnMut(&Tap<'_>),
+) -> Result<()> {
+    let cfg = net.cfg;
+    if s > 0 {
+        pool_level(net, b, cursor, s, timer)?;
+    }
+    let c = cfg.enc_channels[s];
+    let lv = &mut b.levels[s];
+    let n = lv.n;
+    if s > 0 {
+        lex_sort(&lv.coords[..n], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
+    }
+    let nb3 = LexNeighbors::new(&lv.coords[..n], &b.lex[..n], &b.lex_keys[..n], 3)?;
+    lv.kmap.build_from(&nb3, net.ctx.exec)?;
+    timer.lap(Op::Structure);
+    let x = stage_output(b.skip, b.work_a, s, cfg.stages());
+    let (b0, b1) = net.model.enc_blocks[s];
+    for blk in &net.model.blocks[b0..b1] {
+        let order = &lv.orders[blk.order * lv.cap..blk.order * lv.cap + n];
+        let e = block_embedding(&net.ctx, cfg, blk, b.emb)?;
+        let io = BlockIo {
+            x: &mut *x,
+            y: &mut b.y[..],
+            h: &mut *b.work_b,
+            conv_from_h: false,
+            emb: e,
+            n,
+            nb: &lv.kmap,
+            order,
+            conv_q: (&mut b.conv_q[..], &mut b.conv_qs[..]),
+        };
+        block::run(&net.ctx, blk, io, timer)?;
+    }
+    tap(&Tap { stage: Stage::Encoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * c], channels: c });
+    Ok(())
+}
+
+/// Pools level `s - 1` into level `s` (`s > 0`): the clusters of the
+/// shifted order-0 codes give level `s`'s `n_s` coordinates, codes (the
+/// other `codes` buffer, sorted per order into `levels[s].orders`) and
+/// `levels[s - 1].cluster_of`; then the features `skip[s - 1]`
+/// (`n_{s-1} x C_{s-1}`) -> linear -> BN -> max per cluster into stage
+/// `s`'s output (`n_s x C_s`). Flips `cursor.cur`, lowers `cursor.depth`.
+fn pool_level(net: &Net<'_>, b: &mut Bufs<'_, '_>, cursor: &mut Cursor, s: usize, timer: &mut Timer) -> Result<()> {
+    let (cfg, ctx) = (net.cfg, &net.ctx);
+    let (k, c) = (cfg.order.len(), cfg.enc_channels[s]);
+    let p = cfg.pool_shift(s);
+    let p = if p > cursor.depth { 0 } else { p };
+    // Codes keep level 0's stride at every level.
+    let stride = b.levels[0].cap;
+    let (fine_lv, rest) = b.levels.split_at_mut(s);
+    let fine_lv = &mut fine_lv[s - 1];
+    let lv = &mut rest[0];
+    let nf = fine_lv.n;
+    let (ca, cb) = b.codes.split_at_mut(1);
+    let (src_codes, dst_codes) = if cursor.cur == 0 { (&*ca[0], &mut *cb[0]) } else { (&*cb[0], &mut *ca[0]) };
+    let fine = LevelCodes {
+        codes: src_codes,
+        stride,
+        orders: k,
+        n: nf,
+        order0: &fine_lv.orders[..nf],
+        coords: &fine_lv.coords[..nf],
+    };
+    let mut pooled = PooledLevel {
+        cluster_of: &mut fine_lv.cluster_of[..],
+        starts: &mut b.starts[..],
+        coords: &mut lv.coords[..],
+        codes: dst_codes,
+        stride,
+    };
+    let m = pooling::pool_structure(&fine, p, &mut pooled)?;
+    cursor.depth -= p;
+    lv.n = m;
+    let pooled_codes = LevelCodesOf { codes: dst_codes, stride, orders: k, n: m, bits: 3 * cursor.depth };
+    sort_orders(&pooled_codes, lv, b.keys, b.keys_tmp)?;
+    timer.lap(Op::Structure);
+    let down = net.model.down[s].ok_or(Error::BadConfig { field: "stride", reason: "missing pooling" })?;
+    let (xs_prev, xs_rest) = b.skip.split_at_mut(s);
+    let x_prev: &[f32] = &xs_prev[s - 1][..];
+    let x = stage_output(xs_rest, b.work_a, 0, cfg.stages() - s);
+    pooling::pool_features(
+        ctx.exec,
+        x_prev,
+        &fine,
+        b.starts,
+        m,
+        &linear(ctx.w, ctx.wi, &down.proj),
+        &bn(ctx.w, &down.bn),
+        &mut x[..m * c],
+        ctx.fs,
+        ctx.is,
+    )?;
+    timer.lap(Op::Pooling);
+    cursor.cur = 1 - cursor.cur;
+    Ok(())
+}
+
+/// Decoder stage `s` (`s < S - 1`): unpools the coarser features `work_a`
+/// (`n_{s+1} x D_{s+1}`, via `y`) and the skip `skip[s]` (`n_s x C_s`) into
+/// `work_b` (`n_s x D_s`; with [`DecoderCpe::SkipBranch`] the skip branch
+/// also into `work_a`, the first block's CPE input), runs the stage's blocks
+/// in place on `work_b`, then swaps `work_a` and `work_b` so that `work_a`
+/// holds the stage's output.
+fn decoder_stage(
+    net: &Net<'_>,
+    b: &mut Bufs<'_, '_>,
+    s: usize,
+    timer: &mut Timer,
+    tap: &mut dyn FnMut(&Tap<'_>),
+) -> Result<()> {
+    let (cfg, ctx) = (net.cfg, &net.ctx);
+    let d = cfg.dec_channels[s];
+    let up = net.model.up[s];
+    let layer = Unpool {
+        proj: linear(ctx.w, ctx.wi, &up.proj),
+        bn: bn(ctx.w, &up.bn),
+        proj_skip: linear(ctx.w, ctx.wi, &up.skip),
+        bn_skip: bn(ctx.w, &up.skip_bn),
+    };
+    let m = b.levels[s + 1].n;
+    let lv = &b.levels[s];
+    let n = lv.n;
+    pooling::unpool_coarse(ctx.exec, &b.work_a[..], m, &layer, &mut b.y[..], ctx.fs, ctx.is)?;
+    let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
+    let keep_a = if keep { Some(&mut b.work_a[..n * d]) } else { None };
+    pooling::unpool_parent(
+        ctx.exec,
+        &b.skip[s][..],
+        n,
+        &lv.cluster_of[..n],
+        &layer,
+        &b.y[..m * d],
+        m,
+        &mut b.work_b[..n * d],
+        keep_a,
+        ctx.fs,
+        ctx.is,
+    )?;
+    timer.lap(Op::Unpooling);
+    let (b0, b1) = net.model.dec_blocks[s];
+    for (i, blk) in net.model.blocks[b0..b1].iter().enumerate() {
+        let order = &lv.orders[blk.order * lv.cap..blk.order * lv.cap + n];
+        let e = block_embedding(ctx, cfg, blk, b.emb)?;
+        let io = BlockIo {
+            x: &mut *b.work_b,
+            y: &mut b.y[..],
+            h: &mut *b.work_a,
+            conv_from_h: keep && i == 0,
+            emb: e,
+            n,
+            nb: &lv.kmap,
+            order,
+            conv_q: (&mut b.conv_q[..], &mut b.conv_qs[..]),
+        };
+        block::run(ctx, blk, io, timer)?;
+    }
+    tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &b.work_b[..n * d], channels: d });
+    core::mem::swap(&mut b.work_a, &mut b.work_b);
+    Ok(())
+}
+
+/// Encoder stage `s`'s output buffer of `stages` stages: `skip[s]`, or
+/// `work_a` for the last stage (which has no skip connection).
+fn stage_output<'b>(skip: &'b mut [&mut [f32]], work_a: &'b mut [f32], s: usize, stages: usize) -> &'b mut [f32] {
+    if s + 1 < stages {
+        &mut skip[s][..]
+    } else {
+        work_a
+    }
+}
+
+/// The serialization codes of one level: order `o`'s `n` codes at
+/// `codes[o stride ..]`, `bits` significant bits each.
+struct LevelCodesOf<'c> {
+    codes: &'c [u64],
+    stride: usize,
+    orders: usize,
+    n: usize,
+    bits: u32,
+}
+
+/// Sorts every order's codes of `c` into `lv.orders[o cap ..]` (`keys`,
+/// `tmp`: the sort's two key buffers).
+fn sort_orders(c: &LevelCodesOf<'_>, lv: &mut Level<'_>, keys: &mut [Keyed], tmp: &mut [Keyed]) -> Result<()> {
+    for o in 0..c.orders {
+        let codes = &c.codes[o * c.stride..o * c.stride + c.n];
+        sort_by_code(codes, c.bits, keys, tmp, &mut lv.orders[o * lv.cap..o * lv.cap + c.n])?;
+    }
+    Ok(())
+}
+
+/// Rows of `x` (`c` wide): BN then GELU, in parallel.
+fn bn_gelu(exec: &dyn Executor, x: &mut [f32], rows: usize, c: usize, b: &Bn<'_>) -> Result<()> {
+    let xs = SharedMut::new(&mut x[..rows * c]);
+    par_rows(exec, rows, ROWS, &|r0, m, _| {
+        // SAFETY: rows r0..r0+m belong to this task.
+        let xr = unsafe { xs.part(r0 * c, m * c) };
+        batch_norm_inplace(xr, c, b.scale, b.shift);
+        gelu_inplace(xr);
+        Ok(())
+    })
+}
+
+/// `emb_proj(SiLU(emb))` of block `b` (`emb`: `E + 3T` sigma embedding
+/// values, then the projection's `out` values) into the tail of `emb`
+/// (None without one); weights and scratch (worker slot 0) are `ctx`'s.
+fn block_embedding<'e>(
+    ctx: &Ctx<'_>,
+    cfg: &Ptv3Config,
+    b: &layout::BlockW,
+    emb: &'e mut [f32],
+) -> Result<Option<&'e [f32]>> {
+    let Some(p) = b.emb_proj else { return Ok(None) };
+    let (e, t) = (cfg.sigma_embed_dim, cfg.emb_channels);
+    let (head, tail) = emb.split_at_mut(e + 3 * t);
+    let silu = &head[e + 2 * t..];
+    let l = linear(ctx.w, ctx.wi, &p);
+    let out = &mut tail[..p.out];
+    // SAFETY: called between blocks, when no parallel task runs; worker
+    // slot 0 is this thread's alone.
+    let (scratch, iscratch) = unsafe { (ctx.fs.slots().slot(0), ctx.is.slots().slot(0)) };
+    gemm_any(1, silu, t, &l.w, out, p.out, l.bias, false, scratch, iscratch)?;
+    Ok(Some(&*out))
+}
