@@ -15,6 +15,7 @@ use semradiff_benches::uniform as data;
 use semradiff_runtime::kernels::{
     gemm, gemm_i8_on, gemm_i8_scratch_len, gemm_on, gemm_scratch_len, isa, isa_i8, pack_nk, packed_i8_len, packed_len,
     quantize_rows, quantize_weights, Epilogue, EpilogueI8, Isa, IsaI8, KernelSet, Kernels, PackedI8, PackedMatrix,
+    RowsF32,
 };
 
 const M: usize = 1024;
@@ -67,7 +68,10 @@ fn bench_gemm_int8(c: &mut Criterion) {
         let epi8 = EpilogueI8 { bias: Some(&bias), accumulate: false };
         for &(path, table) in &int8_paths {
             group.bench_function(format!("{k}x{n}/int8_{path:?}"), |b| {
-                b.iter(|| gemm_i8_on(table, M, &a, k, &wq, &mut c_i8, n, epi8, &mut scratch_i8).expect("int8 gemm"))
+                b.iter(|| {
+                    gemm_i8_on(table, RowsF32 { m: M, a: &a, lda: k }, &wq, &mut c_i8, n, epi8, &mut scratch_i8)
+                        .expect("int8 gemm")
+                })
             });
         }
         // Sanity: the int8 result tracks the f32 one (relative to the row scale).

@@ -31,12 +31,24 @@ fn reference(q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32) 
 }
 
 fn run(kern: &Kernels, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32) -> Vec<f32> {
-    run_as(kern, q, k, v, len, d, scale, false)
+    run_as(kern, Case { q, k, v, len, d, scale }, false)
+}
+
+/// One attention problem: queries `q` (`mq x d`), keys `k` and values `v`
+/// (`len x d` each), score scale `scale`.
+#[derive(Clone, Copy)]
+struct Case<'a> {
+    q: &'a [f32],
+    k: &'a [f32],
+    v: &'a [f32],
+    len: usize,
+    d: usize,
+    scale: f32,
 }
 
 /// One query at a time, or (`block`) in blocks of up to [`BLOCK`].
-#[allow(clippy::too_many_arguments)]
-fn run_as(kern: &Kernels, q: &[f32], k: &[f32], v: &[f32], len: usize, d: usize, scale: f32, block: bool) -> Vec<f32> {
+fn run_as(kern: &Kernels, case: Case<'_>, block: bool) -> Vec<f32> {
+    let Case { q, k, v, len, d, scale } = case;
     let mut bytes = vec![0i8; scratch_bytes(len, d)];
     let mut words = vec![0.0f32; scratch_words(len, d)];
     let (kr, vr) = (Rows { data: k, ld: d }, Rows { data: v, ld: d });
@@ -94,7 +106,7 @@ fn huge_logits_stay_finite() {
         let v: Vec<f32> = (0..len * d).map(|i| (i % 7) as f32 - 3.0).collect();
         for kern in crate::kernels::runnable_tables("int8 attention") {
             for block in [false, true] {
-                let out = run_as(kern, &q, &k, &v, len, d, 0.25, block);
+                let out = run_as(kern, Case { q: &q, k: &k, v: &v, len, d, scale: 0.25 }, block);
                 assert!(out.iter().all(|o| o.is_finite()), "x {x} {:?} block {block}: {out:?}", kern.set);
             }
         }
@@ -109,7 +121,7 @@ fn every_path_is_bit_exact_with_generic() {
         let want = run(KernelSet::Generic.table(), &q, &k, &v, len, d, scale);
         for kern in crate::kernels::runnable_tables("int8 attention") {
             for block in [false, true] {
-                let got = run_as(kern, &q, &k, &v, len, d, scale, block);
+                let got = run_as(kern, Case { q: &q, k: &k, v: &v, len, d, scale }, block);
                 let same = got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits());
                 assert!(same, "{:?} block {block} len {len} d {d}", kern.set);
             }
@@ -150,8 +162,8 @@ fn non_finite_inputs_give_nan_not_panics() {
     k[17] = f32::INFINITY;
     for kern in crate::kernels::runnable_tables("int8 attention") {
         assert!(run(kern, &q, &k, &v, len, d, scale).iter().all(|x| x.is_nan()));
-        assert!(run_as(kern, &q, &k, &v, len, d, scale, true).iter().all(|x| x.is_nan()));
-        let out = run_as(kern, &qn, &k0, &v, len, d, scale, true);
+        assert!(run_as(kern, Case { q: &q, k: &k, v: &v, len, d, scale }, true).iter().all(|x| x.is_nan()));
+        let out = run_as(kern, Case { q: &qn, k: &k0, v: &v, len, d, scale }, true);
         assert!(out[..d].iter().all(|x| x.is_nan()) && out[d..].iter().all(|x| x.is_finite()), "{:?}", kern.set);
     }
 }

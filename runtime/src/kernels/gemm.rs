@@ -374,7 +374,6 @@ mod tests {
         run_on(kernels(), m, n, k, seed, with_bias, acc)
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn run_on(
         kern: &Kernels,
         m: usize,

@@ -220,48 +220,69 @@ pub fn gemm_i8(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    gemm_i8_on(kernels(), m, a, lda, w, c, ldc, epi, scratch)
+    gemm_i8_on(kernels(), RowsF32 { m, a, lda }, w, c, ldc, epi, scratch)
+}
+
+/// The f32 left operand of [`gemm_i8_on`]: `m` rows of `k` floats, row
+/// `i` at `a[i lda .. i lda + k]`.
+#[derive(Clone, Copy, Debug)]
+pub struct RowsF32<'a> {
+    /// Rows.
+    pub m: usize,
+    /// The values (at least `(m - 1) lda + k`).
+    pub a: &'a [f32],
+    /// Floats from one row's start to the next (`>= k`).
+    pub lda: usize,
+}
+
+/// Already quantized rows of `A` (values in `[-127, 127]`, e.g. from
+/// [`quantize_rows`]): `m` rows of `k` codes, row `i` at
+/// `q[i ldq .. i ldq + k]` with scale `scales[i]` (`m` scales).
+#[derive(Clone, Copy, Debug)]
+pub struct RowsI8<'a> {
+    /// Rows.
+    pub m: usize,
+    /// The codes (at least `(m - 1) ldq + k`).
+    pub q: &'a [i8],
+    /// Codes from one row's start to the next (`>= k`).
+    pub ldq: usize,
+    /// One scale per row.
+    pub scales: &'a [f32],
 }
 
 /// [`gemm_i8`] with the tiles of table `kern` (e.g. one of
 /// [`super::runnable_tables`]). Every table gives the same bits.
-#[allow(clippy::too_many_arguments)]
 pub fn gemm_i8_on(
     kern: &Kernels,
-    m: usize,
-    a: &[f32],
-    lda: usize,
+    a: RowsF32<'_>,
     w: &PackedI8<'_>,
     c: &mut [f32],
     ldc: usize,
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    gemm_rows(kern, m, RowsA::F32 { a, lda }, w, c, ldc, epi, scratch)
+    let RowsF32 { m, a, lda } = a;
+    gemm_rows(kern, RowProduct { m, src: RowsA::F32 { a, lda }, w: *w, epi }, c, ldc, scratch)
 }
 
-/// [`gemm_i8`] with `A` already quantized: row `i` is `q[i ldq..i ldq + k]`
-/// (values in `[-127, 127]`, e.g. from [`quantize_rows`]) with scale
-/// `scales[i]`. Same bits as [`gemm_i8`] on the rows those came from;
-/// `-128` is an error.
-#[allow(clippy::too_many_arguments)]
+/// [`gemm_i8`] with `A` already quantized ([`RowsI8`], `k = w.k` codes a
+/// row). Same bits as [`gemm_i8`] on the rows those came from; `-128` is
+/// an error.
 pub fn gemm_i8_quantized(
-    m: usize,
-    q: &[i8],
-    ldq: usize,
-    scales: &[f32],
+    a: RowsI8<'_>,
     w: &PackedI8<'_>,
     c: &mut [f32],
     ldc: usize,
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
+    let RowsI8 { m, q, ldq, scales } = a;
     check_rows(m, RowsA::I8 { q, ldq, scales }, w)?;
     let k = w.k;
     if k > 0 && w.n > 0 && (0..m).any(|i| q[i * ldq..i * ldq + k].contains(&i8::MIN)) {
         return Err(Error::BadConfig { field: "int8.a_q", reason: "-128 is outside the symmetric range" });
     }
-    gemm_rows(kernels(), m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
+    gemm_i8_quantized_on(kernels(), a, w, c, ldc, epi, scratch)
 }
 
 /// [`gemm_i8_quantized`] without the scan for `-128`, for rows that come
@@ -278,25 +299,22 @@ pub(crate) fn gemm_i8_quantized_in_range(
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    gemm_i8_quantized_on(kernels(), m, q, ldq, scales, w, c, ldc, epi, scratch)
+    gemm_i8_quantized_on(kernels(), RowsI8 { m, q, ldq, scales }, w, c, ldc, epi, scratch)
 }
 
 /// [`gemm_i8_quantized_in_range`] with the tiles of table `kern`; every
 /// table gives the same bits.
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_i8_quantized_on(
     kern: &Kernels,
-    m: usize,
-    q: &[i8],
-    ldq: usize,
-    scales: &[f32],
+    a: RowsI8<'_>,
     w: &PackedI8<'_>,
     c: &mut [f32],
     ldc: usize,
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    gemm_rows(kern, m, RowsA::I8 { q, ldq, scales }, w, c, ldc, epi, scratch)
+    let RowsI8 { m, q, ldq, scales } = a;
+    gemm_rows(kern, RowProduct { m, src: RowsA::I8 { q, ldq, scales }, w: *w, epi }, c, ldc, scratch)
 }
 
 /// The reduction length and the length checks of `A` (`m` rows of `w.k`
@@ -329,19 +347,22 @@ enum RowsA<'a> {
     I8 { q: &'a [i8], ldq: usize, scales: &'a [f32] },
 }
 
-/// The shared GEMM driver: row blocks of `A` (quantized or copied into the
-/// scratch block in the tile family's form), times every panel.
-#[allow(clippy::too_many_arguments)]
-fn gemm_rows(
-    kern: &Kernels,
+/// One int8 product of `m` rows: everything of a [`gemm_rows`] call but
+/// the table, the output and the scratch.
+#[derive(Clone, Copy)]
+struct RowProduct<'a> {
     m: usize,
-    src: RowsA<'_>,
-    w: &PackedI8<'_>,
-    c: &mut [f32],
-    ldc: usize,
-    epi: EpilogueI8<'_>,
-    scratch: &mut [i8],
-) -> Result<()> {
+    src: RowsA<'a>,
+    w: PackedI8<'a>,
+    epi: EpilogueI8<'a>,
+}
+
+/// The shared GEMM driver: row blocks of `A` (quantized or copied into the
+/// scratch block in the tile family's form), times every panel; `c` row
+/// `i` at `c[i ldc..]` (`w.n` floats).
+fn gemm_rows(kern: &Kernels, p: RowProduct<'_>, c: &mut [f32], ldc: usize, scratch: &mut [i8]) -> Result<()> {
+    let RowProduct { m, src, w, epi } = p;
+    let w = &w;
     let (n, k) = (w.n, w.k);
     check_rows(m, src, w)?;
     if m == 0 || n == 0 {

@@ -76,7 +76,7 @@ fn run(kern: &Kernels, p: &Problem, packed: &[i8], scales: &[f32], bias: bool, a
     let mut c = p.c0.clone();
     let mut s = vec![0x55i8; gemm_i8_scratch_len(p.k)];
     let epi = EpilogueI8 { bias: bias.then_some(&p.bias[..]), accumulate: acc };
-    gemm_i8_on(kern, p.m, &p.a, p.k, &w, &mut c, p.n, epi, &mut s).unwrap();
+    gemm_i8_on(kern, RowsF32 { m: p.m, a: &p.a, lda: p.k }, &w, &mut c, p.n, epi, &mut s).unwrap();
     c
 }
 
@@ -389,7 +389,7 @@ fn rows_do_not_depend_on_their_block() {
     }
     for kern in paths() {
         let mut c2 = vec![-7.0f32; p.m * ldc];
-        gemm_i8_on(kern, p.m, &a2, lda, &w, &mut c2, ldc, EpilogueI8::default(), &mut s).unwrap();
+        gemm_i8_on(kern, RowsF32 { m: p.m, a: &a2, lda }, &w, &mut c2, ldc, EpilogueI8::default(), &mut s).unwrap();
         for i in 0..p.m {
             assert_eq!(&c2[i * ldc..i * ldc + p.n], &all[i * p.n..(i + 1) * p.n], "{:?}", kern.set);
             assert!(c2[i * ldc + p.n..(i + 1) * ldc].iter().all(|&v| v == -7.0));
@@ -461,12 +461,13 @@ fn prequantized_rows_give_the_same_bits() {
             let mut want = p.c0.clone();
             gemm_i8(m, &p.a, k, &w, &mut want, n, epi, &mut s).unwrap();
             let mut got = p.c0.clone();
-            gemm_i8_quantized(m, &q, k, &qs, &w, &mut got, n, epi, &mut s).unwrap();
+            gemm_i8_quantized(RowsI8 { m, q: &q, ldq: k, scales: &qs }, &w, &mut got, n, epi, &mut s).unwrap();
             assert_eq!(bits(&got), bits(&want), "m {m} n {n} k {k} acc {acc}");
             // Every instruction set's form of the rows (VNNI offset, AVX2 |q|, plain).
             for kern in paths() {
                 let mut got = p.c0.clone();
-                gemm_i8_quantized_on(kern, m, &q, k, &qs, &w, &mut got, n, epi, &mut s).unwrap();
+                gemm_i8_quantized_on(kern, RowsI8 { m, q: &q, ldq: k, scales: &qs }, &w, &mut got, n, epi, &mut s)
+                    .unwrap();
                 assert_eq!(bits(&got), bits(&want), "{:?}: m {m} n {n} k {k} acc {acc}", kern.set);
             }
         }
@@ -477,9 +478,10 @@ fn prequantized_rows_give_the_same_bits() {
     let bias = [0.5f32, -1.0, 2.0];
     let epi = EpilogueI8 { bias: Some(&bias), accumulate: false };
     gemm_i8(2, &[], 0, &empty, &mut want, 3, epi, &mut []).unwrap();
-    gemm_i8_quantized(2, &[], 0, &[f32::NAN, 1.0], &empty, &mut got, 3, epi, &mut []).unwrap();
+    gemm_i8_quantized(RowsI8 { m: 2, q: &[], ldq: 0, scales: &[f32::NAN, 1.0] }, &empty, &mut got, 3, epi, &mut [])
+        .unwrap();
     assert_eq!(got, want);
-    let r = gemm_i8_quantized(2, &[], 0, &[], &empty, &mut got, 3, epi, &mut []);
+    let r = gemm_i8_quantized(RowsI8 { m: 2, q: &[], ldq: 0, scales: &[] }, &empty, &mut got, 3, epi, &mut []);
     assert!(matches!(r, Err(Error::ShapeMismatch { what: "int8.a_scales", .. })), "{r:?}");
     let p = problem(2, 3, 5, 9);
     let (packed, scales) = pack(&p);
@@ -487,11 +489,11 @@ fn prequantized_rows_give_the_same_bits() {
     let (mut c, mut s) = (vec![0.0; 6], vec![0i8; gemm_i8_scratch_len(5)]);
     let epi = EpilogueI8::default();
     let q = [1i8, 2, 3, 4, 5, 6, -128, 8, 9, 10];
-    let r = gemm_i8_quantized(2, &q, 5, &[1.0, 1.0], &w, &mut c, 3, epi, &mut s);
+    let r = gemm_i8_quantized(RowsI8 { m: 2, q: &q, ldq: 5, scales: &[1.0, 1.0] }, &w, &mut c, 3, epi, &mut s);
     assert!(matches!(r, Err(Error::BadConfig { field: "int8.a_q", .. })), "{r:?}");
-    let r = gemm_i8_quantized(2, &q[..9], 5, &[1.0, 1.0], &w, &mut c, 3, epi, &mut s);
+    let r = gemm_i8_quantized(RowsI8 { m: 2, q: &q[..9], ldq: 5, scales: &[1.0, 1.0] }, &w, &mut c, 3, epi, &mut s);
     assert!(matches!(r, Err(Error::ShapeMismatch { what: "int8.a_q", .. })), "{r:?}");
-    let r = gemm_i8_quantized(2, &[0; 10], 5, &[1.0], &w, &mut c, 3, epi, &mut s);
+    let r = gemm_i8_quantized(RowsI8 { m: 2, q: &[0; 10], ldq: 5, scales: &[1.0] }, &w, &mut c, 3, epi, &mut s);
     assert!(matches!(r, Err(Error::ShapeMismatch { what: "int8.a_scales", .. })), "{r:?}");
 }
 

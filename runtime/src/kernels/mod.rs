@@ -62,7 +62,7 @@ mod x86_64;
 pub use gemm::{gemm, gemm_ex, gemm_ex_raw, gemm_on, gemm_scratch_len, Epilogue, MatA, Panels, Product, Shape};
 pub use int8::{
     gemm_i8, gemm_i8_on, gemm_i8_quantized, gemm_i8_scratch_len, pack_weights_i8, packed_i8_len, quantize_rows,
-    quantize_weights, EpilogueI8, PackedI8,
+    quantize_weights, EpilogueI8, PackedI8, RowsF32, RowsI8,
 };
 #[cfg(feature = "std")]
 pub use parallel::ThreadPool;
