@@ -108,16 +108,14 @@ fn run_build(a: &BuildArgs) -> Result<()> {
         Some(c) => Some(crate::io::sensor_json::load_preprocess_config(c).context("--config")?),
         None => None,
     };
-    let s = crate::dataset::build::build(
-        &a.dir,
-        &a.out,
-        config.as_ref(),
-        &params,
-        !a.no_lidar,
-        a.threads,
-        a.force,
-        a.verbose,
-    )?;
+    let opts = crate::dataset::build::BuildOptions {
+        config: config.as_ref(),
+        params: &params,
+        lidar: !a.no_lidar,
+        threads: a.threads,
+        verbose: a.verbose,
+    };
+    let s = crate::dataset::build::build(&a.dir, &a.out, a.force, &opts)?;
     let m: usize = s.frames.iter().map(|f| f.m).sum();
     let occ: usize = s.frames.iter().map(|f| f.m_occupied).sum();
     println!(

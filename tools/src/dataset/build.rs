@@ -257,22 +257,27 @@ pub fn encode_sample(s: &Sample, meta: &serde_json::Value) -> Result<Vec<u8>> {
     Ok(safetensors::serialize(tensors, Some(info))?)
 }
 
-/// Builds the samples of `seq` into `dir` (which must exist), returning the
-/// summary (not written). `config` replaces the sequence's pre-processing
-/// configuration (as a model's `preprocess` section does in `semradiff
-/// run`); its sensor and grid must be the sequence's. `threads` only
-/// changes the speed.
-#[allow(clippy::too_many_arguments)]
-pub fn build_into(
-    seq: &Sequence,
-    source: &str,
-    dir: &Path,
-    config: Option<&PreprocessConfig>,
-    params: &TargetParams,
-    lidar: bool,
-    threads: usize,
-    verbose: bool,
-) -> Result<Summary> {
+/// How [`build_into`] and [`build`] build the samples.
+#[derive(Clone, Copy)]
+pub struct BuildOptions<'a> {
+    /// Replaces the sequence's pre-processing configuration (as a model's
+    /// `preprocess` section does in `semradiff run`); its sensor and grid
+    /// must be the sequence's.
+    pub config: Option<&'a PreprocessConfig>,
+    /// The training targets' parameters.
+    pub params: &'a TargetParams,
+    /// Keep each frame's LiDAR points (`lidar_xyz`, `lidar_label`) in its sample.
+    pub lidar: bool,
+    /// Worker threads (only changes the speed).
+    pub threads: usize,
+    /// Print one line per frame.
+    pub verbose: bool,
+}
+
+/// Builds the samples of `seq` into `dir` (which must exist) as `opts`
+/// says, returning the summary (not written).
+pub fn build_into(seq: &Sequence, source: &str, dir: &Path, opts: &BuildOptions<'_>) -> Result<Summary> {
+    let BuildOptions { config, params, lidar, threads, verbose } = *opts;
     params.validate()?;
     let seq_cfg = seq.meta.preprocess();
     let cfg = match config {
@@ -373,20 +378,11 @@ pub fn build_into(
     Ok(summary)
 }
 
-/// `semradiff dataset build`: opens `seq_dir`, writes the samples and
-/// `build.json` to `out` (staged; replaced only with `force`).
-#[allow(clippy::too_many_arguments)]
-pub fn build(
-    seq_dir: &Path,
-    out: &Path,
-    config: Option<&PreprocessConfig>,
-    params: &TargetParams,
-    lidar: bool,
-    threads: usize,
-    force: bool,
-    verbose: bool,
-) -> Result<Summary> {
-    params.validate()?;
+/// `semradiff dataset build`: opens `seq_dir`, writes the samples (as
+/// `opts` says) and `build.json` to `out` (staged; replaced only with
+/// `force`).
+pub fn build(seq_dir: &Path, out: &Path, force: bool, opts: &BuildOptions<'_>) -> Result<Summary> {
+    opts.params.validate()?;
     let seq = Sequence::open_checked(seq_dir)?;
     if seq.is_empty() {
         bail!("{}: no frames", seq_dir.display());
@@ -394,7 +390,7 @@ pub fn build(
     let out_dir = OutDir::check(out, force, &[seq_dir])?;
     let staging = Staging::create(&out_dir)?;
     let source = seq_dir.display().to_string();
-    let summary = build_into(&seq, &source, &staging.path, config, params, lidar, threads, verbose)?;
+    let summary = build_into(&seq, &source, &staging.path, opts)?;
     let text = serde_json::to_string_pretty(&summary)?;
     std::fs::write(staging.path.join("build.json"), text + "\n").context("writing build.json")?;
     staging.commit(&out_dir)?;
