@@ -34,8 +34,9 @@ fn bits(v: &[f32]) -> Vec<u32> {
 
 /// The table the process dispatches through holds the kernels of its set:
 /// on aarch64 the NEON entries (so the qemu run executes NEON code in every
-/// pre-processing test), on x86_64 the AVX2 / AVX-512 ones where the CPU
-/// runs them.
+/// pre-processing test); on x86_64 the AVX2 and AVX-512 rows hold their
+/// kernels (read from the static rows, not run) and the chosen row is not
+/// the portable one where the CPU runs a SIMD set.
 #[test]
 fn the_chosen_table_holds_its_sets_kernels() {
     let k = kernels();
@@ -50,13 +51,13 @@ fn the_chosen_table_holds_its_sets_kernels() {
     }
     #[cfg(target_arch = "x86_64")]
     {
-        let avx2 = KernelSet::Avx2.table();
+        let avx2 = KernelSet::Avx2.built_table();
         assert_eq!(avx2.prep.collect_candidates as usize, super::x86_avx2::collect_candidates as *const () as usize);
         assert_eq!(avx2.prep.align_points as usize, super::x86_avx2::align_points as *const () as usize);
         assert_eq!(avx2.prep.align_keys as usize, super::x86_avx2::align_keys as *const () as usize);
         assert_eq!(avx2.prep.intensity as usize, super::x86_avx2::intensity as *const () as usize);
         assert_eq!(avx2.prep.mark_detections as usize, super::x86_avx2::mark_detections as *const () as usize);
-        let avx512 = KernelSet::Avx512.table();
+        let avx512 = KernelSet::Avx512.built_table();
         assert_eq!(avx512.prep.align_points as usize, super::x86_avx512::align_points as *const () as usize);
         assert_eq!(avx512.prep.bins_to_xyz as usize, super::x86_avx512::bins_to_xyz as *const () as usize);
         assert_eq!(avx512.prep.align_keys as usize, super::x86_avx2::align_keys as *const () as usize);
