@@ -1,5 +1,7 @@
 //! The int8 attention core's conformance tests: every table this CPU runs
 //! against the portable one, bit for bit, and against an f64 softmax.
+// Test-only file: its parent declares it under `#[cfg(test)]`; this says so here too.
+#![cfg(test)]
 
 use super::*;
 use crate::kernels::KernelSet;

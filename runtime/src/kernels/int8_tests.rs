@@ -1,5 +1,7 @@
 //! The int8 GEMM's conformance tests: every table this CPU runs against
 //! an independent oracle, bit for bit.
+// Test-only file: its parent declares it under `#[cfg(test)]`; this says so here too.
+#![cfg(test)]
 
 use super::super::int8_quant::{max_abs_bits, q1, row_q, RowQ};
 use super::super::{gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, KernelSet, PackedMatrix};

@@ -1,6 +1,8 @@
 //! Serialized attention's tests: the f64 per-patch reference, bit equality
 //! across threads and head groups, the int8 qkv and int8 core accuracy, and
 //! the refused inputs.
+// Test-only file: its parent declares it under `#[cfg(test)]`; this says so here too.
+#![cfg(test)]
 
 use super::*;
 use crate::kernels::{PerWorker, Serial, ThreadPool};

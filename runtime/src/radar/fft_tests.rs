@@ -1,5 +1,7 @@
 //! Tests of the FFT front end: point targets land on the expected bins with
 //! the documented power, and bad configurations are typed errors.
+// Test-only file: its parent declares it under `#[cfg(test)]`; this says so here too.
+#![cfg(test)]
 
 use super::*;
 use crate::error::BadValue;

@@ -1,6 +1,8 @@
 //! Submanifold convolution's tests: the dense reference (both paths), int8
 //! weights, the prequantized input's bits, the spec's one-hot example and
 //! the refused inputs.
+// Test-only file: its parent declares it under `#[cfg(test)]`; this says so here too.
+#![cfg(test)]
 
 use super::super::coord_table::CoordTable;
 use super::super::kernel_map::{lex_sort, KernelMap, LexNeighbors, TableNeighbors};

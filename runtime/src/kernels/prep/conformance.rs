@@ -3,6 +3,8 @@
 //! bit for bit, on inputs around the edges of each kernel's contract; the
 //! sets it cannot run are reported as NOT RUN. The portable entries are
 //! checked against the documented per-point rules themselves.
+// Test-only file: its parent declares it under `#[cfg(all(test, feature = "std"))]`; this says so here too.
+#![cfg(all(test, feature = "std"))]
 
 extern crate std;
 use super::bucket::KeySplit;

@@ -1,3 +1,5 @@
+// Test-only file: its parent declares it under `#[cfg(test)]`; this says so here too.
+#![cfg(test)]
 extern crate std;
 use super::*;
 use crate::arena::AlignedBuffer;
