@@ -16,12 +16,37 @@
 //! a model validated with it must also be deployed with it. `sqrt`, `ln`,
 //! `erf`, `pow` and everything in [`f64`] stay on libm.
 
+/// micromath's approximations, what feature `fast-math` selects. Compiled
+/// in tests too (micromath is also a dev-dependency), so the error bounds
+/// of the module doc are checked by the default test run, without a second
+/// build of the crate.
+#[cfg(any(feature = "fast-math", test))]
+mod fast {
+    /// e^x (relative error <= 2.5e-3).
+    #[inline]
+    pub fn exp(x: f32) -> f32 {
+        micromath::F32(x).exp().0
+    }
+
+    /// Sine, radians (absolute error <= 1.2e-3).
+    #[inline]
+    pub fn sin(x: f32) -> f32 {
+        micromath::F32(x).sin().0
+    }
+
+    /// Cosine, radians (absolute error <= 1.2e-3).
+    #[inline]
+    pub fn cos(x: f32) -> f32 {
+        micromath::F32(x).cos().0
+    }
+}
+
 /// e^x.
 #[inline]
 pub fn exp(x: f32) -> f32 {
     #[cfg(feature = "fast-math")]
     {
-        micromath::F32(x).exp().0
+        fast::exp(x)
     }
     #[cfg(not(feature = "fast-math"))]
     {
@@ -40,7 +65,7 @@ pub fn ln(x: f32) -> f32 {
 pub fn sin(x: f32) -> f32 {
     #[cfg(feature = "fast-math")]
     {
-        micromath::F32(x).sin().0
+        fast::sin(x)
     }
     #[cfg(not(feature = "fast-math"))]
     {
@@ -53,7 +78,7 @@ pub fn sin(x: f32) -> f32 {
 pub fn cos(x: f32) -> f32 {
     #[cfg(feature = "fast-math")]
     {
-        micromath::F32(x).cos().0
+        fast::cos(x)
     }
     #[cfg(not(feature = "fast-math"))]
     {
@@ -168,15 +193,16 @@ mod tests {
         assert!(worst < 1e-6, "erf max error {worst}");
     }
 
-    #[cfg(feature = "fast-math")]
+    /// The `fast-math` functions (tested in every build, whether or not
+    /// the feature selects them).
     #[test]
     fn fast_math_error() {
         let (mut e_exp, mut e_sin, mut e_cos) = (0.0f64, 0.0f64, 0.0f64);
         for i in -80_000..80_000 {
             let x = i as f32 / 10_000.0; // [-8, 8)
-            e_exp = e_exp.max(((exp(x) as f64) / libm::exp(x as f64) - 1.0).abs());
-            e_sin = e_sin.max((sin(x) as f64 - libm::sin(x as f64)).abs());
-            e_cos = e_cos.max((cos(x) as f64 - libm::cos(x as f64)).abs());
+            e_exp = e_exp.max(((fast::exp(x) as f64) / libm::exp(x as f64) - 1.0).abs());
+            e_sin = e_sin.max((fast::sin(x) as f64 - libm::sin(x as f64)).abs());
+            e_cos = e_cos.max((fast::cos(x) as f64 - libm::cos(x as f64)).abs());
         }
         // The bounds documented in the module doc.
         assert!(e_exp <= 2.5e-3 && e_sin <= 1.2e-3 && e_cos <= 1.2e-3, "{e_exp} {e_sin} {e_cos}");
