@@ -16,7 +16,9 @@
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use semradiff_benches::{radar_scene, Rng, RCC_GRID as GRID};
-use semradiff_runtime::kernels::{gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, Executor, PackedMatrix};
+use semradiff_runtime::kernels::{
+    gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, Executor, PackedMatrix, RowsF32,
+};
 use semradiff_runtime::kernels::{Serial, ThreadPool};
 use semradiff_runtime::ptv3::timing::ALL_OPS;
 use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
@@ -267,9 +269,9 @@ fn bench_gemm(c: &mut Criterion) {
                         let (cpart, sp) = unsafe { (out.part(t * rows * n, rows * n), s.slot(worker)) };
                         let a = &a[t * rows * k..];
                         let _ = if half_weights {
-                            gemm(rows, a, k, &ph, cpart, n, Epilogue::default(), sp)
+                            gemm(RowsF32 { m: rows, a, lda: k }, &ph, cpart, n, Epilogue::default(), sp)
                         } else {
-                            gemm(rows, a, k, &pm, cpart, n, Epilogue::default(), sp)
+                            gemm(RowsF32 { m: rows, a, lda: k }, &pm, cpart, n, Epilogue::default(), sp)
                         };
                     });
                 })

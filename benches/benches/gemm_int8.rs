@@ -48,14 +48,23 @@ fn bench_gemm_int8(c: &mut Criterion) {
         let mut scratch = vec![0.0f32; gemm_scratch_len(k)];
         let epi = Epilogue { bias: Some(&bias), ..Epilogue::default() };
         group.bench_function(format!("{k}x{n}/f32"), |b| {
-            b.iter(|| gemm(M, &a, k, &pm, &mut c_f32, n, epi, &mut scratch).expect("f32 gemm"))
+            b.iter(|| gemm(RowsF32 { m: M, a: &a, lda: k }, &pm, &mut c_f32, n, epi, &mut scratch).expect("f32 gemm"))
         });
         if isa() == Isa::Avx512 {
             // The f32 baseline of the int8 AVX2 path (machines without AVX-512).
             let mut c2 = vec![0.0f32; M * n];
             group.bench_function(format!("{k}x{n}/f32_Avx2"), |b| {
                 b.iter(|| {
-                    gemm_on(KernelSet::Avx2.table(), M, &a, k, &pm, &mut c2, n, epi, &mut scratch).expect("f32 gemm")
+                    gemm_on(
+                        KernelSet::Avx2.table(),
+                        RowsF32 { m: M, a: &a, lda: k },
+                        &pm,
+                        &mut c2,
+                        n,
+                        epi,
+                        &mut scratch,
+                    )
+                    .expect("f32 gemm")
                 })
             });
         }

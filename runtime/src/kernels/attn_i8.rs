@@ -46,6 +46,7 @@
 //!   the VNNI kernel's unsigned-operand correction);
 //! * values `[lp / 4][dv / 16][16 channels][4 keys]` i8.
 
+use super::attn_i8_pack::{ChannelInv, PackedKv};
 use super::attn_i8_weight::weight;
 pub use super::attn_i8_weight::{POLY, T_MIN};
 use super::int8::QuantizeFn;
@@ -79,13 +80,13 @@ pub(crate) type ValuesFn = unsafe fn(codes: &[i8], vp: &[i8], lp: usize, v16: us
 /// # Safety
 /// `q`, `ks`, `qq` hold at least 16 elements.
 pub(crate) type Query16Fn = unsafe fn(q: &[f32], qk_scale: f32, ks: &[f32], qq: &mut [i8]) -> f32;
-/// The packing for head width 16: `(k, v, ld, len, kinv, vinv, kp, vp)`.
+/// The packing for head width 16: `(k, v, ld, len, inv, out)`.
 ///
 /// # Safety
-/// `k`, `v` hold `len` rows of 16 floats `ld` apart, `kinv`, `vinv` 16
-/// floats, `kp` and `vp` at least `ceil(len / 4) 64` zeroed bytes.
+/// `k`, `v` hold `len` rows of 16 floats `ld` apart, `inv.k`, `inv.v` 16
+/// floats, `out.kp` and `out.vp` at least `ceil(len / 4) 64` zeroed bytes.
 pub(crate) type Pack16Fn =
-    unsafe fn(k: &[f32], v: &[f32], ld: usize, len: usize, kinv: &[f32], vinv: &[f32], kp: &mut [i8], vp: &mut [i8]);
+    unsafe fn(k: &[f32], v: &[f32], ld: usize, len: usize, inv: ChannelInv<'_>, out: PackedKv<'_>);
 /// Step 6's sums for 16 queries at once on AMX tiles (head width 16):
 /// `(codes, vp, lp, acc)`.
 ///
@@ -361,8 +362,10 @@ pub fn pack_kv<'s>(
     match kern.pack16 {
         // SAFETY: the rows were checked above, `kp` and `vp` (zeroed) hold
         // `lp 16 >= ceil(len / 4) 64` bytes, `u` and `vinv` 16 floats.
-        Some(pack16) if d == 16 && k.ld == v.ld => unsafe { pack16(k.data, v.data, k.ld, len, u, vinv, kp, vp) },
-        _ => pack_rows(&k, &v, len, d, u, vinv, kp, vp),
+        Some(pack16) if d == 16 && k.ld == v.ld => unsafe {
+            pack16(k.data, v.data, k.ld, len, ChannelInv { k: u, v: vinv }, PackedKv { kp, vp })
+        },
+        _ => pack_rows(&k, &v, len, d, ChannelInv { k: u, v: vinv }, PackedKv { kp, vp }),
     }
     // The VNNI correction of every key: 128 times the sum of its bytes
     // (only that kernel reads it).
@@ -377,19 +380,10 @@ pub fn pack_kv<'s>(
     Ok(Kv { len, d, kp, vp, codes, qq, corr, scores, ks, vs, acc, u, kern, amx, non_finite })
 }
 
-/// The portable packing: rows of `k` and `v` quantized with the channel
-/// reciprocals `kinv`, `vinv` and scattered into `kp` and `vp`.
-#[allow(clippy::too_many_arguments)]
-fn pack_rows(
-    k: &Rows<'_>,
-    v: &Rows<'_>,
-    len: usize,
-    d: usize,
-    kinv: &[f32],
-    vinv: &[f32],
-    kp: &mut [i8],
-    vp: &mut [i8],
-) {
+/// The portable packing: the `len` rows of `d` channels of `k` and `v`
+/// quantized with the channel reciprocals `inv` and scattered into `out`.
+fn pack_rows(k: &Rows<'_>, v: &Rows<'_>, len: usize, d: usize, inv: ChannelInv<'_>, out: PackedKv<'_>) {
+    let (ChannelInv { k: kinv, v: vinv }, PackedKv { kp, vp }) = (inv, out);
     let (dp, dv, _) = padded(len, d);
     let (d4, v16) = (dp / 4, dv / 16);
     let mut row = [0i8; 16];

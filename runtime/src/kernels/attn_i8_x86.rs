@@ -9,6 +9,7 @@
 //! bytes, `corr` and `codes`: `scores.len()`, `vp`: `lp 16 v16` bytes,
 //! `acc`: `16 v16`; `scores.len()` and `lp` multiples of 16).
 
+use super::attn_i8_pack::{ChannelInv, PackedKv};
 use super::attn_i8_weight::{floor, POLY, T_MIN};
 use super::int8_quant::{row_q, RowQ};
 use core::arch::x86_64::*;
@@ -108,26 +109,25 @@ fn quant16(x: __m512, inv: __m512) -> __m128i {
 
 /// The packing of `attn_i8::pack_kv` for head width 16: keys `k` and
 /// values `v` (`len` rows, `ld` floats apart) quantized with the
-/// reciprocals `kinv`, `vinv` (16 each) into `kp` (blocks of 16 keys x 4
-/// channel groups) and `vp` (groups of 4 keys x 16 channels). Same bytes
+/// reciprocals `inv.k`, `inv.v` (16 each) into `out.kp` (blocks of 16 keys
+/// x 4 channel groups) and `out.vp` (groups of 4 keys x 16 channels). Same bytes
 /// as the scalar packing for finite inputs (a non-finite channel makes the
 /// whole output NaN anyway).
 ///
 /// # Safety
 /// AVX-512F/BW usable; `k`, `v` hold `len` rows of 16 floats `ld` apart,
-/// `kp` and `vp` at least `ceil(len / 4) 64` bytes (zeroed by the caller).
-#[allow(clippy::too_many_arguments)]
+/// `out.kp` and `out.vp` at least `ceil(len / 4) 64` bytes (zeroed by the
+/// caller), `inv.k` and `inv.v` 16 floats.
 #[target_feature(enable = "avx512f,avx512bw")]
 pub(crate) unsafe fn pack16_avx512(
     k: &[f32],
     v: &[f32],
     ld: usize,
     len: usize,
-    kinv: &[f32],
-    vinv: &[f32],
-    kp: &mut [i8],
-    vp: &mut [i8],
+    inv: ChannelInv<'_>,
+    out: PackedKv<'_>,
 ) {
+    let (ChannelInv { k: kinv, v: vinv }, PackedKv { kp, vp }) = (inv, out);
     debug_assert!(
         kinv.len() >= 16 && vinv.len() >= 16 && kp.len() >= len.div_ceil(4) * 64 && vp.len() >= len.div_ceil(4) * 64
     );

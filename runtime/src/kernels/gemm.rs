@@ -118,38 +118,46 @@ pub const fn gemm_scratch_len(k: usize) -> usize {
     MR_MAX * k
 }
 
-/// `C = A W^T (+ bias) (+ C)` for `m` rows with a packed weight matrix; `a`
-/// row `i` starts at `i lda`, `c` row `i` at `i ldc`; `w` holds f32 or f16.
-/// `scratch` holds [`gemm_scratch_len`]`(k)` floats. Errors (never panics)
-/// when a slice is too short for the stated shapes.
-#[allow(clippy::too_many_arguments)]
+/// The row-major f32 left operand `A [m x k]` of [`gemm`] and
+/// [`super::gemm_i8`]: `m` rows of `k` floats (`k` is the weight's
+/// reduction length), row `i` at `a[i lda .. i lda + k]`.
+#[derive(Clone, Copy, Debug)]
+pub struct RowsF32<'a> {
+    /// Rows.
+    pub m: usize,
+    /// The values (at least `(m - 1) lda + k`).
+    pub a: &'a [f32],
+    /// Floats from one row's start to the next (`>= k`).
+    pub lda: usize,
+}
+
+/// `C = A W^T (+ bias) (+ C)` for the `a.m` rows of `a` with a packed
+/// weight matrix `w` (`n x k`, f32 or f16); `c` row `i` at `i ldc` (`n`
+/// floats). `scratch` holds [`gemm_scratch_len`]`(k)` floats. Errors (never
+/// panics) when a slice is too short for the stated shapes.
 pub fn gemm<E: PanelElem>(
-    m: usize,
-    a: &[f32],
-    lda: usize,
+    a: RowsF32<'_>,
     w: &PackedMatrix<'_, E>,
     c: &mut [f32],
     ldc: usize,
     epi: Epilogue<'_>,
     scratch: &mut [f32],
 ) -> Result<()> {
-    gemm_on(kernels(), m, a, lda, w, c, ldc, epi, scratch)
+    gemm_on(kernels(), a, w, c, ldc, epi, scratch)
 }
 
 /// [`gemm`] with the tiles of a chosen table (e.g. one of
 /// [`super::runnable_tables`], or `KernelSet::Avx2.table()`).
-#[allow(clippy::too_many_arguments)]
 pub fn gemm_on<E: PanelElem>(
     kern: &Kernels,
-    m: usize,
-    a: &[f32],
-    lda: usize,
+    a: RowsF32<'_>,
     w: &PackedMatrix<'_, E>,
     c: &mut [f32],
     ldc: usize,
     epi: Epilogue<'_>,
     scratch: &mut [f32],
 ) -> Result<()> {
+    let RowsF32 { m, a, lda } = a;
     let a = MatA { data: a, ld: lda, trans: false, rows: None };
     let p = Product { m, a, w: w.panels(), epi, shape: Shape::Tall };
     gemm_ex(kern, p, c, ldc, scratch)
@@ -400,7 +408,7 @@ mod tests {
         let mut c = c0.clone();
         let mut scratch = vec![0.0; gemm_scratch_len(k)];
         let epi = Epilogue { bias: with_bias.then_some(&bias[..]), accumulate: acc, c_rows: None, row_scale: None };
-        gemm_on(kern, m, &a, k, &pm, &mut c, n, epi, &mut scratch).unwrap();
+        gemm_on(kern, RowsF32 { m, a: &a, lda: k }, &pm, &mut c, n, epi, &mut scratch).unwrap();
         let want = naive(m, n, k, &a, &w, with_bias.then_some(&bias[..]), acc.then_some(&c0[..]));
         (c, want)
     }
@@ -432,10 +440,11 @@ mod tests {
         let pm = PackedMatrix { data: &packed, n, k };
         let mut scratch = vec![0.0; gemm_scratch_len(k)];
         let mut all = vec![0.0; m * n];
-        gemm(m, &a, k, &pm, &mut all, n, Epilogue::default(), &mut scratch).unwrap();
+        gemm(RowsF32 { m, a: &a, lda: k }, &pm, &mut all, n, Epilogue::default(), &mut scratch).unwrap();
         for i in 0..m {
             let mut one = vec![0.0; n];
-            gemm(1, &a[i * k..], k, &pm, &mut one, n, Epilogue::default(), &mut scratch).unwrap();
+            gemm(RowsF32 { m: 1, a: &a[i * k..], lda: k }, &pm, &mut one, n, Epilogue::default(), &mut scratch)
+                .unwrap();
             assert_eq!(&all[i * n..i * n + n], &one[..]);
         }
     }
@@ -595,7 +604,7 @@ mod tests {
                 if !gather {
                     let mut c = vec![0.0; m * n];
                     let mut s = vec![0.0; gemm_scratch_len(k)];
-                    gemm_on(kern, m, &a, k, &pm16, &mut c, n, Epilogue::default(), &mut s).unwrap();
+                    gemm_on(kern, RowsF32 { m, a: &a, lda: k }, &pm16, &mut c, n, Epilogue::default(), &mut s).unwrap();
                     let want = naive(m, n, k, &a, &wh, None, None);
                     assert!(close(&c, &want, k), "{:?} {m}x{n}x{k} vs oracle", kern.set);
                 }
@@ -608,7 +617,7 @@ mod tests {
         let pm = PackedMatrix { data: &[0.0; 16], n: 1, k: 1 };
         let mut c = [0.0; 1];
         let mut s = [0.0; MR_MAX];
-        assert!(gemm(2, &[1.0], 1, &pm, &mut c, 1, Epilogue::default(), &mut s).is_err());
+        assert!(gemm(RowsF32 { m: 2, a: &[1.0], lda: 1 }, &pm, &mut c, 1, Epilogue::default(), &mut s).is_err());
     }
 
     proptest! {

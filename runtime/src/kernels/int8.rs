@@ -55,6 +55,7 @@
 //! the tile ABI in `int8_tile.rs`. Nothing here allocates; wrong lengths
 //! are [`Error`]s, never panics.
 
+use super::gemm::RowsF32;
 use super::int8_quant::{check, check_k, extent, quantize_row_generic};
 pub use super::int8_quant::{pack_weights_i8, packed_i8_len, panel_bytes, quantize_weights, KG_I8, K_MAX_I8, NR_I8};
 use super::int8_tile::{tiles_generic, TileI8, TilesI8Chooser};
@@ -204,35 +205,20 @@ pub struct EpilogueI8<'a> {
 
 // ------------------------------------------------------------ GEMM
 
-/// `C (=|+=) dequant(Q(A) W_q^T) + bias` for `m` rows with the table's
-/// tiles ([`kernels()`]): `a` row `i` at `a[i lda..]` (`k = w.k` floats), `c` row `i` at
-/// `c[i ldc..]` (`w.n` floats). `scratch` holds [`gemm_i8_scratch_len`]`(k)`
+/// `C (=|+=) dequant(Q(A) W_q^T) + bias` for the `a.m` rows of `a` with
+/// the table's tiles ([`kernels()`]): `a` row `i` at `a.a[i a.lda..]` (`k =
+/// w.k` floats), `c` row `i` at `c[i ldc..]` (`w.n` floats). `scratch` holds [`gemm_i8_scratch_len`]`(k)`
 /// bytes. Single-threaded; split rows across tasks with one scratch each.
 /// Errors (never panics) when a slice is too short for the stated shapes.
-#[allow(clippy::too_many_arguments)]
 pub fn gemm_i8(
-    m: usize,
-    a: &[f32],
-    lda: usize,
+    a: RowsF32<'_>,
     w: &PackedI8<'_>,
     c: &mut [f32],
     ldc: usize,
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    gemm_i8_on(kernels(), RowsF32 { m, a, lda }, w, c, ldc, epi, scratch)
-}
-
-/// The f32 left operand of [`gemm_i8_on`]: `m` rows of `k` floats, row
-/// `i` at `a[i lda .. i lda + k]`.
-#[derive(Clone, Copy, Debug)]
-pub struct RowsF32<'a> {
-    /// Rows.
-    pub m: usize,
-    /// The values (at least `(m - 1) lda + k`).
-    pub a: &'a [f32],
-    /// Floats from one row's start to the next (`>= k`).
-    pub lda: usize,
+    gemm_i8_on(kernels(), a, w, c, ldc, epi, scratch)
 }
 
 /// Already quantized rows of `A` (values in `[-127, 127]`, e.g. from
@@ -287,19 +273,15 @@ pub fn gemm_i8_quantized(
 
 /// [`gemm_i8_quantized`] without the scan for `-128`, for rows that come
 /// straight from this module's quantizers (which never produce it).
-#[allow(clippy::too_many_arguments)]
 pub(crate) fn gemm_i8_quantized_in_range(
-    m: usize,
-    q: &[i8],
-    ldq: usize,
-    scales: &[f32],
+    a: RowsI8<'_>,
     w: &PackedI8<'_>,
     c: &mut [f32],
     ldc: usize,
     epi: EpilogueI8<'_>,
     scratch: &mut [i8],
 ) -> Result<()> {
-    gemm_i8_quantized_on(kernels(), RowsI8 { m, q, ldq, scales }, w, c, ldc, epi, scratch)
+    gemm_i8_quantized_on(kernels(), a, w, c, ldc, epi, scratch)
 }
 
 /// [`gemm_i8_quantized_in_range`] with the tiles of table `kern`; every

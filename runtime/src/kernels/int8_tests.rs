@@ -377,10 +377,11 @@ fn rows_do_not_depend_on_their_block() {
     let w = PackedI8 { data: &packed, scales: &scales, n: p.n, k: p.k };
     let mut s = vec![0i8; gemm_i8_scratch_len(p.k)];
     let mut all = vec![0.0; p.m * p.n];
-    gemm_i8(p.m, &p.a, p.k, &w, &mut all, p.n, EpilogueI8::default(), &mut s).unwrap();
+    gemm_i8(RowsF32 { m: p.m, a: &p.a, lda: p.k }, &w, &mut all, p.n, EpilogueI8::default(), &mut s).unwrap();
     for i in 0..p.m {
         let mut one = vec![0.0; p.n];
-        gemm_i8(1, &p.a[i * p.k..], p.k, &w, &mut one, p.n, EpilogueI8::default(), &mut s).unwrap();
+        gemm_i8(RowsF32 { m: 1, a: &p.a[i * p.k..], lda: p.k }, &w, &mut one, p.n, EpilogueI8::default(), &mut s)
+            .unwrap();
         assert_eq!(&all[i * p.n..(i + 1) * p.n], &one[..]);
     }
     // Strided A and C (lda > k, ldc > n) touch only their own elements.
@@ -413,7 +414,7 @@ fn approximates_the_f32_gemm() {
         let pm = PackedMatrix { data: &f32_packed, n, k };
         let mut cf = vec![0.0f32; m * n];
         let epi = Epilogue { bias: Some(&p.bias), ..Epilogue::default() };
-        gemm(m, &p.a, k, &pm, &mut cf, n, epi, &mut vec![0.0; gemm_scratch_len(k)]).unwrap();
+        gemm(RowsF32 { m, a: &p.a, lda: k }, &pm, &mut cf, n, epi, &mut vec![0.0; gemm_scratch_len(k)]).unwrap();
         let mut worst = 0.0f64;
         for i in 0..m {
             let row = &p.a[i * k..(i + 1) * k];
@@ -461,7 +462,7 @@ fn prequantized_rows_give_the_same_bits() {
             let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             let mut s = vec![0i8; gemm_i8_scratch_len(k)];
             let mut want = p.c0.clone();
-            gemm_i8(m, &p.a, k, &w, &mut want, n, epi, &mut s).unwrap();
+            gemm_i8(RowsF32 { m, a: &p.a, lda: k }, &w, &mut want, n, epi, &mut s).unwrap();
             let mut got = p.c0.clone();
             gemm_i8_quantized(RowsI8 { m, q: &q, ldq: k, scales: &qs }, &w, &mut got, n, epi, &mut s).unwrap();
             assert_eq!(bits(&got), bits(&want), "m {m} n {n} k {k} acc {acc}");
@@ -479,7 +480,7 @@ fn prequantized_rows_give_the_same_bits() {
     let (mut want, mut got) = (vec![7.0f32; 6], vec![7.0f32; 6]);
     let bias = [0.5f32, -1.0, 2.0];
     let epi = EpilogueI8 { bias: Some(&bias), accumulate: false };
-    gemm_i8(2, &[], 0, &empty, &mut want, 3, epi, &mut []).unwrap();
+    gemm_i8(RowsF32 { m: 2, a: &[], lda: 0 }, &empty, &mut want, 3, epi, &mut []).unwrap();
     gemm_i8_quantized(RowsI8 { m: 2, q: &[], ldq: 0, scales: &[f32::NAN, 1.0] }, &empty, &mut got, 3, epi, &mut [])
         .unwrap();
     assert_eq!(got, want);
@@ -507,22 +508,27 @@ fn short_slices_and_bad_shapes_are_errors() {
     let mut c = vec![0.0; 15];
     let mut s = vec![0i8; gemm_i8_scratch_len(7)];
     let epi = EpilogueI8::default();
-    assert!(gemm_i8(3, &p.a[..20], 7, &w, &mut c, 5, epi, &mut s).is_err());
-    assert!(gemm_i8(3, &p.a, 6, &w, &mut c, 5, epi, &mut s).is_err());
-    assert!(gemm_i8(3, &p.a, 7, &w, &mut c[..14], 5, epi, &mut s).is_err());
-    assert!(gemm_i8(3, &p.a, 7, &w, &mut c, 4, epi, &mut s).is_err());
-    assert!(gemm_i8(3, &p.a, 7, &w, &mut c, 5, epi, &mut s[..gemm_i8_scratch_len(7) - 1]).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a[..20], lda: 7 }, &w, &mut c, 5, epi, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 6 }, &w, &mut c, 5, epi, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 7 }, &w, &mut c[..14], 5, epi, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 7 }, &w, &mut c, 4, epi, &mut s).is_err());
+    assert!(
+        gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 7 }, &w, &mut c, 5, epi, &mut s[..gemm_i8_scratch_len(7) - 1]).is_err()
+    );
     let short = PackedI8 { data: &packed[..packed.len() - 1], ..w };
-    assert!(gemm_i8(3, &p.a, 7, &short, &mut c, 5, epi, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 7 }, &short, &mut c, 5, epi, &mut s).is_err());
     let short = PackedI8 { scales: &scales[..4], ..w };
-    assert!(gemm_i8(3, &p.a, 7, &short, &mut c, 5, epi, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 7 }, &short, &mut c, 5, epi, &mut s).is_err());
     let epi_b = EpilogueI8 { bias: Some(&p.bias[..4]), accumulate: false };
-    assert!(gemm_i8(3, &p.a, 7, &w, &mut c, 5, epi_b, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 3, a: &p.a, lda: 7 }, &w, &mut c, 5, epi_b, &mut s).is_err());
     let huge = PackedI8 { data: &[], scales: &[], n: 1, k: K_MAX_I8 + 1 };
-    assert!(matches!(gemm_i8(1, &[], 0, &huge, &mut c, 1, epi, &mut s), Err(Error::BadConfig { .. })));
+    assert!(matches!(
+        gemm_i8(RowsF32 { m: 1, a: &[], lda: 0 }, &huge, &mut c, 1, epi, &mut s),
+        Err(Error::BadConfig { .. })
+    ));
     // Overflowing extents are errors, not wrapped bounds checks.
-    assert!(gemm_i8(usize::MAX, &p.a, 7, &w, &mut c, usize::MAX, epi, &mut s).is_err());
-    assert!(gemm_i8(0, &[], 7, &w, &mut [], 5, epi, &mut []).is_ok());
+    assert!(gemm_i8(RowsF32 { m: usize::MAX, a: &p.a, lda: 7 }, &w, &mut c, usize::MAX, epi, &mut s).is_err());
+    assert!(gemm_i8(RowsF32 { m: 0, a: &[], lda: 7 }, &w, &mut [], 5, epi, &mut []).is_ok());
     let mut pk = vec![0i8; packed_i8_len(2, 2)];
     assert!(pack_weights_i8(&[1, 2, -128, 4], 2, 2, 2, &mut pk).is_err());
     assert!(pack_weights_i8(&[1, 2, 3], 2, 2, 2, &mut pk).is_err());

@@ -28,6 +28,7 @@
 
 pub mod activation;
 pub mod attn_i8;
+mod attn_i8_pack;
 mod attn_i8_weight;
 pub mod cpu;
 pub mod gemm;
@@ -59,10 +60,12 @@ mod int8_x86;
 #[cfg(target_arch = "x86_64")]
 mod x86_64;
 
-pub use gemm::{gemm, gemm_ex, gemm_ex_raw, gemm_on, gemm_scratch_len, Epilogue, MatA, Panels, Product, Shape};
+pub use gemm::{
+    gemm, gemm_ex, gemm_ex_raw, gemm_on, gemm_scratch_len, Epilogue, MatA, Panels, Product, RowsF32, Shape,
+};
 pub use int8::{
     gemm_i8, gemm_i8_on, gemm_i8_quantized, gemm_i8_scratch_len, pack_weights_i8, packed_i8_len, quantize_rows,
-    quantize_weights, EpilogueI8, PackedI8, RowsF32, RowsI8,
+    quantize_weights, EpilogueI8, PackedI8, RowsI8,
 };
 #[cfg(feature = "std")]
 pub use parallel::ThreadPool;

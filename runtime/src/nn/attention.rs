@@ -34,7 +34,7 @@ use super::linear::Scratch;
 use crate::error::{Error, Result};
 use crate::kernels::{
     self, attn_i8, gemm_ex, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA,
-    PackedI8, Panels, Product, Shape, SharedMut, NR,
+    PackedI8, Panels, Product, RowsF32, Shape, SharedMut, NR,
 };
 
 /// Queries per score block.
@@ -403,7 +403,7 @@ fn qkv_float<E: kernels::PanelElem>(
         let a = MatA { data: x, ld: c, trans: false, rows: Some(rows) };
         gemm_ex(kern, Product { m: len, a, w: wh.panels(), epi, shape: Shape::Tall }, qkv, ld, gs)
     } else {
-        kernels::gemm_on(kern, len, xs, c, wh, qkv, ld, epi, gs)
+        kernels::gemm_on(kern, RowsF32 { m: len, a: xs, lda: c }, wh, qkv, ld, epi, gs)
     }
 }
 
@@ -451,7 +451,7 @@ fn patch_heads(
             let sc = &scales[hs.start * 3 * d..hs.end * 3 * d];
             let wh = PackedI8 { data: &q[hs.start * per..hs.end * per], scales: sc, n: ld, k: c };
             let epi = EpilogueI8 { bias, accumulate: false };
-            gemm_i8(len, xs, c, &wh, &mut qkv[..len * ld], ld, epi, is)?;
+            gemm_i8(RowsF32 { m: len, a: xs, lda: c }, &wh, &mut qkv[..len * ld], ld, epi, is)?;
         }
         QkvData::F32(packed) => {
             let wh = head_block(packed, &hs, d, c);

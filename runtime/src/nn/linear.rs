@@ -12,7 +12,7 @@
 use crate::error::{Error, Result};
 use crate::kernels::{
     gemm, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, PackedI8, PackedMatrix,
-    PerWorker, SharedMut,
+    PerWorker, RowsF32, SharedMut,
 };
 
 /// Rows per task of the row-parallel helpers.
@@ -52,27 +52,35 @@ impl Weights<'_> {
     }
 }
 
-/// `C [m x n] (=|+=) A [m x k] W^T + bias` on the GEMM of `w`'s precision
-/// (`a` row `i` at `i lda`, `c` row `i` at `i ldc`). Scratch: f32 and f16
-/// weights use `fs` ([`gemm_scratch_len`]`(k)` floats), int8 weights `is`
+/// One task's scratch for [`gemm_any`]: f32 and f16 weights use `f32s`
+/// ([`gemm_scratch_len`]`(k)` floats), int8 weights `i8s`
 /// ([`gemm_i8_scratch_len`]`(k)` bytes); the other may be empty.
-#[allow(clippy::too_many_arguments)]
+#[derive(Debug)]
+pub struct GemmScratch<'s> {
+    /// f32 scratch (the f32 / f16 GEMM's packed rows of `A`).
+    pub f32s: &'s mut [f32],
+    /// i8 scratch (the int8 GEMM's quantized rows of `A`).
+    pub i8s: &'s mut [i8],
+}
+
+/// `C [m x n] (=|+=) A [m x k] W^T + bias` of `layer` (`W [n x k]`, bias
+/// `n` floats) on the GEMM of its weights' precision: `a` holds the `m`
+/// rows (row `i` at `i a.lda`), `c` row `i` at `i ldc`; `accumulate` adds
+/// to `C` instead of overwriting it.
 pub fn gemm_any(
-    m: usize,
-    a: &[f32],
-    lda: usize,
-    w: &Weights<'_>,
+    a: RowsF32<'_>,
+    layer: &Linear<'_>,
     c: &mut [f32],
     ldc: usize,
-    bias: Option<&[f32]>,
     accumulate: bool,
-    fs: &mut [f32],
-    is: &mut [i8],
+    scratch: &mut GemmScratch<'_>,
 ) -> Result<()> {
-    match w {
-        Weights::F32(p) => gemm(m, a, lda, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
-        Weights::F16(p) => gemm(m, a, lda, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
-        Weights::I8(p) => gemm_i8(m, a, lda, p, c, ldc, EpilogueI8 { bias, accumulate }, is),
+    let bias = layer.bias;
+    let (fs, is) = (&mut *scratch.f32s, &mut *scratch.i8s);
+    match &layer.w {
+        Weights::F32(p) => gemm(a, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
+        Weights::F16(p) => gemm(a, p, c, ldc, Epilogue { bias, accumulate, c_rows: None, row_scale: None }, fs),
+        Weights::I8(p) => gemm_i8(a, p, c, ldc, EpilogueI8 { bias, accumulate }, is),
     }
 }
 
@@ -161,6 +169,13 @@ pub fn linear_rows(
         // SAFETY: this task alone writes rows r0..r0+m; the worker's scratch
         // slots are used by this task only.
         let (c, s, is) = unsafe { (out.part(r0 * n, m * n), scratch.slot(worker), iscratch.slot(worker)) };
-        gemm_any(m, &x[r0 * k..(r0 + m) * k], k, &layer.w, c, n, layer.bias, accumulate, s, is)
+        gemm_any(
+            RowsF32 { m, a: &x[r0 * k..(r0 + m) * k], lda: k },
+            layer,
+            c,
+            n,
+            accumulate,
+            &mut GemmScratch { f32s: s, i8s: is },
+        )
     })
 }

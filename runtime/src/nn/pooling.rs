@@ -11,10 +11,10 @@
 //! Unpooling: `parent = GELU(BN_skip(Linear_skip(skip))) + GELU(BN(Linear(x)))[cluster]`.
 
 use super::activation::gelu_inplace;
-use super::linear::{gemm_any, par_rows, Linear, Scratch, ROWS};
+use super::linear::{gemm_any, par_rows, GemmScratch, Linear, Scratch, ROWS};
 use super::norm::batch_norm_inplace;
 use crate::error::{Error, Result};
-use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
+use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, RowsF32, SharedMut};
 
 /// Folded BatchNorm parameters (`y = x scale + shift`).
 #[derive(Clone, Copy, Debug)]
@@ -102,22 +102,43 @@ pub const fn pool_scratch_i8_len(cin: usize) -> usize {
 /// Clusters per pooling task.
 const CLUSTERS: usize = 64;
 
-/// `out[j] = GELU(BN(max over members of proj(x)))` for the `m` clusters.
-#[allow(clippy::too_many_arguments)]
+/// The pooling layer's parameters: `down.proj` (fine features -> out) and
+/// `down.norm` (folded BatchNorm of the out channels).
+#[derive(Clone, Copy, Debug)]
+pub struct Pool<'a> {
+    /// `down.proj`: `cin -> cout`.
+    pub proj: Linear<'a>,
+    /// `down.norm` (`cout` channels).
+    pub bn: Bn<'a>,
+}
+
+/// The clusters [`pool_structure`] found: cluster `j`'s members are the
+/// fine level's order-0 positions `starts[j] .. starts[j + 1]`.
+#[derive(Clone, Copy, Debug)]
+pub struct Clusters<'a> {
+    /// `m + 1` cluster starts (positions in order 0 of the fine level).
+    pub starts: &'a [u32],
+    /// Clusters (`m`).
+    pub m: usize,
+}
+
+/// `out[j] = GELU(BN(max over members of proj(x)))` for the `clusters.m`
+/// clusters: `x` holds the fine level's `fine.n x cin` features, `out`
+/// receives `m x cout`. Scratch: per worker [`pool_scratch_len`] floats
+/// and, with int8 weights, [`pool_scratch_i8_len`] bytes.
 pub fn pool_features(
     exec: &dyn Executor,
     x: &[f32],
     fine: &LevelCodes<'_>,
-    starts: &[u32],
-    m: usize,
-    proj: &Linear<'_>,
-    bn: &Bn<'_>,
+    clusters: Clusters<'_>,
+    layer: &Pool<'_>,
     out: &mut [f32],
-    scratch: &PerWorker<'_, f32>,
-    iscratch: &PerWorker<'_, i8>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
-    let (cin, cout) = (proj.inputs(), proj.outputs());
-    let i8_short = proj.w.is_i8() && iscratch.stride() < pool_scratch_i8_len(cin);
+    let Clusters { starts, m } = clusters;
+    let Scratch { f32s: scratch, i8s: iscratch } = scratch;
+    let (cin, cout) = (layer.proj.inputs(), layer.proj.outputs());
+    let i8_short = layer.proj.w.is_i8() && iscratch.stride() < pool_scratch_i8_len(cin);
     if x.len() < fine.n * cin || out.len() < m * cout || scratch.stride() < pool_scratch_len(cin, cout) || i8_short {
         return Err(Error::ShapeMismatch { what: "pooling", expected: m * cout, got: out.len() });
     }
@@ -139,7 +160,14 @@ pub fn pool_features(
                 let i = fine.order0[r + q] as usize;
                 g[q * cin..(q + 1) * cin].copy_from_slice(&x[i * cin..(i + 1) * cin]);
             }
-            gemm_any(rows, g, cin, &proj.w, t, cout, proj.bias, false, gs, is)?;
+            gemm_any(
+                RowsF32 { m: rows, a: g, lda: cin },
+                &layer.proj,
+                t,
+                cout,
+                false,
+                &mut GemmScratch { f32s: gs, i8s: is },
+            )?;
             for q in 0..rows {
                 while starts[j + 1] as usize <= r + q {
                     j += 1;
@@ -153,7 +181,7 @@ pub fn pool_features(
             }
             r += rows;
         }
-        batch_norm_inplace(o, cout, bn.scale, bn.shift);
+        batch_norm_inplace(o, cout, layer.bn.scale, layer.bn.shift);
         gelu_inplace(o);
         Ok(())
     })
@@ -217,25 +245,25 @@ pub fn unpool(
     outs: UnpoolOut<'_>,
     scratch: Scratch<'_, '_>,
 ) -> Result<()> {
-    let (Rows { data: coarse, rows: m }, Rows { data: skip, rows: n }) = (coarse, skip);
     let UnpoolOut { out, b_buf, keep_a } = outs;
-    let Scratch { f32s: scratch, i8s: iscratch } = scratch;
-    unpool_coarse(exec, coarse, m, layer, b_buf, scratch, iscratch)?;
-    let cout = layer.proj.outputs();
+    unpool_coarse(exec, coarse, layer, b_buf, scratch)?;
+    let (m, cout) = (coarse.rows, layer.proj.outputs());
     let b: &[f32] = b_buf;
-    unpool_parent(exec, skip, n, cluster_of, layer, &b[..m * cout], m, out, keep_a, scratch, iscratch)
+    let b = Rows { data: &b[..m * cout], rows: m };
+    unpool_parent(exec, skip, cluster_of, layer, b, ParentOut { out, keep_a }, scratch)
 }
 
-/// First half of [`unpool`]: `b = GELU(BN(Linear(coarse)))` for `m` rows.
+/// First half of [`unpool`]: `b = GELU(BN(Linear(coarse)))` (`m =
+/// coarse.rows` rows of `cin`) into `b_buf` (`m x cout`).
 pub fn unpool_coarse(
     exec: &dyn Executor,
-    coarse: &[f32],
-    m: usize,
+    coarse: Rows<'_>,
     layer: &Unpool<'_>,
     b_buf: &mut [f32],
-    scratch: &PerWorker<'_, f32>,
-    iscratch: &PerWorker<'_, i8>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
+    let Rows { data: coarse, rows: m } = coarse;
+    let Scratch { f32s: scratch, i8s: iscratch } = scratch;
     let (cin, cout) = (layer.proj.inputs(), layer.proj.outputs());
     let i8_short = layer.proj.w.is_i8() && iscratch.stride() < unpool_scratch_i8_len(cin, 0);
     if coarse.len() < m * cin || b_buf.len() < m * cout || scratch.stride() < unpool_scratch_len(cin, 0) || i8_short {
@@ -247,28 +275,37 @@ pub fn unpool_coarse(
         // SAFETY: this task alone writes rows r0..r0+rows of b; own scratch slots.
         let (b, s, is) = unsafe { (bshared.part(r0 * cout, rows * cout), scratch.slot(worker), iscratch.slot(worker)) };
         let a = &coarse[r0 * cin..(r0 + rows) * cin];
-        gemm_any(rows, a, cin, &layer.proj.w, b, cout, layer.proj.bias, false, s, is)?;
+        gemm_any(RowsF32 { m: rows, a, lda: cin }, &layer.proj, b, cout, false, &mut GemmScratch { f32s: s, i8s: is })?;
         batch_norm_inplace(b, cout, layer.bn.scale, layer.bn.shift);
         gelu_inplace(b);
         Ok(())
     })
 }
 
-/// Second half of [`unpool`]: the parent rows from `skip` and `b` (`m x cout`).
-#[allow(clippy::too_many_arguments)]
+/// Where [`unpool_parent`] writes: `out` (`n x cout`) and, when given,
+/// the skip branch `a` (`n x cout`).
+pub struct ParentOut<'a> {
+    /// `n x cout` floats: `a[i] + b[cluster_of[i]]`.
+    pub out: &'a mut [f32],
+    /// `n x cout` floats: receives `a` when given.
+    pub keep_a: Option<&'a mut [f32]>,
+}
+
+/// Second half of [`unpool`]: the parent rows `a[i] + b[cluster_of[i]]`
+/// from `skip` (`n = skip.rows` rows of `cskip`) and the coarse branch `b`
+/// (`m = b.rows` rows of `cout`).
 pub fn unpool_parent(
     exec: &dyn Executor,
-    skip: &[f32],
-    n: usize,
+    skip: Rows<'_>,
     cluster_of: &[u32],
     layer: &Unpool<'_>,
-    b: &[f32],
-    m: usize,
-    out: &mut [f32],
-    keep_a: Option<&mut [f32]>,
-    scratch: &PerWorker<'_, f32>,
-    iscratch: &PerWorker<'_, i8>,
+    b: Rows<'_>,
+    outs: ParentOut<'_>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
+    let (Rows { data: skip, rows: n }, Rows { data: b, rows: m }) = (skip, b);
+    let ParentOut { out, keep_a } = outs;
+    let Scratch { f32s: scratch, i8s: iscratch } = scratch;
     let cout = layer.proj_skip.outputs();
     let cskip = layer.proj_skip.inputs();
     if layer.proj.outputs() != cout
@@ -293,7 +330,14 @@ pub fn unpool_parent(
         // own scratch slot.
         let (o, s, is) = unsafe { (oshared.part(r0 * cout, rows * cout), scratch.slot(worker), iscratch.slot(worker)) };
         let a = &skip[r0 * cskip..(r0 + rows) * cskip];
-        gemm_any(rows, a, cskip, &layer.proj_skip.w, o, cout, layer.proj_skip.bias, false, s, is)?;
+        gemm_any(
+            RowsF32 { m: rows, a, lda: cskip },
+            &layer.proj_skip,
+            o,
+            cout,
+            false,
+            &mut GemmScratch { f32s: s, i8s: is },
+        )?;
         batch_norm_inplace(o, cout, layer.bn_skip.scale, layer.bn_skip.shift);
         gelu_inplace(o);
         if let Some(k) = &keep {
@@ -313,7 +357,7 @@ pub fn unpool_parent(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kernels::{pack_nk, packed_len, PackedMatrix, Serial};
+    use crate::kernels::{pack_nk, packed_len, PackedMatrix, PerWorker, Serial};
     use crate::nn::activation::gelu;
     use crate::nn::linear::Weights;
     use crate::sparse::serialize::{sort_by_code, Keyed, Order};
@@ -368,7 +412,9 @@ mod tests {
             let mut feat = vec![0.0f32; m * cout];
             let mut sbuf = vec![0.0; pool_scratch_len(cin, cout)];
             let (fs, is) = (PerWorker::new(&mut sbuf, 1), PerWorker::new(&mut [], 1));
-            pool_features(&Serial, &x, &fine, &st, m, &proj, &bn, &mut feat, &fs, &is).unwrap();
+            let layer = Pool { proj, bn };
+            let scratch = Scratch { f32s: &fs, i8s: &is };
+            pool_features(&Serial, &x, &fine, Clusters { starts: &st, m }, &layer, &mut feat, scratch).unwrap();
             // Reference: group by shifted order-0 code in a map (ascending).
             let mut groups: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
             for (i, &code) in codes[..n].iter().enumerate() {

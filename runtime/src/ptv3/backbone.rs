@@ -30,8 +30,8 @@ use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
 use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Work};
 use crate::arena::{Arena, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
-use crate::kernels::{Executor, PerWorker};
-use crate::nn::linear::gemm_any;
+use crate::kernels::{Executor, PerWorker, RowsF32};
+use crate::nn::linear::{gemm_any, GemmScratch};
 use crate::sparse::subm_conv;
 
 /// A voxel coordinate the backbone accepts (`[u32; 3]`, or `[i32; 3]` with
@@ -365,7 +365,8 @@ impl<'a> Backbone<'a> {
         let is = PerWorker::new(&mut wk.iscratch[..], self.limits.threads);
         let us = PerWorker::new(&mut wk.uscratch[..], self.limits.threads);
         let level0 = wk.levels.first().ok_or(LENT)?;
-        subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, &fs, &is, &us)
+        let scratch = subm_conv::Scratch { f32s: &fs, i8s: &is, u32s: &us };
+        subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, scratch)
     }
 
     /// [`Backbone::forward`] with per-operation timing read from `clock`
@@ -463,17 +464,16 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let (e, t) = (bb.cfg.sigma_embed_dim, bb.cfg.emb_channels);
     let (l0, l2) = bb.model.sigma_mlp.ok_or(Error::BadConfig { field: "sigma_embed", reason: "missing" })?;
     let (w, wi): (&[f32], &[i8]) = (bb.weights, bb.weights_i8);
-    let scratch = &mut bb.work.fscratch[..];
-    let iscratch = &mut bb.work.iscratch[..];
+    let mut scratch = GemmScratch { f32s: &mut bb.work.fscratch[..], i8s: &mut bb.work.iscratch[..] };
     let (sin, rest) = bb.work.emb.split_at_mut(e);
     let (hidden, rest) = rest.split_at_mut(t);
     let (emb, rest) = rest.split_at_mut(t);
     super::sigma_embed::sinusoidal(c_noise, sin)?;
     let m0 = linear(w, wi, &l0);
-    gemm_any(1, sin, e, &m0.w, hidden, t, m0.bias, false, scratch, iscratch)?;
+    gemm_any(RowsF32 { m: 1, a: sin, lda: e }, &m0, hidden, t, false, &mut scratch)?;
     crate::nn::activation::silu_inplace(hidden);
     let m2 = linear(w, wi, &l2);
-    gemm_any(1, hidden, t, &m2.w, emb, t, m2.bias, false, scratch, iscratch)?;
+    gemm_any(RowsF32 { m: 1, a: hidden, lda: t }, &m2, emb, t, false, &mut scratch)?;
     let silu = &mut rest[..t];
     silu.copy_from_slice(emb);
     crate::nn::activation::silu_inplace(silu);

@@ -16,10 +16,10 @@
 use super::layout::{BlockW, LowSpan};
 use super::timing::{Op, Timer};
 use crate::error::Result;
-use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, SharedMut};
+use crate::kernels::{gemm_i8_scratch_len, gemm_scratch_len, Executor, PerWorker, RowsF32, SharedMut};
 use crate::nn::activation::gelu_inplace;
 use crate::nn::attention::{self, AttentionWeights, Core, QkvData};
-use crate::nn::linear::{gemm_any, par_rows, Scratch, ROWS};
+use crate::nn::linear::{gemm_any, par_rows, GemmScratch, Scratch, ROWS};
 use crate::nn::norm::layer_norm_inplace;
 use crate::sparse::kernel_map::Neighbors;
 use crate::sparse::subm_conv;
@@ -37,6 +37,18 @@ pub(crate) struct Ctx<'r> {
     pub pre_norm: bool,
     /// The attention core in int8 ([`super::Precision::Int8Attention`]).
     pub int8_core: bool,
+}
+
+impl<'r> Ctx<'r> {
+    /// The convolutions' per-worker scratch (f32, i8, u32).
+    pub fn conv_scratch(&self) -> subm_conv::Scratch<'r, 'r> {
+        subm_conv::Scratch { f32s: self.fs, i8s: self.is, u32s: self.us }
+    }
+
+    /// The linear layers' and the attention's per-worker scratch (f32, i8).
+    pub fn layer_scratch(&self) -> Scratch<'r, 'r> {
+        Scratch { f32s: self.fs, i8s: self.is }
+    }
 }
 
 /// Per-worker f32 scratch of a block with `c` channels, `heads`, MLP width
@@ -125,8 +137,7 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
     let conv_in: &[f32] = if conv_from_h { h } else { x };
     let (cq, cqs) = conv_q;
     let pre = subm_conv::Prequantized { q: cq, scales: cqs };
-    let scratch = subm_conv::Scratch { f32s: ctx.fs, i8s: ctx.is, u32s: ctx.us };
-    subm_conv::subm_conv_prequantized(conv_in, pre, nb, &conv, y, ctx.exec, scratch)?;
+    subm_conv::subm_conv_prequantized(conv_in, pre, nb, &conv, y, ctx.exec, ctx.conv_scratch())?;
     timer.lap(Op::Conv);
     let cpe = super::views::linear(w, wi, &b.cpe_lin);
     let (lnw, lnb) = (b.cpe_ln.a.of(w), b.cpe_ln.b.of(w));
@@ -139,7 +150,14 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
             let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), fss.slot(worker), iss.slot(worker)) };
             let (t, gs) = s.split_at_mut(ROWS * c);
             let t = &mut t[..m * c];
-            gemm_any(m, &y[r0 * c..(r0 + m) * c], c, &cpe.w, t, c, cpe.bias, false, gs, is)?;
+            gemm_any(
+                RowsF32 { m, a: &y[r0 * c..(r0 + m) * c], lda: c },
+                &cpe,
+                t,
+                c,
+                false,
+                &mut GemmScratch { f32s: gs, i8s: is },
+            )?;
             layer_norm_inplace(t, c, lnw, lnb);
             for (d, v) in xr.iter_mut().zip(t.iter()) {
                 *d += *v;
@@ -160,7 +178,7 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
         AttentionWeights { qkv, qkv_bias: b.qkv.b.map(|s| s.of(w)), channels: c, heads: b.heads, scale: b.scale, core };
     let norm = if ctx.pre_norm { Some((n1w, n1b)) } else { None };
     let input = attention::AttentionInput { x, n, norm, order, patch: b.patch };
-    attention::attention(ctx.exec, input, &aw, y, Scratch { f32s: ctx.fs, i8s: ctx.is })?;
+    attention::attention(ctx.exec, input, &aw, y, ctx.layer_scratch())?;
     let proj = super::views::linear(w, wi, &b.proj);
     {
         let xs = SharedMut::new(&mut *x);
@@ -170,7 +188,14 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
         par_rows(ctx.exec, n, ROWS, &|r0, m, worker| {
             // SAFETY: rows r0..r0+m belong to this task; own scratch slots.
             let (xr, s, is) = unsafe { (xs.part(r0 * c, m * c), fss.slot(worker), iss.slot(worker)) };
-            gemm_any(m, &y[r0 * c..(r0 + m) * c], c, &proj.w, xr, c, proj.bias, true, s, is)?;
+            gemm_any(
+                RowsF32 { m, a: &y[r0 * c..(r0 + m) * c], lda: c },
+                &proj,
+                xr,
+                c,
+                true,
+                &mut GemmScratch { f32s: s, i8s: is },
+            )?;
             if !pre {
                 layer_norm_inplace(xr, c, n1w, n1b);
             }
@@ -196,9 +221,10 @@ pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer)
         if pre {
             layer_norm_inplace(h, c, n2w, n2b);
         }
-        gemm_any(m, h, c, &fc1.w, hid, hidden, fc1.bias, false, gs, is)?;
+        let mut gs = GemmScratch { f32s: gs, i8s: is };
+        gemm_any(RowsF32 { m, a: h, lda: c }, &fc1, hid, hidden, false, &mut gs)?;
         gelu_inplace(hid);
-        gemm_any(m, hid, hidden, &fc2.w, xr, c, fc2.bias, true, gs, is)?;
+        gemm_any(RowsF32 { m, a: hid, lda: hidden }, &fc2, xr, c, true, &mut gs)?;
         if !pre {
             layer_norm_inplace(xr, c, n2w, n2b);
         }

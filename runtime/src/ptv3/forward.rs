@@ -23,11 +23,11 @@ use super::timing::{Op, Timer};
 use super::views::{bn, conv_weights, linear};
 use super::work::{Level, Work};
 use crate::error::{Error, Result};
-use crate::kernels::{Executor, PerWorker, SharedMut};
+use crate::kernels::{Executor, PerWorker, RowsF32, SharedMut};
 use crate::nn::activation::gelu_inplace;
-use crate::nn::linear::{gemm_any, par_rows, ROWS};
+use crate::nn::linear::{gemm_any, par_rows, GemmScratch, ROWS};
 use crate::nn::norm::batch_norm_inplace;
-use crate::nn::pooling::{self, Bn, LevelCodes, PooledLevel, Unpool};
+use crate::nn::pooling::{self, Bn, Clusters, LevelCodes, ParentOut, Pool, PooledLevel, Rows, Unpool};
 use crate::sparse::coord_table::CoordTable;
 use crate::sparse::kernel_map::{lex_sort, LexNeighbors};
 use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
@@ -233,7 +233,7 @@ fn embed(
     lex_sort(&lv.coords[..n0], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
     let nb = LexNeighbors::new(&lv.coords[..n0], &b.lex[..n0], &b.lex_keys[..n0], 5)?;
     let stem = conv_weights(ctx.w, ctx.wi, &net.model.stem);
-    subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], ctx.exec, ctx.fs, ctx.is, ctx.us)?;
+    subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], ctx.exec, ctx.conv_scratch())?;
     bn_gelu(ctx.exec, x0, n0, c0, &bn(ctx.w, &net.model.stem_bn))?;
     timer.lap(Op::Embedding);
     tap(&Tap { stage: Stage::Embedding, grid_coord: &lv.coords[..n0], feat: &x0[..n0 * c0], channels: c0 });
@@ -331,18 +331,9 @@ fn pool_level(net: &Net<'_>, b: &mut Bufs<'_, '_>, cursor: &mut Cursor, s: usize
     let (xs_prev, xs_rest) = b.skip.split_at_mut(s);
     let x_prev: &[f32] = &xs_prev[s - 1][..];
     let x = stage_output(xs_rest, b.work_a, 0, cfg.stages() - s);
-    pooling::pool_features(
-        ctx.exec,
-        x_prev,
-        &fine,
-        b.starts,
-        m,
-        &linear(ctx.w, ctx.wi, &down.proj),
-        &bn(ctx.w, &down.bn),
-        &mut x[..m * c],
-        ctx.fs,
-        ctx.is,
-    )?;
+    let layer = Pool { proj: linear(ctx.w, ctx.wi, &down.proj), bn: bn(ctx.w, &down.bn) };
+    let clusters = Clusters { starts: b.starts, m };
+    pooling::pool_features(ctx.exec, x_prev, &fine, clusters, &layer, &mut x[..m * c], ctx.layer_scratch())?;
     timer.lap(Op::Pooling);
     cursor.cur = 1 - cursor.cur;
     Ok(())
@@ -373,22 +364,13 @@ fn decoder_stage(
     let m = b.levels[s + 1].n;
     let lv = &b.levels[s];
     let n = lv.n;
-    pooling::unpool_coarse(ctx.exec, &b.work_a[..], m, &layer, &mut b.y[..], ctx.fs, ctx.is)?;
+    let coarse = Rows { data: &b.work_a[..], rows: m };
+    pooling::unpool_coarse(ctx.exec, coarse, &layer, &mut b.y[..], ctx.layer_scratch())?;
     let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
     let keep_a = if keep { Some(&mut b.work_a[..n * d]) } else { None };
-    pooling::unpool_parent(
-        ctx.exec,
-        &b.skip[s][..],
-        n,
-        &lv.cluster_of[..n],
-        &layer,
-        &b.y[..m * d],
-        m,
-        &mut b.work_b[..n * d],
-        keep_a,
-        ctx.fs,
-        ctx.is,
-    )?;
+    let (skip, coarse_b) = (Rows { data: &b.skip[s][..], rows: n }, Rows { data: &b.y[..m * d], rows: m });
+    let outs = ParentOut { out: &mut b.work_b[..n * d], keep_a };
+    pooling::unpool_parent(ctx.exec, skip, &lv.cluster_of[..n], &layer, coarse_b, outs, ctx.layer_scratch())?;
     timer.lap(Op::Unpooling);
     let (b0, b1) = net.model.dec_blocks[s];
     for (i, blk) in net.model.blocks[b0..b1].iter().enumerate() {
@@ -471,7 +453,7 @@ fn block_embedding<'e>(
     let out = &mut tail[..p.out];
     // SAFETY: called between blocks, when no parallel task runs; worker
     // slot 0 is this thread's alone.
-    let (scratch, iscratch) = unsafe { (ctx.fs.slots().slot(0), ctx.is.slots().slot(0)) };
-    gemm_any(1, silu, t, &l.w, out, p.out, l.bias, false, scratch, iscratch)?;
+    let (f32s, i8s) = unsafe { (ctx.fs.slots().slot(0), ctx.is.slots().slot(0)) };
+    gemm_any(RowsF32 { m: 1, a: silu, lda: t }, &l, out, p.out, false, &mut GemmScratch { f32s, i8s })?;
     Ok(Some(&*out))
 }

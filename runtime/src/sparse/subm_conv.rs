@@ -29,7 +29,7 @@ use super::kernel_map::{Neighbors, NONE};
 use crate::error::{Error, Result};
 use crate::kernels::{
     self, gemm_i8, gemm_i8_scratch_len, gemm_scratch_len, Epilogue, EpilogueI8, Executor, MatA, PackedI8, PackedMatrix,
-    PerWorker, Product, Shape, SharedMut,
+    PerWorker, Product, RowsF32, RowsI8, Shape, SharedMut,
 };
 
 /// Output points per task.
@@ -214,21 +214,18 @@ struct Chunk<'c> {
 
 /// `out [n x cout] = conv(x [n x cin])` over the neighbour structure `nb`,
 /// visiting the points in `nb`'s preferred order (output rows scattered).
-/// Scratch: per worker [`scratch_f32`] floats (int8 weights:
-/// [`scratch_f32_int8`] floats and [`scratch_i8`] bytes in `is`; `is` may be
-/// empty for f32 weights) and [`scratch_u32`] u32s.
-#[allow(clippy::too_many_arguments)]
+/// Scratch ([`Scratch`]): per worker [`scratch_f32`] floats (int8 weights:
+/// [`scratch_f32_int8`] floats and [`scratch_i8`] bytes in `i8s`, which may
+/// be empty for f32 weights) and [`scratch_u32`] u32s.
 pub fn subm_conv(
     x: &[f32],
     nb: &dyn Neighbors,
     w: &ConvWeights<'_>,
     out: &mut [f32],
     exec: &dyn Executor,
-    fs: &PerWorker<'_, f32>,
-    is: &PerWorker<'_, i8>,
-    us: &PerWorker<'_, u32>,
+    scratch: Scratch<'_, '_>,
 ) -> Result<()> {
-    conv(x, None, nb, w, out, exec, Scratch { f32s: fs, i8s: is, u32s: us })
+    conv(x, None, nb, w, out, exec, scratch)
 }
 
 /// [`subm_conv`] with int8 weights and the input quantized once: every
@@ -533,7 +530,7 @@ fn chunk_offsets_i8(
                 for (r, &j) in src[..cnt].iter().enumerate() {
                     g[r * cin..(r + 1) * cin].copy_from_slice(&x[j as usize * cin..(j as usize + 1) * cin]);
                 }
-                gemm_i8(cnt, &g[..cnt * cin], cin, &pw, t, cout, epi, is)?;
+                gemm_i8(RowsF32 { m: cnt, a: &g[..cnt * cin], lda: cin }, &pw, t, cout, epi, is)?;
             }
             Some((xq, xs)) => {
                 // The gathered bytes live in the f32 row region (4x their size).
@@ -544,7 +541,8 @@ fn chunk_offsets_i8(
                     gs[r] = xs[j];
                 }
                 let (gq, gs) = (&gq[..cnt * cin], &gs[..cnt]);
-                kernels::int8::gemm_i8_quantized_in_range(cnt, gq, cin, gs, &pw, t, cout, epi, is)?;
+                let rows = RowsI8 { m: cnt, q: gq, ldq: cin, scales: gs };
+                kernels::int8::gemm_i8_quantized_in_range(rows, &pw, t, cout, epi, is)?;
             }
         }
         scatter_rows(out, &dst[..cnt], t, cout, o != center);

@@ -117,8 +117,8 @@ fn run_conv_p(
     let merge = LexNeighbors::new(coords, &lex, &keys, k).unwrap();
     let hash = TableNeighbors { table: &table, coords, k };
     match mode {
-        0 => subm_conv(x, &hash, &w, &mut out, &Serial, &fs, &is, &us).unwrap(),
-        1 => subm_conv(x, &merge, &w, &mut out, &Serial, &fs, &is, &us).unwrap(),
+        0 => subm_conv(x, &hash, &w, &mut out, &Serial, Scratch { f32s: &fs, i8s: &is, u32s: &us }).unwrap(),
+        1 => subm_conv(x, &merge, &w, &mut out, &Serial, Scratch { f32s: &fs, i8s: &is, u32s: &us }).unwrap(),
         _ => {
             let mut map = KernelMap::new(n, k, &mut arena).unwrap();
             if mode == 2 {
@@ -126,7 +126,7 @@ fn run_conv_p(
             } else {
                 map.build_from(&merge, &Serial).unwrap();
             }
-            subm_conv(x, &map, &w, &mut out, &Serial, &fs, &is, &us).unwrap();
+            subm_conv(x, &map, &w, &mut out, &Serial, Scratch { f32s: &fs, i8s: &is, u32s: &us }).unwrap();
         }
     }
     out
@@ -183,7 +183,7 @@ fn neighbours_of_other_points_and_bad_kernels_are_errors() {
         let few = &coords[..10];
         let hash = TableNeighbors { table: &table, coords: few, k };
         let (x, mut out) = (vec![1.0f32; 10 * cin], vec![0.0f32; 10 * cout]);
-        let r = subm_conv(&x, &hash, &w, &mut out, &Serial, &fs, &is, &us);
+        let r = subm_conv(&x, &hash, &w, &mut out, &Serial, Scratch { f32s: &fs, i8s: &is, u32s: &us });
         if k == 2 {
             assert!(matches!(r, Err(Error::BadConfig { field: "kernel size", .. })), "{r:?}");
         } else {
