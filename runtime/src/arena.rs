@@ -11,6 +11,12 @@
 //! Nothing is ever freed individually: an arena lives as long as the pipeline
 //! that carved it (TensorFlow Lite Micro style). Scratch that is reused between
 //! calls is carved once and kept.
+//!
+//! Plan and carve from one description: a component lists its buffers once,
+//! as calls on a [`Carver`]; run on [`Carver::arena`] the calls carve the
+//! buffers, run on [`Carver::plan`] they only add up the bytes (by [`Part`],
+//! for a breakdown) and hand out empty buffers. A new buffer is added in one
+//! place, and the planned bytes equal the arena's high water by construction.
 
 use crate::error::{Error, Result};
 use bytemuck::Pod;
@@ -144,6 +150,134 @@ impl<'a> Arena<'a> {
     }
 }
 
+/// The purpose a buffer is planned under (a field of a plan breakdown).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Part {
+    /// Weights and the tables that describe them.
+    Weights,
+    /// Index structure: coordinates, orders, kernel maps, clusters, codes, tables.
+    Structure,
+    /// Feature buffers.
+    Features,
+    /// Per-worker scratch.
+    Scratch,
+}
+
+impl Part {
+    /// Every part, in breakdown order.
+    pub const ALL: [Part; 4] = [Part::Weights, Part::Structure, Part::Features, Part::Scratch];
+
+    const fn index(self) -> usize {
+        match self {
+            Part::Weights => 0,
+            Part::Structure => 1,
+            Part::Features => 2,
+            Part::Scratch => 3,
+        }
+    }
+}
+
+/// Where a description's buffers go: carved from an arena, or only counted.
+#[derive(Debug)]
+pub enum Carver<'c, 'a> {
+    /// Carve each buffer from the arena.
+    Arena(&'c mut Arena<'a>),
+    /// Count each buffer's bytes (64-byte rounded, as the arena carves)
+    /// under the current part; buffers come back empty.
+    Plan {
+        /// Bytes so far per [`Part`] (in [`Part::ALL`] order).
+        parts: [Plan; 4],
+        /// The part the next buffers count under.
+        part: Part,
+    },
+}
+
+impl<'c, 'a> Carver<'c, 'a> {
+    /// Carves from `arena`.
+    pub fn arena(arena: &'c mut Arena<'a>) -> Self {
+        Carver::Arena(arena)
+    }
+
+    /// Counts only, starting under [`Part::Structure`].
+    pub const fn plan() -> Self {
+        Carver::Plan { parts: [Plan::new(); 4], part: Part::Structure }
+    }
+
+    /// The following buffers belong to `p` (for the planner's breakdown).
+    pub fn part(&mut self, p: Part) {
+        if let Carver::Plan { part, .. } = self {
+            *part = p;
+        }
+    }
+
+    /// Bytes counted under `p` (0 for an arena carver).
+    pub fn bytes(&self, p: Part) -> usize {
+        match self {
+            Carver::Plan { parts, .. } => parts[p.index()].bytes(),
+            Carver::Arena(_) => 0,
+        }
+    }
+
+    /// The bytes counted under every part, as one plan (empty for an arena
+    /// carver). Each part is a sum of 64-byte rounded carves, so the sum is exact.
+    pub fn planned(&self) -> Plan {
+        let mut total = Plan::new();
+        for p in Part::ALL {
+            total.bytes = total.bytes.saturating_add(self.bytes(p));
+        }
+        total
+    }
+
+    fn count(&mut self, plan: Plan) {
+        if let Carver::Plan { parts, part } = self {
+            parts[part.index()].add_plan(plan);
+        }
+    }
+
+    /// `len` zeroed values of `T` named `what` (empty when planning); see
+    /// [`Arena::alloc`].
+    pub fn alloc<T: Pod>(&mut self, what: &'static str, len: usize) -> Result<&'a mut [T]> {
+        match self {
+            Carver::Arena(a) => a.alloc::<T>(what, len),
+            Carver::Plan { .. } => {
+                let mut p = Plan::new();
+                p.add::<T>(len);
+                self.count(p);
+                Ok(&mut [])
+            }
+        }
+    }
+
+    /// `T::default()` placed in the arena (see [`Arena::place`]); `None`
+    /// when planning, which counts `size_of::<T>()` bytes without building
+    /// the value (a large table never lands on the stack for a plan).
+    pub fn place_default<T: Default>(&mut self, what: &'static str) -> Result<Option<&'a mut T>> {
+        match self {
+            Carver::Arena(a) => a.place(what, T::default()).map(Some),
+            Carver::Plan { .. } => {
+                let mut p = Plan::new();
+                p.add::<T>(1);
+                self.count(p);
+                Ok(None)
+            }
+        }
+    }
+
+    /// A component with its own plan and constructor (a kernel map, a
+    /// table, a sampler): `new` carves it from the arena, or, when
+    /// planning, `plan` (the bytes `new` carves) is counted and the result
+    /// is `None`.
+    pub fn carve_with<R>(&mut self, plan: Plan, new: impl FnOnce(&mut Arena<'a>) -> Result<R>) -> Result<Option<R>> {
+        match self {
+            Carver::Arena(a) => new(a).map(Some),
+            Carver::Plan { .. } => {
+                self.count(plan);
+                Ok(None)
+            }
+        }
+    }
+}
+
 /// A 64-byte-aligned byte array for `static` arenas on boards:
 /// `static mut ARENA: AlignedBuffer<{ N }> = AlignedBuffer::new();`.
 #[repr(C, align(64))]
@@ -194,6 +328,39 @@ mod tests {
         #[repr(align(128))]
         struct Wide(#[allow(dead_code)] u8);
         assert!(matches!(arena.place("wide", Wide(1)), Err(Error::BadConfig { field: "wide", .. })));
+    }
+
+    #[test]
+    fn planning_counts_what_the_arena_carves() {
+        #[derive(Default)]
+        struct Table([u64; 32], [u64; 8]);
+        let mut composite = Plan::new();
+        composite.add::<u32>(5).add::<f32>(70);
+        let describe = |c: &mut Carver<'_, '_>| -> Result<usize> {
+            let a = c.alloc::<f32>("a", 3)?.len();
+            c.part(Part::Features);
+            let b = c.alloc::<u64>("b", 9)?.len();
+            c.part(Part::Weights);
+            let t = c.place_default::<Table>("table")?.map_or(0, |t| t.0.len() + t.1.len());
+            c.part(Part::Scratch);
+            let parts = c.carve_with(composite, |arena| {
+                Ok(arena.alloc::<u32>("c", 5)?.len() + arena.alloc::<f32>("d", 70)?.len())
+            })?;
+            Ok(a + b + t + parts.unwrap_or(0))
+        };
+        let mut plan = Carver::plan();
+        assert_eq!(describe(&mut plan).unwrap(), 0, "planning hands out nothing");
+        let by_part = Part::ALL.map(|p| plan.bytes(p));
+        assert_eq!(by_part, [320, 64, 128, 64 + 320]);
+        assert_eq!(plan.planned().bytes(), by_part.iter().sum::<usize>());
+        let mut buf = AlignedBuffer::<4096>::new();
+        let mut arena = Arena::new(&mut buf.0);
+        {
+            let mut carve = Carver::arena(&mut arena);
+            assert_eq!(describe(&mut carve).unwrap(), 3 + 9 + 40 + 5 + 70);
+            assert_eq!((carve.bytes(Part::Features), carve.planned().bytes()), (0, 0));
+        }
+        assert_eq!(arena.high_water(), plan.planned().bytes(), "planner == high-water");
     }
 
     #[test]

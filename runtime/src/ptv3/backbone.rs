@@ -2,7 +2,7 @@
 //!
 //! Every buffer is listed once (`work::Work::carve`, the weight regions in
 //! `work::weights_plan`): [`Backbone::new`] runs the list on the caller's
-//! arena and [`Backbone::plan`] on a counting `carve::Carver`, so
+//! arena and [`Backbone::plan`] on a counting [`Carver`], so
 //! `plan(cfg, limits).bytes()` equals the arena's high-water mark exactly; [`Backbone::forward`] never carves
 //! and never allocates. Per level `s` the plan holds `caps[s]` points
 //! ([`Limits::level_capacities`]).
@@ -19,7 +19,6 @@
 //! see `layout::keeps_f32` for what stays f32). The plan counts both regions
 //! and the i8 scratch exactly; f32 results do not depend on the int8 code.
 
-use super::carve::Carver;
 use super::config::{HeadKind, Limits, Ptv3Config};
 use super::forward::{self, Io, Network};
 pub use super::forward::{Stage, Tap};
@@ -28,7 +27,7 @@ use super::timing::{OpTimes, Timer};
 use super::views::{conv_weights, linear};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
 use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Work};
-use crate::arena::{Arena, Plan};
+use crate::arena::{Arena, Carver, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
 use crate::kernels::{Executor, PerWorker, RowsF32};
 use crate::nn::linear::{gemm_any, GemmScratch};

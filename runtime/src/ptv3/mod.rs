@@ -3,7 +3,6 @@
 
 pub mod backbone;
 mod block;
-pub(crate) mod carve;
 pub mod config;
 mod forward;
 pub mod layout;

@@ -5,10 +5,9 @@
 //! [`weights_plan`] counts the two weight regions and the layer table.
 
 use super::block;
-use super::carve::{Carver, Part};
 use super::config::{Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
 use super::layout::{self, Layout, ModelW};
-use crate::arena::Plan;
+use crate::arena::{Carver, Part, Plan};
 use crate::error::{Error, Result};
 use crate::kernels::gemm_scratch_len;
 use crate::nn::pooling;
@@ -197,7 +196,7 @@ impl<'a> Work<'a> {
         for (s, &cap) in z.caps.iter().enumerate() {
             let coords = c.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
             let orders = c.alloc::<u32>("ptv3.level.orders", k * cap)?;
-            let kmap = c.kernel_map(cap, 3)?;
+            let kmap = c.carve_with(KernelMap::plan(cap, 3), |a| KernelMap::new(cap, 3, a))?;
             let cluster_of = c.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
             if let Some(kmap) = kmap {
                 let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
@@ -207,7 +206,7 @@ impl<'a> Work<'a> {
         let keys = c.alloc::<Keyed>("ptv3.sort", mc)?;
         let keys_tmp = c.alloc::<Keyed>("ptv3.sort", mc)?;
         let starts = c.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
-        let table = c.coord_table(mc)?;
+        let table = c.carve_with(CoordTable::plan(mc), |a| CoordTable::new(mc, a))?.unwrap_or_else(CoordTable::empty);
         let lex_keys = c.alloc::<u64>("ptv3.lex_keys", mc)?;
         let lex = c.alloc::<u32>("ptv3.lex", mc)?;
         c.part(Part::Features);

@@ -30,10 +30,9 @@
 //! are split in groups of 64 between its tasks; every cell's arithmetic is the
 //! same as with one thread, so results are bit-identical.
 
-use super::carve::{Carve, Planner};
 use super::config::{CrossRangeCfar, PreprocessConfig};
 use super::select::{rank, Bin, Threshold};
-use crate::arena::{Arena, Plan};
+use crate::arena::{Arena, Carver, Plan};
 use crate::error::{check_non_negative, Error, Result};
 use crate::kernels::parallel::run_each;
 use crate::kernels::Executor;
@@ -95,30 +94,30 @@ impl<'a> Cfar<'a> {
     /// u64 mask words and two small f64 threshold tables ([`Cfar::carve`]
     /// counted, not carved).
     pub fn plan(cfg: &PreprocessConfig) -> Plan {
-        let mut planner = Planner::default();
+        let mut planner = Carver::plan();
         // The planner never fails (it only adds sizes, saturating).
         let _ = Self::carve(cfg, &mut planner);
-        planner.0
+        planner.planned()
     }
 
     /// Validates `cfg` and carves the scratch ([`Cfar::plan`] bytes) from `arena`.
     pub fn new(cfg: &PreprocessConfig, arena: &mut Arena<'a>) -> Result<Self> {
         cfg.validate()?;
-        Self::carve(cfg, arena)
+        Self::carve(cfg, &mut Carver::arena(arena))
     }
 
     /// The one list of CFAR's buffers (planned by [`Cfar::plan`], carved by
     /// [`Cfar::new`]); fills the threshold tables it carves.
-    pub(crate) fn carve(cfg: &PreprocessConfig, from: &mut impl Carve<'a>) -> Result<Self> {
+    pub(crate) fn carve(cfg: &PreprocessConfig, from: &mut Carver<'_, 'a>) -> Result<Self> {
         let shape = cfg.sensor.shape();
         let [r, e, a] = shape;
         let c = &cfg.cfar;
         let cells = e.saturating_mul(a);
-        let sums = from.take::<f64>("cfar.sums", cells)?;
-        let mask = from.take::<u64>("cfar.mask", cells.div_ceil(64).saturating_mul(r))?;
-        let scale = table(from.take("cfar.range_alpha", table_len(c.train, r))?, c.pfa);
+        let sums = from.alloc::<f64>("cfar.sums", cells)?;
+        let mask = from.alloc::<u64>("cfar.mask", cells.div_ceil(64).saturating_mul(r))?;
+        let scale = table(from.alloc("cfar.range_alpha", table_len(c.train, r))?, c.pfa);
         let cross_len = c.cross_range.map_or(0, |x| table_len(x.train, a));
-        let cross_scale = table(from.take("cfar.cross_alpha", cross_len)?, c.pfa);
+        let cross_scale = table(from.alloc("cfar.cross_alpha", cross_len)?, c.pfa);
         let cross = c.cross_range.map(|CrossRangeCfar { guard, train }| (guard, train, cross_scale));
         let pass = Pass { shape, guard: c.guard, train: c.train, scale, cross };
         Ok(Cfar { pass, max_detections: c.max_detections, sums, mask })

@@ -1,6 +1,5 @@
 //! Radar pre-processing: sensor geometry, poses, top-q selection, CFAR,
 
-mod carve;
 pub mod cfar;
 pub mod config;
 #[cfg(feature = "fft")]

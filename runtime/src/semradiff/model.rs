@@ -16,12 +16,11 @@
 
 use super::precond::SigmaConfig;
 use super::sampler::{Denoiser, Sampler, SamplerKind};
-use crate::arena::{Arena, Plan};
+use crate::arena::{Arena, Carver, Plan};
 use crate::error::{check_finite, Error, Result};
 use crate::kernels::Executor;
 use crate::nn::activation::sigmoid;
 use crate::ptv3::backbone::{PlanBreakdown, Tap};
-use crate::ptv3::carve::Carver;
 use crate::ptv3::weights::{LoadOptions, WeightSource};
 use crate::ptv3::{Backbone, HeadKind, Limits, Precision, Ptv3Config};
 use crate::radar::{CartesianGrid, PreprocessConfig};
@@ -366,7 +365,7 @@ impl<'a> Model<'a> {
         Ok(ModelPlan {
             stage1,
             stage2,
-            stage_buffers: b.total(),
+            stage_buffers: b.planned().bytes(),
             sampler: Sampler::plan(limits.max_voxels, cfg.classes, limits.max_edm_steps).bytes(),
             output: out.bytes(),
         })

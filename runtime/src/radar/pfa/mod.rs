@@ -52,14 +52,13 @@
 
 mod accumulate;
 
-use super::carve::{Carve, Planner};
 use super::cfar::Cfar;
 use super::config::{PreprocessConfig, MAX_FRAMES};
 use super::key_sum::{self, DenseBlock};
 use super::pose::{Pose, Transform};
 use super::select::{self, Bin, KeySplit, Threshold, TopKScratch, TOP_BUCKETS};
 use super::sensor::DivU32;
-use crate::arena::{Arena, Plan};
+use crate::arena::{Arena, Carver, Plan};
 use crate::error::{Error, Result};
 use crate::kernels::parallel::{join, run_each};
 use crate::kernels::prep::geometry::Aligner;
@@ -252,14 +251,14 @@ impl<'a> Pfa<'a> {
     /// Exact arena bytes [`Pfa::new`] carves for `cfg` (validates it first):
     /// [`Pfa::carve`] counted, not carved.
     pub fn plan(cfg: &PreprocessConfig) -> Result<Plan> {
-        let mut planner = Planner::default();
+        let mut planner = Carver::plan();
         Self::carve(cfg, &mut planner)?;
-        Ok(planner.0)
+        Ok(planner.planned())
     }
 
     /// Carves every buffer from `arena` (see [`Pfa::plan`]) and fills the tables.
     pub fn new(cfg: &PreprocessConfig, arena: &mut Arena<'a>) -> Result<Self> {
-        let mut pfa = Self::carve(cfg, arena)?;
+        let mut pfa = Self::carve(cfg, &mut Carver::arena(arena))?;
         let s = &cfg.sensor;
         let tables = &mut pfa.tables;
         for e in 0..s.elevation.bins {
@@ -283,7 +282,7 @@ impl<'a> Pfa<'a> {
 
     /// The one list of the accumulator's buffers, in carve order (validates
     /// `cfg`): [`Pfa::plan`] runs it on a planner, [`Pfa::new`] on the arena.
-    fn carve(cfg: &PreprocessConfig, from: &mut impl Carve<'a>) -> Result<Self> {
+    fn carve(cfg: &PreprocessConfig, from: &mut Carver<'_, 'a>) -> Result<Self> {
         let s = &cfg.sensor;
         let l = Layout::of(cfg)?;
         let (k, p, d, m) = (l.k, l.p, l.d, l.m);
@@ -292,10 +291,10 @@ impl<'a> Pfa<'a> {
         // Bin and voxel counts fit u32 (checked by `validate`).
         let rows = s.range.bins * s.elevation.bins;
         let tables = Tables {
-            r_cos_el: from.take("pfa.range_elevation_table", rows)?,
-            r_sin_el: from.take("pfa.range_elevation_table", rows)?,
-            cos_az: from.take("pfa.azimuth_table", s.azimuth.bins)?,
-            sin_az: from.take("pfa.azimuth_table", s.azimuth.bins)?,
+            r_cos_el: from.alloc("pfa.range_elevation_table", rows)?,
+            r_sin_el: from.alloc("pfa.range_elevation_table", rows)?,
+            cos_az: from.alloc("pfa.azimuth_table", s.azimuth.bins)?,
+            sin_az: from.alloc("pfa.azimuth_table", s.azimuth.bins)?,
             div_a: DivU32::new(s.azimuth.bins as u32),
             div_z: DivU32::new(g.dims[2] as u32),
             div_y: DivU32::new(g.dims[1] as u32),
@@ -304,35 +303,35 @@ impl<'a> Pfa<'a> {
             cfg: *cfg,
             tables,
             ring: Deque::new(),
-            xs: from.take("pfa.ring_points", k * p)?,
-            ys: from.take("pfa.ring_points", k * p)?,
-            zs: from.take("pfa.ring_points", k * p)?,
-            ps: from.take("pfa.ring_points", k * p)?,
-            det_x: from.take("pfa.ring_detections", k * d)?,
-            det_y: from.take("pfa.ring_detections", k * d)?,
-            det_z: from.take("pfa.ring_detections", k * d)?,
-            det_keys: from.take("pfa.detection_keys", k * d)?,
-            samples: from.take("pfa.filter_samples", l.scratch.samples)?,
-            candidates: from.take("pfa.filter_candidates", l.scratch.candidates)?,
-            kept: from.take("pfa.filter_kept", p)?,
-            detected: from.take("pfa.cfar_detections", d)?,
+            xs: from.alloc("pfa.ring_points", k * p)?,
+            ys: from.alloc("pfa.ring_points", k * p)?,
+            zs: from.alloc("pfa.ring_points", k * p)?,
+            ps: from.alloc("pfa.ring_points", k * p)?,
+            det_x: from.alloc("pfa.ring_detections", k * d)?,
+            det_y: from.alloc("pfa.ring_detections", k * d)?,
+            det_z: from.alloc("pfa.ring_detections", k * d)?,
+            det_keys: from.alloc("pfa.detection_keys", k * d)?,
+            samples: from.alloc("pfa.filter_samples", l.scratch.samples)?,
+            candidates: from.alloc("pfa.filter_candidates", l.scratch.candidates)?,
+            kept: from.alloc("pfa.filter_kept", p)?,
+            detected: from.alloc("pfa.cfar_detections", d)?,
             cfar: Cfar::carve(cfg, from)?,
-            pairs: from.take("pfa.voxel_pairs", k * p)?,
-            tmp: from.take("pfa.sort_scratch", k * p)?,
+            pairs: from.alloc("pfa.voxel_pairs", k * p)?,
+            tmp: from.alloc("pfa.sort_scratch", k * p)?,
             split: l.split,
-            offsets: from.take("pfa.bucket_offsets", streams * (l.split.buckets + 1))?,
+            offsets: from.alloc("pfa.bucket_offsets", streams * (l.split.buckets + 1))?,
             top_guess: 0,
-            dense: from.take("pfa.dense_sums", ACC_THREADS * l.split.block())?,
-            marks: from.take("pfa.dense_marks", ACC_THREADS * l.split.mark_words())?,
-            summary: from.take("pfa.dense_marks", ACC_THREADS * l.split.summary_words())?,
-            kept_bits: from.take("pfa.voxel_lookup", l.bitmap_words)?,
-            kept_rank: from.take("pfa.voxel_lookup", l.bitmap_words)?,
-            keys: from.take("pfa.voxel_keys", m)?,
-            voxel_index: from.take("pfa.voxel_index", m)?,
-            power: from.take("pfa.power", m)?,
-            intensity: from.take("pfa.intensity", m)?,
+            dense: from.alloc("pfa.dense_sums", ACC_THREADS * l.split.block())?,
+            marks: from.alloc("pfa.dense_marks", ACC_THREADS * l.split.mark_words())?,
+            summary: from.alloc("pfa.dense_marks", ACC_THREADS * l.split.summary_words())?,
+            kept_bits: from.alloc("pfa.voxel_lookup", l.bitmap_words)?,
+            kept_rank: from.alloc("pfa.voxel_lookup", l.bitmap_words)?,
+            keys: from.alloc("pfa.voxel_keys", m)?,
+            voxel_index: from.alloc("pfa.voxel_index", m)?,
+            power: from.alloc("pfa.power", m)?,
+            intensity: from.alloc("pfa.intensity", m)?,
             // One spare slot: the target of detections that miss (see `mark_detections`).
-            rpc: from.take("pfa.rpc", m + 1)?,
+            rpc: from.alloc("pfa.rpc", m + 1)?,
         })
     }
 
