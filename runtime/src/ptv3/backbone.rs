@@ -1,8 +1,8 @@
 //! The PTv3 backbone: exact arena plan, checkpoint loading, forward pass.
 //!
-//! Every buffer is listed once (`work::Work::carve`, the weight regions in
-//! `work::weights_plan`): [`Backbone::new`] runs the list on the caller's
-//! arena and [`Backbone::plan`] on a counting [`Carver`], so
+//! Every buffer is listed once (`work::carve`: the weight regions and layer
+//! table, then the working buffers): [`Backbone::new`] runs the list on the
+//! caller's arena and [`Backbone::plan`] on a counting [`Carver`], so
 //! `plan(cfg, limits).bytes()` equals the arena's high-water mark exactly; [`Backbone::forward`] never carves
 //! and never allocates. Per level `s` the plan holds `caps[s]` points
 //! ([`Limits::level_capacities`]).
@@ -26,8 +26,8 @@ use super::layout::{self, Layout, ModelW};
 use super::timing::{OpTimes, Timer};
 use super::views::{conv_weights, linear};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
-use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Work};
-use crate::arena::{Arena, Carver, Plan};
+use super::work::{self, sizes, union_sizes, WeightRegions, Work};
+use crate::arena::{Arena, Carver, Part, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
 use crate::kernels::{Executor, PerWorker, RowsF32};
 use crate::nn::linear::{gemm_any, GemmScratch};
@@ -69,6 +69,10 @@ struct Input<'i, C> {
 /// The error of a backbone whose working buffers are lent to its pair.
 const LENT: Error =
     Error::BadConfig { field: "backbone", reason: "its working buffers are lent to the other backbone of its pair" };
+
+/// An arena carver that handed out no layer table (it always places one;
+/// only a planning carver returns none).
+const UNPLACED: Error = Error::BadConfig { field: "ptv3.layers", reason: "the layer table was planned, not placed" };
 
 /// The PTv3 backbone with its weights and buffers in a caller arena.
 pub struct Backbone<'a> {
@@ -136,6 +140,16 @@ pub struct PlanBreakdown {
 }
 
 impl PlanBreakdown {
+    /// The bytes a planning carver counted, by part.
+    fn of(c: &Carver<'_, '_>) -> Self {
+        PlanBreakdown {
+            weights: c.bytes(Part::Weights),
+            structure: c.bytes(Part::Structure),
+            features: c.bytes(Part::Features),
+            scratch: c.bytes(Part::Scratch),
+        }
+    }
+
     /// Sum of the parts.
     pub fn total(&self) -> usize {
         self.weights + self.structure + self.features + self.scratch
@@ -146,8 +160,9 @@ impl<'a> Backbone<'a> {
     /// Arena bytes of a backbone for `cfg` and `limits`, by purpose.
     pub fn plan_breakdown(cfg: &Ptv3Config, limits: &Limits) -> Result<PlanBreakdown> {
         let z = sizes(cfg, limits)?;
-        let (structure, features, scratch) = work_plan(cfg, &z)?;
-        Ok(PlanBreakdown { weights: weights_plan(&z), structure, features, scratch })
+        let mut c = Carver::plan();
+        work::carve(cfg, &z, &mut c)?;
+        Ok(PlanBreakdown::of(&c))
     }
 
     /// [`Backbone::new_pair`]'s arena bytes: the first backbone's weights
@@ -155,13 +170,11 @@ impl<'a> Backbone<'a> {
     /// parts are 0).
     pub fn plan_pair(a: &Ptv3Config, b: &Ptv3Config, limits: &Limits) -> Result<[PlanBreakdown; 2]> {
         let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
-        let wb = weights_plan(&zb);
         let u = union_sizes(za, &zb, a, b)?;
-        let (structure, features, scratch) = work_plan(a, &u)?;
-        Ok([
-            PlanBreakdown { weights: weights_plan(&u), structure, features, scratch },
-            PlanBreakdown { weights: wb, structure: 0, features: 0, scratch: 0 },
-        ])
+        let (mut first, mut second) = (Carver::plan(), Carver::plan());
+        work::carve(a, &u, &mut first)?;
+        WeightRegions::carve(&zb, &mut second)?;
+        Ok([PlanBreakdown::of(&first), PlanBreakdown::of(&second)])
     }
 
     /// The exact arena plan (from a 64-byte aligned start).
@@ -169,7 +182,7 @@ impl<'a> Backbone<'a> {
         let b = Self::plan_breakdown(cfg, limits)?;
         let mut p = Plan::new();
         // Each part is a sum of 64-byte rounded carves, so the sum is exact.
-        p.add::<u8>(b.weights).add::<u8>(b.structure).add::<u8>(b.features).add::<u8>(b.scratch);
+        p.add::<u8>(b.total());
         Ok(p)
     }
 
@@ -193,11 +206,9 @@ impl<'a> Backbone<'a> {
         if !counts.is_clean() {
             return Err(counts.error());
         }
-        let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
-        let weights_i8 = arena.alloc::<i8>(byte_region(limits.precision), z.layout.i8_cursor)?;
-        let work = Work::carve(cfg, &z, &mut Carver::arena(arena))?;
+        let (WeightRegions { weights, weights_i8, model }, work) = work::carve(cfg, &z, &mut Carver::arena(arena))?;
+        let model = model.ok_or(UNPLACED)?;
         // The `y` buffer doubles as the staging area of raw tensors.
-        let model = arena.place("ptv3.layers", ModelW::default())?;
         let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.y };
         load(cfg, limits, src, opts, to, model)?;
         let model: &'a ModelW = model;
@@ -227,18 +238,14 @@ impl<'a> Backbone<'a> {
                 return Err(counts.error());
             }
         }
-        let (b_cursor, b_i8_cursor) = (zb.layout.cursor, zb.layout.i8_cursor);
         let u = union_sizes(za, &zb, a, b)?;
-        let wa = arena.alloc::<f32>("ptv3.weights", u.layout.cursor)?;
-        let wa_i8 = arena.alloc::<i8>(byte_region(limits.precision), u.layout.i8_cursor)?;
-        let work = Work::carve(a, &u, &mut Carver::arena(arena))?;
-        let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
-        let wb_i8 = arena.alloc::<i8>(byte_region(limits.precision), b_i8_cursor)?;
+        let mut c = Carver::arena(arena);
+        let (WeightRegions { weights: wa, weights_i8: wa_i8, model: model_a }, work) = work::carve(a, &u, &mut c)?;
+        let WeightRegions { weights: wb, weights_i8: wb_i8, model: model_b } = WeightRegions::carve(&zb, &mut c)?;
+        let (model_a, model_b) = (model_a.ok_or(UNPLACED)?, model_b.ok_or(UNPLACED)?);
         // Both loads stage raw tensors in the shared `y` (sized for both).
-        let model_a = arena.place("ptv3.layers", ModelW::default())?;
         let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.y };
         load(a, limits, src, opts_a, to, model_a)?;
-        let model_b = arena.place("ptv3.layers", ModelW::default())?;
         let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.y };
         load(b, limits, src, opts_b, to, model_b)?;
         let (model_a, model_b): (&'a ModelW, &'a ModelW) = (model_a, model_b);

@@ -1,13 +1,14 @@
-//! The backbone's working memory, planned and carved from one description:
+//! The backbone's memory, planned and carved from one description:
 //! [`sizes`] derives every buffer length from `(cfg, limits)` once,
-//! [`Work::carve`] lists the buffers once (run on the arena by the
-//! constructor, on a counting [`Carver`] by the planner, [`work_plan`]), and
-//! [`weights_plan`] counts the two weight regions and the layer table.
+//! [`WeightRegions::carve`] lists the two weight regions and the layer
+//! table, [`Work::carve`] the working buffers, and [`carve`] one backbone's
+//! whole list; each runs on the arena in the constructors and on a counting
+//! [`Carver`] in the planners.
 
 use super::block;
 use super::config::{Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
 use super::layout::{self, Layout, ModelW};
-use crate::arena::{Carver, Part, Plan};
+use crate::arena::{Carver, Part};
 use crate::error::{Error, Result};
 use crate::kernels::gemm_scratch_len;
 use crate::nn::pooling;
@@ -185,7 +186,7 @@ impl<'a> Work<'a> {
     }
 
     /// The working buffers for `z`, listed once: carved from the arena by
-    /// [`Carver::arena`], only counted (by part, for [`work_plan`]) by
+    /// [`Carver::arena`], only counted (by part, for the plan breakdown) by
     /// [`Carver::plan`], which hands out empty buffers and no levels.
     pub(super) fn carve(cfg: &Ptv3Config, z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<Self> {
         let s_count = cfg.stages();
@@ -247,14 +248,6 @@ impl<'a> Work<'a> {
     }
 }
 
-/// Bytes of [`Work::carve`] by part: (structure, features, scratch), from
-/// the same description run on a counting [`Carver`].
-pub(super) fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> Result<(usize, usize, usize)> {
-    let mut c = Carver::plan();
-    Work::carve(cfg, z, &mut c)?;
-    Ok((c.bytes(Part::Structure), c.bytes(Part::Features), c.bytes(Part::Scratch)))
-}
-
 /// Arena name of the byte region of packed int8 / f16 matrices.
 pub(super) fn byte_region(p: Precision) -> &'static str {
     match p {
@@ -263,11 +256,31 @@ pub(super) fn byte_region(p: Precision) -> &'static str {
     }
 }
 
-/// Bytes of the two weight regions of `z` and of the layer table.
-pub(super) fn weights_plan(z: &Sizes) -> usize {
-    let mut w = Plan::new();
-    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor).add::<ModelW>(1);
-    w.bytes()
+/// One backbone's weights in the arena: the f32 region (`z.layout.cursor`
+/// floats), the byte region of int8 codes or f16 halves
+/// (`z.layout.i8_cursor` bytes) and the layer table (`None` when planning).
+pub(super) struct WeightRegions<'a> {
+    pub(super) weights: &'a mut [f32],
+    pub(super) weights_i8: &'a mut [i8],
+    pub(super) model: Option<&'a mut ModelW>,
+}
+
+impl<'a> WeightRegions<'a> {
+    /// The regions of the layout in `z`, listed once (under [`Part::Weights`]).
+    pub(super) fn carve(z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<Self> {
+        c.part(Part::Weights);
+        let weights = c.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
+        let weights_i8 = c.alloc::<i8>(byte_region(z.layout.precision), z.layout.i8_cursor)?;
+        let model = c.place_default::<ModelW>("ptv3.layers")?;
+        Ok(WeightRegions { weights, weights_i8, model })
+    }
+}
+
+/// One backbone's whole list: its weight regions, then its working buffers.
+pub(super) fn carve<'a>(cfg: &Ptv3Config, z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<(WeightRegions<'a>, Work<'a>)> {
+    let regions = WeightRegions::carve(z, c)?;
+    let work = Work::carve(cfg, z, c)?;
+    Ok((regions, work))
 }
 
 /// Working-buffer sizes that serve both `a` and `b` (each buffer the larger
