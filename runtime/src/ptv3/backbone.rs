@@ -209,7 +209,7 @@ impl<'a> Backbone<'a> {
         let (WeightRegions { weights, weights_i8, model }, work) = work::carve(cfg, &z, &mut Carver::arena(arena))?;
         let model = model.ok_or(UNPLACED)?;
         // The `y` buffer doubles as the staging area of raw tensors.
-        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.y };
+        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.y };
         load(cfg, limits, src, opts, to, model)?;
         let model: &'a ModelW = model;
         let weights: &'a [f32] = weights;
@@ -244,9 +244,9 @@ impl<'a> Backbone<'a> {
         let WeightRegions { weights: wb, weights_i8: wb_i8, model: model_b } = WeightRegions::carve(&zb, &mut c)?;
         let (model_a, model_b) = (model_a.ok_or(UNPLACED)?, model_b.ok_or(UNPLACED)?);
         // Both loads stage raw tensors in the shared `y` (sized for both).
-        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.y };
+        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.bufs.y };
         load(a, limits, src, opts_a, to, model_a)?;
-        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.y };
+        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.bufs.y };
         load(b, limits, src, opts_b, to, model_b)?;
         let (model_a, model_b): (&'a ModelW, &'a ModelW) = (model_a, model_b);
         let first = Backbone {
@@ -264,7 +264,7 @@ impl<'a> Backbone<'a> {
             model: model_b,
             weights: wb,
             weights_i8: wb_i8,
-            work: Work::empty(),
+            work: Work::default(),
             ready: 0,
         };
         Ok((first, second))
@@ -370,7 +370,7 @@ impl<'a> Backbone<'a> {
         let fs = PerWorker::new(&mut wk.fscratch[..], self.limits.threads);
         let is = PerWorker::new(&mut wk.iscratch[..], self.limits.threads);
         let us = PerWorker::new(&mut wk.uscratch[..], self.limits.threads);
-        let level0 = wk.levels.first().ok_or(LENT)?;
+        let level0 = wk.bufs.levels.first().ok_or(LENT)?;
         let scratch = subm_conv::Scratch { f32s: &fs, i8s: &is, u32s: &us };
         subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, scratch)
     }
@@ -432,7 +432,7 @@ impl<'a> Backbone<'a> {
             _ => {}
         }
         self.ready = 0;
-        let l0 = self.work.levels.first_mut().ok_or(LENT)?;
+        let l0 = self.work.bufs.levels.first_mut().ok_or(LENT)?;
         for (i, (dst, c)) in l0.coords.iter_mut().zip(grid_coord).enumerate() {
             *dst = c.get().map_err(|a| Error::BadValue {
                 what: "grid_coord",
@@ -471,7 +471,7 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let (l0, l2) = bb.model.sigma_mlp.ok_or(Error::BadConfig { field: "sigma_embed", reason: "missing" })?;
     let (w, wi): (&[f32], &[i8]) = (bb.weights, bb.weights_i8);
     let mut scratch = GemmScratch { f32s: &mut bb.work.fscratch[..], i8s: &mut bb.work.iscratch[..] };
-    let (sin, rest) = bb.work.emb.split_at_mut(e);
+    let (sin, rest) = bb.work.bufs.emb.split_at_mut(e);
     let (hidden, rest) = rest.split_at_mut(t);
     let (emb, rest) = rest.split_at_mut(t);
     super::sigma_embed::sinusoidal(c_noise, sin)?;

@@ -21,14 +21,13 @@ use super::config::{DecoderCpe, Limits, Precision, Ptv3Config};
 use super::layout::{self, ModelW};
 use super::timing::{Op, Timer};
 use super::views::{bn, conv_weights, linear};
-use super::work::{Level, Work};
+use super::work::{Buffers, Level, Work};
 use crate::error::{Error, Result};
 use crate::kernels::{Executor, PerWorker, RowsF32, SharedMut};
 use crate::nn::activation::gelu_inplace;
 use crate::nn::linear::{gemm_any, par_rows, GemmScratch, ROWS};
 use crate::nn::norm::batch_norm_inplace;
 use crate::nn::pooling::{self, Bn, Clusters, LevelCodes, ParentOut, Pool, PooledLevel, Rows, Unpool};
-use crate::sparse::coord_table::CoordTable;
 use crate::sparse::kernel_map::{lex_sort, LexNeighbors};
 use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
 use crate::sparse::subm_conv;
@@ -89,42 +88,11 @@ struct Net<'r> {
     ctx: Ctx<'r>,
 }
 
-/// The buffers the steps write (the fields of `Work` other than the
-/// per-worker scratch, which `Net::ctx` lends).
-struct Bufs<'r, 'a> {
-    /// Per level: coordinates, per-order orderings, kernel map, clusters.
-    levels: &'r mut [Level<'a>],
-    /// Encoder stage `s`'s output (`n_s x C_s`) for `s < S - 1`.
-    skip: &'r mut [&'a mut [f32]],
-    /// The last encoder stage's output, then each decoder stage's.
-    work_a: &'r mut [f32],
-    /// The second working buffer (blocks' `h`, decoder output).
-    work_b: &'r mut [f32],
-    /// The blocks' and the unpooling's third working buffer.
-    y: &'r mut [f32],
-    /// Serialization codes of the current level (one of the two, see
-    /// [`Cursor::cur`]) and of the level being pooled into.
-    codes: &'r mut [&'a mut [u64]; 2],
-    keys: &'r mut [Keyed],
-    keys_tmp: &'r mut [Keyed],
-    /// Cluster starts of the pooling (`m + 1` entries).
-    starts: &'r mut [u32],
-    /// The coordinate hash table of level 0 (duplicate check).
-    table: &'r mut CoordTable<'a>,
-    lex_keys: &'r mut [u64],
-    lex: &'r mut [u32],
-    /// Sigma embedding (`E + 3T`) and the current block's projection.
-    emb: &'r mut [f32],
-    /// The int8 convolution's quantized input and its scales.
-    conv_q: &'r mut [i8],
-    conv_qs: &'r mut [f32],
-}
-
 /// What the encoder carries from one level to the next.
 struct Cursor {
     /// Bits per axis of the current level's serialization codes.
     depth: u32,
-    /// Which of `Bufs::codes` holds the current level's codes.
+    /// Which of `Buffers::codes` holds the current level's codes.
     cur: usize,
 }
 
@@ -133,58 +101,22 @@ struct Cursor {
 pub(super) fn run(net: &Network<'_>, work: &mut Work<'_>, io: Io<'_>) -> Result<()> {
     let Network { cfg, limits, model, w, wi } = *net;
     let Io { feat, out, exec, tap, timer } = io;
-    let Work {
-        levels,
-        skip,
-        work_a,
-        work_b,
-        y,
-        codes,
-        keys,
-        keys_tmp,
-        starts,
-        table,
-        lex_keys,
-        lex,
-        fscratch,
-        uscratch,
-        iscratch,
-        emb,
-        conv_q,
-        conv_qs,
-    } = work;
+    let Work { bufs, fscratch, uscratch, iscratch } = work;
     let fs = PerWorker::new(&mut fscratch[..], limits.threads);
     let us = PerWorker::new(&mut uscratch[..], limits.threads);
     let is = PerWorker::new(&mut iscratch[..], limits.threads);
     let int8_core = limits.precision == Precision::Int8Attention;
     let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm, int8_core };
     let net = Net { cfg, model, ctx };
-    let mut bufs = Bufs {
-        levels,
-        skip,
-        work_a,
-        work_b,
-        y,
-        codes,
-        keys,
-        keys_tmp,
-        starts,
-        table,
-        lex_keys,
-        lex,
-        emb,
-        conv_q,
-        conv_qs,
-    };
 
-    let mut cursor = Cursor { depth: serialize_level0(&net, &mut bufs)?, cur: 0 };
+    let mut cursor = Cursor { depth: serialize_level0(&net, bufs)?, cur: 0 };
     timer.lap(Op::Structure);
-    embed(&net, &mut bufs, feat, timer, tap)?;
+    embed(&net, bufs, feat, timer, tap)?;
     for s in 0..cfg.stages() {
-        encoder_stage(&net, &mut bufs, &mut cursor, s, timer, tap)?;
+        encoder_stage(&net, bufs, &mut cursor, s, timer, tap)?;
     }
     for s in (0..cfg.stages() - 1).rev() {
-        decoder_stage(&net, &mut bufs, s, timer, tap)?;
+        decoder_stage(&net, bufs, s, timer, tap)?;
     }
     let n0 = bufs.levels[0].n;
     out.copy_from_slice(&bufs.work_a[..n0 * cfg.out_channels()]);
@@ -195,7 +127,7 @@ pub(super) fn run(net: &Network<'_>, work: &mut Work<'_>, io: Io<'_>) -> Result<
 /// (`table`), writes order `o`'s codes into `codes[0][o cap .. o cap + n_0]`
 /// and sorts them into `levels[0].orders[o cap ..]`. Returns the codes'
 /// depth (bits per axis).
-fn serialize_level0(net: &Net<'_>, b: &mut Bufs<'_, '_>) -> Result<u32> {
+fn serialize_level0(net: &Net<'_>, b: &mut Buffers<'_>) -> Result<u32> {
     let lv = &mut b.levels[0];
     let (n0, cap, k) = (lv.n, lv.cap, net.cfg.order.len());
     let coords = &lv.coords[..n0];
@@ -220,7 +152,7 @@ fn serialize_level0(net: &Net<'_>, b: &mut Bufs<'_, '_>) -> Result<u32> {
 /// stage 0's output (`n_0 x C_0`, `skip[0]`, or `work_a` with one stage).
 fn embed(
     net: &Net<'_>,
-    b: &mut Bufs<'_, '_>,
+    b: &mut Buffers<'_>,
     feat: &[f32],
     timer: &mut Timer,
     tap: &mut dyn FnMut(&Tap<'_>),
@@ -229,7 +161,7 @@ fn embed(
     let c0 = cfg.enc_channels[0];
     let lv = &b.levels[0];
     let n0 = lv.n;
-    let x0 = stage_output(b.skip, b.work_a, 0, cfg.stages());
+    let x0 = stage_output(&mut b.skip, b.work_a, 0, cfg.stages());
     lex_sort(&lv.coords[..n0], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
     let nb = LexNeighbors::new(&lv.coords[..n0], &b.lex[..n0], &b.lex_keys[..n0], 5)?;
     let stem = conv_weights(ctx.w, ctx.wi, &net.model.stem);
@@ -246,7 +178,7 @@ fn embed(
 /// `skip[s]` or `work_a` for the last stage; `work_b`, `y` as scratch).
 fn encoder_stage(
     net: &Net<'_>,
-    b: &mut Bufs<'_, '_>,
+    b: &mut Buffers<'_>,
     cursor: &mut Cursor,
     s: usize,
     timer: &mut Timer,
@@ -265,7 +197,7 @@ fn encoder_stage(
     let nb3 = LexNeighbors::new(&lv.coords[..n], &b.lex[..n], &b.lex_keys[..n], 3)?;
     lv.kmap.build_from(&nb3, net.ctx.exec)?;
     timer.lap(Op::Structure);
-    let x = stage_output(b.skip, b.work_a, s, cfg.stages());
+    let x = stage_output(&mut b.skip, b.work_a, s, cfg.stages());
     let (b0, b1) = net.model.enc_blocks[s];
     for blk in &net.model.blocks[b0..b1] {
         let order = &lv.orders[blk.order * lv.cap..blk.order * lv.cap + n];
@@ -293,7 +225,7 @@ fn encoder_stage(
 /// `levels[s - 1].cluster_of`; then the features `skip[s - 1]`
 /// (`n_{s-1} x C_{s-1}`) -> linear -> BN -> max per cluster into stage
 /// `s`'s output (`n_s x C_s`). Flips `cursor.cur`, lowers `cursor.depth`.
-fn pool_level(net: &Net<'_>, b: &mut Bufs<'_, '_>, cursor: &mut Cursor, s: usize, timer: &mut Timer) -> Result<()> {
+fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize, timer: &mut Timer) -> Result<()> {
     let (cfg, ctx) = (net.cfg, &net.ctx);
     let (k, c) = (cfg.order.len(), cfg.enc_channels[s]);
     let p = cfg.pool_shift(s);
@@ -347,7 +279,7 @@ fn pool_level(net: &Net<'_>, b: &mut Bufs<'_, '_>, cursor: &mut Cursor, s: usize
 /// holds the stage's output.
 fn decoder_stage(
     net: &Net<'_>,
-    b: &mut Bufs<'_, '_>,
+    b: &mut Buffers<'_>,
     s: usize,
     timer: &mut Timer,
     tap: &mut dyn FnMut(&Tap<'_>),

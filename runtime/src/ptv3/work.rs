@@ -135,25 +135,46 @@ pub(super) struct Level<'a> {
     pub(super) n: usize,
 }
 
-/// The working buffers of a forward pass (everything but the weights): level
-/// structure, features, scratch. Two backbones that never run at the same
-/// time can share one (`Backbone::new_pair`, `Backbone::swap_work`).
+/// The working buffers of a forward pass (everything but the weights): the
+/// buffers the forward's steps write, and the per-worker scratch. Two
+/// backbones that never run at the same time can share one
+/// (`Backbone::new_pair`, `Backbone::swap_work`); a backbone whose buffers
+/// are lent out holds `Work::default()` (no buffers).
+#[derive(Default)]
 pub(super) struct Work<'a> {
-    pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
-    pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
-    pub(super) work_a: &'a mut [f32],
-    pub(super) work_b: &'a mut [f32],
-    pub(super) y: &'a mut [f32],
-    pub(super) codes: [&'a mut [u64]; 2],
-    pub(super) keys: &'a mut [Keyed],
-    pub(super) keys_tmp: &'a mut [Keyed],
-    pub(super) starts: &'a mut [u32],
-    pub(super) table: CoordTable<'a>,
-    pub(super) lex_keys: &'a mut [u64],
-    pub(super) lex: &'a mut [u32],
+    pub(super) bufs: Buffers<'a>,
+    /// Per-worker scratch (f32, u32, i8), lent to the steps as `block::Ctx`.
     pub(super) fscratch: &'a mut [f32],
     pub(super) uscratch: &'a mut [u32],
     pub(super) iscratch: &'a mut [i8],
+}
+
+/// The buffers the forward's steps write.
+#[derive(Default)]
+pub(super) struct Buffers<'a> {
+    /// Per level: coordinates, per-order orderings, kernel map, clusters.
+    pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
+    /// Encoder stage `s`'s output (`n_s x C_s`) for `s < S - 1`.
+    pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
+    /// The last encoder stage's output, then each decoder stage's.
+    pub(super) work_a: &'a mut [f32],
+    /// The second working buffer (blocks' `h`, decoder output).
+    pub(super) work_b: &'a mut [f32],
+    /// The blocks' and the unpooling's third working buffer (and the
+    /// loader's staging area).
+    pub(super) y: &'a mut [f32],
+    /// Serialization codes of the current level (one of the two, see
+    /// `forward::Cursor::cur`) and of the level being pooled into.
+    pub(super) codes: [&'a mut [u64]; 2],
+    pub(super) keys: &'a mut [Keyed],
+    pub(super) keys_tmp: &'a mut [Keyed],
+    /// Cluster starts of the pooling (`m + 1` entries).
+    pub(super) starts: &'a mut [u32],
+    /// The coordinate hash table of level 0 (duplicate check).
+    pub(super) table: CoordTable<'a>,
+    pub(super) lex_keys: &'a mut [u64],
+    pub(super) lex: &'a mut [u32],
+    /// Sigma embedding (`E + 3T`) and the current block's projection.
     pub(super) emb: &'a mut [f32],
     /// A cpe convolution's input rows quantized once (int8) and their scales.
     pub(super) conv_q: &'a mut [i8],
@@ -161,30 +182,6 @@ pub(super) struct Work<'a> {
 }
 
 impl<'a> Work<'a> {
-    /// No buffers (a backbone whose working memory is lent out).
-    pub(super) fn empty() -> Self {
-        Work {
-            levels: Vec::new(),
-            skip: Vec::new(),
-            work_a: &mut [],
-            work_b: &mut [],
-            y: &mut [],
-            codes: [&mut [], &mut []],
-            keys: &mut [],
-            keys_tmp: &mut [],
-            starts: &mut [],
-            table: CoordTable::empty(),
-            lex_keys: &mut [],
-            lex: &mut [],
-            fscratch: &mut [],
-            uscratch: &mut [],
-            iscratch: &mut [],
-            conv_q: &mut [],
-            conv_qs: &mut [],
-            emb: &mut [],
-        }
-    }
-
     /// The working buffers for `z`, listed once: carved from the arena by
     /// [`Carver::arena`], only counted (by part, for the plan breakdown) by
     /// [`Carver::plan`], which hands out empty buffers and no levels.
@@ -225,7 +222,7 @@ impl<'a> Work<'a> {
         let fscratch = c.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = c.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         let iscratch = c.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        Ok(Work {
+        let bufs = Buffers {
             levels,
             skip,
             work_a,
@@ -238,13 +235,11 @@ impl<'a> Work<'a> {
             table,
             lex_keys,
             lex,
-            fscratch,
-            uscratch,
-            iscratch,
             emb,
             conv_q,
             conv_qs,
-        })
+        };
+        Ok(Work { bufs, fscratch, uscratch, iscratch })
     }
 }
 

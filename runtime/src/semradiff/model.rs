@@ -283,16 +283,7 @@ pub struct Model<'a> {
     stage1: Backbone<'a>,
     stage2: Backbone<'a>,
     sampler: Sampler<'a>,
-    feat1: &'a mut [f32],
-    hidden: &'a mut [f32],
-    struct_mask: &'a mut [f32],
-    logits: &'a mut [f32],
-    labels: &'a mut [u8],
-    keep: &'a mut [u32],
-    coords: &'a mut [[u32; 3]],
-    condition: &'a mut [f32],
-    feat2: &'a mut [f32],
-    x0: &'a mut [f32],
+    bufs: StageBuffers<'a>,
     points: &'a mut [SemanticPoint],
     m: usize,
     l: usize,
@@ -390,32 +381,11 @@ impl<'a> Model<'a> {
         // the other): Stage I holds it, Stage II borrows it while sampling.
         let (stage1, stage2) =
             Backbone::new_pair(&cfg.stage1, &cfg.stage2, &bl, src, opts(STAGE1_PREFIX), opts(STAGE2_PREFIX), arena)?;
-        let StageBuffers { feat1, hidden, struct_mask, logits, labels, keep, coords, condition, feat2, x0 } =
-            StageBuffers::carve(cfg, limits, &mut Carver::arena(arena))?;
+        let bufs = StageBuffers::carve(cfg, limits, &mut Carver::arena(arena))?;
         let m = limits.max_voxels;
         let sampler = Sampler::new(m, cfg.classes, limits.max_edm_steps, arena)?;
         let points = arena.alloc::<SemanticPoint>("model.points", m)?;
-        Ok(Model {
-            cfg: cfg.clone(),
-            limits: *limits,
-            stage1,
-            stage2,
-            sampler,
-            feat1,
-            hidden,
-            struct_mask,
-            logits,
-            labels,
-            keep,
-            coords,
-            condition,
-            feat2,
-            x0,
-            points,
-            m: 0,
-            l: 0,
-            n: 0,
-        })
+        Ok(Model { cfg: cfg.clone(), limits: *limits, stage1, stage2, sampler, bufs, points, m: 0, l: 0, n: 0 })
     }
 
     /// The configuration.
@@ -512,19 +482,19 @@ impl<'a> Model<'a> {
 
     /// Stage II's final `x` of the last inference (L x S).
     pub fn stage2_output(&self) -> &[f32] {
-        &self.x0[..self.l * self.cfg.classes]
+        &self.bufs.x0[..self.l * self.cfg.classes]
     }
 
     /// Stage I results of the last inference.
     pub fn stage1(&self) -> Stage1View<'_> {
         let (m, l, s) = (self.m, self.l, self.cfg.classes);
         Stage1View {
-            struct_mask: &self.struct_mask[..m],
-            sem_logits: &self.logits[..m * s],
-            labels: &self.labels[..m],
-            keep: &self.keep[..l],
-            coords: &self.coords[..l],
-            condition: &self.condition[..2 * l],
+            struct_mask: &self.bufs.struct_mask[..m],
+            sem_logits: &self.bufs.logits[..m * s],
+            labels: &self.bufs.labels[..m],
+            keep: &self.bufs.keep[..l],
+            coords: &self.bufs.coords[..l],
+            condition: &self.bufs.condition[..2 * l],
         }
     }
 
@@ -541,10 +511,10 @@ impl<'a> Model<'a> {
         let l = self.l;
         let mut net = Stage2Net {
             backbone: &mut self.stage2,
-            coords: &self.coords[..l],
-            condition: &self.condition[..2 * l],
-            feat: &mut self.feat2[..],
-            hidden: &mut self.hidden[..],
+            coords: &self.bufs.coords[..l],
+            condition: &self.bufs.condition[..2 * l],
+            feat: &mut self.bufs.feat2[..],
+            hidden: &mut self.bufs.hidden[..],
             classes: self.cfg.classes,
             exec,
             tap: &mut |_| {},
@@ -564,36 +534,36 @@ impl<'a> Model<'a> {
         let m = voxel_index.len();
         let s = self.cfg.classes;
         let c0 = self.cfg.stage1.out_channels();
-        let feat = &mut self.feat1[..2 * m];
+        let feat = &mut self.bufs.feat1[..2 * m];
         for ((f, &i), &p) in feat.chunks_exact_mut(2).zip(intensity).zip(rpc) {
             f[0] = i;
             f[1] = p;
         }
-        let hidden = &mut self.hidden[..m * c0];
+        let hidden = &mut self.bufs.hidden[..m * c0];
         self.stage1.forward_with_taps(voxel_index, feat, hidden, exec, &mut |t| {
             tap(&ModelTap { network: Network::Stage1, tap: *t })
         })?;
-        self.stage1.head(HeadKind::Struct, hidden, &mut self.struct_mask[..m], exec)?;
-        self.stage1.head(HeadKind::Sem, hidden, &mut self.logits[..m * s], exec)?;
+        self.stage1.head(HeadKind::Struct, hidden, &mut self.bufs.struct_mask[..m], exec)?;
+        self.stage1.head(HeadKind::Sem, hidden, &mut self.bufs.logits[..m * s], exec)?;
         // Finite inputs and weights can still overflow to NaN / infinity
         // (e.g. a weight of 3e38); argmax would then silently call every
         // voxel free.
         self.m = 0;
-        check_finite("stage1.struct_head output", &self.struct_mask[..m])?;
-        check_finite("stage1.sem_head output", &self.logits[..m * s])?;
+        check_finite("stage1.struct_head output", &self.bufs.struct_mask[..m])?;
+        check_finite("stage1.sem_head output", &self.bufs.logits[..m * s])?;
         self.m = m;
         let mut l = 0;
         let denom = (s - 1) as f32;
         for (i, &coord) in voxel_index.iter().enumerate() {
-            let y = sigmoid(self.struct_mask[i]);
-            self.struct_mask[i] = y;
-            let label = argmax(&self.logits[i * s..(i + 1) * s]);
-            self.labels[i] = label as u8;
+            let y = sigmoid(self.bufs.struct_mask[i]);
+            self.bufs.struct_mask[i] = y;
+            let label = argmax(&self.bufs.logits[i * s..(i + 1) * s]);
+            self.bufs.labels[i] = label as u8;
             if label != 0 {
-                self.keep[l] = i as u32;
-                self.coords[l] = coord;
-                self.condition[2 * l] = y;
-                self.condition[2 * l + 1] = label as f32 / denom;
+                self.bufs.keep[l] = i as u32;
+                self.bufs.coords[l] = coord;
+                self.bufs.condition[2 * l] = y;
+                self.bufs.condition[2 * l + 1] = label as f32 / denom;
                 l += 1;
             }
         }
@@ -633,7 +603,8 @@ impl<'a> Model<'a> {
         let (l, s) = (self.l, self.cfg.classes);
         let sigma = self.cfg.sigma;
         // Split borrows: the sampler and the network use disjoint fields.
-        let Model { stage2, sampler, coords, condition, feat2, hidden, x0, .. } = self;
+        let Model { stage2, sampler, bufs, .. } = self;
+        let StageBuffers { coords, condition, feat2, hidden, x0, .. } = bufs;
         let mut net = Stage2Net {
             backbone: stage2,
             coords: &coords[..l],
@@ -655,10 +626,10 @@ impl<'a> Model<'a> {
     fn output(&mut self) -> Result<()> {
         let s = self.cfg.classes;
         self.n = 0;
-        check_finite("stage2.out_head output", &self.x0[..self.l * s])?;
+        check_finite("stage2.out_head output", &self.bufs.x0[..self.l * s])?;
         let grid = self.cfg.preprocess.grid;
         let mut n = 0;
-        for (row, &c) in self.x0[..self.l * s].chunks_exact(s).zip(self.coords[..self.l].iter()) {
+        for (row, &c) in self.bufs.x0[..self.l * s].chunks_exact(s).zip(self.bufs.coords[..self.l].iter()) {
             let label = argmax(row);
             if label != 0 {
                 self.points[n] = SemanticPoint { position: grid.voxel_centre(c), label: label as u32, voxel: c };

@@ -157,6 +157,13 @@ impl<'a> CoordTable<'a> {
     }
 }
 
+impl Default for CoordTable<'_> {
+    /// [`CoordTable::empty`].
+    fn default() -> Self {
+        Self::empty()
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
