@@ -1,8 +1,8 @@
 //! The PTv3 backbone: exact arena plan, checkpoint loading, forward pass.
 //!
-//! Every buffer is listed once (`work::Work::carve`, the weight regions in
-//! `work::weights_plan`): [`Backbone::new`] runs the list on the caller's
-//! arena and [`Backbone::plan`] on a counting `carve::Carver`, so
+//! Every buffer is listed once (`work::carve`: the weight regions and layer
+//! table, then the working buffers): [`Backbone::new`] runs the list on the
+//! caller's arena and [`Backbone::plan`] on a counting [`Carver`], so
 //! `plan(cfg, limits).bytes()` equals the arena's high-water mark exactly; [`Backbone::forward`] never carves
 //! and never allocates. Per level `s` the plan holds `caps[s]` points
 //! ([`Limits::level_capacities`]).
@@ -19,7 +19,6 @@
 //! see `layout::keeps_f32` for what stays f32). The plan counts both regions
 //! and the i8 scratch exactly; f32 results do not depend on the int8 code.
 
-use super::carve::Carver;
 use super::config::{HeadKind, Limits, Ptv3Config};
 use super::forward::{self, Io, Network};
 pub use super::forward::{Stage, Tap};
@@ -27,11 +26,11 @@ use super::layout::{self, Layout, ModelW};
 use super::timing::{OpTimes, Timer};
 use super::views::{conv_weights, linear};
 use super::weights::{check_weights, LoadOptions, LoadSink, WeightSource};
-use super::work::{byte_region, sizes, union_sizes, weights_plan, work_plan, Work};
-use crate::arena::{Arena, Plan};
+use super::work::{self, sizes, union_sizes, WeightRegions, Work};
+use crate::arena::{Arena, Carver, Part, Plan};
 use crate::error::{check_finite, BadValue, Error, Result};
-use crate::kernels::{Executor, PerWorker};
-use crate::nn::linear::gemm_any;
+use crate::kernels::{Executor, PerWorker, RowsF32};
+use crate::nn::linear::{gemm_any, GemmScratch};
 use crate::sparse::subm_conv;
 
 /// A voxel coordinate the backbone accepts (`[u32; 3]`, or `[i32; 3]` with
@@ -70,6 +69,10 @@ struct Input<'i, C> {
 /// The error of a backbone whose working buffers are lent to its pair.
 const LENT: Error =
     Error::BadConfig { field: "backbone", reason: "its working buffers are lent to the other backbone of its pair" };
+
+/// An arena carver that handed out no layer table (it always places one;
+/// only a planning carver returns none).
+const UNPLACED: Error = Error::BadConfig { field: "ptv3.layers", reason: "the layer table was planned, not placed" };
 
 /// The PTv3 backbone with its weights and buffers in a caller arena.
 pub struct Backbone<'a> {
@@ -137,6 +140,16 @@ pub struct PlanBreakdown {
 }
 
 impl PlanBreakdown {
+    /// The bytes a planning carver counted, by part.
+    fn of(c: &Carver<'_, '_>) -> Self {
+        PlanBreakdown {
+            weights: c.bytes(Part::Weights),
+            structure: c.bytes(Part::Structure),
+            features: c.bytes(Part::Features),
+            scratch: c.bytes(Part::Scratch),
+        }
+    }
+
     /// Sum of the parts.
     pub fn total(&self) -> usize {
         self.weights + self.structure + self.features + self.scratch
@@ -147,8 +160,9 @@ impl<'a> Backbone<'a> {
     /// Arena bytes of a backbone for `cfg` and `limits`, by purpose.
     pub fn plan_breakdown(cfg: &Ptv3Config, limits: &Limits) -> Result<PlanBreakdown> {
         let z = sizes(cfg, limits)?;
-        let (structure, features, scratch) = work_plan(cfg, &z)?;
-        Ok(PlanBreakdown { weights: weights_plan(&z), structure, features, scratch })
+        let mut c = Carver::plan();
+        work::carve(cfg, &z, &mut c)?;
+        Ok(PlanBreakdown::of(&c))
     }
 
     /// [`Backbone::new_pair`]'s arena bytes: the first backbone's weights
@@ -156,13 +170,11 @@ impl<'a> Backbone<'a> {
     /// parts are 0).
     pub fn plan_pair(a: &Ptv3Config, b: &Ptv3Config, limits: &Limits) -> Result<[PlanBreakdown; 2]> {
         let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
-        let wb = weights_plan(&zb);
         let u = union_sizes(za, &zb, a, b)?;
-        let (structure, features, scratch) = work_plan(a, &u)?;
-        Ok([
-            PlanBreakdown { weights: weights_plan(&u), structure, features, scratch },
-            PlanBreakdown { weights: wb, structure: 0, features: 0, scratch: 0 },
-        ])
+        let (mut first, mut second) = (Carver::plan(), Carver::plan());
+        work::carve(a, &u, &mut first)?;
+        WeightRegions::carve(&zb, &mut second)?;
+        Ok([PlanBreakdown::of(&first), PlanBreakdown::of(&second)])
     }
 
     /// The exact arena plan (from a 64-byte aligned start).
@@ -170,7 +182,7 @@ impl<'a> Backbone<'a> {
         let b = Self::plan_breakdown(cfg, limits)?;
         let mut p = Plan::new();
         // Each part is a sum of 64-byte rounded carves, so the sum is exact.
-        p.add::<u8>(b.weights).add::<u8>(b.structure).add::<u8>(b.features).add::<u8>(b.scratch);
+        p.add::<u8>(b.total());
         Ok(p)
     }
 
@@ -194,12 +206,10 @@ impl<'a> Backbone<'a> {
         if !counts.is_clean() {
             return Err(counts.error());
         }
-        let weights = arena.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
-        let weights_i8 = arena.alloc::<i8>(byte_region(limits.precision), z.layout.i8_cursor)?;
-        let work = Work::carve(cfg, &z, &mut Carver::arena(arena))?;
+        let (WeightRegions { weights, weights_i8, model }, work) = work::carve(cfg, &z, &mut Carver::arena(arena))?;
+        let model = model.ok_or(UNPLACED)?;
         // The `y` buffer doubles as the staging area of raw tensors.
-        let model = arena.place("ptv3.layers", ModelW::default())?;
-        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.y };
+        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.y };
         load(cfg, limits, src, opts, to, model)?;
         let model: &'a ModelW = model;
         let weights: &'a [f32] = weights;
@@ -228,19 +238,15 @@ impl<'a> Backbone<'a> {
                 return Err(counts.error());
             }
         }
-        let (b_cursor, b_i8_cursor) = (zb.layout.cursor, zb.layout.i8_cursor);
         let u = union_sizes(za, &zb, a, b)?;
-        let wa = arena.alloc::<f32>("ptv3.weights", u.layout.cursor)?;
-        let wa_i8 = arena.alloc::<i8>(byte_region(limits.precision), u.layout.i8_cursor)?;
-        let work = Work::carve(a, &u, &mut Carver::arena(arena))?;
-        let wb = arena.alloc::<f32>("ptv3.weights", b_cursor)?;
-        let wb_i8 = arena.alloc::<i8>(byte_region(limits.precision), b_i8_cursor)?;
+        let mut c = Carver::arena(arena);
+        let (WeightRegions { weights: wa, weights_i8: wa_i8, model: model_a }, work) = work::carve(a, &u, &mut c)?;
+        let WeightRegions { weights: wb, weights_i8: wb_i8, model: model_b } = WeightRegions::carve(&zb, &mut c)?;
+        let (model_a, model_b) = (model_a.ok_or(UNPLACED)?, model_b.ok_or(UNPLACED)?);
         // Both loads stage raw tensors in the shared `y` (sized for both).
-        let model_a = arena.place("ptv3.layers", ModelW::default())?;
-        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.y };
+        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.bufs.y };
         load(a, limits, src, opts_a, to, model_a)?;
-        let model_b = arena.place("ptv3.layers", ModelW::default())?;
-        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.y };
+        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.bufs.y };
         load(b, limits, src, opts_b, to, model_b)?;
         let (model_a, model_b): (&'a ModelW, &'a ModelW) = (model_a, model_b);
         let first = Backbone {
@@ -258,7 +264,7 @@ impl<'a> Backbone<'a> {
             model: model_b,
             weights: wb,
             weights_i8: wb_i8,
-            work: Work::empty(),
+            work: Work::default(),
             ready: 0,
         };
         Ok((first, second))
@@ -364,8 +370,9 @@ impl<'a> Backbone<'a> {
         let fs = PerWorker::new(&mut wk.fscratch[..], self.limits.threads);
         let is = PerWorker::new(&mut wk.iscratch[..], self.limits.threads);
         let us = PerWorker::new(&mut wk.uscratch[..], self.limits.threads);
-        let level0 = wk.levels.first().ok_or(LENT)?;
-        subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, &fs, &is, &us)
+        let level0 = wk.bufs.levels.first().ok_or(LENT)?;
+        let scratch = subm_conv::Scratch { f32s: &fs, i8s: &is, u32s: &us };
+        subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, scratch)
     }
 
     /// [`Backbone::forward`] with per-operation timing read from `clock`
@@ -425,7 +432,7 @@ impl<'a> Backbone<'a> {
             _ => {}
         }
         self.ready = 0;
-        let l0 = self.work.levels.first_mut().ok_or(LENT)?;
+        let l0 = self.work.bufs.levels.first_mut().ok_or(LENT)?;
         for (i, (dst, c)) in l0.coords.iter_mut().zip(grid_coord).enumerate() {
             *dst = c.get().map_err(|a| Error::BadValue {
                 what: "grid_coord",
@@ -463,17 +470,16 @@ fn sigma_embedding(bb: &mut Backbone<'_>, c_noise: f32) -> Result<()> {
     let (e, t) = (bb.cfg.sigma_embed_dim, bb.cfg.emb_channels);
     let (l0, l2) = bb.model.sigma_mlp.ok_or(Error::BadConfig { field: "sigma_embed", reason: "missing" })?;
     let (w, wi): (&[f32], &[i8]) = (bb.weights, bb.weights_i8);
-    let scratch = &mut bb.work.fscratch[..];
-    let iscratch = &mut bb.work.iscratch[..];
-    let (sin, rest) = bb.work.emb.split_at_mut(e);
+    let mut scratch = GemmScratch { f32s: &mut bb.work.fscratch[..], i8s: &mut bb.work.iscratch[..] };
+    let (sin, rest) = bb.work.bufs.emb.split_at_mut(e);
     let (hidden, rest) = rest.split_at_mut(t);
     let (emb, rest) = rest.split_at_mut(t);
     super::sigma_embed::sinusoidal(c_noise, sin)?;
     let m0 = linear(w, wi, &l0);
-    gemm_any(1, sin, e, &m0.w, hidden, t, m0.bias, false, scratch, iscratch)?;
+    gemm_any(RowsF32 { m: 1, a: sin, lda: e }, &m0, hidden, t, false, &mut scratch)?;
     crate::nn::activation::silu_inplace(hidden);
     let m2 = linear(w, wi, &l2);
-    gemm_any(1, hidden, t, &m2.w, emb, t, m2.bias, false, scratch, iscratch)?;
+    gemm_any(RowsF32 { m: 1, a: hidden, lda: t }, &m2, emb, t, false, &mut scratch)?;
     let silu = &mut rest[..t];
     silu.copy_from_slice(emb);
     crate::nn::activation::silu_inplace(silu);
