@@ -17,11 +17,13 @@
 //! tensors match their output channels, and that no two tensors share
 //! payload bytes.
 
+mod preset;
 mod reader;
 mod weights;
 #[cfg(feature = "std")]
 mod writer;
 
+pub use preset::{preset_of, preset_of_config, PRESETS};
 pub use reader::{Blob, Tensor, Tensors};
 #[cfg(feature = "std")]
 pub use weights::OwnedBlob;

@@ -27,7 +27,7 @@
 use core::fmt;
 
 pub use semradiff_quant::blob::{precision_of, BlobWeights};
-use semradiff_quant::blob::{Blob, BlobError};
+use semradiff_quant::blob::{preset_of, Blob, BlobError};
 use semradiff_runtime::kernels::Serial;
 use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::radar::Pose;
@@ -132,25 +132,18 @@ pub fn arena_bytes(precision: Precision) -> Result<usize, FwError> {
 /// Checks that the blob's JSON configuration names the firmware's preset.
 ///
 /// **Decision:** the configuration is not parsed on the device; the firmware
-/// runs [`ModelConfig::preset`]`("tiny")` and only requires the header to
-/// contain `"preset":"tiny"` (the exporter writes compact JSON). The tensor
-/// check of `Pipeline::new` then refuses a blob whose shapes differ from the
-/// preset's, and `run.sh` checks the rest (sigma schedule, sampler, sensor)
-/// by comparing with `semradiff run`, which does parse the header.
+/// runs [`ModelConfig::preset`]`("tiny")` and only requires the header to be
+/// a version-1 `semradiff-model` configuration naming `"preset":"tiny"`
+/// (the no_std rule of [`preset_of`], shared with the C ABI's no_std build).
+/// The tensor check of `Pipeline::new` then refuses a blob whose shapes
+/// differ from the preset's, and `run.sh` checks the rest (sigma schedule,
+/// sampler, sensor) by comparing with `semradiff run`, which does parse the
+/// header.
 pub fn check_config(blob: &Blob<'_>) -> Result<(), FwError> {
-    let cfg = blob.config();
-    let ok = contains(cfg, "\"format\":\"semradiff-model\"")
-        && (contains(cfg, "\"version\":1,") || contains(cfg, "\"version\":1}"))
-        && (contains(cfg, "\"preset\":\"tiny\"") || contains(cfg, "\"preset\": \"tiny\""));
-    if ok {
-        Ok(())
-    } else {
-        Err(FwError::WrongPreset)
+    match preset_of(blob) {
+        Some(PRESET) => Ok(()),
+        _ => Err(FwError::WrongPreset),
     }
-}
-
-fn contains(hay: &str, needle: &str) -> bool {
-    hay.as_bytes().windows(needle.len()).any(|w| w == needle.as_bytes())
 }
 
 /// 64-bit FNV-1a.
