@@ -70,21 +70,7 @@ impl ModelFile {
             let parsed = config::parse(text).map_err(|e| anyhow!("configuration: {e}"))?;
             ModelFile { kind: ModelKind::Safetensors, parsed, source: Source::Safetensors(st) }
         };
-        let mut stray = Vec::new();
-        file.visit_names(&mut |n| {
-            if !(n.starts_with(STAGE1_PREFIX) || n.starts_with(STAGE2_PREFIX)) {
-                stray.push(n.to_string());
-            }
-        });
-        if !stray.is_empty() {
-            bail!("{} unknown tensor(s) outside `stage1.` / `stage2.`: {}", stray.len(), stray.join(", "));
-        }
-        // Values the runtime would refuse at load, named here (its error
-        // names no tensor): non-finite weights (the blob reader already
-        // refuses int8 scales that are not finite and positive).
-        if let Some(bad) = crate::ptv3_io::first_non_finite(&file) {
-            bail!("{bad}");
-        }
+        check_tensors(&file)?;
         Ok(file)
     }
 
@@ -125,6 +111,29 @@ impl ModelFile {
             }
         }
     }
+}
+
+/// The tensor checks every model file passes ([`ModelFile::from_bytes`],
+/// and the C ABI's zero-copy blob reader): every tensor belongs to
+/// `stage1.` or `stage2.`, and no weight is NaN or infinite (the runtime
+/// would refuse it at load without naming the tensor).
+pub fn check_tensors(src: &dyn WeightSource) -> Result<()> {
+    let mut stray = Vec::new();
+    src.visit_names(&mut |n| {
+        if !(n.starts_with(STAGE1_PREFIX) || n.starts_with(STAGE2_PREFIX)) {
+            stray.push(n.to_string());
+        }
+    });
+    if !stray.is_empty() {
+        bail!("{} unknown tensor(s) outside `stage1.` / `stage2.`: {}", stray.len(), stray.join(", "));
+    }
+    // Values the runtime would refuse at load, named here (its error
+    // names no tensor): non-finite weights (the blob reader already
+    // refuses int8 scales that are not finite and positive).
+    if let Some(bad) = crate::ptv3_io::first_non_finite(src) {
+        bail!("{bad}");
+    }
+    Ok(())
 }
 
 impl WeightSource for ModelFile {
