@@ -63,9 +63,12 @@
 //! - [`info`]: version, ABI version, kernels, status names, last error;
 //! - [`model`]: opening and querying models;
 //! - [`pipeline`]: the arena, push, infer, points.
-// Unit tests of the no_std paths (`--no-default-features`) run on the host
-// with the test harness, which needs std.
-#![cfg_attr(all(not(feature = "std"), not(test)), no_std)]
+// Without `std` the crate is `no_std` on bare-metal targets (`target_os =
+// "none"`). On a hosted target the same no_std code paths build and their
+// unit tests run (`--no-default-features`), linked against the platform's
+// std: the test harness needs it, and a hosted staticlib / cdylib needs
+// its unwinding runtime.
+#![cfg_attr(all(not(feature = "std"), not(test), target_os = "none"), no_std)]
 #![warn(missing_docs)]
 #![allow(non_camel_case_types)]
 
@@ -87,7 +90,7 @@ pub use types::*;
 
 /// Without std there is no unwinding: a panic (a bug; the call paths do not
 /// panic on bad input) parks the core.
-#[cfg(all(not(feature = "std"), not(test)))]
+#[cfg(all(not(feature = "std"), not(test), target_os = "none"))]
 #[panic_handler]
 fn park(_: &core::panic::PanicInfo<'_>) -> ! {
     loop {

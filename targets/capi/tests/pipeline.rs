@@ -2,6 +2,9 @@
 //! model, frames and seeds: through a path, copied bytes and a blob read in
 //! caller storage; on one thread and on two; in exactly
 //! `semradiff_pipeline_arena_bytes` of arena.
+//!
+//! std build only (the no_std paths: `src/nostd_tests.rs`).
+#![cfg(feature = "std")]
 
 mod common;
 

@@ -1,6 +1,9 @@
 //! Every status of the C ABI, produced through the `extern "C"` functions,
 //! with its message (what and where). UNSUPPORTED is the no_std build's
 //! (see `src/nostd_tests.rs`, run with `--no-default-features`).
+//!
+//! std build only (the no_std paths: `src/nostd_tests.rs`).
+#![cfg(feature = "std")]
 
 mod common;
 
