@@ -261,7 +261,8 @@ size_t semradiff_model_storage_bytes(void);
 // `semradiff_model_close`. std: an f32 safetensors file is accepted too
 // and copied (bytes need no alignment then). no_std: blobs whose header
 // names a runtime preset only (`SEMRADIFF_ERR_UNSUPPORTED` otherwise).
-// Errors: NULL, MISALIGNED, TOO_SMALL (storage), MODEL, UNSUPPORTED.
+// Errors: NULL, MISALIGNED, TOO_SMALL (storage), MODEL, UNSUPPORTED; on
+// any error after the NULL checks `*out` is NULL.
 //
 // # Safety
 // `storage` must be writable for `storage_len` bytes and `bytes` readable
@@ -277,7 +278,7 @@ semradiff_status semradiff_model_init(void *storage,
 // safetensors file; any alignment: the bytes are copied, and may be freed
 // right after) and writes a library-allocated handle to `*out`.
 // no_std: `SEMRADIFF_ERR_UNSUPPORTED` (use `semradiff_model_init`).
-// Errors: NULL, MODEL, UNSUPPORTED.
+// Errors: NULL, MODEL, UNSUPPORTED (`*out` NULL on error).
 //
 // # Safety
 // `bytes` must be readable for `len` bytes during the call; `out` writable.
@@ -289,7 +290,7 @@ semradiff_status semradiff_model_open_bytes(const uint8_t *bytes,
 // safetensors file, read whole, at most 2 GiB, regular files only) and
 // writes a library-allocated handle to `*out`. std only
 // (`SEMRADIFF_ERR_UNSUPPORTED` without it). Errors: NULL, ARGUMENT (not
-// UTF-8), IO (cannot be read), MODEL, UNSUPPORTED.
+// UTF-8), IO (cannot be read), MODEL, UNSUPPORTED (`*out` NULL on error).
 //
 // # Safety
 // `path` must be a NUL-terminated string; `out` writable.
@@ -359,7 +360,7 @@ semradiff_status semradiff_pipeline_arena_bytes(const struct semradiff_model *mo
 // may be closed right after. std with `threads > 1`: starts the worker
 // pool (`threads - 1` threads). Errors: NULL, MISALIGNED, TOO_SMALL,
 // LIMITS, ARGUMENT, MODEL (weights vs configuration), IO (threads),
-// UNSUPPORTED.
+// UNSUPPORTED; on any error after the NULL checks `*out` is NULL.
 //
 // # Safety
 // `model` must be a live handle; `limits` readable; `arena` writable for

@@ -181,7 +181,8 @@ pub extern "C" fn semradiff_model_storage_bytes() -> usize {
 /// `semradiff_model_close`. std: an f32 safetensors file is accepted too
 /// and copied (bytes need no alignment then). no_std: blobs whose header
 /// names a runtime preset only (`SEMRADIFF_ERR_UNSUPPORTED` otherwise).
-/// Errors: NULL, MISALIGNED, TOO_SMALL (storage), MODEL, UNSUPPORTED.
+/// Errors: NULL, MISALIGNED, TOO_SMALL (storage), MODEL, UNSUPPORTED; on
+/// any error after the NULL checks `*out` is NULL.
 ///
 /// # Safety
 /// `storage` must be writable for `storage_len` bytes and `bytes` readable
@@ -198,6 +199,7 @@ pub unsafe extern "C" fn semradiff_model_init(
     guard::run("semradiff_model_init", || {
         // SAFETY: `out` is the caller's writable pointer (or NULL, refused).
         let out = unsafe { arg_mut(out, "out") }?;
+        *out = core::ptr::null_mut();
         if storage.is_null() {
             return Err(fail!(SEMRADIFF_ERR_NULL, "`storage` is NULL"));
         }
@@ -258,7 +260,7 @@ fn model_from_other(bytes: &[u8]) -> Outcome<semradiff_model> {
 /// safetensors file; any alignment: the bytes are copied, and may be freed
 /// right after) and writes a library-allocated handle to `*out`.
 /// no_std: `SEMRADIFF_ERR_UNSUPPORTED` (use `semradiff_model_init`).
-/// Errors: NULL, MODEL, UNSUPPORTED.
+/// Errors: NULL, MODEL, UNSUPPORTED (`*out` NULL on error).
 ///
 /// # Safety
 /// `bytes` must be readable for `len` bytes during the call; `out` writable.
@@ -271,6 +273,7 @@ pub unsafe extern "C" fn semradiff_model_open_bytes(
     guard::run("semradiff_model_open_bytes", || {
         // SAFETY: `out` is the caller's writable pointer (or NULL, refused).
         let out = unsafe { arg_mut(out, "out") }?;
+        *out = core::ptr::null_mut();
         // SAFETY: the caller gives `len` readable bytes for the call.
         let bytes = unsafe { bytes_arg(bytes, len, "bytes") }?;
         *out = boxed(open_bytes(bytes)?)?;
@@ -305,7 +308,7 @@ fn boxed(_model: semradiff_model) -> Outcome<*mut semradiff_model> {
 /// safetensors file, read whole, at most 2 GiB, regular files only) and
 /// writes a library-allocated handle to `*out`. std only
 /// (`SEMRADIFF_ERR_UNSUPPORTED` without it). Errors: NULL, ARGUMENT (not
-/// UTF-8), IO (cannot be read), MODEL, UNSUPPORTED.
+/// UTF-8), IO (cannot be read), MODEL, UNSUPPORTED (`*out` NULL on error).
 ///
 /// # Safety
 /// `path` must be a NUL-terminated string; `out` writable.
@@ -317,6 +320,7 @@ pub unsafe extern "C" fn semradiff_model_open_path(
     guard::run("semradiff_model_open_path", || {
         // SAFETY: `out` is the caller's writable pointer (or NULL, refused).
         let out = unsafe { arg_mut(out, "out") }?;
+        *out = core::ptr::null_mut();
         // SAFETY: the caller passes a NUL-terminated string (or NULL, refused).
         let path = unsafe { c_str(path, "path") }?;
         *out = boxed(open_path(path)?)?;

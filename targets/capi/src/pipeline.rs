@@ -157,7 +157,7 @@ pub unsafe extern "C" fn semradiff_pipeline_arena_bytes(
 /// may be closed right after. std with `threads > 1`: starts the worker
 /// pool (`threads - 1` threads). Errors: NULL, MISALIGNED, TOO_SMALL,
 /// LIMITS, ARGUMENT, MODEL (weights vs configuration), IO (threads),
-/// UNSUPPORTED.
+/// UNSUPPORTED; on any error after the NULL checks `*out` is NULL.
 ///
 /// # Safety
 /// `model` must be a live handle; `limits` readable; `arena` writable for
@@ -174,6 +174,7 @@ pub unsafe extern "C" fn semradiff_pipeline_create(
     guard::run("semradiff_pipeline_create", || {
         // SAFETY: the caller's live, readable / writable pointers; NULL refused.
         let (m, l, out) = unsafe { (arg(model, "model")?, arg(limits, "limits")?, arg_mut(out, "out")?) };
+        *out = core::ptr::null_mut();
         if arena.is_null() {
             return Err(fail!(SEMRADIFF_ERR_NULL, "`arena` is NULL"));
         }

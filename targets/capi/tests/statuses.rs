@@ -184,6 +184,13 @@ fn storage_and_arenas_must_be_aligned_and_long_enough() {
             &["`bytes`", "not 64-byte aligned"],
         );
         assert!(m.is_null(), "no handle on failure");
+        m = ptr::NonNull::<semradiff_model>::dangling().as_ptr();
+        fails(
+            semradiff_model_init(s, need, off.bytes().as_ptr().add(1), bytes.len(), &mut m),
+            SEMRADIFF_ERR_MISALIGNED,
+            &["`bytes`"],
+        );
+        assert!(m.is_null(), "a failed init writes NULL to `*out`");
         ok(semradiff_model_init(s, need, b, blob.len(), &mut m));
     }
     let limits = default_limits(m);
@@ -191,7 +198,8 @@ fn storage_and_arenas_must_be_aligned_and_long_enough() {
     // SAFETY: live model, readable limits, writable out.
     ok(unsafe { semradiff_pipeline_arena_bytes(m, &limits, &mut need) });
     let mut arena = Aligned::zeroed(need + 64);
-    let mut p = ptr::null_mut();
+    // A failed create writes NULL over whatever `*out` held.
+    let mut p = ptr::NonNull::<semradiff_pipeline>::dangling().as_ptr();
     // SAFETY: as above.
     unsafe {
         let a = arena.ptr();
