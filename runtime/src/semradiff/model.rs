@@ -346,7 +346,7 @@ impl<'a> Model<'a> {
     /// Exact arena bytes by part.
     pub fn plan_breakdown(cfg: &ModelConfig, limits: &ModelLimits) -> Result<ModelPlan> {
         cfg.validate()?;
-        check_limits(limits)?;
+        check_limits(cfg, limits)?;
         let bl = limits.backbone(&cfg.preprocess.grid);
         let mut b = Carver::plan();
         StageBuffers::carve(cfg, limits, &mut b)?;
@@ -374,7 +374,7 @@ impl<'a> Model<'a> {
     /// carves every buffer and loads the weights.
     pub fn new(cfg: &ModelConfig, limits: &ModelLimits, src: &dyn WeightSource, arena: &mut Arena<'a>) -> Result<Self> {
         cfg.validate()?;
-        check_limits(limits)?;
+        check_limits(cfg, limits)?;
         let bl = limits.backbone(&cfg.preprocess.grid);
         let opts = |prefix| LoadOptions { prefix, conv_layout: None };
         // One set of working buffers for both networks (they run one after
@@ -641,9 +641,23 @@ impl<'a> Model<'a> {
     }
 }
 
-fn check_limits(l: &ModelLimits) -> Result<()> {
+/// Checks `l` against `cfg`. `max_voxels` is at most the grid's voxel count
+/// (Stage I voxels are distinct cells of the grid), which also keeps every
+/// buffer length below (M x channels) from overflowing `usize`.
+fn check_limits(cfg: &ModelConfig, l: &ModelLimits) -> Result<()> {
     if l.max_voxels == 0 {
         return Err(Error::BadConfig { field: "max_voxels", reason: "must be at least 1" });
+    }
+    let cells = cfg.preprocess.grid.dims.iter().try_fold(1usize, |a, &d| a.checked_mul(d));
+    if cells.is_none_or(|cells| l.max_voxels > cells) {
+        return Err(Error::BadConfig {
+            field: "max_voxels",
+            reason: "more than the grid's voxel count (Stage I voxels are distinct grid cells)",
+        });
+    }
+    let widest = cfg.stage1.out_channels().max(cfg.stage2.out_channels()).max(cfg.classes + 2);
+    if l.max_voxels.checked_mul(widest).and_then(|n| n.checked_mul(8)).is_none() {
+        return Err(Error::BadConfig { field: "max_voxels", reason: "buffer sizes overflow this target's usize" });
     }
     if l.threads == 0 || l.threads > crate::ptv3::config::MAX_THREADS {
         return Err(Error::BadConfig { field: "threads", reason: "must be 1..=MAX_THREADS (1024)" });
@@ -726,6 +740,24 @@ mod tests {
             assert_eq!(field(&|c| c.stage1.enc_channels[1] *= 2), "stage2.enc_channels");
             if good.stage1.order.len() > 1 {
                 assert_eq!(field(&|c| _ = c.stage1.order.pop()), "stage2.order");
+            }
+        }
+    }
+
+    /// A `max_voxels` beyond the grid (up to `usize::MAX`) is a typed error
+    /// of the planner, not an overflow panic in the buffer sizes.
+    #[test]
+    fn max_voxels_beyond_the_grid_is_refused_by_the_planner() {
+        let cfg = ModelConfig::preset("tiny").unwrap();
+        let cells: usize = cfg.preprocess.grid.dims.iter().product();
+        let mut lim = ModelLimits::for_config(&cfg, 1);
+        lim.max_voxels = cells;
+        Model::plan(&cfg, &lim).unwrap();
+        for m in [cells + 1, usize::MAX / 2, usize::MAX] {
+            lim.max_voxels = m;
+            match Model::plan(&cfg, &lim) {
+                Err(Error::BadConfig { field: "max_voxels", .. }) => {}
+                other => panic!("max_voxels {m}: {other:?}"),
             }
         }
     }
