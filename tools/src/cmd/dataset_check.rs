@@ -8,7 +8,9 @@
 //! over its size limit) included: that is a problem of the dataset, listed
 //! with the others. 1 when the check cannot start: the directory or its
 //! `sequence.json` cannot be read. `semradiff dataset build` writes
-//! the training samples (`crate::dataset::build`).
+//! the training samples (`crate::dataset::build`), `semradiff dataset
+//! export` the cubes (`.npy`) and poses (TUM) `semradiff preprocess` takes
+//! (`crate::dataset::export`).
 
 use crate::dataset::check;
 use anyhow::{Context, Result};
@@ -29,6 +31,8 @@ pub enum DatasetCommand {
     Check(CheckArgs),
     /// Training samples: Stage I input and training targets per frame (docs/dataset.md).
     Build(BuildArgs),
+    /// Cubes (NNNNNN.npy) and poses (poses.tum) as `semradiff preprocess` takes them.
+    Export(ExportArgs),
 }
 
 /// Arguments of `semradiff dataset check`.
@@ -77,11 +81,29 @@ pub struct BuildArgs {
     pub verbose: bool,
 }
 
+/// Arguments of `semradiff dataset export`.
+#[derive(Debug, clap::Args)]
+pub struct ExportArgs {
+    /// Sequence directory (`semradiff simulate` format).
+    #[arg(long, value_name = "SEQDIR")]
+    pub data: PathBuf,
+    /// Output directory: `NNNNNN.npy` per frame, `poses.tum`, `sensor.json`, `export.json`.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// Only the first N frames.
+    #[arg(long, value_name = "N")]
+    pub frames: Option<usize>,
+    /// Replace a non-empty --out.
+    #[arg(long)]
+    pub force: bool,
+}
+
 /// Runs `semradiff dataset ...`.
 pub fn run(args: &DatasetArgs) -> Result<()> {
     match &args.command {
         DatasetCommand::Check(a) => run_check(a),
         DatasetCommand::Build(a) => run_build(a),
+        DatasetCommand::Export(a) => run_export(a),
     }
 }
 
@@ -122,6 +144,19 @@ fn run_build(a: &BuildArgs) -> Result<()> {
         "{} frames, {m} voxels ({occ} with LiDAR), semantic targets per class {:?}; wrote {}",
         s.frames.len(),
         s.semantic_per_class,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn run_export(a: &ExportArgs) -> Result<()> {
+    let s = crate::dataset::export::export(&a.data, &a.out, a.frames, a.force)?;
+    let [r, e, az] = s.cube.shape;
+    println!(
+        "{} frames ({r} x {e} x {az} float32 cubes), {}, {}; wrote {}",
+        s.frames,
+        s.poses,
+        s.sensor,
         a.out.display()
     );
     Ok(())

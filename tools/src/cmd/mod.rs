@@ -108,7 +108,7 @@ pub enum Command {
     Preprocess(preprocess::PreprocessArgs),
     /// Synthetic agricultural radar sequence (cubes, CFAR, LiDAR-like ground truth).
     Simulate(simulate::SimulateArgs),
-    /// Dataset tools (`dataset check DIR`).
+    /// Dataset tools (`dataset check DIR`, `dataset build DIR --out DIR`, `dataset export --data DIR --out DIR`).
     Dataset(dataset_check::DatasetArgs),
     /// PNG views of dataset frames (ground truth, cube, CFAR).
     Render(render::RenderArgs),

@@ -9,10 +9,13 @@
 //! ```
 //!
 //! [`write_frame`] / [`Sequence`] are the writer and the reader; [`check`]
-//! validates a directory and gathers statistics.
+//! validates a directory and gathers statistics; [`build`] writes training
+//! samples and [`export`] the plain cubes (`.npy`) and poses (TUM) of a
+//! sequence.
 
 pub mod build;
 pub mod check;
+pub mod export;
 pub mod nn;
 
 use crate::io::read_bounded::{read_file_bounded, read_to_string_bounded, MAX_SEQUENCE_JSON_BYTES};

@@ -70,8 +70,14 @@ pub struct TumError {
     pub kind: TumErrorKind,
 }
 
-/// Parses one data line (comments already removed, at least one field).
-fn parse_line(text: &str) -> Result<Stamped, TumErrorKind> {
+/// One data line's eight numbers as written, `[t, tx, ty, tz, qx, qy, qz,
+/// qw]` (seconds, metres, unit quaternion scalar last): what
+/// [`rows_to_string`] writes back bit for bit.
+pub type Row = [f64; 8];
+
+/// Parses one data line's numbers (comments already removed, at least one
+/// field): exactly 8 numbers, a finite timestamp.
+fn parse_row(text: &str) -> Result<Row, TumErrorKind> {
     let fields: Vec<&str> = text.split_ascii_whitespace().collect();
     if fields.len() != FIELDS.len() {
         return Err(TumErrorKind::FieldCount(fields.len()));
@@ -83,13 +89,23 @@ fn parse_line(text: &str) -> Result<Stamped, TumErrorKind> {
     if !v[0].is_finite() {
         return Err(TumErrorKind::Timestamp);
     }
-    let pose =
-        Pose::from_translation_quaternion([v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]]).map_err(TumErrorKind::Pose)?;
-    Ok((v[0], pose))
+    Ok(v)
 }
 
-/// Parses trajectory text given as bytes (each line must be UTF-8).
-pub fn parse(bytes: &[u8]) -> Result<Vec<Stamped>, ParseError> {
+/// The pose of a row, checked by the runtime.
+fn pose_of(v: &Row) -> Result<Pose, TumErrorKind> {
+    Pose::from_translation_quaternion([v[1], v[2], v[3]], [v[4], v[5], v[6], v[7]]).map_err(TumErrorKind::Pose)
+}
+
+/// Parses one data line (comments already removed, at least one field).
+fn parse_line(text: &str) -> Result<Stamped, TumErrorKind> {
+    let v = parse_row(text)?;
+    Ok((v[0], pose_of(&v)?))
+}
+
+/// Applies `line_fn` to every data line of trajectory text given as bytes
+/// (each line must be UTF-8), stopping at the first error.
+fn parse_with<T>(bytes: &[u8], line_fn: impl Fn(&str) -> Result<T, TumErrorKind>) -> Result<Vec<T>, ParseError> {
     let bytes = bytes.strip_prefix("\u{feff}".as_bytes()).unwrap_or(bytes);
     let mut out = Vec::new();
     for (i, raw) in bytes.split(|&b| b == b'\n').enumerate() {
@@ -99,9 +115,24 @@ pub fn parse(bytes: &[u8]) -> Result<Vec<Stamped>, ParseError> {
         if text.is_empty() {
             continue;
         }
-        out.push(parse_line(text).map_err(|kind| ParseError { line, kind })?);
+        out.push(line_fn(text).map_err(|kind| ParseError { line, kind })?);
     }
     Ok(out)
+}
+
+/// Parses trajectory text given as bytes (each line must be UTF-8).
+pub fn parse(bytes: &[u8]) -> Result<Vec<Stamped>, ParseError> {
+    parse_with(bytes, parse_line)
+}
+
+/// [`parse`], keeping each line's numbers as written (every row is checked
+/// to be a valid pose all the same).
+pub fn parse_rows(bytes: &[u8]) -> Result<Vec<Row>, ParseError> {
+    parse_with(bytes, |text| {
+        let v = parse_row(text)?;
+        pose_of(&v)?;
+        Ok(v)
+    })
 }
 
 /// Reads the trajectory file at `path` (a regular file of at most
@@ -119,12 +150,25 @@ pub fn max_bytes_for(frames: usize) -> u64 {
 
 /// [`read`] of a regular file of at most `max_bytes` bytes (see [`max_bytes_for`]).
 pub fn read_bounded(path: &Path, max_bytes: u64) -> Result<Vec<Stamped>, TumError> {
+    read_with(path, max_bytes, parse)
+}
+
+/// [`read_bounded`], keeping each line's numbers as written ([`parse_rows`]).
+pub fn read_rows_bounded(path: &Path, max_bytes: u64) -> Result<Vec<Row>, TumError> {
+    read_with(path, max_bytes, parse_rows)
+}
+
+fn read_with<T>(
+    path: &Path,
+    max_bytes: u64,
+    parse_fn: fn(&[u8]) -> Result<Vec<T>, ParseError>,
+) -> Result<Vec<T>, TumError> {
     let bytes = read_file_bounded(path, "a TUM trajectory", max_bytes).map_err(|e| TumError {
         path: path.to_path_buf(),
         line: None,
         kind: TumErrorKind::Io(e.into_io()),
     })?;
-    parse(&bytes).map_err(|e| TumError { path: path.to_path_buf(), line: Some(e.line), kind: e.kind })
+    parse_fn(&bytes).map_err(|e| TumError { path: path.to_path_buf(), line: Some(e.line), kind: e.kind })
 }
 
 /// The unit quaternion `[qx, qy, qz, qw]` (with `qw >= 0`) of a pose's rotation.
@@ -160,6 +204,19 @@ pub fn to_string(poses: &[Stamped]) -> String {
         let [qx, qy, qz, qw] = quaternion(pose);
         // Writing to a String cannot fail.
         let _ = writeln!(out, "{t} {x} {y} {z} {qx} {qy} {qz} {qw}");
+    }
+    out
+}
+
+/// Formats rows as TUM text, with a `#` header line. Every number is
+/// written in Rust's shortest round-trip form (`{:?}`: `0.2`, `1e-7`), so
+/// any reader with a correctly rounded decimal conversion (Rust's `parse`,
+/// C's `strtod`) gets the same f64 bits back.
+pub fn rows_to_string(rows: &[Row]) -> String {
+    let mut out = String::from("# timestamp tx ty tz qx qy qz qw\n");
+    for [t, x, y, z, qx, qy, qz, qw] in rows {
+        // Writing to a String cannot fail.
+        let _ = writeln!(out, "{t:?} {x:?} {y:?} {z:?} {qx:?} {qy:?} {qz:?} {qw:?}");
     }
     out
 }
@@ -271,6 +328,35 @@ mod tests {
             let q = quaternion(p1);
             assert!(q[3] >= 0.0 && (q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-12);
         }
+    }
+
+    #[test]
+    fn rows_keep_the_numbers_as_written_and_round_trip_bit_for_bit() {
+        // Quaternions that are not exactly unit: the pose renormalises them,
+        // the rows keep them, so a second parse gives the same pose bits.
+        let h = 0.5f64.sqrt();
+        let rows: Vec<Row> = vec![
+            [0.0, 1.0 / 3.0, -2e-9, 1e300, 0.0, 0.0, h, h],
+            [0.2, -0.0, 5e-324, 7.25, 0.1, 0.2, 0.3, 0.9273618495495703],
+            [1.7e9, 1.0, 2.0, 3.0, 0.0, 0.0, 0.0, 1.0004],
+        ];
+        let text = rows_to_string(&rows);
+        let back = parse_rows(text.as_bytes()).unwrap();
+        assert_eq!(back.len(), rows.len());
+        for (a, b) in rows.iter().zip(&back) {
+            assert_eq!(a.map(f64::to_bits), b.map(f64::to_bits), "{text}");
+        }
+        let poses = parse(text.as_bytes()).unwrap();
+        for (row, (t, pose)) in rows.iter().zip(&poses) {
+            assert_eq!(t.to_bits(), row[0].to_bits());
+            assert_eq!(*pose, pose_of(row).unwrap());
+        }
+        // Every line stays far below the line limit (no 300-digit numbers).
+        assert!(text.lines().all(|l| l.len() < 200), "{text}");
+        // Rows are checked as poses too, with the line of the bad one.
+        let e = parse_rows(b"0 0 0 0 0 0 0 1\n1 0 0 0 0 0 0 2\n").unwrap_err();
+        assert_eq!(e.line, 2);
+        assert!(matches!(e.kind, TumErrorKind::Pose(_)), "{e}");
     }
 
     proptest! {
