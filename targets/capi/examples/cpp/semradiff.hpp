@@ -8,8 +8,8 @@
 //
 // Every failing call throws semradiff::Error, which carries the status and
 // the library's message (semradiff_last_error() of the calling thread).
-// A Model must outlive the Pipelines made from it. Neither is copyable;
-// both are movable. Threading: one thread at a time per Pipeline (see the
+// A Pipeline does not need its Model after construction (the weights are
+// copied into its arena). Neither is copyable; both are movable. Threading: one thread at a time per Pipeline (see the
 // C API's contract in targets/capi/README.md).
 #ifndef SEMRADIFF_HPP
 #define SEMRADIFF_HPP
@@ -86,7 +86,7 @@ class Model {
         return Model(m);
     }
 
-    /// Opens a model from bytes (copied by the library as it needs).
+    /// Opens a model from `len` bytes (read during the call only).
     static Model open_bytes(const std::uint8_t *bytes, std::size_t len) {
         semradiff_model *m = nullptr;
         detail::check(semradiff_model_open_bytes(bytes, len, &m), "semradiff_model_open_bytes");
@@ -139,7 +139,7 @@ class Model {
 /// owns; no allocation after construction.
 class Pipeline {
   public:
-    /// A pipeline of `model` (which must outlive it) within `limits`.
+    /// A pipeline of `model` within `limits` (the model may be closed afterwards).
     Pipeline(const Model &model, const semradiff_limits &limits) {
         std::size_t bytes = 0;
         detail::check(semradiff_pipeline_arena_bytes(model.get(), &limits, &bytes), "semradiff_pipeline_arena_bytes");
