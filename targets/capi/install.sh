@@ -57,9 +57,11 @@ else
     sover="$major"
 fi
 
-# What Rust's staticlib needs from the system on linux-gnu (`cargo rustc
-# -p semradiff-capi -- --print native-static-libs` prints it), for
-# Libs.private and the static CMake target.
+# What Rust's staticlib needs from the system on linux-gnu, for
+# Libs.private and the static CMake target: `rustc --print
+# native-static-libs` gives this list for a std staticlib on
+# x86_64- and aarch64-unknown-linux-gnu (rustc 1.95), and the crate's
+# dependencies link no native library of their own.
 libs_private="-lgcc_s -lutil -lrt -lpthread -lm -ldl -lc"
 
 target_args=()
