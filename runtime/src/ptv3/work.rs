@@ -1,14 +1,14 @@
-//! The backbone's working memory, planned and carved from one description:
+//! The backbone's memory, planned and carved from one description:
 //! [`sizes`] derives every buffer length from `(cfg, limits)` once,
-//! [`Work::carve`] lists the buffers once (run on the arena by the
-//! constructor, on a counting [`Carver`] by the planner, [`work_plan`]), and
-//! [`weights_plan`] counts the two weight regions and the layer table.
+//! [`WeightRegions::carve`] lists the two weight regions and the layer
+//! table, [`Work::carve`] the working buffers, and [`carve`] one backbone's
+//! whole list; each runs on the arena in the constructors and on a counting
+//! [`Carver`] in the planners.
 
 use super::block;
-use super::carve::{Carver, Part};
 use super::config::{Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
 use super::layout::{self, Layout, ModelW};
-use crate::arena::Plan;
+use crate::arena::{Carver, Part};
 use crate::error::{Error, Result};
 use crate::kernels::gemm_scratch_len;
 use crate::nn::pooling;
@@ -135,25 +135,46 @@ pub(super) struct Level<'a> {
     pub(super) n: usize,
 }
 
-/// The working buffers of a forward pass (everything but the weights): level
-/// structure, features, scratch. Two backbones that never run at the same
-/// time can share one (`Backbone::new_pair`, `Backbone::swap_work`).
+/// The working buffers of a forward pass (everything but the weights): the
+/// buffers the forward's steps write, and the per-worker scratch. Two
+/// backbones that never run at the same time can share one
+/// (`Backbone::new_pair`, `Backbone::swap_work`); a backbone whose buffers
+/// are lent out holds `Work::default()` (no buffers).
+#[derive(Default)]
 pub(super) struct Work<'a> {
-    pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
-    pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
-    pub(super) work_a: &'a mut [f32],
-    pub(super) work_b: &'a mut [f32],
-    pub(super) y: &'a mut [f32],
-    pub(super) codes: [&'a mut [u64]; 2],
-    pub(super) keys: &'a mut [Keyed],
-    pub(super) keys_tmp: &'a mut [Keyed],
-    pub(super) starts: &'a mut [u32],
-    pub(super) table: CoordTable<'a>,
-    pub(super) lex_keys: &'a mut [u64],
-    pub(super) lex: &'a mut [u32],
+    pub(super) bufs: Buffers<'a>,
+    /// Per-worker scratch (f32, u32, i8), lent to the steps as `block::Ctx`.
     pub(super) fscratch: &'a mut [f32],
     pub(super) uscratch: &'a mut [u32],
     pub(super) iscratch: &'a mut [i8],
+}
+
+/// The buffers the forward's steps write.
+#[derive(Default)]
+pub(super) struct Buffers<'a> {
+    /// Per level: coordinates, per-order orderings, kernel map, clusters.
+    pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
+    /// Encoder stage `s`'s output (`n_s x C_s`) for `s < S - 1`.
+    pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
+    /// The last encoder stage's output, then each decoder stage's.
+    pub(super) work_a: &'a mut [f32],
+    /// The second working buffer (blocks' `h`, decoder output).
+    pub(super) work_b: &'a mut [f32],
+    /// The blocks' and the unpooling's third working buffer (and the
+    /// loader's staging area).
+    pub(super) y: &'a mut [f32],
+    /// Serialization codes of the current level (one of the two, see
+    /// `forward::Cursor::cur`) and of the level being pooled into.
+    pub(super) codes: [&'a mut [u64]; 2],
+    pub(super) keys: &'a mut [Keyed],
+    pub(super) keys_tmp: &'a mut [Keyed],
+    /// Cluster starts of the pooling (`m + 1` entries).
+    pub(super) starts: &'a mut [u32],
+    /// The coordinate hash table of level 0 (duplicate check).
+    pub(super) table: CoordTable<'a>,
+    pub(super) lex_keys: &'a mut [u64],
+    pub(super) lex: &'a mut [u32],
+    /// Sigma embedding (`E + 3T`) and the current block's projection.
     pub(super) emb: &'a mut [f32],
     /// A cpe convolution's input rows quantized once (int8) and their scales.
     pub(super) conv_q: &'a mut [i8],
@@ -161,32 +182,8 @@ pub(super) struct Work<'a> {
 }
 
 impl<'a> Work<'a> {
-    /// No buffers (a backbone whose working memory is lent out).
-    pub(super) fn empty() -> Self {
-        Work {
-            levels: Vec::new(),
-            skip: Vec::new(),
-            work_a: &mut [],
-            work_b: &mut [],
-            y: &mut [],
-            codes: [&mut [], &mut []],
-            keys: &mut [],
-            keys_tmp: &mut [],
-            starts: &mut [],
-            table: CoordTable::empty(),
-            lex_keys: &mut [],
-            lex: &mut [],
-            fscratch: &mut [],
-            uscratch: &mut [],
-            iscratch: &mut [],
-            conv_q: &mut [],
-            conv_qs: &mut [],
-            emb: &mut [],
-        }
-    }
-
     /// The working buffers for `z`, listed once: carved from the arena by
-    /// [`Carver::arena`], only counted (by part, for [`work_plan`]) by
+    /// [`Carver::arena`], only counted (by part, for the plan breakdown) by
     /// [`Carver::plan`], which hands out empty buffers and no levels.
     pub(super) fn carve(cfg: &Ptv3Config, z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<Self> {
         let s_count = cfg.stages();
@@ -197,7 +194,7 @@ impl<'a> Work<'a> {
         for (s, &cap) in z.caps.iter().enumerate() {
             let coords = c.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
             let orders = c.alloc::<u32>("ptv3.level.orders", k * cap)?;
-            let kmap = c.kernel_map(cap, 3)?;
+            let kmap = c.carve_with(KernelMap::plan(cap, 3), |a| KernelMap::new(cap, 3, a))?;
             let cluster_of = c.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
             if let Some(kmap) = kmap {
                 let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
@@ -207,7 +204,7 @@ impl<'a> Work<'a> {
         let keys = c.alloc::<Keyed>("ptv3.sort", mc)?;
         let keys_tmp = c.alloc::<Keyed>("ptv3.sort", mc)?;
         let starts = c.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
-        let table = c.coord_table(mc)?;
+        let table = c.carve_with(CoordTable::plan(mc), |a| CoordTable::new(mc, a))?.unwrap_or_else(CoordTable::empty);
         let lex_keys = c.alloc::<u64>("ptv3.lex_keys", mc)?;
         let lex = c.alloc::<u32>("ptv3.lex", mc)?;
         c.part(Part::Features);
@@ -225,7 +222,7 @@ impl<'a> Work<'a> {
         let fscratch = c.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = c.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         let iscratch = c.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        Ok(Work {
+        let bufs = Buffers {
             levels,
             skip,
             work_a,
@@ -238,22 +235,12 @@ impl<'a> Work<'a> {
             table,
             lex_keys,
             lex,
-            fscratch,
-            uscratch,
-            iscratch,
             emb,
             conv_q,
             conv_qs,
-        })
+        };
+        Ok(Work { bufs, fscratch, uscratch, iscratch })
     }
-}
-
-/// Bytes of [`Work::carve`] by part: (structure, features, scratch), from
-/// the same description run on a counting [`Carver`].
-pub(super) fn work_plan(cfg: &Ptv3Config, z: &Sizes) -> Result<(usize, usize, usize)> {
-    let mut c = Carver::plan();
-    Work::carve(cfg, z, &mut c)?;
-    Ok((c.bytes(Part::Structure), c.bytes(Part::Features), c.bytes(Part::Scratch)))
 }
 
 /// Arena name of the byte region of packed int8 / f16 matrices.
@@ -264,11 +251,31 @@ pub(super) fn byte_region(p: Precision) -> &'static str {
     }
 }
 
-/// Bytes of the two weight regions of `z` and of the layer table.
-pub(super) fn weights_plan(z: &Sizes) -> usize {
-    let mut w = Plan::new();
-    w.add::<f32>(z.layout.cursor).add::<i8>(z.layout.i8_cursor).add::<ModelW>(1);
-    w.bytes()
+/// One backbone's weights in the arena: the f32 region (`z.layout.cursor`
+/// floats), the byte region of int8 codes or f16 halves
+/// (`z.layout.i8_cursor` bytes) and the layer table (`None` when planning).
+pub(super) struct WeightRegions<'a> {
+    pub(super) weights: &'a mut [f32],
+    pub(super) weights_i8: &'a mut [i8],
+    pub(super) model: Option<&'a mut ModelW>,
+}
+
+impl<'a> WeightRegions<'a> {
+    /// The regions of the layout in `z`, listed once (under [`Part::Weights`]).
+    pub(super) fn carve(z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<Self> {
+        c.part(Part::Weights);
+        let weights = c.alloc::<f32>("ptv3.weights", z.layout.cursor)?;
+        let weights_i8 = c.alloc::<i8>(byte_region(z.layout.precision), z.layout.i8_cursor)?;
+        let model = c.place_default::<ModelW>("ptv3.layers")?;
+        Ok(WeightRegions { weights, weights_i8, model })
+    }
+}
+
+/// One backbone's whole list: its weight regions, then its working buffers.
+pub(super) fn carve<'a>(cfg: &Ptv3Config, z: &Sizes, c: &mut Carver<'_, 'a>) -> Result<(WeightRegions<'a>, Work<'a>)> {
+    let regions = WeightRegions::carve(z, c)?;
+    let work = Work::carve(cfg, z, c)?;
+    Ok((regions, work))
 }
 
 /// Working-buffer sizes that serve both `a` and `b` (each buffer the larger
