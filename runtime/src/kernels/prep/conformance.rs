@@ -126,7 +126,7 @@ fn collect_candidates_conforms() {
 /// set gives its keys, drops and bucket counts, on random points around
 /// (and exactly on) the FOV and grid edges, plus non-finite and huge ones.
 #[test]
-fn alignment_conforms() {
+fn alignment_conforms() -> crate::Result<()> {
     let mut next_u = xorshift(7);
     let mut next = move || (next_u() >> 11) as f64 / (1u64 << 53) as f64;
     for case in 0..40 {
@@ -142,7 +142,7 @@ fn alignment_conforms() {
         let (grid, fov) = (cfg.grid, cfg.sensor.fov());
         let h = (next() * 40.0 - 20.0).to_radians() / 2.0;
         let t = [next() * 4.0 - 2.0, next() - 0.5, next() - 0.5];
-        let pose = Pose::from_translation_quaternion(t, [0.0, 0.0, h.sin(), h.cos()]).unwrap();
+        let pose = Pose::from_translation_quaternion(t, [0.0, 0.0, h.sin(), h.cos()])?;
         // Every third case unmoved, so that the edge points below stay on their edges.
         let m = if case % 3 == 0 { Transform::IDENTITY.m } else { Pose::relative(&Pose::IDENTITY, &pose).m };
         let align = Aligner { m, fov, grid: grid.into() };
@@ -207,6 +207,7 @@ fn alignment_conforms() {
             assert_eq!(run(k), want, "{:?} case {case}", k.set);
         }
     }
+    Ok(())
 }
 
 /// The ring commit's bin -> xyz: every set gives the portable bits for
