@@ -60,6 +60,7 @@ fn bench_model(c: &mut Criterion) {
             fold_batch_norm: true,
             stage1_prefix: "stage1.".into(),
             stage2_prefix: "stage2.".into(),
+            teacher_prefix: "teacher.".into(),
             preset: "ours-m".into(),
         };
         let bytes = export(&st, &cfg, &opts).expect("export").blob;
@@ -91,7 +92,7 @@ fn bench_model(c: &mut Criterion) {
         let mut arena = Arena::new(buf);
         models.push(Model::new(&cfg, limits, *src, &mut arena).expect("model"));
     }
-    let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns) };
+    let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns), edm_on_student: false };
     // Best of 3 interleaved inferences per model, split by stage.
     let mut best: Vec<Option<InferStats>> = vec![None; cases.len()];
     for _ in 0..3 {

@@ -64,7 +64,7 @@ fn bench_pipeline(c: &mut Criterion) {
         for (cube, pose) in &frames {
             pipe.push_frame_on(cube, pose, exec).expect("push");
         }
-        let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns) };
+        let opts = InferOptions { seed: 1, sampler: None, clock: Some(now_ns), edm_on_student: false };
         let t0 = now_ns();
         pipe.push_frame_on(&frames[0].0, &frames[0].1, exec).expect("push");
         let push = now_ns() - t0;
@@ -83,7 +83,7 @@ fn bench_pipeline(c: &mut Criterion) {
         if std::env::var("SEMRADIFF_BENCH_EDM40").is_ok_and(|v| v == "1") {
             let edm = SamplerKind::EdmHeun { steps: 40 };
             let t = Instant::now();
-            let s = pipe.infer(&InferOptions { sampler: Some(&edm), ..opts }, exec).expect("edm");
+            let s = pipe.infer(&InferOptions { sampler: Some(&edm), edm_on_student: true, ..opts }, exec).expect("edm");
             println!(
                 "  EDM-40 frame: {:.1} s total (Stage I {:.1} ms, Stage II {:.1} s, {} evaluations)",
                 t.elapsed().as_secs_f64(),
@@ -98,7 +98,10 @@ fn bench_pipeline(c: &mut Criterion) {
                 let (cube, pose) = &frames[k % frames.len()];
                 k += 1;
                 pipe.push_frame_on(cube, pose, exec).expect("push");
-                pipe.infer(&InferOptions { seed: 1, sampler: None, clock: None }, exec).expect("infer").model.n
+                pipe.infer(&InferOptions { seed: 1, sampler: None, clock: None, edm_on_student: false }, exec)
+                    .expect("infer")
+                    .model
+                    .n
             })
         });
     }

@@ -40,6 +40,7 @@ fn int8_export(cfg: &ModelConfig, w: &GeneratedWeights, fold_batch_norm: bool) -
         fold_batch_norm,
         stage1_prefix: "stage1.".into(),
         stage2_prefix: "stage2.".into(),
+        teacher_prefix: "teacher.".into(),
         preset: "tiny".into(),
     };
     let report = export(&st, cfg, &opts).unwrap();

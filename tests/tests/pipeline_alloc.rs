@@ -30,7 +30,7 @@ fn frames_and_inference_never_allocate_after_new() {
         let mut buf = vec![0u8; Pipeline::plan(&cfg, &limits).unwrap().bytes_unaligned()];
         let mut arena = Arena::new(&mut buf);
         let mut pipe = Pipeline::new(&cfg, &limits, &weights, &mut arena).unwrap();
-        let opts = InferOptions { seed: 1, sampler: None, clock: None };
+        let opts = InferOptions { seed: 1, sampler: None, clock: None, edm_on_student: false };
         let (stats, allocs) = allocations_during(|| {
             let mut result = Ok(());
             for (cube, pose) in cubes.iter().zip(&sim.poses) {

@@ -40,7 +40,7 @@ fn a_pipeline_on_n_workers_runs_on_exactly_n_threads() {
             pipe.push_frame_on(cube, pose, &pool).unwrap();
             pipe.push_frame(cube, pose).unwrap();
         }
-        let opts = InferOptions { seed: 1, sampler: None, clock: None };
+        let opts = InferOptions { seed: 1, sampler: None, clock: None, edm_on_student: false };
         let stats = pipe.infer(&opts, &pool).unwrap();
         assert!(stats.model.m > 100, "M = {}", stats.model.m);
         let during = threads();

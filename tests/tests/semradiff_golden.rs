@@ -153,14 +153,14 @@ fn both_stages_match_the_reference_for_a_fixed_noise_tensor() {
         close("stage2.F", &f, &f32s(&g.io, "stage2.F"));
 
         // One-step consistency from z.
-        let evals = model.resample_with_noise(&SamplerKind::one_step(&g.cfg.sigma), &z, exec).unwrap();
+        let evals = model.resample_with_noise(&SamplerKind::one_step(&g.cfg.sigma), false, &z, exec).unwrap();
         assert_eq!(evals, 1);
         close("stage2.cd1.x0", model.stage2_output(), &f32s(&g.io, "stage2.cd1.x0"));
         assert_eq!(labels_of(model.stage2_output(), s), ints(&g.io, "stage2.cd1.labels"));
         check_points(&g, &model, "output.cd1.points");
 
         // EDM Heun, 3 schedule steps (5 evaluations), from z.
-        let evals = model.resample_with_noise(&SamplerKind::EdmHeun { steps: 3 }, &z, exec).unwrap();
+        let evals = model.resample_with_noise(&SamplerKind::EdmHeun { steps: 3 }, true, &z, exec).unwrap();
         assert_eq!(evals, 5);
         close("stage2.edm3.x0", model.stage2_output(), &f32s(&g.io, "stage2.edm3.x0"));
         assert_eq!(labels_of(model.stage2_output(), s), ints(&g.io, "stage2.edm3.labels"));

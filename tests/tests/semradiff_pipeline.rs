@@ -48,7 +48,8 @@ fn run_pipeline(exec: &dyn Executor, sampler: Option<&SamplerKind>, seed: u64) -
     for (c, p) in cubes.iter().zip(poses) {
         pipe.push_frame(c, p).unwrap();
     }
-    let stats = pipe.infer(&InferOptions { seed, sampler, clock: None }, exec).unwrap();
+    // The preset has no teacher: `edm:N` runs the student with EDM preconditioning.
+    let stats = pipe.infer(&InferOptions { seed, sampler, clock: None, edm_on_student: true }, exec).unwrap();
     assert_eq!(stats.preprocess.frames, 5);
     assert_eq!(stats.model.m, stats.preprocess.voxels);
     assert!(stats.model.l <= stats.model.m && stats.model.n <= stats.model.l);
@@ -285,7 +286,7 @@ fn overflowing_weights_are_an_error_not_an_empty_cloud() {
     {
         let src = Overridden { inner: &w, name, value: 3e38 };
         let mut buf = vec![0u8; Pipeline::plan(&cfg, &limits).unwrap().bytes_unaligned()];
-        let opts = InferOptions { seed: 1, sampler: None, clock: None };
+        let opts = InferOptions { seed: 1, sampler: None, clock: None, edm_on_student: false };
         let mut arena = Arena::new(&mut buf);
         let mut pipe = Pipeline::new(&cfg, &limits, &src, &mut arena).unwrap();
         for (c, p) in cubes.iter().zip(poses) {

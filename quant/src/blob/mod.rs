@@ -23,7 +23,7 @@ mod weights;
 #[cfg(feature = "std")]
 mod writer;
 
-pub use preset::{preset_of, preset_of_config, PRESETS};
+pub use preset::{preset_config_of, preset_of, preset_of_config, PRESETS};
 pub use reader::{Blob, Tensor, Tensors};
 #[cfg(feature = "std")]
 pub use weights::OwnedBlob;

@@ -169,12 +169,28 @@ impl<'a> Backbone<'a> {
     /// and the shared working buffers, then the second's weights (its other
     /// parts are 0).
     pub fn plan_pair(a: &Ptv3Config, b: &Ptv3Config, limits: &Limits) -> Result<[PlanBreakdown; 2]> {
+        let [first, second, _] = Self::plan_pair_with_twin(a, b, limits, false)?;
+        Ok([first, second])
+    }
+
+    /// [`Backbone::new_pair_with_twin`]'s arena bytes: [`Backbone::plan_pair`]
+    /// and, with `twin`, a second copy of `b`'s weights (no working
+    /// buffers: the twin borrows the pair's); all zero without.
+    pub fn plan_pair_with_twin(
+        a: &Ptv3Config,
+        b: &Ptv3Config,
+        limits: &Limits,
+        twin: bool,
+    ) -> Result<[PlanBreakdown; 3]> {
         let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
         let u = union_sizes(za, &zb, a, b)?;
-        let (mut first, mut second) = (Carver::plan(), Carver::plan());
+        let (mut first, mut second, mut third) = (Carver::plan(), Carver::plan(), Carver::plan());
         work::carve(a, &u, &mut first)?;
         WeightRegions::carve(&zb, &mut second)?;
-        Ok([PlanBreakdown::of(&first), PlanBreakdown::of(&second)])
+        if twin {
+            WeightRegions::carve(&zb, &mut third)?;
+        }
+        Ok([PlanBreakdown::of(&first), PlanBreakdown::of(&second), PlanBreakdown::of(&third)])
     }
 
     /// The exact arena plan (from a 64-byte aligned start).
@@ -231,8 +247,29 @@ impl<'a> Backbone<'a> {
         opts_b: LoadOptions<'_>,
         arena: &mut Arena<'a>,
     ) -> Result<(Self, Self)> {
+        let (first, second, _) = Self::new_pair_with_twin(a, b, limits, src, opts_a, opts_b, None, arena)?;
+        Ok((first, second))
+    }
+
+    /// [`Backbone::new_pair`] plus, with `opts_twin`, a *twin* of `b`: a
+    /// second set of weights for `b`'s configuration, loaded under
+    /// `opts_twin` (Sem-RaDiff's EDM teacher beside the Stage II student).
+    /// The twin has no working buffers either ([`Backbone::swap_work`]
+    /// lends it the pair's). Arena bytes: [`Backbone::plan_pair_with_twin`].
+    #[allow(clippy::too_many_arguments)]
+    pub fn new_pair_with_twin(
+        a: &Ptv3Config,
+        b: &Ptv3Config,
+        limits: &Limits,
+        src: &dyn WeightSource,
+        opts_a: LoadOptions<'_>,
+        opts_b: LoadOptions<'_>,
+        opts_twin: Option<LoadOptions<'_>>,
+        arena: &mut Arena<'a>,
+    ) -> Result<(Self, Self, Option<Self>)> {
         let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
-        for (cfg, opts) in [(a, opts_a), (b, opts_b)] {
+        for (cfg, opts) in [(a, Some(opts_a)), (b, Some(opts_b)), (b, opts_twin)] {
+            let Some(opts) = opts else { continue };
             let counts = check_weights(cfg, src, opts, None, &mut |_| {})?;
             if !counts.is_clean() {
                 return Err(counts.error());
@@ -243,11 +280,32 @@ impl<'a> Backbone<'a> {
         let (WeightRegions { weights: wa, weights_i8: wa_i8, model: model_a }, work) = work::carve(a, &u, &mut c)?;
         let WeightRegions { weights: wb, weights_i8: wb_i8, model: model_b } = WeightRegions::carve(&zb, &mut c)?;
         let (model_a, model_b) = (model_a.ok_or(UNPLACED)?, model_b.ok_or(UNPLACED)?);
-        // Both loads stage raw tensors in the shared `y` (sized for both).
+        // Every load stages raw tensors in the shared `y` (sized for both configurations).
         let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.bufs.y };
         load(a, limits, src, opts_a, to, model_a)?;
         let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.bufs.y };
         load(b, limits, src, opts_b, to, model_b)?;
+        let twin = match opts_twin {
+            None => None,
+            Some(opts) => {
+                let WeightRegions { weights, weights_i8, model } = WeightRegions::carve(&zb, &mut c)?;
+                let model = model.ok_or(UNPLACED)?;
+                let to =
+                    LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.y };
+                load(b, limits, src, opts, to, model)?;
+                let model: &'a ModelW = model;
+                let (weights, weights_i8): (&'a [f32], &'a [i8]) = (weights, weights_i8);
+                Some(Backbone {
+                    cfg: b.clone(),
+                    limits: *limits,
+                    model,
+                    weights,
+                    weights_i8,
+                    work: Work::default(),
+                    ready: 0,
+                })
+            }
+        };
         let (model_a, model_b): (&'a ModelW, &'a ModelW) = (model_a, model_b);
         let first = Backbone {
             cfg: a.clone(),
@@ -267,7 +325,7 @@ impl<'a> Backbone<'a> {
             work: Work::default(),
             ready: 0,
         };
-        Ok((first, second))
+        Ok((first, second, twin))
     }
 
     /// Exchanges the working buffers of two backbones (of one

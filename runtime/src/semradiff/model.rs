@@ -5,8 +5,10 @@
 //! V_c, [I_c, I_p] (M) -> Stage I backbone -> struct_head / sem_head
 //!   -> y_st = sigmoid, label = argmax, keep label != free  (L voxels)
 //!   -> C = [y_st, label / (S - 1)]
-//!   -> sampler (one-step consistency by default) over the Stage II network
-//!      F(x_in; sigma, C) = out_head(backbone2([x_in, C]; emb(sigma)))
+//!   -> sampler (one-step consistency by default) over a Stage II network
+//!      F(x_in; sigma, C) = out_head(backbone2([x_in, C]; emb(sigma))):
+//!      the distilled student (`stage2.*`; `cd`, `cd:N`) or the EDM teacher
+//!      (`teacher.*`, optional; `edm:N`), each with its preconditioning
 //!   -> argmax, drop free -> N semantic points (voxel centres + label)
 //! ```
 //!
@@ -14,7 +16,7 @@
 //! [`Model::new`] carves everything and loads both stages' weights;
 //! [`Model::infer`] allocates nothing.
 
-use super::precond::SigmaConfig;
+use super::precond::{Preconditioning, SigmaConfig};
 use super::sampler::{Denoiser, Sampler, SamplerKind};
 use crate::arena::{Arena, Carver, Plan};
 use crate::error::{check_finite, Error, Result};
@@ -22,13 +24,84 @@ use crate::kernels::Executor;
 use crate::nn::activation::sigmoid;
 use crate::ptv3::backbone::{PlanBreakdown, Tap};
 use crate::ptv3::weights::{LoadOptions, WeightSource};
-use crate::ptv3::{Backbone, HeadKind, Limits, Precision, Ptv3Config};
+use crate::ptv3::{Backbone, DecoderCpe, HeadKind, Limits, Precision, Ptv3Config};
 use crate::radar::{CartesianGrid, PreprocessConfig};
 
 /// Tensor-name prefix of Stage I.
 pub const STAGE1_PREFIX: &str = "stage1.";
-/// Tensor-name prefix of Stage II.
+/// Tensor-name prefix of Stage II (the distilled student).
 pub const STAGE2_PREFIX: &str = "stage2.";
+/// Tensor-name prefix of the optional EDM teacher: Stage II's key set with
+/// `stage2.` replaced by `teacher.`, same shapes and configuration.
+pub const TEACHER_PREFIX: &str = "teacher.";
+
+/// Where a Stage II block adds the sigma embedding when its cpe convolves
+/// the skip branch (`decoder_cpe = "skip"`, a decoder's first block); in
+/// every other block both readings are the same computation
+/// (docs/model-format.md, Stage II step 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum SigmaEmbedEntry {
+    /// `cpe-input`: added to the block input and to the cpe's input (the
+    /// skip features), so every cpe sees `features + emb_proj(...)`. What
+    /// this runtime computes.
+    CpeInput,
+    /// `block-input`: added to the block input after the skip cpe (the cpe
+    /// sees the skip features without the embedding). Read and refused
+    /// where it differs from `cpe-input`.
+    BlockInput,
+}
+
+impl SigmaEmbedEntry {
+    /// The model file's name: `cpe-input` or `block-input`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            SigmaEmbedEntry::CpeInput => "cpe-input",
+            SigmaEmbedEntry::BlockInput => "block-input",
+        }
+    }
+
+    /// The value named `name` ([`SigmaEmbedEntry::name`]), if any.
+    pub fn from_name(name: &str) -> Option<Self> {
+        [SigmaEmbedEntry::CpeInput, SigmaEmbedEntry::BlockInput].into_iter().find(|e| e.name() == name)
+    }
+}
+
+/// The Stage II networks of a model and the preconditioning each was
+/// trained with (the configuration's `stage2_networks`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Stage2Networks {
+    /// The distilled student (`stage2.*`), run by `cd` / `cd:N`.
+    pub student: Preconditioning,
+    /// The EDM teacher (`teacher.*`), run by `edm:N`; `None`: not shipped.
+    pub teacher: Option<Preconditioning>,
+}
+
+impl Default for Stage2Networks {
+    /// A consistency student, no teacher (what a version-1 file means).
+    fn default() -> Self {
+        Stage2Networks { student: Preconditioning::Consistency, teacher: None }
+    }
+}
+
+/// One of the Stage II networks of a [`Model`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Stage2Network {
+    /// The distilled student (`stage2.*`).
+    Student,
+    /// The EDM teacher (`teacher.*`).
+    Teacher,
+}
+
+impl Stage2Network {
+    /// `student` or `teacher`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Stage2Network::Student => "student",
+            Stage2Network::Teacher => "teacher",
+        }
+    }
+}
 
 /// Everything a model file's configuration holds (docs/model-format.md).
 #[derive(Clone, Debug, PartialEq)]
@@ -37,8 +110,13 @@ pub struct ModelConfig {
     pub classes: usize,
     /// Stage I module (`Ptv3Config::stage1`).
     pub stage1: Ptv3Config,
-    /// Stage II module (`Ptv3Config::stage2`).
+    /// Stage II module (`Ptv3Config::stage2`), of the student and of the
+    /// teacher alike.
     pub stage2: Ptv3Config,
+    /// Which Stage II networks the model holds, with their preconditioning.
+    pub networks: Stage2Networks,
+    /// Where the sigma embedding enters a block whose cpe reads the skip branch.
+    pub sigma_embed_entry: SigmaEmbedEntry,
     /// Noise levels and preconditioning constants.
     pub sigma: SigmaConfig,
     /// The default sampler.
@@ -78,9 +156,38 @@ impl ModelConfig {
             classes,
             stage1: backbone.clone().stage1(classes),
             stage2: backbone.stage2(classes, sigma_embed.0, sigma_embed.1),
+            networks: Stage2Networks::default(),
+            sigma_embed_entry: SigmaEmbedEntry::CpeInput,
             sampler: SamplerKind::one_step(&sigma),
             sigma,
             preprocess,
+        }
+    }
+
+    /// This configuration with an EDM teacher (`teacher.*` tensors).
+    pub fn with_teacher(mut self) -> Self {
+        self.networks.teacher = Some(Preconditioning::Edm);
+        self
+    }
+
+    /// The Stage II network `kind` runs and the preconditioning it is
+    /// evaluated with: `cd` / `cd:N` the student with its own; `edm:N` the
+    /// teacher with its own, or with `edm_on_student` the student with EDM's
+    /// (an explicit request: without a teacher, `edm:N` is refused).
+    pub fn stage2_network_for(
+        &self,
+        kind: &SamplerKind,
+        edm_on_student: bool,
+    ) -> Result<(Stage2Network, Preconditioning)> {
+        match (kind, self.networks.teacher) {
+            (SamplerKind::Consistency(_), _) => Ok((Stage2Network::Student, self.networks.student)),
+            (SamplerKind::EdmHeun { .. }, _) if edm_on_student => Ok((Stage2Network::Student, Preconditioning::Edm)),
+            (SamplerKind::EdmHeun { .. }, Some(p)) => Ok((Stage2Network::Teacher, p)),
+            (SamplerKind::EdmHeun { .. }, None) => Err(Error::BadConfig {
+                field: "sampler",
+                reason: "edm:N runs the EDM teacher and this model has none (no teacher.* tensors); \
+                         ask for the student with EDM preconditioning explicitly (edm_on_student, --edm-on-student)",
+            }),
         }
     }
 
@@ -115,6 +222,13 @@ impl ModelConfig {
         }
         if self.stage2.emb_channels == 0 {
             return bad("stage2.sigma_embed", "Stage II needs a sigma embedding");
+        }
+        if self.sigma_embed_entry == SigmaEmbedEntry::BlockInput && self.stage2.decoder_cpe == DecoderCpe::SkipBranch {
+            return bad(
+                "sigma_embed.entry",
+                "\"block-input\" is not supported with decoder_cpe \"skip\": this runtime adds the sigma \
+                 embedding to the cpe's input as well (\"cpe-input\")",
+            );
         }
         // The pair shares one level structure and its buffers
         // (`Backbone::new_pair`): the same pooling, number of orders and
@@ -179,6 +293,9 @@ pub struct ModelPlan {
     /// Stage II backbone, sigma embedding and head: weights only (it runs
     /// on Stage I's working buffers).
     pub stage2: PlanBreakdown,
+    /// The EDM teacher: a second set of Stage II weights (on the same
+    /// working buffers); all zero without a teacher.
+    pub teacher: PlanBreakdown,
     /// Stage I outputs, the condition and Stage II's input rows.
     pub stage_buffers: usize,
     /// Sampler state (x, scratch, schedule).
@@ -190,12 +307,17 @@ pub struct ModelPlan {
 impl ModelPlan {
     /// Sum of the parts.
     pub fn total(&self) -> usize {
-        self.stage1.total() + self.stage2.total() + self.stage_buffers + self.sampler + self.output
+        self.stage1.total()
+            + self.stage2.total()
+            + self.teacher.total()
+            + self.stage_buffers
+            + self.sampler
+            + self.output
     }
 
-    /// Weight bytes of both stages.
+    /// Weight bytes of both stages and the teacher.
     pub fn weights(&self) -> usize {
-        self.stage1.weights + self.stage2.weights
+        self.stage1.weights + self.stage2.weights + self.teacher.weights
     }
 }
 
@@ -239,6 +361,9 @@ pub struct InferOptions<'s> {
     pub sampler: Option<&'s SamplerKind>,
     /// Monotonic tick counter for the stage timings.
     pub clock: Option<fn() -> u64>,
+    /// Runs `edm:N` on the student with EDM preconditioning instead of on
+    /// the teacher (which a model without one requires); `cd` ignores it.
+    pub edm_on_student: bool,
 }
 
 /// Which network a [`ModelTap`] comes from.
@@ -246,7 +371,8 @@ pub struct InferOptions<'s> {
 pub enum Network {
     /// The Stage I backbone.
     Stage1,
-    /// The Stage II backbone, at network evaluation `n` (0-based) of the sampler.
+    /// The Stage II backbone that the sampler runs (student or teacher), at
+    /// network evaluation `n` (0-based).
     Stage2(usize),
 }
 
@@ -282,6 +408,7 @@ pub struct Model<'a> {
     limits: ModelLimits,
     stage1: Backbone<'a>,
     stage2: Backbone<'a>,
+    teacher: Option<Backbone<'a>>,
     sampler: Sampler<'a>,
     bufs: StageBuffers<'a>,
     points: &'a mut [SemanticPoint],
@@ -352,10 +479,12 @@ impl<'a> Model<'a> {
         StageBuffers::carve(cfg, limits, &mut b)?;
         let mut out = Plan::new();
         out.add::<SemanticPoint>(limits.max_voxels);
-        let [stage1, stage2] = Backbone::plan_pair(&cfg.stage1, &cfg.stage2, &bl)?;
+        let twin = cfg.networks.teacher.is_some();
+        let [stage1, stage2, teacher] = Backbone::plan_pair_with_twin(&cfg.stage1, &cfg.stage2, &bl, twin)?;
         Ok(ModelPlan {
             stage1,
             stage2,
+            teacher,
             stage_buffers: b.planned().bytes(),
             sampler: Sampler::plan(limits.max_voxels, cfg.classes, limits.max_edm_steps).bytes(),
             output: out.bytes(),
@@ -370,22 +499,45 @@ impl<'a> Model<'a> {
         Ok(p)
     }
 
-    /// Checks both stages' tensors in `src` (names `stage1.*`, `stage2.*`),
-    /// carves every buffer and loads the weights.
+    /// Checks both stages' tensors in `src` (names `stage1.*`, `stage2.*`,
+    /// and `teacher.*` exactly when `cfg` records a teacher), carves every
+    /// buffer and loads the weights.
     pub fn new(cfg: &ModelConfig, limits: &ModelLimits, src: &dyn WeightSource, arena: &mut Arena<'a>) -> Result<Self> {
         cfg.validate()?;
         check_limits(cfg, limits)?;
+        check_teacher_presence(cfg, src)?;
         let bl = limits.backbone(&cfg.preprocess.grid);
         let opts = |prefix| LoadOptions { prefix, conv_layout: None };
-        // One set of working buffers for both networks (they run one after
+        let teacher = cfg.networks.teacher.map(|_| opts(TEACHER_PREFIX));
+        // One set of working buffers for all networks (they run one after
         // the other): Stage I holds it, Stage II borrows it while sampling.
-        let (stage1, stage2) =
-            Backbone::new_pair(&cfg.stage1, &cfg.stage2, &bl, src, opts(STAGE1_PREFIX), opts(STAGE2_PREFIX), arena)?;
+        let (stage1, stage2, teacher) = Backbone::new_pair_with_twin(
+            &cfg.stage1,
+            &cfg.stage2,
+            &bl,
+            src,
+            opts(STAGE1_PREFIX),
+            opts(STAGE2_PREFIX),
+            teacher,
+            arena,
+        )?;
         let bufs = StageBuffers::carve(cfg, limits, &mut Carver::arena(arena))?;
         let m = limits.max_voxels;
         let sampler = Sampler::new(m, cfg.classes, limits.max_edm_steps, arena)?;
         let points = arena.alloc::<SemanticPoint>("model.points", m)?;
-        Ok(Model { cfg: cfg.clone(), limits: *limits, stage1, stage2, sampler, bufs, points, m: 0, l: 0, n: 0 })
+        Ok(Model {
+            cfg: cfg.clone(),
+            limits: *limits,
+            stage1,
+            stage2,
+            teacher,
+            sampler,
+            bufs,
+            points,
+            m: 0,
+            l: 0,
+            n: 0,
+        })
     }
 
     /// The configuration.
@@ -451,7 +603,7 @@ impl<'a> Model<'a> {
         stats.stage1_ticks = t1.wrapping_sub(t0);
         if self.l > 0 {
             let kind = opts.sampler.unwrap_or(&self.cfg.sampler).clone();
-            stats.evaluations = self.run_sampler(&kind, opts.seed, None, exec, tap)?;
+            stats.evaluations = self.run_sampler(&kind, opts.edm_on_student, opts.seed, None, exec, tap)?;
         }
         let t2 = tick();
         stats.stage2_ticks = t2.wrapping_sub(t1);
@@ -463,14 +615,21 @@ impl<'a> Model<'a> {
 
     /// Stage II alone with a given initial noise `z` (L x S, the kept
     /// voxels of the last [`Model::infer`]): the sampler starts from
-    /// `sigma_0 z`. For tests against reference data; returns evaluations.
-    pub fn resample_with_noise(&mut self, kind: &SamplerKind, z: &[f32], exec: &dyn Executor) -> Result<usize> {
+    /// `sigma_0 z` (`edm_on_student` as in [`InferOptions`]). For tests
+    /// against reference data; returns evaluations.
+    pub fn resample_with_noise(
+        &mut self,
+        kind: &SamplerKind,
+        edm_on_student: bool,
+        z: &[f32],
+        exec: &dyn Executor,
+    ) -> Result<usize> {
         let n = self.l * self.cfg.classes;
         if z.len() != n {
             return Err(Error::ShapeMismatch { what: "noise", expected: n, got: z.len() });
         }
         check_finite("noise", z)?;
-        let evals = self.run_sampler(kind, 0, Some(z), exec, &mut |_| {})?;
+        let evals = self.run_sampler(kind, edm_on_student, 0, Some(z), exec, &mut |_| {})?;
         self.output()?;
         Ok(evals)
     }
@@ -571,25 +730,13 @@ impl<'a> Model<'a> {
         Ok(())
     }
 
-    /// Stage II sampling with the shared working buffers lent to Stage II
-    /// (and returned, also on error).
+    /// Stage II sampling on the network `kind` runs
+    /// ([`ModelConfig::stage2_network_for`]), with the shared working
+    /// buffers lent to it (and returned, also on error).
     fn run_sampler(
         &mut self,
         kind: &SamplerKind,
-        seed: u64,
-        z: Option<&[f32]>,
-        exec: &dyn Executor,
-        tap: &mut dyn FnMut(&ModelTap<'_>),
-    ) -> Result<usize> {
-        self.stage1.swap_work(&mut self.stage2);
-        let r = self.run_sampler_lent(kind, seed, z, exec, tap);
-        self.stage1.swap_work(&mut self.stage2);
-        r
-    }
-
-    fn run_sampler_lent(
-        &mut self,
-        kind: &SamplerKind,
+        edm_on_student: bool,
         seed: u64,
         z: Option<&[f32]>,
         exec: &dyn Executor,
@@ -600,13 +747,46 @@ impl<'a> Model<'a> {
                 return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.limits.max_edm_steps });
             }
         }
+        let (network, precond) = self.cfg.stage2_network_for(kind, edm_on_student)?;
+        self.lend_work(network);
+        let r = self.run_sampler_lent(network, kind, precond, seed, z, exec, tap);
+        self.lend_work(network);
+        r
+    }
+
+    /// Swaps Stage I's working buffers with `network`'s (lends them, or
+    /// takes them back). A teacher is loaded exactly when the configuration
+    /// records one, which is when [`ModelConfig::stage2_network_for`] picks it.
+    fn lend_work(&mut self, network: Stage2Network) {
+        let Model { stage1, stage2, teacher, .. } = self;
+        match (network, teacher.as_mut()) {
+            (Stage2Network::Teacher, Some(t)) => stage1.swap_work(t),
+            _ => stage1.swap_work(stage2),
+        }
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn run_sampler_lent(
+        &mut self,
+        network: Stage2Network,
+        kind: &SamplerKind,
+        precond: Preconditioning,
+        seed: u64,
+        z: Option<&[f32]>,
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&ModelTap<'_>),
+    ) -> Result<usize> {
         let (l, s) = (self.l, self.cfg.classes);
         let sigma = self.cfg.sigma;
         // Split borrows: the sampler and the network use disjoint fields.
-        let Model { stage2, sampler, bufs, .. } = self;
+        let Model { stage2, teacher, sampler, bufs, .. } = self;
+        let backbone = match (network, teacher.as_mut()) {
+            (Stage2Network::Teacher, Some(t)) => t,
+            _ => stage2,
+        };
         let StageBuffers { coords, condition, feat2, hidden, x0, .. } = bufs;
         let mut net = Stage2Net {
-            backbone: stage2,
+            backbone,
             coords: &coords[..l],
             condition: &condition[..2 * l],
             feat: &mut feat2[..],
@@ -618,8 +798,8 @@ impl<'a> Model<'a> {
         };
         let out = &mut x0[..l * s];
         match z {
-            None => sampler.run(&mut net, kind, &sigma, seed, &coords[..l], out),
-            Some(z) => sampler.run_from_noise(&mut net, kind, &sigma, z, &coords[..l], out),
+            None => sampler.run(&mut net, kind, precond, &sigma, seed, &coords[..l], out),
+            Some(z) => sampler.run_from_noise(&mut net, kind, precond, &sigma, z, &coords[..l], out),
         }
     }
 
@@ -664,6 +844,21 @@ fn check_limits(cfg: &ModelConfig, l: &ModelLimits) -> Result<()> {
     }
     if l.max_edm_steps > super::sampler::MAX_EDM_STEPS {
         return Err(Error::BadConfig { field: "max_edm_steps", reason: "at most MAX_EDM_STEPS (1000)" });
+    }
+    Ok(())
+}
+
+/// The teacher tensors are there exactly when `cfg` records a teacher: a
+/// set without the configuration entry is refused here; an entry with a
+/// missing tensor is refused by the teacher's weight check.
+fn check_teacher_presence(cfg: &ModelConfig, src: &dyn WeightSource) -> Result<()> {
+    let mut any = false;
+    src.visit_names(&mut |n| any |= n.starts_with(TEACHER_PREFIX));
+    if any && cfg.networks.teacher.is_none() {
+        return Err(Error::BadConfig {
+            field: "stage2_networks.teacher",
+            reason: "the weights hold teacher.* tensors but the configuration records no teacher",
+        });
     }
     Ok(())
 }

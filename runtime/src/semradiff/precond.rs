@@ -36,6 +36,42 @@ pub struct Scalings {
     pub c_noise: f32,
 }
 
+/// Which preconditioning a Stage II network was trained with (the model
+/// file's `stage2_networks.<network>.preconditioning`, docs/model-format.md):
+/// a sampler evaluates a network as `D = c_skip x + c_out F(c_in x; c_noise)`
+/// with that network's scalings, whatever the sampler's update rule.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub enum Preconditioning {
+    /// The consistency model's `c_skip` / `c_out` ([`SigmaConfig::consistency`]; the distilled student).
+    Consistency,
+    /// EDM's ([`SigmaConfig::edm`]; the teacher).
+    Edm,
+}
+
+impl Preconditioning {
+    /// The model file's name: `consistency` or `edm`.
+    pub const fn name(self) -> &'static str {
+        match self {
+            Preconditioning::Consistency => "consistency",
+            Preconditioning::Edm => "edm",
+        }
+    }
+
+    /// The value named `name` ([`Preconditioning::name`]), if any.
+    pub fn from_name(name: &str) -> Option<Self> {
+        [Preconditioning::Consistency, Preconditioning::Edm].into_iter().find(|p| p.name() == name)
+    }
+
+    /// This preconditioning's scalings at `sigma` (a positive noise level).
+    pub fn scalings(self, cfg: &SigmaConfig, sigma: f32) -> Scalings {
+        match self {
+            Preconditioning::Consistency => cfg.consistency(sigma),
+            Preconditioning::Edm => cfg.edm(sigma),
+        }
+    }
+}
+
 impl SigmaConfig {
     /// EDM denoiser scalings at `sigma`:
     /// `c_skip = sd^2/(s^2+sd^2)`, `c_out = s sd / sqrt(s^2+sd^2)`, `c_in = 1/sqrt(s^2+sd^2)`.
@@ -114,6 +150,19 @@ mod tests {
         assert_eq!((s.c_skip, s.c_out), (1.0, 0.0));
         let big = c.consistency(80.0);
         assert!(big.c_skip < 1e-4 && (big.c_out - 0.5).abs() < 1e-3);
+    }
+
+    #[test]
+    fn preconditioning_names_and_scalings() {
+        let c = SigmaConfig::default();
+        for p in [Preconditioning::Consistency, Preconditioning::Edm] {
+            assert_eq!(Preconditioning::from_name(p.name()), Some(p));
+        }
+        assert_eq!(Preconditioning::from_name("EDM"), None);
+        assert_eq!(Preconditioning::from_name("karras"), None);
+        assert_eq!(Preconditioning::Edm.scalings(&c, 1.5), c.edm(1.5));
+        assert_eq!(Preconditioning::Consistency.scalings(&c, 1.5), c.consistency(1.5));
+        assert_ne!(c.edm(1.5), c.consistency(1.5));
     }
 
     #[test]

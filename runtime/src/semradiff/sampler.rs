@@ -14,7 +14,7 @@
 //! channel), so outputs do not depend on voxel order or thread count.
 
 use super::noise::{splitmix64, Noise};
-use super::precond::{Scalings, SigmaConfig};
+use super::precond::{Preconditioning, Scalings, SigmaConfig};
 use crate::arena::{Arena, Plan};
 use crate::error::{Error, Result};
 use crate::math;
@@ -161,27 +161,33 @@ impl<'a> Sampler<'a> {
         })
     }
 
-    /// Samples `out` (L x S, L = `coords.len()`) for the voxels at `coords`.
-    /// Returns the number of network evaluations.
+    /// Samples `out` (L x S, L = `coords.len()`) for the voxels at `coords`,
+    /// evaluating `net` with the scalings of `precond` (the preconditioning
+    /// it was trained with; `kind` gives only the update rule). Returns the
+    /// number of network evaluations.
+    #[allow(clippy::too_many_arguments)]
     pub fn run(
         &mut self,
         net: &mut impl Denoiser,
         kind: &SamplerKind,
+        precond: Preconditioning,
         sigma: &SigmaConfig,
         seed: u64,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
-        self.run_init(net, kind, sigma, Init::Seed(seed), coords, out)
+        self.run_init(net, kind, precond, sigma, Init::Seed(seed), coords, out)
     }
 
     /// [`Sampler::run`] starting from a given standard-normal `z` (L x S)
     /// instead of the seeded noise (reference tests). Later consistency
     /// steps re-noise with seed 0's streams.
+    #[allow(clippy::too_many_arguments)]
     pub fn run_from_noise(
         &mut self,
         net: &mut impl Denoiser,
         kind: &SamplerKind,
+        precond: Preconditioning,
         sigma: &SigmaConfig,
         z: &[f32],
         coords: &[[u32; 3]],
@@ -190,13 +196,15 @@ impl<'a> Sampler<'a> {
         if z.len() != coords.len() * self.channels {
             return Err(Error::ShapeMismatch { what: "noise", expected: coords.len() * self.channels, got: z.len() });
         }
-        self.run_init(net, kind, sigma, Init::Given(z), coords, out)
+        self.run_init(net, kind, precond, sigma, Init::Given(z), coords, out)
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn run_init(
         &mut self,
         net: &mut impl Denoiser,
         kind: &SamplerKind,
+        precond: Preconditioning,
         sigma: &SigmaConfig,
         init: Init<'_>,
         coords: &[[u32; 3]],
@@ -211,8 +219,8 @@ impl<'a> Sampler<'a> {
             return Err(Error::ShapeMismatch { what: "sampler output", expected: n, got: out.len() });
         }
         match kind {
-            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, sigma, init, coords, out),
-            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, sigma, init, coords, out),
+            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, precond, sigma, init, coords, out),
+            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, precond, sigma, init, coords, out),
         }
     }
 
@@ -228,10 +236,12 @@ impl<'a> Sampler<'a> {
         }
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn consistency(
         &mut self,
         net: &mut impl Denoiser,
         sigmas: &[f32],
+        precond: Preconditioning,
         cfg: &SigmaConfig,
         init: Init<'_>,
         coords: &[[u32; 3]],
@@ -259,16 +269,18 @@ impl<'a> Sampler<'a> {
                     *x += *y;
                 }
             }
-            let c = cfg.consistency(s);
+            let c = precond.scalings(cfg, s);
             apply(net, &c, &self.x[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
         }
         Ok(sigmas.len())
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn edm_heun(
         &mut self,
         net: &mut impl Denoiser,
         steps: usize,
+        precond: Preconditioning,
         cfg: &SigmaConfig,
         init: Init<'_>,
         coords: &[[u32; 3]],
@@ -286,7 +298,7 @@ impl<'a> Sampler<'a> {
             let (s, s_next) = (self.schedule[i], self.schedule[i + 1]);
             let h = s_next - s;
             // d = (x - D(x; s)) / s; y = x + h d.
-            apply(net, &cfg.edm(s), &self.x[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
+            apply(net, &precond.scalings(cfg, s), &self.x[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
             evaluations += 1;
             for ((d, y), (x, o)) in
                 self.d[..n].iter_mut().zip(self.y[..n].iter_mut()).zip(self.x[..n].iter().zip(&*out))
@@ -296,7 +308,7 @@ impl<'a> Sampler<'a> {
             }
             if s_next > 0.0 {
                 // Heun correction: average the slopes at both ends.
-                apply(net, &cfg.edm(s_next), &self.y[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
+                apply(net, &precond.scalings(cfg, s_next), &self.y[..n], &mut self.x_in[..n], &mut self.f[..n], out)?;
                 evaluations += 1;
                 for (((y, d), x), o) in self.y[..n].iter_mut().zip(&self.d[..n]).zip(&self.x[..n]).zip(&*out) {
                     let d2 = (*y - o) / s_next;
@@ -398,7 +410,8 @@ mod tests {
         assert_eq!(arena.high_water(), plan.bytes());
         let mut net = Ideal { mu: 0.3, sd: 0.5, cfg, consistency, calls: 0 };
         let mut out = vec![0.0f32; 250];
-        let evals = s.run(&mut net, kind, &cfg, 11, &c, &mut out).unwrap();
+        let precond = if consistency { Preconditioning::Consistency } else { Preconditioning::Edm };
+        let evals = s.run(&mut net, kind, precond, &cfg, 11, &c, &mut out).unwrap();
         assert_eq!(evals, net.calls);
         let mut z = vec![0.0f32; 250];
         Noise::new(11).fill(&c, 5, 1.0, &mut z);
@@ -454,6 +467,24 @@ mod tests {
         assert!(out2.iter().all(|v| v.is_finite()));
     }
 
+    /// A consistency step on an EDM-trained network uses EDM's scalings
+    /// (the network's preconditioning, not the sampler's): one step from
+    /// sigma_max is then EDM's denoiser `D(x; smax)`, not the ODE's end.
+    #[test]
+    fn the_sampler_evaluates_a_network_with_its_own_preconditioning() {
+        let cfg = SigmaConfig::default();
+        let (out, z, _) = run(&SamplerKind::one_step(&cfg), false);
+        let (s2, d2) = (80.0f64 * 80.0, 0.25f64);
+        let worst = out
+            .iter()
+            .zip(&z)
+            .map(|(o, z)| (*o as f64 - (d2 * 80.0 * *z as f64 + s2 * 0.3) / (s2 + d2)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-4, "{worst}");
+        let (student, _, _) = run(&SamplerKind::one_step(&cfg), true);
+        assert!(out.iter().zip(&student).any(|(a, b)| (a - b).abs() > 1e-3));
+    }
+
     #[test]
     fn bad_requests_are_errors() {
         let cfg = SigmaConfig::default();
@@ -464,16 +495,22 @@ mod tests {
         let c = coords(5);
         let mut out = vec![0.0f32; 25];
         let k = SamplerKind::one_step(&cfg);
-        assert!(matches!(s.run(&mut net, &k, &cfg, 0, &c, &mut out), Err(Error::CapacityExceeded { .. })));
+        assert!(matches!(
+            s.run(&mut net, &k, Preconditioning::Consistency, &cfg, 0, &c, &mut out),
+            Err(Error::CapacityExceeded { .. })
+        ));
         let c = coords(4);
-        assert!(matches!(s.run(&mut net, &k, &cfg, 0, &c, &mut out), Err(Error::ShapeMismatch { .. })));
+        assert!(matches!(
+            s.run(&mut net, &k, Preconditioning::Consistency, &cfg, 0, &c, &mut out),
+            Err(Error::ShapeMismatch { .. })
+        ));
         let mut out = vec![0.0f32; 20];
         for steps in [5, 9, usize::MAX] {
             let many = SamplerKind::EdmHeun { steps };
-            let r = s.run(&mut net, &many, &cfg, 0, &c, &mut out);
+            let r = s.run(&mut net, &many, Preconditioning::Edm, &cfg, 0, &c, &mut out);
             assert!(matches!(r, Err(Error::CapacityExceeded { what: "EDM steps", capacity: 4 })), "{steps}: {r:?}");
         }
         let four = SamplerKind::EdmHeun { steps: 4 };
-        assert!(s.run(&mut net, &four, &cfg, 0, &c, &mut out).is_ok());
+        assert!(s.run(&mut net, &four, Preconditioning::Edm, &cfg, 0, &c, &mut out).is_ok());
     }
 }

@@ -120,11 +120,12 @@ fn blob_error(e: BlobError) -> crate::status::Failed {
 /// A blob read in place (zero copy): the checks `ModelFile` makes on a blob.
 #[cfg(feature = "std")]
 fn model_from_blob(bytes: &'static [u8]) -> Outcome<semradiff_model> {
-    use semradiff_tools::model_io::{config, file::check_tensors};
+    use semradiff_tools::model_io::{config, file::check_teacher, file::check_tensors};
     let blob = Blob::parse(bytes).map_err(blob_error)?;
     let parsed = config::parse(blob.config()).map_err(|e| fail!(SEMRADIFF_ERR_MODEL, "blob configuration: {e}"))?;
     let weights = BlobWeights::new(blob);
     check_tensors(&weights).map_err(|e| fail!(SEMRADIFF_ERR_MODEL, "{e:#}"))?;
+    check_teacher(&parsed.config, &weights).map_err(|e| fail!(SEMRADIFF_ERR_MODEL, "{e:#}"))?;
     let precision = weights.precision();
     Ok(semradiff_model { config: parsed.config, weights: Weights::Blob(weights), precision, boxed: false })
 }
@@ -134,16 +135,14 @@ fn model_from_blob(bytes: &'static [u8]) -> Outcome<semradiff_model> {
 #[cfg(not(feature = "std"))]
 fn model_from_blob(bytes: &'static [u8]) -> Outcome<semradiff_model> {
     let blob = Blob::parse(bytes).map_err(blob_error)?;
-    let Some(name) = semradiff_quant::blob::preset_of(&blob) else {
+    let Some(config) = semradiff_quant::blob::preset_config_of(&blob) else {
         return Err(fail!(
             SEMRADIFF_ERR_UNSUPPORTED,
-            "the blob's configuration names no runtime preset (\"format\":\"semradiff-model\", \"version\":1, \
-             \"preset\": one of {:?}); the no_std build runs presets only: use a preset model or the std build",
+            "the blob's configuration names no runtime preset (\"format\":\"semradiff-model\", \"version\":1 or 2, \
+             \"preset\": one of {:?}; version 2 with \"entry\":\"cpe-input\", a consistency student, an edm \
+             teacher if any); the no_std build runs presets only: use a preset model or the std build",
             semradiff_quant::blob::PRESETS
         ));
-    };
-    let Some(config) = ModelConfig::preset(name) else {
-        return Err(fail!(SEMRADIFF_ERR_UNSUPPORTED, "the runtime has no `{name}` preset"));
     };
     let weights = BlobWeights::new(blob);
     let precision = weights.precision();

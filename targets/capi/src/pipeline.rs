@@ -340,7 +340,8 @@ pub unsafe extern "C" fn semradiff_pipeline_push_frame(
 
 /// Accumulates the ring and runs both stages with noise `seed` and
 /// `sampler` (NUL-terminated: `"cd"`, `"cd:N"` (N <= 8), `"cd:S1,S2,..."`,
-/// `"edm:N"` (N <= the limits' `max_edm_steps`); NULL = the model's
+/// `"edm:N"` (N <= the limits' `max_edm_steps`; runs the model's EDM
+/// teacher, ARGUMENT for a model without one); NULL = the model's
 /// default). The points are then `semradiff_pipeline_points`; `*stats`
 /// (may be NULL) gets the counts and times. Allocates nothing. Errors:
 /// NULL, ARGUMENT (sampler), NO_FRAMES.
@@ -377,6 +378,9 @@ pub unsafe extern "C" fn semradiff_pipeline_infer(
                 ));
             }
         }
+        if let Err(e) = p.pipe.config().stage2_network_for(&kind, false) {
+            return Err(fail!(SEMRADIFF_ERR_ARGUMENT, "`sampler` {kind}: {e}"));
+        }
         if p.pipe.frames() == 0 {
             return Err(fail!(SEMRADIFF_ERR_NO_FRAMES, "no frame has been pushed (since create or reset)"));
         }
@@ -384,7 +388,7 @@ pub unsafe extern "C" fn semradiff_pipeline_infer(
         let clock: Option<fn() -> u64> = Some(now_ns);
         #[cfg(not(feature = "std"))]
         let clock: Option<fn() -> u64> = None;
-        let opts = InferOptions { seed, sampler: Some(&kind), clock };
+        let opts = InferOptions { seed, sampler: Some(&kind), clock, edm_on_student: false };
         let run = p.infer(&opts).map_err(|e| runtime_failure(&e, "inference"))?;
         let points = p.pipe.points();
         if points.len() > p.points.len() {

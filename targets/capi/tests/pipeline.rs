@@ -33,7 +33,7 @@ fn rust_reference(model: &str, frames: &Frames, seed0: u64) -> Vec<(Vec<[u32; 4]
     for (i, (cube, p)) in frames.cubes.iter().zip(&frames.poses).enumerate() {
         let pose = Pose::from_translation_quaternion(p.translation_m, p.quaternion_xyzw).unwrap();
         pipe.push_frame(cube, &pose).unwrap();
-        let opts = InferOptions { seed: seed0 + i as u64, sampler: None, clock: None };
+        let opts = InferOptions { seed: seed0 + i as u64, sampler: None, clock: None, edm_on_student: false };
         let s = pipe.infer(&opts, &Serial).unwrap();
         let pts = pipe
             .points()

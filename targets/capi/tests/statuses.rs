@@ -417,6 +417,8 @@ fn bad_samplers_and_inference_without_frames_are_refused() {
     fails(pipe.infer(1, Some("bogus")).0, arg, &["`sampler` \"bogus\"", "expected cd, cd:N"]);
     fails(pipe.infer(1, Some("cd:9")).0, arg, &["cd:N needs 1 <= N <= 8"]);
     fails(pipe.infer(1, Some("edm:5")).0, arg, &["edm:5 needs 5 EDM steps", "`limits.max_edm_steps` = 1"]);
+    // The bundled model ships no EDM teacher: edm:N is refused, not run on the student.
+    fails(pipe.infer(1, Some("edm:1")).0, arg, &["`sampler` edm:1", "this model has none (no teacher.* tensors)"]);
     let not_utf8 = [b'c', 0xc3, 0];
     // SAFETY: a NUL-terminated byte string, NULL stats.
     let st = unsafe { semradiff_pipeline_infer(pipe.p, 1, not_utf8.as_ptr().cast(), ptr::null_mut()) };

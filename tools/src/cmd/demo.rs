@@ -44,9 +44,13 @@ pub struct DemoArgs {
     /// Scene seed of the simulated sequence.
     #[arg(long, default_value_t = HELD_OUT_SEED)]
     pub seed: u64,
-    /// EDM steps of the EDM row (0: none).
+    /// EDM steps of the EDM row (0: none), run on the model's EDM teacher.
     #[arg(long, default_value_t = 0)]
     pub edm_steps: usize,
+    /// Run the EDM row on the student with EDM preconditioning (a model
+    /// without a teacher; the row's label says so).
+    #[arg(long)]
+    pub edm_on_student: bool,
     /// Worker threads: the available cores, at most 16 (results are identical for any value).
     #[arg(long, default_value_t = super::default_threads(), value_parser = super::threads_arg)]
     pub threads: usize,
@@ -142,7 +146,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         int8,
         int8_attention: false,
         data: seq_dir.clone(),
-        edm_steps: a.edm_steps,
+        edm_steps: Some(a.edm_steps),
+        edm_on_student: a.edm_on_student,
         frames: None,
         score_warmup: false,
         seed: 0,
@@ -165,6 +170,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         frames: None,
         force: false,
         quiet: true,
+        edm_on_student: false,
         int8_attention: false,
         shown_as: Some(a.out.join("points")),
     })?;

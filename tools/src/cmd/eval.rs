@@ -2,7 +2,10 @@
 //! ground truth. Rows: CFAR (the frame's detections at their bin centres),
 //! Stage I only (the coarse voxels Stage I keeps, with their labels),
 //! Sem-RaDiff one-step (f32 model, and an int8 blob if given) and
-//! Sem-RaDiff EDM (Heun, `--edm-steps`, 40 by default). Frames are pushed
+//! Sem-RaDiff EDM (Heun, `--edm-steps`, 40 by default, on the model's EDM
+//! teacher; a model without one gets no EDM row unless `--edm-on-student`,
+//! which runs the student under EDM preconditioning and says so in the
+//! row's label). Frames are pushed
 //! in order; the first K - 1 (ring not yet full) are not scored unless
 //! `--score-warmup`. Prints a Markdown table like the paper's, writes JSON.
 
@@ -16,7 +19,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::Precision;
-use semradiff_runtime::semradiff::model::{InferOptions, ModelLimits};
+use semradiff_runtime::semradiff::model::{InferOptions, ModelLimits, Stage2Network};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
 use semradiff_runtime::semradiff::sampler::SamplerKind;
 use semradiff_runtime::Arena;
@@ -37,9 +40,14 @@ pub struct EvalArgs {
     /// Sequence directory with LiDAR ground truth.
     #[arg(long, value_name = "SEQDIR")]
     pub data: PathBuf,
-    /// EDM Heun steps of the EDM row (0: no EDM row).
-    #[arg(long, default_value_t = 40)]
-    pub edm_steps: usize,
+    /// EDM Heun steps of the EDM row, run on the model's EDM teacher (0: no
+    /// EDM row; default 40, or none for a model without a teacher).
+    #[arg(long)]
+    pub edm_steps: Option<usize>,
+    /// Run the EDM row on the distilled student with EDM preconditioning
+    /// (a model without a teacher; the row's label says so).
+    #[arg(long)]
+    pub edm_on_student: bool,
     /// Only the first N frames.
     #[arg(long)]
     pub frames: Option<usize>,
@@ -91,6 +99,31 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     if sc.grid != cfg.preprocess.grid || sc.sensor != cfg.preprocess.sensor {
         bail!("the model was configured for another sensor or grid than {}", a.data.display());
     }
+    // The EDM row runs the teacher; without one, only on request (the flag)
+    // or refused when asked for by --edm-steps.
+    let has_teacher = cfg.networks.teacher.is_some();
+    let edm_steps = match a.edm_steps {
+        Some(n) => n,
+        None if has_teacher || a.edm_on_student => 40,
+        None => {
+            eprintln!(
+                "note: no EDM row: --model {} has no EDM teacher (--edm-on-student runs the student with EDM \
+                 preconditioning)",
+                a.model.display()
+            );
+            0
+        }
+    };
+    let edm = SamplerKind::EdmHeun { steps: edm_steps.max(1) };
+    let edm_label = if edm_steps > 0 {
+        let what = format!("--model {}", a.model.display());
+        match super::stage2_network(&cfg, &edm, a.edm_on_student, &what)? {
+            Stage2Network::Teacher => format!("Sem-RaDiff EDM-{edm_steps} (f32, teacher)"),
+            Stage2Network::Student => format!("Sem-RaDiff EDM-{edm_steps} (f32, student with EDM preconditioning)"),
+        }
+    } else {
+        String::new()
+    };
     let int8 = a.int8.as_ref().map(|p| ModelFile::open(p)).transpose()?;
     if let (Some(p), Some(m)) = (&a.int8, &int8) {
         if m.precision() != Precision::Int8 {
@@ -108,7 +141,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let limits = ModelLimits {
         max_voxels: cfg.max_voxels(),
         threads: a.threads,
-        max_edm_steps: a.edm_steps.max(1),
+        max_edm_steps: edm_steps.max(1),
         precision: model.precision(),
     };
     let bytes = Pipeline::plan(&cfg, &limits)?.bytes_unaligned();
@@ -141,7 +174,6 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     } else {
         &Serial
     };
-    let edm = SamplerKind::EdmHeun { steps: a.edm_steps.max(1) };
     let cd = SamplerKind::one_step(&cfg.sigma);
     let frames = a.frames.unwrap_or(seq.len()).min(seq.len());
     let (mut cfar, mut stage1, mut ours, mut ours8, mut ours_edm) =
@@ -161,7 +193,7 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         scored += 1;
         let (gt, gl) = (&f.lidar_xyz, &f.lidar_label);
         cfar.add(&detection_points(&sensor, &f.cfar_flat), None, gt, gl);
-        pipe.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None }, exec)?;
+        pipe.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None, edm_on_student: false }, exec)?;
         {
             let v = pipe.model().stage1();
             let xyz: Vec<[f32; 3]> = v.coords.iter().map(|&c| cfg.preprocess.grid.voxel_centre(c)).collect();
@@ -172,12 +204,14 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         let (xyz, lab): (Vec<_>, Vec<_>) = pts.iter().map(|p| (p.position, p.label as u8)).unzip();
         ours.add(&xyz, Some(&lab), gt, gl);
         if let Some(p) = pipe8.as_mut() {
-            p.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None }, exec)?;
+            p.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None, edm_on_student: false }, exec)?;
             let (xyz, lab): (Vec<_>, Vec<_>) = p.points().iter().map(|p| (p.position, p.label as u8)).unzip();
             ours8.add(&xyz, Some(&lab), gt, gl);
         }
-        if a.edm_steps > 0 {
-            pipe.infer(&InferOptions { seed: a.seed, sampler: Some(&edm), clock: None }, exec)?;
+        if edm_steps > 0 {
+            let opts =
+                InferOptions { seed: a.seed, sampler: Some(&edm), clock: None, edm_on_student: a.edm_on_student };
+            pipe.infer(&opts, exec)?;
             let (xyz, lab): (Vec<_>, Vec<_>) = pipe.points().iter().map(|p| (p.position, p.label as u8)).unzip();
             ours_edm.add(&xyz, Some(&lab), gt, gl);
         }
@@ -195,8 +229,8 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
         };
         rows.push(ours8.row(label, true));
     }
-    if a.edm_steps > 0 {
-        rows.push(ours_edm.row(&format!("Sem-RaDiff EDM-{} (f32)", a.edm_steps), true));
+    if edm_steps > 0 {
+        rows.push(ours_edm.row(&edm_label, true));
     }
     Ok(rows)
 }

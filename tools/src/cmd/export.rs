@@ -41,6 +41,10 @@ pub struct ExportArgs {
     /// Key prefix of Stage II's state dict in --weights.
     #[arg(long, default_value = "stage2.")]
     pub stage2_prefix: String,
+    /// Key prefix of the EDM teacher's state dict in --weights (read when the
+    /// configuration records a teacher).
+    #[arg(long, default_value = "teacher.")]
+    pub teacher_prefix: String,
     /// Keep BatchNorm separate (bit-identical f32 results to the safetensors file).
     #[arg(long)]
     pub no_fold_bn: bool,
@@ -89,6 +93,7 @@ pub fn run(a: &ExportArgs) -> Result<()> {
         fold_batch_norm: !a.no_fold_bn,
         stage1_prefix: a.stage1_prefix.clone(),
         stage2_prefix: a.stage2_prefix.clone(),
+        teacher_prefix: a.teacher_prefix.clone(),
         preset: parsed.preset.clone(),
     };
     let report = export(&src, &parsed.config, &opts).with_context(|| format!("exporting {}", a.weights.display()))?;

@@ -89,7 +89,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
         None
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&to_json(&plan, measured))?);
+        println!("{}", serde_json::to_string_pretty(&to_json(&plan, cfg.networks.teacher.is_some(), measured))?);
         return Ok(());
     }
     let g = cfg.preprocess.grid.dims;
@@ -123,6 +123,10 @@ pub fn run(a: &MemArgs) -> Result<()> {
     };
     stage("Stage I (backbone + heads; shared buffers)", &plan.model.stage1);
     stage("Stage II (weights; uses Stage I's buffers)", &plan.model.stage2);
+    if cfg.networks.teacher.is_some() {
+        // `edm:N` runs it: Stage II's shape on the same buffers, its own weights.
+        stage("EDM teacher (weights; uses Stage I's buffers)", &plan.model.teacher);
+    }
     println!("{:<44}{}", "stage buffers (masks, condition, inputs)", mib(plan.model.stage_buffers));
     println!("{:<44}{}", format!("sampler (edm up to {} steps)", a.max_edm_steps), mib(plan.model.sampler));
     println!("{:<44}{}", "output (M semantic points)", mib(plan.model.output));
@@ -217,12 +221,13 @@ fn peak_rss() -> Option<usize> {
     Some(kb * 1024)
 }
 
-fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
+fn to_json(p: &PipelinePlan, teacher: bool, m: Option<Measured>) -> serde_json::Value {
     let stage = |b: &PlanBreakdown| serde_json::json!({"total": b.total(), "weights": b.weights, "structure": b.structure, "features": b.features, "scratch": b.scratch});
     serde_json::json!({
         "preprocess": p.preprocess,
         "stage1": stage(&p.model.stage1),
         "stage2": stage(&p.model.stage2),
+        "teacher": if teacher { stage(&p.model.teacher) } else { serde_json::Value::Null },
         "stage_buffers": p.model.stage_buffers,
         "sampler": p.model.sampler,
         "output": p.model.output,

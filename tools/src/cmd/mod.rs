@@ -84,6 +84,38 @@ pub fn few_threads_arg(s: &str) -> Result<usize, String> {
     }
 }
 
+/// Which Stage II network `sampler` runs on `cfg` (docs/model-format.md,
+/// "Samplers and networks"): `cd` the student, `edm:N` the EDM teacher, or
+/// with `--edm-on-student` the student under EDM preconditioning, which is
+/// then said on stderr (`what` names the run, e.g. `--model M`). A model
+/// without a teacher refuses `edm:N` without the flag.
+pub fn stage2_network(
+    cfg: &semradiff_runtime::semradiff::model::ModelConfig,
+    sampler: &semradiff_runtime::semradiff::sampler::SamplerKind,
+    edm_on_student: bool,
+    what: &str,
+) -> anyhow::Result<semradiff_runtime::semradiff::model::Stage2Network> {
+    use semradiff_runtime::semradiff::model::Stage2Network;
+    use semradiff_runtime::semradiff::sampler::SamplerKind;
+    let is_edm = matches!(sampler, SamplerKind::EdmHeun { .. });
+    if is_edm && cfg.networks.teacher.is_none() && !edm_on_student {
+        anyhow::bail!(
+            "{sampler} runs the model's EDM teacher, and {what} has none (no `teacher.*` tensors, no \
+             `stage2_networks.teacher`); pass --edm-on-student to run the distilled student with EDM \
+             preconditioning instead (not the paper's EDM baseline)"
+        );
+    }
+    let (network, precond) = cfg.stage2_network_for(sampler, edm_on_student)?;
+    if is_edm && network == Stage2Network::Student {
+        eprintln!(
+            "note: {sampler} on {what} runs the distilled student (`stage2.*`) with {} preconditioning \
+             (--edm-on-student), not an EDM teacher",
+            precond.name()
+        );
+    }
+    Ok(network)
+}
+
 /// A finite number (thresholds: NaN or infinity would disable a gate).
 pub fn finite_arg(s: &str) -> Result<f64, String> {
     match s.parse::<f64>() {

@@ -191,6 +191,8 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         Some(s) => SamplerKind::parse(s, &cfg.sigma).with_context(|| format!("--sampler {s}"))?,
         None => cfg.sampler.clone(),
     };
+    // edm:N compares the teachers; a teacher-less model refuses it.
+    super::stage2_network(&cfg, &sampler, false, &format!("--weights {}", a.weights.display()))?;
     let edm_steps = if let SamplerKind::EdmHeun { steps } = sampler { steps } else { 1 };
     // Each file in its own precision: an int8 blob on the int8 kernels.
     let limits_a = ModelLimits {
@@ -218,7 +220,7 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     } else {
         &Serial
     };
-    let opts = InferOptions { seed: a.seed, sampler: Some(&sampler), clock: None };
+    let opts = InferOptions { seed: a.seed, sampler: Some(&sampler), clock: None, edm_on_student: false };
     let frames = a.frames.unwrap_or(seq.len()).min(seq.len());
     if frames == 0 {
         bail!("{}: no frames", a.data.display());

@@ -35,9 +35,14 @@ pub struct RunArgs {
     /// Sequence directory (`semradiff simulate` format, docs/dataset.md).
     #[arg(long, value_name = "SEQDIR")]
     pub data: PathBuf,
-    /// Sampler: cd (one step, default of the model), cd:N, cd:S1,S2,..., edm:N.
+    /// Sampler: cd (one step, default of the model), cd:N, cd:S1,S2,... (the
+    /// student), edm:N (the model's EDM teacher).
     #[arg(long)]
     pub sampler: Option<String>,
+    /// Run edm:N on the distilled student with EDM preconditioning (a model
+    /// without a teacher needs it for edm:N; said on stderr and in run.json).
+    #[arg(long)]
+    pub edm_on_student: bool,
     /// Noise seed.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -103,6 +108,8 @@ struct Summary {
     preset: String,
     data: String,
     sampler: String,
+    /// The Stage II network the sampler ran: `student` or `teacher`.
+    stage2_network: &'static str,
     seed: u64,
     threads: usize,
     /// Weight precision the model ran in (`f32`, `f16`, `int8`: the file's own).
@@ -131,6 +138,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         Some(s) => SamplerKind::parse(s, &cfg.sigma).with_context(|| format!("--sampler {s}"))?,
         None => cfg.sampler.clone(),
     };
+    let network = super::stage2_network(&cfg, &sampler, a.edm_on_student, &format!("{}", a.model.display()))?;
     let edm_steps = match sampler {
         SamplerKind::EdmHeun { steps } => steps,
         _ => 1,
@@ -163,7 +171,8 @@ pub fn run(a: &RunArgs) -> Result<()> {
         indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames, {per_sec}, eta {eta}")
             .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
     );
-    let opts = InferOptions { seed: a.seed, sampler: Some(&sampler), clock: Some(now_ns) };
+    let opts =
+        InferOptions { seed: a.seed, sampler: Some(&sampler), clock: Some(now_ns), edm_on_student: a.edm_on_student };
     let mut records = Vec::with_capacity(frames);
     let started = Instant::now();
     for i in 0..frames {
@@ -213,6 +222,7 @@ pub fn run(a: &RunArgs) -> Result<()> {
         preset: model.parsed.preset.clone(),
         data: a.data.display().to_string(),
         sampler: sampler.to_string(),
+        stage2_network: network.name(),
         seed: a.seed,
         threads: a.threads,
         precision: precision.name(),
@@ -227,8 +237,9 @@ pub fn run(a: &RunArgs) -> Result<()> {
     staging.commit(&out)?;
     let mean_of = |f: fn(&FrameRecord) -> usize| records.iter().map(f).sum::<usize>() as f64 / records.len() as f64;
     println!(
-        "{frames} frames in {wall:.2} s ({:.2} frames/s), sampler {sampler}, {}, {} weights, arena {:.1} MiB",
+        "{frames} frames in {wall:.2} s ({:.2} frames/s), sampler {sampler} ({}), {}, {} weights, arena {:.1} MiB",
         frames as f64 / wall,
+        network.name(),
         super::threads_label(a.threads),
         precision.name(),
         plan.bytes() as f64 / 1048576.0

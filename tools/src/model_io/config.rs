@@ -4,8 +4,8 @@
 
 use crate::io::sensor_json;
 use crate::ptv3_io::config_json;
-use semradiff_runtime::semradiff::model::ModelConfig;
-use semradiff_runtime::semradiff::precond::SigmaConfig;
+use semradiff_runtime::semradiff::model::{ModelConfig, SigmaEmbedEntry, Stage2Networks};
+use semradiff_runtime::semradiff::precond::{Preconditioning, SigmaConfig};
 use semradiff_runtime::semradiff::sampler::SamplerKind;
 use serde_json::{json, Map, Value};
 
@@ -13,10 +13,14 @@ use serde_json::{json, Map, Value};
 pub const METADATA_KEY: &str = "semradiff.model";
 /// `format` of a model configuration.
 pub const FORMAT: &str = "semradiff-model";
-/// The configuration version this build reads and writes.
-pub const VERSION: u64 = 1;
+/// The configuration version this build writes.
+pub const VERSION: u64 = 2;
+/// The oldest version this build reads: version 1 has no `stage2_networks`
+/// and no `sigma_embed.entry`, and means a consistency student without a
+/// teacher whose embedding enters at the cpe input (all this project wrote).
+pub const VERSION_1: u64 = 1;
 
-const KEYS: [&str; 11] = [
+const KEYS: [&str; 12] = [
     "format",
     "version",
     "preset",
@@ -24,6 +28,7 @@ const KEYS: [&str; 11] = [
     "stage1",
     "stage2",
     "sigma_embed",
+    "stage2_networks",
     "sigma",
     "sampler",
     "preprocess",
@@ -40,11 +45,48 @@ pub fn to_value(cfg: &ModelConfig, preset: &str) -> Value {
         "classes": cfg.classes,
         "stage1": config_json::to_value(&cfg.stage1),
         "stage2": config_json::to_value(&cfg.stage2),
-        "sigma_embed": {"dim": cfg.stage2.sigma_embed_dim, "hidden": cfg.stage2.emb_channels},
+        "sigma_embed": {
+            "dim": cfg.stage2.sigma_embed_dim,
+            "hidden": cfg.stage2.emb_channels,
+            "entry": cfg.sigma_embed_entry.name(),
+        },
+        "stage2_networks": networks_value(&cfg.networks),
         "sigma": {"sigma_data": s.sigma_data, "sigma_min": s.sigma_min, "sigma_max": s.sigma_max, "rho": s.rho},
         "sampler": cfg.sampler.to_string(),
         "preprocess": sensor_json::to_value(&cfg.preprocess),
     })
+}
+
+/// `stage2_networks`: `{"student": {"preconditioning": ...}}`, and
+/// `"teacher"` exactly when the model has one.
+fn networks_value(n: &Stage2Networks) -> Value {
+    let mut m = Map::new();
+    m.insert("student".into(), json!({"preconditioning": n.student.name()}));
+    if let Some(t) = n.teacher {
+        m.insert("teacher".into(), json!({"preconditioning": t.name()}));
+    }
+    Value::Object(m)
+}
+
+/// Parses `stage2_networks` (required in version 2).
+fn networks_from(m: &Map<String, Value>) -> Result<Stage2Networks, String> {
+    let n = obj(m, "stage2_networks")?;
+    only(n, "stage2_networks", &["student", "teacher"])?;
+    let network = |key: &str| -> Result<Option<Preconditioning>, String> {
+        let Some(v) = n.get(key) else { return Ok(None) };
+        let section = format!("stage2_networks.{key}");
+        let o = v.as_object().ok_or_else(|| format!("`{section}` must be an object"))?;
+        only(o, &section, &["preconditioning"])?;
+        let name = o
+            .get("preconditioning")
+            .and_then(Value::as_str)
+            .ok_or_else(|| format!("`{section}.preconditioning` must be a string"))?;
+        Preconditioning::from_name(name)
+            .map(Some)
+            .ok_or_else(|| format!("`{section}.preconditioning` is \"{name}\"; known: \"consistency\", \"edm\""))
+    };
+    let student = network("student")?.ok_or("`stage2_networks.student` is missing")?;
+    Ok(Stage2Networks { student, teacher: network("teacher")? })
 }
 
 /// Pretty JSON text of `cfg`.
@@ -97,11 +139,15 @@ pub fn from_value(v: &Value) -> Result<ParsedConfig, String> {
         Some(FORMAT) => {}
         other => return Err(format!("`format` must be \"{FORMAT}\", got {other:?}")),
     }
-    match m.get("version").and_then(Value::as_u64) {
-        Some(VERSION) => {}
-        Some(v) => return Err(format!("configuration version {v} is not supported (this build reads {VERSION})")),
+    let version = match m.get("version").and_then(Value::as_u64) {
+        Some(v @ (VERSION_1 | VERSION)) => v,
+        Some(v) => {
+            return Err(format!(
+                "configuration version {v} is not supported (this build reads {VERSION_1} and {VERSION})"
+            ))
+        }
         None => return Err("`version` must be an integer".into()),
-    }
+    };
     let preset = m.get("preset").and_then(Value::as_str).unwrap_or("custom").to_string();
     // `export` (written by `semradiff export`) is informative.
     if m.get("export").is_some_and(|e| !e.is_object()) {
@@ -114,7 +160,21 @@ pub fn from_value(v: &Value) -> Result<ParsedConfig, String> {
     };
     let (s1, s2) = (stage("stage1")?, stage("stage2")?);
     let se = obj(m, "sigma_embed")?;
-    only(se, "sigma_embed", &["dim", "hidden"])?;
+    let (networks, sigma_embed_entry) = if version == VERSION_1 {
+        // Version 1: what this project always wrote (docs/model-format.md).
+        if m.contains_key("stage2_networks") {
+            return Err("`stage2_networks` needs version 2".into());
+        }
+        only(se, "sigma_embed", &["dim", "hidden"])?;
+        (Stage2Networks::default(), SigmaEmbedEntry::CpeInput)
+    } else {
+        only(se, "sigma_embed", &["dim", "hidden", "entry"])?;
+        let entry = se.get("entry").and_then(Value::as_str).ok_or("`sigma_embed.entry` must be a string")?;
+        let entry = SigmaEmbedEntry::from_name(entry).ok_or_else(|| {
+            format!("`sigma_embed.entry` is \"{entry}\"; known: \"cpe-input\" (the runtime's), \"block-input\"")
+        })?;
+        (networks_from(m)?, entry)
+    };
     let (dim, hidden) = (uint(se, "sigma_embed", "dim")?, uint(se, "sigma_embed", "hidden")?);
     let sg = obj(m, "sigma")?;
     only(sg, "sigma", &["sigma_data", "sigma_min", "sigma_max", "rho"])?;
@@ -139,6 +199,8 @@ pub fn from_value(v: &Value) -> Result<ParsedConfig, String> {
         classes,
         stage1: s1.stage1(classes),
         stage2: s2.stage2(classes, dim, hidden),
+        networks,
+        sigma_embed_entry,
         sigma,
         sampler,
         preprocess,
@@ -165,8 +227,8 @@ mod tests {
     fn errors_name_the_field() {
         let cfg = ModelConfig::preset("tiny").unwrap();
         let mut v = to_value(&cfg, "tiny");
-        v["version"] = json!(2);
-        assert!(from_value(&v).unwrap_err().contains("version 2"));
+        v["version"] = json!(3);
+        assert!(from_value(&v).unwrap_err().contains("version 3"));
         let mut v = to_value(&cfg, "tiny");
         v["surprise"] = json!(1);
         assert!(from_value(&v).unwrap_err().contains("unknown key `surprise`"));
@@ -182,6 +244,65 @@ mod tests {
         let mut v = to_value(&cfg, "tiny");
         v["sigma"]["rho"] = json!("seven");
         assert!(from_value(&v).unwrap_err().contains("sigma.rho"));
+    }
+
+    #[test]
+    fn a_teacher_and_its_preconditioning_round_trip() {
+        let cfg = ModelConfig::preset("tiny").unwrap().with_teacher();
+        let v = to_value(&cfg, "tiny");
+        assert_eq!(v["version"], json!(2));
+        assert_eq!(v["stage2_networks"]["teacher"]["preconditioning"], json!("edm"));
+        assert_eq!(v["stage2_networks"]["student"]["preconditioning"], json!("consistency"));
+        assert_eq!(v["sigma_embed"]["entry"], json!("cpe-input"));
+        assert_eq!(from_value(&v).unwrap().config, cfg);
+        let plain = to_value(&ModelConfig::preset("tiny").unwrap(), "tiny");
+        assert!(plain["stage2_networks"].get("teacher").is_none(), "no teacher entry without a teacher");
+    }
+
+    /// Version 1 (no `stage2_networks`, no `sigma_embed.entry`) reads as a
+    /// consistency student, no teacher, cpe-input; v2 keys in v1 are refused.
+    #[test]
+    fn version_1_means_student_only_consistency_cpe_input() {
+        let cfg = ModelConfig::preset("tiny").unwrap().with_teacher();
+        let mut v = to_value(&cfg, "tiny");
+        v["version"] = json!(1);
+        v.as_object_mut().unwrap().remove("stage2_networks");
+        v["sigma_embed"].as_object_mut().unwrap().remove("entry");
+        let back = from_value(&v).unwrap().config;
+        assert_eq!(back.networks, Stage2Networks { student: Preconditioning::Consistency, teacher: None });
+        assert_eq!(back.sigma_embed_entry, SigmaEmbedEntry::CpeInput);
+        let mut with = v.clone();
+        with["stage2_networks"] = json!({"student": {"preconditioning": "consistency"}});
+        assert!(from_value(&with).unwrap_err().contains("`stage2_networks` needs version 2"));
+        let mut with = v.clone();
+        with["sigma_embed"]["entry"] = json!("cpe-input");
+        assert!(from_value(&with).unwrap_err().contains("unknown key `sigma_embed.entry`"));
+    }
+
+    #[test]
+    fn version_2_fields_are_required_and_checked() {
+        let good = to_value(&ModelConfig::preset("tiny").unwrap().with_teacher(), "tiny");
+        let err = |f: &dyn Fn(&mut Value)| {
+            let mut v = good.clone();
+            f(&mut v);
+            from_value(&v).unwrap_err()
+        };
+        assert!(err(&|v| _ = v.as_object_mut().unwrap().remove("stage2_networks")).contains("`stage2_networks`"));
+        assert!(err(&|v| _ = v["sigma_embed"].as_object_mut().unwrap().remove("entry")).contains("sigma_embed.entry"));
+        let e = err(&|v| _ = v["stage2_networks"].as_object_mut().unwrap().remove("student"));
+        assert!(e.contains("`stage2_networks.student` is missing"), "{e}");
+        let e = err(&|v| v["stage2_networks"]["teacher"]["preconditioning"] = json!("ddpm"));
+        assert!(e.contains("`stage2_networks.teacher.preconditioning` is \"ddpm\""), "{e}");
+        let e = err(&|v| v["stage2_networks"]["student"] = json!({}));
+        assert!(e.contains("`stage2_networks.student.preconditioning` must be a string"), "{e}");
+        let e = err(&|v| v["stage2_networks"]["critic"] = json!({"preconditioning": "edm"}));
+        assert!(e.contains("unknown key `stage2_networks.critic`"), "{e}");
+        let e = err(&|v| v["sigma_embed"]["entry"] = json!("mlp-output"));
+        assert!(e.contains("`sigma_embed.entry` is \"mlp-output\""), "{e}");
+        // The other reading of "before the cpe step" is known and refused
+        // where it differs (decoder_cpe "skip", the presets' default).
+        let e = err(&|v| v["sigma_embed"]["entry"] = json!("block-input"));
+        assert!(e.contains("sigma_embed.entry") && e.contains("\"cpe-input\""), "{e}");
     }
 
     #[test]

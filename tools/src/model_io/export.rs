@@ -24,7 +24,7 @@ use semradiff_quant::blob::BlobWriter;
 use semradiff_quant::quantize_row_symmetric;
 use semradiff_runtime::ptv3::weights::{check_weights, visit_expected, WeightSource};
 use semradiff_runtime::ptv3::{layout, LoadOptions, Ptv3Config};
-use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
+use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX, TEACHER_PREFIX};
 use std::collections::BTreeMap;
 
 /// Storage type of the weight matrices (norms, biases and BN stay f32).
@@ -88,6 +88,9 @@ pub struct ExportOptions {
     pub stage1_prefix: String,
     /// Prefix of Stage II's state dict (`stage2.`).
     pub stage2_prefix: String,
+    /// Prefix of the EDM teacher's state dict (`teacher.`): read when the
+    /// configuration records a teacher, and must hold nothing otherwise.
+    pub teacher_prefix: String,
     /// Informative preset name for the blob's configuration.
     pub preset: String,
 }
@@ -243,10 +246,29 @@ pub fn export(src: &SafetensorsSource, cfg: &ModelConfig, opts: &ExportOptions) 
     cfg.validate()?;
     let mut report = ExportReport::default();
     let mut all = Tensors::new();
+    let mut stray_teacher = None;
+    src.visit_names(&mut |n| {
+        if stray_teacher.is_none() && n.starts_with(opts.teacher_prefix.as_str()) {
+            stray_teacher = Some(n.to_string());
+        }
+    });
+    if let (None, Some(first)) = (cfg.networks.teacher, stray_teacher) {
+        bail!(
+            "`{first}` is a teacher tensor (prefix `{}`) but the configuration records no teacher \
+             (`stage2_networks.teacher`); write a version-2 configuration with one, or leave the teacher out",
+            opts.teacher_prefix
+        );
+    }
+    // The teacher is a second set of Stage II weights: same configuration,
+    // same folding and quantization.
+    let teacher = cfg.networks.teacher.map(|_| (&cfg.stage2, &opts.teacher_prefix, TEACHER_PREFIX, "EDM teacher"));
     for (stage, prefix, canonical, label) in [
         (&cfg.stage1, &opts.stage1_prefix, STAGE1_PREFIX, "Stage I"),
         (&cfg.stage2, &opts.stage2_prefix, STAGE2_PREFIX, "Stage II"),
-    ] {
+    ]
+    .into_iter()
+    .chain(teacher)
+    {
         let mut t = read_stage(src, stage, prefix, label)?;
         if opts.fold_batch_norm {
             fold_stage(&mut t, stage, &mut report)?;

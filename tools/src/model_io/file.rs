@@ -9,7 +9,7 @@ use anyhow::{anyhow, bail, Context, Result};
 use semradiff_quant::blob::{OwnedBlob, MAGIC};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
 use semradiff_runtime::ptv3::Precision;
-use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
+use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX, TEACHER_PREFIX};
 use semradiff_runtime::Error;
 use std::path::Path;
 
@@ -47,7 +47,9 @@ impl std::fmt::Debug for ModelFile {
 
 impl ModelFile {
     /// Opens `path`, detecting the container, and checks the configuration
-    /// and that every tensor belongs to `stage1.` or `stage2.`. Only a
+    /// and that every tensor belongs to `stage1.`, `stage2.` or `teacher.`
+    /// (all the teacher's tensors exactly when the configuration records
+    /// one: [`check_teacher`]). Only a
     /// regular file of at most [`MAX_MODEL_BYTES`] is read (a FIFO or device
     /// is refused without blocking).
     pub fn open(path: &Path) -> Result<Self> {
@@ -71,6 +73,7 @@ impl ModelFile {
             ModelFile { kind: ModelKind::Safetensors, parsed, source: Source::Safetensors(st) }
         };
         check_tensors(&file)?;
+        check_teacher(file.config(), &file)?;
         Ok(file)
     }
 
@@ -115,23 +118,66 @@ impl ModelFile {
 
 /// The tensor checks every model file passes ([`ModelFile::from_bytes`],
 /// and the C ABI's zero-copy blob reader): every tensor belongs to
-/// `stage1.` or `stage2.`, and no weight is NaN or infinite (the runtime
-/// would refuse it at load without naming the tensor).
+/// `stage1.`, `stage2.` or `teacher.`, and no weight is NaN or infinite
+/// (the runtime would refuse it at load without naming the tensor).
 pub fn check_tensors(src: &dyn WeightSource) -> Result<()> {
     let mut stray = Vec::new();
     src.visit_names(&mut |n| {
-        if !(n.starts_with(STAGE1_PREFIX) || n.starts_with(STAGE2_PREFIX)) {
+        if ![STAGE1_PREFIX, STAGE2_PREFIX, TEACHER_PREFIX].iter().any(|p| n.starts_with(p)) {
             stray.push(n.to_string());
         }
     });
     if !stray.is_empty() {
-        bail!("{} unknown tensor(s) outside `stage1.` / `stage2.`: {}", stray.len(), stray.join(", "));
+        bail!("{} unknown tensor(s) outside `stage1.` / `stage2.` / `teacher.`: {}", stray.len(), stray.join(", "));
     }
     // Values the runtime would refuse at load, named here (its error
     // names no tensor): non-finite weights (the blob reader already
     // refuses int8 scales that are not finite and positive).
     if let Some(bad) = crate::ptv3_io::first_non_finite(src) {
         bail!("{bad}");
+    }
+    Ok(())
+}
+
+/// The teacher's tensors against the configuration: with a
+/// `stage2_networks.teacher` entry, every key of Stage II's set with
+/// `stage2.` replaced by `teacher.` (the first missing one is named);
+/// without, none at all (version-1 files are student-only). Shapes are
+/// checked at load like Stage II's.
+pub fn check_teacher(cfg: &ModelConfig, src: &dyn WeightSource) -> Result<()> {
+    let mut present = Vec::new();
+    src.visit_names(&mut |n| {
+        if n.starts_with(TEACHER_PREFIX) {
+            present.push(n.to_string());
+        }
+    });
+    if cfg.networks.teacher.is_none() {
+        if let Some(first) = present.first() {
+            bail!(
+                "{} `teacher.` tensor(s) (first `{first}`) but the configuration records no teacher \
+                 (`stage2_networks.teacher`; a version-1 configuration is student-only)",
+                present.len()
+            );
+        }
+        return Ok(());
+    }
+    // The runtime's check knows both BatchNorm forms (PyTorch's four
+    // tensors, the exporter's folded pair), so a blob is checked alike.
+    use semradiff_runtime::ptv3::weights::IssueKind;
+    use semradiff_runtime::ptv3::{check_weights, LoadOptions};
+    let mut missing = None;
+    let opts = LoadOptions { prefix: TEACHER_PREFIX, conv_layout: None };
+    check_weights(&cfg.stage2, src, opts, None, &mut |i| {
+        if i.kind == IssueKind::Missing && missing.is_none() {
+            missing = Some(i.name.to_string());
+        }
+    })?;
+    if let Some(key) = missing {
+        bail!(
+            "the teacher's tensor set is partial: `{key}` is missing ({} `teacher.` tensor(s) present; a model \
+             holds all of Stage II's keys under `teacher.` or none)",
+            present.len()
+        );
     }
     Ok(())
 }
@@ -232,7 +278,8 @@ pub fn explain_load_error(e: Error, cfg: &ModelConfig, src: &dyn WeightSource) -
         return e.into();
     }
     let mut text = format!("{e}");
-    for (prefix, stage) in [(STAGE1_PREFIX, &cfg.stage1), (STAGE2_PREFIX, &cfg.stage2)] {
+    let teacher = cfg.networks.teacher.map(|_| (TEACHER_PREFIX, &cfg.stage2));
+    for (prefix, stage) in [(STAGE1_PREFIX, &cfg.stage1), (STAGE2_PREFIX, &cfg.stage2)].into_iter().chain(teacher) {
         match WeightReport::check(stage, src, LoadOptions { prefix, conv_layout: None }) {
             Ok(r) if r.counts.total() > 0 => text += &format!("\n{prefix}*: {r}"),
             Ok(_) => {}

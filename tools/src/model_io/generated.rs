@@ -3,7 +3,7 @@
 
 use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
 use semradiff_runtime::ptv3::Ptv3Config;
-use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX};
+use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX, TEACHER_PREFIX};
 use semradiff_runtime::Error;
 use std::collections::BTreeMap;
 
@@ -98,10 +98,13 @@ impl GeneratedWeights {
     }
 
     /// Every tensor of both stages of a model (full names, `stage1.` /
-    /// `stage2.` prefixes; docs/model-format.md "Generated models").
+    /// `stage2.` prefixes, and `teacher.` when `cfg` records a teacher;
+    /// docs/model-format.md "Generated models"). The name is part of each
+    /// value's key, so the teacher's weights differ from the student's.
     pub fn for_model(cfg: &ModelConfig, seed: u64) -> Result<Self, Error> {
         let mut shapes = BTreeMap::new();
-        for (prefix, stage) in [(STAGE1_PREFIX, &cfg.stage1), (STAGE2_PREFIX, &cfg.stage2)] {
+        let teacher = cfg.networks.teacher.map(|_| (TEACHER_PREFIX, &cfg.stage2));
+        for (prefix, stage) in [(STAGE1_PREFIX, &cfg.stage1), (STAGE2_PREFIX, &cfg.stage2)].into_iter().chain(teacher) {
             visit_expected(stage, &mut |n, d| {
                 shapes.insert(format!("{prefix}{n}"), d.as_slice().to_vec());
             })?;
