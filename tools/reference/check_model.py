@@ -3,17 +3,19 @@
 runtime:
 
     python3 tools/reference/check_model.py --model MODEL.safetensors --samples BUILTDIR \
-        --run RUNDIR [--frames 5,15,29] [--seed 0]
+        --run RUNDIR [--frames 5,15,29] [--seed 0] [--sampler edm:N [--edm-on-student]]
 
 1. loads MODEL with `semradiff_ref.model.build` (strict: exactly the keys of
-   docs/model-format.md);
+   docs/model-format.md; version 1 or 2, the EDM teacher `teacher.*` when
+   the configuration records one);
 2. on the given frames of BUILTDIR (`semradiff dataset build` of the
    sequence RUNDIR was run on, with the model's `preprocess` section):
    the trainer's forward (`train_model`, eval mode) gives the reference's
    Stage I outputs;
 3. `model.run_pipeline` (Stage I -> Stage II with the runtime's noise for
-   `--seed`, the model's default sampler) gives the same points, in the
-   same order, as `semradiff run --model MODEL --seed SEED` wrote
+   `--seed`, the model's default sampler or `--sampler`; `edm:N` on the
+   teacher unless `--edm-on-student`) gives the same points, in the
+   same order, as `semradiff run --model MODEL --seed SEED [--sampler ...]` wrote
    (RUNDIR/NNNNNN.ply), up to labels of near-tied rows.
 """
 from __future__ import annotations
@@ -40,6 +42,8 @@ def main(argv=None):
     p.add_argument("--run", required=True)
     p.add_argument("--frames", default="5,15,29")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sampler", help="the sampler `semradiff run` used (default: the model's)")
+    p.add_argument("--edm-on-student", action="store_true", help="as `semradiff run --edm-on-student`")
     a = p.parse_args(argv)
     t, meta = ev.read_safetensors(a.model)
     cfg = json.loads(meta["semradiff.model"])
@@ -54,7 +58,7 @@ def main(argv=None):
     for i in [int(x) for x in a.frames.split(",")]:
         s, _ = ev.read_safetensors(os.path.join(a.samples, b["files"][i]))
         g, feat = s["voxel_index"].astype(np.int64), s["features"].astype(np.float32)
-        out = srd.run_pipeline(ref, g, feat, seed=a.seed)
+        out = srd.run_pipeline(ref, g, feat, seed=a.seed, sampler=a.sampler, edm_on_student=a.edm_on_student)
         s1 = out["stage1"]
         with torch.no_grad():
             geo = tm.make_geometry(torch.from_numpy(g), trainable.stage1.backbone)

@@ -955,6 +955,79 @@ def test_semradiff_permutation_equivariant():
     assert sorted(key(b["points"])) == sorted(key(a["points"]))
 
 
+def test_v2_configuration_reads_like_the_runtime():
+    v1 = srd.model_config("tiny")
+    assert srd.stage2_networks(v1) == {"student": "consistency", "teacher": None}
+    assert srd.sigma_embed_entry(v1) == "cpe-input"
+    v2 = srd.to_v2(v1, teacher=True)
+    assert v2["version"] == 2 and v2["sigma_embed"]["entry"] == "cpe-input"
+    assert srd.stage2_networks(v2) == {"student": "consistency", "teacher": "edm"}
+    bad = [
+        ("version", 3, "version 3"),
+        ("stage2_networks", {"teacher": {"preconditioning": "edm"}}, "student` is missing"),
+        ("stage2_networks", {"student": {"preconditioning": "ddpm"}}, "'ddpm'"),
+        ("stage2_networks", {"student": {"preconditioning": "edm"}, "critic": {}}, "critic"),
+    ]
+    for key, value, want in bad:
+        c = dict(v2, **{key: value})
+        try:
+            srd.stage2_networks(c)
+        except ValueError as e:
+            assert want in str(e), (key, e)
+        else:
+            raise AssertionError(f"{key}={value!r} accepted")
+    for entry, want in [("mlp-output", "'mlp-output'"), ("block-input", "cpe-input")]:
+        c = dict(v2, sigma_embed={**v2["sigma_embed"], "entry": entry})
+        try:
+            srd.SemRaDiff(c)
+        except ValueError as e:
+            assert want in str(e), (entry, e)
+        else:
+            raise AssertionError(entry)
+
+
+def test_pack_ships_the_teacher_and_edm_runs_it():
+    """pack_model.py: the teacher file's stage2.* become teacher.*; edm:N on
+    the packed model is edm:N on the teacher file's Stage II, cd the student's."""
+    import pack_model
+    cfg = srd.model_config("tiny")
+    student = srd.generated_state_dict(cfg, 7)
+    teacher = srd.generated_state_dict(cfg, 8)
+    teacher.update({k: v for k, v in student.items() if k.startswith("stage1.")})
+    packed_cfg, packed = pack_model.pack(cfg, student, cfg, teacher)
+    assert srd.stage2_networks(packed_cfg) == {"student": "consistency", "teacher": "edm"}
+    for k, v in teacher.items():
+        if k.startswith("stage2."):
+            assert torch.equal(packed["teacher." + k[len("stage2."):]], v), k
+    m = srd.build(packed_cfg, packed)
+    t_only = srd.build(cfg, teacher)
+    s_only = srd.build(cfg, student)
+    g = _random_coords(300, (40, 36, 20), 5)
+    f = torch.rand(g.shape[0], 2, generator=torch.Generator().manual_seed(5))
+    f[:, 1] = (f[:, 1] > 0.7).float()
+    run = lambda mm, s, flag=False: srd.run_pipeline(mm, g.numpy(), f.numpy(), seed=3, sampler=s,  # noqa: E731
+                                                     edm_on_student=flag)["x0"]
+    edm = run(m, "edm:2")
+    assert np.array_equal(edm, run(t_only, "edm:2", True))
+    assert not np.array_equal(edm, run(m, "edm:2", True))
+    assert np.array_equal(run(m, "cd"), run(s_only, "cd"))
+    try:
+        run(s_only, "edm:2")
+    except ValueError as e:
+        assert "no EDM teacher" in str(e) or "has none" in str(e)
+    else:
+        raise AssertionError("edm:N without a teacher ran")
+    other = dict(teacher)
+    k = "stage1.sem_head.bias"
+    other[k] = other[k] + 1.0
+    try:
+        pack_model.pack(cfg, student, cfg, other)
+    except SystemExit as e:
+        assert k in str(e)
+    else:
+        raise AssertionError("a different Stage I was packed")
+
+
 def test_semradiff_golden_reproduces():
     """semradiff_tiny_io is what the reference computes now (bit for bit); with
     $SEMRADIFF_BIN also its Stage I input (simulate + preprocess)."""

@@ -25,13 +25,15 @@ fn eval_prints_the_paper_table_and_writes_json() {
         &p("seq"),
         "--edm-steps",
         "3",
+        "--edm-on-student",
         "--json",
         &p("e.json"),
         "--markdown",
         &p("e.md"),
     ]);
     assert!(out.contains("3 scored frame(s)"), "{out}");
-    for row in ["| CFAR |", "| Stage I only", "one-step (f32)", "one-step (int8 blob)", "EDM-3 (f32)"] {
+    let edm_row = "EDM-3 (f32, student with EDM preconditioning)";
+    for row in ["| CFAR |", "| Stage I only", "one-step (f32)", "one-step (int8 blob)", edm_row] {
         assert!(out.contains(row), "{row}: {out}");
     }
     let rows: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("e.json")).unwrap()).unwrap();
@@ -83,5 +85,6 @@ fn eval_prints_the_paper_table_and_writes_json() {
     ]);
     fails(&[&base[..], &["--int8", &p("k4.srb")]].concat(), "another model configuration");
     let huge = ["eval", "--model", &p("m.safetensors"), "--data", &p("seq"), "--edm-steps", "18446744073709551615"];
-    fails(&huge, "max_edm_steps");
+    fails(&huge, "has none (no `teacher.*` tensors");
+    fails(&[&huge[..], &["--edm-on-student"]].concat(), "max_edm_steps");
 }

@@ -74,7 +74,7 @@ fn init_model_mem_and_run_work_together() {
         let f = format!("{i:06}.ply");
         assert_eq!(std::fs::read(run1.join(&f)).unwrap(), std::fs::read(run2.join(&f)).unwrap(), "{f}");
     }
-    // EDM sampler, a subset of frames.
+    // EDM sampler on the student (the model has no teacher), a subset of frames.
     let run3 = dir.path().join("run3");
     let text = ok(&semradiff(&[
         "run",
@@ -86,10 +86,11 @@ fn init_model_mem_and_run_work_together() {
         p(&run3),
         "--sampler",
         "edm:2",
+        "--edm-on-student",
         "--frames",
         "2",
     ]));
-    assert!(text.contains("(3 eval)"), "{text}");
+    assert!(text.contains("(3 eval)") && text.contains("sampler edm:2 (student)"), "{text}");
 
     // Errors: unknown sampler; a model for another sensor; a corrupt model; nothing half-written.
     let bad = dir.path().join("bad");

@@ -23,6 +23,7 @@ Rust code when this was written; see ../README.md).
 """
 from __future__ import annotations
 
+import copy
 import json
 import math
 from dataclasses import dataclass
@@ -91,6 +92,66 @@ def model_config(preset: str, preprocess: dict | None = None, sampler: str = "cd
 
 def config_json(cfg: dict) -> str:
     return json.dumps(cfg, sort_keys=True)
+
+
+# docs/model-format.md "Configuration JSON": version 2 records each Stage II
+# network's preconditioning and where the sigma embedding enters a block
+# whose cpe reads the skip branch; version 1 means a consistency student,
+# no teacher, "cpe-input".
+PRECONDITIONINGS = ("consistency", "edm")
+SIGMA_EMBED_ENTRIES = ("cpe-input", "block-input")
+
+
+def stage2_networks(cfg: dict) -> dict:
+    """{"student": preconditioning, "teacher": preconditioning or None} of a
+    v1 or v2 configuration (ValueError for anything else)."""
+    version = cfg.get("version")
+    if version == 1:
+        if "stage2_networks" in cfg:
+            raise ValueError("`stage2_networks` needs version 2")
+        return {"student": "consistency", "teacher": None}
+    if version != 2:
+        raise ValueError(f"configuration version {version!r} is not supported (1 and 2 are)")
+    nets = cfg.get("stage2_networks")
+    if not isinstance(nets, dict) or "student" not in nets:
+        raise ValueError("`stage2_networks.student` is missing")
+    out = {"student": None, "teacher": None}
+    for key, v in nets.items():
+        if key not in out:
+            raise ValueError(f"unknown key `stage2_networks.{key}`")
+        p = v.get("preconditioning") if isinstance(v, dict) else None
+        if p not in PRECONDITIONINGS:
+            raise ValueError(f"`stage2_networks.{key}.preconditioning` is {p!r}; known: {PRECONDITIONINGS}")
+        out[key] = p
+    return out
+
+
+def sigma_embed_entry(cfg: dict) -> str:
+    """`sigma_embed.entry` ("cpe-input" for version 1). The reference, like
+    the runtime, computes "cpe-input" only: "block-input" is refused where
+    it differs (a decoder_cpe "skip" Stage II)."""
+    if cfg.get("version") == 1:
+        return "cpe-input"
+    entry = cfg.get("sigma_embed", {}).get("entry")
+    if entry not in SIGMA_EMBED_ENTRIES:
+        raise ValueError(f"`sigma_embed.entry` is {entry!r}; known: {SIGMA_EMBED_ENTRIES}")
+    if entry == "block-input" and cfg["stage2"].get("decoder_cpe", "skip") == "skip":
+        raise ValueError('`sigma_embed.entry` "block-input" is not supported with decoder_cpe "skip": '
+                         'the reference and the runtime add the embedding to the cpe input ("cpe-input")')
+    return entry
+
+
+def to_v2(cfg: dict, teacher: bool, student: str = "consistency") -> dict:
+    """A version-2 copy of a v1 or v2 configuration: a `student` network and,
+    with `teacher`, an EDM teacher; the entry the reference computes."""
+    out = copy.deepcopy(cfg)
+    sigma_embed_entry(cfg)
+    out["version"] = 2
+    out["sigma_embed"] = {**out["sigma_embed"], "entry": out["sigma_embed"].get("entry", "cpe-input")}
+    out["stage2_networks"] = {"student": {"preconditioning": student}}
+    if teacher:
+        out["stage2_networks"]["teacher"] = {"preconditioning": "edm"}
+    return out
 
 
 def _split_backbone(cfg: dict):
@@ -275,17 +336,38 @@ class SemRaDiff(nn.Module):
         self.classes = S
         self.sigma = SigmaConfig.from_json(cfg["sigma"])
         self.stage1 = Stage1(cfg["stage1"], S)
-        self.stage2 = Stage2(cfg["stage2"], int(cfg["sigma_embed"]["dim"]), int(cfg["sigma_embed"]["hidden"]), S)
+        self.networks = stage2_networks(cfg)
+        self.sigma_embed_entry = sigma_embed_entry(cfg)
+        E, T = int(cfg["sigma_embed"]["dim"]), int(cfg["sigma_embed"]["hidden"])
+        self.stage2 = Stage2(cfg["stage2"], E, T, S)
+        # The EDM teacher (`teacher.*`): a second Stage II of the same configuration.
+        self.teacher = Stage2(cfg["stage2"], E, T, S) if self.networks["teacher"] else None
 
-    def network(self, grid_coord: torch.Tensor, cond: np.ndarray):
-        """The Denoiser of sampler.rs: (x_in [L,S] np.f32, c_noise) -> F [L,S] np.f32."""
+    def network(self, grid_coord: torch.Tensor, cond: np.ndarray, which: str = "student"):
+        """The Denoiser of sampler.rs: (x_in [L,S] np.f32, c_noise) -> F [L,S]
+        np.f32, of the student (`stage2`) or the `teacher`."""
         g = torch.as_tensor(grid_coord).to(torch.int64)
         c = torch.from_numpy(np.ascontiguousarray(cond, dtype=np.float32))
+        stage = self.stage2 if which == "student" else self.teacher
+        if stage is None:
+            raise ValueError("this model has no EDM teacher")
 
         def net(x_in: np.ndarray, c_noise) -> np.ndarray:
             x = torch.from_numpy(np.ascontiguousarray(x_in, dtype=np.float32))
-            return self.stage2(g, x, c, c_noise)["F"].numpy().astype(np.float32)
+            return stage(g, x, c, c_noise)["F"].numpy().astype(np.float32)
         return net
+
+    def stage2_network_for(self, kind: str, edm_on_student: bool = False):
+        """(network, preconditioning) a sampler runs (model.rs
+        `stage2_network_for`): cd the student with its own, edm the teacher
+        with its own, or with `edm_on_student` the student with EDM's."""
+        if kind == "cd":
+            return "student", self.networks["student"]
+        if edm_on_student:
+            return "student", "edm"
+        if self.networks["teacher"] is None:
+            raise ValueError("edm:N runs the EDM teacher and this model has none; pass edm_on_student")
+        return "teacher", self.networks["teacher"]
 
 
 def build(cfg: dict, state_dict: dict | None = None) -> SemRaDiff:
@@ -310,13 +392,13 @@ def generated_state_dict(cfg: dict, seed: int) -> dict:
 def param_count(cfg: dict) -> dict:
     """Values per stage (buffers included: BatchNorm running statistics)."""
     sh = state_shapes(cfg)
-    out = {"stage1": 0, "stage2": 0, "buffers": 0}
+    out = {"stage1": 0, "stage2": 0, "teacher": 0, "buffers": 0}
     for k, s in sh.items():
         n = int(np.prod(s))
         out[k.split(".", 1)[0]] += n
         if k.endswith(".running_mean") or k.endswith(".running_var"):
             out["buffers"] += n
-    out["total"] = out["stage1"] + out["stage2"]
+    out["total"] = out["stage1"] + out["stage2"] + out["teacher"]
     out["parameters"] = out["total"] - out["buffers"]
     return out
 
@@ -375,7 +457,12 @@ def apply(net, sc: Scalings, x: np.ndarray):
     return (sc.c_skip * x + sc.c_out * fv).astype(np.float32), fv
 
 
-def consistency_sample(net, sigma: SigmaConfig, sigmas, noises) -> np.ndarray:
+def scalings_of(sigma: SigmaConfig, preconditioning: str):
+    """precond.rs `Preconditioning::scalings`."""
+    return {"consistency": sigma.consistency, "edm": sigma.edm}[preconditioning]
+
+
+def consistency_sample(net, sigma: SigmaConfig, sigmas, noises, preconditioning: str = "consistency") -> np.ndarray:
     """Consistency sampling at `sigmas` (first usually sigma_max) with one
     standard-normal array per sigma: x = s0 z0; y = f(x; s0); then
     x = y + sqrt(s^2 - smin^2) z_k, y = f(x; s)."""
@@ -388,11 +475,11 @@ def consistency_sample(net, sigma: SigmaConfig, sigmas, noises) -> np.ndarray:
         else:
             scale = f32(sqrt32(s * s - f32(sigma.sigma_min) * f32(sigma.sigma_min)))
             x = scale * z + out
-        out, _ = apply(net, sigma.consistency(s), x)
+        out, _ = apply(net, scalings_of(sigma, preconditioning)(s), x)
     return out
 
 
-def edm_heun_sample(net, sigma: SigmaConfig, steps: int, z: np.ndarray):
+def edm_heun_sample(net, sigma: SigmaConfig, steps: int, z: np.ndarray, preconditioning: str = "edm"):
     """EDM Heun on the n-step schedule from x = s_0 z; 2n - 1 evaluations (no
     correction on the last step to 0). Returns (x0, evaluations)."""
     sched = sigma.edm_schedule(steps)
@@ -401,12 +488,12 @@ def edm_heun_sample(net, sigma: SigmaConfig, steps: int, z: np.ndarray):
     for i in range(steps):
         s, s_next = sched[i], sched[i + 1]
         h = s_next - s
-        o, _ = apply(net, sigma.edm(s), x)
+        o, _ = apply(net, scalings_of(sigma, preconditioning)(s), x)
         evals += 1
         d = (x - o) / s
         y = x + h * d
         if s_next > f32(0.0):
-            o2, _ = apply(net, sigma.edm(s_next), y)
+            o2, _ = apply(net, scalings_of(sigma, preconditioning)(s_next), y)
             evals += 1
             d2 = (y - o2) / s_next
             y = x + (h * f32(0.5)) * (d + d2)
@@ -489,19 +576,21 @@ def run_stage1(model: SemRaDiff, grid_coord: np.ndarray, feat: np.ndarray) -> di
 
 
 def run_pipeline(model: SemRaDiff, grid_coord: np.ndarray, feat: np.ndarray, seed: int,
-                 sampler: str | None = None) -> dict:
-    """Stage I -> Stage II with the Rust noise for `seed` -> points."""
+                 sampler: str | None = None, edm_on_student: bool = False) -> dict:
+    """Stage I -> Stage II with the Rust noise for `seed` -> points (`edm:N`
+    on the teacher unless `edm_on_student`)."""
     s1 = run_stage1(model, grid_coord, feat)
     g2 = s1["grid_coord"]
-    net = model.network(g2, s1["condition"])
     sig = model.sigma
     kind, arg = parse_sampler(sampler or model.cfg.get("sampler", "cd"), sig)
+    which, precond = model.stage2_network_for(kind, edm_on_student)
+    net = model.network(g2, s1["condition"], which)
     S = model.classes
     z = noise_normal(seed, g2, S)
     if kind == "cd":
         noises = [z] + [noise_normal(derived_seed(seed, k), g2, S) for k in range(1, len(arg))]
-        x0 = consistency_sample(net, sig, arg, noises)
+        x0 = consistency_sample(net, sig, arg, noises, precond)
     else:
-        x0, _ = edm_heun_sample(net, sig, arg, z)
+        x0, _ = edm_heun_sample(net, sig, arg, z, precond)
     labels, rows, pts = output_points(x0, g2, model.cfg["preprocess"])
     return {"stage1": s1, "z": z, "x0": x0, "labels": labels, "rows": rows, "points": pts}
