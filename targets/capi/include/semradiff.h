@@ -390,7 +390,8 @@ semradiff_status semradiff_pipeline_push_frame(struct semradiff_pipeline *pipeli
 
 // Accumulates the ring and runs both stages with noise `seed` and
 // `sampler` (NUL-terminated: `"cd"`, `"cd:N"` (N <= 8), `"cd:S1,S2,..."`,
-// `"edm:N"` (N <= the limits' `max_edm_steps`); NULL = the model's
+// `"edm:N"` (N <= the limits' `max_edm_steps`; runs the model's EDM
+// teacher, ARGUMENT for a model without one); NULL = the model's
 // default). The points are then `semradiff_pipeline_points`; `*stats`
 // (may be NULL) gets the counts and times. Allocates nothing. Errors:
 // NULL, ARGUMENT (sampler), NO_FRAMES.
