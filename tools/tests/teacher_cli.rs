@@ -154,6 +154,26 @@ fn eval_runs_its_edm_row_on_the_teacher() {
     let out = ok(&o);
     assert!(!out.contains("EDM"), "{out}");
     assert!(String::from_utf8_lossy(&o.stderr).contains("no EDM row"));
+
+    // quant-check edm:N compares the teachers (f32 vs the int8 blob's).
+    ok(&semradiff(&["export", "--weights", &d("t.safetensors"), "--dtype", "int8", "--out", &d("t8.srb"), "--quiet"]));
+    let gates = ["--max-miou-drop", "100", "--min-label-agreement", "0"];
+    let q = |model: &str, blob: &str, json: &str| {
+        let base = ["quant-check", "--weights", model, "--blob", blob, "--data", &d("seq"), "--sampler", "edm:2"];
+        semradiff(&[&base[..], &gates[..], &["--json", json]].concat())
+    };
+    ok(&q(&d("t.safetensors"), &d("t8.srb"), &d("q.json")));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("q.json")).unwrap()).unwrap();
+    let names: Vec<&str> = v["layers"].as_array().unwrap().iter().map(|l| l["name"].as_str().unwrap()).collect();
+    assert!(names.contains(&"teacher.dec0") && !names.iter().any(|n| n.starts_with("stage2.")), "{names:?}");
+    let e = err(&q(&d("s.safetensors"), &d("t8.srb"), &d("q2.json")));
+    assert!(e.contains("--edm-on-student"), "{e}");
+    // With the flag both runs are the students: Stage II taps are `stage2.*`.
+    let base = ["quant-check", "--weights", &d("t.safetensors"), "--blob", &d("t8.srb"), "--data", &d("seq")];
+    let flag = ["--sampler", "edm:2", "--edm-on-student", "--json", &d("q3.json")];
+    ok(&semradiff(&[&base[..], &gates[..], &flag[..]].concat()));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("q3.json")).unwrap()).unwrap();
+    assert!(v["layers"].as_array().unwrap().iter().any(|l| l["name"] == "stage2.dec0"), "{v}");
 }
 
 #[test]

@@ -16,7 +16,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::Stage;
-use semradiff_runtime::semradiff::model::{InferOptions, ModelLimits, ModelTap, Network, SemanticPoint};
+use semradiff_runtime::semradiff::model::{InferOptions, ModelLimits, ModelTap, Network, SemanticPoint, Stage2Network};
 use semradiff_runtime::semradiff::pipeline::Pipeline;
 use semradiff_runtime::semradiff::sampler::SamplerKind;
 use semradiff_runtime::Arena;
@@ -43,9 +43,12 @@ pub struct QuantCheckArgs {
     /// Only the first N frames.
     #[arg(long)]
     pub frames: Option<usize>,
-    /// Sampler for both runs (default: the model's).
+    /// Sampler for both runs (default: the model's); edm:N runs the EDM teachers.
     #[arg(long)]
     pub sampler: Option<String>,
+    /// Run edm:N on the students with EDM preconditioning (models without a teacher).
+    #[arg(long)]
+    pub edm_on_student: bool,
     /// Noise seed (the same for both runs).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -78,7 +81,8 @@ struct Acc {
 /// One stage's activation agreement.
 #[derive(Clone, Debug, Serialize)]
 pub struct LayerReport {
-    /// `stage1.enc2`, `stage2.dec0`, ...
+    /// `stage1.enc2`, `stage2.dec0`, ... (`teacher.dec0`, ... when the
+    /// sampler runs the EDM teacher).
     pub name: String,
     /// 10 log10(sum ref^2 / sum (q - ref)^2); `None` when identical.
     pub sqnr_db: Option<f64>,
@@ -134,10 +138,13 @@ pub struct Report {
     pub violations: Vec<String>,
 }
 
-fn key(t: &ModelTap<'_>) -> String {
-    let net = match t.network {
-        Network::Stage1 => "stage1".to_string(),
-        Network::Stage2(_) => "stage2".to_string(),
+/// `stage1.enc0`, `stage2.dec1`, ...; Stage II taps of a sampler that runs
+/// the EDM teacher are named `teacher.*`.
+fn key(t: &ModelTap<'_>, stage2: Stage2Network) -> String {
+    let net = match (t.network, stage2) {
+        (Network::Stage1, _) => "stage1",
+        (Network::Stage2(_), Stage2Network::Student) => "stage2",
+        (Network::Stage2(_), Stage2Network::Teacher) => "teacher",
     };
     let st = match t.tap.stage {
         Stage::Embedding => "embedding".to_string(),
@@ -192,7 +199,8 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         None => cfg.sampler.clone(),
     };
     // edm:N compares the teachers; a teacher-less model refuses it.
-    super::stage2_network(&cfg, &sampler, false, &format!("--weights {}", a.weights.display()))?;
+    let stage2 =
+        super::stage2_network(&cfg, &sampler, a.edm_on_student, &format!("--weights {}", a.weights.display()))?;
     let edm_steps = if let SamplerKind::EdmHeun { steps } = sampler { steps } else { 1 };
     // Each file in its own precision: an int8 blob on the int8 kernels.
     let limits_a = ModelLimits {
@@ -220,7 +228,7 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     } else {
         &Serial
     };
-    let opts = InferOptions { seed: a.seed, sampler: Some(&sampler), clock: None, edm_on_student: false };
+    let opts = InferOptions { seed: a.seed, sampler: Some(&sampler), clock: None, edm_on_student: a.edm_on_student };
     let frames = a.frames.unwrap_or(seq.len()).min(seq.len());
     if frames == 0 {
         bail!("{}: no frames", a.data.display());
@@ -242,11 +250,11 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         };
         pa.model().infer_with_taps(&input.0, &input.1, &input.2, &opts, exec, &mut |t| {
             let idx = t.tap.grid_coord.iter().enumerate().map(|(r, &c)| (c, r)).collect();
-            cap.insert(key(t), (idx, t.tap.feat.to_vec(), t.tap.channels));
+            cap.insert(key(t, stage2), (idx, t.tap.feat.to_vec(), t.tap.channels));
         })?;
         pb.model().infer_with_taps(&input.0, &input.1, &input.2, &opts, exec, &mut |t| {
-            let Some((idx, want, c)) = cap.get(&key(t)) else { return };
-            let acc = accs.entry(key(t)).or_default();
+            let Some((idx, want, c)) = cap.get(&key(t, stage2)) else { return };
+            let acc = accs.entry(key(t, stage2)).or_default();
             let c = *c;
             if c != t.tap.channels {
                 return;
