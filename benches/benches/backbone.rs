@@ -1,6 +1,6 @@
 //! PTv3 backbone forward (`ours-m`, f32, int8 and f16) on radar-like voxel sets in
 //! the 150 x 150 x 100 RCC grid, N = 20 000 and 45 000, 1 and 2 threads; plus
-//! the f32 GEMM peak. Before each case it prints the arena bytes (with the
+//! the GEMM peak (`gemm/`: the problem `semradiff profile` measures). Before each case it prints the arena bytes (with the
 //! weight bytes), the points per level and a per-op breakdown with effective
 //! GFLOP/s (dense FLOPs as PyTorch's counter sees them; sparse convs counted
 //! from their real pairs; int8 cases count the same operations).
@@ -10,21 +10,20 @@
 //! quantized at load) and `backbone/ours-m_N_f16_{1,2}thread`
 //! (`Precision::F16`, the weights rounded to packed halves at load) and
 //! `backbone/ours-m_N_int8-attn_{1,2}thread` (`Precision::Int8Attention`:
-//! int8 plus the int8 attention core, opt-in), in the same run; `gemm/` times the f32 GEMM on f32 and on f16 panels.
+//! int8 plus the int8 attention core, opt-in), in the same run; `gemm/` times the GEMM peak problem (f32, f16 panels, int8).
 //!
 //! `cargo bench -p semradiff-benches --bench backbone` (filters: `backbone/`, `gemm/`, `int8`, `f16`).
 
 use criterion::{criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 use semradiff_benches::{radar_scene, Rng, RCC_GRID as GRID};
-use semradiff_runtime::kernels::{
-    gemm, gemm_scratch_len, pack_nk, packed_len, Epilogue, Executor, PackedMatrix, RowsF32,
-};
-use semradiff_runtime::kernels::{Serial, ThreadPool};
+use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::timing::ALL_OPS;
 use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
 use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Op, Precision, Ptv3Config, Stage};
 use semradiff_runtime::{Arena, Error};
-use std::collections::{BTreeMap, HashSet};
+use semradiff_tools::profile::flops::backbone_flops;
+use semradiff_tools::profile::peak::{PeakKind, PeakProblem, PEAK_K, PEAK_M, PEAK_N};
+use std::collections::BTreeMap;
 use std::sync::OnceLock;
 use std::time::Instant;
 
@@ -74,53 +73,6 @@ impl WeightSource for RandomWeights {
 fn now_ns() -> u64 {
     static START: OnceLock<Instant> = OnceLock::new();
     START.get_or_init(Instant::now).elapsed().as_nanos() as u64
-}
-
-/// Sparse neighbour pairs of a voxel set for a `k`-kernel (incl. the centre).
-fn pairs(coords: &[[u32; 3]], k: i64) -> u64 {
-    let set: HashSet<[i64; 3]> = coords.iter().map(|c| [c[0] as i64, c[1] as i64, c[2] as i64]).collect();
-    let h = k / 2;
-    let mut n = 0u64;
-    for c in &set {
-        for dx in -h..=h {
-            for dy in -h..=h {
-                for dz in -h..=h {
-                    n += set.contains(&[c[0] + dx, c[1] + dy, c[2] + dz]) as u64;
-                }
-            }
-        }
-    }
-    n
-}
-
-/// FLOPs per op class of one forward, from the points per level.
-fn flops(cfg: &Ptv3Config, level_coords: &[Vec<[u32; 3]>]) -> [f64; 8] {
-    let mut f = [0.0f64; 8];
-    let n: Vec<f64> = level_coords.iter().map(|c| c.len() as f64).collect();
-    let p3: Vec<f64> = level_coords.iter().map(|c| pairs(c, 3) as f64).collect();
-    f[Op::Embedding as usize] =
-        2.0 * pairs(&level_coords[0], 5) as f64 * (cfg.in_channels * cfg.enc_channels[0]) as f64;
-    let block = |f: &mut [f64; 8], s: usize, c: usize, p: usize, blocks: usize| {
-        let (c, nb) = (c as f64, blocks as f64);
-        let pe = (p as f64).min(n[s]);
-        f[Op::Conv as usize] += nb * 2.0 * p3[s] * c * c;
-        f[Op::CpeLinear as usize] += nb * 2.0 * n[s] * c * c;
-        f[Op::Attention as usize] += nb * (2.0 * n[s] * c * 4.0 * c + 4.0 * n[s] * pe * c);
-        f[Op::Mlp as usize] += nb * 2.0 * n[s] * 2.0 * c * cfg.hidden(c as usize) as f64;
-    };
-    for s in 0..cfg.stages() {
-        block(&mut f, s, cfg.enc_channels[s], cfg.enc_patch_size[s], cfg.enc_depths[s]);
-        if s > 0 {
-            f[Op::Pooling as usize] += 2.0 * n[s - 1] * (cfg.enc_channels[s - 1] * cfg.enc_channels[s]) as f64;
-        }
-    }
-    for s in 0..cfg.stages() - 1 {
-        let d = cfg.dec_channels[s];
-        block(&mut f, s, d, cfg.dec_patch_size[s], cfg.dec_depths[s]);
-        f[Op::Unpooling as usize] +=
-            2.0 * (n[s + 1] * (cfg.dec_in_channels(s) * d) as f64 + n[s] * (cfg.enc_channels[s] * d) as f64);
-    }
-    f
 }
 
 fn op_name(o: Op) -> &'static str {
@@ -186,7 +138,7 @@ fn bench_backbone(c: &mut Criterion) {
                 }
             })
             .expect("forward");
-        let fl = flops(&cfg, &levels);
+        let fl = backbone_flops(&cfg, &levels);
         println!("\nours-m N = {n}: points per level {:?}", levels.iter().map(|l| l.len()).collect::<Vec<_>>());
         for (name, (plan, p)) in precisions.map(|p| p.name()).iter().zip(plans.iter().zip(&parts)) {
             println!(
@@ -239,42 +191,19 @@ fn bench_backbone(c: &mut Criterion) {
     group.finish();
 }
 
+/// The GEMM peak problem of `semradiff profile` (tools' `profile::peak`:
+/// 4096 x 1024 x 256 on the dispatched kernels, 16 row blocks over the
+/// workers): f32, f16 weight panels and int8 (activation quantization
+/// included), 1 and 2 threads. The denominator of the fractions of peak.
 fn bench_gemm(c: &mut Criterion) {
-    let (m, n, k) = (4096usize, 1024usize, 256usize);
-    let a: Vec<f32> = (0..m * k).map(|i| ((i * 7) % 113) as f32 / 113.0 - 0.5).collect();
-    let w: Vec<f32> = (0..n * k).map(|i| ((i * 11) % 97) as f32 / 97.0 - 0.5).collect();
-    let mut packed = vec![0.0; packed_len(n, k)];
-    pack_nk(&w, n, k, k, &mut packed);
-    let pm = PackedMatrix { data: &packed, n, k };
-    // The same weights as packed halves (the f16 weight kernels).
-    let mut packed_h = vec![half::f16::ZERO; packed_len(n, k)];
-    pack_nk(&w, n, k, k, &mut packed_h);
-    let ph = PackedMatrix { data: &packed_h, n, k };
-    let mut cbuf = vec![0.0f32; m * n];
+    let problem = PeakProblem::new();
     let pool = ThreadPool::new(2).expect("thread pool");
-    let rows = 256;
     let mut group = c.benchmark_group("gemm");
-    group.throughput(Throughput::Elements((2 * m * n * k) as u64));
+    group.throughput(Throughput::Elements(problem.flops() as u64));
     for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-        let mut scratch = vec![0.0f32; gemm_scratch_len(k) * threads];
-        for half_weights in [false, true] {
-            let name = if half_weights { "f16w" } else { "f32" };
-            group.bench_function(format!("{m}x{n}x{k}/{name}/{threads}thread"), |b| {
-                b.iter(|| {
-                    let out = semradiff_runtime::kernels::SharedMut::new(&mut cbuf);
-                    let per_worker = semradiff_runtime::kernels::PerWorker::new(&mut scratch, threads);
-                    let s = per_worker.slots();
-                    exec.run(m / rows, &|t, worker| {
-                        // SAFETY: task t alone writes rows t*rows .. (t+1)*rows; own scratch slot.
-                        let (cpart, sp) = unsafe { (out.part(t * rows * n, rows * n), s.slot(worker)) };
-                        let a = &a[t * rows * k..];
-                        let _ = if half_weights {
-                            gemm(RowsF32 { m: rows, a, lda: k }, &ph, cpart, n, Epilogue::default(), sp)
-                        } else {
-                            gemm(RowsF32 { m: rows, a, lda: k }, &pm, cpart, n, Epilogue::default(), sp)
-                        };
-                    });
-                })
+        for (name, kind) in [("f32", PeakKind::F32), ("f16w", PeakKind::F16Weights), ("int8", PeakKind::Int8)] {
+            group.bench_function(format!("{PEAK_M}x{PEAK_N}x{PEAK_K}/{name}/{threads}thread"), |b| {
+                b.iter(|| problem.run(kind, exec).expect("gemm peak problem"))
             });
         }
     }

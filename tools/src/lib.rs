@@ -9,6 +9,7 @@ pub mod dataset;
 pub mod eval;
 pub mod io;
 pub mod model_io;
+pub mod profile;
 pub mod ptv3_io;
 pub mod render;
 pub mod sim;

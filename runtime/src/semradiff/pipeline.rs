@@ -11,12 +11,12 @@
 //! }
 //! ```
 
-use super::model::{InferOptions, InferStats, Model, ModelConfig, ModelLimits, ModelPlan, SemanticPoint};
+use super::model::{InferOptions, InferStats, Model, ModelConfig, ModelLimits, ModelPlan, ModelTap, SemanticPoint};
 use crate::arena::{Arena, Plan};
 use crate::error::Result;
 use crate::kernels::Executor;
 use crate::ptv3::weights::WeightSource;
-use crate::radar::pfa::{FrameStats, Pfa, PfaStats, StageInput};
+use crate::radar::pfa::{FrameStats, Pfa, PfaStats, PushTicks, StageInput};
 use crate::radar::Pose;
 
 /// Arena bytes of a [`Pipeline`] by phase (they add up to [`Pipeline::plan`]).
@@ -104,6 +104,18 @@ impl<'a> Pipeline<'a> {
         self.pfa.push_frame_on(cube, pose, exec)
     }
 
+    /// [`Pipeline::push_frame_on`] that reads `clock` around the filter and
+    /// the CFAR ([`Pfa::push_frame_timed`]; same results).
+    pub fn push_frame_timed(
+        &mut self,
+        cube: &[f32],
+        pose: &Pose,
+        exec: &dyn Executor,
+        clock: fn() -> u64,
+    ) -> Result<(FrameStats, PushTicks)> {
+        self.pfa.push_frame_timed(cube, pose, exec, clock)
+    }
+
     /// Forgets every frame (e.g. after a gap in the stream).
     pub fn reset(&mut self) {
         self.pfa.reset();
@@ -117,12 +129,24 @@ impl<'a> Pipeline<'a> {
     /// Accumulates the ring and runs both stages; the result is
     /// [`Pipeline::points`]. Needs at least one pushed frame.
     pub fn infer(&mut self, opts: &InferOptions<'_>, exec: &dyn Executor) -> Result<PipelineStats> {
+        self.infer_with_taps(opts, exec, &mut |_| {})
+    }
+
+    /// [`Pipeline::infer`] calling `tap` after every backbone stage of both
+    /// networks ([`Model::infer_with_taps`]; e.g. to count the voxels per
+    /// level for a FLOP count). The same results as `infer`.
+    pub fn infer_with_taps(
+        &mut self,
+        opts: &InferOptions<'_>,
+        exec: &dyn Executor,
+        tap: &mut dyn FnMut(&ModelTap<'_>),
+    ) -> Result<PipelineStats> {
         let tick = || opts.clock.map_or(0, |c| c());
         let t0 = tick();
         let input = self.pfa.accumulate_on(exec)?;
         let preprocess_ticks = tick().wrapping_sub(t0);
         let preprocess = input.stats.clone();
-        let model = self.model.infer(input.voxel_index, input.intensity, input.rpc, opts, exec)?;
+        let model = self.model.infer_with_taps(input.voxel_index, input.intensity, input.rpc, opts, exec, tap)?;
         Ok(PipelineStats { preprocess, preprocess_ticks, model })
     }
 

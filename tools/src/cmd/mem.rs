@@ -184,7 +184,7 @@ fn measure(cfg: &ModelConfig, limits: &ModelLimits, plan: &PipelinePlan, file: O
     let _ = plan;
     Ok(Measured {
         high_water: arena.high_water(),
-        peak_rss: peak_rss(),
+        peak_rss: crate::profile::peak_rss(),
         counts: [stats.model.m, stats.model.l, stats.model.n],
     })
 }
@@ -209,15 +209,9 @@ pub fn synthetic_cube(bins: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// VmHWM of this process (Linux), bytes.
-fn peak_rss() -> Option<usize> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: usize = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
-fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
+/// The plan by phase as `mem --json` prints it (also `profile --json`'s
+/// `arena`), bytes.
+pub fn plan_json(p: &PipelinePlan) -> serde_json::Value {
     let stage = |b: &PlanBreakdown| serde_json::json!({"total": b.total(), "weights": b.weights, "structure": b.structure, "features": b.features, "scratch": b.scratch});
     serde_json::json!({
         "preprocess": p.preprocess,
@@ -228,9 +222,14 @@ fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
         "output": p.model.output,
         "weights": p.model.weights(),
         "total": p.total(),
-        "measured_high_water": m.map(|m| m.high_water),
-        "measured_peak_rss": m.and_then(|m| m.peak_rss),
-        "kernels": semradiff_runtime::kernels::kernel_set().name(),
-        "kernels_line": super::kernels_line(),
     })
+}
+
+fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
+    let mut v = plan_json(p);
+    v["measured_high_water"] = serde_json::json!(m.map(|m| m.high_water));
+    v["measured_peak_rss"] = serde_json::json!(m.and_then(|m| m.peak_rss));
+    v["kernels"] = serde_json::json!(semradiff_runtime::kernels::kernel_set().name());
+    v["kernels_line"] = serde_json::json!(super::kernels_line());
+    v
 }

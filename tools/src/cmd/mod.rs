@@ -9,6 +9,7 @@ pub mod export;
 pub mod init_model;
 pub mod mem;
 pub mod preprocess;
+pub mod profile;
 pub mod quant_check;
 pub mod render;
 pub mod run;
@@ -126,6 +127,8 @@ pub enum Command {
     QuantCheck(quant_check::QuantCheckArgs),
     /// The paper's metric table (CFAR, Stage I, Sem-RaDiff one-step / int8 / EDM) on a sequence.
     Eval(eval::EvalArgs),
+    /// Per-stage latency (p50 / p95), FLOPs, fraction of this machine's GEMM peak, arena and RSS, per precision x threads.
+    Profile(profile::ProfileArgs),
     /// Quick start: simulate a held-out sequence, run the bundled model, print CFAR vs Sem-RaDiff, write renders.
     Demo(demo::DemoArgs),
 }
@@ -146,6 +149,7 @@ pub fn run(cli: &Cli) -> anyhow::Result<()> {
         Command::QuantCheck(args) => quant_check::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Demo(args) => demo::run(args),
+        Command::Profile(args) => profile::run(args),
     }
 }
 

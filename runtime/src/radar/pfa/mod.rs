@@ -97,6 +97,16 @@ pub struct FrameStats {
     pub detections_kept: usize,
 }
 
+/// Where [`Pfa::push_frame_timed`] spent its time, in ticks of its clock.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+#[cfg_attr(feature = "defmt", derive(defmt::Format))]
+pub struct PushTicks {
+    /// The top-q filter and the ring update (pose, kept bins, detections).
+    pub filter: u64,
+    /// The CFAR over the whole cube.
+    pub cfar: u64,
+}
+
 /// Counts of one accumulation.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
 #[cfg_attr(feature = "defmt", derive(defmt::Format))]
@@ -360,13 +370,31 @@ impl<'a> Pfa<'a> {
     /// [`Pfa::push_frame`] with the top-q pass and the CFAR split into tasks
     /// of `exec` (the same results for every executor).
     pub fn push_frame_on(&mut self, cube: &[f32], pose: &Pose, exec: &dyn Executor) -> Result<FrameStats> {
+        self.push_frame_timed(cube, pose, exec, || 0).map(|(stats, _)| stats)
+    }
+
+    /// [`Pfa::push_frame_on`] that also reads `clock` (any monotonic tick
+    /// counter, e.g. nanoseconds) around its two parts: the top-q filter with
+    /// the ring update, and the CFAR. Same results as `push_frame_on`.
+    pub fn push_frame_timed(
+        &mut self,
+        cube: &[f32],
+        pose: &Pose,
+        exec: &dyn Executor,
+        clock: fn() -> u64,
+    ) -> Result<(FrameStats, PushTicks)> {
         self.check_frame(cube, pose)?;
+        let t0 = clock();
         let kept = self.filter(cube, exec)?;
+        let t1 = clock();
         let cfar = self.cfar.detect(cube, self.detected, exec)?;
+        let t2 = clock();
         let detected = core::mem::take(&mut self.detected);
         self.commit(pose, kept, detected[..cfar.kept].iter().map(|b| b.flat));
         self.detected = detected;
-        Ok(FrameStats { points: kept, detections_found: cfar.detections, detections_kept: cfar.kept })
+        let t3 = clock();
+        let ticks = PushTicks { filter: t1.wrapping_sub(t0) + t3.wrapping_sub(t2), cfar: t2.wrapping_sub(t1) };
+        Ok((FrameStats { points: kept, detections_found: cfar.detections, detections_kept: cfar.kept }, ticks))
     }
 
     /// Like [`Pfa::push_frame`] but with detections computed elsewhere (e.g. by

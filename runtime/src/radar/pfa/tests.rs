@@ -454,7 +454,13 @@ proptest! {
             }).collect();
             let u = |v: u64| (v % 10_000) as f64 / 10_000.0;
             let pose = yaw(u(next()) * 10.0 - 5.0, [i as f64 * 0.9 + u(next()), u(next()) - 0.5, u(next()) * 0.3]);
-            let fs = if cfar {
+            let fs = if cfar && next() % 2 == 0 {
+                // The timed push: the same ring (checked against the
+                // reference below), and both parts read the clock.
+                let (fs, ticks) = pfa.push_frame_timed(&cube, &pose, &pool, counting_clock).unwrap();
+                prop_assert!(ticks.filter >= 2 && ticks.cfar >= 1, "{:?}", ticks);
+                fs
+            } else if cfar {
                 pfa.push_frame_on(&cube, &pose, &pool).unwrap()
             } else {
                 let dets: StdVec<u32> = (0..(next() % 300)).map(|_| (next() % n as u64) as u32).collect();
@@ -471,4 +477,11 @@ proptest! {
             }
         }
     }
+}
+
+/// A clock that advances by one on every read.
+fn counting_clock() -> u64 {
+    use core::sync::atomic::{AtomicU64, Ordering};
+    static TICKS: AtomicU64 = AtomicU64::new(0);
+    TICKS.fetch_add(1, Ordering::Relaxed)
 }
