@@ -109,6 +109,11 @@ fn int8_bits_do_not_depend_on_the_thread_count() {
         for (k, a) in &one.taps.0 {
             assert_eq!(bits(&a.feat), bits(&two.taps.0[k].feat), "{name}: {k}");
         }
+        if cfg == Ptv3Config::tiny() {
+            // 12 workers, a Jetson Orin's cores (tiny only: CI time).
+            let twelve = run(&cfg, &w, &coords, &feat, &ThreadPool::new(12).unwrap(), Precision::Int8);
+            assert_eq!(bits(&one.out), bits(&twelve.out), "{name}: output on 12 workers");
+        }
     }
 }
 

@@ -46,7 +46,7 @@ fn run_pipeline(exec: &dyn Executor, sampler: Option<&SamplerKind>, seed: u64) -
     assert_eq!(arena.high_water(), plan.bytes());
     let (cubes, poses) = sequence();
     for (c, p) in cubes.iter().zip(poses) {
-        pipe.push_frame(c, p).unwrap();
+        pipe.push_frame_on(c, p, exec).unwrap();
     }
     let stats = pipe.infer(&InferOptions { seed, sampler, clock: None }, exec).unwrap();
     assert_eq!(stats.preprocess.frames, 5);
@@ -58,16 +58,20 @@ fn run_pipeline(exec: &dyn Executor, sampler: Option<&SamplerKind>, seed: u64) -
 }
 
 #[test]
-fn one_and_two_threads_give_the_same_bits() {
-    let pool = ThreadPool::new(2).unwrap();
+fn one_two_and_twelve_threads_give_the_same_bits() {
     let a = run_pipeline(&Serial, None, 3);
-    let b = run_pipeline(&pool, None, 3);
     assert!(a.m > 100 && a.l > 0, "M = {}, L = {}", a.m, a.l);
-    assert_eq!(a.points, b.points);
-    assert_eq!(
-        a.x0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-        b.x0.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-    );
+    // 12 workers: a Jetson Orin's cores (pre-processing and both stages).
+    for n in [2, 12] {
+        let pool = ThreadPool::new(n).unwrap();
+        let b = run_pipeline(&pool, None, 3);
+        assert_eq!(a.points, b.points, "{n} workers");
+        assert_eq!(
+            a.x0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            b.x0.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            "{n} workers"
+        );
+    }
     // The seed matters, and the same seed repeats exactly.
     let c = run_pipeline(&Serial, None, 4);
     assert_ne!(a.x0, c.x0);
