@@ -89,7 +89,7 @@ pub fn run(a: &MemArgs) -> Result<()> {
         None
     };
     if a.json {
-        println!("{}", serde_json::to_string_pretty(&to_json(&plan, cfg.networks.teacher.is_some(), measured))?);
+        println!("{}", serde_json::to_string_pretty(&to_json(&plan, measured))?);
         return Ok(());
     }
     let g = cfg.preprocess.grid.dims;
@@ -188,7 +188,7 @@ fn measure(cfg: &ModelConfig, limits: &ModelLimits, plan: &PipelinePlan, file: O
     let _ = plan;
     Ok(Measured {
         high_water: arena.high_water(),
-        peak_rss: peak_rss(),
+        peak_rss: crate::profile::peak_rss(),
         counts: [stats.model.m, stats.model.l, stats.model.n],
     })
 }
@@ -213,29 +213,29 @@ pub fn synthetic_cube(bins: usize, seed: u64) -> Vec<f32> {
         .collect()
 }
 
-/// VmHWM of this process (Linux), bytes.
-fn peak_rss() -> Option<usize> {
-    let s = std::fs::read_to_string("/proc/self/status").ok()?;
-    let line = s.lines().find(|l| l.starts_with("VmHWM:"))?;
-    let kb: usize = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kb * 1024)
-}
-
-fn to_json(p: &PipelinePlan, teacher: bool, m: Option<Measured>) -> serde_json::Value {
+/// The plan by phase as `mem --json` prints it (also `profile --json`'s
+/// `arena`), bytes.
+pub fn plan_json(p: &PipelinePlan) -> serde_json::Value {
     let stage = |b: &PlanBreakdown| serde_json::json!({"total": b.total(), "weights": b.weights, "structure": b.structure, "features": b.features, "scratch": b.scratch});
     serde_json::json!({
         "preprocess": p.preprocess,
         "stage1": stage(&p.model.stage1),
         "stage2": stage(&p.model.stage2),
-        "teacher": if teacher { stage(&p.model.teacher) } else { serde_json::Value::Null },
+        // The EDM teacher's weights (null without a teacher).
+        "teacher": if p.model.teacher.total() > 0 { stage(&p.model.teacher) } else { serde_json::Value::Null },
         "stage_buffers": p.model.stage_buffers,
         "sampler": p.model.sampler,
         "output": p.model.output,
         "weights": p.model.weights(),
         "total": p.total(),
-        "measured_high_water": m.map(|m| m.high_water),
-        "measured_peak_rss": m.and_then(|m| m.peak_rss),
-        "kernels": semradiff_runtime::kernels::kernel_set().name(),
-        "kernels_line": super::kernels_line(),
     })
+}
+
+fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
+    let mut v = plan_json(p);
+    v["measured_high_water"] = serde_json::json!(m.map(|m| m.high_water));
+    v["measured_peak_rss"] = serde_json::json!(m.and_then(|m| m.peak_rss));
+    v["kernels"] = serde_json::json!(semradiff_runtime::kernels::kernel_set().name());
+    v["kernels_line"] = serde_json::json!(super::kernels_line());
+    v
 }
