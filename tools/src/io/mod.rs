@@ -9,18 +9,22 @@
 //! | [`ply`] | PLY point clouds (ASCII and binary little endian), column based |
 //! | [`sensor_json`] | JSON mirror of the runtime's `PreprocessConfig` |
 //! | [`out_dir`] | output directories written atomically (staging + rename) |
+//! | [`ros`] | ROS 2 messages in CDR (the node's topics and the bags' records) |
+//! | [`bag`] | ROS 2 bags (MCAP): radar cubes and poses in, clouds and poses out |
 //!
 //! Every error type names the file it is about. Every input file is read
 //! through [`read_bounded`]: only regular files (a FIFO or device is refused
 //! without blocking), and at most a limit the format or configuration
 //! implies (`docs/limits.md`).
 
+pub mod bag;
 pub mod cube;
 pub mod npy;
 pub mod out_dir;
 pub mod ply;
 pub mod raw;
 pub mod read_bounded;
+pub mod ros;
 pub mod sensor_json;
 pub mod tum;
 

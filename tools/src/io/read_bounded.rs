@@ -36,6 +36,9 @@ pub const TUM_SLACK_BYTES: u64 = 64 << 10;
 pub const MAX_FRAME_BYTES: u64 = 2 << 30;
 /// Largest PLY file read: 2 GiB.
 pub const MAX_PLY_BYTES: u64 = 2 << 30;
+/// A ROS 2 bag (MCAP) read by `run --data BAG.mcap`: read whole, so at most
+/// this many bytes (16 GiB).
+pub const MAX_BAG_BYTES: u64 = 16 << 30;
 
 /// Why a bounded read failed.
 #[derive(Debug, thiserror::Error)]
