@@ -7,6 +7,7 @@
 pub mod cmd;
 pub mod dataset;
 pub mod eval;
+pub mod infer;
 pub mod io;
 pub mod model_io;
 pub mod ptv3_io;

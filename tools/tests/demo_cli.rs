@@ -41,6 +41,10 @@ fn the_demo_writes_tables_points_and_renders() {
     for i in 0..6 {
         assert!(out.join(format!("points/{i:06}.ply")).is_file());
     }
+    // The flight as a ROS 2 bag, one message per frame and topic.
+    let bag = semradiff_tools::io::bag::validate(&std::fs::read(out.join("points/run.mcap")).unwrap()).unwrap();
+    assert_eq!(bag.messages.get("/semradiff/points"), Some(&6), "{bag:?}");
+    assert!(stdout.contains("points/run.mcap"), "{stdout}");
     let pngs = std::fs::read_dir(out.join("render")).unwrap().count();
     assert_eq!(pngs, 2, "frames 4 and 5 (K = 5 needs 4 warm-up frames)");
     // A failed run (a reference that is no model) leaves the previous

@@ -3,8 +3,8 @@
 //! int8 model (`models/tiny-int8.srb`) and, when present, its f32 original
 //! (`models/tiny.safetensors`), prints the paper's metric table (CFAR vs
 //! Sem-RaDiff), and writes the sequence, per-frame PLY / PCD point clouds,
-//! PNG renders (LiDAR GT / CFAR / Sem-RaDiff side by side) and the tables
-//! to `--out`.
+//! PNG renders (LiDAR GT / CFAR / Sem-RaDiff side by side), a ROS 2 bag
+//! of the whole run (`points/run.mcap`) and the tables to `--out`.
 
 use super::eval::{evaluate_rows, EvalArgs};
 use super::run::RunArgs;
@@ -158,6 +158,8 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     super::run::run(&RunArgs {
         model: model.clone(),
         data: seq_dir.clone(),
+        bag: Default::default(),
+        mcap: true,
         sampler: None,
         seed: 0,
         out: dir.join("points"),
@@ -219,6 +221,11 @@ pub fn run(a: &DemoArgs) -> Result<()> {
     println!(
         "wrote {}: metrics.md, metrics.json, demo.json, sequence/, points/ (PLY, PCD), render/ (PNG)",
         a.out.display()
+    );
+    println!(
+        "the whole flight as a ROS 2 bag (cubes, /tf, CFAR, LiDAR GT, predictions): {} \
+         (open it in Foxglove or Rerun; targets/ros2/README.md)",
+        a.out.join("points").join(super::run::RUN_BAG).display()
     );
     Ok(())
 }

@@ -2,7 +2,7 @@
 //! `PointCloud2` (x, y, z float32, label uint32, rgb), poses <-> transforms.
 
 use super::cdr::CdrError;
-use super::msg::{datatype, Header, PointCloud2, PointField, Transform};
+use super::msg::{datatype, Header, PointCloud2, PointField, RadarCube, Transform};
 use crate::dataset::CLASS_COLOURS;
 use semradiff_runtime::radar::Pose;
 
@@ -149,6 +149,18 @@ pub fn pose_of(t: &Transform) -> Result<Pose, semradiff_runtime::Error> {
     Pose::from_translation_quaternion(t.translation, t.rotation)
 }
 
+/// What makes a cube unusable for a sensor of `shape` = `[R, E, A]` bins:
+/// another shape, or a power that is not finite and non-negative (the first
+/// such value and its flat index). `None` for a good cube.
+pub fn cube_problem(c: &RadarCube, shape: [usize; 3]) -> Option<String> {
+    let got = c.shape.map(|n| n as usize);
+    if got != shape {
+        return Some(format!("cube shape {got:?}, expected the sensor's {shape:?}"));
+    }
+    let i = c.power.iter().position(|v| !(v.is_finite() && *v >= 0.0))?;
+    Some(format!("power holds {} at flat index {i}, not a finite non-negative power", c.power[i]))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -207,5 +219,19 @@ mod tests {
         assert_eq!(pose_of(&transform_of_row(&row)).unwrap(), want);
         let bad = Transform { translation: [0.0; 3], rotation: [0.0, 0.0, 0.0, 0.5] };
         assert!(pose_of(&bad).is_err());
+    }
+
+    #[test]
+    fn bad_cubes_are_named() {
+        let mut c = RadarCube { shape: [1, 1, 2], power: vec![0.0, 1.0], ..RadarCube::default() };
+        assert_eq!(cube_problem(&c, [1, 1, 2]), None);
+        assert_eq!(cube_problem(&c, [1, 2, 1]).unwrap(), "cube shape [1, 1, 2], expected the sensor's [1, 2, 1]");
+        c.power[1] = f32::NAN;
+        assert_eq!(
+            cube_problem(&c, [1, 1, 2]).unwrap(),
+            "power holds NaN at flat index 1, not a finite non-negative power"
+        );
+        c.power[1] = -1.0;
+        assert!(cube_problem(&c, [1, 1, 2]).unwrap().contains("-1 at flat index 1"));
     }
 }
