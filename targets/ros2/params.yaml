@@ -1,0 +1,40 @@
+# semradiff-ros2 node parameters (`semradiff-ros2 node --params params.yaml`).
+# Every key but `model` is optional; the values below are the defaults.
+# Unknown keys are errors. The node prints the parameters it runs with.
+
+# Model file: f32 safetensors or exported blob (relative to this file).
+model: ../../models/tiny-int8.srb
+# Expected sensor: a preset (tiny, paper) or a sensor JSON file; the node
+# refuses a model configured for another sensor. Empty: the model's own.
+sensor: ""
+# Sampler: cd (one step), cd:N, cd:S1,S2,..., edm:N. Empty: the model's.
+sampler: ""
+seed: 0
+# Inference worker threads (the output is identical for any count).
+threads: 1
+# With an int8 blob: run the attention core in int8 too.
+int8_attention: false
+# ROS_DOMAIN_ID.
+domain_id: 0
+topics:
+  cube: /semradiff/cube            # semradiff_msgs/msg/RadarCube
+  tf: /tf                          # tf2_msgs/msg/TFMessage (world -> radar)
+  pose: null                       # or a geometry_msgs/msg/PoseStamped topic
+  points: /semradiff/points        # sensor_msgs/msg/PointCloud2 out
+  diagnostics: /diagnostics        # diagnostic_msgs/msg/DiagnosticArray out
+frames:
+  world: world
+  radar: radar
+# ROS 2 sensor-data QoS by default: best effort, keep last 1, volatile.
+qos:
+  input: {reliability: best_effort, depth: 1}
+  output: {reliability: best_effort, depth: 1}
+# Cubes waiting for inference; when full the oldest is dropped and counted.
+queue_depth: 1
+# A cube takes the pose nearest to its stamp within this many milliseconds,
+# waiting up to pose_wait_ms for it; else it is dropped and counted.
+pose_tolerance_ms: 20.0
+pose_wait_ms: 100
+pose_history: 400
+# Diagnostics after every frame, and at this period when idle.
+diagnostics_period_ms: 1000

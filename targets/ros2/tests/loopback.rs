@@ -1,0 +1,244 @@
+//! The node end to end over DDS, loopback only: a 6-frame `tiny` sequence
+//! replayed into `semradiff-ros2 node`, with a malformed cube in the
+//! middle; the clouds are `semradiff run`'s points bit for bit, nothing is
+//! dropped at the replay rate, the malformed cube is counted and the
+//! stream goes on, and SIGTERM stops the node cleanly.
+//!
+//! DDS discovery multicasts, so the test re-runs itself inside a network
+//! namespace of its own (`unshare --net`, only `lo` up): no packet can
+//! leave the machine. That needs root and util-linux's `unshare` (CI runs
+//! as root); without them the test fails, it never skips.
+
+use semradiff_ros2::dds::{Dds, Qos, ReliabilityKind};
+use semradiff_ros2::node::STATUS_NAME;
+use semradiff_ros2::replay::{open_sequence, Replayer};
+use semradiff_tools::cmd::run::{RunArgs, RUN_BAG};
+use semradiff_tools::cmd::simulate::SimulateArgs;
+use semradiff_tools::io::bag;
+use semradiff_tools::io::ros::msg::{DiagnosticArray, PointCloud2, RosMessage, Time};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// Set in the re-run inside the namespace.
+const IN_NETNS: &str = "SEMRADIFF_ROS2_TEST_NETNS";
+/// Longest the whole test may take inside the namespace, seconds.
+const BUDGET_S: u64 = 240;
+
+/// Outside the namespace: re-runs test `name` in a new one and asserts it
+/// passed (returns false: the caller returns). Inside: returns true.
+fn in_own_netns(name: &str) -> bool {
+    if std::env::var_os(IN_NETNS).is_some() {
+        return true;
+    }
+    let exe = std::env::current_exe().unwrap();
+    let script =
+        "ip link set lo up && ip link set lo multicast on && ip route add 224.0.0.0/4 dev lo && exec \"$0\" \"$@\"";
+    let out = Command::new("timeout")
+        .args(["--signal=KILL", &BUDGET_S.to_string(), "unshare", "--net", "sh", "-c", script])
+        .arg(&exe)
+        .args([name, "--exact", "--nocapture", "--test-threads=1"])
+        .env(IN_NETNS, "1")
+        .output()
+        .unwrap_or_else(|e| panic!("cannot start `timeout unshare` ({e}): this test needs coreutils and util-linux"));
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(
+        out.status.success(),
+        "the test inside its network namespace failed ({}). `unshare --net` needs root (CI runs as root); \
+         this test refuses to run DDS outside a namespace of its own.\nstdout:\n{stdout}\nstderr:\n{stderr}",
+        out.status
+    );
+    assert!(stdout.contains("test result: ok. 1 passed"), "{stdout}\n{stderr}");
+    false
+}
+
+/// The repository's bundled int8 model.
+fn bundled_model() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/tiny-int8.srb")
+}
+
+fn simulate(out: &Path, frames: usize) {
+    semradiff_tools::cmd::simulate::run(&SimulateArgs {
+        preset: "tiny".into(),
+        frames,
+        seed: 11,
+        out: out.to_path_buf(),
+        dtype: semradiff_tools::dataset::CubeDtype::F32,
+        pose_noise: false,
+        threads: Some(1),
+        force: false,
+        snr_ref_db: None,
+        no_noise: false,
+        no_multipath: false,
+        array: None,
+        shown_as: None,
+    })
+    .unwrap();
+}
+
+/// `semradiff run --mcap`'s predicted clouds, in frame order.
+fn run_clouds(model: &Path, seq: &Path, out: &Path) -> Vec<PointCloud2> {
+    semradiff_tools::cmd::run::run(&RunArgs {
+        model: model.to_path_buf(),
+        data: seq.to_path_buf(),
+        bag: Default::default(),
+        mcap: true,
+        sampler: None,
+        seed: 0,
+        out: out.to_path_buf(),
+        threads: 1,
+        frames: None,
+        force: false,
+        quiet: true,
+        int8_attention: false,
+        shown_as: None,
+    })
+    .unwrap();
+    let bytes = std::fs::read(out.join(RUN_BAG)).unwrap();
+    mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == bag::POINTS_TOPIC)
+        .map(|m| PointCloud2::decode(&m.data).unwrap())
+        .collect()
+}
+
+/// Kills the node if the test fails before stopping it.
+struct NodeProcess(Child);
+
+impl Drop for NodeProcess {
+    fn drop(&mut self) {
+        if self.0.try_wait().ok().flatten().is_none() {
+            let _ = self.0.kill();
+            let _ = self.0.wait();
+        }
+    }
+}
+
+fn value<'a>(d: &'a DiagnosticArray, key: &str) -> Option<&'a str> {
+    let s = d.status.iter().find(|s| s.name == STATUS_NAME)?;
+    s.values.iter().find(|kv| kv.key == key).map(|kv| kv.value.as_str())
+}
+
+#[test]
+fn replay_into_the_node_gives_runs_points() {
+    if !in_own_netns("replay_into_the_node_gives_runs_points") {
+        return;
+    }
+    let deadline = Instant::now() + Duration::from_secs(BUDGET_S - 20);
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    simulate(&seq, 6);
+    let model = bundled_model();
+    let want = run_clouds(&model, &seq, &dir.path().join("run"));
+    assert_eq!(want.len(), 6);
+
+    // Reliable, deep queues: at this rate nothing may be dropped.
+    let params = dir.path().join("params.yaml");
+    std::fs::write(
+        &params,
+        format!(
+            "model: {}\nsensor: tiny\nthreads: 1\nqueue_depth: 8\ndiagnostics_period_ms: 200\n\
+             qos:\n  input: {{reliability: reliable, depth: 8}}\n  output: {{reliability: reliable, depth: 8}}\n",
+            model.display()
+        ),
+    )
+    .unwrap();
+    let log = dir.path().join("node.log");
+    let node = Command::new(env!("CARGO_BIN_EXE_semradiff-ros2"))
+        .args(["node", "--params", params.to_str().unwrap()])
+        .stdout(std::fs::File::create(&log).unwrap())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut node = NodeProcess(node);
+
+    let qos = Qos { reliability: ReliabilityKind::Reliable, depth: 8 };
+    let dds = Dds::new(0).unwrap();
+    let mut clouds = dds.reader::<PointCloud2>(bag::POINTS_TOPIC, qos).unwrap();
+    let mut diags = dds.reader::<DiagnosticArray>(bag::DIAGNOSTICS_TOPIC, qos).unwrap();
+    let replayer = Replayer::new(&dds, bag::CUBE_TOPIC, bag::TF_TOPIC, qos).unwrap();
+    let stop = std::sync::atomic::AtomicBool::new(false);
+    assert!(replayer.wait_for_node(Duration::from_secs(60), &stop), "the node never subscribed to the cubes");
+    // The node's first diagnostics: its writers and our readers matched.
+    let mut last_diag = None;
+    while last_diag.is_none() {
+        assert!(Instant::now() < deadline, "no diagnostics from the node");
+        last_diag = diags.take().unwrap().map(|b| DiagnosticArray::decode(&b).unwrap());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+
+    let (sequence, rows) = open_sequence(&seq).unwrap();
+    let mut got: Vec<PointCloud2> = Vec::new();
+    let mut collect = |got: &mut Vec<PointCloud2>, last: &mut Option<DiagnosticArray>| {
+        while let Some(b) = clouds.take().unwrap() {
+            got.push(PointCloud2::decode(&b).unwrap());
+        }
+        while let Some(b) = diags.take().unwrap() {
+            *last = Some(DiagnosticArray::decode(&b).unwrap());
+        }
+    };
+    let rate_hz = 5.0;
+    let start = Instant::now();
+    for i in 0..6 {
+        let frame = replayer.frame(&sequence, &rows, i).unwrap();
+        while Instant::now() < start + Duration::from_secs_f64(i as f64 / rate_hz) {
+            collect(&mut got, &mut last_diag);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        replayer.publish(&frame).unwrap();
+        if i == 2 {
+            // Between frames 2 and 3: a cube with a NaN (and its pose).
+            let mut bad = frame;
+            bad.cube.header.stamp = Time::from_nanos(bad.cube.header.stamp.nanos() + 100_000_000);
+            bad.tf.transforms[0].header.stamp = bad.cube.header.stamp;
+            bad.cube.power[5] = f32::NAN;
+            replayer.publish(&bad).unwrap();
+        }
+    }
+    let done = |d: &Option<DiagnosticArray>| d.as_ref().and_then(|d| value(d, "frames")) == Some("6");
+    while got.len() < 6 || !done(&last_diag) {
+        assert!(Instant::now() < deadline, "{} clouds after the replay; node stderr so far unknown", got.len());
+        collect(&mut got, &mut last_diag);
+        std::thread::sleep(Duration::from_millis(5));
+    }
+
+    // Bit for bit `semradiff run`'s clouds, stamps and frames included.
+    assert_eq!(got.len(), 6);
+    for (i, (g, w)) in got.iter().zip(&want).enumerate() {
+        assert_eq!(g.header, w.header, "frame {i}");
+        assert_eq!(g.fields, w.fields, "frame {i}");
+        assert_eq!((g.width, g.point_step), (w.width, w.point_step), "frame {i}");
+        assert!(g.data == w.data, "frame {i}: points differ from semradiff run's");
+    }
+    let d = last_diag.unwrap();
+    assert_eq!(value(&d, "queue_drops"), Some("0"), "{d:?}");
+    assert_eq!(value(&d, "no_pose_drops"), Some("0"), "{d:?}");
+    assert_eq!(value(&d, "malformed_cubes"), Some("1"), "{d:?}");
+    assert_eq!(value(&d, "precision"), Some("int8"), "{d:?}");
+    assert!(value(&d, "stage1_ms").is_some() && value(&d, "latency_ms").is_some(), "{d:?}");
+
+    // SIGTERM: a clean stop with the counters in the log.
+    let pid = node.0.id().to_string();
+    assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
+    let until = Instant::now() + Duration::from_secs(20);
+    let status = loop {
+        if let Some(s) = node.0.try_wait().unwrap() {
+            break s;
+        }
+        assert!(Instant::now() < until, "the node did not stop within 20 s of SIGTERM");
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let mut stderr = String::new();
+    std::io::Read::read_to_string(node.0.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    let stdout = std::fs::read_to_string(&log).unwrap();
+    assert!(status.success(), "{status}\n{stdout}\n{stderr}");
+    assert!(stdout.contains("queue_depth: 8"), "the parameters are printed at start:\n{stdout}");
+    assert!(
+        stdout.contains(
+            "stopped: 6 frames published, 0 queue drops, 0 without a pose, 1 malformed cubes, 0 malformed poses"
+        ),
+        "{stdout}\n{stderr}"
+    );
+    assert!(stderr.contains("malformed cube (stamp 0.500000000): power holds NaN at flat index 5"), "{stderr}");
+}
