@@ -31,6 +31,67 @@ def metadata(path: str) -> dict:
         return json.loads(f.read(n)).get("__metadata__", {})
 
 
+class Cdr:
+    """CDR little endian (XCDR1), as tools/src/io/ros/cdr.rs writes it."""
+
+    def __init__(self):
+        self.body = bytearray()
+
+    def put(self, fmt: str, *v):
+        size = struct.calcsize("<" + fmt.lstrip("0123456789")[0])
+        self.body += bytes((-len(self.body)) % size)
+        self.body += struct.pack("<" + fmt, *v)
+
+    def string(self, s: str):
+        self.put("I", len(s) + 1)
+        self.body += s.encode() + b"\0"
+
+    def header(self, sec: int, nanosec: int, frame: str):
+        self.put("i", sec)
+        self.put("I", nanosec)
+        self.string(frame)
+
+    def message(self) -> bytes:
+        return b"\x00\x01\x00\x00" + bytes(self.body)
+
+
+def ros_seeds():
+    """Selector 10: the next byte picks the message type (0 RadarCube,
+    1 PointCloud2, 2 TFMessage)."""
+    cube = Cdr()
+    cube.header(0, 200000000, "radar")
+    cube.string("tiny")
+    for n in (1, 2, 2):
+        cube.put("I", n)
+    cube.put("I", 4)
+    cube.put("4f", 0.0, 1.5, 2.0, 1e-3)
+    write("ros_cube", 10, b"\x00" + cube.message())
+    cloud = Cdr()
+    cloud.header(1, 5, "radar")
+    cloud.put("I", 1)
+    cloud.put("I", 1)
+    fields = [("x", 0, 7), ("y", 4, 7), ("z", 8, 7), ("label", 12, 6), ("rgb", 16, 7)]
+    cloud.put("I", len(fields))
+    for name, offset, datatype in fields:
+        cloud.string(name)
+        cloud.put("I", offset)
+        cloud.put("B", datatype)
+        cloud.put("I", 1)
+    cloud.put("B", 0)
+    cloud.put("I", 20)
+    cloud.put("I", 20)
+    cloud.put("I", 20)
+    cloud.body += struct.pack("<3fI", 1.0, 2.0, 3.0, 4) + struct.pack("<I", 0xFF0000)
+    cloud.put("B", 1)
+    write("ros_cloud", 10, b"\x01" + cloud.message())
+    tf = Cdr()
+    tf.put("I", 1)
+    tf.header(0, 0, "world")
+    tf.string("radar")
+    tf.put("7d", 1.0, 2.0, 3.0, 0.0, 0.0, 0.6, 0.8)
+    write("ros_tf", 10, b"\x02" + tf.message())
+
+
 def main():
     OUT.mkdir(parents=True, exist_ok=True)
     b = io.BytesIO()
@@ -50,6 +111,7 @@ def main():
               metadata={"semradiff.model": model_cfg})
     write("model_file", 8, st)
     write("blob", 9, Path("quant/fuzz/seeds/small.srb").read_bytes())
+    ros_seeds()
 
 
 if __name__ == "__main__":

@@ -4,20 +4,24 @@
 //!
 //! Parsers: `.npy` (header and f32 / u8 data), TUM trajectories, PLY, the
 //! raw-cube JSON sidecar, sensor JSON, model JSON configurations (Sem-RaDiff
-//! and PTv3), dataset frame files and model files (safetensors or blob,
-//! `ModelFile::from_bytes`: container, configuration, tensor names).
+//! and PTv3), dataset frame files, model files (safetensors or blob,
+//! `ModelFile::from_bytes`: container, configuration, tensor names), the
+//! CDR messages of the ROS 2 node and bags (the second byte picks the
+//! type) and MCAP bags (`io::bag::validate`).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use semradiff_tools::dataset::decode_frame;
-use semradiff_tools::io::{npy, ply, raw, sensor_json, tum};
+use semradiff_tools::io::ros::convert::cloud_points;
+use semradiff_tools::io::ros::msg::{DiagnosticArray, PointCloud2, PoseStamped, RadarCube, RosMessage, TfMessage};
+use semradiff_tools::io::{bag, npy, ply, raw, sensor_json, tum};
 use semradiff_tools::model_io::{config, file::ModelFile};
 use semradiff_tools::ptv3_io::config_json;
 
 fuzz_target!(|data: &[u8]| {
     let Some((&which, file)) = data.split_first() else { return };
     let text = std::str::from_utf8(file).ok();
-    match which % 10 {
+    match which % 12 {
         0 => {
             if let Ok(a) = npy::decode::<f32>(file) {
                 assert_eq!(a.data.len(), a.shape.iter().product::<usize>());
@@ -63,6 +67,35 @@ fuzz_target!(|data: &[u8]| {
         }
         7 => {
             let _ = decode_frame(file);
+        }
+        10 => {
+            let Some((&kind, msg)) = file.split_first() else { return };
+            match kind % 5 {
+                0 => {
+                    // What decodes re-encodes to bytes that decode the same
+                    // (compared as bytes: a NaN power is not equal to itself).
+                    if let Ok(c) = RadarCube::decode(msg) {
+                        assert_eq!(RadarCube::decode(&c.encode()).map(|d| d.encode()), Ok(c.encode()));
+                    }
+                }
+                1 => {
+                    if let Ok(c) = PointCloud2::decode(msg) {
+                        let _ = cloud_points(&c);
+                    }
+                }
+                2 => {
+                    let _ = TfMessage::decode(msg);
+                }
+                3 => {
+                    let _ = PoseStamped::decode(msg);
+                }
+                _ => {
+                    let _ = DiagnosticArray::decode(msg);
+                }
+            }
+        }
+        11 => {
+            let _ = bag::validate(file);
         }
         _ => {
             if let Ok(m) = ModelFile::from_bytes(file.to_vec()) {

@@ -629,6 +629,18 @@ mod tests {
     }
 
     #[test]
+    fn the_fuzz_seeds_are_valid_messages() {
+        // tools/fuzz/seeds/ros_*: selector byte 10, message-type byte, message.
+        let cube = RadarCube::decode(&include_bytes!("../../../fuzz/seeds/ros_cube")[2..]).unwrap();
+        assert_eq!((cube.shape, cube.power.len(), cube.sensor.as_str()), ([1, 2, 2], 4, "tiny"));
+        let c = PointCloud2::decode(&include_bytes!("../../../fuzz/seeds/ros_cloud")[2..]).unwrap();
+        let points = crate::io::ros::convert::cloud_points(&c).unwrap();
+        assert_eq!((points.xyz, points.labels), (vec![[1.0, 2.0, 3.0]], Some(vec![4])));
+        let tf = TfMessage::decode(&include_bytes!("../../../fuzz/seeds/ros_tf")[2..]).unwrap();
+        assert_eq!(tf.transforms[0].child_frame_id, "radar");
+    }
+
+    #[test]
     fn times_convert_without_drift() {
         assert_eq!(Time::from_seconds(0.2), Some(Time { sec: 0, nanosec: 200_000_000 }));
         assert_eq!(Time::from_nanos(-1), Time { sec: -1, nanosec: 999_999_999 });
