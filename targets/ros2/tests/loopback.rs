@@ -15,7 +15,7 @@ use semradiff_ros2::replay::{open_sequence, Replayer};
 use semradiff_tools::cmd::run::{RunArgs, RUN_BAG};
 use semradiff_tools::cmd::simulate::SimulateArgs;
 use semradiff_tools::io::bag;
-use semradiff_tools::io::ros::msg::{DiagnosticArray, PointCloud2, RosMessage, Time};
+use semradiff_tools::io::ros::msg::{DiagnosticArray, PointCloud2, RadarCube, RosMessage, TfMessage, Time};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -221,16 +221,7 @@ fn replay_into_the_node_gives_runs_points() {
     // SIGTERM: a clean stop with the counters in the log.
     let pid = node.0.id().to_string();
     assert!(Command::new("kill").args(["-TERM", &pid]).status().unwrap().success());
-    let until = Instant::now() + Duration::from_secs(20);
-    let status = loop {
-        if let Some(s) = node.0.try_wait().unwrap() {
-            break s;
-        }
-        assert!(Instant::now() < until, "the node did not stop within 20 s of SIGTERM");
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let mut stderr = String::new();
-    std::io::Read::read_to_string(node.0.stderr.as_mut().unwrap(), &mut stderr).unwrap();
+    let (status, _, stderr) = wait_bounded(&mut node.0, Instant::now() + Duration::from_secs(20));
     let stdout = std::fs::read_to_string(&log).unwrap();
     assert!(status.success(), "{status}\n{stdout}\n{stderr}");
     assert!(stdout.contains("queue_depth: 8"), "the parameters are printed at start:\n{stdout}");
@@ -241,4 +232,76 @@ fn replay_into_the_node_gives_runs_points() {
         "{stdout}\n{stderr}"
     );
     assert!(stderr.contains("malformed cube (stamp 0.500000000): power holds NaN at flat index 5"), "{stderr}");
+}
+
+#[test]
+fn the_replay_command_publishes_a_sequence_as_the_sensor_would() {
+    if !in_own_netns("the_replay_command_publishes_a_sequence_as_the_sensor_would") {
+        return;
+    }
+    let deadline = Instant::now() + Duration::from_secs(BUDGET_S - 20);
+    let dir = tempfile::tempdir().unwrap();
+    let seq = dir.path().join("seq");
+    simulate(&seq, 3);
+    let qos = Qos { reliability: ReliabilityKind::Reliable, depth: 8 };
+    let dds = Dds::new(0).unwrap();
+    let mut cubes = dds.reader::<RadarCube>(bag::CUBE_TOPIC, qos).unwrap();
+    let mut tf = dds.reader::<TfMessage>(bag::TF_TOPIC, qos).unwrap();
+    let replay = Command::new(env!("CARGO_BIN_EXE_semradiff-ros2"))
+        .args(["replay", seq.to_str().unwrap(), "--rate", "20", "--reliable", "8", "--wait", "60"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut replay = NodeProcess(replay);
+    let (mut got_cubes, mut got_tf) = (Vec::new(), Vec::new());
+    while got_cubes.len() < 3 || got_tf.len() < 3 {
+        assert!(Instant::now() < deadline, "{} cubes, {} poses received", got_cubes.len(), got_tf.len());
+        while let Some(b) = cubes.take().unwrap() {
+            got_cubes.push(RadarCube::decode(&b).unwrap());
+        }
+        while let Some(b) = tf.take().unwrap() {
+            got_tf.push(TfMessage::decode(&b).unwrap());
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let (sequence, rows) = open_sequence(&seq).unwrap();
+    for i in 0..3 {
+        let frame = sequence.frame(i).unwrap();
+        let stamp = Time::from_seconds(frame.timestamp).unwrap();
+        let c = &got_cubes[i];
+        assert_eq!((c.header.stamp, c.header.frame_id.as_str(), c.sensor.as_str()), (stamp, "radar", "tiny"));
+        assert_eq!(c.shape, [48, 32, 64]);
+        assert!(c.power.iter().map(|v| v.to_bits()).eq(frame.cube.iter().map(|v| v.to_bits())), "frame {i}");
+        let t = &got_tf[i].transforms[0];
+        assert_eq!((t.header.stamp, t.header.frame_id.as_str(), t.child_frame_id.as_str()), (stamp, "world", "radar"));
+        // The TUM row's numbers as written: tx ty tz qx qy qz qw.
+        assert_eq!(t.transform.translation.to_vec(), rows[i][1..4].to_vec());
+        assert_eq!(t.transform.rotation.to_vec(), rows[i][4..8].to_vec());
+    }
+    let out = wait_bounded(&mut replay.0, deadline);
+    assert!(out.0.success() && out.1.contains("replayed 3 frames"), "{:?}\n{}\n{}", out.0, out.1, out.2);
+}
+
+/// Waits for `child` until `deadline` (then kills it); its exit status,
+/// stdout and stderr.
+fn wait_bounded(child: &mut Child, deadline: Instant) -> (std::process::ExitStatus, String, String) {
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if Instant::now() >= deadline {
+            let _ = child.kill();
+            break child.wait().unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let (mut stdout, mut stderr) = (String::new(), String::new());
+    if let Some(r) = child.stdout.as_mut() {
+        let _ = std::io::Read::read_to_string(r, &mut stdout);
+    }
+    if let Some(r) = child.stderr.as_mut() {
+        let _ = std::io::Read::read_to_string(r, &mut stderr);
+    }
+    (status, stdout, stderr)
 }
