@@ -21,6 +21,7 @@ topics:
   tf: /tf                          # tf2_msgs/msg/TFMessage (world -> radar)
   pose: null                       # or a geometry_msgs/msg/PoseStamped topic
   points: /semradiff/points        # sensor_msgs/msg/PointCloud2 out
+  detections: /semradiff/detections  # CFAR detections (PointCloud2, x y z); null: off
   diagnostics: /diagnostics        # diagnostic_msgs/msg/DiagnosticArray out
 frames:
   world: world

@@ -125,6 +125,20 @@ impl Session<'_, '_> {
     }
 }
 
+impl Session<'_, '_> {
+    /// The points of the last inference (radar frame, metres).
+    pub fn points(&self) -> &[SemanticPoint] {
+        self.pipe.points()
+    }
+
+    /// The CFAR detections of the frame just pushed: bin centres in its
+    /// radar frame, metres (at most `cfar.max_detections`).
+    pub fn detections(&self) -> Vec<[f32; 3]> {
+        let [x, y, z] = self.pipe.latest_detections();
+        x.iter().zip(y).zip(z).map(|((&x, &y), &z)| [x, y, z]).collect()
+    }
+}
+
 /// One frame's counts and timings (a record of `run.json`).
 #[derive(Clone, Debug, Serialize)]
 pub struct FrameRecord {

@@ -63,6 +63,7 @@ fn bags_round_trip_through_run() {
     let again = validate(&std::fs::read(d("from_bag").join("run.mcap")).unwrap()).unwrap();
     assert_eq!(again.messages.get(bag::LIDAR_TOPIC), None);
     assert_eq!(again.messages.get(bag::POINTS_TOPIC), Some(&6));
+    assert_eq!(again.messages.get(bag::DETECTIONS_TOPIC), Some(&6));
 
     // Poses from a PoseStamped topic instead of tf.
     let pose_bag = d("pose.mcap");

@@ -132,6 +132,12 @@ impl<'a> Pipeline<'a> {
         self.pfa.accumulate()
     }
 
+    /// The CFAR detections of the newest pushed frame, in its radar frame,
+    /// metres: `[x, y, z]` slices of one length ([`Pfa::latest_detections`]).
+    pub fn latest_detections(&self) -> [&[f32]; 3] {
+        self.pfa.latest_detections()
+    }
+
     /// The semantic points of the last inference (N, Stage II row order).
     pub fn points(&self) -> &[SemanticPoint] {
         self.model.points()

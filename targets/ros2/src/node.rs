@@ -15,7 +15,7 @@ use crate::params::Params;
 use anyhow::{bail, Context, Result};
 use semradiff_tools::infer::{FrameRecord, InferSettings, LoadedModel, STAGE_NAMES};
 use semradiff_tools::io::bag::{poses_in, BagTopics, PoseSource};
-use semradiff_tools::io::ros::convert::{cloud, cube_problem, pose_of};
+use semradiff_tools::io::ros::convert::{cloud, cube_problem, pose_of, semantic_cloud};
 use semradiff_tools::io::ros::msg::{
     level, DiagnosticArray, DiagnosticStatus, Header, KeyValue, PointCloud2, PoseStamped, RadarCube, RosMessage,
     TfMessage, Time,
@@ -132,6 +132,10 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
         tolerance_ns: p.tolerance_ns(),
     };
     let points_out = dds.writer::<PointCloud2>(&p.topics.points, p.qos.output)?;
+    let detections_out = match &p.topics.detections {
+        Some(t) => Some(dds.writer::<PointCloud2>(t, p.qos.output)?),
+        None => None,
+    };
     let diagnostics_out = dds.writer::<DiagnosticArray>(&p.topics.diagnostics, p.qos.output)?;
     let shared = Arc::new(Shared {
         queue: Mutex::new(VecDeque::with_capacity(p.queue_depth)),
@@ -141,7 +145,7 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
         stop: AtomicBool::new(false),
     });
     println!(
-        "listening: {} ({}), poses {}; publishing {}, {}",
+        "listening: {} ({}), poses {}; publishing {}{}, {}",
         p.topics.cube,
         RadarCube::TYPE,
         match &pose_source {
@@ -149,6 +153,7 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
             PoseSource::PoseStamped(t) => format!("{t} (PoseStamped)"),
         },
         p.topics.points,
+        p.topics.detections.as_ref().map_or(String::new(), |t| format!(", {t} (CFAR detections)")),
         p.topics.diagnostics
     );
 
@@ -156,7 +161,7 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
         let shared = Arc::clone(&shared);
         let p = p.clone();
         std::thread::Builder::new().name("semradiff-worker".into()).spawn(move || {
-            let out = Outputs { points: points_out, diagnostics: diagnostics_out };
+            let out = Outputs { points: points_out, detections: detections_out, diagnostics: diagnostics_out };
             let r = worker(&p, &loaded, &shared, &out);
             shared.stop.store(true, Ordering::Relaxed);
             r
@@ -254,6 +259,7 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 
 struct Outputs {
     points: Writer<PointCloud2>,
+    detections: Option<Writer<PointCloud2>>,
     diagnostics: Writer<DiagnosticArray>,
 }
 
@@ -297,9 +303,10 @@ fn worker(p: &Params, loaded: &LoadedModel, shared: &Shared, out: &Outputs) -> R
                     if cube.header.frame_id.is_empty() {
                         cube.header.frame_id = p.frames.radar.clone();
                     }
-                    let xyz: Vec<[f32; 3]> = points.iter().map(|q| q.position).collect();
-                    let labels: Vec<u32> = points.iter().map(|q| q.label).collect();
-                    out.points.publish(&cloud(cube.header, &xyz, Some(&labels)))?;
+                    out.points.publish(&semantic_cloud(cube.header.clone(), points))?;
+                    if let Some(w) = &out.detections {
+                        w.publish(&cloud(cube.header, &session.detections(), None))?;
+                    }
                     Counters::add(&shared.counters.frames);
                     last = Some((rec, received.elapsed().as_secs_f64() * 1e3));
                     index += 1;

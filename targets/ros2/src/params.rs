@@ -20,6 +20,9 @@ pub struct Topics {
     pub pose: Option<String>,
     /// Output: labelled clouds, `sensor_msgs/msg/PointCloud2`.
     pub points: String,
+    /// Output: the CFAR detections of each cube (x, y, z), a second
+    /// `PointCloud2`; `null` turns it off.
+    pub detections: Option<String>,
     /// Output: `diagnostic_msgs/msg/DiagnosticArray`.
     pub diagnostics: String,
 }
@@ -31,6 +34,7 @@ impl Default for Topics {
             tf: bag::TF_TOPIC.into(),
             pose: None,
             points: bag::POINTS_TOPIC.into(),
+            detections: Some(bag::DETECTIONS_TOPIC.into()),
             diagnostics: bag::DIAGNOSTICS_TOPIC.into(),
         }
     }

@@ -1,6 +1,7 @@
 //! The node end to end over DDS, loopback only: a 6-frame `tiny` sequence
 //! replayed into `semradiff-ros2 node`, with a malformed cube in the
-//! middle; the clouds are `semradiff run`'s points bit for bit, nothing is
+//! middle; the clouds (and the CFAR detection clouds) are `semradiff
+//! run`'s bit for bit, nothing is
 //! dropped at the replay rate, the malformed cube is counted and the
 //! stream goes on, and SIGTERM stops the node cleanly.
 //!
@@ -76,8 +77,19 @@ fn simulate(out: &Path, frames: usize) {
     .unwrap();
 }
 
-/// `semradiff run --mcap`'s predicted clouds, in frame order.
-fn run_clouds(model: &Path, seq: &Path, out: &Path) -> Vec<PointCloud2> {
+/// `semradiff run --mcap`'s clouds on `topic`, in frame order.
+fn bag_clouds(bag_path: &Path, topic: &str) -> Vec<PointCloud2> {
+    let bytes = std::fs::read(bag_path).unwrap();
+    mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .filter(|m| m.channel.topic == topic)
+        .map(|m| PointCloud2::decode(&m.data).unwrap())
+        .collect()
+}
+
+/// Runs `semradiff run --mcap` into `out`; returns its bag.
+fn run_bag(model: &Path, seq: &Path, out: &Path) -> PathBuf {
     semradiff_tools::cmd::run::run(&RunArgs {
         model: model.to_path_buf(),
         data: seq.to_path_buf(),
@@ -94,13 +106,7 @@ fn run_clouds(model: &Path, seq: &Path, out: &Path) -> Vec<PointCloud2> {
         shown_as: None,
     })
     .unwrap();
-    let bytes = std::fs::read(out.join(RUN_BAG)).unwrap();
-    mcap::MessageStream::new(&bytes)
-        .unwrap()
-        .map(|m| m.unwrap())
-        .filter(|m| m.channel.topic == bag::POINTS_TOPIC)
-        .map(|m| PointCloud2::decode(&m.data).unwrap())
-        .collect()
+    out.join(RUN_BAG)
 }
 
 /// Kills the node if the test fails before stopping it.
@@ -130,8 +136,10 @@ fn replay_into_the_node_gives_runs_points() {
     let seq = dir.path().join("seq");
     simulate(&seq, 6);
     let model = bundled_model();
-    let want = run_clouds(&model, &seq, &dir.path().join("run"));
-    assert_eq!(want.len(), 6);
+    let recorded = run_bag(&model, &seq, &dir.path().join("run"));
+    let want = bag_clouds(&recorded, bag::POINTS_TOPIC);
+    let want_detections = bag_clouds(&recorded, bag::DETECTIONS_TOPIC);
+    assert_eq!((want.len(), want_detections.len()), (6, 6));
 
     // Reliable, deep queues: at this rate nothing may be dropped.
     let params = dir.path().join("params.yaml");
@@ -156,6 +164,7 @@ fn replay_into_the_node_gives_runs_points() {
     let qos = Qos { reliability: ReliabilityKind::Reliable, depth: 8 };
     let dds = Dds::new(0).unwrap();
     let mut clouds = dds.reader::<PointCloud2>(bag::POINTS_TOPIC, qos).unwrap();
+    let mut detections = dds.reader::<PointCloud2>(bag::DETECTIONS_TOPIC, qos).unwrap();
     let mut diags = dds.reader::<DiagnosticArray>(bag::DIAGNOSTICS_TOPIC, qos).unwrap();
     let replayer = Replayer::new(&dds, bag::CUBE_TOPIC, bag::TF_TOPIC, qos).unwrap();
     let stop = std::sync::atomic::AtomicBool::new(false);
@@ -170,9 +179,13 @@ fn replay_into_the_node_gives_runs_points() {
 
     let (sequence, rows) = open_sequence(&seq).unwrap();
     let mut got: Vec<PointCloud2> = Vec::new();
+    let mut got_detections: Vec<PointCloud2> = Vec::new();
     let mut collect = |got: &mut Vec<PointCloud2>, last: &mut Option<DiagnosticArray>| {
         while let Some(b) = clouds.take().unwrap() {
             got.push(PointCloud2::decode(&b).unwrap());
+        }
+        while let Some(b) = detections.take().unwrap() {
+            got_detections.push(PointCloud2::decode(&b).unwrap());
         }
         while let Some(b) = diags.take().unwrap() {
             *last = Some(DiagnosticArray::decode(&b).unwrap());
@@ -211,6 +224,8 @@ fn replay_into_the_node_gives_runs_points() {
         assert_eq!((g.width, g.point_step), (w.width, w.point_step), "frame {i}");
         assert!(g.data == w.data, "frame {i}: points differ from semradiff run's");
     }
+    // The second cloud: the pipeline's CFAR detections, as run's bag has them.
+    assert_eq!(got_detections, want_detections);
     let d = last_diag.unwrap();
     assert_eq!(value(&d, "queue_drops"), Some("0"), "{d:?}");
     assert_eq!(value(&d, "no_pose_drops"), Some("0"), "{d:?}");

@@ -11,16 +11,15 @@
 //! `--mcap` the run also writes a bag of its inputs and outputs.
 
 use crate::dataset::{FrameData, Sequence};
-use crate::infer::{FrameRecord, InferSettings, LoadedModel};
+use crate::infer::{FrameRecord, InferSettings, LoadedModel, Session};
 use crate::io::bag::{self, BagFrame, BagInput, BagTopics, BagWriter, PoseSource};
 use crate::io::out_dir::{OutDir, Staging};
 use crate::io::ply::{Column, PlyFormat, PlyWriter};
-use crate::io::ros::convert::{class_colour, cloud, cube_problem, transform_of_row};
+use crate::io::ros::convert::{class_colour, cloud, cube_problem, semantic_cloud, transform_of_row};
 use crate::io::ros::msg::{Header, RadarCube, TfMessage, Time, Transform, TransformStamped};
 use crate::io::{sensor_json, tum};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use semradiff_runtime::radar::sensor::SensorGeometry;
 use semradiff_runtime::radar::Pose;
 use semradiff_runtime::semradiff::model::{ModelConfig, SemanticPoint};
 use serde::Serialize;
@@ -294,16 +293,17 @@ pub fn run(a: &RunArgs) -> Result<()> {
                 .infer(fr.index, &fr.cube.power, &fr.pose)
                 .with_context(|| format!("frame {} (stamp {})", fr.index, fr.cube.header.stamp))?;
             write_points(&staging.path, fr.index, points)?;
+            let line = rec.line();
+            records.push(rec);
             if let Some(w) = bag_out.as_mut() {
-                write_bag_frame(w, &fr, points, &cfg.preprocess.sensor)?;
+                write_bag_frame(w, &fr, session)?;
             }
             // A hidden bar (no terminal, --quiet) swallows println.
             if bar.is_hidden() {
-                println!("{}", rec.line());
+                println!("{line}");
             } else {
-                bar.println(rec.line());
+                bar.println(line);
             }
-            records.push(rec);
             bar.inc(1);
             Ok(())
         })
@@ -376,15 +376,10 @@ pub fn run(a: &RunArgs) -> Result<()> {
 pub const RUN_BAG: &str = "run.mcap";
 
 /// One frame's messages, all with the cube's stamp: the cube, its pose on
-/// `/tf`, the CFAR detections and LiDAR ground truth of a sequence frame
-/// (when it has them) and the predicted cloud, every cloud in the radar
-/// frame.
-fn write_bag_frame(
-    w: &mut BagWriter,
-    fr: &InputFrame,
-    points: &[SemanticPoint],
-    sensor: &SensorGeometry,
-) -> Result<()> {
+/// `/tf`, the pipeline's CFAR detections of the cube, the LiDAR ground truth
+/// of a sequence frame (when it has one) and the predicted cloud, every
+/// cloud in the radar frame.
+fn write_bag_frame(w: &mut BagWriter, fr: &InputFrame, session: &Session<'_, '_>) -> Result<()> {
     let header = fr.cube.header.clone();
     let stamp = header.stamp;
     w.write(bag::CUBE_TOPIC, stamp, &fr.cube)?;
@@ -394,17 +389,12 @@ fn write_bag_frame(
         transform: fr.transform,
     };
     w.write(bag::TF_TOPIC, stamp, &TfMessage { transforms: vec![tf] })?;
-    if let Some(t) = &fr.truth {
-        let det = crate::dataset::check::detection_points(sensor, &t.cfar_flat);
-        w.write(bag::DETECTIONS_TOPIC, stamp, &cloud(header.clone(), &det, None))?;
-        if !t.lidar_xyz.is_empty() {
-            let labels: Vec<u32> = t.lidar_label.iter().map(|&l| l as u32).collect();
-            w.write(bag::LIDAR_TOPIC, stamp, &cloud(header.clone(), &t.lidar_xyz, Some(&labels)))?;
-        }
+    w.write(bag::DETECTIONS_TOPIC, stamp, &cloud(header.clone(), &session.detections(), None))?;
+    if let Some(t) = fr.truth.as_ref().filter(|t| !t.lidar_xyz.is_empty()) {
+        let labels: Vec<u32> = t.lidar_label.iter().map(|&l| l as u32).collect();
+        w.write(bag::LIDAR_TOPIC, stamp, &cloud(header.clone(), &t.lidar_xyz, Some(&labels)))?;
     }
-    let xyz: Vec<[f32; 3]> = points.iter().map(|p| p.position).collect();
-    let labels: Vec<u32> = points.iter().map(|p| p.label).collect();
-    w.write(bag::POINTS_TOPIC, stamp, &cloud(header, &xyz, Some(&labels)))?;
+    w.write(bag::POINTS_TOPIC, stamp, &semantic_cloud(header, session.points()))?;
     Ok(())
 }
 

@@ -345,6 +345,16 @@ impl<'a> Pfa<'a> {
         self.ring.len()
     }
 
+    /// The CFAR detections kept for the newest frame in the ring (at most
+    /// `cfar.max_detections`): bin centres in that frame's radar frame,
+    /// metres, as `[x, y, z]` slices of one length (empty ring: empty).
+    pub fn latest_detections(&self) -> [&[f32]; 3] {
+        let Some(s) = self.ring.back() else { return [&[], &[], &[]] };
+        let d = self.cfg.cfar.max_detections;
+        let range = s.region * d..s.region * d + s.detections;
+        [&self.det_x[range.clone()], &self.det_y[range.clone()], &self.det_z[range]]
+    }
+
     /// Empties the ring (keeps all memory).
     pub fn reset(&mut self) {
         self.ring.clear();

@@ -194,6 +194,22 @@ fn detections_mark_kept_voxels_and_count_the_rest() {
 }
 
 #[test]
+fn latest_detections_are_the_newest_frames_bin_centres() {
+    let cfg = small();
+    let cube = vec![0.0f32; cfg.sensor.bins()];
+    let (a, b) = (flat(&cfg, 10, 1, 1), flat(&cfg, 30, 1, 1));
+    with_pfa(&cfg, |pfa| {
+        assert_eq!(pfa.latest_detections(), [&[] as &[f32]; 3]);
+        pfa.push_frame_with_detections(&cube, &Pose::IDENTITY, &[a as u32, b as u32]).unwrap();
+        // A newer frame with one detection, moved 1 m: its own radar frame.
+        pfa.push_frame_with_detections(&cube, &yaw(0.0, [1.0, 0.0, 0.0]), &[b as u32]).unwrap();
+        let [x, y, z] = pfa.latest_detections();
+        // r = 34.5 m straight ahead.
+        assert_eq!((x, y, z), (&[34.5f32][..], &[0.0f32][..], &[0.0f32][..]));
+    });
+}
+
+#[test]
 fn all_zero_cubes_give_an_empty_input() {
     let cfg = small();
     let cube = vec![0.0f32; cfg.sensor.bins()];

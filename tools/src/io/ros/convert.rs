@@ -5,6 +5,7 @@ use super::cdr::CdrError;
 use super::msg::{datatype, Header, PointCloud2, PointField, RadarCube, Transform};
 use crate::dataset::CLASS_COLOURS;
 use semradiff_runtime::radar::Pose;
+use semradiff_runtime::semradiff::model::SemanticPoint;
 
 /// Bytes per point of a labelled cloud: x, y, z (f32), label (u32), rgb (f32).
 pub const LABELLED_POINT_STEP: u32 = 20;
@@ -63,6 +64,13 @@ pub fn cloud(header: Header, xyz: &[[f32; 3]], labels: Option<&[u32]>) -> PointC
         data,
         is_dense: xyz.iter().flatten().all(|v| v.is_finite()),
     }
+}
+
+/// The labelled cloud of the pipeline's points (voxel centres, their classes).
+pub fn semantic_cloud(header: Header, points: &[SemanticPoint]) -> PointCloud2 {
+    let xyz: Vec<[f32; 3]> = points.iter().map(|p| p.position).collect();
+    let labels: Vec<u32> = points.iter().map(|p| p.label).collect();
+    cloud(header, &xyz, Some(&labels))
 }
 
 fn invalid(reason: String) -> CdrError {
