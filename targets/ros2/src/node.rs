@@ -378,3 +378,57 @@ fn diagnostics(p: &Params, loaded: &LoadedModel, c: &Counters, last: Option<&(Fr
         }],
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use semradiff_tools::io::ros::msg::{Transform, TransformStamped};
+
+    fn shared() -> Shared {
+        Shared {
+            queue: Mutex::new(VecDeque::new()),
+            ready: Condvar::new(),
+            poses: Mutex::new(PoseBuffer::new(4)),
+            counters: Counters::default(),
+            stop: AtomicBool::new(false),
+        }
+    }
+
+    fn cube(ns: i64, power: Vec<f32>) -> Vec<u8> {
+        let header = Header { stamp: Time::from_nanos(ns), frame_id: "radar".into() };
+        RadarCube { header, sensor: String::new(), shape: [1, 1, power.len() as u32], power }.encode()
+    }
+
+    #[test]
+    fn the_newest_cube_wins_and_bad_ones_are_counted() {
+        let s = shared();
+        on_cube(&cube(1, vec![1.0, 2.0]), [1, 1, 2], 1, &s);
+        on_cube(&cube(2, vec![3.0, 4.0]), [1, 1, 2], 1, &s);
+        let stamps: Vec<i64> = lock(&s.queue).iter().map(|q| q.cube.header.stamp.nanos()).collect();
+        assert_eq!(stamps, [2], "depth 1: the newer cube replaced the older");
+        assert_eq!(Counters::get(&s.counters.queue_drops), 1);
+        on_cube(&cube(3, vec![1.0, f32::NAN]), [1, 1, 2], 1, &s);
+        on_cube(&cube(4, vec![1.0, 2.0, 3.0]), [1, 1, 2], 1, &s);
+        on_cube(&[0, 1, 0, 0, 7], [1, 1, 2], 1, &s);
+        assert_eq!(Counters::get(&s.counters.malformed_cubes), 3);
+        assert_eq!(lock(&s.queue).len(), 1, "bad cubes never reach the queue");
+    }
+
+    #[test]
+    fn only_unit_world_to_radar_poses_are_kept() {
+        let s = shared();
+        let topics = BagTopics::default();
+        let tf = |child: &str, q: [f64; 4]| TransformStamped {
+            header: Header { stamp: Time::from_nanos(5), frame_id: "world".into() },
+            child_frame_id: child.into(),
+            transform: Transform { translation: [1.0, 2.0, 3.0], rotation: q },
+        };
+        let msg = TfMessage {
+            transforms: vec![tf("radar", [0.0, 0.0, 0.0, 1.0]), tf("radar", [0.0, 0.0, 0.0, 2.0]), tf("imu", [0.0; 4])],
+        };
+        on_pose(&topics, &msg.encode(), &s);
+        on_pose(&topics, &[1, 2, 3], &s);
+        assert_eq!(lock(&s.poses).len(), 1, "the unit world -> radar pose only");
+        assert_eq!(Counters::get(&s.counters.malformed_poses), 2, "the non-unit quaternion and the bytes");
+    }
+}
