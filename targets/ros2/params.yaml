@@ -39,3 +39,7 @@ pose_wait_ms: 100
 pose_history: 400
 # Diagnostics after every frame, and at this period when idle.
 diagnostics_period_ms: 1000
+# Record a ROS 2 bag (MCAP) of every inferred cube, its pose, the clouds and
+# the diagnostics after it (relative to this file); finished on SIGINT /
+# SIGTERM; null: off.
+record: null

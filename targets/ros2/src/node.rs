@@ -13,12 +13,13 @@
 use crate::dds::{Dds, Reader, Writer};
 use crate::params::Params;
 use anyhow::{bail, Context, Result};
+use semradiff_runtime::radar::Pose;
 use semradiff_tools::infer::{FrameRecord, InferSettings, LoadedModel, STAGE_NAMES};
-use semradiff_tools::io::bag::{poses_in, BagTopics, PoseSource};
+use semradiff_tools::io::bag::{self, poses_in, BagTopics, BagWriter, PoseSource};
 use semradiff_tools::io::ros::convert::{cloud, cube_problem, pose_of, semantic_cloud};
 use semradiff_tools::io::ros::msg::{
     level, DiagnosticArray, DiagnosticStatus, Header, KeyValue, PointCloud2, PoseStamped, RadarCube, RosMessage,
-    TfMessage, Time,
+    TfMessage, Time, Transform, TransformStamped,
 };
 use semradiff_tools::io::ros::pose_buffer::PoseBuffer;
 use semradiff_tools::io::sensor_json;
@@ -263,8 +264,25 @@ struct Outputs {
     diagnostics: Writer<DiagnosticArray>,
 }
 
-/// The worker: takes cubes, matches poses, infers, publishes.
+/// The worker: takes cubes, matches poses, infers, publishes (and records).
 fn worker(p: &Params, loaded: &LoadedModel, shared: &Shared, out: &Outputs) -> Result<()> {
+    let mut recorder = match &p.record {
+        Some(path) => Some(BagWriter::create(path)?),
+        None => None,
+    };
+    let result = serve(p, loaded, shared, out, recorder.as_mut());
+    // The bag is finished (summary, indexes, CRCs) even after an error.
+    let finished = recorder.map_or(Ok(()), |r| r.finish());
+    result.and(finished)
+}
+
+fn serve(
+    p: &Params,
+    loaded: &LoadedModel,
+    shared: &Shared,
+    out: &Outputs,
+    mut recorder: Option<&mut BagWriter>,
+) -> Result<()> {
     let period = Duration::from_millis(p.diagnostics_period_ms.max(10));
     loaded.with_session(|session| {
         let mut last: Option<(FrameRecord, f64)> = None;
@@ -293,19 +311,32 @@ fn worker(p: &Params, loaded: &LoadedModel, shared: &Shared, out: &Outputs) -> R
                 continue;
             };
             let stamp = cube.header.stamp;
-            let Some(pose) = wait_for_pose(p, shared, stamp) else {
+            let Some((pose_stamp, transform, pose)) = wait_for_pose(p, shared, stamp) else {
                 log(&format!("no pose within {} ms of the cube of stamp {stamp}: dropped", p.pose_tolerance_ms));
                 Counters::add(&shared.counters.no_pose);
                 continue;
             };
             match session.infer(index, &cube.power, &pose) {
-                Ok((rec, points)) => {
+                Ok((rec, _)) => {
                     if cube.header.frame_id.is_empty() {
                         cube.header.frame_id = p.frames.radar.clone();
                     }
-                    out.points.publish(&semantic_cloud(cube.header.clone(), points))?;
+                    let points = semantic_cloud(cube.header.clone(), session.points());
+                    let detections = cloud(cube.header.clone(), &session.detections(), None);
+                    out.points.publish(&points)?;
                     if let Some(w) = &out.detections {
-                        w.publish(&cloud(cube.header, &session.detections(), None))?;
+                        w.publish(&detections)?;
+                    }
+                    if let Some(r) = recorder.as_deref_mut() {
+                        let tf = TransformStamped {
+                            header: Header { stamp: pose_stamp, frame_id: p.frames.world.clone() },
+                            child_frame_id: cube.header.frame_id.clone(),
+                            transform,
+                        };
+                        r.write(bag::TF_TOPIC, pose_stamp, &TfMessage { transforms: vec![tf] })?;
+                        r.write(bag::CUBE_TOPIC, stamp, &cube)?;
+                        r.write(bag::DETECTIONS_TOPIC, stamp, &detections)?;
+                        r.write(bag::POINTS_TOPIC, stamp, &points)?;
                     }
                     Counters::add(&shared.counters.frames);
                     last = Some((rec, received.elapsed().as_secs_f64() * 1e3));
@@ -316,18 +347,23 @@ fn worker(p: &Params, loaded: &LoadedModel, shared: &Shared, out: &Outputs) -> R
                     Counters::add(&shared.counters.malformed_cubes);
                 }
             }
-            out.diagnostics.publish(&diagnostics(p, loaded, &shared.counters, last.as_ref()))?;
+            let report = diagnostics(p, loaded, &shared.counters, last.as_ref());
+            out.diagnostics.publish(&report)?;
+            if let Some(r) = recorder.as_deref_mut() {
+                r.write(bag::DIAGNOSTICS_TOPIC, report.header.stamp, &report)?;
+            }
             next_report = Instant::now() + period;
         }
     })
 }
 
-/// The pose of `stamp`, waiting up to `pose_wait_ms` for it to arrive.
-fn wait_for_pose(p: &Params, shared: &Shared, stamp: Time) -> Option<semradiff_runtime::radar::Pose> {
+/// The pose of `stamp` (its own stamp, the transform, the pose), waiting
+/// up to `pose_wait_ms` for it to arrive.
+fn wait_for_pose(p: &Params, shared: &Shared, stamp: Time) -> Option<(Time, Transform, Pose)> {
     let until = Instant::now() + Duration::from_millis(p.pose_wait_ms);
     loop {
-        if let Some((_, t)) = lock(&shared.poses).nearest(stamp, p.tolerance_ns()) {
-            return pose_of(&t).ok();
+        if let Some((t, tr)) = lock(&shared.poses).nearest(stamp, p.tolerance_ns()) {
+            return pose_of(&tr).ok().map(|pose| (t, tr, pose));
         }
         if Instant::now() >= until || shared.stop.load(Ordering::Relaxed) {
             return None;
@@ -382,7 +418,6 @@ fn diagnostics(p: &Params, loaded: &LoadedModel, c: &Counters, last: Option<&(Fr
 #[cfg(test)]
 mod tests {
     use super::*;
-    use semradiff_tools::io::ros::msg::{Transform, TransformStamped};
 
     fn shared() -> Shared {
         Shared {

@@ -111,6 +111,10 @@ pub struct Params {
     pub pose_history: usize,
     /// Diagnostics period when idle, milliseconds (also after every frame).
     pub diagnostics_period_ms: u64,
+    /// Record a ROS 2 bag (MCAP) here: each inferred cube, its pose on
+    /// `/tf`, the clouds and the diagnostics after it; finished on shutdown.
+    /// Relative to the parameter file.
+    pub record: Option<PathBuf>,
 }
 
 impl Default for Params {
@@ -131,6 +135,7 @@ impl Default for Params {
             pose_wait_ms: 100,
             pose_history: 400,
             diagnostics_period_ms: 1000,
+            record: None,
         }
     }
 }
@@ -140,8 +145,12 @@ impl Params {
     pub fn load(path: &Path) -> Result<Params> {
         let text = semradiff_tools::io::read_to_string_bounded(path, "a parameter file", 1 << 20)?;
         let mut p: Params = serde_yaml::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
         if p.model.is_relative() {
-            p.model = path.parent().unwrap_or(Path::new(".")).join(&p.model);
+            p.model = dir.join(&p.model);
+        }
+        if let Some(r) = p.record.as_mut().filter(|r| r.is_relative()) {
+            *r = dir.join(&*r);
         }
         p.check().with_context(|| format!("{}", path.display()))?;
         Ok(p)

@@ -3,7 +3,8 @@
 //! middle; the clouds (and the CFAR detection clouds) are `semradiff
 //! run`'s bit for bit, nothing is
 //! dropped at the replay rate, the malformed cube is counted and the
-//! stream goes on, and SIGTERM stops the node cleanly.
+//! stream goes on, SIGTERM stops the node cleanly, and the bag it recorded
+//! passes the mcap crate's checks and reads back in `run` to the same points.
 //!
 //! DDS discovery multicasts, so the test re-runs itself inside a network
 //! namespace of its own (`unshare --net`, only `lo` up): no packet can
@@ -146,7 +147,7 @@ fn replay_into_the_node_gives_runs_points() {
     std::fs::write(
         &params,
         format!(
-            "model: {}\nsensor: tiny\nthreads: 1\nqueue_depth: 8\ndiagnostics_period_ms: 200\n\
+            "model: {}\nsensor: tiny\nthreads: 1\nqueue_depth: 8\ndiagnostics_period_ms: 200\nrecord: node.mcap\n\
              qos:\n  input: {{reliability: reliable, depth: 8}}\n  output: {{reliability: reliable, depth: 8}}\n",
             model.display()
         ),
@@ -247,6 +248,18 @@ fn replay_into_the_node_gives_runs_points() {
         "{stdout}\n{stderr}"
     );
     assert!(stderr.contains("malformed cube (stamp 0.500000000): power holds NaN at flat index 5"), "{stderr}");
+
+    // The node's recording passes the mcap crate's checks and reads back in
+    // `semradiff run` with the same clouds.
+    let recording = dir.path().join("node.mcap");
+    let stats = bag::validate(&std::fs::read(&recording).unwrap()).unwrap();
+    // One message per inferred frame on each topic (the NaN cube never got there).
+    for topic in [bag::CUBE_TOPIC, bag::TF_TOPIC, bag::POINTS_TOPIC, bag::DETECTIONS_TOPIC, bag::DIAGNOSTICS_TOPIC] {
+        assert_eq!(stats.messages.get(topic), Some(&6), "{topic}: {stats:?}");
+    }
+    assert_eq!(bag_clouds(&recording, bag::POINTS_TOPIC), want);
+    let again = run_bag(&model, &recording, &dir.path().join("run_of_node_bag"));
+    assert_eq!(bag_clouds(&again, bag::POINTS_TOPIC), want);
 }
 
 #[test]
