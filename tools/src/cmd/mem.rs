@@ -54,8 +54,24 @@ fn mib(b: usize) -> String {
     format!("{:>10.2} MiB", b as f64 / 1048576.0)
 }
 
-/// Runs the command.
-pub fn run(a: &MemArgs) -> Result<()> {
+/// What `semradiff mem` reports, as data.
+#[derive(Clone, Debug)]
+pub struct MemReport {
+    /// What was planned: `PATH (preset P)` or `preset P`.
+    pub name: String,
+    /// The configuration planned for (the sensor override applied).
+    pub config: ModelConfig,
+    /// The weight precision planned for.
+    pub precision: Precision,
+    /// The arena plan by phase, bytes.
+    pub plan: PipelinePlan,
+    /// What `--measure` found (`None` without it).
+    pub measured: Option<Measured>,
+}
+
+/// The plan (and with `a.measure` the measurement) of `semradiff mem`;
+/// the command prints it, the Python package returns it as [`to_json`].
+pub fn plan_memory(a: &MemArgs) -> Result<MemReport> {
     let (mut cfg, name, file) = match (&a.model, &a.preset) {
         (Some(p), _) => {
             let f = ModelFile::open(p)?;
@@ -88,6 +104,12 @@ pub fn run(a: &MemArgs) -> Result<()> {
     } else {
         None
     };
+    Ok(MemReport { name, config: cfg, precision, plan, measured })
+}
+
+/// Runs the command.
+pub fn run(a: &MemArgs) -> Result<()> {
+    let MemReport { name, config: cfg, precision, plan, measured } = plan_memory(a)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&to_json(&plan, measured))?);
         return Ok(());
@@ -153,10 +175,13 @@ pub fn run(a: &MemArgs) -> Result<()> {
 
 /// What `--measure` found.
 #[derive(Clone, Copy, Debug)]
-struct Measured {
-    high_water: usize,
-    peak_rss: Option<usize>,
-    counts: [usize; 3],
+pub struct Measured {
+    /// The arena's measured high-water mark after one frame, bytes.
+    pub high_water: usize,
+    /// The process's peak RSS (VmHWM, Linux), bytes.
+    pub peak_rss: Option<usize>,
+    /// M, L, N of the frame.
+    pub counts: [usize; 3],
 }
 
 fn measure(cfg: &ModelConfig, limits: &ModelLimits, plan: &PipelinePlan, file: Option<&ModelFile>) -> Result<Measured> {
@@ -217,7 +242,11 @@ fn peak_rss() -> Option<usize> {
     Some(kb * 1024)
 }
 
-fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
+/// The plan by phase (bytes) as JSON, as `mem --json` prints it:
+/// `preprocess`, `stage1` / `stage2` (`total`, `weights`, `structure`,
+/// `features`, `scratch`), `stage_buffers`, `sampler`, `output`, `weights`,
+/// `total`, the measurement (or null) and the kernel set.
+pub fn to_json(p: &PipelinePlan, m: Option<Measured>) -> serde_json::Value {
     let stage = |b: &PlanBreakdown| serde_json::json!({"total": b.total(), "weights": b.weights, "structure": b.structure, "features": b.features, "scratch": b.scratch});
     serde_json::json!({
         "preprocess": p.preprocess,

@@ -22,7 +22,7 @@ use semradiff_runtime::semradiff::sampler::SamplerKind;
 use semradiff_runtime::Arena;
 use serde::Serialize;
 use std::collections::{BTreeMap, HashMap};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 /// Arguments of `semradiff quant-check`.
 #[derive(Debug, Args)]
@@ -170,6 +170,25 @@ fn points(p: &[SemanticPoint]) -> (Vec<[f32; 3]>, Vec<u8>) {
     (p.iter().map(|p| p.position).collect(), p.iter().map(|p| p.label as u8).collect())
 }
 
+/// What [`compare`] runs: the command's options besides the files.
+#[derive(Clone, Debug, Default)]
+pub struct CompareOptions {
+    /// Only the first N frames (`None`: all).
+    pub frames: Option<usize>,
+    /// Sampler for both runs (`None`: the model's).
+    pub sampler: Option<String>,
+    /// Noise seed (the same for both runs).
+    pub seed: u64,
+    /// Worker threads (1..=16; results are identical for any value).
+    pub threads: usize,
+    /// Run an int8 checked model with the int8 attention core.
+    pub int8_attention: bool,
+    /// Violation when mIoU at 0.5 m drops by more than this (points).
+    pub max_miou_drop: Option<f64>,
+    /// Violation when the final label agreement is below this (percent).
+    pub min_label_agreement: Option<f64>,
+}
+
 /// Runs the command.
 pub fn run(a: &QuantCheckArgs) -> Result<()> {
     if let Some(out) = &a.json {
@@ -178,16 +197,50 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     }
     let reference = ModelFile::open(&a.weights)?;
     let checked = ModelFile::open(&a.blob)?;
+    let opts = CompareOptions {
+        frames: a.frames,
+        sampler: a.sampler.clone(),
+        seed: a.seed,
+        threads: a.threads,
+        int8_attention: a.int8_attention,
+        max_miou_drop: a.max_miou_drop,
+        min_label_agreement: a.min_label_agreement,
+    };
+    let (wname, bname) = (a.weights.display().to_string(), a.blob.display().to_string());
+    let report = compare((&reference, &wname), (&checked, &bname), &a.data, &opts)?;
+    print_report(&report);
+    if let Some(p) = &a.json {
+        crate::io::out_dir::write_file_atomic(p, (serde_json::to_string_pretty(&report)? + "\n").as_bytes())
+            .context("--json")?;
+    }
+    if !report.violations.is_empty() {
+        return Err(super::GateFailure(format!("quant-check failed: {}", report.violations.join("; "))).into());
+    }
+    Ok(())
+}
+
+/// The quant-check report of `checked` against `reference` (each a model
+/// and the name the report gives it, e.g. its path) on the sequence
+/// directory `data`: per-stage SQNR and cosine, Stage I and final label
+/// agreement, the metrics of both and their deltas, and the thresholds of
+/// `o` that were violated (`Report::violations`; not an error here).
+/// `quant-check` and the Python package call it.
+pub fn compare(
+    (reference, weights_name): (&ModelFile, &str),
+    (checked, blob_name): (&ModelFile, &str),
+    data: &Path,
+    o: &CompareOptions,
+) -> Result<Report> {
     let cfg = reference.config().clone();
     let cfg_b = checked.config();
     if cfg_b.stage1 != cfg.stage1 || cfg_b.stage2 != cfg.stage2 || cfg_b.preprocess != cfg.preprocess {
-        bail!("{} and {} hold different model configurations", a.weights.display(), a.blob.display());
+        bail!("{weights_name} and {blob_name} hold different model configurations");
     }
-    let seq = Sequence::open_checked(&a.data)?;
+    let seq = Sequence::open_checked(data)?;
     if seq.meta.preprocess().grid != cfg.preprocess.grid || seq.meta.preprocess().sensor != cfg.preprocess.sensor {
-        bail!("the model was configured for another sensor or grid than {}", a.data.display());
+        bail!("the model was configured for another sensor or grid than {}", data.display());
     }
-    let sampler = match &a.sampler {
+    let sampler = match &o.sampler {
         Some(s) => SamplerKind::parse(s, &cfg.sigma).with_context(|| format!("--sampler {s}"))?,
         None => cfg.sampler.clone(),
     };
@@ -195,33 +248,32 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     // Each file in its own precision: an int8 blob on the int8 kernels.
     let limits_a = ModelLimits {
         max_voxels: cfg.max_voxels(),
-        threads: a.threads,
+        threads: o.threads,
         max_edm_steps: edm_steps,
         precision: reference.precision(),
     };
-    let precision_b =
-        checked.precision_with(a.int8_attention).with_context(|| format!("--blob {}", a.blob.display()))?;
+    let precision_b = checked.precision_with(o.int8_attention).with_context(|| format!("--blob {blob_name}"))?;
     let limits_b = ModelLimits { precision: precision_b, ..limits_a };
     let mut buf_a = crate::io::arena_buffer(Pipeline::plan(&cfg, &limits_a)?.bytes_unaligned())?;
     let mut buf_b = crate::io::arena_buffer(Pipeline::plan(&cfg, &limits_b)?.bytes_unaligned())?;
     let (mut arena_a, mut arena_b) = (Arena::new(&mut buf_a), Arena::new(&mut buf_b));
-    let mut pa = Pipeline::new(&cfg, &limits_a, &reference, &mut arena_a)
-        .map_err(|e| explain_load_error(e, &cfg, &reference))
-        .with_context(|| format!("loading --weights {}", a.weights.display()))?;
-    let mut pb = Pipeline::new(&cfg, &limits_b, &checked, &mut arena_b)
-        .map_err(|e| explain_load_error(e, &cfg, &checked))
-        .with_context(|| format!("loading --blob {}", a.blob.display()))?;
+    let mut pa = Pipeline::new(&cfg, &limits_a, reference, &mut arena_a)
+        .map_err(|e| explain_load_error(e, &cfg, reference))
+        .with_context(|| format!("loading --weights {weights_name}"))?;
+    let mut pb = Pipeline::new(&cfg, &limits_b, checked, &mut arena_b)
+        .map_err(|e| explain_load_error(e, &cfg, checked))
+        .with_context(|| format!("loading --blob {blob_name}"))?;
     let pool;
-    let exec: &dyn Executor = if a.threads > 1 {
-        pool = ThreadPool::new(a.threads)?;
+    let exec: &dyn Executor = if o.threads > 1 {
+        pool = ThreadPool::new(o.threads)?;
         &pool
     } else {
         &Serial
     };
-    let opts = InferOptions { seed: a.seed, sampler: Some(&sampler), clock: None };
-    let frames = a.frames.unwrap_or(seq.len()).min(seq.len());
+    let opts = InferOptions { seed: o.seed, sampler: Some(&sampler), clock: None };
+    let frames = o.frames.unwrap_or(seq.len()).min(seq.len());
     if frames == 0 {
-        bail!("{}: no frames", a.data.display());
+        bail!("{}: no frames", data.display());
     }
     let mut accs: BTreeMap<String, Acc> = BTreeMap::new();
     let (mut s1_same, mut s1_keep_same, mut s1_total, mut mask_diff) = (0usize, 0usize, 0usize, 0.0f64);
@@ -317,8 +369,8 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
         table.insert(tau.to_string(), [r, q, d]);
     }
     let mut report = Report {
-        weights: a.weights.display().to_string(),
-        blob: a.blob.display().to_string(),
+        weights: weights_name.to_string(),
+        blob: blob_name.to_string(),
         blob_precision: precision_b.name().to_string(),
         frames,
         layers,
@@ -332,11 +384,11 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
     };
     // A gate over nothing would pass vacuously (e.g. a sequence of empty
     // cubes: no voxel kept, no class scored).
-    let gated = a.max_miou_drop.is_some() || a.min_label_agreement.is_some();
+    let gated = o.max_miou_drop.is_some() || o.min_label_agreement.is_some();
     if gated && shared == 0 {
         report.violations.push("no voxel was kept by both runs: there is nothing to compare".into());
     }
-    if let Some(max) = a.max_miou_drop {
+    if let Some(max) = o.max_miou_drop {
         match report.metrics["0.5"][2].miou {
             Some(d) if -d > max => {
                 report.violations.push(format!("mIoU at 0.5 m drops by {:.4} points (allowed {max})", -d))
@@ -345,22 +397,14 @@ pub fn run(a: &QuantCheckArgs) -> Result<()> {
             None => report.violations.push("mIoU at 0.5 m is undefined (no class scored in either run)".into()),
         }
     }
-    if let Some(min) = a.min_label_agreement {
+    if let Some(min) = o.min_label_agreement {
         if report.final_label_agreement < min {
             report
                 .violations
                 .push(format!("final label agreement {:.2} % is below {min} %", report.final_label_agreement));
         }
     }
-    print_report(&report);
-    if let Some(p) = &a.json {
-        crate::io::out_dir::write_file_atomic(p, (serde_json::to_string_pretty(&report)? + "\n").as_bytes())
-            .context("--json")?;
-    }
-    if !report.violations.is_empty() {
-        return Err(super::GateFailure(format!("quant-check failed: {}", report.violations.join("; "))).into());
-    }
-    Ok(())
+    Ok(report)
 }
 
 fn print_report(r: &Report) {
