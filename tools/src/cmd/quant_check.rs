@@ -256,8 +256,7 @@ pub fn compare(
         None => cfg.sampler.clone(),
     };
     // edm:N compares the teachers; a teacher-less model refuses it.
-    let stage2 =
-        super::stage2_network(&cfg, &sampler, o.edm_on_student, weights_name)?;
+    let stage2 = super::stage2_network(&cfg, &sampler, o.edm_on_student, weights_name)?;
     let edm_steps = if let SamplerKind::EdmHeun { steps } = sampler { steps } else { 1 };
     // Each file in its own precision: an int8 blob on the int8 kernels.
     let limits_a = ModelLimits {
