@@ -988,6 +988,33 @@ def test_semradiff_golden_reproduces():
         print("  (SEMRADIFF_BIN unset: Stage I input not recomputed)")
 
 
+# ----------------------------------------------------------------------------
+# Trainer helpers (train.py): mirror augmentation and the validation metric
+# ----------------------------------------------------------------------------
+
+
+def test_train_mirror_and_pooled_iou():
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import train
+
+    g = torch.tensor([[0, 0, 0], [3, 63, 1], [5, 10, 31]], dtype=torch.int64)
+    m = train.mirror_coords(g, 64)
+    assert m.tolist() == [[0, 63, 0], [3, 0, 1], [5, 53, 31]]
+    assert torch.equal(train.mirror_coords(m, 64), g), "mirroring twice is the identity"
+    assert torch.equal(g[:, 1], torch.tensor([0, 63, 10])), "the input is not modified"
+    flags = train.mirror_draws(0, 1000, True)
+    assert 400 < flags.sum() < 600 and not train.mirror_draws(0, 1000, False).any()
+    # Pooled voxel IoU: classes 1..4, free (0) is not a class; a class in
+    # neither labelling is left out of the mean, one only predicted scores 0.
+    pred = torch.tensor([1, 1, 2, 0, 3, 0])
+    tgt = torch.tensor([1, 2, 2, 1, 0, 0])
+    ious, miou = train.pooled_iou(pred, tgt)
+    # ground: TP 1, FP 1, FN 1 -> 1/3; tree: TP 1, FN 1 (the voxel predicted ground) -> 1/2;
+    # pole: only predicted -> 0; wire: absent -> None.
+    assert ious[0] == 1 / 3 and ious[1] == 1 / 2 and ious[2] == 0.0 and ious[3] is None
+    assert abs(miou - (1 / 3 + 1 / 2 + 0.0) / 3) < 1e-12
+
+
 def _main():
     tests = [(n, f) for n, f in sorted(globals().items()) if n.startswith("test_") and callable(f)]
     failed = 0

@@ -133,6 +133,56 @@ def epoch_order(rng: np.random.Generator, n: int, iters: int) -> np.ndarray:
     return np.array(out[:iters], dtype=np.int64)
 
 
+def mirror_coords(grid_coord: torch.Tensor, dims_y: int) -> torch.Tensor:
+    """Grid coordinates [M,3] mirrored in the radar's y axis (azimuth -> -azimuth):
+    y -> dims_y - 1 - y. The tiny sensor and grid are symmetric in y, so a
+    mirrored frame is another valid frame with the same features and labels."""
+    g = grid_coord.clone()
+    g[:, 1] = dims_y - 1 - g[:, 1]
+    return g
+
+
+def mirror_draws(seed: int, iters: int, on: bool) -> np.ndarray:
+    """Per-iteration mirror flags (own stream, so runs without --mirror are unchanged)."""
+    if not on:
+        return np.zeros(iters, dtype=bool)
+    return np.random.default_rng(seed + 3000).random(iters) < 0.5
+
+
+def pooled_iou(pred: torch.Tensor, target: torch.Tensor) -> tuple:
+    """Per-class IoU of voxel labels pooled over all given voxels (classes
+    1..S-1; TP / (TP + FP + FN) of the label sets) and their mean; a class
+    absent from both gets None and is left out of the mean."""
+    ious = []
+    for c in range(1, S):
+        tp = int(((pred == c) & (target == c)).sum())
+        fp = int(((pred == c) & (target != c)).sum())
+        fn = int(((pred != c) & (target == c)).sum())
+        ious.append(tp / (tp + fp + fn) if tp + fp + fn > 0 else None)
+    d = [v for v in ious if v is not None]
+    return ious, (sum(d) / len(d) if d else 0.0)
+
+
+class ValLog:
+    """Validation checks of one phase: PHASE.val.csv rows and the best weights
+    (by voxel mIoU) kept in memory."""
+
+    def __init__(self, path: str, resume: bool):
+        new = not (resume and os.path.exists(path))
+        self.f = open(path, "w" if new else "a", newline="")
+        self.w = csv.writer(self.f)
+        if new:
+            self.w.writerow(["iter", "miou"] + [f"iou_{c}" for c in range(1, S)])
+        self.best, self.best_iter, self.best_state = -1.0, 0, None
+
+    def add(self, it, ious, miou, module):
+        self.w.writerow([it, f"{miou:.5f}"] + ["" if v is None else f"{v:.5f}" for v in ious])
+        self.f.flush()
+        if miou > self.best:
+            self.best, self.best_iter = miou, it
+            self.best_state = copy.deepcopy(module.state_dict())
+
+
 def save_state(path, it, model, opt, extra, t_used):
     state = {"iter": it, "model": model.state_dict(), "opt": opt.state_dict(), "extra": extra,
              "torch_rng": torch.get_rng_state(), "seconds": t_used}
@@ -157,6 +207,61 @@ def bn_recalibrate(module, fwd, items, n: int):
     module.eval()
 
 
+def sample_geometry(s, backbone, mirrored: bool, dims_y: int):
+    """The cached geometry of a sample (Stage I `Sample` or `S2Sample`), or of
+    its mirror image (`mirror_coords`), built on first use."""
+    if not mirrored:
+        if s.geo is None:
+            s.geo = tm.make_geometry(s.grid_coord, backbone)
+        return s.geo
+    if getattr(s, "geo_m", None) is None:
+        s.geo_m = tm.make_geometry(mirror_coords(s.grid_coord, dims_y), backbone)
+    return s.geo_m
+
+
+def load_val(a, cfg) -> list:
+    """Validation samples (`--val`, frames with a full ring only), or []."""
+    if not a.val:
+        return []
+    if data_config(a.val) != cfg["preprocess"]:
+        raise SystemExit("--val was built with another pre-processing configuration than --data")
+    return tm.load_samples(a.val, frames_from=int(cfg["preprocess"]["frames"]) - 1)
+
+
+def val_extra(vlog) -> dict:
+    if not vlog or vlog.best_state is None:
+        return {}
+    return {"val_best": vlog.best, "val_best_iter": vlog.best_iter, "val_best_state": vlog.best_state}
+
+
+def restore_val_best(vlog, extra: dict):
+    """The best validation weights saved in a resume state's `extra`."""
+    if vlog and "val_best_state" in extra:
+        vlog.best, vlog.best_iter = extra["val_best"], extra["val_best_iter"]
+        vlog.best_state = extra["val_best_state"]
+
+
+def val_info(vlog) -> dict:
+    if not vlog:
+        return {}
+    return {"selected_iter": vlog.best_iter, "val_voxel_miou": round(vlog.best, 5)}
+
+
+def stage1_val(st1, val) -> tuple:
+    """Pooled voxel IoU of Stage I's label (argmax, ties low) against the
+    semantic target, over the validation samples (eval mode)."""
+    st1.eval()
+    preds, tgts = [], []
+    with torch.no_grad():
+        for s in val:
+            if s.geo is None:
+                s.geo = tm.make_geometry(s.grid_coord, st1.backbone)
+            _, sem = tm.stage1_forward(st1, s.geo, s.feat)
+            preds.append(torch.from_numpy(srd.argmax_lower(sem.numpy())))
+            tgts.append(s.sem_target)
+    return pooled_iou(torch.cat(preds), torch.cat(tgts))
+
+
 def run_stage1(a, base_cfg, base_sd):
     out = os.path.join(a.out, "stage1")
     cfg = model_config(base_cfg, a.data)
@@ -171,6 +276,10 @@ def run_stage1(a, base_cfg, base_sd):
     opt = torch.optim.Adam(st1.parameters(), lr=a.lr)
     torch.manual_seed(a.seed)
     order = epoch_order(np.random.default_rng(a.seed), len(samples), a.iters)
+    flips = mirror_draws(a.seed, a.iters, a.mirror)
+    dims_y = int(cfg["preprocess"]["grid"]["dims"][1])
+    val = load_val(a, cfg)
+    vlog = ValLog(out + ".val.csv", a.resume) if val else None
     start, t_used = 0, 0.0
     if a.resume and os.path.exists(out + ".state.pt"):
         st = torch.load(out + ".state.pt", weights_only=False)
@@ -178,6 +287,7 @@ def run_stage1(a, base_cfg, base_sd):
         opt.load_state_dict(st["opt"])
         torch.set_rng_state(st["torch_rng"])
         start, t_used = st["iter"], st["seconds"]
+        restore_val_best(vlog, st["extra"])
         print(f"stage1: resumed at iteration {start}")
     log = Log(out + ".log.csv", ["loss", "bce", "ce"], a.resume)
     t0 = time.time()
@@ -186,12 +296,11 @@ def run_stage1(a, base_cfg, base_sd):
     st1.train()
     for it in range(start, a.iters):
         s = samples[order[it]]
-        if s.geo is None:
-            s.geo = tm.make_geometry(s.grid_coord, st1.backbone)
+        geo = sample_geometry(s, st1.backbone, bool(flips[it]), dims_y)
         lr = lr_at(it, a.iters, a.lr, a.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
-        st_logit, sem = tm.stage1_forward(st1, s.geo, s.feat)
+        st_logit, sem = tm.stage1_forward(st1, geo, s.feat)
         bce = F.binary_cross_entropy_with_logits(st_logit, s.struct_target)
         ce = F.cross_entropy(sem, s.sem_target, weight=w)
         loss = bce + ce
@@ -208,8 +317,18 @@ def run_stage1(a, base_cfg, base_sd):
                   f"ce {acc[2] / nacc:.4f}), lr {lr:.2e}, {sec:.0f} s", flush=True)
             acc[:] = 0
             nacc = 0
+        if vlog and ((it + 1) % a.val_every == 0 or it + 1 == a.iters):
+            ious, miou = stage1_val(st1, val)
+            vlog.add(it + 1, ious, miou, st1)
+            st1.train()
+            print(f"stage1 {it + 1}: validation voxel mIoU {100 * miou:.2f} % "
+                  f"(best {100 * vlog.best:.2f} at {vlog.best_iter})", flush=True)
         if (it + 1) % a.save_every == 0 and it + 1 < a.iters:
-            save_state(out + ".state.pt", it + 1, model, opt, {}, t_used + time.time() - t0)
+            save_state(out + ".state.pt", it + 1, model, opt, val_extra(vlog), t_used + time.time() - t0)
+    if vlog:
+        st1.load_state_dict(vlog.best_state)
+        print(f"stage1: kept the weights of iteration {vlog.best_iter} (validation voxel mIoU "
+              f"{100 * vlog.best:.2f} %)")
     if a.bn_recal:
         for s in samples:
             if s.geo is None:
@@ -218,9 +337,10 @@ def run_stage1(a, base_cfg, base_sd):
         items = [samples[i] for i in rng.permutation(len(samples))]
         bn_recalibrate(st1, lambda s: tm.stage1_forward(st1, s.geo, s.feat), items, a.bn_recal)
     wall = t_used + time.time() - t0
-    save_state(out + ".state.pt", a.iters, model, opt, {}, wall)
+    save_state(out + ".state.pt", a.iters, model, opt, val_extra(vlog), wall)
     info = {"phase": "stage1", "iters": a.iters, "lr": a.lr, "seed": a.seed, "samples": len(samples),
-            "class_weights": w.tolist(), "wall_seconds": round(wall, 1)}
+            "class_weights": w.tolist(), "wall_seconds": round(wall, 1), "mirror": a.mirror,
+            **val_info(vlog)}
     write_model_file(out + ".safetensors", cfg, model, info)
     with open(out + ".json", "w") as f:
         json.dump({**info, "data": a.data, "semantic_counts": counts.tolist()}, f, indent=2)
@@ -234,7 +354,7 @@ def run_stage1(a, base_cfg, base_sd):
 
 
 class S2Sample:
-    __slots__ = ("name", "grid_coord", "cond", "x", "w_idx", "geo")
+    __slots__ = ("name", "grid_coord", "cond", "x", "w_idx", "geo", "geo_m")
 
 
 def stage2_samples(model, samples) -> list:
@@ -258,7 +378,7 @@ def stage2_samples(model, samples) -> list:
             fine = s.fine_label[keep]
             r.x = F.one_hot(fine, S).to(torch.float32)
             r.w_idx = fine
-            r.geo = None
+            r.geo = r.geo_m = None
             out.append(r)
     return out
 
@@ -296,7 +416,7 @@ def s2_setup(a, phase, init_name):
             s2 = []
             for name, g, cond, fine in c["samples"]:
                 r = S2Sample()
-                r.name, r.grid_coord, r.cond, r.w_idx, r.geo = name, g, cond, fine, None
+                r.name, r.grid_coord, r.cond, r.w_idx, r.geo, r.geo_m = name, g, cond, fine, None, None
                 r.x = F.one_hot(fine, S).to(torch.float32)
                 s2.append(r)
             print(f"{phase}: Stage I outputs from {cache}")
@@ -310,12 +430,42 @@ def s2_setup(a, phase, init_name):
     print(f"{phase}: {len(s2)} samples, mean L {np.mean([len(s.grid_coord) for s in s2]):.0f} "
           f"(mean M {np.mean([len(s.grid_coord) for s in samples]):.0f}), fine label counts at L "
           f"{counts.tolist()}, class weights {[round(float(v), 3) for v in w]}", flush=True)
-    return cfg, model, s2, counts, w
+    val = stage2_samples(model, load_val(a, cfg)) if a.val else []
+    return cfg, model, s2, counts, w, val
+
+
+def stage2_val(st2, val, scalings) -> tuple:
+    """Pooled voxel IoU of the one-step label (argmax of D(sigma_max z; sigma_max),
+    ties low, 0 = free) against the fine label at the validation samples' L
+    voxels; `scalings(sigma)` is the preconditioning. Fixed noise (seed 0)."""
+    st2.eval()
+    g = torch.Generator().manual_seed(0)
+    preds, tgts = [], []
+    with torch.no_grad():
+        for s in val:
+            if s.geo is None:
+                s.geo = tm.make_geometry(s.grid_coord, st2.backbone)
+            smax = scalings.sigma_max
+            z = torch.randn(s.x.shape, generator=g)
+            d = tm.denoise(st2, s.geo, smax * z, s.cond, scalings(smax))
+            preds.append(torch.from_numpy(srd.argmax_lower(d.numpy())))
+            tgts.append(s.w_idx)
+    return pooled_iou(torch.cat(preds), torch.cat(tgts))
+
+
+class Scalings:
+    """A preconditioning as a callable of sigma, with the sigma validation starts from."""
+
+    def __init__(self, fn, sigma_max: float):
+        self.fn, self.sigma_max = fn, sigma_max
+
+    def __call__(self, sigma):
+        return self.fn(sigma)
 
 
 def run_edm(a):
     out = os.path.join(a.out, "edm")
-    cfg, model, s2, counts, w = s2_setup(a, "edm", "stage1")
+    cfg, model, s2, counts, w, val = s2_setup(a, "edm", "stage1")
     sig = cfg["sigma"]
     sd, smin, smax = float(sig["sigma_data"]), float(sig["sigma_min"]), float(sig["sigma_max"])
     st2 = model.stage2
@@ -326,6 +476,10 @@ def run_edm(a):
     order = epoch_order(np.random.default_rng(a.seed), len(s2), a.iters)
     # Separate streams, so a shorter run is a prefix of a longer one.
     ln_sigma = np.random.default_rng(a.seed + 1000).normal(a.p_mean, a.p_std, size=a.iters)
+    flips = mirror_draws(a.seed, a.iters, a.mirror)
+    dims_y = int(cfg["preprocess"]["grid"]["dims"][1])
+    vlog = ValLog(out + ".val.csv", a.resume) if val else None
+    vscale = Scalings(lambda sg: tm.edm_scalings(sg, sd), smax)
     start, t_used = 0, 0.0
     if a.resume and os.path.exists(out + ".state.pt"):
         st = torch.load(out + ".state.pt", weights_only=False)
@@ -333,6 +487,7 @@ def run_edm(a):
         opt.load_state_dict(st["opt"])
         torch.set_rng_state(st["torch_rng"])
         start, t_used = st["iter"], st["seconds"]
+        restore_val_best(vlog, st["extra"])
         print(f"edm: resumed at iteration {start}")
     log = Log(out + ".log.csv", ["loss", "loss_lo", "loss_hi"], a.resume)
     t0 = time.time()
@@ -341,14 +496,13 @@ def run_edm(a):
     model.stage1.eval()
     for it in range(start, a.iters):
         s = s2[order[it]]
-        if s.geo is None:
-            s.geo = tm.make_geometry(s.grid_coord, st2.backbone)
+        geo = sample_geometry(s, st2.backbone, bool(flips[it]), dims_y)
         lr = lr_at(it, a.iters, a.lr, a.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
         sigma = float(np.clip(math.exp(ln_sigma[it]), smin, smax))
         n = torch.randn_like(s.x)
-        d = tm.denoise(st2, s.geo, s.x + sigma * n, s.cond, tm.edm_scalings(sigma, sd))
+        d = tm.denoise(st2, geo, s.x + sigma * n, s.cond, tm.edm_scalings(sigma, sd))
         lam = (sigma * sigma + sd * sd) / (sigma * sd) ** 2
         loss = lam * weighted_mse(d, s.x, w[s.w_idx])
         opt.zero_grad(set_to_none=True)
@@ -369,8 +523,17 @@ def run_edm(a):
                   f"{vals[2]:.4f}), lr {lr:.2e}, {sec:.0f} s", flush=True)
             acc[:] = 0
             nacc[:] = 0
+        if vlog and ((it + 1) % a.val_every == 0 or it + 1 == a.iters):
+            ious, miou = stage2_val(st2, val, vscale)
+            vlog.add(it + 1, ious, miou, st2)
+            st2.train()
+            print(f"edm {it + 1}: validation one-step voxel mIoU {100 * miou:.2f} % "
+                  f"(best {100 * vlog.best:.2f} at {vlog.best_iter})", flush=True)
         if (it + 1) % a.save_every == 0 and it + 1 < a.iters:
-            save_state(out + ".state.pt", it + 1, model, opt, {}, t_used + time.time() - t0)
+            save_state(out + ".state.pt", it + 1, model, opt, val_extra(vlog), t_used + time.time() - t0)
+    if vlog:
+        st2.load_state_dict(vlog.best_state)
+        print(f"edm: kept the weights of iteration {vlog.best_iter}")
     if a.bn_recal:
         rs = np.random.default_rng(a.seed + 1)
         items = [s2[i] for i in rs.permutation(len(s2))]
@@ -384,11 +547,12 @@ def run_edm(a):
             tm.denoise(st2, s.geo, s.x + sg * torch.randn_like(s.x), s.cond, tm.edm_scalings(sg, sd))
         bn_recalibrate(st2, fwd, items, a.bn_recal)
     wall = t_used + time.time() - t0
-    save_state(out + ".state.pt", a.iters, model, opt, {}, wall)
+    save_state(out + ".state.pt", a.iters, model, opt, val_extra(vlog), wall)
     cfg = copy.deepcopy(cfg)
     cfg["sampler"] = "edm:8"
     info = {"phase": "edm", "iters": a.iters, "lr": a.lr, "seed": a.seed, "samples": len(s2),
-            "p_mean": a.p_mean, "p_std": a.p_std, "class_weights": w.tolist(), "wall_seconds": round(wall, 1)}
+            "p_mean": a.p_mean, "p_std": a.p_std, "class_weights": w.tolist(), "wall_seconds": round(wall, 1),
+            "mirror": a.mirror, **val_info(vlog)}
     write_model_file(out + ".safetensors", cfg, model, info)
     with open(out + ".json", "w") as f:
         json.dump({**info, "data": a.data, "fine_counts_at_L": counts.tolist()}, f, indent=2)
@@ -397,7 +561,7 @@ def run_edm(a):
 
 def run_cd(a):
     out = os.path.join(a.out, "cd")
-    cfg, teacher, s2, counts, w = s2_setup(a, "cd", "edm")
+    cfg, teacher, s2, counts, w, val = s2_setup(a, "cd", "edm")
     sig = cfg["sigma"]
     sd, smin, smax, rho = (float(sig[k]) for k in ("sigma_data", "sigma_min", "sigma_max", "rho"))
     ts = tm.karras_sigmas(a.cd_steps, smin, smax, rho)
@@ -411,6 +575,10 @@ def run_cd(a):
     torch.manual_seed(a.seed)
     order = epoch_order(np.random.default_rng(a.seed), len(s2), a.iters)
     steps = np.random.default_rng(a.seed + 2000).integers(0, a.cd_steps - 1, size=a.iters)  # n: t_n -> t_{n+1}
+    flips = mirror_draws(a.seed, a.iters, a.mirror)
+    dims_y = int(cfg["preprocess"]["grid"]["dims"][1])
+    vlog = ValLog(out + ".val.csv", a.resume) if val else None
+    vscale = Scalings(lambda sg: tm.consistency_scalings(sg, sd, smin), smax)
     start, t_used = 0, 0.0
     if a.resume and os.path.exists(out + ".state.pt"):
         st = torch.load(out + ".state.pt", weights_only=False)
@@ -419,6 +587,7 @@ def run_cd(a):
         opt.load_state_dict(st["opt"])
         torch.set_rng_state(st["torch_rng"])
         start, t_used = st["iter"], st["seconds"]
+        restore_val_best(vlog, st["extra"])
         print(f"cd: resumed at iteration {start}")
     log = Log(out + ".log.csv", ["loss", "loss_lo", "loss_hi"], a.resume)
     t0 = time.time()
@@ -426,8 +595,7 @@ def run_cd(a):
     st2.train()
     for it in range(start, a.iters):
         s = s2[order[it]]
-        if s.geo is None:
-            s.geo = tm.make_geometry(s.grid_coord, st2.backbone)
+        geo = sample_geometry(s, st2.backbone, bool(flips[it]), dims_y)
         lr = lr_at(it, a.iters, a.lr, a.warmup)
         for g in opt.param_groups:
             g["lr"] = lr
@@ -437,12 +605,12 @@ def run_cd(a):
         x_hi = s.x + t_hi * z
         with torch.no_grad():
             # Heun step of the probability-flow ODE with the teacher, t_hi -> t_lo.
-            d1 = (x_hi - tm.denoise(teacher.stage2, s.geo, x_hi, s.cond, tm.edm_scalings(t_hi, sd))) / t_hi
+            d1 = (x_hi - tm.denoise(teacher.stage2, geo, x_hi, s.cond, tm.edm_scalings(t_hi, sd))) / t_hi
             x_e = x_hi + (t_lo - t_hi) * d1
-            d2 = (x_e - tm.denoise(teacher.stage2, s.geo, x_e, s.cond, tm.edm_scalings(t_lo, sd))) / t_lo
+            d2 = (x_e - tm.denoise(teacher.stage2, geo, x_e, s.cond, tm.edm_scalings(t_lo, sd))) / t_lo
             x_lo = x_hi + (t_lo - t_hi) * 0.5 * (d1 + d2)
-            y = tm.denoise(target.stage2, s.geo, x_lo, s.cond, tm.consistency_scalings(t_lo, sd, smin))
-        f = tm.denoise(st2, s.geo, x_hi, s.cond, tm.consistency_scalings(t_hi, sd, smin))
+            y = tm.denoise(target.stage2, geo, x_lo, s.cond, tm.consistency_scalings(t_lo, sd, smin))
+        f = tm.denoise(st2, geo, x_hi, s.cond, tm.consistency_scalings(t_hi, sd, smin))
         loss = weighted_mse(f, y, w[s.w_idx])
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -467,9 +635,18 @@ def run_cd(a):
                   f"{vals[2]:.5f}), lr {lr:.2e}, {sec:.0f} s", flush=True)
             acc[:] = 0
             nacc[:] = 0
+        if vlog and ((it + 1) % a.val_every == 0 or it + 1 == a.iters):
+            ious, miou = stage2_val(st2, val, vscale)
+            vlog.add(it + 1, ious, miou, st2)
+            st2.train()
+            print(f"cd {it + 1}: validation one-step voxel mIoU {100 * miou:.2f} % "
+                  f"(best {100 * vlog.best:.2f} at {vlog.best_iter})", flush=True)
         if (it + 1) % a.save_every == 0 and it + 1 < a.iters:
-            save_state(out + ".state.pt", it + 1, student, opt, {"target": target.state_dict()},
+            save_state(out + ".state.pt", it + 1, student, opt, {"target": target.state_dict(), **val_extra(vlog)},
                        t_used + time.time() - t0)
+    if vlog:
+        st2.load_state_dict(vlog.best_state)
+        print(f"cd: kept the weights of iteration {vlog.best_iter}")
     if a.bn_recal:
         rs = np.random.default_rng(a.seed + 1)
         items = [s2[i] for i in rs.permutation(len(s2))]
@@ -480,11 +657,12 @@ def run_cd(a):
             tm.denoise(st2, s.geo, smax * torch.randn_like(s.x), s.cond, tm.consistency_scalings(smax, sd, smin))
         bn_recalibrate(st2, fwd, items, a.bn_recal)
     wall = t_used + time.time() - t0
-    save_state(out + ".state.pt", a.iters, student, opt, {"target": target.state_dict()}, wall)
+    save_state(out + ".state.pt", a.iters, student, opt, {"target": target.state_dict(), **val_extra(vlog)}, wall)
     cfg = copy.deepcopy(cfg)
     cfg["sampler"] = "cd"
     info = {"phase": "cd", "iters": a.iters, "lr": a.lr, "seed": a.seed, "samples": len(s2),
-            "cd_steps": a.cd_steps, "ema": a.ema, "class_weights": w.tolist(), "wall_seconds": round(wall, 1)}
+            "cd_steps": a.cd_steps, "ema": a.ema, "class_weights": w.tolist(), "wall_seconds": round(wall, 1),
+            "mirror": a.mirror, **val_info(vlog)}
     write_model_file(out + ".safetensors", cfg, student, info)
     with open(out + ".json", "w") as f:
         json.dump({**info, "data": a.data, "fine_counts_at_L": counts.tolist()}, f, indent=2)
@@ -529,6 +707,11 @@ def parse(argv=None):
     p.add_argument("--log-every", type=int, default=20)
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--resume", action="store_true")
+    p.add_argument("--mirror", action="store_true",
+                   help="augmentation: each iteration mirrors its sample in y (azimuth) with probability 1/2")
+    p.add_argument("--val", nargs="+", help="validation `dataset build` directories: the phase keeps the "
+                   "weights of its best validation check (voxel mIoU, full-ring frames only)")
+    p.add_argument("--val-every", type=int, default=250, help="iterations between validation checks")
     return p.parse_args(argv)
 
 

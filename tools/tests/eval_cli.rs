@@ -44,7 +44,46 @@ fn eval_prints_the_paper_table_and_writes_json() {
     for r in rows {
         assert_eq!(r["at"][1]["frames"], 3);
     }
-    assert_eq!(std::fs::read_to_string(p("e.md")).unwrap().lines().count(), 7);
+    let md = std::fs::read_to_string(p("e.md")).unwrap();
+    for part in
+        ["Means over 3 scored frame(s)", "Pooled: TP / FP / FN summed", "Confusion at 0.5 m, Sem-RaDiff EDM-3 (f32)"]
+    {
+        assert!(md.contains(part), "{part}: {md}");
+    }
+    // One confusion matrix per labelled row (not CFAR), 4 predicted classes each.
+    assert_eq!(md.matches("Confusion at 0.5 m").count(), 4, "{md}");
+    // Pooled counts and confusion agree: a confusion row holds every predicted
+    // point of its class (TP + FP of that class), its diagonal at most the TP.
+    for r in &rows[1..] {
+        for t in 0..2 {
+            let at = &r["at"][t];
+            for c in 0..4 {
+                let counts = &at["pooled"]["per_class"][c];
+                let row: Vec<u64> =
+                    at["confusion"]["counts"][c].as_array().unwrap().iter().map(|v| v.as_u64().unwrap()).collect();
+                let (tp, fp) = (counts["tp"].as_u64().unwrap(), counts["fp"].as_u64().unwrap());
+                assert_eq!(row.iter().sum::<u64>(), tp + fp, "{}", r["method"]);
+                assert!(row[c + 1] <= tp, "{}", r["method"]);
+            }
+        }
+    }
+    assert!(rows[0]["at"][1]["confusion"].is_null() && rows[0]["at"][1]["pooled"]["miou"].is_null());
+    // Several sequences in one call: the frames of all of them, pooled counts summed.
+    run(&["simulate", "--preset", "tiny", "--frames", "6", "--seed", "10", "--out", &p("seq2")]);
+    let one = |data: &[&str], json: &str| -> serde_json::Value {
+        let (model, report) = (p("m.safetensors"), p(json));
+        let args = [&["eval", "--model", &model, "--edm-steps", "0", "--json", &report, "--data"], data].concat();
+        let out = run(&args);
+        assert!(out.contains("scored frame(s) of"), "{out}");
+        serde_json::from_str(&std::fs::read_to_string(p(json)).unwrap()).unwrap()
+    };
+    let (a, b, both) =
+        (one(&[&p("seq")], "a.json"), one(&[&p("seq2")], "b.json"), one(&[&p("seq"), &p("seq2")], "ab.json"));
+    assert_eq!(both[2]["at"][1]["frames"], 5);
+    for k in ["tp", "fp", "fn_"] {
+        let n = |v: &serde_json::Value| v[2]["at"][1]["pooled"]["all"][k].as_u64().unwrap();
+        assert_eq!(n(&both), n(&a) + n(&b), "{k}");
+    }
     // Refused up front: a report over an input, bad thread counts.
     let fails = |args: &[&str], want: &str| {
         let o = Command::new(env!("CARGO_BIN_EXE_semradiff")).args(args).output().unwrap();

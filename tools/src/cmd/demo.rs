@@ -22,8 +22,14 @@ use std::path::{Path, PathBuf};
 pub const BUNDLED_INT8: &str = "models/tiny-int8.srb";
 /// The f32 model the int8 blob was exported from.
 pub const BUNDLED_F32: &str = "models/tiny.safetensors";
-/// The demo's held-out scene seed (never used for training; models/README.md).
-pub const HELD_OUT_SEED: u64 = 4242;
+/// The demo's held-out scene seed (never used for training or model
+/// selection; models/README.md). Chosen so that every class (ground, tree,
+/// pole, wire) has LiDAR points in every scored frame of the default
+/// [`DEFAULT_FRAMES`]-frame sequence (the flight depends on the frame count,
+/// so another `--frames` gives another sequence).
+pub const HELD_OUT_SEED: u64 = 317;
+/// Frames of the demo's default sequence.
+pub const DEFAULT_FRAMES: usize = 12;
 
 /// Arguments of `semradiff demo`.
 #[derive(Debug, Args)]
@@ -39,7 +45,7 @@ pub struct DemoArgs {
     #[arg(long, value_name = "MODEL.safetensors")]
     pub reference: Option<PathBuf>,
     /// Frames of the simulated sequence.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = DEFAULT_FRAMES)]
     pub frames: usize,
     /// Scene seed of the simulated sequence.
     #[arg(long, default_value_t = HELD_OUT_SEED)]
@@ -141,7 +147,7 @@ pub fn run(a: &DemoArgs) -> Result<()> {
         model: eval_model,
         int8,
         int8_attention: false,
-        data: seq_dir.clone(),
+        data: vec![seq_dir.clone()],
         edm_steps: a.edm_steps,
         frames: None,
         score_warmup: false,
@@ -236,6 +242,41 @@ fn ply_points(ply: &crate::io::ply::PlyWriter) -> Result<(Vec<[f32; 3]>, Vec<u8>
 
 #[cfg(test)]
 mod tests {
+    use super::super::simulate::SimulateArgs;
+    use crate::dataset::Sequence;
+
+    #[test]
+    fn the_default_sequence_shows_every_class_in_every_scored_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        let out = dir.path().join("seq");
+        let sim = SimulateArgs {
+            preset: "tiny".into(),
+            frames: super::DEFAULT_FRAMES,
+            seed: super::HELD_OUT_SEED,
+            out: out.clone(),
+            dtype: crate::dataset::CubeDtype::F32,
+            pose_noise: false,
+            threads: Some(2),
+            force: false,
+            snr_ref_db: None,
+            no_noise: false,
+            no_multipath: false,
+            array: None,
+            shown_as: None,
+        };
+        super::super::simulate::run(&sim).unwrap();
+        let seq = Sequence::open_checked(&out).unwrap();
+        // The bundled model accumulates K = 5 frames: frames 4.. are scored.
+        let k = semradiff_runtime::radar::PreprocessConfig::tiny().frames;
+        for i in k - 1..seq.len() {
+            let f = seq.frame_checked(i, true).unwrap();
+            for class in 1..=4u8 {
+                let n = f.lidar_label.iter().filter(|&&l| l == class).count();
+                assert!(n > 0, "frame {i}: no LiDAR point of class {class}");
+            }
+        }
+    }
+
     #[test]
     fn bundled_paths_have_no_parent_detour() {
         let p = super::bundled(super::BUNDLED_INT8);

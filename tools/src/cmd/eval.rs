@@ -4,11 +4,15 @@
 //! Sem-RaDiff one-step (f32 model, and an int8 blob if given) and
 //! Sem-RaDiff EDM (Heun, `--edm-steps`, 40 by default). Frames are pushed
 //! in order; the first K - 1 (ring not yet full) are not scored unless
-//! `--score-warmup`. Prints a Markdown table like the paper's, writes JSON.
+//! `--score-warmup`. Several `--data` sequences are scored in one call (each
+//! from an empty ring), and every row covers the scored frames of all of
+//! them: per-frame means, metrics on the counts pooled over those frames,
+//! and the label confusion (`eval::table`). Prints the Markdown report,
+//! writes JSON.
 
 use crate::dataset::check::detection_points;
 use crate::dataset::Sequence;
-use crate::eval::metrics::{evaluate, geometric, Metrics, CLASSES};
+use crate::eval::metrics::{evaluate, geometric, Confusion, Counts, Metrics, CLASSES};
 use crate::eval::table::{markdown, summarize, Row, TAUS};
 use crate::model_io::file::explain_load_error;
 use crate::model_io::ModelFile;
@@ -34,13 +38,13 @@ pub struct EvalArgs {
     /// Run the --int8 blob with the int8 attention core (`run --int8-attention`).
     #[arg(long, requires = "int8")]
     pub int8_attention: bool,
-    /// Sequence directory with LiDAR ground truth.
-    #[arg(long, value_name = "SEQDIR")]
-    pub data: PathBuf,
+    /// Sequence directories with LiDAR ground truth (one or more; the rows cover all of them).
+    #[arg(long, value_name = "SEQDIR", num_args = 1.., required = true)]
+    pub data: Vec<PathBuf>,
     /// EDM Heun steps of the EDM row (0: no EDM row).
     #[arg(long, default_value_t = 40)]
     pub edm_steps: usize,
-    /// Only the first N frames.
+    /// Only the first N frames of each sequence.
     #[arg(long)]
     pub frames: Option<usize>,
     /// Also score the first K - 1 frames (fewer than K accumulated).
@@ -71,7 +75,14 @@ impl Scores {
         for (t, &tau) in TAUS.iter().enumerate() {
             let m = match labels {
                 Some(l) => evaluate(xyz, l, gt, gt_label, tau),
-                None => Metrics { tau, all: geometric(xyz, gt, tau), per_class_iou: [None; CLASSES], miou: None },
+                None => Metrics {
+                    tau,
+                    all: geometric(xyz, gt, tau),
+                    per_class_iou: [None; CLASSES],
+                    per_class: [Counts::default(); CLASSES],
+                    miou: None,
+                    confusion: Confusion::default(),
+                },
             };
             self.at[t].push(m);
         }
@@ -82,14 +93,53 @@ impl Scores {
     }
 }
 
+/// Per-frame scores of every method, over all sequences.
+#[derive(Default)]
+struct Methods {
+    cfar: Scores,
+    stage1: Scores,
+    ours: Scores,
+    ours8: Scores,
+    ours_edm: Scores,
+    scored: usize,
+}
+
 /// The rows of `semradiff eval` for `a` (also used by `semradiff demo`).
 pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
+    let mut all = Methods::default();
+    let mut int8_seen = false;
+    for data in &a.data {
+        int8_seen = score_sequence(a, data, &mut all)?;
+    }
+    if all.scored == 0 {
+        let k = ModelFile::open(&a.model)?.config().preprocess.frames;
+        bail!("no frame scored: the sequences have fewer than K = {k} frames (use --score-warmup)");
+    }
+    let mut rows = vec![all.cfar.row("CFAR", false), all.stage1.row("Stage I only (coarse voxels)", true)];
+    rows.push(all.ours.row("Sem-RaDiff one-step (f32)", true));
+    if int8_seen {
+        let label = if a.int8_attention {
+            "Sem-RaDiff one-step (int8 blob, int8 attention)"
+        } else {
+            "Sem-RaDiff one-step (int8 blob)"
+        };
+        rows.push(all.ours8.row(label, true));
+    }
+    if a.edm_steps > 0 {
+        rows.push(all.ours_edm.row(&format!("Sem-RaDiff EDM-{} (f32)", a.edm_steps), true));
+    }
+    Ok(rows)
+}
+
+/// Scores the frames of one sequence into `all` (a fresh pipeline, so the
+/// ring starts empty); returns whether an int8 blob was run.
+fn score_sequence(a: &EvalArgs, data: &std::path::Path, all: &mut Methods) -> Result<bool> {
     let model = ModelFile::open(&a.model)?;
     let cfg = model.config().clone();
-    let seq = Sequence::open_checked(&a.data)?;
+    let seq = Sequence::open_checked(data)?;
     let sc = seq.meta.preprocess();
     if sc.grid != cfg.preprocess.grid || sc.sensor != cfg.preprocess.sensor {
-        bail!("the model was configured for another sensor or grid than {}", a.data.display());
+        bail!("the model was configured for another sensor or grid than {}", data.display());
     }
     let int8 = a.int8.as_ref().map(|p| ModelFile::open(p)).transpose()?;
     if let (Some(p), Some(m)) = (&a.int8, &int8) {
@@ -144,21 +194,20 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
     let edm = SamplerKind::EdmHeun { steps: a.edm_steps.max(1) };
     let cd = SamplerKind::one_step(&cfg.sigma);
     let frames = a.frames.unwrap_or(seq.len()).min(seq.len());
-    let (mut cfar, mut stage1, mut ours, mut ours8, mut ours_edm) =
-        (Scores::default(), Scores::default(), Scores::default(), Scores::default(), Scores::default());
+    let Methods { cfar, stage1, ours, ours8, ours_edm, scored } = all;
     let sensor = cfg.preprocess.sensor;
-    let mut scored = 0;
+    let at = |i: usize| format!("{}: frame {i}", data.display());
     for i in 0..frames {
         let f = seq.frame_checked(i, true)?;
-        let pose = seq.pose(i).with_context(|| format!("frame {i}: no pose"))?;
-        pipe.push_frame(&f.cube, pose).with_context(|| format!("frame {i}"))?;
+        let pose = seq.pose(i).with_context(|| format!("{}: no pose", at(i)))?;
+        pipe.push_frame(&f.cube, pose).with_context(|| at(i))?;
         if let Some(p) = pipe8.as_mut() {
-            p.push_frame(&f.cube, pose).with_context(|| format!("frame {i}"))?;
+            p.push_frame(&f.cube, pose).with_context(|| at(i))?;
         }
         if pipe.frames() < cfg.preprocess.frames && !a.score_warmup {
             continue;
         }
-        scored += 1;
+        *scored += 1;
         let (gt, gl) = (&f.lidar_xyz, &f.lidar_label);
         cfar.add(&detection_points(&sensor, &f.cfar_flat), None, gt, gl);
         pipe.infer(&InferOptions { seed: a.seed, sampler: Some(&cd), clock: None }, exec)?;
@@ -182,29 +231,14 @@ pub fn evaluate_rows(a: &EvalArgs) -> Result<Vec<Row>> {
             ours_edm.add(&xyz, Some(&lab), gt, gl);
         }
     }
-    if scored == 0 {
-        bail!("no frame scored: the sequence has fewer than K = {} frames (use --score-warmup)", cfg.preprocess.frames);
-    }
-    let mut rows = vec![cfar.row("CFAR", false), stage1.row("Stage I only (coarse voxels)", true)];
-    rows.push(ours.row("Sem-RaDiff one-step (f32)", true));
-    if pipe8.is_some() {
-        let label = if a.int8_attention {
-            "Sem-RaDiff one-step (int8 blob, int8 attention)"
-        } else {
-            "Sem-RaDiff one-step (int8 blob)"
-        };
-        rows.push(ours8.row(label, true));
-    }
-    if a.edm_steps > 0 {
-        rows.push(ours_edm.row(&format!("Sem-RaDiff EDM-{} (f32)", a.edm_steps), true));
-    }
-    Ok(rows)
+    Ok(pipe8.is_some())
 }
 
 /// Runs the command.
 pub fn run(a: &EvalArgs) -> Result<()> {
     // A report path that is one of the inputs would overwrite it.
-    let mut inputs = vec![a.model.as_path(), a.data.as_path()];
+    let mut inputs = vec![a.model.as_path()];
+    inputs.extend(a.data.iter().map(|d| d.as_path()));
     inputs.extend(a.int8.as_deref());
     for (flag, out) in [("--json", &a.json), ("--markdown", &a.markdown)] {
         if let Some(out) = out {
@@ -214,7 +248,8 @@ pub fn run(a: &EvalArgs) -> Result<()> {
     }
     let rows = evaluate_rows(a)?;
     let md = markdown(&rows);
-    println!("{} scored frame(s) of {}\n", rows[0].at[0].frames, a.data.display());
+    let names: Vec<String> = a.data.iter().map(|d| d.display().to_string()).collect();
+    println!("{} scored frame(s) of {}\n", rows[0].at[0].frames, names.join(", "));
     print!("{md}");
     if let Some(p) = &a.markdown {
         crate::io::out_dir::write_file_atomic(p, md.as_bytes()).context("--markdown")?;

@@ -7,8 +7,20 @@
 //! precision `TP / (TP + FP)`, recall `TP / (TP + FN)`, IoU
 //! `TP / (TP + FP + FN)`. Per class the same counts on that class's points of
 //! both clouds; mIoU is the mean over the classes 1..=4 (ground, tree, pole,
-//! wire) that occur in either cloud. Also reported: the conventional recall
-//! `#{q in P_L : nn(q, P_R) <= tau} / |P_L|`.
+//! wire) whose IoU is defined.
+//!
+//! **The rule for absent classes** (docs/decisions.md): a class's IoU is
+//! undefined only when `TP + FP + FN = 0`, i.e. the class is in neither
+//! cloud, and an undefined IoU is left out of the mean; a class only
+//! predicted scores 0 (all its points are false positives), a class only in
+//! the ground truth scores 0 (all missed). So mIoU is the spec's "mean over
+//! the 4 non-free classes" whenever every class is in the ground truth,
+//! which the evaluation sequences are chosen to satisfy (models/README.md).
+//! The same rule holds for counts pooled over frames ([`Counts::iou`]).
+//!
+//! Also reported: the conventional recall `#{q in P_L : nn(q, P_R) <= tau} /
+//! |P_L|`, and the confusion of labels: for every predicted point, the label
+//! of its nearest LiDAR point when that is within tau ([`Confusion`]).
 //!
 //! Undefined ratios (a zero denominator) are `None`. Distances are Euclidean,
 //! metres, computed in f64 from f32 coordinates; nearest neighbours come from
@@ -22,6 +34,65 @@ pub const CLASSES: usize = 4;
 /// Class names by label 0..=4.
 pub const CLASS_NAMES: [&str; 5] = ["free", "ground", "tree", "pole", "wire"];
 
+/// Point counts of one comparison at one threshold; they add over frames
+/// (pooled metrics).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct Counts {
+    /// Predictions within tau of a GT point.
+    pub tp: usize,
+    /// Predictions farther than tau from every GT point.
+    pub fp: usize,
+    /// GT points farther than tau from every prediction.
+    pub fn_: usize,
+}
+
+impl Counts {
+    /// TP / (TP + FP + FN); `None` when all three are 0 (the class is in
+    /// neither cloud).
+    pub fn iou(&self) -> Option<f64> {
+        ratio(self.tp, self.tp + self.fp + self.fn_)
+    }
+
+    /// Adds `o`'s counts (pooling over frames).
+    pub fn add(&mut self, o: &Counts) {
+        self.tp += o.tp;
+        self.fp += o.fp;
+        self.fn_ += o.fn_;
+    }
+}
+
+/// Label confusion at one threshold: `counts[p - 1][g]` is the number of
+/// predicted points of class `p` (1..=4) whose nearest LiDAR point has
+/// label `g` (1..=4) and lies within tau; `g = 0` counts those with no LiDAR
+/// point within tau. Rows sum to the predicted points of that class; the
+/// diagonal (`g = p`) are the points whose position and label are both right.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct Confusion {
+    /// `[predicted class 1..=4][none, ground, tree, pole, wire]`, points.
+    pub counts: [[usize; CLASSES + 1]; CLASSES],
+}
+
+impl Confusion {
+    /// Adds `o`'s counts (pooling over frames).
+    pub fn add(&mut self, o: &Confusion) {
+        for (r, ro) in self.counts.iter_mut().zip(&o.counts) {
+            for (c, co) in r.iter_mut().zip(ro) {
+                *c += co;
+            }
+        }
+    }
+}
+
+/// Mean of the defined values (`None` when none is).
+pub fn mean_defined(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
+    let (mut s, mut n) = (0.0, 0usize);
+    for x in v.flatten() {
+        s += x;
+        n += 1;
+    }
+    (n > 0).then(|| s / n as f64)
+}
+
 /// Geometric counts and scores of one cloud pair at one threshold.
 #[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct Geometric {
@@ -31,6 +102,10 @@ pub struct Geometric {
     pub fp: usize,
     /// False negatives (GT points farther than tau from every prediction).
     pub fn_: usize,
+    /// GT points within tau of a prediction (the conventional recall's numerator).
+    pub covered: usize,
+    /// GT points.
+    pub gt_points: usize,
     /// Chamfer distance (D1 + D2) / 2, metres.
     pub cd: Option<f64>,
     /// TP / (TP + FP + FN).
@@ -52,8 +127,19 @@ pub struct Metrics {
     pub all: Geometric,
     /// Per class 1..=4 (index 0 = ground).
     pub per_class_iou: [Option<f64>; CLASSES],
+    /// Per class 1..=4: the counts behind `per_class_iou`.
+    pub per_class: [Counts; CLASSES],
     /// Mean of the defined per-class IoUs.
     pub miou: Option<f64>,
+    /// Predicted label vs the label of the nearest LiDAR point.
+    pub confusion: Confusion,
+}
+
+impl Geometric {
+    /// The TP / FP / FN counts.
+    pub fn counts(&self) -> Counts {
+        Counts { tp: self.tp, fp: self.fp, fn_: self.fn_ }
+    }
 }
 
 fn ratio(a: usize, b: usize) -> Option<f64> {
@@ -107,6 +193,8 @@ pub fn geometric(pred: &[[f32; 3]], gt: &[[f32; 3]], tau: f32) -> Geometric {
         tp,
         fp,
         fn_,
+        covered,
+        gt_points: gt.len(),
         cd,
         iou: ratio(tp, tp + fp + fn_),
         precision: ratio(tp, tp + fp),
@@ -115,23 +203,60 @@ pub fn geometric(pred: &[[f32; 3]], gt: &[[f32; 3]], tau: f32) -> Geometric {
     }
 }
 
+/// Label confusion of `pred` against `gt` at `tau` metres ([`Confusion`]);
+/// predicted labels outside 1..=4 are not counted, nor are GT labels outside
+/// 1..=4 (counted as "none").
+pub fn confusion(pred: &[[f32; 3]], pred_label: &[u8], gt: &[[f32; 3]], gt_label: &[u8], tau: f32) -> Confusion {
+    let mut out = Confusion::default();
+    if gt.is_empty() || pred.is_empty() {
+        for &l in pred_label {
+            if (1..=CLASSES as u8).contains(&l) {
+                out.counts[l as usize - 1][0] += 1;
+            }
+        }
+        return out;
+    }
+    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(gt) else {
+        return out;
+    };
+    for (q, &l) in pred.iter().zip(pred_label) {
+        if !(1..=CLASSES as u8).contains(&l) {
+            continue;
+        }
+        let nn = tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
+        let (p, g) = (gt[nn.item as usize], gt_label.get(nn.item as usize).copied().unwrap_or(0));
+        let d: f64 = (0..3).map(|i| (q[i] as f64 - p[i] as f64).powi(2)).sum::<f64>().sqrt();
+        let col = if d <= tau as f64 && (1..=CLASSES as u8).contains(&g) { g as usize } else { 0 };
+        out.counts[l as usize - 1][col] += 1;
+    }
+    out
+}
+
 /// The paper's table row: geometric metrics over all points plus per-class
-/// IoU and mIoU. Labels 0 (free) are ignored in the per-class part.
+/// IoU, mIoU (the absent-class rule in the module documentation) and the
+/// label confusion. Labels 0 (free) are ignored in the per-class part.
 pub fn evaluate(pred: &[[f32; 3]], pred_label: &[u8], gt: &[[f32; 3]], gt_label: &[u8], tau: f32) -> Metrics {
-    let mut per_class_iou = [None; CLASSES];
-    for (c, slot) in per_class_iou.iter_mut().enumerate() {
+    let mut per_class = [Counts::default(); CLASSES];
+    for (c, slot) in per_class.iter_mut().enumerate() {
         let label = c as u8 + 1;
         let pick = |pts: &[[f32; 3]], lab: &[u8]| -> Vec<[f32; 3]> {
             pts.iter().zip(lab).filter(|(_, &l)| l == label).map(|(p, _)| *p).collect()
         };
         let (p, g) = (pick(pred, pred_label), pick(gt, gt_label));
         if !p.is_empty() || !g.is_empty() {
-            *slot = geometric(&p, &g, tau).iou;
+            *slot = geometric(&p, &g, tau).counts();
         }
     }
-    let defined: Vec<f64> = per_class_iou.iter().flatten().copied().collect();
-    let miou = (!defined.is_empty()).then(|| defined.iter().sum::<f64>() / defined.len() as f64);
-    Metrics { tau, all: geometric(pred, gt, tau), per_class_iou, miou }
+    let per_class_iou = per_class.map(|c| c.iou());
+    let miou = mean_defined(per_class_iou.iter().copied());
+    Metrics {
+        tau,
+        all: geometric(pred, gt, tau),
+        per_class_iou,
+        per_class,
+        miou,
+        confusion: confusion(pred, pred_label, gt, gt_label, tau),
+    }
 }
 
 #[cfg(test)]
@@ -186,6 +311,49 @@ mod tests {
         assert_eq!(m.per_class_iou[2], Some(0.0)); // pole missed
         assert_eq!(m.per_class_iou[3], Some(0.0)); // wire false alarm
         assert!(close(m.miou, 1.0 / 3.0));
+    }
+
+    #[test]
+    fn a_class_only_predicted_scores_zero_and_one_in_neither_cloud_is_left_out() {
+        let gt = [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0]];
+        let gl = [1, 1];
+        // Ground found; one extra point labelled tree where the GT has none.
+        let pred = [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [9.0, 0.0, 0.0]];
+        let m = evaluate(&pred, &[1, 1, 2], &gt, &gl, 0.5);
+        assert_eq!(m.per_class[1], Counts { tp: 0, fp: 1, fn_: 0 });
+        assert_eq!(m.per_class_iou[1], Some(0.0));
+        assert_eq!((m.per_class_iou[2], m.per_class_iou[3]), (None, None));
+        // Mean over ground (1.0) and tree (0.0) only.
+        assert!(close(m.miou, 0.5));
+    }
+
+    #[test]
+    fn confusion_counts_the_nearest_gt_label_within_tau() {
+        let gt = [[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0]];
+        let gl = [1, 3, 4];
+        // A ground point right, a wire point on the pole, a pole point 0.4 m from the wire, one far away.
+        let pred = [[0.0, 0.0, 0.1], [5.0, 0.0, 0.0], [10.4, 0.0, 0.0], [20.0, 0.0, 0.0]];
+        let pl = [1, 4, 3, 2];
+        let c = confusion(&pred, &pl, &gt, &gl, 0.5);
+        let mut want = [[0usize; CLASSES + 1]; CLASSES];
+        want[0][1] = 1; // ground -> ground
+        want[3][3] = 1; // wire predicted on a pole
+        want[2][4] = 1; // pole predicted on a wire
+        want[1][0] = 1; // tree with no GT within 0.5 m
+        assert_eq!(c.counts, want);
+        // At 0.25 m the pole point (0.4 m off) has no GT within tau.
+        let c = confusion(&pred, &pl, &gt, &gl, 0.25);
+        assert_eq!((c.counts[2][4], c.counts[2][0]), (0, 1));
+        // Row sums are the predicted points per class; labels 0 are not counted.
+        let c = confusion(&pred, &[1, 0, 3, 2], &gt, &gl, 0.5);
+        assert_eq!(c.counts.iter().flatten().sum::<usize>(), 3);
+        // No GT at all: every prediction in the "none" column.
+        let c = confusion(&pred, &pl, &[], &[], 0.5);
+        assert_eq!(c.counts.iter().map(|r| r[0]).sum::<usize>(), 4);
+        let mut sum = Confusion::default();
+        sum.add(&c);
+        sum.add(&c);
+        assert_eq!(sum.counts[0][0], 2);
     }
 
     #[test]

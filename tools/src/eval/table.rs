@@ -4,9 +4,12 @@
 //! thresholds, plus the conventional recall. Values are means over frames of
 //! the per-frame metrics ([`super::metrics`]); undefined values (a class
 //! absent from both clouds of a frame, a zero denominator) are left out of
-//! the mean, and a column with no defined value prints as `-`.
+//! the mean, and a column with no defined value prints as `-`. Each summary
+//! also holds the same metrics on the counts pooled over its frames
+//! ([`Pooled`]: TP / FP / FN summed, then the ratios) and the label
+//! confusion summed over its frames.
 
-use super::metrics::{Metrics, CLASSES, CLASS_NAMES};
+use super::metrics::{mean_defined as mean, Confusion, Counts, Metrics, CLASSES, CLASS_NAMES};
 use serde::Serialize;
 
 /// Thresholds of the table, metres.
@@ -33,15 +36,64 @@ pub struct Summary {
     pub per_class_iou: [Option<f64>; CLASSES],
     /// mIoU (%).
     pub miou: Option<f64>,
+    /// The metrics of the counts summed over the frames.
+    pub pooled: Pooled,
+    /// Predicted label vs nearest-GT label, summed over the frames (`None`
+    /// for a method without labels).
+    pub confusion: Option<Confusion>,
 }
 
-fn mean(v: impl Iterator<Item = Option<f64>>) -> Option<f64> {
-    let (mut s, mut n) = (0.0, 0usize);
-    for x in v.flatten() {
-        s += x;
-        n += 1;
+/// Metrics of the TP / FP / FN counts summed over all frames of a summary
+/// (each frame's points weigh equally, not each frame); ratios in percent.
+/// A class's IoU is undefined only when its summed counts are all 0 (the
+/// absent-class rule of [`super::metrics`]).
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct Pooled {
+    /// Summed counts over all points.
+    pub all: Counts,
+    /// Summed counts per class 1..=4.
+    pub per_class: [Counts; CLASSES],
+    /// IoU (%).
+    pub iou: Option<f64>,
+    /// Precision (%).
+    pub precision: Option<f64>,
+    /// Recall, the paper's definition (%).
+    pub recall: Option<f64>,
+    /// Conventional recall (%): GT points within tau of a prediction / GT points.
+    pub conventional_recall: Option<f64>,
+    /// IoU per class 1..=4 (%).
+    pub per_class_iou: [Option<f64>; CLASSES],
+    /// Mean of the defined per-class IoUs (%).
+    pub miou: Option<f64>,
+}
+
+fn ratio(a: usize, b: usize) -> Option<f64> {
+    (b > 0).then(|| 100.0 * a as f64 / b as f64)
+}
+
+/// The pooled metrics of `ms` ([`Pooled`]).
+pub fn pool(ms: &[Metrics], semantic: bool) -> Pooled {
+    let (mut all, mut per_class) = (Counts::default(), [Counts::default(); CLASSES]);
+    let (mut covered, mut gt_points) = (0, 0);
+    for m in ms {
+        all.add(&m.all.counts());
+        covered += m.all.covered;
+        gt_points += m.all.gt_points;
+        for (p, c) in per_class.iter_mut().zip(&m.per_class) {
+            p.add(c);
+        }
     }
-    (n > 0).then(|| s / n as f64)
+    let per_class_iou = if semantic { per_class.map(|c| c.iou().map(|v| 100.0 * v)) } else { [None; CLASSES] };
+    Pooled {
+        all,
+        per_class,
+        iou: all.iou().map(|v| 100.0 * v),
+        precision: ratio(all.tp, all.tp + all.fp),
+        recall: ratio(all.tp, all.tp + all.fn_),
+        conventional_recall: ratio(covered, gt_points),
+        per_class_iou,
+        miou: if semantic { mean(per_class_iou.iter().copied()) } else { None },
+    }
 }
 
 /// Means over frames of `ms` (all at the same threshold). `semantic`: the
@@ -64,6 +116,14 @@ pub fn summarize(ms: &[Metrics], semantic: bool) -> Summary {
         conventional_recall: pct(mean(ms.iter().map(|m| m.all.conventional_recall))),
         per_class_iou: per_class,
         miou: if semantic { pct(mean(ms.iter().map(|m| m.miou))) } else { None },
+        pooled: pool(ms, semantic),
+        confusion: semantic.then(|| {
+            let mut c = Confusion::default();
+            for m in ms {
+                c.add(&m.confusion);
+            }
+            c
+        }),
     }
 }
 
@@ -80,8 +140,78 @@ fn cell(v: Option<f64>, digits: usize) -> String {
     v.map_or("-".to_string(), |x| format!("{x:.digits$}"))
 }
 
-/// The table in Markdown, laid out like the paper's (CD is the 0.5 m value).
+/// The report in Markdown: the per-frame means ([`markdown_means`]), the
+/// pooled metrics ([`markdown_pooled`]) and the confusion matrices at 0.5 m
+/// ([`markdown_confusion`]), each under its own heading.
 pub fn markdown(rows: &[Row]) -> String {
+    let frames = rows.first().map_or(0, |r| r.at[1].frames);
+    let mut s = format!("Means over {frames} scored frame(s) of the per-frame metrics:\n\n");
+    s += &markdown_means(rows);
+    s += "\nPooled: TP / FP / FN summed over the frames, then the ratios:\n\n";
+    s += &markdown_pooled(rows);
+    s += &markdown_confusion(rows, 1);
+    s
+}
+
+/// The pooled metrics in Markdown: per method mIoU and per-class IoU at
+/// both thresholds, IoU, precision and recall at both, conventional recall
+/// at 0.5 m.
+pub fn markdown_pooled(rows: &[Row]) -> String {
+    let mut s = String::from("| Method | mIoU 0.25 | mIoU 0.5 |");
+    for name in &CLASS_NAMES[1..=CLASSES] {
+        s += &format!(" {name} 0.25 | {name} 0.5 |");
+    }
+    s += " IoU 0.25 | IoU 0.5 | Prec. 0.25 | Prec. 0.5 | Rec. 0.25 | Rec. 0.5 | conv. Rec. 0.5 |\n|---|";
+    s += &"---|".repeat(2 + 2 * CLASSES + 7);
+    s.push('\n');
+    for r in rows {
+        let [a, b] = [&r.at[0].pooled, &r.at[1].pooled];
+        s += &format!("| {} | {} | {} |", r.method, cell(a.miou, 2), cell(b.miou, 2));
+        for c in 0..CLASSES {
+            s += &format!(" {} | {} |", cell(a.per_class_iou[c], 2), cell(b.per_class_iou[c], 2));
+        }
+        s += &format!(
+            " {} | {} | {} | {} | {} | {} | {} |\n",
+            cell(a.iou, 2),
+            cell(b.iou, 2),
+            cell(a.precision, 2),
+            cell(b.precision, 2),
+            cell(a.recall, 2),
+            cell(b.recall, 2),
+            cell(b.conventional_recall, 2)
+        );
+    }
+    s
+}
+
+/// One confusion matrix per method with labels (threshold `TAUS[t]`):
+/// rows the predicted class, columns the label of the nearest LiDAR point
+/// within tau ("none": no LiDAR point within tau), points summed over the
+/// frames, and each row's share on the diagonal.
+pub fn markdown_confusion(rows: &[Row], t: usize) -> String {
+    let mut s = String::new();
+    for r in rows {
+        let Some(c) = &r.at[t].confusion else { continue };
+        s += &format!(
+            "\nConfusion at {} m, {} (points; rows: predicted, columns: nearest LiDAR label):\n\n",
+            TAUS[t], r.method
+        );
+        s += "| predicted | none within tau | ground | tree | pole | wire | right label |\n|---|---|---|---|---|---|---|\n";
+        for (p, counts) in c.counts.iter().enumerate() {
+            let total: usize = counts.iter().sum();
+            s += &format!("| {} |", CLASS_NAMES[p + 1]);
+            for v in counts {
+                s += &format!(" {v} |");
+            }
+            s += &format!(" {} |\n", cell(ratio(counts[p + 1], total), 1));
+        }
+    }
+    s
+}
+
+/// The per-frame means in Markdown, laid out like the paper's table (CD is
+/// the 0.5 m value).
+pub fn markdown_means(rows: &[Row]) -> String {
     let mut s = String::from("| Method | mIoU 0.25 | mIoU 0.5 |");
     for name in &CLASS_NAMES[1..=CLASSES] {
         s += &format!(" {name} 0.25 | {name} 0.5 |");
@@ -169,7 +299,7 @@ mod tests {
         let g = summarize(&[m1, m2], false);
         assert_eq!(g.miou, None);
         assert_eq!(g.iou, s.iou);
-        let md = markdown(&[Row { method: "test".into(), at: [s.clone(), s] }]);
+        let md = markdown_means(&[Row { method: "test".into(), at: [s.clone(), s] }]);
         assert!(md.starts_with("| Method | mIoU 0.25 |"));
         assert_eq!(md.lines().count(), 3);
         assert_eq!(md.lines().nth(2).unwrap().matches('|').count(), md.lines().next().unwrap().matches('|').count());
@@ -197,6 +327,47 @@ mod tests {
             "{t}"
         );
         // The full table has 19 value columns and does not fit.
-        assert!(markdown(&rows).lines().next().unwrap().chars().count() > COMPACT_WIDTH);
+        assert!(markdown_means(&rows).lines().next().unwrap().chars().count() > COMPACT_WIDTH);
+    }
+
+    #[test]
+    fn pooled_counts_weigh_points_not_frames() {
+        let gt = [[0.0f32, 0.0, 0.0], [1.0, 0.0, 0.0], [2.0, 0.0, 0.0], [3.0, 0.0, 0.0]];
+        // Frame 1: 4 of 4 ground points found (IoU 1). Frame 2: one GT point, a
+        // tree point, predicted as ground 3 m away (TP 0, FP 1, FN 1).
+        let m1 = evaluate(&gt, &[1, 1, 1, 1], &gt, &[1, 1, 1, 1], 0.5);
+        let m2 = evaluate(&[[0.0, 3.0, 0.0]], &[1], &[[0.0, 0.0, 0.0]], &[2], 0.5);
+        let s = summarize(&[m1, m2], true);
+        // Per-frame means: IoU (100 + 0) / 2.
+        assert!((s.iou.unwrap() - 50.0).abs() < 1e-9);
+        // Pooled: TP 4, FP 1, FN 1 -> 4 / 6.
+        assert_eq!(s.pooled.all, Counts { tp: 4, fp: 1, fn_: 1 });
+        assert!((s.pooled.iou.unwrap() - 400.0 / 6.0).abs() < 1e-9);
+        assert!((s.pooled.precision.unwrap() - 80.0).abs() < 1e-9);
+        assert!((s.pooled.conventional_recall.unwrap() - 80.0).abs() < 1e-9);
+        // Ground pooled: TP 4, FP 1 (frame 2), FN 0 -> 80 %; tree: FN 1 -> 0 %;
+        // pole / wire in neither cloud: undefined, out of the mean.
+        assert!((s.pooled.per_class_iou[0].unwrap() - 80.0).abs() < 1e-9);
+        assert_eq!(s.pooled.per_class_iou[1], Some(0.0));
+        assert_eq!((s.pooled.per_class_iou[2], s.pooled.per_class_iou[3]), (None, None));
+        assert!((s.pooled.miou.unwrap() - 40.0).abs() < 1e-9);
+        // Per-frame mIoU: frame 1 ground 1.0 -> 1.0; frame 2 ground 0, tree 0 -> 0.
+        assert!((s.miou.unwrap() - 50.0).abs() < 1e-9);
+        // The confusion is summed: 4 ground on ground, 1 ground with no GT within 0.5 m.
+        let c = s.confusion.unwrap();
+        assert_eq!((c.counts[0][1], c.counts[0][0]), (4, 1));
+        let rows = [Row { method: "m".into(), at: [s.clone(), s] }];
+        let md = markdown(&rows);
+        for part in [
+            "Means over 2 scored frame(s)",
+            "Pooled:",
+            "Confusion at 0.5 m, m",
+            "| ground | 1 | 4 | 0 | 0 | 0 | 80.0 |",
+        ] {
+            assert!(md.contains(part), "{part}: {md}");
+        }
+        // Without labels: no confusion, no pooled class columns.
+        let g = summarize(&[evaluate(&gt, &[1, 1, 1, 1], &gt, &[1, 1, 1, 1], 0.5)], false);
+        assert!(g.confusion.is_none() && g.pooled.miou.is_none() && g.pooled.iou == Some(100.0));
     }
 }
