@@ -63,6 +63,7 @@ pub fn export<'py>(
         fold_batch_norm,
         stage1_prefix: "stage1.".into(),
         stage2_prefix: "stage2.".into(),
+        teacher_prefix: "teacher.".into(),
         preset: model.file.parsed.preset.clone(),
     };
     let report = py.detach(|| {
@@ -171,7 +172,7 @@ pub fn eval<'py>(
         model: path_arg(model, "model")?,
         int8: int8.map(|p| path_arg(p, "int8")).transpose()?,
         int8_attention: false,
-        data: path_arg(data, "data")?,
+        data: vec![path_arg(data, "data")?],
         edm_steps,
         edm_on_student,
         frames,
