@@ -47,9 +47,11 @@ fn eval_prints_the_paper_table_and_writes_json() {
         assert_eq!(r["at"][1]["frames"], 3);
     }
     let md = std::fs::read_to_string(p("e.md")).unwrap();
-    for part in
-        ["Means over 3 scored frame(s)", "Pooled: TP / FP / FN summed", "Confusion at 0.5 m, Sem-RaDiff EDM-3 (f32)"]
-    {
+    for part in [
+        "Means over 3 scored frame(s)",
+        "Pooled: TP / FP / FN summed",
+        "Confusion at 0.5 m, Sem-RaDiff EDM-3 (f32, student with EDM preconditioning)",
+    ] {
         assert!(md.contains(part), "{part}: {md}");
     }
     // One confusion matrix per labelled row (not CFAR), 4 predicted classes each.

@@ -221,13 +221,20 @@ fn partial_or_unexpected_teacher_tensors_are_refused() {
     assert!(!out.exists());
 }
 
-/// The bundled trained model is a version-1 file: student only.
+/// A version-1 file (the issue 21 student, models/candidate) opens as
+/// student-only, consistency; the bundled model is version 2 with its EDM
+/// teacher.
 #[test]
-fn the_bundled_v1_model_still_opens_as_student_only() {
+fn v1_files_open_as_student_only_and_the_bundled_model_has_its_teacher() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap();
-    for name in ["models/tiny.safetensors", "models/tiny-int8.srb"] {
+    for name in ["models/candidate/cd.safetensors", "models/candidate/cd-int8.srb"] {
         let f = ModelFile::open(&root.join(name)).unwrap();
         assert_eq!(f.config().networks.teacher, None, "{name}");
+        assert_eq!(f.config().networks.student, Preconditioning::Consistency, "{name}");
+    }
+    for name in ["models/tiny.safetensors", "models/tiny-int8.srb"] {
+        let f = ModelFile::open(&root.join(name)).unwrap();
+        assert_eq!(f.config().networks.teacher, Some(Preconditioning::Edm), "{name}");
         assert_eq!(f.config().networks.student, Preconditioning::Consistency, "{name}");
     }
 }

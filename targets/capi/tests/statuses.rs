@@ -417,8 +417,8 @@ fn bad_samplers_and_inference_without_frames_are_refused() {
     fails(pipe.infer(1, Some("bogus")).0, arg, &["`sampler` \"bogus\"", "expected cd, cd:N"]);
     fails(pipe.infer(1, Some("cd:9")).0, arg, &["cd:N needs 1 <= N <= 8"]);
     fails(pipe.infer(1, Some("edm:5")).0, arg, &["edm:5 needs 5 EDM steps", "`limits.max_edm_steps` = 1"]);
-    // The bundled model ships no EDM teacher: edm:N is refused, not run on the student.
-    fails(pipe.infer(1, Some("edm:1")).0, arg, &["`sampler` edm:1", "this model has none (no teacher.* tensors)"]);
+    // The bundled model ships its EDM teacher: edm:1 runs on it.
+    ok(pipe.infer(1, Some("edm:1")).0);
     let not_utf8 = [b'c', 0xc3, 0];
     // SAFETY: a NUL-terminated byte string, NULL stats.
     let st = unsafe { semradiff_pipeline_infer(pipe.p, 1, not_utf8.as_ptr().cast(), ptr::null_mut()) };
@@ -450,4 +450,19 @@ fn messages_are_per_thread() {
     let other = std::thread::spawn(last_error).join().unwrap();
     assert_eq!(other, "", "another thread has no message");
     assert!(last_error().contains("`path` is NULL"), "this thread's message stays");
+}
+
+#[test]
+fn edm_on_a_model_without_a_teacher_is_refused_not_run_on_the_student() {
+    // The issue 21 student alone (model format v1: no `teacher.*` tensors).
+    let m = open("candidate/cd-int8.srb");
+    let mut pipe = Pipe::new(m, &default_limits(m));
+    let cube = vec![0.0f32; tiny_cube_len(m)];
+    ok(pipe.push(&cube, &pose_at(0.0)));
+    let arg = SEMRADIFF_ERR_ARGUMENT;
+    fails(pipe.infer(1, Some("edm:1")).0, arg, &["`sampler` edm:1", "this model has none (no teacher.* tensors)"]);
+    ok(pipe.infer(1, Some("cd")).0);
+    drop(pipe);
+    // SAFETY: opened above, closed once.
+    unsafe { semradiff_model_close(m) };
 }
