@@ -37,7 +37,8 @@ def test_model_files(tmp_path):
 
 
 def test_state_dicts(model):
-    cfg = semradiff.Model.open(MODELS / "tiny.safetensors").config
+    # A teacher-less (version 1) configuration: the issue 21 student alone.
+    cfg = semradiff.Model.open(MODELS / "candidate" / "cd.safetensors").config
     with pytest.raises(semradiff.ModelError, match="config"):
         semradiff.Model.from_state_dict({"preset": "tiny"}, {})
     with pytest.raises(semradiff.InputError, match=r"`stage1.x` has dtype float64, expected float32"):
@@ -46,6 +47,10 @@ def test_state_dicts(model):
     m = semradiff.Model.from_state_dict(cfg, {"stage1.x": np.zeros(3, np.float32)})
     with pytest.raises(semradiff.ModelError, match="loading the model"):
         semradiff.Pipeline(m)
+    # A configuration that records an EDM teacher needs all of its tensors.
+    bundled = semradiff.Model.open(MODELS / "tiny.safetensors").config
+    with pytest.raises(semradiff.ModelError, match="the teacher's tensor set is partial"):
+        semradiff.Model.from_state_dict(bundled, {"stage1.x": np.zeros(3, np.float32)})
 
 
 def test_pipeline_arguments(model):

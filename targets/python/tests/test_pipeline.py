@@ -89,8 +89,10 @@ def test_stats_plan_and_arena(sequence):
     assert all(v >= 0 for v in stats["ms"].values()) and stats["ms"]["stage1"] > 0
     plan = pipe.plan
     assert plan["total"] == pipe.arena_bytes
-    parts = plan["preprocess"] + plan["stage1"]["total"] + plan["stage2"]["total"] + plan["stage_buffers"] \
-        + plan["sampler"] + plan["output"]
+    # The bundled model ships its EDM teacher: its weights are a part of their own.
+    assert plan["teacher"]["total"] == plan["teacher"]["weights"] > 0
+    parts = plan["preprocess"] + plan["stage1"]["total"] + plan["stage2"]["total"] + plan["teacher"]["total"] \
+        + plan["stage_buffers"] + plan["sampler"] + plan["output"]
     assert parts == plan["total"]
     # The plan of an f32 model run in int8 is the int8 blob's.
     f32 = semradiff.Model.open(MODELS / "tiny.safetensors")
