@@ -29,7 +29,7 @@ def read_safetensors(path):
     meta = header.pop("__metadata__", {})
     dt = {"F32": "<f4", "I32": "<i4"}
     return {k: np.frombuffer(data[8 + n + t["data_offsets"][0]:8 + n + t["data_offsets"][1]],
-                             dtype=dt[t["dtype"]]).reshape(t["shape"]) for k, t in header.items()}, meta
+                             dtype=dt[t["dtype"]]).reshape(t["shape"]).copy() for k, t in header.items()}, meta
 
 
 def rows_by_coord(feat, coords, want_coords):
