@@ -26,27 +26,16 @@ import json
 import os
 import sys
 
-import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 from semradiff_ref import model as srd  # noqa: E402
 from semradiff_ref import st_io  # noqa: E402
-from semradiff_ref.eval_points import read_safetensors  # noqa: E402
+from train import read_model_file  # noqa: E402
 
 # Configuration keys that must agree between student and teacher.
 SAME = ("classes", "stage1", "stage2", "sigma", "preprocess")
-
-
-def read_model(path: str):
-    """(config dict, {key: float32 tensor}) of a semradiff f32 model file."""
-    t, meta = read_safetensors(path)
-    if "semradiff.model" not in meta:
-        raise SystemExit(f"{path}: no `semradiff.model` metadata (not a semradiff model file)")
-    cfg = json.loads(meta["semradiff.model"])
-    sd = {k: torch.from_numpy(np.array(v, dtype=np.float32)) for k, v in t.items()}
-    return cfg, sd
 
 
 def sha256(path: str) -> str:
@@ -97,8 +86,8 @@ def main(argv=None):
     a = p.parse_args(argv)
     if os.path.abspath(a.out) in (os.path.abspath(a.student), os.path.abspath(a.teacher)):
         raise SystemExit("--out is one of the inputs")
-    student_cfg, student_sd = read_model(a.student)
-    teacher_cfg, teacher_sd = read_model(a.teacher)
+    student_cfg, student_sd = read_model_file(a.student)
+    teacher_cfg, teacher_sd = read_model_file(a.teacher)
     cfg, tensors = pack(student_cfg, student_sd, teacher_cfg, teacher_sd)
     info = {"student": {"file": os.path.basename(a.student), "sha256": sha256(a.student)},
             "teacher": {"file": os.path.basename(a.teacher), "sha256": sha256(a.teacher)}}
