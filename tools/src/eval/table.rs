@@ -157,19 +157,11 @@ pub fn markdown(rows: &[Row]) -> String {
 /// both thresholds, IoU, precision and recall at both, conventional recall
 /// at 0.5 m.
 pub fn markdown_pooled(rows: &[Row]) -> String {
-    let mut s = String::from("| Method | mIoU 0.25 | mIoU 0.5 |");
-    for name in &CLASS_NAMES[1..=CLASSES] {
-        s += &format!(" {name} 0.25 | {name} 0.5 |");
-    }
-    s += " IoU 0.25 | IoU 0.5 | Prec. 0.25 | Prec. 0.5 | Rec. 0.25 | Rec. 0.5 | conv. Rec. 0.5 |\n|---|";
-    s += &"---|".repeat(2 + 2 * CLASSES + 7);
-    s.push('\n');
+    let mut s =
+        semantic_header(&["IoU 0.25", "IoU 0.5", "Prec. 0.25", "Prec. 0.5", "Rec. 0.25", "Rec. 0.5", "conv. Rec. 0.5"]);
     for r in rows {
         let [a, b] = [&r.at[0].pooled, &r.at[1].pooled];
-        s += &format!("| {} | {} | {} |", r.method, cell(a.miou, 2), cell(b.miou, 2));
-        for c in 0..CLASSES {
-            s += &format!(" {} | {} |", cell(a.per_class_iou[c], 2), cell(b.per_class_iou[c], 2));
-        }
+        s += &semantic_cells(&r.method, [a.miou, b.miou], [&a.per_class_iou, &b.per_class_iou]);
         s += &format!(
             " {} | {} | {} | {} | {} | {} | {} |\n",
             cell(a.iou, 2),
@@ -209,22 +201,48 @@ pub fn markdown_confusion(rows: &[Row], t: usize) -> String {
     s
 }
 
-/// The per-frame means in Markdown, laid out like the paper's table (CD is
-/// the 0.5 m value).
-pub fn markdown_means(rows: &[Row]) -> String {
+/// The header of a table with one row per method: method, mIoU and
+/// per-class IoU at both thresholds, then the `tail` columns.
+fn semantic_header(tail: &[&str]) -> String {
     let mut s = String::from("| Method | mIoU 0.25 | mIoU 0.5 |");
     for name in &CLASS_NAMES[1..=CLASSES] {
         s += &format!(" {name} 0.25 | {name} 0.5 |");
     }
-    s += " CD (m) | IoU 0.25 | IoU 0.5 | Prec. 0.25 | Prec. 0.5 | Rec. 0.25 | Rec. 0.5 | conv. Rec. 0.5 |\n|---|";
-    s += &"---|".repeat(2 + 2 * CLASSES + 1 + 6 + 1);
+    for t in tail {
+        s += &format!(" {t} |");
+    }
+    s += "\n|---|";
+    s += &"---|".repeat(2 + 2 * CLASSES + tail.len());
     s.push('\n');
+    s
+}
+
+/// The first cells of a method's row under [`semantic_header`]: the name,
+/// mIoU and per-class IoU at both thresholds.
+fn semantic_cells(method: &str, miou: [Option<f64>; 2], per_class: [&[Option<f64>; CLASSES]; 2]) -> String {
+    let mut s = format!("| {method} | {} | {} |", cell(miou[0], 2), cell(miou[1], 2));
+    for c in 0..CLASSES {
+        s += &format!(" {} | {} |", cell(per_class[0][c], 2), cell(per_class[1][c], 2));
+    }
+    s
+}
+
+/// The per-frame means in Markdown, laid out like the paper's table (CD is
+/// the 0.5 m value).
+pub fn markdown_means(rows: &[Row]) -> String {
+    let mut s = semantic_header(&[
+        "CD (m)",
+        "IoU 0.25",
+        "IoU 0.5",
+        "Prec. 0.25",
+        "Prec. 0.5",
+        "Rec. 0.25",
+        "Rec. 0.5",
+        "conv. Rec. 0.5",
+    ]);
     for r in rows {
         let [a, b] = &r.at;
-        s += &format!("| {} | {} | {} |", r.method, cell(a.miou, 2), cell(b.miou, 2));
-        for c in 0..CLASSES {
-            s += &format!(" {} | {} |", cell(a.per_class_iou[c], 2), cell(b.per_class_iou[c], 2));
-        }
+        s += &semantic_cells(&r.method, [a.miou, b.miou], [&a.per_class_iou, &b.per_class_iou]);
         s += &format!(
             " {} | {} | {} | {} | {} | {} | {} | {} |\n",
             cell(b.cd, 3),
