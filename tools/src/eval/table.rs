@@ -221,8 +221,8 @@ fn semantic_header(tail: &[&str]) -> String {
 /// mIoU and per-class IoU at both thresholds.
 fn semantic_cells(method: &str, miou: [Option<f64>; 2], per_class: [&[Option<f64>; CLASSES]; 2]) -> String {
     let mut s = format!("| {method} | {} | {} |", cell(miou[0], 2), cell(miou[1], 2));
-    for c in 0..CLASSES {
-        s += &format!(" {} | {} |", cell(per_class[0][c], 2), cell(per_class[1][c], 2));
+    for (&a, &b) in per_class[0].iter().zip(per_class[1]) {
+        s += &format!(" {} | {} |", cell(a, 2), cell(b, 2));
     }
     s
 }
