@@ -74,6 +74,19 @@ const LENT: Error =
 /// only a planning carver returns none).
 const UNPLACED: Error = Error::BadConfig { field: "ptv3.layers", reason: "the layer table was planned, not placed" };
 
+/// How [`Backbone::new_pair_with_twin`] loads its networks' weights from
+/// one source.
+#[derive(Clone, Copy, Debug)]
+pub struct PairLoad<'p> {
+    /// The first network's (it holds the working buffers).
+    pub first: LoadOptions<'p>,
+    /// The second network's.
+    pub second: LoadOptions<'p>,
+    /// The twin's (a second set of weights for the second configuration);
+    /// `None`: no twin.
+    pub twin: Option<LoadOptions<'p>>,
+}
+
 /// The PTv3 backbone with its weights and buffers in a caller arena.
 pub struct Backbone<'a> {
     cfg: Ptv3Config,
@@ -247,26 +260,25 @@ impl<'a> Backbone<'a> {
         opts_b: LoadOptions<'_>,
         arena: &mut Arena<'a>,
     ) -> Result<(Self, Self)> {
-        let (first, second, _) = Self::new_pair_with_twin(a, b, limits, src, opts_a, opts_b, None, arena)?;
+        let opts = PairLoad { first: opts_a, second: opts_b, twin: None };
+        let (first, second, _) = Self::new_pair_with_twin(a, b, limits, src, opts, arena)?;
         Ok((first, second))
     }
 
-    /// [`Backbone::new_pair`] plus, with `opts_twin`, a *twin* of `b`: a
+    /// [`Backbone::new_pair`] plus, with `opts.twin`, a *twin* of `b`: a
     /// second set of weights for `b`'s configuration, loaded under
-    /// `opts_twin` (Sem-RaDiff's EDM teacher beside the Stage II student).
+    /// `opts.twin` (Sem-RaDiff's EDM teacher beside the Stage II student).
     /// The twin has no working buffers either ([`Backbone::swap_work`]
     /// lends it the pair's). Arena bytes: [`Backbone::plan_pair_with_twin`].
-    #[allow(clippy::too_many_arguments)]
     pub fn new_pair_with_twin(
         a: &Ptv3Config,
         b: &Ptv3Config,
         limits: &Limits,
         src: &dyn WeightSource,
-        opts_a: LoadOptions<'_>,
-        opts_b: LoadOptions<'_>,
-        opts_twin: Option<LoadOptions<'_>>,
+        opts: PairLoad<'_>,
         arena: &mut Arena<'a>,
     ) -> Result<(Self, Self, Option<Self>)> {
+        let PairLoad { first: opts_a, second: opts_b, twin: opts_twin } = opts;
         let (za, zb) = (sizes(a, limits)?, sizes(b, limits)?);
         for (cfg, opts) in [(a, Some(opts_a)), (b, Some(opts_b)), (b, opts_twin)] {
             let Some(opts) = opts else { continue };

@@ -12,7 +12,7 @@ mod views;
 pub mod weights;
 mod work;
 
-pub use backbone::{Backbone, GridCoord, PlanBreakdown, Stage, Tap};
+pub use backbone::{Backbone, GridCoord, PairLoad, PlanBreakdown, Stage, Tap};
 pub use config::{DecoderCpe, Head, HeadKind, Limits, Precision, Ptv3Config};
 pub use timing::{Op, OpTimes};
 pub use weights::{check_weights, LoadOptions, WeightReport, WeightSource};

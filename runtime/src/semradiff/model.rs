@@ -17,12 +17,12 @@
 //! [`Model::infer`] allocates nothing.
 
 use super::precond::{Preconditioning, SigmaConfig};
-use super::sampler::{Denoiser, Sampler, SamplerKind};
+use super::sampler::{Denoiser, Sampler, SamplerKind, Sampling};
 use crate::arena::{Arena, Carver, Plan};
 use crate::error::{check_finite, Error, Result};
 use crate::kernels::Executor;
 use crate::nn::activation::sigmoid;
-use crate::ptv3::backbone::{PlanBreakdown, Tap};
+use crate::ptv3::backbone::{PairLoad, PlanBreakdown, Tap};
 use crate::ptv3::weights::{LoadOptions, WeightSource};
 use crate::ptv3::{Backbone, DecoderCpe, HeadKind, Limits, Precision, Ptv3Config};
 use crate::radar::{CartesianGrid, PreprocessConfig};
@@ -511,16 +511,8 @@ impl<'a> Model<'a> {
         let teacher = cfg.networks.teacher.map(|_| opts(TEACHER_PREFIX));
         // One set of working buffers for all networks (they run one after
         // the other): Stage I holds it, Stage II borrows it while sampling.
-        let (stage1, stage2, teacher) = Backbone::new_pair_with_twin(
-            &cfg.stage1,
-            &cfg.stage2,
-            &bl,
-            src,
-            opts(STAGE1_PREFIX),
-            opts(STAGE2_PREFIX),
-            teacher,
-            arena,
-        )?;
+        let load = PairLoad { first: opts(STAGE1_PREFIX), second: opts(STAGE2_PREFIX), twin: teacher };
+        let (stage1, stage2, teacher) = Backbone::new_pair_with_twin(&cfg.stage1, &cfg.stage2, &bl, src, load, arena)?;
         let bufs = StageBuffers::carve(cfg, limits, &mut Carver::arena(arena))?;
         let m = limits.max_voxels;
         let sampler = Sampler::new(m, cfg.classes, limits.max_edm_steps, arena)?;
@@ -749,7 +741,9 @@ impl<'a> Model<'a> {
         }
         let (network, precond) = self.cfg.stage2_network_for(kind, edm_on_student)?;
         self.lend_work(network);
-        let r = self.run_sampler_lent(network, kind, precond, seed, z, exec, tap);
+        let sigma = self.cfg.sigma;
+        let how = Sampling { kind, precond, sigma: &sigma };
+        let r = self.run_sampler_lent(network, &how, seed, z, exec, tap);
         self.lend_work(network);
         r
     }
@@ -765,19 +759,16 @@ impl<'a> Model<'a> {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn run_sampler_lent(
         &mut self,
         network: Stage2Network,
-        kind: &SamplerKind,
-        precond: Preconditioning,
+        how: &Sampling<'_>,
         seed: u64,
         z: Option<&[f32]>,
         exec: &dyn Executor,
         tap: &mut dyn FnMut(&ModelTap<'_>),
     ) -> Result<usize> {
         let (l, s) = (self.l, self.cfg.classes);
-        let sigma = self.cfg.sigma;
         // Split borrows: the sampler and the network use disjoint fields.
         let Model { stage2, teacher, sampler, bufs, .. } = self;
         let backbone = match (network, teacher.as_mut()) {
@@ -798,8 +789,8 @@ impl<'a> Model<'a> {
         };
         let out = &mut x0[..l * s];
         match z {
-            None => sampler.run(&mut net, kind, precond, &sigma, seed, &coords[..l], out),
-            Some(z) => sampler.run_from_noise(&mut net, kind, precond, &sigma, z, &coords[..l], out),
+            None => sampler.run(&mut net, how, seed, &coords[..l], out),
+            Some(z) => sampler.run_from_noise(&mut net, how, z, &coords[..l], out),
         }
     }
 

@@ -127,6 +127,19 @@ impl core::fmt::Display for SamplerKind {
     }
 }
 
+/// What one sampling run does: the update rule, the preconditioning the
+/// network was trained with and the noise levels (sigma in the units of the
+/// one-hot targets).
+#[derive(Clone, Copy, Debug)]
+pub struct Sampling<'s> {
+    /// The update rule (consistency steps or EDM Heun); gives no scalings.
+    pub kind: &'s SamplerKind,
+    /// The scalings `c_skip`, `c_out`, `c_in` of the network evaluated.
+    pub precond: Preconditioning,
+    /// sigma_min, sigma_max, sigma_data and the EDM schedule's rho.
+    pub sigma: &'s SigmaConfig,
+}
+
 /// Scratch buffers of one sampling run over at most `max_rows` voxels of `channels`.
 pub struct Sampler<'a> {
     channels: usize,
@@ -162,33 +175,27 @@ impl<'a> Sampler<'a> {
     }
 
     /// Samples `out` (L x S, L = `coords.len()`) for the voxels at `coords`,
-    /// evaluating `net` with the scalings of `precond` (the preconditioning
-    /// it was trained with; `kind` gives only the update rule). Returns the
-    /// number of network evaluations.
-    #[allow(clippy::too_many_arguments)]
+    /// evaluating `net` with the scalings of `how.precond` (the
+    /// preconditioning it was trained with; `how.kind` gives only the update
+    /// rule). Returns the number of network evaluations.
     pub fn run(
         &mut self,
         net: &mut impl Denoiser,
-        kind: &SamplerKind,
-        precond: Preconditioning,
-        sigma: &SigmaConfig,
+        how: &Sampling<'_>,
         seed: u64,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
-        self.run_init(net, kind, precond, sigma, Init::Seed(seed), coords, out)
+        self.run_init(net, how, Init::Seed(seed), coords, out)
     }
 
     /// [`Sampler::run`] starting from a given standard-normal `z` (L x S)
     /// instead of the seeded noise (reference tests). Later consistency
     /// steps re-noise with seed 0's streams.
-    #[allow(clippy::too_many_arguments)]
     pub fn run_from_noise(
         &mut self,
         net: &mut impl Denoiser,
-        kind: &SamplerKind,
-        precond: Preconditioning,
-        sigma: &SigmaConfig,
+        how: &Sampling<'_>,
         z: &[f32],
         coords: &[[u32; 3]],
         out: &mut [f32],
@@ -196,21 +203,18 @@ impl<'a> Sampler<'a> {
         if z.len() != coords.len() * self.channels {
             return Err(Error::ShapeMismatch { what: "noise", expected: coords.len() * self.channels, got: z.len() });
         }
-        self.run_init(net, kind, precond, sigma, Init::Given(z), coords, out)
+        self.run_init(net, how, Init::Given(z), coords, out)
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn run_init(
         &mut self,
         net: &mut impl Denoiser,
-        kind: &SamplerKind,
-        precond: Preconditioning,
-        sigma: &SigmaConfig,
+        how: &Sampling<'_>,
         init: Init<'_>,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
-        sigma.validate()?;
+        how.sigma.validate()?;
         let n = coords.len() * self.channels;
         if n > self.x.len() {
             return Err(Error::CapacityExceeded { what: "sampler rows", capacity: self.x.len() / self.channels });
@@ -218,9 +222,9 @@ impl<'a> Sampler<'a> {
         if out.len() != n {
             return Err(Error::ShapeMismatch { what: "sampler output", expected: n, got: out.len() });
         }
-        match kind {
-            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, precond, sigma, init, coords, out),
-            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, precond, sigma, init, coords, out),
+        match how.kind {
+            SamplerKind::Consistency(sigmas) => self.consistency(net, sigmas, how, init, coords, out),
+            SamplerKind::EdmHeun { steps } => self.edm_heun(net, *steps, how, init, coords, out),
         }
     }
 
@@ -236,17 +240,16 @@ impl<'a> Sampler<'a> {
         }
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn consistency(
         &mut self,
         net: &mut impl Denoiser,
         sigmas: &[f32],
-        precond: Preconditioning,
-        cfg: &SigmaConfig,
+        how: &Sampling<'_>,
         init: Init<'_>,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
+        let (precond, cfg) = (how.precond, how.sigma);
         let seed = match init {
             Init::Seed(s) => s,
             Init::Given(_) => 0,
@@ -275,17 +278,16 @@ impl<'a> Sampler<'a> {
         Ok(sigmas.len())
     }
 
-    #[allow(clippy::too_many_arguments)]
     fn edm_heun(
         &mut self,
         net: &mut impl Denoiser,
         steps: usize,
-        precond: Preconditioning,
-        cfg: &SigmaConfig,
+        how: &Sampling<'_>,
         init: Init<'_>,
         coords: &[[u32; 3]],
         out: &mut [f32],
     ) -> Result<usize> {
+        let (precond, cfg) = (how.precond, how.sigma);
         let n = out.len();
         if steps == 0 || steps >= self.schedule.len() {
             return Err(Error::CapacityExceeded { what: "EDM steps", capacity: self.schedule.len().saturating_sub(1) });
@@ -411,7 +413,7 @@ mod tests {
         let mut net = Ideal { mu: 0.3, sd: 0.5, cfg, consistency, calls: 0 };
         let mut out = vec![0.0f32; 250];
         let precond = if consistency { Preconditioning::Consistency } else { Preconditioning::Edm };
-        let evals = s.run(&mut net, kind, precond, &cfg, 11, &c, &mut out).unwrap();
+        let evals = s.run(&mut net, &Sampling { kind, precond, sigma: &cfg }, 11, &c, &mut out).unwrap();
         assert_eq!(evals, net.calls);
         let mut z = vec![0.0f32; 250];
         Noise::new(11).fill(&c, 5, 1.0, &mut z);
@@ -496,21 +498,36 @@ mod tests {
         let mut out = vec![0.0f32; 25];
         let k = SamplerKind::one_step(&cfg);
         assert!(matches!(
-            s.run(&mut net, &k, Preconditioning::Consistency, &cfg, 0, &c, &mut out),
+            s.run(
+                &mut net,
+                &Sampling { kind: &k, precond: Preconditioning::Consistency, sigma: &cfg },
+                0,
+                &c,
+                &mut out
+            ),
             Err(Error::CapacityExceeded { .. })
         ));
         let c = coords(4);
         assert!(matches!(
-            s.run(&mut net, &k, Preconditioning::Consistency, &cfg, 0, &c, &mut out),
+            s.run(
+                &mut net,
+                &Sampling { kind: &k, precond: Preconditioning::Consistency, sigma: &cfg },
+                0,
+                &c,
+                &mut out
+            ),
             Err(Error::ShapeMismatch { .. })
         ));
         let mut out = vec![0.0f32; 20];
         for steps in [5, 9, usize::MAX] {
             let many = SamplerKind::EdmHeun { steps };
-            let r = s.run(&mut net, &many, Preconditioning::Edm, &cfg, 0, &c, &mut out);
+            let r =
+                s.run(&mut net, &Sampling { kind: &many, precond: Preconditioning::Edm, sigma: &cfg }, 0, &c, &mut out);
             assert!(matches!(r, Err(Error::CapacityExceeded { what: "EDM steps", capacity: 4 })), "{steps}: {r:?}");
         }
         let four = SamplerKind::EdmHeun { steps: 4 };
-        assert!(s.run(&mut net, &four, Preconditioning::Edm, &cfg, 0, &c, &mut out).is_ok());
+        assert!(s
+            .run(&mut net, &Sampling { kind: &four, precond: Preconditioning::Edm, sigma: &cfg }, 0, &c, &mut out)
+            .is_ok());
     }
 }
