@@ -55,7 +55,8 @@ impl SamplerKind {
 
     /// Parses the command-line form: `cd` (one step), `cd:N` (N sigmas:
     /// the first N of the EDM schedule with N + 1 steps, e.g. `cd:2` = 80,
-    /// 2.52), `cd:S1,S2,...` (explicit sigmas, decreasing) or `edm:N`.
+    /// 2.52), `cd:S1,S2,...` (explicit sigmas, decreasing, each in
+    /// (sigma_min, sigma_max]) or `edm:N`.
     pub fn parse(text: &str, sigma: &SigmaConfig) -> Result<Self> {
         let bad = |reason| Err(Error::BadConfig { field: "sampler", reason });
         let (name, arg) = match text.split_once(':') {
@@ -72,8 +73,8 @@ impl SamplerKind {
                         return bad("too many consistency sigmas (at most 8)");
                     }
                 }
-                if v.windows(2).any(|w| w[1] >= w[0]) || v.iter().any(|s| !(s.is_finite() && *s > sigma.sigma_min)) {
-                    return bad("consistency sigmas must decrease and stay above sigma_min");
+                if v.windows(2).any(|w| w[1] >= w[0]) || v.iter().any(|s| !consistency_sigma_ok(*s, sigma)) {
+                    return bad("consistency sigmas must decrease and lie in (sigma_min, sigma_max]");
                 }
                 Ok(SamplerKind::Consistency(v))
             }
@@ -255,10 +256,10 @@ impl<'a> Sampler<'a> {
             Init::Given(_) => 0,
         };
         let n = out.len();
-        if sigmas.is_empty() || sigmas.iter().any(|s| !(s.is_finite() && *s > cfg.sigma_min)) {
+        if sigmas.is_empty() || sigmas.iter().any(|s| !consistency_sigma_ok(*s, cfg)) {
             return Err(Error::BadConfig {
                 field: "sampler",
-                reason: "consistency sigmas must be finite and > sigma_min",
+                reason: "consistency sigmas must lie in (sigma_min, sigma_max]",
             });
         }
         for (k, &s) in sigmas.iter().enumerate() {
@@ -322,6 +323,13 @@ impl<'a> Sampler<'a> {
         out.copy_from_slice(&self.x[..n]);
         Ok(evaluations)
     }
+}
+
+/// A consistency step's noise level is usable: finite, above sigma_min
+/// (where the model is the identity) and at most sigma_max (the network
+/// was never trained on more noise).
+fn consistency_sigma_ok(s: f32, cfg: &SigmaConfig) -> bool {
+    s.is_finite() && s > cfg.sigma_min && s <= cfg.sigma_max
 }
 
 /// Where the initial noise comes from.
@@ -485,6 +493,29 @@ mod tests {
         assert!(worst < 1e-4, "{worst}");
         let (student, _, _) = run(&SamplerKind::one_step(&cfg), true);
         assert!(out.iter().zip(&student).any(|(a, b)| (a - b).abs() > 1e-3));
+    }
+
+    /// A consistency sigma above sigma_max (noise the network never saw)
+    /// or at / below sigma_min is refused, in the text and when sampling.
+    #[test]
+    fn consistency_sigmas_outside_the_trained_range_are_errors() {
+        let cfg = SigmaConfig::default();
+        for text in ["cd:81.0", "cd:200,2.5", "cd:80.0,0.002", "cd:inf,1.0"] {
+            let r = SamplerKind::parse(text, &cfg);
+            assert!(matches!(r, Err(Error::BadConfig { field: "sampler", .. })), "{text}: {r:?}");
+        }
+        assert!(SamplerKind::parse("cd:80.0,0.661", &cfg).is_ok());
+        let mut buf = vec![0u8; Sampler::plan(4, 5, 4).bytes_unaligned()];
+        let mut arena = Arena::new(&mut buf);
+        let mut s = Sampler::new(4, 5, 4, &mut arena).unwrap();
+        let mut net = Ideal { mu: 0.0, sd: 0.5, cfg, consistency: true, calls: 0 };
+        let (c, mut out) = (coords(4), vec![0.0f32; 20]);
+        let mut too_noisy = heapless::Vec::new();
+        too_noisy.push(80.5f32).unwrap();
+        let kind = SamplerKind::Consistency(too_noisy);
+        let how = Sampling { kind: &kind, precond: Preconditioning::Consistency, sigma: &cfg };
+        assert!(matches!(s.run(&mut net, &how, 0, &c, &mut out), Err(Error::BadConfig { field: "sampler", .. })));
+        assert_eq!(net.calls, 0);
     }
 
     #[test]
