@@ -503,8 +503,49 @@ def test_model_blocks_compose():
     assert (yp - y).abs().max().item() > 1e-3  # the two modes really differ
 
 
+# The goldens' float tensors are reproduced within this fraction of their
+# largest magnitude. torch's CPU kernels (oneDNN / MKL GEMM, its exp and
+# reductions) pick code paths by the CPU's ISA, so a golden written on an
+# AVX-512 machine and re-computed on an AVX2-only one differs in the last
+# bits (measured 2026-12-25, AVX-512 goldens on an AMD Zen 2, same torch
+# 2.15.0: at most 9e-7 of max|x| for one network pass, 1.4e-5 after the
+# three-step EDM sampler's six passes). Integer tensors (indices, counts,
+# labels, keeps) and every metadata field but the float `min_top2_gap` stay
+# exact: a float difference that flipped a threshold would show there.
+GOLDEN_REL_TOL = 3e-5
+
+
+def _assert_reproduces(got, want, what):
+    """`got` equals `want` exactly (integers) or within GOLDEN_REL_TOL (floats)."""
+    assert got.dtype == want.dtype and got.shape == want.shape, (what, got.dtype, want.dtype, got.shape, want.shape)
+    if not got.dtype.is_floating_point or torch.equal(got, want):
+        assert torch.equal(got, want), what
+        return
+    scale = max(1.0, want.abs().max().item())
+    worst = (got - want).abs().max().item()
+    assert worst <= GOLDEN_REL_TOL * scale, (what, worst, scale)
+
+
+def test_golden_tolerance_is_tight():
+    """The tolerance helper refuses a real change: one value off by 1e-4 of
+    the scale, a NaN, a flipped integer."""
+    want = torch.linspace(-2.0, 2.0, 64)
+    _assert_reproduces(want + 1e-7, want, "tiny")
+    off = want.clone()
+    off[5] += 2e-4
+    assert _raises(lambda: _assert_reproduces(off, want, "off"), AssertionError)
+    nan = want.clone()
+    nan[0] = float("nan")
+    assert _raises(lambda: _assert_reproduces(nan, want, "nan"), AssertionError)
+    ints = torch.arange(10)
+    flipped = ints.clone()
+    flipped[3] = 4
+    assert _raises(lambda: _assert_reproduces(flipped, ints, "int"), AssertionError)
+
+
 def test_goldens_reproduce():
-    """The committed goldens are what the reference computes now (bit for bit)."""
+    """The committed goldens are what the reference computes now (integers
+    bit for bit, floats within GOLDEN_REL_TOL: see there)."""
     from safetensors.torch import load_file
     from safetensors import safe_open
     gdir = REPO / "tests" / "golden"
@@ -526,10 +567,10 @@ def test_goldens_reproduce():
         sd = gw.generate_state_dict(ptv3.state_shapes(cfg), int(meta["seed"]))
         mode = meta.get("cpe_after_unpool", "sum")
         y, outs = ptv3.build(cfg, sd, cpe_after_unpool=mode)(t["grid_coord"].long(), t["feat"])
-        assert torch.equal(y, t["out.feat"]), fname
+        _assert_reproduces(y, t["out.feat"], fname)
         for k, v in outs.items():
             ref = t["out." + k]
-            assert torch.equal(v.to(ref.dtype), ref), (fname, k)
+            _assert_reproduces(v.to(ref.dtype), ref, (fname, k))
 
 
 # ----------------------------------------------------------------------------
@@ -1029,8 +1070,9 @@ def test_pack_ships_the_teacher_and_edm_runs_it():
 
 
 def test_semradiff_golden_reproduces():
-    """semradiff_tiny_io is what the reference computes now (bit for bit); with
-    $SEMRADIFF_BIN also its Stage I input (simulate + preprocess)."""
+    """semradiff_tiny_io is what the reference computes now (integers bit
+    for bit, floats within GOLDEN_REL_TOL); with $SEMRADIFF_BIN also its
+    Stage I input (simulate + preprocess)."""
     from safetensors import safe_open
     from safetensors.torch import load_file
     import make_goldens as mg
@@ -1045,9 +1087,15 @@ def test_semradiff_golden_reproduces():
     tensors, want_meta = mg.srd_golden(grid, feat)
     assert sorted(tensors) == sorted(t), set(tensors) ^ set(t)
     for k, v in tensors.items():
-        assert v.dtype == t[k].dtype and torch.equal(v, t[k]), k
+        _assert_reproduces(v, t[k], k)
     for k, v in want_meta.items():
-        assert meta[k] == v, k
+        if k == "min_top2_gap":  # float-valued: same rule as the float tensors
+            got, want = json.loads(meta[k]), json.loads(v)
+            assert got.keys() == want.keys(), k
+            for name in want:
+                assert abs(got[name] - want[name]) <= GOLDEN_REL_TOL * max(1.0, abs(want[name])), (k, name)
+        else:
+            assert meta[k] == v, k
     cfg = json.loads(meta["config"])
     assert cfg == srd.model_config("tiny") and cfg["preprocess"] == srd.TINY_PREPROCESS
     counts = json.loads(meta["counts"])
