@@ -57,7 +57,7 @@ class Cdr:
 
 def ros_seeds():
     """Selector 10: the next byte picks the message type (0 RadarCube,
-    1 PointCloud2, 2 TFMessage)."""
+    1 PointCloud2, 2 TFMessage, 5 ParticipantEntitiesInfo with 16-byte gids)."""
     cube = Cdr()
     cube.header(0, 200000000, "radar")
     cube.string("tiny")
@@ -90,6 +90,16 @@ def ros_seeds():
     tf.string("radar")
     tf.put("7d", 1.0, 2.0, 3.0, 0.0, 0.0, 0.6, 0.8)
     write("ros_tf", 10, b"\x02" + tf.message())
+    graph = Cdr()
+    graph.body += bytes(range(16))  # the participant's gid (Jazzy: char[16])
+    graph.put("I", 1)
+    graph.string("/")
+    graph.string("semradiff")
+    graph.put("I", 1)
+    graph.body += bytes(range(16, 32))
+    graph.put("I", 1)
+    graph.body += bytes(range(32, 48))
+    write("ros_graph", 10, b"\x05" + graph.message())
 
 
 def main():

@@ -6,13 +6,14 @@
 //! raw-cube JSON sidecar, sensor JSON, model JSON configurations (Sem-RaDiff
 //! and PTv3), dataset frame files, model files (safetensors or blob,
 //! `ModelFile::from_bytes`: container, configuration, tensor names), the
-//! CDR messages of the ROS 2 node and bags (the second byte picks the
-//! type) and MCAP bags (`io::bag::validate`).
+//! CDR messages of the ROS 2 node and bags and the ROS 2 graph message
+//! (the second byte picks the type) and MCAP bags (`io::bag::validate`).
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
 use semradiff_tools::dataset::decode_frame;
 use semradiff_tools::io::ros::convert::cloud_points;
+use semradiff_tools::io::ros::graph::{ParticipantEntitiesInfo, GID_BYTES_HUMBLE, GID_BYTES_JAZZY};
 use semradiff_tools::io::ros::msg::{DiagnosticArray, PointCloud2, PoseStamped, RadarCube, RosMessage, TfMessage};
 use semradiff_tools::io::{bag, npy, ply, raw, sensor_json, tum};
 use semradiff_tools::model_io::{config, file::ModelFile};
@@ -70,7 +71,7 @@ fuzz_target!(|data: &[u8]| {
         }
         10 => {
             let Some((&kind, msg)) = file.split_first() else { return };
-            match kind % 5 {
+            match kind % 7 {
                 0 => {
                     // What decodes re-encodes to bytes that decode the same
                     // (compared as bytes: a NaN power is not equal to itself).
@@ -89,8 +90,20 @@ fuzz_target!(|data: &[u8]| {
                 3 => {
                     let _ = PoseStamped::decode(msg);
                 }
-                _ => {
+                4 => {
                     let _ = DiagnosticArray::decode(msg);
+                }
+                // ros_discovery_info, Jazzy's and Humble's gids: what decodes
+                // re-encodes to the same bytes (no DDS padding kept).
+                5 => {
+                    if let Ok(m) = ParticipantEntitiesInfo::<GID_BYTES_JAZZY>::decode(msg) {
+                        assert_eq!(ParticipantEntitiesInfo::<GID_BYTES_JAZZY>::decode(&m.encode()), Ok(m));
+                    }
+                }
+                _ => {
+                    if let Ok(m) = ParticipantEntitiesInfo::<GID_BYTES_HUMBLE>::decode(msg) {
+                        assert_eq!(ParticipantEntitiesInfo::<GID_BYTES_HUMBLE>::decode(&m.encode()), Ok(m));
+                    }
                 }
             }
         }

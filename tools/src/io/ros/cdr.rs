@@ -192,6 +192,12 @@ impl CdrWriter {
         self.bytes.extend_from_slice(v);
     }
 
+    /// A fixed array of 1-byte elements (`char[N]`, `uint8[N]`): the bytes
+    /// alone, no count, no padding.
+    pub fn octets(&mut self, v: &[u8]) {
+        self.bytes.extend_from_slice(v);
+    }
+
     /// `float32[]`.
     pub fn f32s(&mut self, v: &[f32]) {
         self.len(v.len());
@@ -312,6 +318,14 @@ impl<'a> CdrReader<'a> {
     pub fn bytes(&mut self, what: &'static str) -> Result<&'a [u8], CdrError> {
         let n = self.len(what, 1)?;
         self.take(what, 1, n)
+    }
+
+    /// A fixed array of `N` 1-byte elements (`char[N]`, `uint8[N]`).
+    pub fn octets<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], CdrError> {
+        let b = self.take(what, 1, N)?;
+        let mut out = [0; N];
+        out.copy_from_slice(b);
+        Ok(out)
     }
 
     /// `float32[]`.

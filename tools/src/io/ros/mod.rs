@@ -1,8 +1,10 @@
 //! ROS 2 messages without ROS: the CDR encoding ([`cdr`]) of the messages
 //! semradiff exchanges ([`msg`]: `semradiff_msgs/RadarCube`,
 //! `sensor_msgs/PointCloud2`, `tf2_msgs/TFMessage`,
-//! `geometry_msgs/PoseStamped`, `diagnostic_msgs/DiagnosticArray`) and their
-//! conversion to the runtime's types ([`convert`]).
+//! `geometry_msgs/PoseStamped`, `diagnostic_msgs/DiagnosticArray`), the
+//! ROS 2 graph message the node announces itself with ([`graph`]:
+//! `rmw_dds_common/ParticipantEntitiesInfo`) and their conversion to the
+//! runtime's types ([`convert`]).
 //!
 //! One implementation serves the DDS node (`targets/ros2`, which hands
 //! these bytes to DDS as they are) and the MCAP bags of `semradiff run`
@@ -12,6 +14,7 @@
 
 pub mod cdr;
 pub mod convert;
+pub mod graph;
 pub mod msg;
 pub mod pose_buffer;
 
