@@ -1,6 +1,9 @@
 # semradiff-ros2 node parameters (`semradiff-ros2 node --params params.yaml`).
 # Every key but `model` is optional; the values below are the defaults.
 # Unknown keys are errors. The node prints the parameters it runs with.
+# Any key can be overridden on the command line, after the file:
+#   -p threads:=2 -p sampler:=edm:40 -p qos.input.depth:=4
+# or ROS 2 style: --ros-args -p threads:=2 -r __node:=radar -r __ns:=/drone1 --
 
 # Model file: f32 safetensors or exported blob (relative to this file).
 model: ../../models/tiny-int8.srb
@@ -19,6 +22,13 @@ int8_attention: false
 edm_on_student: false
 # ROS_DOMAIN_ID.
 domain_id: 0
+# The node in the ROS 2 graph (`ros2 node list` shows /namespace/node_name).
+# The namespace names the node only: the topics below are absolute.
+node_name: semradiff
+namespace: /
+# Layout of the graph message (ros_discovery_info): jazzy (Iron, Jazzy and
+# later: 16-byte gids) or humble (24-byte gids).
+ros_distro: jazzy
 topics:
   cube: /semradiff/cube            # semradiff_msgs/msg/RadarCube
   tf: /tf                          # tf2_msgs/msg/TFMessage (world -> radar)

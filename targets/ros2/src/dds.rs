@@ -9,10 +9,11 @@ use anyhow::{Context, Result};
 use rustdds::no_key::{DataReader, DataWriter, Decode, DefaultDecoder, DeserializerAdapter, SerializerAdapter};
 use rustdds::policy::{Durability, History, Reliability};
 use rustdds::{
-    DataWriterStatus, DomainParticipant, QosPolicies, QosPolicyBuilder, RepresentationIdentifier, StatusEvented,
-    TopicKind,
+    DataWriterStatus, DomainParticipant, QosPolicies, QosPolicyBuilder, RTPSEntity, RepresentationIdentifier,
+    StatusEvented, TopicKind,
 };
 use semradiff_tools::io::ros::cdr::CDR_LE_HEADER;
+use semradiff_tools::io::ros::graph::{GUID_BYTES, ROS_DISCOVERY_INFO_TOPIC};
 use semradiff_tools::io::ros::RosMessage;
 use serde::{Deserialize, Serialize};
 use std::cell::Cell;
@@ -97,6 +98,11 @@ impl<M: RosMessage> Writer<M> {
         self.inner.write(RawCdr(msg.encode()), None).map_err(|e| anyhow::anyhow!("publishing {}: {e:?}", M::TYPE))
     }
 
+    /// The writer's RTPS GUID (what ROS 2 calls its gid).
+    pub fn guid(&self) -> [u8; GUID_BYTES] {
+        self.inner.guid().to_bytes()
+    }
+
     /// Readers matched now (from the writer's status events).
     pub fn matched(&self) -> usize {
         while let Some(status) = self.inner.try_recv_status() {
@@ -115,6 +121,11 @@ pub struct Reader {
 }
 
 impl Reader {
+    /// The reader's RTPS GUID (what ROS 2 calls its gid).
+    pub fn guid(&self) -> [u8; GUID_BYTES] {
+        self.inner.guid().to_bytes()
+    }
+
     /// The next sample's bytes, if one arrived; `Err` for a sample DDS
     /// could not hand over (not CDR little endian).
     pub fn take(&mut self) -> Result<Option<Vec<u8>>> {
@@ -151,6 +162,10 @@ impl Qos {
     pub const SENSOR_DATA: Qos = Qos { reliability: ReliabilityKind::BestEffort, depth: 1 };
 
     fn policies(&self) -> QosPolicies {
+        self.policies_with(Durability::Volatile)
+    }
+
+    fn policies_with(&self, durability: Durability) -> QosPolicies {
         let reliability = match self.reliability {
             ReliabilityKind::BestEffort => Reliability::BestEffort,
             ReliabilityKind::Reliable => {
@@ -160,7 +175,7 @@ impl Qos {
         QosPolicyBuilder::new()
             .reliability(reliability)
             .history(History::KeepLast { depth: self.depth.clamp(1, i32::MAX as u32) as i32 })
-            .durability(Durability::Volatile)
+            .durability(durability)
             .build()
     }
 }
@@ -185,34 +200,61 @@ impl Dds {
         Ok(Dds { participant })
     }
 
-    fn topic<M: RosMessage>(&self, ros_topic: &str, qos: &QosPolicies) -> Result<rustdds::Topic> {
+    /// The participant's RTPS GUID (its gid in the ROS 2 graph).
+    pub fn guid(&self) -> [u8; GUID_BYTES] {
+        self.participant.guid().to_bytes()
+    }
+
+    fn topic<M: RosMessage>(&self, name: &str, qos: &QosPolicies) -> Result<rustdds::Topic> {
         self.participant
-            .create_topic(dds_topic(ros_topic), M::dds_type(), qos, TopicKind::NoKey)
+            .create_topic(name.to_string(), M::dds_type(), qos, TopicKind::NoKey)
             .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .with_context(|| format!("topic {ros_topic} ({})", M::TYPE))
+            .with_context(|| format!("DDS topic {name} ({})", M::TYPE))
     }
 
     /// A writer of `M` on `ros_topic`.
     pub fn writer<M: RosMessage>(&self, ros_topic: &str, qos: Qos) -> Result<Writer<M>> {
-        let q = qos.policies();
-        let topic = self.topic::<M>(ros_topic, &q)?;
+        self.writer_on(&dds_topic(ros_topic), qos.policies())
+    }
+
+    /// The writer of the ROS 2 graph message `M` (`ros_discovery_info`,
+    /// no `rt/` prefix): reliable, transient local, keep last 1, as
+    /// rmw_fastrtps and rmw_cyclonedds create it, so a reader that joins
+    /// later still gets the last sample.
+    pub fn graph_writer<M: RosMessage>(&self) -> Result<Writer<M>> {
+        let qos = Qos { reliability: ReliabilityKind::Reliable, depth: 1 };
+        self.writer_on(ROS_DISCOVERY_INFO_TOPIC, qos.policies_with(Durability::TransientLocal))
+    }
+
+    /// A reader of the ROS 2 graph message `M`, with the writer's QoS
+    /// (a reader joining later gets each participant's last sample).
+    pub fn graph_reader<M: RosMessage>(&self) -> Result<Reader> {
+        let qos = Qos { reliability: ReliabilityKind::Reliable, depth: 1 };
+        self.reader_on::<M>(ROS_DISCOVERY_INFO_TOPIC, qos.policies_with(Durability::TransientLocal))
+    }
+
+    fn writer_on<M: RosMessage>(&self, name: &str, q: QosPolicies) -> Result<Writer<M>> {
+        let topic = self.topic::<M>(name, &q)?;
         let publisher = self.participant.create_publisher(&q).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let inner = publisher
             .create_datawriter_no_key::<RawCdr, RawCdrAdapter>(&topic, Some(q))
             .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .with_context(|| format!("writer on {ros_topic}"))?;
+            .with_context(|| format!("writer on {name}"))?;
         Ok(Writer { inner, matched: Cell::new(0), _m: PhantomData })
     }
 
     /// A reader of `M` on `ros_topic`.
     pub fn reader<M: RosMessage>(&self, ros_topic: &str, qos: Qos) -> Result<Reader> {
-        let q = qos.policies();
-        let topic = self.topic::<M>(ros_topic, &q)?;
+        self.reader_on::<M>(&dds_topic(ros_topic), qos.policies())
+    }
+
+    fn reader_on<M: RosMessage>(&self, name: &str, q: QosPolicies) -> Result<Reader> {
+        let topic = self.topic::<M>(name, &q)?;
         let subscriber = self.participant.create_subscriber(&q).map_err(|e| anyhow::anyhow!("{e:?}"))?;
         let inner = subscriber
             .create_datareader_no_key::<RawCdr, RawCdrAdapter>(&topic, Some(q))
             .map_err(|e| anyhow::anyhow!("{e:?}"))
-            .with_context(|| format!("reader on {ros_topic}"))?;
+            .with_context(|| format!("reader on {name}"))?;
         Ok(Reader { inner })
     }
 }

@@ -3,11 +3,13 @@
 //!
 //! - [`dds`]: ROS 2 topics over DDS, carrying the CDR bytes of
 //!   `semradiff_tools::io::ros` (the codec the bags use too),
-//! - [`params`]: the YAML parameters,
+//! - [`graph`]: the node announced in the ROS 2 graph (`ros_discovery_info`),
+//! - [`params`]: the YAML parameters and their command-line overrides,
 //! - [`node`]: cubes + poses in, labelled clouds + diagnostics out,
 //! - [`replay`]: a sequence directory published as the live sensor would.
 
 pub mod dds;
+pub mod graph;
 pub mod node;
 pub mod params;
 pub mod replay;

@@ -3,7 +3,7 @@
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 use semradiff_ros2::dds::{Dds, Qos, ReliabilityKind};
-use semradiff_ros2::params::Params;
+use semradiff_ros2::params::{Params, RosArgs};
 use semradiff_tools::io::bag;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -24,11 +24,17 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Run the node until SIGINT / SIGTERM.
+    /// Run the node until SIGINT / SIGTERM. Also takes ROS 2's
+    /// `--ros-args [-p KEY:=VALUE] [--params-file FILE] [-r __node:=NAME]
+    /// [-r __ns:=/NS] [--]`, as `ros2 run` and launch files pass them.
     Node {
         /// Parameter file (YAML; targets/ros2/params.yaml lists every key).
         #[arg(long, value_name = "FILE.yaml")]
-        params: PathBuf,
+        params: Option<PathBuf>,
+        /// Overrides one parameter, after the file: `threads:=2`,
+        /// `qos.input.depth:=4` (a dotted key, a YAML value). Repeatable.
+        #[arg(short = 'p', long = "param", value_name = "KEY:=VALUE")]
+        overrides: Vec<String>,
     },
     /// Publish a sequence directory's cubes and poses as the live sensor would.
     Replay {
@@ -56,7 +62,15 @@ enum Cmd {
 }
 
 fn main() -> ExitCode {
-    let cli = Cli::parse();
+    let (own, ros_args) = RosArgs::split(std::env::args());
+    let cli = Cli::parse_from(own);
+    let ros_args = match ros_args {
+        Ok(r) => r,
+        Err(e) => {
+            eprintln!("error: {e}");
+            return ExitCode::FAILURE;
+        }
+    };
     let stop = Arc::new(AtomicBool::new(false));
     for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
         if let Err(e) = signal_hook::flag::register(sig, Arc::clone(&stop)) {
@@ -64,7 +78,7 @@ fn main() -> ExitCode {
             return ExitCode::FAILURE;
         }
     }
-    match run(cli.cmd, &stop) {
+    match run(cli.cmd, ros_args, &stop) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
@@ -73,14 +87,25 @@ fn main() -> ExitCode {
     }
 }
 
-fn run(cmd: Cmd, stop: &AtomicBool) -> Result<()> {
+fn run(cmd: Cmd, ros_args: RosArgs, stop: &AtomicBool) -> Result<()> {
     match cmd {
-        Cmd::Node { params } => {
-            let p = Params::load(&params)?;
+        Cmd::Node { params, mut overrides } => {
+            if params.is_some() && ros_args.params_file.is_some() {
+                anyhow::bail!("--params and --ros-args --params-file: give one parameter file");
+            }
+            overrides.extend(ros_args.overrides);
+            let file = params.or(ros_args.params_file);
+            let p = Params::load(file.as_deref(), &overrides)?;
+            if !overrides.is_empty() {
+                println!("semradiff-ros2: overrides: {}", overrides.join(" "));
+            }
             let counters = semradiff_ros2::node::run(&p, stop)?;
             println!("semradiff-ros2: stopped: {}", counters.line());
         }
         Cmd::Replay { seqdir, rate, cube_topic, tf_topic, reliable, domain_id, wait } => {
+            if ros_args != RosArgs::default() {
+                anyhow::bail!("--ros-args: only `node` takes them");
+            }
             let qos = match reliable {
                 Some(depth) => Qos { reliability: ReliabilityKind::Reliable, depth: depth.max(1) },
                 None => Qos::SENSOR_DATA,

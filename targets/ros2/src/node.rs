@@ -11,6 +11,7 @@
 //! points are `run`'s bit for bit.
 
 use crate::dds::{Dds, Reader, Writer};
+use crate::graph::{announce, NodeEntities};
 use crate::params::Params;
 use anyhow::{bail, Context, Result};
 use semradiff_runtime::radar::Pose;
@@ -139,6 +140,17 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
         None => None,
     };
     let diagnostics_out = dds.writer::<DiagnosticArray>(&p.topics.diagnostics, p.qos.output)?;
+    let mut writers = vec![points_out.guid()];
+    writers.extend(detections_out.as_ref().map(|w| w.guid()));
+    writers.push(diagnostics_out.guid());
+    let node = NodeEntities {
+        namespace: p.namespace.clone(),
+        name: p.node_name.clone(),
+        readers: vec![cubes.guid(), poses.guid()],
+        writers,
+    };
+    // Lives until the node stops: late `ros2 node list`s still see it.
+    let _graph = announce(&dds, p.ros_distro, &node)?;
     let shared = Arc::new(Shared {
         queue: Mutex::new(VecDeque::with_capacity(p.queue_depth)),
         ready: Condvar::new(),
@@ -146,6 +158,7 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
         counters: Counters::default(),
         stop: AtomicBool::new(false),
     });
+    println!("ROS 2 graph: node {} ({:?} layout), participant gid {}", p.full_name(), p.ros_distro, hex(&dds.guid()));
     println!(
         "listening: {} ({}), poses {}; publishing {}{}, {}",
         p.topics.cube,
@@ -192,6 +205,10 @@ pub fn run(p: &Params, stop: &AtomicBool) -> Result<Counters> {
     let shared = Arc::try_unwrap(shared).map_err(|_| anyhow::anyhow!("worker state still shared"))?;
     result?;
     Ok(shared.counters)
+}
+
+fn hex(bytes: &[u8]) -> String {
+    bytes.iter().map(|b| format!("{b:02x}")).collect()
 }
 
 /// The next sample of a reader; a sample DDS could not hand over is

@@ -4,7 +4,9 @@
 //! run`'s bit for bit, nothing is
 //! dropped at the replay rate, the malformed cube is counted and the
 //! stream goes on, SIGTERM stops the node cleanly, and the bag it recorded
-//! passes the mcap crate's checks and reads back in `run` to the same points.
+//! passes the mcap crate's checks and reads back in `run` to the same points;
+//! the node announces itself on `ros_discovery_info` with the name and
+//! namespace the command line gave it.
 //!
 //! DDS discovery multicasts, so the test re-runs itself inside a network
 //! namespace of its own (`unshare --net`, only `lo` up): no packet can
@@ -17,6 +19,7 @@ use semradiff_ros2::replay::{open_sequence, Replayer};
 use semradiff_tools::cmd::run::{RunArgs, RUN_BAG};
 use semradiff_tools::cmd::simulate::SimulateArgs;
 use semradiff_tools::io::bag;
+use semradiff_tools::io::ros::graph::{ParticipantEntitiesInfo, GID_BYTES_JAZZY};
 use semradiff_tools::io::ros::msg::{DiagnosticArray, PointCloud2, RadarCube, RosMessage, TfMessage, Time};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -156,7 +159,8 @@ fn replay_into_the_node_gives_runs_points() {
     .unwrap();
     let log = dir.path().join("node.log");
     let node = Command::new(env!("CARGO_BIN_EXE_semradiff-ros2"))
-        .args(["node", "--params", params.to_str().unwrap()])
+        .args(["node", "--params", params.to_str().unwrap(), "-p", "node_name:=loopback"])
+        .args(["--ros-args", "-r", "__ns:=/test", "--"])
         .stdout(std::fs::File::create(&log).unwrap())
         .stderr(Stdio::piped())
         .spawn()
@@ -169,8 +173,27 @@ fn replay_into_the_node_gives_runs_points() {
     let mut detections = dds.reader::<PointCloud2>(bag::DETECTIONS_TOPIC, qos).unwrap();
     let mut diags = dds.reader::<DiagnosticArray>(bag::DIAGNOSTICS_TOPIC, qos).unwrap();
     let replayer = Replayer::new(&dds, bag::CUBE_TOPIC, bag::TF_TOPIC, qos).unwrap();
+    let mut graph = dds.graph_reader::<ParticipantEntitiesInfo<GID_BYTES_JAZZY>>().unwrap();
     let stop = std::sync::atomic::AtomicBool::new(false);
     assert!(replayer.wait_for_node(Duration::from_secs(60), &stop), "the node never subscribed to the cubes");
+    // The node in the ROS 2 graph: its name and namespace from the command
+    // line, its 2 readers and 3 writers, all of its participant.
+    let info = loop {
+        assert!(Instant::now() < deadline, "no ros_discovery_info from the node");
+        if let Some(b) = graph.take().unwrap() {
+            break ParticipantEntitiesInfo::<GID_BYTES_JAZZY>::decode(&b).unwrap();
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    };
+    let node_info = &info.node_entities_info_seq[..];
+    assert_eq!(node_info.len(), 1, "{info:?}");
+    assert_eq!((node_info[0].node_namespace.as_str(), node_info[0].node_name.as_str()), ("/test", "loopback"));
+    assert_eq!((node_info[0].reader_gid_seq.len(), node_info[0].writer_gid_seq.len()), (2, 3));
+    let prefix = &info.gid.guid()[..12];
+    for g in node_info[0].reader_gid_seq.iter().chain(&node_info[0].writer_gid_seq) {
+        assert_eq!(&g.guid()[..12], prefix, "an endpoint of another participant: {info:?}");
+    }
+    assert_ne!(prefix, &dds.guid()[..12], "the node's participant, not ours");
     // The node's first diagnostics: its writers and our readers matched.
     let mut last_diag = None;
     while last_diag.is_none() {
@@ -242,6 +265,7 @@ fn replay_into_the_node_gives_runs_points() {
     let stdout = std::fs::read_to_string(&log).unwrap();
     assert!(status.success(), "{status}\n{stdout}\n{stderr}");
     assert!(stdout.contains("queue_depth: 8"), "the parameters are printed at start:\n{stdout}");
+    assert!(stdout.contains("overrides: node_name:=loopback namespace:=/test"), "{stdout}");
     assert!(
         stdout.contains(
             "stopped: 6 frames published, 0 queue drops, 0 without a pose, 1 malformed cubes, 0 malformed poses"
