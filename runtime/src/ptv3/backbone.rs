@@ -133,7 +133,7 @@ pub struct PlanBreakdown {
     pub weights: usize,
     /// Level structure: coordinates, orders, kernel maps, clusters, codes, table.
     pub structure: usize,
-    /// Feature buffers (skips, work buffers, `y`, sigma embedding).
+    /// Feature buffers (the feature slab, sigma embedding, int8 conv input).
     pub features: usize,
     /// Per-worker scratch.
     pub scratch: usize,
@@ -224,8 +224,8 @@ impl<'a> Backbone<'a> {
         }
         let (WeightRegions { weights, weights_i8, model }, work) = work::carve(cfg, &z, &mut Carver::arena(arena))?;
         let model = model.ok_or(UNPLACED)?;
-        // The `y` buffer doubles as the staging area of raw tensors.
-        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.y };
+        // The feature slab doubles as the staging area of raw tensors.
+        let to = LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.feat };
         load(cfg, limits, src, opts, to, model)?;
         let model: &'a ModelW = model;
         let weights: &'a [f32] = weights;
@@ -281,9 +281,9 @@ impl<'a> Backbone<'a> {
         let WeightRegions { weights: wb, weights_i8: wb_i8, model: model_b } = WeightRegions::carve(&zb, &mut c)?;
         let (model_a, model_b) = (model_a.ok_or(UNPLACED)?, model_b.ok_or(UNPLACED)?);
         // Every load stages raw tensors in the shared `y` (sized for both configurations).
-        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.bufs.y };
+        let to = LoadTarget { weights: &mut *wa, weights_i8: &mut *wa_i8, staging: &mut *work.bufs.feat };
         load(a, limits, src, opts_a, to, model_a)?;
-        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.bufs.y };
+        let to = LoadTarget { weights: &mut *wb, weights_i8: &mut *wb_i8, staging: &mut *work.bufs.feat };
         load(b, limits, src, opts_b, to, model_b)?;
         let twin = match opts_twin {
             None => None,
@@ -291,7 +291,7 @@ impl<'a> Backbone<'a> {
                 let WeightRegions { weights, weights_i8, model } = WeightRegions::carve(&zb, &mut c)?;
                 let model = model.ok_or(UNPLACED)?;
                 let to =
-                    LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.y };
+                    LoadTarget { weights: &mut *weights, weights_i8: &mut *weights_i8, staging: &mut *work.bufs.feat };
                 load(b, limits, src, opts, to, model)?;
                 let model: &'a ModelW = model;
                 let (weights, weights_i8): (&'a [f32], &'a [i8]) = (weights, weights_i8);

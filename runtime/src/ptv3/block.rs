@@ -7,8 +7,8 @@
 //! ```
 //!
 //! `x` is updated in place; `y` (`n x C`) holds the conv and attention
-//! outputs, `h` (`n x C`) the LayerNorm-ed attention input (and, on entry,
-//! the conv input when `conv_from_h`); everything else is per-worker scratch
+//! outputs; `conv_in` (`n x C`, when given) is the cpe convolution's input
+//! instead of `x`; everything else is per-worker scratch
 //! ([`scratch_len`], and [`scratch_i8_len`] bytes for int8 layers). Every
 //! matrix product goes through `nn::linear::gemm_any`, so a layer runs on
 //! the GEMM of its stored precision.
@@ -100,12 +100,9 @@ pub(crate) struct BlockIo<'b> {
     pub x: &'b mut [f32],
     /// The conv and attention outputs (`n x C`).
     pub y: &'b mut [f32],
-    /// The LayerNorm-ed attention input (`n x C`); on entry the conv input
-    /// when `conv_from_h`.
-    pub h: &'b mut [f32],
-    /// The cpe convolution reads `h` instead of `x` (Pointcept's first
-    /// decoder block).
-    pub conv_from_h: bool,
+    /// The cpe convolution's input (`n x C`) instead of `x`: the skip
+    /// branch in Pointcept's first decoder block; `None` elsewhere.
+    pub conv_in: Option<&'b mut [f32]>,
     /// Stage II's `emb_proj(SiLU(emb))` (C values), first added to every row
     /// of `x` and of the convolution's input (docs/model-format.md).
     pub emb: Option<&'b [f32]>,
@@ -122,19 +119,23 @@ pub(crate) struct BlockIo<'b> {
 
 /// Runs block `b` on `io.x` (see [`BlockIo`] for the buffers).
 pub(crate) fn run(ctx: &Ctx<'_>, b: &BlockW, io: BlockIo<'_>, timer: &mut Timer) -> Result<()> {
-    let BlockIo { x, y, h, conv_from_h, emb, n, nb, order, conv_q } = io;
+    let BlockIo { x, y, conv_in, emb, n, nb, order, conv_q } = io;
     let (w, wi) = (ctx.w, ctx.wi);
     let c = b.channels;
-    let (x, y, h) = (&mut x[..n * c], &mut y[..n * c], &mut h[..n * c]);
+    let (x, y) = (&mut x[..n * c], &mut y[..n * c]);
+    let mut conv_in = conv_in.map(|h| &mut h[..n * c]);
     if let Some(e) = emb {
         add_to_rows(x, &e[..c]);
-        if conv_from_h {
+        if let Some(h) = conv_in.as_deref_mut() {
             add_to_rows(h, &e[..c]);
         }
     }
     // 1. Conditional positional encoding.
     let conv = super::views::conv_weights(w, wi, &b.cpe_conv);
-    let conv_in: &[f32] = if conv_from_h { h } else { x };
+    let conv_in: &[f32] = match conv_in {
+        Some(h) => h,
+        None => x,
+    };
     let (cq, cqs) = conv_q;
     let pre = subm_conv::Prequantized { q: cq, scales: cqs };
     subm_conv::subm_conv_prequantized(conv_in, pre, nb, &conv, y, ctx.exec, ctx.conv_scratch())?;

@@ -11,14 +11,16 @@
 //!
 //! Shapes: level `s` holds `n_s = levels[s].n` points (`n_0 = N`, the
 //! input), `C_s = enc_channels[s]` encoder and `D_s = dec_channels[s]`
-//! decoder channels, feature rows in the level's order. Encoder stage `s`
-//! writes its features into `skip[s]` (the skip connection), the last one
-//! (`s = S - 1`) into `work_a`; each decoder stage reads the coarser features
-//! from `work_a` and leaves its own there (`work_a` / `work_b` swap).
+//! decoder channels, feature rows in the level's order. Every feature
+//! buffer lives in the one feature slab, placed by liveness ([`super::slab`]):
+//! encoder stage `s` writes its features into `X_s` (the skip connection),
+//! the last one (`s = S - 1`) at the slab's top; each decoder stage reads
+//! the coarser features from the top and leaves its own there.
 
 use super::block::{self, BlockIo, Ctx};
-use super::config::{DecoderCpe, Limits, Precision, Ptv3Config};
+use super::config::{DecoderCpe, Limits, Precision, Ptv3Config, MAX_STAGES};
 use super::layout::{self, ModelW};
+use super::slab;
 use super::timing::{Op, Timer};
 use super::views::{bn, conv_weights, linear};
 use super::work::{Buffers, Level, Work};
@@ -118,8 +120,8 @@ pub(super) fn run(net: &Network<'_>, work: &mut Work<'_>, io: Io<'_>) -> Result<
     for s in (0..cfg.stages() - 1).rev() {
         decoder_stage(&net, bufs, s, timer, tap)?;
     }
-    let n0 = bufs.levels[0].n;
-    out.copy_from_slice(&bufs.work_a[..n0 * cfg.out_channels()]);
+    let (n0, cap0, oc) = (bufs.levels[0].n, bufs.levels[0].cap, cfg.out_channels());
+    out.copy_from_slice(&slab::top(bufs.feat, cap0 * oc)[..n0 * oc]);
     Ok(())
 }
 
@@ -149,7 +151,7 @@ fn serialize_level0(net: &Net<'_>, b: &mut Buffers<'_>) -> Result<u32> {
 
 /// The embedding: lex-sorts level 0 (`lex`, `lex_keys`), then
 /// SubMConv k5 of `feat` (`n_0 x in_channels`) -> BN -> GELU into encoder
-/// stage 0's output (`n_0 x C_0`, `skip[0]`, or `work_a` with one stage).
+/// stage 0's output (`n_0 x C_0`, `X_0`).
 fn embed(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
@@ -159,9 +161,10 @@ fn embed(
 ) -> Result<()> {
     let (cfg, ctx) = (net.cfg, &net.ctx);
     let c0 = cfg.enc_channels[0];
+    let caps = caps_of(&b.levels);
     let lv = &b.levels[0];
     let n0 = lv.n;
-    let x0 = stage_output(&mut b.skip, b.work_a, 0, cfg.stages());
+    let (x0, _) = slab::encoder_split(b.feat, cfg, &caps, 0);
     lex_sort(&lv.coords[..n0], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
     let nb = LexNeighbors::new(&lv.coords[..n0], &b.lex[..n0], &b.lex_keys[..n0], 5)?;
     let stem = conv_weights(ctx.w, ctx.wi, &net.model.stem);
@@ -175,7 +178,7 @@ fn embed(
 /// Encoder stage `s`: pools level `s - 1` into level `s` (`s > 0`, see
 /// [`pool_level`]), builds level `s`'s k3 kernel map (`levels[s].kmap`),
 /// then runs the stage's blocks in place on its output (`n_s x C_s`,
-/// `skip[s]` or `work_a` for the last stage; `work_b`, `y` as scratch).
+/// `X_s`; the stage's `y` as scratch).
 fn encoder_stage(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
@@ -197,16 +200,17 @@ fn encoder_stage(
     let nb3 = LexNeighbors::new(&lv.coords[..n], &b.lex[..n], &b.lex_keys[..n], 3)?;
     lv.kmap.build_from(&nb3, net.ctx.exec)?;
     timer.lap(Op::Structure);
-    let x = stage_output(&mut b.skip, b.work_a, s, cfg.stages());
+    let caps = caps_of(&b.levels);
+    let lv = &b.levels[s];
+    let (x, y) = slab::encoder_split(b.feat, cfg, &caps, s);
     let (b0, b1) = net.model.enc_blocks[s];
     for blk in &net.model.blocks[b0..b1] {
         let order = &lv.orders[blk.order * lv.cap..blk.order * lv.cap + n];
         let e = block_embedding(&net.ctx, cfg, blk, b.emb)?;
         let io = BlockIo {
             x: &mut *x,
-            y: &mut b.y[..],
-            h: &mut *b.work_b,
-            conv_from_h: false,
+            y: &mut *y,
+            conv_in: None,
             emb: e,
             n,
             nb: &lv.kmap,
@@ -222,9 +226,9 @@ fn encoder_stage(
 /// Pools level `s - 1` into level `s` (`s > 0`): the clusters of the
 /// shifted order-0 codes give level `s`'s `n_s` coordinates, codes (the
 /// other `codes` buffer, sorted per order into `levels[s].orders`) and
-/// `levels[s - 1].cluster_of`; then the features `skip[s - 1]`
+/// `levels[s - 1].cluster_of`; then the features `X_{s-1}`
 /// (`n_{s-1} x C_{s-1}`) -> linear -> BN -> max per cluster into stage
-/// `s`'s output (`n_s x C_s`). Flips `cursor.cur`, lowers `cursor.depth`.
+/// `s`'s output `X_s` (`n_s x C_s`). Flips `cursor.cur`, lowers `cursor.depth`.
 fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize, timer: &mut Timer) -> Result<()> {
     let (cfg, ctx) = (net.cfg, &net.ctx);
     let (k, c) = (cfg.order.len(), cfg.enc_channels[s]);
@@ -232,6 +236,7 @@ fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize,
     let p = if p > cursor.depth { 0 } else { p };
     // Codes keep level 0's stride at every level.
     let stride = b.levels[0].cap;
+    let caps = caps_of(&b.levels);
     let (fine_lv, rest) = b.levels.split_at_mut(s);
     let fine_lv = &mut fine_lv[s - 1];
     let lv = &mut rest[0];
@@ -260,9 +265,7 @@ fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize,
     sort_orders(&pooled_codes, lv, b.keys, b.keys_tmp)?;
     timer.lap(Op::Structure);
     let down = net.model.down[s].ok_or(Error::BadConfig { field: "stride", reason: "missing pooling" })?;
-    let (xs_prev, xs_rest) = b.skip.split_at_mut(s);
-    let x_prev: &[f32] = &xs_prev[s - 1][..];
-    let x = stage_output(xs_rest, b.work_a, 0, cfg.stages() - s);
+    let (x_prev, x) = slab::pool_split(b.feat, cfg, &caps, s);
     let layer = Pool { proj: linear(ctx.w, ctx.wi, &down.proj), bn: bn(ctx.w, &down.bn) };
     let clusters = Clusters { starts: b.starts, m };
     pooling::pool_features(ctx.exec, x_prev, &fine, clusters, &layer, &mut x[..m * c], ctx.layer_scratch())?;
@@ -271,12 +274,11 @@ fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize,
     Ok(())
 }
 
-/// Decoder stage `s` (`s < S - 1`): unpools the coarser features `work_a`
-/// (`n_{s+1} x D_{s+1}`, via `y`) and the skip `skip[s]` (`n_s x C_s`) into
-/// `work_b` (`n_s x D_s`; with [`DecoderCpe::SkipBranch`] the skip branch
-/// also into `work_a`, the first block's CPE input), runs the stage's blocks
-/// in place on `work_b`, then swaps `work_a` and `work_b` so that `work_a`
-/// holds the stage's output.
+/// Decoder stage `s` (`s < S - 1`): unpools the coarser features at the
+/// slab's top (`n_{s+1} x D_{s+1}`, via `y'`) and the skip `X_s`
+/// (`n_s x C_s`) into the stage's output at the top (`n_s x D_s`; with
+/// [`DecoderCpe::SkipBranch`] the skip branch also into `A`, the first
+/// block's CPE input), then runs the stage's blocks in place on it.
 fn decoder_stage(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
@@ -296,23 +298,26 @@ fn decoder_stage(
     let m = b.levels[s + 1].n;
     let lv = &b.levels[s];
     let n = lv.n;
-    let coarse = Rows { data: &b.work_a[..], rows: m };
-    pooling::unpool_coarse(ctx.exec, coarse, &layer, &mut b.y[..], ctx.layer_scratch())?;
-    let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
-    let keep_a = if keep { Some(&mut b.work_a[..n * d]) } else { None };
-    let (skip, coarse_b) = (Rows { data: &b.skip[s][..], rows: n }, Rows { data: &b.y[..m * d], rows: m });
-    let outs = ParentOut { out: &mut b.work_b[..n * d], keep_a };
+    let caps = caps_of(&b.levels);
+    let r = slab::decoder_regions(cfg, &caps, s);
+    let (coarse_in, coarse_out) = slab::decoder_coarse_split(b.feat, &r);
+    pooling::unpool_coarse(ctx.exec, Rows { data: coarse_in, rows: m }, &layer, coarse_out, ctx.layer_scratch())?;
+    let p = slab::decoder_parent_split(b.feat, &r, slab::x_len(cfg, &caps, s));
+    let keep_a = p.keep.map(|a| &mut a[..n * d]);
+    let (skip, coarse_b) = (Rows { data: p.skip, rows: n }, Rows { data: &p.coarse[..m * d], rows: m });
+    let outs = ParentOut { out: &mut p.out[..n * d], keep_a };
     pooling::unpool_parent(ctx.exec, skip, &lv.cluster_of[..n], &layer, coarse_b, outs, ctx.layer_scratch())?;
     timer.lap(Op::Unpooling);
+    let keep = cfg.decoder_cpe == DecoderCpe::SkipBranch;
+    let (x, mut a, y) = slab::decoder_blocks_split(b.feat, &r);
     let (b0, b1) = net.model.dec_blocks[s];
     for (i, blk) in net.model.blocks[b0..b1].iter().enumerate() {
         let order = &lv.orders[blk.order * lv.cap..blk.order * lv.cap + n];
         let e = block_embedding(ctx, cfg, blk, b.emb)?;
         let io = BlockIo {
-            x: &mut *b.work_b,
-            y: &mut b.y[..],
-            h: &mut *b.work_a,
-            conv_from_h: keep && i == 0,
+            x: &mut *x,
+            y: &mut *y,
+            conv_in: if keep && i == 0 { a.as_deref_mut() } else { None },
             emb: e,
             n,
             nb: &lv.kmap,
@@ -321,19 +326,13 @@ fn decoder_stage(
         };
         block::run(ctx, blk, io, timer)?;
     }
-    tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &b.work_b[..n * d], channels: d });
-    core::mem::swap(&mut b.work_a, &mut b.work_b);
+    tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * d], channels: d });
     Ok(())
 }
 
-/// Encoder stage `s`'s output buffer of `stages` stages: `skip[s]`, or
-/// `work_a` for the last stage (which has no skip connection).
-fn stage_output<'b>(skip: &'b mut [&mut [f32]], work_a: &'b mut [f32], s: usize, stages: usize) -> &'b mut [f32] {
-    if s + 1 < stages {
-        &mut skip[s][..]
-    } else {
-        work_a
-    }
+/// Every level's capacity (points), as the slab was planned.
+fn caps_of(levels: &[Level<'_>]) -> heapless::Vec<usize, MAX_STAGES> {
+    levels.iter().map(|l| l.cap).collect()
 }
 
 /// The serialization codes of one level: order `o`'s `n` codes at

@@ -7,6 +7,7 @@ pub mod config;
 mod forward;
 pub mod layout;
 pub mod sigma_embed;
+mod slab;
 pub mod timing;
 mod views;
 pub mod weights;

@@ -8,6 +8,7 @@
 use super::block;
 use super::config::{Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
 use super::layout::{self, Layout, ModelW};
+use super::slab;
 use crate::arena::{Carver, Part};
 use crate::error::{Error, Result};
 use crate::kernels::gemm_scratch_len;
@@ -24,8 +25,8 @@ pub(super) struct Sizes {
     pub(super) orders: usize,
     pub(super) threads: usize,
     pub(super) layout: Layout,
-    pub(super) work: usize,
-    pub(super) y: usize,
+    /// The feature slab's floats ([`slab::slab_len`]).
+    pub(super) feat: usize,
     pub(super) fs: usize,
     pub(super) us: usize,
     /// Per-worker i8 scratch bytes (int8 GEMMs; 0 in f32).
@@ -81,23 +82,21 @@ pub(super) fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     let caps = limits.level_capacities(cfg);
     let s_count = cfg.stages();
     let last = s_count - 1;
+    // The widest level's rows (the cpe convolutions' quantized input).
     let mut work = 0;
-    let mut y = layout.staging;
     let mut fs = subm_conv::scratch_f32(5, cfg.in_channels, cfg.enc_channels[0]);
-    let mut blocks = |fs: &mut usize, y: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
-        *y = (*y).max(cap * c);
+    let mut blocks = |fs: &mut usize, cap: usize, c: usize, h: usize, p: usize| {
         *fs = (*fs).max(block::scratch_len(c, h, cfg.hidden(c), p.min(cap), int8, int8_core));
         need_i8(block::scratch_i8_len(c, h, cfg.hidden(c), cfg.emb_channels, p.min(cap), int8_core));
     };
     for s in 0..s_count {
         work = work.max(caps[s] * cfg.enc_channels[s]);
-        blocks(&mut fs, &mut y, caps[s], cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s]);
+        blocks(&mut fs, caps[s], cfg.enc_channels[s], cfg.enc_num_head[s], cfg.enc_patch_size[s]);
     }
     for s in 0..last {
         let d = cfg.dec_channels[s];
         work = work.max(caps[s] * d);
-        y = y.max(caps[s + 1] * d);
-        blocks(&mut fs, &mut y, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
+        blocks(&mut fs, caps[s], d, cfg.dec_num_head[s], cfg.dec_patch_size[s]);
     }
     for s in 1..s_count {
         fs = fs.max(pooling::pool_scratch_len(cfg.enc_channels[s - 1], cfg.enc_channels[s]));
@@ -120,7 +119,8 @@ pub(super) fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     }
     let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
     let (cq, cqs) = if int8 { (work, caps.iter().copied().max().unwrap_or(0)) } else { (0, 0) };
-    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, work, y, fs, us, is, cq, cqs, emb })
+    let feat = slab::slab_len(cfg, &caps, layout.staging);
+    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, feat, fs, us, is, cq, cqs, emb })
 }
 
 /// One resolution level's buffers.
@@ -154,15 +154,10 @@ pub(super) struct Work<'a> {
 pub(super) struct Buffers<'a> {
     /// Per level: coordinates, per-order orderings, kernel map, clusters.
     pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
-    /// Encoder stage `s`'s output (`n_s x C_s`) for `s < S - 1`.
-    pub(super) skip: Vec<&'a mut [f32], MAX_STAGES>,
-    /// The last encoder stage's output, then each decoder stage's.
-    pub(super) work_a: &'a mut [f32],
-    /// The second working buffer (blocks' `h`, decoder output).
-    pub(super) work_b: &'a mut [f32],
-    /// The blocks' and the unpooling's third working buffer (and the
-    /// loader's staging area).
-    pub(super) y: &'a mut [f32],
+    /// Every feature buffer of the forward (skips, stage outputs, the
+    /// blocks' `y`, the unpooling's branches), placed by liveness
+    /// ([`slab`]); its start is also the loader's staging area.
+    pub(super) feat: &'a mut [f32],
     /// Serialization codes of the current level (one of the two, see
     /// `forward::Cursor::cur`) and of the level being pooled into.
     pub(super) codes: [&'a mut [u64]; 2],
@@ -208,13 +203,7 @@ impl<'a> Work<'a> {
         let lex_keys = c.alloc::<u64>("ptv3.lex_keys", mc)?;
         let lex = c.alloc::<u32>("ptv3.lex", mc)?;
         c.part(Part::Features);
-        let mut skip: Vec<&'a mut [f32], MAX_STAGES> = Vec::new();
-        for s in 0..s_count - 1 {
-            let _ = skip.push(c.alloc::<f32>("ptv3.skip", z.caps[s] * cfg.enc_channels[s])?);
-        }
-        let work_a = c.alloc::<f32>("ptv3.work", z.work)?;
-        let work_b = c.alloc::<f32>("ptv3.work", z.work)?;
-        let y = c.alloc::<f32>("ptv3.y", z.y)?;
+        let feat = c.alloc::<f32>("ptv3.features", z.feat)?;
         let emb = c.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
         let conv_q = c.alloc::<i8>("ptv3.conv_q", z.cq)?;
         let conv_qs = c.alloc::<f32>("ptv3.conv_q_scales", z.cqs)?;
@@ -222,23 +211,7 @@ impl<'a> Work<'a> {
         let fscratch = c.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = c.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         let iscratch = c.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        let bufs = Buffers {
-            levels,
-            skip,
-            work_a,
-            work_b,
-            y,
-            codes,
-            keys,
-            keys_tmp,
-            starts,
-            table,
-            lex_keys,
-            lex,
-            emb,
-            conv_q,
-            conv_qs,
-        };
+        let bufs = Buffers { levels, feat, codes, keys, keys_tmp, starts, table, lex_keys, lex, emb, conv_q, conv_qs };
         Ok(Work { bufs, fscratch, uscratch, iscratch })
     }
 }
@@ -288,8 +261,8 @@ pub(super) fn union_sizes(mut a: Sizes, b: &Sizes, ca: &Ptv3Config, cb: &Ptv3Con
             reason: "the two modules differ in levels, orders or encoder channels",
         });
     }
-    a.work = a.work.max(b.work);
-    a.y = a.y.max(b.y);
+    // A longer slab keeps every region apart (only its top moves up).
+    a.feat = a.feat.max(b.feat);
     a.fs = a.fs.max(b.fs);
     a.us = a.us.max(b.us);
     a.is = a.is.max(b.is);
