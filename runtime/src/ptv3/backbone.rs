@@ -428,9 +428,10 @@ impl<'a> Backbone<'a> {
         let fs = PerWorker::new(&mut wk.fscratch[..], self.limits.threads);
         let is = PerWorker::new(&mut wk.iscratch[..], self.limits.threads);
         let us = PerWorker::new(&mut wk.uscratch[..], self.limits.threads);
-        let level0 = wk.bufs.levels.first().ok_or(LENT)?;
+        // A backbone whose working buffers are lent out has no levels.
+        wk.bufs.levels.first().ok_or(LENT)?;
         let scratch = subm_conv::Scratch { f32s: &fs, i8s: &is, u32s: &us };
-        subm_conv::subm_conv(feat, &level0.kmap, &conv, out, exec, scratch)
+        subm_conv::subm_conv(feat, &wk.bufs.kmap, &conv, out, exec, scratch)
     }
 
     /// [`Backbone::forward`] with per-operation timing read from `clock`

@@ -176,7 +176,7 @@ fn embed(
 }
 
 /// Encoder stage `s`: pools level `s - 1` into level `s` (`s > 0`, see
-/// [`pool_level`]), builds level `s`'s k3 kernel map (`levels[s].kmap`),
+/// [`pool_level`]), builds level `s`'s k3 kernel map (`kmap`),
 /// then runs the stage's blocks in place on its output (`n_s x C_s`,
 /// `X_s`; the stage's `y` as scratch).
 fn encoder_stage(
@@ -192,13 +192,9 @@ fn encoder_stage(
         pool_level(net, b, cursor, s, timer)?;
     }
     let c = cfg.enc_channels[s];
-    let lv = &mut b.levels[s];
-    let n = lv.n;
-    if s > 0 {
-        lex_sort(&lv.coords[..n], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
-    }
-    let nb3 = LexNeighbors::new(&lv.coords[..n], &b.lex[..n], &b.lex_keys[..n], 3)?;
-    lv.kmap.build_from(&nb3, net.ctx.exec)?;
+    let n = b.levels[s].n;
+    // Level 0 is lex-sorted by the embedding already.
+    build_kernel_map(net, b, s, s > 0)?;
     timer.lap(Op::Structure);
     let caps = caps_of(&b.levels);
     let lv = &b.levels[s];
@@ -213,7 +209,7 @@ fn encoder_stage(
             conv_in: None,
             emb: e,
             n,
-            nb: &lv.kmap,
+            nb: &b.kmap,
             order,
             conv_q: (&mut b.conv_q[..], &mut b.conv_qs[..]),
         };
@@ -295,6 +291,8 @@ fn decoder_stage(
         proj_skip: linear(ctx.w, ctx.wi, &up.skip),
         bn_skip: bn(ctx.w, &up.skip_bn),
     };
+    build_kernel_map(net, b, s, true)?;
+    timer.lap(Op::Structure);
     let m = b.levels[s + 1].n;
     let lv = &b.levels[s];
     let n = lv.n;
@@ -320,7 +318,7 @@ fn decoder_stage(
             conv_in: if keep && i == 0 { a.as_deref_mut() } else { None },
             emb: e,
             n,
-            nb: &lv.kmap,
+            nb: &b.kmap,
             order,
             conv_q: (&mut b.conv_q[..], &mut b.conv_qs[..]),
         };
@@ -328,6 +326,20 @@ fn decoder_stage(
     }
     tap(&Tap { stage: Stage::Decoder(s), grid_coord: &lv.coords[..n], feat: &x[..n * d], channels: d });
     Ok(())
+}
+
+/// Builds level `s`'s k3 kernel map into `kmap` (after lex-sorting the
+/// level into `lex` / `lex_keys` when `sort`; else they hold its order).
+/// The map is a function of the coordinates alone, so rebuilding it for a
+/// decoder stage gives the encoder's map again.
+fn build_kernel_map(net: &Net<'_>, b: &mut Buffers<'_>, s: usize, sort: bool) -> Result<()> {
+    let lv = &b.levels[s];
+    let n = lv.n;
+    if sort {
+        lex_sort(&lv.coords[..n], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
+    }
+    let nb3 = LexNeighbors::new(&lv.coords[..n], &b.lex[..n], &b.lex_keys[..n], 3)?;
+    b.kmap.build_from(&nb3, net.ctx.exec)
 }
 
 /// Every level's capacity (points), as the slab was planned.

@@ -128,7 +128,6 @@ pub(super) struct Level<'a> {
     pub(super) coords: &'a mut [[u32; 3]],
     /// Argsort of order `k` at `orders[k cap ..]`.
     pub(super) orders: &'a mut [u32],
-    pub(super) kmap: KernelMap<'a>,
     /// Cluster (in the next level) of each point; empty for the last level.
     pub(super) cluster_of: &'a mut [u32],
     pub(super) cap: usize,
@@ -152,8 +151,11 @@ pub(super) struct Work<'a> {
 /// The buffers the forward's steps write.
 #[derive(Default)]
 pub(super) struct Buffers<'a> {
-    /// Per level: coordinates, per-order orderings, kernel map, clusters.
+    /// Per level: coordinates, per-order orderings, clusters.
     pub(super) levels: Vec<Level<'a>, MAX_STAGES>,
+    /// The k3 kernel map of the level being run (built by each encoder and
+    /// decoder stage; level 0's after a forward, for the heads).
+    pub(super) kmap: KernelMap<'a>,
     /// Every feature buffer of the forward (skips, stage outputs, the
     /// blocks' `y`, the unpooling's branches), placed by liveness
     /// ([`slab`]); its start is also the loader's staging area.
@@ -189,12 +191,11 @@ impl<'a> Work<'a> {
         for (s, &cap) in z.caps.iter().enumerate() {
             let coords = c.alloc::<[u32; 3]>("ptv3.level.coords", cap)?;
             let orders = c.alloc::<u32>("ptv3.level.orders", k * cap)?;
-            let kmap = c.carve_with(KernelMap::plan(cap, 3), |a| KernelMap::new(cap, 3, a))?;
             let cluster_of = c.alloc::<u32>("ptv3.level.cluster_of", if s + 1 < s_count { cap } else { 0 })?;
-            if let Some(kmap) = kmap {
-                let _ = levels.push(Level { coords, orders, kmap, cluster_of, cap, n: 0 });
-            }
+            let _ = levels.push(Level { coords, orders, cluster_of, cap, n: 0 });
         }
+        // One kernel map, rebuilt per level (level 0's capacity is the largest).
+        let kmap = c.carve_with(KernelMap::plan(mc, 3), |a| KernelMap::new(mc, 3, a))?.unwrap_or_default();
         let codes = [c.alloc::<u64>("ptv3.codes", k * mc)?, c.alloc::<u64>("ptv3.codes", k * mc)?];
         let keys = c.alloc::<Keyed>("ptv3.sort", mc)?;
         let keys_tmp = c.alloc::<Keyed>("ptv3.sort", mc)?;
@@ -211,7 +212,8 @@ impl<'a> Work<'a> {
         let fscratch = c.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = c.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         let iscratch = c.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        let bufs = Buffers { levels, feat, codes, keys, keys_tmp, starts, table, lex_keys, lex, emb, conv_q, conv_qs };
+        let bufs =
+            Buffers { levels, kmap, feat, codes, keys, keys_tmp, starts, table, lex_keys, lex, emb, conv_q, conv_qs };
         Ok(Work { bufs, fscratch, uscratch, iscratch })
     }
 }

@@ -219,6 +219,13 @@ pub struct KernelMap<'a> {
     capacity: usize,
 }
 
+impl Default for KernelMap<'_> {
+    /// A k3 map of capacity 0 (what a working set without buffers holds).
+    fn default() -> Self {
+        KernelMap { nbr: &mut [], k: 3, n: 0, capacity: 0 }
+    }
+}
+
 /// Points per build task.
 const BUILD_ROWS: usize = 256;
 /// Points per build task in a provider's preferred order (stack rows).
