@@ -216,6 +216,26 @@ pub fn wanted_by(args: &[String], group: &str) -> bool {
     true
 }
 
+/// The CPU a figure was measured on: `lscpu`'s model name and the SIMD
+/// flags the kernel dispatch cares about (from `/proc/cpuinfo`; "unknown"
+/// where it cannot be read).
+pub fn machine() -> String {
+    const FLAGS: [&str; 9] =
+        ["avx2", "fma", "f16c", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8", "asimd", "asimddp"];
+    let info = std::fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+    let field = |key: &str| {
+        info.lines()
+            .find(|l| l.split(':').next().is_some_and(|k| k.trim() == key))
+            .and_then(|l| l.split_once(':'))
+            .map(|(_, v)| v.trim().to_string())
+    };
+    let model = field("model name").unwrap_or_else(|| "unknown".into());
+    let have = field("flags").or_else(|| field("Features")).unwrap_or_default();
+    let flags: Vec<&str> = FLAGS.into_iter().filter(|f| have.split_whitespace().any(|h| h == *f)).collect();
+    let cpus = info.lines().filter(|l| l.starts_with("processor")).count();
+    format!("{model}, {cpus} CPUs, flags {}", flags.join(" "))
+}
+
 #[cfg(test)]
 mod tests {
     use super::wanted_by;
