@@ -620,6 +620,93 @@ mod tests {
         assert!(gemm(RowsF32 { m: 2, a: &[1.0], lda: 1 }, &pm, &mut c, 1, Epilogue::default(), &mut s).is_err());
     }
 
+    /// The AVX2 tiles that read `A` in place (strided, transposed,
+    /// gathered) give the bits of the packing tile on the same product,
+    /// with every epilogue (bias, accumulate, scattered and scaled rows,
+    /// partial row and column tiles) and f16 panels.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn avx2_in_place_tiles_give_the_packed_tiles_bits() {
+        use super::super::x86_64::{tile_avx2, tile_avx2_direct};
+        use half::f16;
+        if !(std::is_x86_feature_detected!("avx2")
+            && std::is_x86_feature_detected!("fma")
+            && std::is_x86_feature_detected!("f16c"))
+        {
+            std::eprintln!("no AVX2 + FMA + F16C on this CPU: nothing to compare");
+            return;
+        }
+        fn both<E: PanelElem>(p: Product<'_, E>, c0: &[f32], ldc: usize, direct: Tiles<E>) -> (Vec<f32>, Vec<f32>) {
+            let packed = Tiles { mr: 6, np: 1, wide: tile_avx2::<6, E>, one: tile_avx2::<6, E>, direct: false };
+            let mut s = vec![0.0; gemm_scratch_len(p.w.k)];
+            let (mut c1, mut c2) = (c0.to_vec(), c0.to_vec());
+            // SAFETY: the shapes below fit the buffers (as gemm_ex checks for
+            // its own calls), each `c` exclusively borrowed.
+            unsafe {
+                drive(p, c1.as_mut_ptr(), ldc, &mut s, packed);
+                drive(p, c2.as_mut_ptr(), ldc, &mut s, direct);
+            }
+            (c1, c2)
+        }
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        for &(m, n, k) in &[(1usize, 5usize, 1usize), (13, 16, 7), (29, 37, 21), (64, 64, 16), (17, 9, 130)] {
+            let rows_a = m + 7;
+            let a: Vec<f32> = (0..rows_a * k).map(|i| ((i * 31 % 47) as f32 - 23.0) / 11.0).collect();
+            let w: Vec<f32> = (0..n * k).map(|i| ((i * 7 % 29) as f32 - 14.0) / 9.3).collect();
+            let mut p32 = vec![0.0f32; packed_len(n, k)];
+            pack_nk(&w, n, k, k, &mut p32);
+            let mut p16 = vec![f16::ZERO; packed_len(n, k)];
+            pack_nk(&w, n, k, k, &mut p16);
+            let bias: Vec<f32> = (0..n).map(|j| j as f32 / 7.0 - 2.0).collect();
+            let scale: Vec<f32> = (0..m).map(|i| 1.0 / (i as f32 + 1.5)).collect();
+            let a_rows: Vec<u32> = (0..m as u32).map(|i| (i * 13 + 5) % rows_a as u32).collect();
+            let c_rows: Vec<u32> = (0..m as u32).rev().collect();
+            let c0: Vec<f32> = (0..m * n).map(|i| (i % 5) as f32 - 2.0).collect();
+            // A stored transposed ([k x m], ld m + 3).
+            let at: Vec<f32> = (0..k * (m + 3)).map(|i| ((i * 29 % 53) as f32 - 26.0) / 13.0).collect();
+            for (bias_on, acc, scatter, scaled) in [
+                (false, false, false, false),
+                (true, false, true, false),
+                (true, true, false, true),
+                (false, true, true, true),
+            ] {
+                let epi = Epilogue {
+                    bias: bias_on.then_some(&bias[..]),
+                    accumulate: acc,
+                    c_rows: scatter.then_some(&c_rows[..]),
+                    row_scale: scaled.then_some(&scale[..]),
+                };
+                let plain = MatA { data: &a, ld: k, trans: false, rows: None };
+                let gathered = MatA { rows: Some(&a_rows), ..plain };
+                let trans = MatA { data: &at, ld: m + 3, trans: true, rows: None };
+                for (am, label) in [(plain, "in place"), (gathered, "gathered"), (trans, "transposed")] {
+                    let pm32 = PackedMatrix { data: &p32[..], n, k };
+                    let pm16 = PackedMatrix { data: &p16[..], n, k };
+                    let d32 = match (am.rows.is_some(), am.trans) {
+                        (true, _) => tile_avx2_direct::<6, true, false, f32>,
+                        (_, true) => tile_avx2_direct::<6, false, true, f32>,
+                        _ => tile_avx2_direct::<6, false, false, f32>,
+                    };
+                    let d16 = match (am.rows.is_some(), am.trans) {
+                        (true, _) => tile_avx2_direct::<6, true, false, f16>,
+                        (_, true) => tile_avx2_direct::<6, false, true, f16>,
+                        _ => tile_avx2_direct::<6, false, false, f16>,
+                    };
+                    let p = Product { m, a: am, w: pm32.panels(), epi, shape: Shape::Tall };
+                    let (want, got) = both(p, &c0, n, Tiles { mr: 6, np: 1, wide: d32, one: d32, direct: true });
+                    assert_eq!(bits(&got), bits(&want), "{label} {m}x{n}x{k} {epi:?}");
+                    if !acc && !scaled && !bias_on && !scatter && !am.trans && am.rows.is_none() {
+                        let oracle = naive(m, n, k, &a, &w, None, None);
+                        assert!(close(&got, &oracle, k), "{label} {m}x{n}x{k} vs oracle");
+                    }
+                    let p = Product { m, a: am, w: pm16.panels(), epi, shape: Shape::Tall };
+                    let (want, got) = both(p, &c0, n, Tiles { mr: 6, np: 1, wide: d16, one: d16, direct: true });
+                    assert_eq!(bits(&got), bits(&want), "{label} f16 {m}x{n}x{k}");
+                }
+            }
+        }
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(64))]
         #[test]

@@ -38,11 +38,6 @@ pub(crate) fn tiles_avx512<E: PanelElem>(shape: Shape, n: usize, gather: bool, t
     }
 }
 
-/// The AVX2 set's tile choice (its `gemm` table entry): 6 x 16 everywhere.
-pub(crate) fn tiles_avx2<E: PanelElem>(_shape: Shape, _n: usize, _gather: bool, _trans: bool) -> Tiles<E> {
-    Tiles { mr: 6, np: 1, wide: tile_avx2::<6, E>, one: tile_avx2::<6, E>, direct: false }
-}
-
 /// AVX-512 tile: `MR` rows x `NP` panels of 16 columns, one zmm per panel
 /// row (f16 panels widened by `vcvtph2ps` as they load).
 ///
@@ -232,8 +227,52 @@ unsafe fn store_partial<const MR: usize, const NP: usize, E>(t: &Tile<E>, tile: 
     }
 }
 
-/// AVX2 tile: `MR` rows x one panel of 16 columns (two ymm per row; f16
-/// panels widened by F16C `vcvtph2ps`).
+/// Products with at most this many output columns read `A` in place on
+/// AVX2: packing `MR` rows into `[k][MR]` costs about as much as one
+/// panel's FMAs, which pays only when the block is reused over many panels
+/// (attention's `S^T = K Q^T` has 3 or 4, its `P V` one).
+const AVX2_DIRECT_MAX_N: usize = 4 * NR;
+
+/// The AVX2 set's tile choice (its `gemm` table entry): 6 x 16 everywhere;
+/// `A` read in place (strided, transposed or gathered rows) for products
+/// of a transposed `A` or of at most [`AVX2_DIRECT_MAX_N`] columns, packed
+/// first otherwise. Both read the same values in the same order: the
+/// choice never changes a bit.
+pub(crate) fn tiles_avx2<E: PanelElem>(_shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles<E> {
+    let t = if trans {
+        tile_avx2_direct::<6, false, true, E>
+    } else if n > AVX2_DIRECT_MAX_N {
+        return Tiles { mr: 6, np: 1, wide: tile_avx2::<6, E>, one: tile_avx2::<6, E>, direct: false };
+    } else if gather {
+        tile_avx2_direct::<6, true, false, E>
+    } else {
+        tile_avx2_direct::<6, false, false, E>
+    };
+    Tiles { mr: 6, np: 1, wide: t, one: t, direct: true }
+}
+
+/// 16 panel elements at `p` as two 8-lane f32 vectors (f16 widened
+/// exactly by F16C).
+///
+/// # Safety
+/// AVX2 and F16C; `p` covers 16 elements.
+#[inline(always)]
+unsafe fn load16_avx2<E: PanelElem>(p: *const E) -> (__m256, __m256) {
+    // SAFETY: the caller's contract; `E` is f16 exactly when HALF.
+    unsafe {
+        if E::HALF {
+            (
+                _mm256_cvtph_ps(_mm_loadu_si128(p as *const __m128i)),
+                _mm256_cvtph_ps(_mm_loadu_si128(p.add(8) as *const __m128i)),
+            )
+        } else {
+            (_mm256_loadu_ps(p as *const f32), _mm256_loadu_ps((p as *const f32).add(8)))
+        }
+    }
+}
+
+/// AVX2 tile: `MR` rows x one panel of 16 columns from a packed `[k][MR]`
+/// A block (two ymm per row; f16 panels widened by F16C `vcvtph2ps`).
 ///
 /// # Safety
 /// AVX2, FMA and F16C must be available; pointer contract as [`tile_avx512`] with one panel.
@@ -242,17 +281,8 @@ pub(crate) unsafe fn tile_avx2<const MR: usize, E: PanelElem>(t: &Tile<E>) {
     let mut acc = [[_mm256_setzero_ps(); 2]; MR];
     let (mut ap, mut bp) = (t.ap, t.bp);
     for _ in 0..t.k {
-        // SAFETY: one panel row (16 floats) and MR packed A values per k step.
-        let (b0, b1) = unsafe {
-            if E::HALF {
-                (
-                    _mm256_cvtph_ps(_mm_loadu_si128(bp as *const __m128i)),
-                    _mm256_cvtph_ps(_mm_loadu_si128(bp.add(8) as *const __m128i)),
-                )
-            } else {
-                (_mm256_loadu_ps(bp as *const f32), _mm256_loadu_ps(bp.add(8) as *const f32))
-            }
-        };
+        // SAFETY: one panel row (16 elements) and MR packed A values per k step.
+        let (b0, b1) = unsafe { load16_avx2(bp) };
         for (i, row) in acc.iter_mut().enumerate() {
             // SAFETY: as above.
             let av = _mm256_set1_ps(unsafe { *ap.add(i) });
@@ -265,27 +295,119 @@ pub(crate) unsafe fn tile_avx2<const MR: usize, E: PanelElem>(t: &Tile<E>) {
             bp = bp.add(t.brow);
         }
     }
-    for (i, row) in acc.iter().enumerate() {
-        if i >= t.mr {
-            break;
-        }
-        let mut tmp = [0.0f32; NR];
-        // SAFETY: tmp holds 16 floats.
+    // SAFETY: the tile's C description covers rows < mr, columns < nc.
+    unsafe { store_avx2(t, &acc) };
+}
+
+/// AVX2 tile reading `A` in place: rows `ap + i a_rs` stepping `a_cs`
+/// (`TRANS`: `A` stored transposed, `a_rs = 1`), or gathered rows
+/// (`GATHER`: row `i` at `ap + a_idx[i] a_rs`); rows past `mr` re-read the
+/// last valid row (their results are not stored). The same FMA sequence
+/// per element as [`tile_avx2`].
+///
+/// # Safety
+/// AVX2, FMA and F16C must be available; pointer contract as
+/// [`tile_avx512`] with one panel.
+#[target_feature(enable = "avx2,fma,f16c")]
+#[allow(clippy::needless_range_loop)] // const-bounded index loops keep `acc` in registers
+pub(crate) unsafe fn tile_avx2_direct<const MR: usize, const GATHER: bool, const TRANS: bool, E: PanelElem>(
+    t: &Tile<E>,
+) {
+    let last = t.mr.max(1) - 1;
+    // SAFETY (all row pointers): rows < mr of A lie inside the caller's A.
+    let rows: [*const f32; MR] = if TRANS && t.mr == MR {
+        core::array::from_fn(|i| unsafe { t.ap.add(i) })
+    } else if GATHER {
+        core::array::from_fn(|i| unsafe { t.a_row(i) })
+    } else {
+        core::array::from_fn(|i| unsafe { t.ap.add(i.min(last) * t.a_rs) })
+    };
+    let mut acc = [[_mm256_setzero_ps(); 2]; MR];
+    let mut bp = t.bp;
+    let mut off = 0;
+    for _ in 0..t.k {
+        // SAFETY: one panel row (16 elements) per k step; A element
+        // (i, p) at rows[i] + p a_cs inside A.
         unsafe {
-            _mm256_storeu_ps(tmp.as_mut_ptr(), row[0]);
-            _mm256_storeu_ps(tmp.as_mut_ptr().add(8), row[1]);
+            let (b0, b1) = load16_avx2(bp);
+            for i in 0..MR {
+                let av = _mm256_set1_ps(*rows[i].add(off));
+                acc[i][0] = _mm256_fmadd_ps(av, b0, acc[i][0]);
+                acc[i][1] = _mm256_fmadd_ps(av, b1, acc[i][1]);
+            }
+            bp = bp.add(t.brow);
         }
-        // SAFETY: the row scale (if any) covers rows < mr.
-        let scale = if t.row_scale.is_null() { 1.0 } else { unsafe { *t.row_scale.add(i) } };
-        for (jj, &s) in tmp.iter().enumerate().take(t.nc) {
-            let mut v = if t.row_scale.is_null() { s } else { s * scale };
-            // SAFETY: column jj < nc lies inside the bias and row i of C.
-            unsafe {
-                if !t.bias.is_null() {
-                    v += *t.bias.add(jj);
+        off += t.a_cs;
+    }
+    // SAFETY: the tile's C description covers rows < mr, columns < nc.
+    unsafe { store_avx2(t, &acc) };
+}
+
+/// Epilogue of an AVX2 tile, two 8-lane vectors per row: `v = acc (*
+/// row_scale) (+ bias)`, then `C = v` or `C = C + v` (the operations of
+/// the scalar epilogue, lane by lane); columns past `nc` masked.
+///
+/// # Safety
+/// AVX2; `t` describes rows `< t.mr`, columns `< t.nc` of C (and bias, row scale).
+#[inline(always)]
+#[allow(clippy::needless_range_loop)] // const-bounded index loops: fully unrolled, `acc` stays in registers
+unsafe fn store_avx2<const MR: usize, E>(t: &Tile<E>, acc: &[[__m256; 2]; MR]) {
+    // Only this unrolled copy touches `acc` (a loop bounded by `mr` would
+    // keep the accumulators in memory, stored at every reduction step).
+    let mut tile = [[0.0f32; NR]; MR];
+    for i in 0..MR {
+        // SAFETY: tile[i] holds 16 floats; AVX2 (the caller's contract).
+        unsafe {
+            _mm256_storeu_ps(tile[i].as_mut_ptr(), acc[i][0]);
+            _mm256_storeu_ps(tile[i].as_mut_ptr().add(8), acc[i][1]);
+        }
+    }
+    // SAFETY: the caller's contract.
+    unsafe { store_rows_avx2(t, &tile) };
+}
+
+/// The rows of [`store_avx2`] from a stack copy of the accumulators.
+///
+/// # Safety
+/// As [`store_avx2`].
+#[target_feature(enable = "avx2,fma")]
+unsafe fn store_rows_avx2<const MR: usize, E>(t: &Tile<E>, tile: &[[f32; NR]; MR]) {
+    let lanes = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    let full = t.nc >= NR;
+    for (i, row) in tile.iter().enumerate().take(t.mr) {
+        // SAFETY: row i < mr of C; the row scale (if any) covers rows < mr;
+        // masked lanes (columns >= nc) are neither read nor written.
+        unsafe {
+            let crow = t.c_row(i);
+            let scale = if t.row_scale.is_null() { None } else { Some(_mm256_set1_ps(*t.row_scale.add(i))) };
+            for h in 0..2 {
+                let col = 8 * h;
+                if col >= t.nc {
+                    break;
                 }
-                let dst = t.c_row(i).add(jj);
-                *dst = if t.accumulate { *dst + v } else { v };
+                // Lane j is set when column col + j < nc.
+                let m = _mm256_cmpgt_epi32(_mm256_set1_epi32((t.nc - col) as i32), lanes);
+                let mut v = _mm256_loadu_ps(row.as_ptr().add(col));
+                if let Some(sc) = scale {
+                    v = _mm256_mul_ps(v, sc);
+                }
+                if !t.bias.is_null() {
+                    let b =
+                        if full { _mm256_loadu_ps(t.bias.add(col)) } else { _mm256_maskload_ps(t.bias.add(col), m) };
+                    v = _mm256_add_ps(v, b);
+                }
+                let dst = crow.add(col);
+                if full {
+                    if t.accumulate {
+                        v = _mm256_add_ps(_mm256_loadu_ps(dst), v);
+                    }
+                    _mm256_storeu_ps(dst, v);
+                } else {
+                    if t.accumulate {
+                        v = _mm256_add_ps(_mm256_maskload_ps(dst, m), v);
+                    }
+                    _mm256_maskstore_ps(dst, m, v);
+                }
             }
         }
     }
