@@ -234,17 +234,17 @@ unsafe fn store_partial<const MR: usize, const NP: usize, E>(t: &Tile<E>, tile: 
 const AVX2_DIRECT_MAX_N: usize = 4 * NR;
 
 /// The AVX2 set's tile choice (its `gemm` table entry): 6 x 16 everywhere;
-/// `A` read in place (strided, transposed or gathered rows) for products
-/// of a transposed `A` or of at most [`AVX2_DIRECT_MAX_N`] columns, packed
-/// first otherwise. Both read the same values in the same order: the
+/// `A` read in place (strided or transposed) for products of a transposed
+/// `A` or of at most [`AVX2_DIRECT_MAX_N`] columns without gathered rows,
+/// packed first otherwise. Both read the same values in the same order: the
 /// choice never changes a bit.
 pub(crate) fn tiles_avx2<E: PanelElem>(_shape: Shape, n: usize, gather: bool, trans: bool) -> Tiles<E> {
+    // Gathered rows (the sparse convolution) stay packed: the in-place
+    // gathered tile is tested but its backbone timing was not settled.
     let t = if trans {
         tile_avx2_direct::<6, false, true, E>
-    } else if n > AVX2_DIRECT_MAX_N {
+    } else if n > AVX2_DIRECT_MAX_N || gather {
         return Tiles { mr: 6, np: 1, wide: tile_avx2::<6, E>, one: tile_avx2::<6, E>, direct: false };
-    } else if gather {
-        tile_avx2_direct::<6, true, false, E>
     } else {
         tile_avx2_direct::<6, false, false, E>
     };
