@@ -23,13 +23,15 @@ use super::layout::{self, ModelW};
 use super::slab;
 use super::timing::{Op, Timer};
 use super::views::{bn, conv_weights, linear};
-use super::work::{Buffers, Level, Work};
+use super::work::{self, Buffers, Level, LexBufs, Structure, Work};
+use crate::arena::Carver;
 use crate::error::{Error, Result};
 use crate::kernels::{Executor, PerWorker, RowsF32, SharedMut};
 use crate::nn::activation::gelu_inplace;
 use crate::nn::linear::{gemm_any, par_rows, GemmScratch, ROWS};
 use crate::nn::norm::batch_norm_inplace;
 use crate::nn::pooling::{self, Bn, Clusters, LevelCodes, ParentOut, Pool, PooledLevel, Rows, Unpool};
+use crate::sparse::kernel_map::KernelMap;
 use crate::sparse::kernel_map::{lex_sort, LexNeighbors};
 use crate::sparse::serialize::{depth_of, sort_by_code, Keyed};
 use crate::sparse::subm_conv;
@@ -111,12 +113,12 @@ pub(super) fn run(net: &Network<'_>, work: &mut Work<'_>, io: Io<'_>) -> Result<
     let ctx = Ctx { exec, w, wi, fs: &fs, is: &is, us: &us, pre_norm: cfg.pre_norm, int8_core };
     let net = Net { cfg, model, ctx };
 
-    let mut cursor = Cursor { depth: serialize_level0(&net, bufs)?, cur: 0 };
-    timer.lap(Op::Structure);
-    embed(&net, bufs, feat, timer, tap)?;
-    for s in 0..cfg.stages() {
-        encoder_stage(&net, bufs, &mut cursor, s, timer, tap)?;
-    }
+    // The encoder's structure lives in the slab's free space (`slab`); the
+    // slab goes back into `bufs` whether or not the encoder succeeds.
+    let slab_floats = core::mem::take(&mut bufs.feat);
+    let encoded = encoder(&net, bufs, &mut *slab_floats, feat, timer, tap);
+    bufs.feat = slab_floats;
+    encoded?;
     for s in (0..cfg.stages() - 1).rev() {
         decoder_stage(&net, bufs, s, timer, tap)?;
     }
@@ -125,17 +127,44 @@ pub(super) fn run(net: &Network<'_>, work: &mut Work<'_>, io: Io<'_>) -> Result<
     Ok(())
 }
 
+/// The encoder on `slab` (the feature slab, out of `b` meanwhile): carves
+/// the [`Structure`] from its structure region, serializes level 0, embeds
+/// `feat` and runs every encoder stage.
+fn encoder(
+    net: &Net<'_>,
+    b: &mut Buffers<'_>,
+    slab: &mut [f32],
+    feat: &[f32],
+    timer: &mut Timer,
+    tap: &mut dyn FnMut(&Tap<'_>),
+) -> Result<()> {
+    let cfg = net.cfg;
+    let caps = caps_of(&b.levels);
+    let (mc, k) = (caps[0], cfg.order.len());
+    let t = work::structure_floats(mc, k)?;
+    let (mut enc, region) = slab::encoder_parts(slab, cfg, &caps, t);
+    let mut arena = work::slab_arena(region);
+    let mut st = Structure::carve(mc, k, &mut Carver::arena(&mut arena))?;
+    let mut cursor = Cursor { depth: serialize_level0(net, b, &mut st)?, cur: 0 };
+    timer.lap(Op::Structure);
+    embed(net, b, &mut enc, &mut st.lex, feat, timer, tap)?;
+    for s in 0..cfg.stages() {
+        encoder_stage(net, b, &mut enc, &mut st, &mut cursor, s, timer, tap)?;
+    }
+    Ok(())
+}
+
 /// Level 0's serialization: checks the `n_0` coordinates for duplicates
 /// (`table`), writes order `o`'s codes into `codes[0][o cap .. o cap + n_0]`
 /// and sorts them into `levels[0].orders[o cap ..]`. Returns the codes'
 /// depth (bits per axis).
-fn serialize_level0(net: &Net<'_>, b: &mut Buffers<'_>) -> Result<u32> {
+fn serialize_level0(net: &Net<'_>, b: &mut Buffers<'_>, st: &mut Structure<'_>) -> Result<u32> {
     let lv = &mut b.levels[0];
     let (n0, cap, k) = (lv.n, lv.cap, net.cfg.order.len());
     let coords = &lv.coords[..n0];
     let depth = depth_of(coords)?;
-    b.table.build("grid_coord", coords)?;
-    let dst = SharedMut::new(&mut b.codes[0][..]);
+    st.table.build("grid_coord", coords)?;
+    let dst = SharedMut::new(&mut st.codes[0][..]);
     let orders = &net.cfg.order;
     net.ctx.exec.run(k, &|o, _| {
         // SAFETY: order o alone writes codes[o cap .. o cap + n0].
@@ -144,8 +173,8 @@ fn serialize_level0(net: &Net<'_>, b: &mut Buffers<'_>) -> Result<u32> {
             *v = orders[o].code(c, depth);
         }
     });
-    let level0 = LevelCodesOf { codes: &*b.codes[0], stride: cap, orders: k, n: n0, bits: 3 * depth };
-    sort_orders(&level0, lv, b.keys, b.keys_tmp)?;
+    let level0 = LevelCodesOf { codes: &*st.codes[0], stride: cap, orders: k, n: n0, bits: 3 * depth };
+    sort_orders(&level0, lv, st.lex.keys, st.lex.keys_tmp)?;
     Ok(depth)
 }
 
@@ -155,6 +184,8 @@ fn serialize_level0(net: &Net<'_>, b: &mut Buffers<'_>) -> Result<u32> {
 fn embed(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
+    enc: &mut slab::EncoderFeat<'_>,
+    lx: &mut LexBufs<'_>,
     feat: &[f32],
     timer: &mut Timer,
     tap: &mut dyn FnMut(&Tap<'_>),
@@ -164,9 +195,9 @@ fn embed(
     let caps = caps_of(&b.levels);
     let lv = &b.levels[0];
     let n0 = lv.n;
-    let (x0, _) = slab::encoder_split(b.feat, cfg, &caps, 0);
-    lex_sort(&lv.coords[..n0], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
-    let nb = LexNeighbors::new(&lv.coords[..n0], &b.lex[..n0], &b.lex_keys[..n0], 5)?;
+    let (x0, _) = slab::encoder_split(enc, cfg, &caps, 0);
+    lex_sort(&lv.coords[..n0], lx.lex_keys, lx.lex, lx.keys, lx.keys_tmp)?;
+    let nb = LexNeighbors::new(&lv.coords[..n0], &lx.lex[..n0], &lx.lex_keys[..n0], 5)?;
     let stem = conv_weights(ctx.w, ctx.wi, &net.model.stem);
     subm_conv::subm_conv(feat, &nb, &stem, &mut x0[..n0 * c0], ctx.exec, ctx.conv_scratch())?;
     bn_gelu(ctx.exec, x0, n0, c0, &bn(ctx.w, &net.model.stem_bn))?;
@@ -179,9 +210,12 @@ fn embed(
 /// [`pool_level`]), builds level `s`'s k3 kernel map (`kmap`),
 /// then runs the stage's blocks in place on its output (`n_s x C_s`,
 /// `X_s`; the stage's `y` as scratch).
+#[allow(clippy::too_many_arguments)]
 fn encoder_stage(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
+    enc: &mut slab::EncoderFeat<'_>,
+    st: &mut Structure<'_>,
     cursor: &mut Cursor,
     s: usize,
     timer: &mut Timer,
@@ -189,16 +223,16 @@ fn encoder_stage(
 ) -> Result<()> {
     let cfg = net.cfg;
     if s > 0 {
-        pool_level(net, b, cursor, s, timer)?;
+        pool_level(net, b, enc, st, cursor, s, timer)?;
     }
     let c = cfg.enc_channels[s];
     let n = b.levels[s].n;
     // Level 0 is lex-sorted by the embedding already.
-    build_kernel_map(net, b, s, s > 0)?;
+    build_kernel_map(net, &b.levels, &mut b.kmap, &mut st.lex, s, s > 0)?;
     timer.lap(Op::Structure);
     let caps = caps_of(&b.levels);
     let lv = &b.levels[s];
-    let (x, y) = slab::encoder_split(b.feat, cfg, &caps, s);
+    let (x, y) = slab::encoder_split(enc, cfg, &caps, s);
     let (b0, b1) = net.model.enc_blocks[s];
     for blk in &net.model.blocks[b0..b1] {
         let order = &lv.orders[blk.order * lv.cap..blk.order * lv.cap + n];
@@ -225,7 +259,15 @@ fn encoder_stage(
 /// `levels[s - 1].cluster_of`; then the features `X_{s-1}`
 /// (`n_{s-1} x C_{s-1}`) -> linear -> BN -> max per cluster into stage
 /// `s`'s output `X_s` (`n_s x C_s`). Flips `cursor.cur`, lowers `cursor.depth`.
-fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize, timer: &mut Timer) -> Result<()> {
+fn pool_level(
+    net: &Net<'_>,
+    b: &mut Buffers<'_>,
+    enc: &mut slab::EncoderFeat<'_>,
+    st: &mut Structure<'_>,
+    cursor: &mut Cursor,
+    s: usize,
+    timer: &mut Timer,
+) -> Result<()> {
     let (cfg, ctx) = (net.cfg, &net.ctx);
     let (k, c) = (cfg.order.len(), cfg.enc_channels[s]);
     let p = cfg.pool_shift(s);
@@ -237,7 +279,7 @@ fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize,
     let fine_lv = &mut fine_lv[s - 1];
     let lv = &mut rest[0];
     let nf = fine_lv.n;
-    let (ca, cb) = b.codes.split_at_mut(1);
+    let (ca, cb) = st.codes.split_at_mut(1);
     let (src_codes, dst_codes) = if cursor.cur == 0 { (&*ca[0], &mut *cb[0]) } else { (&*cb[0], &mut *ca[0]) };
     let fine = LevelCodes {
         codes: src_codes,
@@ -249,7 +291,7 @@ fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize,
     };
     let mut pooled = PooledLevel {
         cluster_of: &mut fine_lv.cluster_of[..],
-        starts: &mut b.starts[..],
+        starts: &mut st.starts[..],
         coords: &mut lv.coords[..],
         codes: dst_codes,
         stride,
@@ -258,12 +300,12 @@ fn pool_level(net: &Net<'_>, b: &mut Buffers<'_>, cursor: &mut Cursor, s: usize,
     cursor.depth -= p;
     lv.n = m;
     let pooled_codes = LevelCodesOf { codes: dst_codes, stride, orders: k, n: m, bits: 3 * cursor.depth };
-    sort_orders(&pooled_codes, lv, b.keys, b.keys_tmp)?;
+    sort_orders(&pooled_codes, lv, st.lex.keys, st.lex.keys_tmp)?;
     timer.lap(Op::Structure);
     let down = net.model.down[s].ok_or(Error::BadConfig { field: "stride", reason: "missing pooling" })?;
-    let (x_prev, x) = slab::pool_split(b.feat, cfg, &caps, s);
+    let (x_prev, x) = slab::pool_split(enc, cfg, &caps, s);
     let layer = Pool { proj: linear(ctx.w, ctx.wi, &down.proj), bn: bn(ctx.w, &down.bn) };
-    let clusters = Clusters { starts: b.starts, m };
+    let clusters = Clusters { starts: st.starts, m };
     pooling::pool_features(ctx.exec, x_prev, &fine, clusters, &layer, &mut x[..m * c], ctx.layer_scratch())?;
     timer.lap(Op::Pooling);
     cursor.cur = 1 - cursor.cur;
@@ -291,12 +333,19 @@ fn decoder_stage(
         proj_skip: linear(ctx.w, ctx.wi, &up.skip),
         bn_skip: bn(ctx.w, &up.skip_bn),
     };
-    build_kernel_map(net, b, s, true)?;
+    let caps = caps_of(&b.levels);
+    {
+        // The lex sort sits where y' goes once the map is built (`slab`).
+        let (_, free) = b.feat.split_at_mut(slab::decoder_lex_start(cfg, &caps, s));
+        let mc = caps[0];
+        let mut arena = work::slab_arena(&mut free[..work::lex_floats(mc)?]);
+        let mut lx = LexBufs::carve(mc, &mut Carver::arena(&mut arena))?;
+        build_kernel_map(net, &b.levels, &mut b.kmap, &mut lx, s, true)?;
+    }
     timer.lap(Op::Structure);
     let m = b.levels[s + 1].n;
     let lv = &b.levels[s];
     let n = lv.n;
-    let caps = caps_of(&b.levels);
     let r = slab::decoder_regions(cfg, &caps, s);
     let (coarse_in, coarse_out) = slab::decoder_coarse_split(b.feat, &r);
     pooling::unpool_coarse(ctx.exec, Rows { data: coarse_in, rows: m }, &layer, coarse_out, ctx.layer_scratch())?;
@@ -332,14 +381,21 @@ fn decoder_stage(
 /// level into `lex` / `lex_keys` when `sort`; else they hold its order).
 /// The map is a function of the coordinates alone, so rebuilding it for a
 /// decoder stage gives the encoder's map again.
-fn build_kernel_map(net: &Net<'_>, b: &mut Buffers<'_>, s: usize, sort: bool) -> Result<()> {
-    let lv = &b.levels[s];
+fn build_kernel_map(
+    net: &Net<'_>,
+    levels: &[Level<'_>],
+    kmap: &mut KernelMap<'_>,
+    lx: &mut LexBufs<'_>,
+    s: usize,
+    sort: bool,
+) -> Result<()> {
+    let lv = &levels[s];
     let n = lv.n;
     if sort {
-        lex_sort(&lv.coords[..n], b.lex_keys, b.lex, b.keys, b.keys_tmp)?;
+        lex_sort(&lv.coords[..n], lx.lex_keys, lx.lex, lx.keys, lx.keys_tmp)?;
     }
-    let nb3 = LexNeighbors::new(&lv.coords[..n], &b.lex[..n], &b.lex_keys[..n], 3)?;
-    b.kmap.build_from(&nb3, net.ctx.exec)
+    let nb3 = LexNeighbors::new(&lv.coords[..n], &lx.lex[..n], &lx.lex_keys[..n], 3)?;
+    kmap.build_from(&nb3, net.ctx.exec)
 }
 
 /// Every level's capacity (points), as the slab was planned.

@@ -20,6 +20,15 @@
 //!   skip branch `A` (the first block's cpe input) above `X_s` and `y'`.
 //!   `X_s` and `y'` are then dead, so the blocks' `y` starts at `X_s`.
 //!
+//! - The encoder's level structure (`t` floats: serialization codes,
+//!   cluster starts, the duplicate table, the lex sort; `work::Structure`)
+//!   sits right below the top, at [`structure_start`], from the level-0
+//!   serialization to the last pooling: no encoder feature buffer reaches
+//!   it, and the top holds `X_{S-1}` only once the encoder has run.
+//! - Decoder stage `s` builds its kernel map (`l` floats of lex sort,
+//!   `work::LexBufs`) at [`decoder_lex_start`], right after `X_s`, where
+//!   `y'` goes once the map is built.
+//!
 //! Every region a step writes is disjoint from every region it reads and
 //! from every live one; [`slab_len`] is the largest extent of any step
 //! (at least the loader's staging floats, which use the slab's start
@@ -75,29 +84,66 @@ pub(super) fn decoder_regions(cfg: &Ptv3Config, caps: &[usize], s: usize) -> Dec
     DecoderRegions { skip, coarse, coarse_len, y, keep, keep_len, out_len: caps[s] * d, in_len }
 }
 
-/// The slab's length: the largest extent of any step, and `staging`.
-pub(super) fn slab_len(cfg: &Ptv3Config, caps: &[usize], staging: usize) -> usize {
+/// Start of the encoder's structure region (`t` floats) in a slab of
+/// `len` floats: right below the top's `X_{S-1}`.
+pub(super) fn structure_start(cfg: &Ptv3Config, caps: &[usize], len: usize, t: usize) -> usize {
+    len - x_len(cfg, caps, cfg.stages() - 1) - t
+}
+
+/// Start of decoder stage `s`'s kernel-map lex sort: right after `X_s`
+/// (the live skips end there; `y'` is written only after the map is built).
+pub(super) fn decoder_lex_start(cfg: &Ptv3Config, caps: &[usize], s: usize) -> usize {
+    skip_start(cfg, caps, s + 1)
+}
+
+/// The slab's length: the largest extent of any step, and `staging`, with
+/// `t` floats of encoder structure and `l` floats of decoder lex sort.
+pub(super) fn slab_len(cfg: &Ptv3Config, caps: &[usize], staging: usize, t: usize, l: usize) -> usize {
     let s_count = cfg.stages();
     let last = s_count - 1;
+    let x_last = x_len(cfg, caps, last);
     let mut len = staging;
     for s in 0..last {
-        // X_s, then the blocks' y.
-        len = len.max(skip_start(cfg, caps, s + 1) + x_len(cfg, caps, s));
+        // X_s, then the blocks' y, below the structure and the top.
+        len = len.max(skip_start(cfg, caps, s + 1) + x_len(cfg, caps, s) + t + x_last);
     }
-    // The skips, the last stage's y, its output at the top.
-    len = len.max(skip_start(cfg, caps, last) + 2 * x_len(cfg, caps, last));
+    // The skips, the last stage's y, the structure, its output at the top.
+    len = len.max(skip_start(cfg, caps, last) + x_last + t + x_last);
     for s in 0..last {
         let r = decoder_regions(cfg, caps, s);
-        // y' must not reach the coarser input at the top; A must not reach B.
+        // The lex sort and y' must not reach the coarser input at the top;
+        // A must not reach B.
+        len = len.max(decoder_lex_start(cfg, caps, s) + l + r.in_len);
         len = len.max(r.coarse + r.coarse_len + r.in_len);
         len = len.max(r.keep + r.keep_len + r.out_len);
     }
     len
 }
 
+/// The slab during the encoder: the feature space below the structure
+/// region (`low`, offsets as in the slab) and the top (`X_{S-1}`).
+pub(super) struct EncoderFeat<'f> {
+    pub low: &'f mut [f32],
+    pub top: &'f mut [f32],
+}
+
+/// Splits the slab for the encoder: its features and the `t` floats of
+/// the structure region.
+pub(super) fn encoder_parts<'f>(
+    feat: &'f mut [f32],
+    cfg: &Ptv3Config,
+    caps: &[usize],
+    t: usize,
+) -> (EncoderFeat<'f>, &'f mut [f32]) {
+    let start = structure_start(cfg, caps, feat.len(), t);
+    let (low, rest) = feat.split_at_mut(start);
+    let (structure, top) = rest.split_at_mut(t);
+    (EncoderFeat { low, top }, structure)
+}
+
 /// Encoder stage `s`'s output and its blocks' `y`.
 pub(super) fn encoder_split<'f>(
-    feat: &'f mut [f32],
+    feat: &'f mut EncoderFeat<'_>,
     cfg: &Ptv3Config,
     caps: &[usize],
     s: usize,
@@ -105,31 +151,27 @@ pub(super) fn encoder_split<'f>(
     let last = cfg.stages() - 1;
     let xl = x_len(cfg, caps, s);
     if s < last {
-        let (lo, hi) = feat.split_at_mut(skip_start(cfg, caps, s + 1));
+        let (lo, hi) = feat.low.split_at_mut(skip_start(cfg, caps, s + 1));
         (&mut lo[skip_start(cfg, caps, s)..], &mut hi[..xl])
     } else {
-        let top = feat.len() - xl;
-        let (lo, hi) = feat.split_at_mut(top);
         let y0 = skip_start(cfg, caps, last);
-        (hi, &mut lo[y0..y0 + xl])
+        (&mut *feat.top, &mut feat.low[y0..y0 + xl])
     }
 }
 
 /// Pooling into stage `s > 0`: `X_{s-1}` (read) and `X_s` (written).
 pub(super) fn pool_split<'f>(
-    feat: &'f mut [f32],
+    feat: &'f mut EncoderFeat<'_>,
     cfg: &Ptv3Config,
     caps: &[usize],
     s: usize,
 ) -> (&'f [f32], &'f mut [f32]) {
     let (a, b) = (skip_start(cfg, caps, s - 1), skip_start(cfg, caps, s));
     if s + 1 < cfg.stages() {
-        let (lo, hi) = feat.split_at_mut(b);
+        let (lo, hi) = feat.low.split_at_mut(b);
         (&lo[a..], &mut hi[..x_len(cfg, caps, s)])
     } else {
-        let top = feat.len() - x_len(cfg, caps, s);
-        let (lo, hi) = feat.split_at_mut(top);
-        (&lo[a..b], hi)
+        (&feat.low[a..b], &mut *feat.top)
     }
 }
 
@@ -183,6 +225,7 @@ pub(super) fn decoder_blocks_split<'f>(
 
 #[cfg(test)]
 mod tests {
+    use super::super::work::{lex_floats, structure_floats};
     use super::*;
 
     /// Regions as `[start, end)` pairs.
@@ -200,8 +243,11 @@ mod tests {
         for cfg in [Ptv3Config::ours_m(), Ptv3Config::ours_l(), Ptv3Config::tiny(), skip] {
             for n in [1usize, 7, 1000, 45_000] {
                 let caps = caps_of(&cfg, n);
-                let len = slab_len(&cfg, &caps, 0);
+                let (t, l) = (structure_floats(caps[0], cfg.order.len()).unwrap(), lex_floats(caps[0]).unwrap());
+                let len = slab_len(&cfg, &caps, 0, t, l);
                 let last = cfg.stages() - 1;
+                // The encoder's structure (live from serialization to the last pooling).
+                let st = (structure_start(&cfg, &caps, len, t), structure_start(&cfg, &caps, len, t) + t);
                 let skips: heapless::Vec<(usize, usize), 8> =
                     (0..last).map(|s| (skip_start(&cfg, &caps, s), skip_start(&cfg, &caps, s + 1))).collect();
                 for w in skips.windows(2) {
@@ -211,10 +257,12 @@ mod tests {
                     let y = (skips[s].1, skips[s].1 + x_len(&cfg, &caps, s));
                     // Only X_0 .. X_s are live (the later skips are written later).
                     assert!(y.1 <= len && skips[..=s].iter().all(|&k| !overlap(k, y)), "{s}");
+                    assert!(!overlap(y, st) && skips[..=s].iter().all(|&k| !overlap(k, st)), "{s}");
                 }
                 let top_x = (len - x_len(&cfg, &caps, last), len);
                 let y_last = (skip_start(&cfg, &caps, last), skip_start(&cfg, &caps, last) + x_len(&cfg, &caps, last));
                 assert!(!overlap(top_x, y_last) && skips.iter().all(|&k| !overlap(k, top_x) && !overlap(k, y_last)));
+                assert!(t > 0 && st.0 > 0 && !overlap(st, top_x) && !overlap(st, y_last));
                 for s in (0..last).rev() {
                     let r = decoder_regions(&cfg, &caps, s);
                     let live = &skips[..s];
@@ -224,6 +272,9 @@ mod tests {
                     let keep = (r.keep, r.keep + r.keep_len);
                     let out = (len - r.out_len, len);
                     let y = (r.y, r.y + r.out_len);
+                    // build_kernel_map: the lex sort, beside the skips and the input.
+                    let lex = (decoder_lex_start(&cfg, &caps, s), decoder_lex_start(&cfg, &caps, s) + l);
+                    assert!(l > 0 && lex.1 <= len && !overlap(lex, input) && !overlap(lex, xs), "{s}");
                     // unpool_coarse: input -> y'.
                     assert!(!overlap(input, coarse) && !overlap(input, xs) && !overlap(coarse, xs));
                     // unpool_parent: X_s, y' -> A, B.
@@ -234,7 +285,7 @@ mod tests {
                     // blocks: B in place, A, y.
                     assert!(!overlap(y, keep) && !overlap(y, out));
                     for l in live {
-                        for w in [input, coarse, keep, out, y, xs] {
+                        for w in [input, coarse, keep, out, y, xs, lex] {
                             assert!(!overlap(*l, w), "{s}");
                         }
                     }
@@ -249,11 +300,15 @@ mod tests {
         // The bench's grid at N = 45 000 (caps of the 150 x 150 x 100 grid).
         let cfg = Ptv3Config::ours_m();
         let caps = [45_000, 45_000, 36_100, 4_693, 700];
-        let len = slab_len(&cfg, &caps, 0);
+        let len = slab_len(&cfg, &caps, 0, 0, 0);
         let skips: usize = (0..4).map(|s| x_len(&cfg, &caps, s)).sum();
         // Before: the skips, two work buffers and y of the widest level.
         let widest = 36_100 * 128;
         assert_eq!(len, 4_320_000 + (4_620_800 + 600_704) + 2 * 4_620_800);
         assert!(len < skips + 3 * widest);
+        // The structure and the lex sort fit the slab's free space: no longer.
+        let (t, l) = (structure_floats(45_000, cfg.order.len()).unwrap(), lex_floats(45_000).unwrap());
+        assert!(t > 1_500_000 && l > 450_000, "{t} {l}");
+        assert_eq!(slab_len(&cfg, &caps, 0, t, l), len);
     }
 }

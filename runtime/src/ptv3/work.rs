@@ -9,7 +9,7 @@ use super::block;
 use super::config::{Limits, Precision, Ptv3Config, MAX_STAGES, MAX_THREADS};
 use super::layout::{self, Layout, ModelW};
 use super::slab;
-use crate::arena::{Carver, Part};
+use crate::arena::{Arena, Carver, Part};
 use crate::error::{Error, Result};
 use crate::kernels::gemm_scratch_len;
 use crate::nn::pooling;
@@ -38,6 +38,10 @@ pub(super) struct Sizes {
     /// Sigma-embedding floats: sinusoid (E), hidden (T), emb (T), SiLU(emb)
     /// (T), one block's projection (max C).
     pub(super) emb: usize,
+    /// Slab floats of the encoder's [`Structure`] and of a decoder stage's
+    /// [`LexBufs`] ([`carved_floats`]).
+    pub(super) st: usize,
+    pub(super) lx: usize,
 }
 
 pub(super) fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
@@ -119,8 +123,82 @@ pub(super) fn sizes(cfg: &Ptv3Config, limits: &Limits) -> Result<Sizes> {
     }
     let us = subm_conv::scratch_u32(5).max(subm_conv::scratch_u32(3));
     let (cq, cqs) = if int8 { (work, caps.iter().copied().max().unwrap_or(0)) } else { (0, 0) };
-    let feat = slab::slab_len(cfg, &caps, layout.staging);
-    Ok(Sizes { caps, orders: cfg.order.len(), threads: limits.threads, layout, feat, fs, us, is, cq, cqs, emb })
+    let (mc, k) = (caps[0], cfg.order.len());
+    let (st, lx) = (structure_floats(mc, k)?, lex_floats(mc)?);
+    let feat = slab::slab_len(cfg, &caps, layout.staging, st, lx);
+    Ok(Sizes { caps, orders: k, threads: limits.threads, layout, feat, fs, us, is, cq, cqs, emb, st, lx })
+}
+
+/// Slab floats of the encoder's [`Structure`] for `mc` points, `k` orders.
+pub(super) fn structure_floats(mc: usize, k: usize) -> Result<usize> {
+    carved_floats(|c| Structure::carve(mc, k, c).map(|_| ()))
+}
+
+/// Slab floats of a decoder stage's [`LexBufs`] for `mc` points.
+pub(super) fn lex_floats(mc: usize) -> Result<usize> {
+    carved_floats(|c| LexBufs::carve(mc, c).map(|_| ()))
+}
+
+/// Floats of slab a carve list needs from any 4-byte aligned start (its
+/// planned bytes, plus up to 63 bytes to reach a 64-byte boundary).
+fn carved_floats(list: impl FnOnce(&mut Carver<'_, '_>) -> Result<()>) -> Result<usize> {
+    let mut c = Carver::plan();
+    list(&mut c)?;
+    Ok(c.planned().bytes_unaligned().div_ceil(core::mem::size_of::<f32>()))
+}
+
+/// A typed carver over `floats`, a region of the feature slab that no
+/// live feature buffer overlaps at the steps its carves are used
+/// ([`slab`]). Every carve comes back zeroed, as from the arena.
+pub(super) fn slab_arena(floats: &mut [f32]) -> Arena<'_> {
+    Arena::new(bytemuck::cast_slice_mut(floats))
+}
+
+/// A level's lexicographic sort (`lex_keys`, `lex`: `mc` each) and the
+/// radix sort's key buffers (`keys`, `keys_tmp`: `mc` each), used while a
+/// stage builds its kernel map (and by the level sorts of the encoder).
+pub(super) struct LexBufs<'s> {
+    pub(super) lex_keys: &'s mut [u64],
+    pub(super) lex: &'s mut [u32],
+    pub(super) keys: &'s mut [Keyed],
+    pub(super) keys_tmp: &'s mut [Keyed],
+}
+
+impl<'s> LexBufs<'s> {
+    /// The buffers for `mc` points (level 0's capacity), listed once.
+    pub(super) fn carve(mc: usize, c: &mut Carver<'_, 's>) -> Result<Self> {
+        let keys = c.alloc::<Keyed>("ptv3.sort", mc)?;
+        let keys_tmp = c.alloc::<Keyed>("ptv3.sort", mc)?;
+        let lex_keys = c.alloc::<u64>("ptv3.lex_keys", mc)?;
+        let lex = c.alloc::<u32>("ptv3.lex", mc)?;
+        Ok(LexBufs { lex_keys, lex, keys, keys_tmp })
+    }
+}
+
+/// The level structure the encoder needs only while it runs, carved per
+/// forward from the slab's structure region (`slab::structure_start`):
+/// serialization codes, cluster starts, the duplicate table, the lex sort.
+pub(super) struct Structure<'s> {
+    /// Serialization codes (`k x mc`, order `o` at `o mc`) of the current
+    /// level (one of the two, see `forward::Cursor::cur`) and of the level
+    /// being pooled into.
+    pub(super) codes: [&'s mut [u64]; 2],
+    /// Cluster starts of the pooling (`mc + 1` entries).
+    pub(super) starts: &'s mut [u32],
+    /// The coordinate hash table of level 0 (duplicate check).
+    pub(super) table: CoordTable<'s>,
+    pub(super) lex: LexBufs<'s>,
+}
+
+impl<'s> Structure<'s> {
+    /// The buffers for `mc` points and `k` orders, listed once.
+    pub(super) fn carve(mc: usize, k: usize, c: &mut Carver<'_, 's>) -> Result<Self> {
+        let codes = [c.alloc::<u64>("ptv3.codes", k * mc)?, c.alloc::<u64>("ptv3.codes", k * mc)?];
+        let starts = c.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
+        let table = c.carve_with(CoordTable::plan(mc), |a| CoordTable::new(mc, a))?.unwrap_or_else(CoordTable::empty);
+        let lex = LexBufs::carve(mc, c)?;
+        Ok(Structure { codes, starts, table, lex })
+    }
 }
 
 /// One resolution level's buffers.
@@ -157,20 +235,10 @@ pub(super) struct Buffers<'a> {
     /// decoder stage; level 0's after a forward, for the heads).
     pub(super) kmap: KernelMap<'a>,
     /// Every feature buffer of the forward (skips, stage outputs, the
-    /// blocks' `y`, the unpooling's branches), placed by liveness
-    /// ([`slab`]); its start is also the loader's staging area.
+    /// blocks' `y`, the unpooling's branches) and, in its free space, the
+    /// encoder's [`Structure`] and the decoder's [`LexBufs`], placed by
+    /// liveness ([`slab`]); its start is also the loader's staging area.
     pub(super) feat: &'a mut [f32],
-    /// Serialization codes of the current level (one of the two, see
-    /// `forward::Cursor::cur`) and of the level being pooled into.
-    pub(super) codes: [&'a mut [u64]; 2],
-    pub(super) keys: &'a mut [Keyed],
-    pub(super) keys_tmp: &'a mut [Keyed],
-    /// Cluster starts of the pooling (`m + 1` entries).
-    pub(super) starts: &'a mut [u32],
-    /// The coordinate hash table of level 0 (duplicate check).
-    pub(super) table: CoordTable<'a>,
-    pub(super) lex_keys: &'a mut [u64],
-    pub(super) lex: &'a mut [u32],
     /// Sigma embedding (`E + 3T`) and the current block's projection.
     pub(super) emb: &'a mut [f32],
     /// A cpe convolution's input rows quantized once (int8) and their scales.
@@ -196,13 +264,6 @@ impl<'a> Work<'a> {
         }
         // One kernel map, rebuilt per level (level 0's capacity is the largest).
         let kmap = c.carve_with(KernelMap::plan(mc, 3), |a| KernelMap::new(mc, 3, a))?.unwrap_or_default();
-        let codes = [c.alloc::<u64>("ptv3.codes", k * mc)?, c.alloc::<u64>("ptv3.codes", k * mc)?];
-        let keys = c.alloc::<Keyed>("ptv3.sort", mc)?;
-        let keys_tmp = c.alloc::<Keyed>("ptv3.sort", mc)?;
-        let starts = c.alloc::<u32>("ptv3.cluster_starts", mc + 1)?;
-        let table = c.carve_with(CoordTable::plan(mc), |a| CoordTable::new(mc, a))?.unwrap_or_else(CoordTable::empty);
-        let lex_keys = c.alloc::<u64>("ptv3.lex_keys", mc)?;
-        let lex = c.alloc::<u32>("ptv3.lex", mc)?;
         c.part(Part::Features);
         let feat = c.alloc::<f32>("ptv3.features", z.feat)?;
         let emb = c.alloc::<f32>("ptv3.sigma_embedding", z.emb)?;
@@ -212,8 +273,7 @@ impl<'a> Work<'a> {
         let fscratch = c.alloc::<f32>("ptv3.scratch", z.fs * z.threads)?;
         let uscratch = c.alloc::<u32>("ptv3.scratch_u32", z.us * z.threads)?;
         let iscratch = c.alloc::<i8>("ptv3.scratch_i8", z.is * z.threads)?;
-        let bufs =
-            Buffers { levels, kmap, feat, codes, keys, keys_tmp, starts, table, lex_keys, lex, emb, conv_q, conv_qs };
+        let bufs = Buffers { levels, kmap, feat, emb, conv_q, conv_qs };
         Ok(Work { bufs, fscratch, uscratch, iscratch })
     }
 }
@@ -271,5 +331,7 @@ pub(super) fn union_sizes(mut a: Sizes, b: &Sizes, ca: &Ptv3Config, cb: &Ptv3Con
     a.cq = a.cq.max(b.cq);
     a.cqs = a.cqs.max(b.cqs);
     a.emb = a.emb.max(b.emb);
+    a.st = a.st.max(b.st);
+    a.lx = a.lx.max(b.lx);
     Ok(a)
 }
