@@ -164,9 +164,14 @@ pub struct OwnedBlob {
 impl OwnedBlob {
     /// Copies `bytes` (a whole `.srb` file) into aligned memory and validates it.
     pub fn new(bytes: &[u8]) -> core::result::Result<Self, super::BlobError> {
-        let aligned = super::AlignedBytes::new(bytes);
-        let index = Blob::parse(aligned.as_bytes())?.index();
-        Ok(OwnedBlob { bytes: aligned, index })
+        Self::from_aligned(super::AlignedBytes::new(bytes))
+    }
+
+    /// Keeps `bytes` (a whole `.srb` file, already in aligned memory: read
+    /// there directly, it is the only copy) and validates it.
+    pub fn from_aligned(bytes: super::AlignedBytes) -> core::result::Result<Self, super::BlobError> {
+        let index = Blob::parse(bytes.as_bytes())?.index();
+        Ok(OwnedBlob { bytes, index })
     }
 
     /// The validated view (an empty blob if the index no longer fitted the

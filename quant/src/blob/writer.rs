@@ -157,9 +157,20 @@ struct Line([u8; 64]);
 impl AlignedBytes {
     /// Copies `bytes` into aligned storage.
     pub fn new(bytes: &[u8]) -> Self {
-        let mut lines = vec![Line([0; 64]); bytes.len().div_ceil(64)];
-        bytemuck::cast_slice_mut::<Line, u8>(&mut lines)[..bytes.len()].copy_from_slice(bytes);
-        AlignedBytes { lines, len: bytes.len() }
+        let mut aligned = Self::zeroed(bytes.len());
+        aligned.as_bytes_mut().copy_from_slice(bytes);
+        aligned
+    }
+
+    /// `len` zero bytes in aligned storage (to read a file into, with no
+    /// second copy: [`AlignedBytes::as_bytes_mut`]).
+    pub fn zeroed(len: usize) -> Self {
+        AlignedBytes { lines: vec![Line([0; 64]); len.div_ceil(64)], len }
+    }
+
+    /// The bytes, writable (start 64-byte aligned).
+    pub fn as_bytes_mut(&mut self) -> &mut [u8] {
+        &mut bytemuck::cast_slice_mut::<Line, u8>(&mut self.lines)[..self.len]
     }
 
     /// The bytes (start 64-byte aligned).

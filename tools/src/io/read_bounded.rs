@@ -72,6 +72,12 @@ pub enum ReadErrorKind {
         /// What it was read as.
         what: String,
     },
+    /// The file's length changed while it was read ([`read_file_bounded_into`]).
+    #[error("changed length while it was read as {what}")]
+    Changed {
+        /// What it was read as.
+        what: String,
+    },
     /// The file is not UTF-8 text ([`read_to_string_bounded`]).
     #[error("{what} is not UTF-8 text")]
     NotUtf8 {
@@ -100,7 +106,7 @@ impl ReadError {
             ReadErrorKind::Io(_) => return self.into_io_inner(),
             ReadErrorKind::NotRegular { .. } => ErrorKind::InvalidInput,
             ReadErrorKind::TooLarge { .. } | ReadErrorKind::Grew { .. } => ErrorKind::FileTooLarge,
-            ReadErrorKind::NotUtf8 { .. } => ErrorKind::InvalidData,
+            ReadErrorKind::NotUtf8 { .. } | ReadErrorKind::Changed { .. } => ErrorKind::InvalidData,
         };
         std::io::Error::new(kind, self.kind.to_string())
     }
@@ -193,6 +199,47 @@ pub fn read_file_bounded(path: &Path, what: &str, max_bytes: u64) -> Result<Vec<
     Ok(bytes)
 }
 
+/// [`read_file_bounded`] into storage the caller makes from the file's
+/// length (at most `max_bytes`): `store(len, head)` gets the length and the
+/// first up to 8 bytes (to tell a container by its magic) and returns the
+/// buffer (`len` bytes, e.g. a blob's aligned memory), which the whole file
+/// is read into with no intermediate copy. A file whose length changes
+/// while it is read, or storage of another length, is refused
+/// ([`ReadErrorKind::Changed`]).
+pub fn read_file_bounded_into<B: AsMut<[u8]>>(
+    path: &Path,
+    what: &str,
+    max_bytes: u64,
+    store: impl FnOnce(usize, &[u8]) -> B,
+) -> Result<B, ReadError> {
+    let fail = |kind| ReadError { path: path.to_path_buf(), kind };
+    let changed = || fail(ReadErrorKind::Changed { what: what.to_string() });
+    let (mut file, len) = open_regular(path, what, max_bytes)?;
+    let len = usize::try_from(len)
+        .map_err(|_| fail(ReadErrorKind::TooLarge { len, max: usize::MAX as u64, what: what.to_string() }))?;
+    let mut head = [0u8; 8];
+    let h = len.min(head.len());
+    let io = |e: std::io::Error| {
+        if e.kind() == std::io::ErrorKind::UnexpectedEof {
+            changed()
+        } else {
+            fail(ReadErrorKind::Io(e))
+        }
+    };
+    file.read_exact(&mut head[..h]).map_err(io)?;
+    let mut buf = store(len, &head[..h]);
+    let bytes = buf.as_mut();
+    if bytes.len() != len {
+        return Err(changed());
+    }
+    bytes[..h].copy_from_slice(&head[..h]);
+    file.read_exact(&mut bytes[h..]).map_err(io)?;
+    if file.read(&mut head[..1]).map_err(|e| fail(ReadErrorKind::Io(e)))? != 0 {
+        return Err(changed());
+    }
+    Ok(buf)
+}
+
 /// [`read_file_bounded`] for UTF-8 text.
 pub fn read_to_string_bounded(path: &Path, what: &str, max_bytes: u64) -> Result<String, ReadError> {
     let bytes = read_file_bounded(path, what, max_bytes)?;
@@ -213,6 +260,33 @@ mod tests {
             let _ = tx.send(f());
         });
         rx.recv_timeout(Duration::from_secs(10)).expect("the read blocked (more than 10 s)")
+    }
+
+    #[test]
+    fn reads_into_the_callers_storage_with_the_head_first() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("m.bin");
+        std::fs::write(&path, b"SEMRADIFbody bytes").unwrap();
+        let mut seen = (0, Vec::new());
+        let got = read_file_bounded_into(&path, "a test file", 100, |len, head| {
+            seen = (len, head.to_vec());
+            vec![0xaau8; len]
+        })
+        .unwrap();
+        assert_eq!(got, b"SEMRADIFbody bytes");
+        assert_eq!(seen, (18, b"SEMRADIF".to_vec()));
+        // A file shorter than the head.
+        std::fs::write(&path, b"abc").unwrap();
+        let got = read_file_bounded_into(&path, "a test file", 100, |len, head| {
+            assert_eq!((len, head), (3, &b"abc"[..]));
+            vec![0u8; len]
+        });
+        assert_eq!(got.unwrap(), b"abc");
+        let e = read_file_bounded_into(&path, "a test file", 2, |len, _| vec![0u8; len]).unwrap_err();
+        assert!(matches!(e.kind, ReadErrorKind::TooLarge { len: 3, max: 2, .. }), "{e}");
+        // Storage of another length than the file is refused, not overrun.
+        let e = read_file_bounded_into(&path, "a test file", 100, |_, _| vec![0u8; 2]).unwrap_err();
+        assert!(matches!(e.kind, ReadErrorKind::Changed { .. }), "{e}");
     }
 
     #[test]

@@ -3,10 +3,10 @@
 //! configuration and a `WeightSource` (docs/model-format.md).
 
 use super::config::{self, ParsedConfig, METADATA_KEY};
-use crate::io::read_bounded::{read_file_bounded, MAX_MODEL_BYTES};
+use crate::io::read_bounded::{read_file_bounded_into, MAX_MODEL_BYTES};
 use crate::ptv3_io::safetensors_source::SafetensorsSource;
 use anyhow::{anyhow, bail, Context, Result};
-use semradiff_quant::blob::{OwnedBlob, MAGIC};
+use semradiff_quant::blob::{AlignedBytes, OwnedBlob, MAGIC};
 use semradiff_runtime::ptv3::weights::{Dims, WeightSource};
 use semradiff_runtime::ptv3::Precision;
 use semradiff_runtime::semradiff::model::{ModelConfig, STAGE1_PREFIX, STAGE2_PREFIX, TEACHER_PREFIX};
@@ -34,6 +34,21 @@ pub struct ModelFile {
     source: Source,
 }
 
+/// A model file as read: a blob in aligned memory, anything else as is.
+enum FileImage {
+    Blob(AlignedBytes),
+    Other(Vec<u8>),
+}
+
+impl AsMut<[u8]> for FileImage {
+    fn as_mut(&mut self) -> &mut [u8] {
+        match self {
+            FileImage::Blob(b) => b.as_bytes_mut(),
+            FileImage::Other(v) => v,
+        }
+    }
+}
+
 enum Source {
     Safetensors(SafetensorsSource),
     Blob(OwnedBlob),
@@ -52,18 +67,29 @@ impl ModelFile {
     /// one: [`check_teacher`]). Only a
     /// regular file of at most [`MAX_MODEL_BYTES`] is read (a FIFO or device
     /// is refused without blocking).
+    /// A blob is read straight into the aligned memory it is used from
+    /// (the file is held once).
     pub fn open(path: &Path) -> Result<Self> {
-        let bytes = read_file_bounded(path, "a model file", MAX_MODEL_BYTES)?;
-        Self::from_bytes(bytes).with_context(|| format!("model {}", path.display()))
+        let image = read_file_bounded_into(path, "a model file", MAX_MODEL_BYTES, |len, head| {
+            if head == BLOB_MAGIC {
+                FileImage::Blob(AlignedBytes::zeroed(len))
+            } else {
+                FileImage::Other(vec![0; len])
+            }
+        })?;
+        let file = match image {
+            FileImage::Blob(bytes) => Self::from_blob(bytes),
+            FileImage::Other(bytes) => Self::from_bytes(bytes),
+        };
+        file.with_context(|| format!("model {}", path.display()))
     }
 
     /// [`ModelFile::open`] on a file image.
     pub fn from_bytes(bytes: Vec<u8>) -> Result<Self> {
-        let file = if bytes.starts_with(BLOB_MAGIC) {
-            let source = OwnedBlob::new(&bytes).map_err(|e| anyhow!("invalid blob: {e}"))?;
-            let parsed = config::parse(source.blob().config()).map_err(|e| anyhow!("blob configuration: {e}"))?;
-            ModelFile { kind: ModelKind::Blob, parsed, source: Source::Blob(source) }
-        } else {
+        if bytes.starts_with(BLOB_MAGIC) {
+            return Self::from_blob(AlignedBytes::new(&bytes));
+        }
+        let file = {
             let st =
                 SafetensorsSource::from_bytes(bytes).map_err(|e| anyhow!("not a safetensors file or blob: {e}"))?;
             let text = st.meta(METADATA_KEY).ok_or_else(|| {
@@ -72,6 +98,19 @@ impl ModelFile {
             let parsed = config::parse(text).map_err(|e| anyhow!("configuration: {e}"))?;
             ModelFile { kind: ModelKind::Safetensors, parsed, source: Source::Safetensors(st) }
         };
+        Self::checked(file)
+    }
+
+    /// [`ModelFile::open`] on a blob file image in aligned memory (kept,
+    /// not copied).
+    fn from_blob(bytes: AlignedBytes) -> Result<Self> {
+        let source = OwnedBlob::from_aligned(bytes).map_err(|e| anyhow!("invalid blob: {e}"))?;
+        let parsed = config::parse(source.blob().config()).map_err(|e| anyhow!("blob configuration: {e}"))?;
+        Self::checked(ModelFile { kind: ModelKind::Blob, parsed, source: Source::Blob(source) })
+    }
+
+    /// `file` after the tensor and teacher checks.
+    fn checked(file: Self) -> Result<Self> {
         check_tensors(&file)?;
         check_teacher(file.config(), &file)?;
         Ok(file)
