@@ -145,13 +145,26 @@ fn encoder(
     let (mut enc, region) = slab::encoder_parts(slab, cfg, &caps, t);
     let mut arena = work::slab_arena(region);
     let mut st = Structure::carve(mc, k, &mut Carver::arena(&mut arena))?;
-    let mut cursor = Cursor { depth: serialize_level0(net, b, &mut st)?, cur: 0 };
+    let cursor = Cursor { depth: serialize_level0(net, b, &mut st)?, cur: 0 };
     timer.lap(Op::Structure);
     embed(net, b, &mut enc, &mut st.lex, feat, timer, tap)?;
+    let mut state = EncoderState { feat: enc, structure: st, cursor };
     for s in 0..cfg.stages() {
-        encoder_stage(net, b, &mut enc, &mut st, &mut cursor, s, timer, tap)?;
+        encoder_stage(net, b, &mut state, s, timer, tap)?;
     }
     Ok(())
+}
+
+/// What the encoder's stages share while they run: the slab's encoder
+/// feature regions, the level structure carved from its free space, and
+/// the pooling cursor.
+struct EncoderState<'e, 's> {
+    /// The slab's encoder feature regions (`X_s`, `y`).
+    feat: slab::EncoderFeat<'e>,
+    /// Codes, cluster starts, duplicate table and lex sort.
+    structure: Structure<'s>,
+    /// Which codes buffer holds the current level, and its depth.
+    cursor: Cursor,
 }
 
 /// Level 0's serialization: checks the `n_0` coordinates for duplicates
@@ -210,21 +223,19 @@ fn embed(
 /// [`pool_level`]), builds level `s`'s k3 kernel map (`kmap`),
 /// then runs the stage's blocks in place on its output (`n_s x C_s`,
 /// `X_s`; the stage's `y` as scratch).
-#[allow(clippy::too_many_arguments)]
 fn encoder_stage(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
-    enc: &mut slab::EncoderFeat<'_>,
-    st: &mut Structure<'_>,
-    cursor: &mut Cursor,
+    state: &mut EncoderState<'_, '_>,
     s: usize,
     timer: &mut Timer,
     tap: &mut dyn FnMut(&Tap<'_>),
 ) -> Result<()> {
     let cfg = net.cfg;
     if s > 0 {
-        pool_level(net, b, enc, st, cursor, s, timer)?;
+        pool_level(net, b, state, s, timer)?;
     }
+    let EncoderState { feat: enc, structure: st, .. } = state;
     let c = cfg.enc_channels[s];
     let n = b.levels[s].n;
     // Level 0 is lex-sorted by the embedding already.
@@ -262,12 +273,11 @@ fn encoder_stage(
 fn pool_level(
     net: &Net<'_>,
     b: &mut Buffers<'_>,
-    enc: &mut slab::EncoderFeat<'_>,
-    st: &mut Structure<'_>,
-    cursor: &mut Cursor,
+    state: &mut EncoderState<'_, '_>,
     s: usize,
     timer: &mut Timer,
 ) -> Result<()> {
+    let EncoderState { feat: enc, structure: st, cursor } = state;
     let (cfg, ctx) = (net.cfg, &net.ctx);
     let (k, c) = (cfg.order.len(), cfg.enc_channels[s]);
     let p = cfg.pool_shift(s);
