@@ -33,6 +33,10 @@ fn profile_json_is_complete_and_consistent() {
     assert_eq!(v["frames_profiled"], 3);
     assert_eq!(v["sensor"]["cube"], serde_json::json!([48, 32, 64]));
     assert!(v["kernels_line"].as_str().unwrap().starts_with("kernels: "));
+    // The build's kind is stated, with a warning exactly when its timings
+    // are not representative (the test binary is built like the tool).
+    assert_eq!(v["build"]["debug_assertions"], cfg!(debug_assertions), "{}", v["build"]);
+    assert_eq!(v["build"]["warning"].is_string(), cfg!(debug_assertions), "{}", v["build"]);
     let peaks = v["gemm_peak"].as_array().unwrap();
     assert_eq!(peaks.len(), 2);
     let peak = |t: u64, k: &str| {

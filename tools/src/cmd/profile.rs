@@ -207,6 +207,7 @@ pub fn run(a: &ProfileArgs) -> Result<()> {
         "seed": a.seed,
         "kernels": semradiff_runtime::kernels::kernel_set().name(),
         "kernels_line": super::kernels_line(),
+        "build": build_json(),
         "gemm_peak": peaks.iter().map(|(t, [f, i])| json!({
             "threads": t, "f32_gflops": f, "int8_gflops": i, "shape_mnk": [PEAK_M, PEAK_N, PEAK_K],
         })).collect::<Vec<_>>(),
@@ -218,6 +219,21 @@ pub fn run(a: &ProfileArgs) -> Result<()> {
         print_text(&out);
     }
     Ok(())
+}
+
+/// How this binary was compiled, for the reader of its timings: a build
+/// with debug assertions (cargo's `dev` / `test` profiles, whose overflow
+/// checks sit in every index computation of the kernels) runs the int8
+/// GEMM at about 0.4x and the f32 one at about 0.7x of a `--release`
+/// build (benches/README.md, "release against test profile"), so its
+/// fractions of peak and precision ratios are not the machine's.
+fn build_json() -> serde_json::Value {
+    let debug = cfg!(debug_assertions);
+    let warning = debug.then_some(
+        "warning: this binary has debug assertions (a dev / test profile build): its timings are not \
+         representative; build with `cargo build --release -p semradiff-tools` to profile",
+    );
+    json!({ "debug_assertions": debug, "warning": warning })
 }
 
 /// The precisions to profile: the flag's, or the model's own. A blob runs
@@ -407,6 +423,9 @@ fn print_text(v: &Value) {
         v["sampler"].as_str().unwrap_or("")
     );
     println!("{}", v["kernels_line"].as_str().unwrap_or(""));
+    if let Some(w) = v["build"]["warning"].as_str() {
+        println!("{w}");
+    }
     for p in v["gemm_peak"].as_array().into_iter().flatten() {
         println!(
             "GEMM peak ({}, the runtime's kernels), {} thread(s): f32 {} GFLOP/s, int8 {} GFLOP/s",
