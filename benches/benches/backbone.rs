@@ -3,7 +3,9 @@
 //! the GEMM peak (`gemm/`: the problem `semradiff profile` measures). Before each case it prints the arena bytes (with the
 //! weight bytes), the points per level and a per-op breakdown with effective
 //! GFLOP/s (dense FLOPs as PyTorch's counter sees them; sparse convs counted
-//! from their real pairs; int8 cases count the same operations).
+//! from their real pairs; int8 cases count the same operations), the best
+//! of 4 passes per precision and thread count, all interleaved, and each
+//! precision's 2-thread scaling from those passes.
 //!
 //! Cases: `backbone/ours-m/{1,2}thread/N` (f32, as before),
 //! `backbone/ours-m_N_int8_{1,2}thread` (`Precision::Int8`, the same weights
@@ -19,7 +21,7 @@ use semradiff_benches::{radar_scene, Rng, RCC_GRID as GRID};
 use semradiff_runtime::kernels::{Executor, Serial, ThreadPool};
 use semradiff_runtime::ptv3::timing::ALL_OPS;
 use semradiff_runtime::ptv3::weights::{visit_expected, Dims, WeightSource};
-use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Op, Precision, Ptv3Config, Stage};
+use semradiff_runtime::ptv3::{Backbone, Limits, LoadOptions, Op, OpTimes, Precision, Ptv3Config, Stage};
 use semradiff_runtime::{Arena, Error};
 use semradiff_tools::profile::flops::backbone_flops;
 use semradiff_tools::profile::peak::{PeakKind, PeakProblem, PEAK_K, PEAK_M, PEAK_N};
@@ -88,7 +90,7 @@ fn op_name(o: Op) -> &'static str {
     }
 }
 
-fn print_times(label: &str, t: &semradiff_runtime::ptv3::OpTimes, fl: &[f64; 8]) {
+fn print_times(label: &str, t: &OpTimes, fl: &[f64; 8]) {
     let total_flops: f64 = fl.iter().sum();
     println!(
         "  {label}: {:.1} ms, {:.1} GFLOP -> {:.1} GFLOP/s effective",
@@ -152,19 +154,33 @@ fn bench_backbone(c: &mut Criterion) {
                 mib(p.scratch)
             );
         }
-        for (threads, exec) in [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)] {
-            // Interleaved f32 / int8 / f16 / int8-attn passes (the load of a
-            // shared machine hits them alike); best of 4 each.
-            let mut best: [Option<semradiff_runtime::ptv3::OpTimes>; 4] = [None; 4];
-            for _ in 0..4 {
-                for (b, bb) in best.iter_mut().zip(bbs.iter_mut()) {
+        // Interleaved passes: every round runs each precision on 1 and then
+        // on 2 threads (this VM's speed drifts by tens of percent within
+        // minutes, so precisions or thread counts measured minutes apart do
+        // not compare); best of 4 per precision and thread count.
+        let execs = [(1usize, &Serial as &dyn Executor), (2, &pool as &dyn Executor)];
+        let mut best: [[Option<OpTimes>; 4]; 2] = [[None; 4]; 2];
+        for _ in 0..4 {
+            for (per_threads, (_, exec)) in best.iter_mut().zip(execs) {
+                for (b, bb) in per_threads.iter_mut().zip(bbs.iter_mut()) {
                     let t = bb.forward_timed(&coords, &feat, &mut out, exec, now_ns).expect("forward");
                     if b.is_none_or(|b| t.total() < b.total()) {
                         *b = Some(t);
                     }
                 }
             }
-            let [tf, tq, th, ta] = best.map(|b| b.unwrap_or_default());
+        }
+        let total = |t: &Option<OpTimes>| t.unwrap_or_default().total() as f64;
+        for (i, name) in precisions.map(|p| p.name()).iter().enumerate() {
+            println!(
+                "  {name} 2-thread scaling: {:.2}x (best of 4 passes interleaved with 1 thread: {:.1} ms -> {:.1} ms)",
+                total(&best[0][i]) / total(&best[1][i]).max(1.0),
+                total(&best[0][i]) / 1e6,
+                total(&best[1][i]) / 1e6
+            );
+        }
+        for ((threads, exec), per_threads) in execs.into_iter().zip(best) {
+            let [tf, tq, th, ta] = per_threads.map(|b| b.unwrap_or_default());
             print_times(&format!("f32, {threads} thread(s)"), &tf, &fl);
             print_times(&format!("int8, {threads} thread(s)"), &tq, &fl);
             print_times(&format!("f16, {threads} thread(s)"), &th, &fl);
