@@ -84,24 +84,18 @@ from mcap.reader import make_reader  # noqa: E402
 
 
 @dataclass
-
-
 class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
     sec: int32
     nanosec: uint32
 
 
 @dataclass
-
-
 class Header(IdlStruct, typename="std_msgs::msg::dds_::Header_"):
     stamp: Time
     frame_id: str
 
 
 @dataclass
-
-
 class RadarCube(IdlStruct, typename="semradiff_msgs::msg::dds_::RadarCube_"):
     header: Header
     sensor: str
@@ -112,8 +106,6 @@ class RadarCube(IdlStruct, typename="semradiff_msgs::msg::dds_::RadarCube_"):
 
 
 @dataclass
-
-
 class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
     x: float64
     y: float64
@@ -121,8 +113,6 @@ class Vector3(IdlStruct, typename="geometry_msgs::msg::dds_::Vector3_"):
 
 
 @dataclass
-
-
 class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
     x: float64
     y: float64
@@ -131,16 +121,12 @@ class Quaternion(IdlStruct, typename="geometry_msgs::msg::dds_::Quaternion_"):
 
 
 @dataclass
-
-
 class Transform(IdlStruct, typename="geometry_msgs::msg::dds_::Transform_"):
     translation: Vector3
     rotation: Quaternion
 
 
 @dataclass
-
-
 class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformStamped_"):
     header: Header
     child_frame_id: str
@@ -148,15 +134,11 @@ class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformS
 
 
 @dataclass
-
-
 class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
     transforms: sequence[TransformStamped]
 
 
 @dataclass
-
-
 class PointField(IdlStruct, typename="sensor_msgs::msg::dds_::PointField_"):
     name: str
     offset: uint32
@@ -165,8 +147,6 @@ class PointField(IdlStruct, typename="sensor_msgs::msg::dds_::PointField_"):
 
 
 @dataclass
-
-
 class PointCloud2(IdlStruct, typename="sensor_msgs::msg::dds_::PointCloud2_"):
     header: Header
     height: uint32
@@ -180,16 +160,12 @@ class PointCloud2(IdlStruct, typename="sensor_msgs::msg::dds_::PointCloud2_"):
 
 
 @dataclass
-
-
 class KeyValue(IdlStruct, typename="diagnostic_msgs::msg::dds_::KeyValue_"):
     key: str
     value: str
 
 
 @dataclass
-
-
 class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticStatus_"):
     level: uint8
     name: str
@@ -199,8 +175,6 @@ class DiagnosticStatus(IdlStruct, typename="diagnostic_msgs::msg::dds_::Diagnost
 
 
 @dataclass
-
-
 class DiagnosticArray(IdlStruct, typename="diagnostic_msgs::msg::dds_::DiagnosticArray_"):
     header: Header
     status: sequence[DiagnosticStatus]
