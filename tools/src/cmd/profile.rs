@@ -223,9 +223,10 @@ pub fn run(a: &ProfileArgs) -> Result<()> {
 
 /// How this binary was compiled, for the reader of its timings: a build
 /// with debug assertions (cargo's `dev` / `test` profiles, whose overflow
-/// checks sit in every index computation of the kernels) runs the int8
-/// GEMM at about 0.4x and the f32 one at about 0.7x of a `--release`
-/// build (benches/README.md, "release against test profile"), so its
+/// checks sit in every index computation of the kernels) ran the int8
+/// GEMM at about 0.3x and the f32 one at about 0.5x of a `--release`
+/// build on the AVX2 build machine (benches/README.md, "Release against
+/// test profile"), so its
 /// fractions of peak and precision ratios are not the machine's.
 fn build_json() -> serde_json::Value {
     let debug = cfg!(debug_assertions);
